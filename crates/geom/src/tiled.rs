@@ -1,0 +1,238 @@
+//! The engine behind the ball and KNN queries: queries are grouped into small spatial tiles that
+//! share one tree search, then each query scans only its tile's candidates.
+//!
+//! Exactness. For a group with centroid `c`, members within `t` of `c`, largest radius `r̂`, and
+//! `d_K(c)` the distance from `c` to its K-th nearest point, every one of the K nearest in-ball
+//! points `p` of a member `q` satisfies `‖p − c‖ ≤ min(d_K(c) + t, r̂) + t` (triangle inequality:
+//! `q` has K points within `d_K(c) + t`, and `p` is inside `q`'s ball). So the candidates within
+//! that reach of `c` contain every answer, including ties, and when a member's scan finds its
+//! ball empty it is truly empty. One `within(r̂ + t)` search fetches a superset; when it holds
+//! more than K points, `d_K(c)` is read off it and the set is tightened. Selection uses packed
+//! (distance, index) keys with distances computed by the same expression as the brute-force scan
+//! ([`crate::scan`]), so rows are bit-identical to [`crate::brute_force`], ties included.
+//!
+//! Speed. A tile across a depth edge holds far-apart surfaces and would fetch a large candidate
+//! set for every member: such groups are split in two along their widest axis until each is
+//! compact compared with its search radius.
+
+use std::num::NonZeroUsize;
+
+use kiddo::SquaredEuclidean;
+use rayon::prelude::*;
+
+use crate::cloud::{PointIndex, sq_dist};
+use crate::neighbourhood::{Neighbourhoods, fill_row};
+use crate::scan::{Candidates, pack, unpack};
+
+/// How the queries are laid out, which decides how they are grouped into tiles.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct QueryLayout {
+    width: usize,
+    band_rows: usize,
+    tile_cols: usize,
+}
+
+impl QueryLayout {
+    /// Queries in no known spatial order: tiles of 8 consecutive queries (still exact; fastest
+    /// when consecutive queries are near each other).
+    pub fn list() -> Self {
+        Self { width: 8, band_rows: 1, tile_cols: 8 }
+    }
+
+    /// Row-major pixels of an image `width` pixels wide (e.g. the back-projected depth of one
+    /// stage): tiles of 4×4 pixels.
+    pub fn image(width: usize) -> Self {
+        Self { width: width.max(1), band_rows: 4, tile_cols: 4 }
+    }
+}
+
+#[derive(Default)]
+struct Scratch {
+    members: Vec<u32>,
+    /// Member ranges still to process (tiles split at depth edges).
+    work: Vec<(usize, usize)>,
+    candidates: Vec<(u32, [f32; 3])>,
+    soa: Candidates,
+    found: Vec<u64>,
+}
+
+/// Runs the query for every row, bands of the layout in parallel on the current rayon pool.
+/// `radius(i)` is query `i`'s ball radius (`f32::INFINITY` for plain KNN). Inputs are validated
+/// by the callers.
+pub(crate) fn tiled_query<R>(
+    cloud: &PointIndex,
+    queries: &[[f32; 3]],
+    radius: R,
+    k: NonZeroUsize,
+    layout: QueryLayout,
+) -> Neighbourhoods
+where
+    R: Fn(usize) -> f32 + Sync,
+{
+    let kk = k.get();
+    let band = layout.width * layout.band_rows;
+    let mut out = Neighbourhoods::zeroed(queries.len(), kk);
+    let Neighbourhoods { indices, sq_dists, counts, .. } = &mut out;
+    indices
+        .par_chunks_mut(band * kk)
+        .zip(sq_dists.par_chunks_mut(band * kk))
+        .zip(counts.par_chunks_mut(band))
+        .enumerate()
+        .for_each_init(Scratch::default, |s, (b, ((idx, dist), cnt))| {
+            let start = b * band;
+            for col0 in (0..layout.width).step_by(layout.tile_cols) {
+                s.members.clear();
+                for r in 0..layout.band_rows {
+                    for c in col0..(col0 + layout.tile_cols).min(layout.width) {
+                        let j = r * layout.width + c;
+                        if j < cnt.len() {
+                            s.members.push(j as u32);
+                        }
+                    }
+                }
+                if !s.members.is_empty() {
+                    let rows = Rows { idx: &mut *idx, dist: &mut *dist, cnt: &mut *cnt };
+                    tile(cloud, &queries[start..], |j| radius(start + j), k, s, rows);
+                }
+            }
+        });
+    out
+}
+
+/// The output rows of one band.
+struct Rows<'a> {
+    idx: &'a mut [u32],
+    dist: &'a mut [f32],
+    cnt: &'a mut [u32],
+}
+
+/// A group whose members lie further than this fraction of the group's radius from their
+/// centroid is split in two (a tile across a depth edge holds two far-apart surfaces).
+const SPLIT_SPREAD: f32 = 0.5;
+
+fn tile(
+    cloud: &PointIndex,
+    queries: &[[f32; 3]],
+    radius: impl Fn(usize) -> f32,
+    k: NonZeroUsize,
+    s: &mut Scratch,
+    out: Rows<'_>,
+) {
+    let Scratch { members, work, candidates, soa, found } = s;
+    let kk = k.get();
+    work.clear();
+    work.push((0, members.len()));
+    while let Some((a, b)) = work.pop() {
+        let group = &mut members[a..b];
+        let (c, spread) = centre_and_spread(queries, group);
+        let r_hat = group.iter().map(|&j| radius(j as usize)).fold(0.0, f32::max);
+        // The search scale: the radius, or for KNN the centre's K-th neighbour distance.
+        // A cloud of at most K points is taken whole, so there is nothing to split for.
+        let scale = match cloud.len() > kk {
+            false => None,
+            true if r_hat.is_finite() => Some(r_hat),
+            true => Some(kth_distance(cloud, &c, k)),
+        };
+        if let Some(scale) = scale
+            && group.len() > 1
+            && spread > SPLIT_SPREAD * scale
+        {
+            let mid = a + split(queries, group);
+            work.push((a, mid));
+            work.push((mid, b));
+            continue;
+        }
+        gather(cloud, &c, spread, r_hat, scale, k, candidates, found);
+        soa.set(candidates, &c, found);
+        for &j in group.iter() {
+            let j = j as usize;
+            let q = &queries[j];
+            let r = radius(j);
+            let reach = (r + sq_dist(q, &c).sqrt()) * (1.0 + 1e-4) + 1e-6;
+            soa.k_smallest(q, kk, r * r, reach, found);
+            let fallback = if found.is_empty() { cloud.nearest(q) } else { unpack(found[0]) };
+            let slots = j * kk..(j + 1) * kk;
+            out.cnt[j] = fill_row(found, fallback, &mut out.idx[slots.clone()], &mut out.dist[slots]);
+        }
+    }
+}
+
+/// The centroid of a group of queries and the largest member distance from it.
+fn centre_and_spread(queries: &[[f32; 3]], group: &[u32]) -> ([f32; 3], f32) {
+    let n = group.len() as f64;
+    let mut centre = [0.0f64; 3];
+    for &j in group {
+        for (a, x) in centre.iter_mut().zip(queries[j as usize]) {
+            *a += x as f64 / n;
+        }
+    }
+    let c = centre.map(|x| x as f32);
+    let spread = group.iter().map(|&j| sq_dist(&c, &queries[j as usize])).fold(0.0, f32::max).sqrt();
+    (c, spread)
+}
+
+/// Partitions `group` in place at the midpoint of its widest axis; returns the size of the
+/// lower part, which is in `1..group.len()` whenever the members are not all equal.
+fn split(queries: &[[f32; 3]], group: &mut [u32]) -> usize {
+    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    for &j in group.iter() {
+        for a in 0..3 {
+            lo[a] = lo[a].min(queries[j as usize][a]);
+            hi[a] = hi[a].max(queries[j as usize][a]);
+        }
+    }
+    let axis = (0..3).max_by(|&x, &y| (hi[x] - lo[x]).total_cmp(&(hi[y] - lo[y]))).unwrap_or(0);
+    let mid = 0.5 * (lo[axis] + hi[axis]);
+    let mut n = 0;
+    for i in 0..group.len() {
+        if queries[group[i] as usize][axis] < mid {
+            group.swap(i, n);
+            n += 1;
+        }
+    }
+    n.clamp(1, group.len() - 1)
+}
+
+/// Distance from `c` to its K-th nearest point of the cloud (the cloud has more than K points).
+fn kth_distance(cloud: &PointIndex, c: &[f32; 3], k: NonZeroUsize) -> f32 {
+    let hits = cloud.tree().query(c).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+    hits.iter().map(|h| sq_dist(c, &cloud.points()[h.item as usize])).fold(0.0, f32::max).sqrt()
+}
+
+/// Collects into `candidates` every point any member of a group (centroid `c`, spread `t`,
+/// largest radius `r̂`, infinite for KNN) can need: see the module documentation. `scale` is
+/// `None` for a cloud of at most K points (all of it is taken), else `r̂`, or `d_K(c)` for KNN.
+#[allow(clippy::too_many_arguments)]
+fn gather(
+    cloud: &PointIndex,
+    c: &[f32; 3],
+    spread: f32,
+    r_hat: f32,
+    scale: Option<f32>,
+    k: NonZeroUsize,
+    candidates: &mut Vec<(u32, [f32; 3])>,
+    keys: &mut Vec<u64>,
+) {
+    let (points, tree, kk) = (cloud.points(), cloud.tree(), k.get());
+    // Inflated a little so rounding in the bound never drops a candidate.
+    let inflate = |r: f32| r * (1.0 + 1e-4) + 1e-6;
+    candidates.clear();
+    let Some(scale) = scale else {
+        candidates.extend(points.iter().enumerate().map(|(i, p)| (i as u32, *p)));
+        return;
+    };
+    // Ball: everything is within r̂ + t. KNN: within d_K(c) + 2t.
+    let reach = inflate(if r_hat.is_finite() { r_hat + spread } else { scale + 2.0 * spread });
+    let hits = tree.query(c).within::<SquaredEuclidean<f32>>(reach * reach).unsorted().execute();
+    candidates.extend(hits.iter().map(|h| (h.item, points[h.item as usize])));
+    // With more than K candidates, c's K nearest are among them: tighten to
+    // min(d_K(c) + t, r̂) + t.
+    if r_hat.is_finite() && candidates.len() > 2 * kk {
+        keys.clear();
+        keys.extend(candidates.iter().map(|(i, p)| pack(*i, sq_dist(c, p))));
+        let (_, kth, _) = keys.select_nth_unstable(kk - 1);
+        let tight = inflate((unpack(*kth).1.sqrt() + spread).min(r_hat) + spread);
+        let t2 = tight * tight;
+        candidates.retain(|(_, p)| sq_dist(c, p) <= t2);
+    }
+}
