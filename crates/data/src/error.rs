@@ -20,7 +20,7 @@ pub enum DataError {
     /// A sample has a zero width or height.
     #[error("sample `{id}`: empty image ({width}×{height})")]
     EmptyImage { id: String, width: usize, height: usize },
-    /// Camera parameters are unusable.
+    /// Camera parameters (or, after editing, buffer sizes) are unusable for geometry.
     #[error("sample `{id}`: {source}")]
     Camera { id: String, source: geom::GeomError },
     /// A file could not be read or decoded.

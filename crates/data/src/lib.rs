@@ -6,4 +6,4 @@ pub mod error;
 pub mod sample;
 
 pub use error::DataError;
-pub use sample::{Sample, SampleParts};
+pub use sample::Sample;

@@ -6,9 +6,10 @@ use crate::error::DataError;
 
 /// One RGB-D frame with its ground truth, at one resolution `width × height`, row-major.
 ///
-/// Invariants (checked by [`Sample::new`]): every buffer has the image's size; depth values are
-/// finite and ≥ 0 with 0 meaning missing (NaN, ±inf and negative values become 0); RGB lies in
-/// `0..=1` (non-finite values become 0, others are clamped).
+/// Invariants (established by [`Sample::validated`], which every reader calls): every buffer has
+/// the image's size; depth values are finite and ≥ 0 with 0 meaning missing (NaN, ±inf and
+/// negative values become 0); RGB lies in `0..=1` (non-finite values become 0, others are
+/// clamped).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sample {
     pub id: String,
@@ -28,19 +29,6 @@ pub struct Sample {
     pub pose: Pose,
 }
 
-/// The fields of a sample as decoded, before checking.
-pub struct SampleParts {
-    pub id: String,
-    pub width: usize,
-    pub height: usize,
-    pub rgb: Vec<f32>,
-    pub raw_depth: Vec<f32>,
-    pub gt_depth: Vec<f32>,
-    pub mask: Vec<bool>,
-    pub intrinsics: Intrinsics,
-    pub pose: Pose,
-}
-
 fn sanitise_depth(depth: &mut [f32]) {
     for z in depth {
         if !(z.is_finite() && *z > 0.0) {
@@ -51,8 +39,8 @@ fn sanitise_depth(depth: &mut [f32]) {
 
 impl Sample {
     /// Checks sizes and camera, and sanitises values as the type's invariants say.
-    pub fn new(parts: SampleParts) -> Result<Self, DataError> {
-        let SampleParts { id, width, height, mut rgb, mut raw_depth, mut gt_depth, mask, intrinsics, pose } = parts;
+    pub fn validated(self) -> Result<Self, DataError> {
+        let Self { id, width, height, mut rgb, mut raw_depth, mut gt_depth, mask, intrinsics, pose } = self;
         if width == 0 || height == 0 {
             return Err(DataError::EmptyImage { id, width, height });
         }
@@ -82,10 +70,11 @@ impl Sample {
     }
 
     /// The valid raw depth back-projected into the camera frame (Eq. (1)) with pixel indices:
-    /// the point-cloud branch's input before sampling.
-    pub fn raw_points(&self) -> BackProjected {
+    /// the point-cloud branch's input before sampling. Errors only if the public fields were
+    /// edited out of shape after [`Sample::validated`].
+    pub fn raw_points(&self) -> Result<BackProjected, DataError> {
         back_project_depth(&self.raw_depth, self.width, self.height, &self.intrinsics, None)
-            .expect("sizes and intrinsics are checked by Sample::new")
+            .map_err(|source| DataError::Camera { id: self.id.clone(), source })
     }
 }
 
@@ -93,8 +82,8 @@ impl Sample {
 mod tests {
     use super::*;
 
-    fn parts(w: usize, h: usize) -> SampleParts {
-        SampleParts {
+    fn parts(w: usize, h: usize) -> Sample {
+        Sample {
             id: "s0".into(),
             width: w,
             height: h,
@@ -115,12 +104,12 @@ mod tests {
         p.rgb[0] = 1.5;
         p.rgb[1] = f32::NAN;
         p.rgb[2] = -0.2;
-        let s = Sample::new(p).unwrap();
+        let s = p.validated().unwrap();
         assert_eq!(s.raw_depth, vec![0.0, 0.0, 0.0, 0.5]);
         assert_eq!(s.gt_depth, vec![0.0, 0.0, 1.0, 0.0]);
         assert_eq!(&s.rgb[..3], &[1.0, 0.0, 0.0]);
         assert_eq!(s.valid_gt_pixels(), 1);
-        let pts = s.raw_points();
+        let pts = s.raw_points().unwrap();
         assert_eq!(pts.pixels, vec![3]);
     }
 
@@ -128,21 +117,28 @@ mod tests {
     fn wrong_sizes_name_the_field() {
         let mut p = parts(4, 3);
         p.gt_depth.pop();
-        let e = Sample::new(p).unwrap_err().to_string();
+        let e = p.validated().unwrap_err().to_string();
         assert!(e.contains("`gt_depth`") && e.contains("`s0`") && e.contains("expected 12"), "{e}");
         let mut p = parts(4, 3);
         p.rgb.truncate(12);
-        assert!(Sample::new(p).unwrap_err().to_string().contains("`rgb`"));
-        assert!(matches!(Sample::new(parts(0, 3)).unwrap_err(), DataError::EmptyImage { .. }));
+        assert!(p.validated().unwrap_err().to_string().contains("`rgb`"));
+        assert!(matches!(parts(0, 3).validated().unwrap_err(), DataError::EmptyImage { .. }));
         let mut p = parts(4, 3);
         p.intrinsics.fx = -1.0;
-        assert!(Sample::new(p).unwrap_err().to_string().contains("`fx`"));
+        assert!(p.validated().unwrap_err().to_string().contains("`fx`"));
+    }
+
+    #[test]
+    fn edited_fields_give_an_error_not_a_panic() {
+        let mut s = parts(3, 3).validated().unwrap();
+        s.raw_depth.truncate(4);
+        assert!(s.raw_points().unwrap_err().to_string().contains("`s0`"));
     }
 
     #[test]
     fn an_all_zero_depth_map_gives_an_empty_cloud() {
         let mut p = parts(3, 3);
         p.raw_depth = vec![0.0; 9];
-        assert!(Sample::new(p).unwrap().raw_points().is_empty());
+        assert!(p.validated().unwrap().raw_points().unwrap().is_empty());
     }
 }
