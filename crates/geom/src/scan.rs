@@ -96,8 +96,8 @@ pub(crate) struct Candidates {
 }
 
 impl Candidates {
-    /// Replaces the list with `pairs`, ordered by distance to `centre`: the members of a tile
-    /// lie near its centre, so each member's in-ball list then comes out nearly sorted.
+    /// Replaces the list with `pairs`, ordered by distance to `centre`, so that each member's
+    /// scan can stop at its reach (see [`Candidates::k_smallest`]).
     pub(crate) fn set(&mut self, pairs: &[(u32, [f32; 3])], centre: &[f32; 3], order: &mut Vec<u64>) {
         order.clear();
         order.extend(pairs.iter().enumerate().map(|(pos, (_, p))| pack(pos as u32, sq_dist(centre, p))));
@@ -138,7 +138,8 @@ impl Candidates {
             n += (d < r2) as usize;
         }
         found.truncate(n);
-        // Nearly sorted already (see `set`): insertion sort does little more than one pass.
+        // Partly ordered already (candidates come by distance to the centre). On this short list
+        // insertion sort measured the same as the rank sort of `keep_best`.
         for i in 1..found.len() {
             let key = found[i];
             let mut j = i;
