@@ -138,17 +138,6 @@ impl Candidates {
             n += (d < r2) as usize;
         }
         found.truncate(n);
-        // Partly ordered already (candidates come by distance to the centre). On this short list
-        // insertion sort measured the same as the rank sort of `keep_best`.
-        for i in 1..found.len() {
-            let key = found[i];
-            let mut j = i;
-            while j > 0 && found[j - 1] > key {
-                found[j] = found[j - 1];
-                j -= 1;
-            }
-            found[j] = key;
-        }
-        found.truncate(k);
+        keep_best(found, k);
     }
 }
