@@ -23,7 +23,20 @@ pub enum DataError {
     /// Camera parameters (or, after editing, buffer sizes) are unusable for geometry.
     #[error("sample `{id}`: {source}")]
     Camera { id: String, source: geom::GeomError },
-    /// A file could not be read or decoded.
+    /// A file could not be read or decoded (or a file a sample needs is missing).
     #[error("{path}: {message}")]
     File { path: PathBuf, message: String },
+    /// A configuration value is out of range or inconsistent.
+    #[error("config field `{field}`: {message}")]
+    Config { field: String, message: String },
+    /// Every sample of a batch failed to load and the policy is to skip failures.
+    #[error("every sample of the batch was unreadable and skipped: {ids:?}")]
+    EmptyBatch { ids: Vec<String> },
+}
+
+impl DataError {
+    /// A [`DataError::Config`] for `field`.
+    pub fn config(field: &str, message: impl std::fmt::Display) -> Self {
+        Self::Config { field: field.to_string(), message: message.to_string() }
+    }
 }

@@ -1,10 +1,27 @@
 //! Everything between files on disk and a batch of tensors for GAA-TSO: the [`Sample`] type
-//! every dataset reader returns (SPEC §3.1) and the decoders of the datasets' file formats;
-//! readers, preprocessing, synthetic scenes and Burn batching build on them.
+//! every dataset reader returns (SPEC §3.1), the decoders of the datasets' file formats, one
+//! reader per dataset, preprocessing and augmentation (SPEC §3.3), synthetic scenes (SPEC
+//! §3.4), and the Burn dataset and batcher (SPEC §3.5).
 
+pub mod atomic;
+pub mod augment;
+pub mod batcher;
+pub mod dataset;
+pub mod datasets;
 pub mod decode;
 pub mod error;
+pub mod merge;
+pub mod panel;
+pub mod preprocess;
 pub mod sample;
+pub mod source;
+pub mod synthetic;
 
+pub use augment::AugmentConfig;
+pub use batcher::{DepthBatch, DepthBatcher};
+pub use dataset::{DepthDataset, OnUnreadable, SkipLog};
+pub use datasets::{SourceConfig, open_all};
 pub use error::DataError;
+pub use preprocess::{PreprocessConfig, RgbResize};
 pub use sample::Sample;
+pub use source::SampleSource;

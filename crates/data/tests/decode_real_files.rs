@@ -1,22 +1,12 @@
 //! The decoders on the genuine ClearGrasp and TransCG files in `../shared/data/` (facts from its
 //! README), and on broken copies of them.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use data::decode::{read_exr_depth, read_mask, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics};
 
-/// `../shared/data` beside the project root (CI lays it there too); `GAA_SHARED_DATA` overrides.
-fn shared() -> PathBuf {
-    let dir = std::env::var_os("GAA_SHARED_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"));
-    assert!(dir.join("README.md").exists(), "sample data not found at {} (set GAA_SHARED_DATA)", dir.display());
-    dir
-}
-
-fn cg_real(name: &str) -> PathBuf {
-    shared().join("cleargrasp-sample/real-val/d435").join(name)
-}
+mod common;
+use common::{cg_real, names_file, shared, transcg};
 
 fn cg_synth(sub: &str, name: &str) -> PathBuf {
     shared().join("cleargrasp-sample/synthetic-val/square-plastic-bottle-val").join(sub).join(name)
@@ -112,11 +102,7 @@ fn transcg_depth_units_and_intrinsics() {
 #[test]
 fn broken_files_are_errors_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
-    let named = |e: data::DataError, path: &Path, what: &str| {
-        let msg = e.to_string();
-        assert!(msg.contains(&path.display().to_string()), "{what}: error does not name the file: {msg}");
-        msg
-    };
+    let named = names_file;
 
     let exr = std::fs::read(cg_real("000000080-transparent-depth-img.exr")).unwrap();
     let truncated = dir.path().join("truncated.exr");

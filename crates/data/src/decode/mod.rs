@@ -13,7 +13,7 @@ pub use depth_exr::read_exr_depth;
 pub use depth_png::read_png_depth;
 pub use intrinsics_npy::read_npy_intrinsics;
 pub use intrinsics_yaml::{CameraYaml, read_yaml_intrinsics};
-pub use mask::read_mask;
+pub use mask::{read_labels, read_mask};
 pub use raster::Raster;
 pub use rgb::read_rgb;
 

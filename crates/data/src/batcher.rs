@@ -1,0 +1,232 @@
+//! The Burn [`Batcher`] (SPEC §3.5): one tensor per field, each built from a single buffer,
+//! plus the point-branch inputs: N back-projected valid raw-depth points per image and N
+//! ground-truth points. Runs on the loader's worker threads.
+
+use burn::data::dataloader::batcher::Batcher;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::seq::index::sample as sample_indices;
+
+use crate::dataset::mix;
+use crate::sample::Sample;
+
+/// N points sampled from one depth map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SampledCloud {
+    /// `N` points (camera frame, metres); all zero when the map had no valid pixel.
+    pub points: Vec<[f32; 3]>,
+    /// Pixel index `v·W + u` of each point (0 when there is none).
+    pub pixels: Vec<u32>,
+    /// Whether the map had at least one valid pixel.
+    pub valid: bool,
+}
+
+/// Samples `n` of the valid pixels of `depth` uniformly without replacement; when fewer are
+/// valid, every valid pixel is taken and the rest are repeats drawn in a shuffled cycle; when
+/// none is valid, `n` zero points with `valid = false`.
+pub fn sample_cloud(depth: &[f32], s: &Sample, n: usize, rng: &mut StdRng) -> SampledCloud {
+    let all = geom::back_project_depth(depth, s.width, s.height, &s.intrinsics, None).unwrap_or_default();
+    let m = all.len();
+    if m == 0 {
+        return SampledCloud { points: vec![[0.0; 3]; n], pixels: vec![0; n], valid: false };
+    }
+    let chosen: Vec<usize> = if m >= n {
+        sample_indices(rng, m, n).into_vec()
+    } else {
+        let mut order: Vec<usize> = (0..m).collect();
+        order.shuffle(rng);
+        (0..n).map(|i| order[i % m]).collect()
+    };
+    SampledCloud {
+        points: chosen.iter().map(|&i| all.points[i]).collect(),
+        pixels: chosen.iter().map(|&i| all.pixels[i]).collect(),
+        valid: true,
+    }
+}
+
+/// A batch of `B` samples at `H × W`, `N` points per cloud.
+#[derive(Clone, Debug)]
+pub struct DepthBatch {
+    /// `[B, 3, H, W]`, RGB in 0..1.
+    pub rgb: Tensor<4>,
+    /// `[B, 1, H, W]`, metres, 0 = missing.
+    pub raw_depth: Tensor<4>,
+    /// `[B, 1, H, W]`, metres, 0 = invalid.
+    pub gt_depth: Tensor<4>,
+    /// `[B, 1, H, W]`, 1 on transparent/specular object pixels.
+    pub mask: Tensor<4>,
+    /// `[B, 4]`: fx, fy, cx, cy at `H × W`.
+    pub intrinsics: Tensor<2>,
+    /// `[B, N, 3]` raw-depth points (camera frame).
+    pub points: Tensor<3>,
+    /// `[B, N]` pixel index of each raw point.
+    pub point_pixels: Tensor<2, Int>,
+    /// `[B]` 1 when the raw depth had a valid pixel, else 0 (its points are zeros).
+    pub points_valid: Tensor<1>,
+    /// `[B, N, 3]` ground-truth points for the point loss.
+    pub gt_points: Tensor<3>,
+    /// `[B]` 1 when the GT had a valid pixel.
+    pub gt_points_valid: Tensor<1>,
+    pub ids: Vec<String>,
+    /// The intrinsics as numbers, for CPU-side geometry.
+    pub cameras: Vec<geom::Intrinsics>,
+}
+
+/// Stacks samples of one size into a [`DepthBatch`].
+#[derive(Clone, Debug)]
+pub struct DepthBatcher {
+    /// Points per cloud (SPEC default 2,048).
+    pub num_points: usize,
+    /// Seed of the point sampling; each sample's draw depends only on it and the sample id.
+    pub seed: u64,
+}
+
+impl Default for DepthBatcher {
+    fn default() -> Self {
+        Self { num_points: 2048, seed: 0 }
+    }
+}
+
+fn id_hash(id: &str) -> u64 {
+    // FNV-1a: a stable hash (std's is randomised per process).
+    id.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+impl DepthBatcher {
+    /// The batch on `device`. Every sample must have the first one's size (the dataset's
+    /// preprocessing guarantees it); a mismatch panics with both ids, as it is a programming error.
+    pub fn build(&self, items: Vec<Sample>, device: &Device) -> DepthBatch {
+        let b = items.len();
+        assert!(b > 0, "a batch needs at least one sample");
+        let (w, h, n) = (items[0].width, items[0].height, self.num_points);
+        let hw = w * h;
+        let mut rgb = vec![0f32; b * 3 * hw];
+        let mut raw = Vec::with_capacity(b * hw);
+        let mut gt = Vec::with_capacity(b * hw);
+        let mut mask = Vec::with_capacity(b * hw);
+        let mut k = Vec::with_capacity(b * 4);
+        let mut pts: Vec<f32> = Vec::with_capacity(b * n * 3);
+        let mut pix = Vec::with_capacity(b * n);
+        let mut valid = Vec::with_capacity(b);
+        let mut gt_pts: Vec<f32> = Vec::with_capacity(b * n * 3);
+        let mut gt_valid = Vec::with_capacity(b);
+        for (i, s) in items.iter().enumerate() {
+            assert!(
+                (s.width, s.height) == (w, h),
+                "sample `{}` is {}×{} but `{}` is {w}×{h}: preprocess to one size before batching",
+                s.id,
+                s.width,
+                s.height,
+                items[0].id
+            );
+            // HWC → CHW.
+            for (p, px) in s.rgb.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    rgb[(i * 3 + c) * hw + p] = px[c];
+                }
+            }
+            raw.extend_from_slice(&s.raw_depth);
+            gt.extend_from_slice(&s.gt_depth);
+            mask.extend(s.mask.iter().map(|&m| m as u8 as f32));
+            let c = s.intrinsics;
+            k.extend([c.fx, c.fy, c.cx, c.cy]);
+            let mut rng = StdRng::seed_from_u64(mix(&[self.seed, id_hash(&s.id)]));
+            let cloud = sample_cloud(&s.raw_depth, s, n, &mut rng);
+            pts.extend(cloud.points.iter().flatten());
+            pix.extend(cloud.pixels.iter().map(|&p| p as i64));
+            valid.push(cloud.valid as u8 as f32);
+            let gt_cloud = sample_cloud(&s.gt_depth, s, n, &mut rng);
+            gt_pts.extend(gt_cloud.points.iter().flatten());
+            gt_valid.push(gt_cloud.valid as u8 as f32);
+        }
+        let t4 = |v: Vec<f32>, c: usize| Tensor::<4>::from_data(TensorData::new(v, [b, c, h, w]), device);
+        DepthBatch {
+            rgb: t4(rgb, 3),
+            raw_depth: t4(raw, 1),
+            gt_depth: t4(gt, 1),
+            mask: t4(mask, 1),
+            intrinsics: Tensor::from_data(TensorData::new(k, [b, 4]), device),
+            points: Tensor::from_data(TensorData::new(pts, [b, n, 3]), device),
+            point_pixels: Tensor::from_data(TensorData::new(pix, [b, n]), device),
+            points_valid: Tensor::from_data(TensorData::new(valid, [b]), device),
+            gt_points: Tensor::from_data(TensorData::new(gt_pts, [b, n, 3]), device),
+            gt_points_valid: Tensor::from_data(TensorData::new(gt_valid, [b]), device),
+            ids: items.iter().map(|s| s.id.clone()).collect(),
+            cameras: items.iter().map(|s| s.intrinsics).collect(),
+        }
+    }
+}
+
+impl Batcher<Sample, DepthBatch> for DepthBatcher {
+    fn batch(&self, items: Vec<Sample>, device: &Device) -> DepthBatch {
+        self.build(items, device)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use geom::{Intrinsics, Pose};
+
+    use super::*;
+
+    fn sample(id: &str, raw: Vec<f32>) -> Sample {
+        let n = raw.len();
+        Sample {
+            id: id.into(),
+            width: n / 2,
+            height: 2,
+            rgb: (0..n * 3).map(|i| i as f32 / (n * 3) as f32).collect(),
+            gt_depth: vec![1.0; n],
+            raw_depth: raw,
+            mask: (0..n).map(|i| i == 0).collect(),
+            intrinsics: Intrinsics::new(10.0, 10.0, 1.0, 0.5).unwrap(),
+            pose: Pose::identity(),
+        }
+    }
+
+    #[test]
+    fn fields_are_stacked_channel_first_with_points() {
+        let device = Device::flex();
+        let a = sample("a", vec![0.5, 0.0, 0.7, 0.0, 0.0, 0.9]);
+        let z = sample("z", vec![0.0; 6]);
+        let batcher = DepthBatcher { num_points: 5, seed: 3 };
+        let batch = batcher.build(vec![a.clone(), z], &device);
+        assert_eq!(batch.rgb.dims(), [2, 3, 2, 3]);
+        let rgb = batch.rgb.clone().into_data().try_to_vec_as::<f32>().unwrap();
+        assert_eq!(rgb[1], a.rgb[3], "channel 0 of pixel 1");
+        assert_eq!(rgb[6], a.rgb[1], "channel 1 of pixel 0");
+        assert_eq!(batch.points.dims(), [2, 5, 3]);
+        assert_eq!(batch.points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![1.0, 0.0]);
+        let pix = batch.point_pixels.into_data().try_to_vec_as::<i64>().unwrap();
+        let mut first: Vec<i64> = pix[..5].to_vec();
+        first.sort();
+        first.dedup();
+        assert_eq!(first, vec![0, 2, 5], "3 valid pixels: all taken, then repeats");
+        assert!(pix[5..].iter().all(|&p| p == 0));
+        let pts = batch.points.into_data().try_to_vec_as::<f32>().unwrap();
+        assert!(pts[15..].iter().all(|&v| v == 0.0), "an all-zero map gives zero points");
+        assert!(pts[..15].chunks(3).all(|p| p[2] > 0.0));
+        assert_eq!(batch.mask.into_data().try_to_vec_as::<f32>().unwrap()[..2], [1.0, 0.0]);
+        assert_eq!(batch.gt_points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![1.0, 1.0]);
+    }
+
+    #[test]
+    fn sampling_is_without_replacement_and_reproducible() {
+        let s = sample("b", (0..200).map(|i| 0.5 + i as f32 * 0.001).collect());
+        let draw = |seed| sample_cloud(&s.raw_depth, &s, 50, &mut StdRng::seed_from_u64(seed));
+        let c = draw(1);
+        let mut px = c.pixels.clone();
+        px.sort();
+        px.dedup();
+        assert_eq!(px.len(), 50);
+        assert_eq!(c, draw(1));
+        assert_ne!(c.pixels, draw(2).pixels);
+        let device = Device::flex();
+        let b = DepthBatcher { num_points: 50, seed: 9 };
+        let p1 = b.build(vec![s.clone()], &device).point_pixels.into_data();
+        let p2 = b.build(vec![s], &device).point_pixels.into_data();
+        assert_eq!(p1, p2, "same seed and id, same points, whatever the worker");
+    }
+}

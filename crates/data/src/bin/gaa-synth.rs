@@ -1,0 +1,48 @@
+//! `gaa-synth --out DIR --scenes N --seed S [--width W --height H] [--preview]`: writes
+//! synthetic tabletop scenes with transparent and specular objects in the TransCG layout.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use data::synthetic::{SceneConfig, WriteOptions, write_transcg};
+
+#[derive(Parser)]
+#[command(version, about = "Write synthetic RGB-D scenes with transparent and specular objects (TransCG layout)")]
+struct Args {
+    /// Output folder (the TransCG root: metadata.json, camera_intrinsics/, scene*/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of scenes (one view each).
+    #[arg(long, default_value_t = 100)]
+    scenes: usize,
+    /// Seed: the same seed gives the same files, byte for byte.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    #[arg(long, default_value_t = 480)]
+    height: usize,
+    /// Horizontal field of view in degrees.
+    #[arg(long, default_value_t = 69.0)]
+    fov: f32,
+    /// Also write preview/scene{N}.png panels (RGB | raw | GT | mask).
+    #[arg(long)]
+    preview: bool,
+}
+
+fn main() -> ExitCode {
+    let a = Args::parse();
+    let cfg = SceneConfig { width: a.width, height: a.height, fov_x_deg: a.fov, ..Default::default() };
+    let opts = WriteOptions { scenes: a.scenes, seed: a.seed, preview: a.preview, progress: true };
+    match write_transcg(&a.out, &cfg, &opts) {
+        Ok(()) => {
+            eprintln!("wrote {} scenes to {}", a.scenes, a.out.display());
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

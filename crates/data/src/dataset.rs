@@ -1,0 +1,164 @@
+//! A reader as a Burn [`Dataset`]: lazy decode, preprocessing, training augmentation, and the
+//! policy for unreadable samples. `get` runs on the data loader's worker threads.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use burn::data::dataset::Dataset;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+
+use crate::augment::AugmentConfig;
+use crate::error::DataError;
+use crate::preprocess::PreprocessConfig;
+use crate::sample::Sample;
+use crate::source::SampleSource;
+
+/// What to do with a sample that cannot be read.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OnUnreadable {
+    /// Stop with the error (it names the file).
+    #[default]
+    Fail,
+    /// Print a warning once per sample and serve the next readable sample in its place; the
+    /// count is in [`SkipLog`]. Only when every sample is unreadable is it an error.
+    Skip,
+}
+
+/// The samples skipped so far, each with its error (shared by every loader thread).
+#[derive(Debug, Default)]
+pub struct SkipLog {
+    skipped: Mutex<BTreeMap<String, String>>,
+}
+
+impl SkipLog {
+    fn record(&self, id: String, error: &DataError) {
+        let mut map = self.skipped.lock().unwrap_or_else(|e| e.into_inner());
+        if !map.contains_key(&id) {
+            eprintln!("warning: skipping unreadable sample `{id}`: {error}");
+            map.insert(id, error.to_string());
+        }
+    }
+
+    /// Number of distinct samples skipped.
+    pub fn count(&self) -> usize {
+        self.skipped.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    /// The skipped sample ids with their errors.
+    pub fn entries(&self) -> Vec<(String, String)> {
+        self.skipped.lock().unwrap_or_else(|e| e.into_inner()).iter().map(|(a, b)| (a.clone(), b.clone())).collect()
+    }
+
+    /// A one-line summary for the end of a run (`None` when nothing was skipped).
+    pub fn summary(&self) -> Option<String> {
+        let n = self.count();
+        (n > 0).then(|| format!("{n} unreadable sample(s) were skipped (see the warnings above)"))
+    }
+}
+
+/// Preprocessed (and, for training, augmented) samples of one source.
+pub struct DepthDataset {
+    source: Arc<dyn SampleSource>,
+    preprocess: PreprocessConfig,
+    augment: Option<AugmentConfig>,
+    seed: u64,
+    epoch: Arc<AtomicU64>,
+    on_unreadable: OnUnreadable,
+    skips: Arc<SkipLog>,
+}
+
+impl DepthDataset {
+    /// An evaluation dataset: preprocessing only.
+    pub fn new(source: Arc<dyn SampleSource>, preprocess: PreprocessConfig) -> Result<Self, DataError> {
+        preprocess.validate()?;
+        Ok(Self {
+            source,
+            preprocess,
+            augment: None,
+            seed: 0,
+            epoch: Arc::new(AtomicU64::new(0)),
+            on_unreadable: OnUnreadable::Fail,
+            skips: Arc::new(SkipLog::default()),
+        })
+    }
+
+    /// Augments every sample, reproducibly from `seed`, the epoch and the sample index.
+    pub fn with_augmentation(mut self, augment: AugmentConfig, seed: u64) -> Result<Self, DataError> {
+        augment.validate()?;
+        self.augment = Some(augment);
+        self.seed = seed;
+        Ok(self)
+    }
+
+    pub fn with_on_unreadable(mut self, policy: OnUnreadable) -> Self {
+        self.on_unreadable = policy;
+        self
+    }
+
+    /// The epoch counter the augmentation seeds from; the trainer sets it before each epoch.
+    pub fn epoch_handle(&self) -> Arc<AtomicU64> {
+        self.epoch.clone()
+    }
+
+    pub fn skip_log(&self) -> Arc<SkipLog> {
+        self.skips.clone()
+    }
+
+    pub fn source(&self) -> &Arc<dyn SampleSource> {
+        &self.source
+    }
+
+    fn load_one(&self, index: usize) -> Result<Sample, DataError> {
+        let s = self.preprocess.apply(self.source.load(index)?)?;
+        Ok(match &self.augment {
+            Some(aug) => {
+                let epoch = self.epoch.load(Ordering::Relaxed);
+                let mut rng = StdRng::seed_from_u64(mix(&[self.seed, epoch, index as u64]));
+                aug.apply(s, &mut rng)
+            }
+            None => s,
+        })
+    }
+}
+
+/// SplitMix64 finaliser over several words: independent, well-spread seeds per (seed, epoch, index).
+pub(crate) fn mix(words: &[u64]) -> u64 {
+    let mut h = 0x9E37_79B9_7F4A_7C15u64;
+    for &w in words {
+        h ^= w.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_add(h << 6).wrapping_add(h >> 2);
+        h = (h ^ (h >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        h = (h ^ (h >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        h ^= h >> 31;
+    }
+    h
+}
+
+impl Dataset<Sample, DataError> for DepthDataset {
+    fn get(&self, index: usize) -> Result<Sample, DataError> {
+        match self.on_unreadable {
+            OnUnreadable::Fail => self.load_one(index),
+            OnUnreadable::Skip => {
+                let n = self.source.len();
+                for step in 0..n {
+                    let i = (index + step) % n;
+                    match self.load_one(i) {
+                        Ok(s) => return Ok(s),
+                        Err(e) => self.skips.record(self.source.id(i), &e),
+                    }
+                }
+                Err(DataError::File {
+                    path: self.source.name().into(),
+                    message: format!("all {n} samples are unreadable"),
+                })
+            }
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.source.len()
+    }
+}

@@ -1,0 +1,135 @@
+//! ClearGrasp real (`real-val` = known objects, `real-test` = novel objects), datasets.md §1.
+//! Per camera folder (`d415`, `d435`): `NNN-transparent-rgb-img.jpg` (input RGB),
+//! `NNN-transparent-depth-img.exr` (raw sensor depth), `NNN-opaque-depth-img.exr` (GT, taken
+//! with spray-painted copies; invalid = 0 or NaN), `NNN-mask.png` (0/255) and one
+//! `camera_intrinsics.yaml`.
+
+use std::path::{Path, PathBuf};
+
+use geom::{Intrinsics, Pose};
+use serde::{Deserialize, Serialize};
+
+use crate::decode::{read_exr_depth, read_mask, read_rgb, read_yaml_intrinsics};
+use crate::error::DataError;
+use crate::sample::Sample;
+use crate::source::{SampleSource, check_size, no_samples, require, sorted_subdirs, stems_with_suffix};
+
+/// Known objects (`*-val` folders) or novel objects (`*-test` folders), ClearGrasp's own split.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KnownNovel {
+    Known,
+    Novel,
+}
+
+impl KnownNovel {
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            Self::Known => "known",
+            Self::Novel => "novel",
+        }
+    }
+}
+
+/// The test-val download unpacks to `cleargrasp-dataset-test-val/`; accept that folder, the
+/// folder holding it, or any folder holding `sub` directly.
+pub(crate) fn test_val_dir(root: &Path, sub: &str) -> Result<PathBuf, DataError> {
+    for dir in [root.to_path_buf(), root.join("cleargrasp-dataset-test-val")] {
+        if dir.join(sub).is_dir() {
+            return Ok(dir.join(sub));
+        }
+    }
+    Err(crate::decode::file_error(root, format!("no `{sub}` folder here or in `cleargrasp-dataset-test-val/`")))
+}
+
+struct Camera {
+    dir: PathBuf,
+    name: String,
+    intrinsics: Intrinsics,
+    size: (usize, usize),
+}
+
+pub struct ClearGraspReal {
+    split_name: &'static str,
+    split: KnownNovel,
+    cameras: Vec<Camera>,
+    /// (camera index, file stem)
+    items: Vec<(usize, String)>,
+}
+
+impl ClearGraspReal {
+    /// Lists `real-val` (known) or `real-test` (novel) under `root`, every camera folder present.
+    pub fn open(root: &Path, split: KnownNovel) -> Result<Self, DataError> {
+        let split_name = match split {
+            KnownNovel::Known => "real-val",
+            KnownNovel::Novel => "real-test",
+        };
+        let dir = test_val_dir(root, split_name)?;
+        let mut cameras = Vec::new();
+        let mut items = Vec::new();
+        for cam_dir in sorted_subdirs(&dir)? {
+            let yaml = cam_dir.join("camera_intrinsics.yaml");
+            require(&yaml, "camera intrinsics of this camera folder")?;
+            let (intrinsics, size) = read_yaml_intrinsics(&yaml)?;
+            let stems = stems_with_suffix(&cam_dir, "-transparent-rgb-img.jpg")?;
+            let c = cameras.len();
+            items.extend(stems.into_iter().map(|s| (c, s)));
+            let name = cam_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            cameras.push(Camera { dir: cam_dir, name, intrinsics, size });
+        }
+        if items.is_empty() {
+            return Err(no_samples(&dir, "no `*-transparent-rgb-img.jpg` in any camera folder"));
+        }
+        Ok(Self { split_name, split, cameras, items })
+    }
+}
+
+impl SampleSource for ClearGraspReal {
+    fn name(&self) -> String {
+        format!("cleargrasp-real/{}", self.split.name())
+    }
+
+    fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    fn id(&self, index: usize) -> String {
+        let (c, stem) = &self.items[index];
+        format!("cleargrasp/{}/{}/{stem}", self.split_name, self.cameras[*c].name)
+    }
+
+    fn load(&self, index: usize) -> Result<Sample, DataError> {
+        let (c, stem) = &self.items[index];
+        let cam = &self.cameras[*c];
+        let path = |suffix: &str| cam.dir.join(format!("{stem}{suffix}"));
+        let rgb_path = path("-transparent-rgb-img.jpg");
+        let rgb = read_rgb(&rgb_path)?;
+        let size = rgb.size();
+        let mut fields = Vec::new();
+        for suffix in ["-transparent-depth-img.exr", "-opaque-depth-img.exr"] {
+            let p = path(suffix);
+            require(&p, "depth file")?;
+            let d = read_exr_depth(&p)?;
+            check_size(&p, d.size(), size)?;
+            fields.push(d.data);
+        }
+        let mask_path = path("-mask.png");
+        require(&mask_path, "mask file")?;
+        let mask = read_mask(&mask_path)?;
+        check_size(&mask_path, mask.size(), size)?;
+        let gt_depth = fields.pop().expect("two depth maps");
+        let raw_depth = fields.pop().expect("two depth maps");
+        Sample {
+            id: self.id(index),
+            width: size.0,
+            height: size.1,
+            rgb: rgb.data.into_iter().flatten().collect(),
+            raw_depth,
+            gt_depth,
+            mask: mask.data,
+            intrinsics: cam.intrinsics.scaled(cam.size, size),
+            pose: Pose::identity(),
+        }
+        .validated()
+    }
+}

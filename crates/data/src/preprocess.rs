@@ -1,0 +1,184 @@
+//! Preprocessing of SPEC §3.3: resize to the network resolution (nearest for depth and masks,
+//! bilinear or nearest for RGB), intrinsics scaled per axis once, depth outside
+//! `[depth_min, depth_max]` set to 0 in raw and GT.
+
+use image::{ImageBuffer, Rgb, imageops};
+use serde::{Deserialize, Serialize};
+
+use crate::error::DataError;
+use crate::sample::Sample;
+
+/// How RGB is resampled. Depth and masks are always nearest (interpolating across a depth
+/// edge invents surfaces that are not there).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RgbResize {
+    /// Triangle filter (bilinear, widened when shrinking so it does not alias), as LIDF/TODE.
+    #[default]
+    Bilinear,
+    /// Nearest neighbour, as the TransCG reference code (for parity with its numbers).
+    Nearest,
+}
+
+/// `[data.preprocess]` of a config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PreprocessConfig {
+    /// Network input width in pixels.
+    pub width: usize,
+    /// Network input height in pixels.
+    pub height: usize,
+    /// Depth below this (metres) becomes 0 in raw and GT.
+    pub depth_min: f32,
+    /// Depth above this (metres) becomes 0 in raw and GT.
+    pub depth_max: f32,
+    pub rgb_resize: RgbResize,
+}
+
+impl Default for PreprocessConfig {
+    fn default() -> Self {
+        Self { width: 320, height: 240, depth_min: 0.3, depth_max: 1.5, rgb_resize: RgbResize::Bilinear }
+    }
+}
+
+impl PreprocessConfig {
+    /// Rejects sizes and ranges that cannot work, naming the field.
+    pub fn validate(&self) -> Result<(), DataError> {
+        if self.width == 0 || self.height == 0 || self.width > 8192 || self.height > 8192 {
+            return Err(DataError::config("preprocess.width/height", "each must be in 1..=8192"));
+        }
+        if !(self.depth_min.is_finite() && self.depth_min >= 0.0) {
+            return Err(DataError::config("preprocess.depth_min", "must be finite and ≥ 0"));
+        }
+        if !(self.depth_max.is_finite() && self.depth_max > self.depth_min) {
+            return Err(DataError::config("preprocess.depth_max", "must be finite and greater than depth_min"));
+        }
+        Ok(())
+    }
+
+    /// Resizes a validated native-resolution sample and applies the depth range.
+    pub fn apply(&self, sample: Sample) -> Result<Sample, DataError> {
+        let (w, h) = (self.width, self.height);
+        let (sw, sh) = (sample.width, sample.height);
+        let mut out = if (sw, sh) == (w, h) {
+            sample
+        } else {
+            let cols = nearest_map(sw, w);
+            let rows = nearest_map(sh, h);
+            let rgb = match self.rgb_resize {
+                RgbResize::Nearest => resample_nearest(&sample.rgb, sw, 3, &rows, &cols),
+                RgbResize::Bilinear => resize_rgb_bilinear(&sample.rgb, sw, sh, w, h),
+            };
+            Sample {
+                rgb,
+                raw_depth: resample_nearest(&sample.raw_depth, sw, 1, &rows, &cols),
+                gt_depth: resample_nearest(&sample.gt_depth, sw, 1, &rows, &cols),
+                mask: resample_nearest(&sample.mask, sw, 1, &rows, &cols),
+                intrinsics: sample.intrinsics.scaled((sw, sh), (w, h)),
+                width: w,
+                height: h,
+                ..sample
+            }
+        };
+        for z in out.raw_depth.iter_mut().chain(out.gt_depth.iter_mut()) {
+            if *z < self.depth_min || *z > self.depth_max {
+                *z = 0.0;
+            }
+        }
+        out.validated()
+    }
+}
+
+/// For each of `dst` output positions, the source index whose pixel centre is nearest:
+/// `⌊(i + ½)·src/dst⌋` (pixel-centre aligned, so a 2× shrink takes every other pixel starting
+/// from the second of each pair, and a same-size map is the identity).
+fn nearest_map(src: usize, dst: usize) -> Vec<usize> {
+    let scale = src as f64 / dst as f64;
+    (0..dst).map(|i| (((i as f64 + 0.5) * scale) as usize).min(src - 1)).collect()
+}
+
+/// Gathers rows × cols of a row-major image with `channels` values per pixel.
+fn resample_nearest<T: Copy>(src: &[T], src_width: usize, channels: usize, rows: &[usize], cols: &[usize]) -> Vec<T> {
+    let mut out = Vec::with_capacity(rows.len() * cols.len() * channels);
+    for &r in rows {
+        let row = &src[r * src_width * channels..(r + 1) * src_width * channels];
+        for &c in cols {
+            out.extend_from_slice(&row[c * channels..(c + 1) * channels]);
+        }
+    }
+    out
+}
+
+fn resize_rgb_bilinear(src: &[f32], sw: usize, sh: usize, w: usize, h: usize) -> Vec<f32> {
+    let img: ImageBuffer<Rgb<f32>, Vec<f32>> =
+        ImageBuffer::from_raw(sw as u32, sh as u32, src.to_vec()).expect("validated sample has W×H×3 values");
+    imageops::resize(&img, w as u32, h as u32, imageops::FilterType::Triangle).into_raw()
+}
+
+#[cfg(test)]
+mod tests {
+    use geom::{Intrinsics, Pose};
+
+    use super::*;
+
+    fn sample(w: usize, h: usize) -> Sample {
+        let n = w * h;
+        Sample {
+            id: "t".into(),
+            width: w,
+            height: h,
+            rgb: (0..n * 3).map(|i| (i % 7) as f32 / 7.0).collect(),
+            raw_depth: (0..n).map(|i| 0.2 + i as f32 * 0.1).collect(),
+            gt_depth: (0..n).map(|i| 0.2 + i as f32 * 0.1).collect(),
+            mask: (0..n).map(|i| i % 3 == 0).collect(),
+            intrinsics: Intrinsics::new(100.0, 80.0, 4.0, 2.0).unwrap(),
+            pose: Pose::identity(),
+        }
+        .validated()
+        .unwrap()
+    }
+
+    #[test]
+    fn nearest_map_is_centre_aligned() {
+        assert_eq!(nearest_map(4, 2), vec![1, 3]);
+        assert_eq!(nearest_map(5, 5), vec![0, 1, 2, 3, 4]);
+        assert_eq!(nearest_map(2, 4), vec![0, 0, 1, 1]);
+        assert_eq!(nearest_map(1280, 320).last(), Some(&1278));
+    }
+
+    #[test]
+    fn resize_picks_depth_and_mask_and_scales_intrinsics() {
+        let cfg = PreprocessConfig { width: 4, height: 2, depth_min: 0.0, depth_max: 100.0, ..Default::default() };
+        let s = cfg.apply(sample(8, 4)).unwrap();
+        assert_eq!((s.width, s.height), (4, 2));
+        // rows 1 and 3, cols 1,3,5,7 of an 8-wide map whose value at i is 0.2 + 0.1·i.
+        let want: Vec<f32> = [9, 11, 13, 15, 25, 27, 29, 31].iter().map(|&i| 0.2 + i as f32 * 0.1).collect();
+        assert_eq!(s.raw_depth, want);
+        assert_eq!(s.mask, [9, 11, 13, 15, 25, 27, 29, 31].map(|i| i % 3 == 0).to_vec());
+        assert_eq!((s.intrinsics.fx, s.intrinsics.fy, s.intrinsics.cx, s.intrinsics.cy), (50.0, 40.0, 2.0, 1.0));
+        assert_eq!(s.rgb.len(), 4 * 2 * 3);
+        assert!(s.rgb.iter().all(|c| (0.0..=1.0).contains(c)));
+    }
+
+    #[test]
+    fn depth_outside_the_range_becomes_zero() {
+        let cfg = PreprocessConfig { width: 3, height: 2, depth_min: 0.25, depth_max: 0.65, ..Default::default() };
+        let s = cfg.apply(sample(3, 2)).unwrap();
+        let want = [0.0, 0.3, 0.4, 0.5, 0.6, 0.0];
+        for (got, want) in s.raw_depth.iter().zip(want) {
+            assert!((got - want).abs() < 1e-6, "{:?}", s.raw_depth);
+        }
+        assert_eq!(s.raw_depth.iter().filter(|&&z| z == 0.0).count(), 2);
+        assert_eq!(s.gt_depth, s.raw_depth);
+    }
+
+    #[test]
+    fn bad_configs_name_the_field() {
+        let bad = PreprocessConfig { depth_max: 0.1, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("depth_max"));
+        let bad = PreprocessConfig { width: 0, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("width"));
+        let e = toml::from_str::<PreprocessConfig>("widht = 3").unwrap_err().to_string();
+        assert!(e.contains("widht"), "{e}");
+    }
+}

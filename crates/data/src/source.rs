@@ -1,0 +1,73 @@
+//! What every dataset reader is: a list of samples made once when the dataset is opened, and a
+//! lazy per-sample decoder. Readers return samples at their native resolution; the
+//! [`crate::dataset::DepthDataset`] preprocesses them.
+
+use std::path::{Path, PathBuf};
+
+use crate::decode::file_error;
+use crate::error::DataError;
+use crate::sample::Sample;
+
+/// A listed dataset split. `load` may run on any loader thread.
+pub trait SampleSource: Send + Sync {
+    /// A short human name, e.g. `cleargrasp-real/known`.
+    fn name(&self) -> String;
+    /// Number of listed samples.
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The id of sample `index` (stable, unique within the source; used to name predictions).
+    fn id(&self, index: usize) -> String;
+    /// Decodes sample `index` at native resolution, validated ([`Sample::validated`]).
+    fn load(&self, index: usize) -> Result<Sample, DataError>;
+}
+
+/// The entries of `dir`, sorted by name, failing with the directory's name.
+pub(crate) fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    let read = std::fs::read_dir(dir).map_err(|e| file_error(dir, format!("cannot list the folder: {e}")))?;
+    let mut out = Vec::new();
+    for entry in read {
+        out.push(entry.map_err(|e| file_error(dir, e))?.path());
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Sorted subfolders of `dir`.
+pub(crate) fn sorted_subdirs(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    Ok(sorted_entries(dir)?.into_iter().filter(|p| p.is_dir()).collect())
+}
+
+/// The stems of the files in `dir` whose names end with `suffix`, sorted.
+pub(crate) fn stems_with_suffix(dir: &Path, suffix: &str) -> Result<Vec<String>, DataError> {
+    Ok(sorted_entries(dir)?
+        .into_iter()
+        .filter_map(|p| p.file_name()?.to_str()?.strip_suffix(suffix).map(str::to_string))
+        .collect())
+}
+
+/// Fails with a message naming `path` when it does not exist.
+pub(crate) fn require(path: &Path, what: &str) -> Result<(), DataError> {
+    if path.exists() { Ok(()) } else { Err(file_error(path, format!("missing {what}"))) }
+}
+
+/// Checks that a decoded raster matches the sample's size, naming the file otherwise.
+pub(crate) fn check_size(path: &Path, got: (usize, usize), want: (usize, usize)) -> Result<(), DataError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(file_error(path, format!("is {}×{}, expected {}×{} like the RGB image", got.0, got.1, want.0, want.1)))
+    }
+}
+
+/// Reads a JSON file into `T`; a missing key or wrong type names the file and the key.
+pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, DataError> {
+    let text = std::fs::read_to_string(path).map_err(|e| file_error(path, e))?;
+    serde_json::from_str(&text).map_err(|e| file_error(path, format!("invalid JSON: {e}")))
+}
+
+/// An error for a dataset folder that lists no samples.
+pub(crate) fn no_samples(root: &Path, what: &str) -> DataError {
+    file_error(root, format!("no samples found ({what})"))
+}

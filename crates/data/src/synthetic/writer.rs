@@ -1,0 +1,145 @@
+//! Writes synthetic scenes in the TransCG layout (datasets.md §3.1), so the TransCG reader is
+//! exercised on them: `metadata.json`, `camera_intrinsics/*.npy`, and per scene
+//! `scene{N}/metadata.json` and `scene{N}/0/{rgb1,depth1,depth1-gt,depth1-gt-mask}.png`
+//! (camera 1, D435 units: depth in millimetres). Every file is written atomically.
+
+use std::io::Write;
+use std::path::Path;
+
+use geom::Intrinsics;
+use image::{GrayImage, ImageBuffer, ImageFormat, Luma, RgbImage};
+use indicatif::{ProgressBar, ProgressStyle};
+use npyz::WriterBuilder;
+use rayon::prelude::*;
+use serde_json::json;
+
+use super::{SceneConfig, generate};
+use crate::atomic::{write_atomic, write_bytes_atomic};
+use crate::datasets::transcg::TransCgCamera;
+use crate::error::DataError;
+use crate::panel::{Tile, depth_range, save_panel};
+use crate::sample::Sample;
+
+#[derive(Clone, Debug)]
+pub struct WriteOptions {
+    pub scenes: usize,
+    pub seed: u64,
+    /// Also write `preview/scene{N}.png`: RGB | raw | GT | mask.
+    pub preview: bool,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+}
+
+/// The scene ids (1-based, as TransCG) of the train and test lists: the last fifth (at least
+/// one scene) is the test split; a single scene is in both.
+pub fn split_scenes(n: usize) -> (Vec<u32>, Vec<u32>) {
+    let ids: Vec<u32> = (1..=n as u32).collect();
+    if n < 2 {
+        return (ids.clone(), ids);
+    }
+    let test = (n / 5).max(1);
+    (ids[..n - test].to_vec(), ids[n - test..].to_vec())
+}
+
+fn write_png(
+    path: &Path,
+    encode: impl FnOnce(&mut std::io::Cursor<Vec<u8>>) -> image::ImageResult<()>,
+) -> Result<(), DataError> {
+    let mut buf = std::io::Cursor::new(Vec::new());
+    encode(&mut buf).map_err(|e| crate::decode::file_error(path, e))?;
+    write_bytes_atomic(path, buf.get_ref())
+}
+
+fn depth_png(path: &Path, s: &Sample, depth: &[f32], metres_per_unit: f32) -> Result<(), DataError> {
+    let units: Vec<u16> = depth.iter().map(|&z| (z / metres_per_unit).round().clamp(0.0, 65535.0) as u16).collect();
+    let img: ImageBuffer<Luma<u16>, Vec<u16>> =
+        ImageBuffer::from_raw(s.width as u32, s.height as u32, units).expect("sample buffers have W×H values");
+    write_png(path, |w| img.write_to(w, ImageFormat::Png))
+}
+
+fn intrinsics_npy(path: &Path, k: &Intrinsics) -> Result<(), DataError> {
+    let m = [k.fx as f64, 0.0, k.cx as f64, 0.0, k.fy as f64, k.cy as f64, 0.0, 0.0, 1.0];
+    write_atomic(path, |w| {
+        let mut npy = npyz::WriteOptions::new().default_dtype().shape(&[3, 3]).writer(w).begin_nd()?;
+        npy.extend(m)?;
+        npy.finish()
+    })
+}
+
+fn write_scene(root: &Path, scene_id: u32, s: &Sample, split: &str, preview: bool) -> Result<(), DataError> {
+    let cam = TransCgCamera::D435;
+    let c = cam.number();
+    let dir = root.join(format!("scene{scene_id}"));
+    let view = dir.join("0");
+    let rgb8: Vec<u8> = s.rgb.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let rgb = RgbImage::from_raw(s.width as u32, s.height as u32, rgb8).expect("W×H×3 values");
+    write_png(&view.join(format!("rgb{c}.png")), |w| rgb.write_to(w, ImageFormat::Png))?;
+    depth_png(&view.join(format!("depth{c}.png")), s, &s.raw_depth, cam.metres_per_unit())?;
+    depth_png(&view.join(format!("depth{c}-gt.png")), s, &s.gt_depth, cam.metres_per_unit())?;
+    let mask: Vec<u8> = s.mask.iter().map(|&m| if m { 255 } else { 0 }).collect();
+    let mask = GrayImage::from_raw(s.width as u32, s.height as u32, mask).expect("W×H values");
+    write_png(&view.join(format!("depth{c}-gt-mask.png")), |w| mask.write_to(w, ImageFormat::Png))?;
+    let meta = json!({
+        "type": "cluttered",
+        "split": split,
+        "model_list": [],
+        "D435_valid_perspective_num": 1,
+        "D435_valid_perspective_list": [0],
+        "L515_valid_perspective_num": 0,
+        "L515_valid_perspective_list": [],
+        "generator": { "name": "gaa-synth", "sample": s.id },
+    });
+    write_bytes_atomic(&dir.join("metadata.json"), serde_json::to_string_pretty(&meta).unwrap().as_bytes())?;
+    if preview {
+        let (lo, hi) = depth_range(&s.gt_depth);
+        let tiles = [
+            Tile::rgb(&s.rgb, s.width, s.height),
+            Tile::depth(&s.raw_depth, s.width, s.height, lo, hi),
+            Tile::depth(&s.gt_depth, s.width, s.height, lo, hi),
+            Tile::mask(&s.mask, s.width, s.height),
+        ];
+        save_panel(&tiles, &root.join("preview").join(format!("scene{scene_id}.png")))?;
+    }
+    Ok(())
+}
+
+/// Renders and writes `opts.scenes` scenes under `root` (created if needed).
+pub fn write_transcg(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Result<(), DataError> {
+    cfg.validate()?;
+    if opts.scenes == 0 {
+        return Err(DataError::config("scenes", "must be at least 1"));
+    }
+    let (train, test) = split_scenes(opts.scenes);
+    let k = cfg.intrinsics();
+    for cam in TransCgCamera::ALL {
+        intrinsics_npy(&root.join("camera_intrinsics").join(cam.intrinsics_file()), &k)?;
+    }
+    let bar = if opts.progress { ProgressBar::new(opts.scenes as u64) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} scenes, {per_sec}, eta {eta}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message("rendering");
+    (0..opts.scenes).into_par_iter().try_for_each(|i| {
+        let id = i as u32 + 1;
+        let split = if test.contains(&id) && !train.contains(&id) { "test" } else { "train" };
+        let s = generate(cfg, opts.seed, i);
+        write_scene(root, id, &s, split, opts.preview)?;
+        bar.inc(1);
+        Ok::<(), DataError>(())
+    })?;
+    bar.finish_and_clear();
+    let meta = json!({
+        "total_scenes": opts.scenes,
+        "perspective_num": 1,
+        "total_samples": opts.scenes,
+        "D435_samples": opts.scenes,
+        "L515_samples": 0,
+        "train": train,
+        "test": test,
+        "generator": { "name": "gaa-synth", "seed": opts.seed, "config": cfg },
+    });
+    let text = serde_json::to_string_pretty(&meta).expect("JSON of plain values");
+    write_atomic(&root.join("metadata.json"), |w| w.write_all(text.as_bytes()))
+}
