@@ -7,6 +7,7 @@
 #      Vulkan adapter (Mesa lavapipe, Debian package `mesa-vulkan-drivers`).
 #
 # GAA_SKIP_WGPU=1 skips step 3 (it adds a ~15 min cold build on 2 cores).
+# Steps 1–2 build the OOD reader (`data/ood`), which needs `libhdf5-dev` and `pkg-config`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -15,11 +16,15 @@ step() { printf '\n==> %s\n' "$*"; }
 step "cargo fmt --check"
 cargo fmt --all -- --check
 
+# The OOD reader needs the HDF5 C library (libhdf5-dev); GAA_SKIP_OOD=1 leaves it out.
+features=(--features data/ood)
+if [ "${GAA_SKIP_OOD:-0}" = 1 ]; then features=(); fi
+
 step "cargo clippy (workspace, all targets, -D warnings)"
-cargo clippy --workspace --all-targets -- -D warnings
+cargo clippy --workspace --all-targets "${features[@]}" -- -D warnings
 
 step "cargo test --workspace (flex + ndarray)"
-cargo test --workspace
+cargo test --workspace "${features[@]}"
 
 if [ "${GAA_SKIP_WGPU:-0}" = 1 ]; then
   step "wgpu backend test skipped (GAA_SKIP_WGPU=1)"

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
-use burn::data::dataset::Dataset;
+use burn::data::dataset::{Dataset, DatasetError};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
@@ -37,9 +37,9 @@ pub struct SkipLog {
 impl SkipLog {
     fn record(&self, id: String, error: &DataError) {
         let mut map = self.skipped.lock().unwrap_or_else(|e| e.into_inner());
-        if !map.contains_key(&id) {
-            eprintln!("warning: skipping unreadable sample `{id}`: {error}");
-            map.insert(id, error.to_string());
+        if let std::collections::btree_map::Entry::Vacant(slot) = map.entry(id) {
+            eprintln!("warning: skipping unreadable sample `{}`: {error}", slot.key());
+            slot.insert(error.to_string());
         }
     }
 
@@ -137,8 +137,9 @@ pub(crate) fn mix(words: &[u64]) -> u64 {
     h
 }
 
-impl Dataset<Sample, DataError> for DepthDataset {
-    fn get(&self, index: usize) -> Result<Sample, DataError> {
+impl DepthDataset {
+    /// Sample `index`, preprocessed (and augmented), under the unreadable-sample policy.
+    pub fn sample(&self, index: usize) -> Result<Sample, DataError> {
         match self.on_unreadable {
             OnUnreadable::Fail => self.load_one(index),
             OnUnreadable::Skip => {
@@ -156,6 +157,13 @@ impl Dataset<Sample, DataError> for DepthDataset {
                 })
             }
         }
+    }
+}
+
+/// Burn's loaders want the crate-neutral error type; the message (naming the file) is kept.
+impl Dataset<Sample> for DepthDataset {
+    fn get(&self, index: usize) -> Result<Sample, DatasetError> {
+        self.sample(index).map_err(DatasetError::new)
     }
 
     fn len(&self) -> usize {

@@ -12,10 +12,6 @@ fn cg_synth(sub: &str, name: &str) -> PathBuf {
     shared().join("cleargrasp-sample/synthetic-val/square-plastic-bottle-val").join(sub).join(name)
 }
 
-fn transcg(name: &str) -> PathBuf {
-    shared().join("transcg-sample").join(name)
-}
-
 struct Stats {
     zeros: usize,
     nans: usize,

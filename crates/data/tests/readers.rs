@@ -189,7 +189,7 @@ fn std_reader_on_a_fixture() {
     let (w, h) = (64, 36);
     for y in [0, 10, 35] {
         for x in [0, 30, 63] {
-            let want = y >= 6 && (x < w / 3 || x >= 2 * w / 3 + 1);
+            let want = y >= 6 && (x < w / 3 || x > 2 * w / 3);
             assert_eq!(s.mask[y * w + x], want, "({x},{y}): materials 2 and 3 form the mask, 1 does not");
         }
     }

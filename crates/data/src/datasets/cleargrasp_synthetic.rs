@@ -17,7 +17,7 @@ use crate::sample::Sample;
 use crate::source::{SampleSource, check_size, no_samples, read_json, require, sorted_subdirs, stems_with_suffix};
 
 /// The fields of view both reference loaders fall back to when a json lacks them (radians).
-const FALLBACK_FOV: (f32, f32) = (1.2112585306167603, 0.7428327202796936);
+const FALLBACK_FOV: (f32, f32) = (1.211_258_5, 0.742_832_7);
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -47,7 +47,7 @@ pub struct SensorFailure {
     pub bias: f32,
 }
 
-/// The four buffers of one rendered frame.
+/// The four buffers of one rendered frame (or of one row while rendering).
 pub struct Frame {
     pub rgb: Vec<f32>,
     pub gt: Vec<f32>,
@@ -141,7 +141,7 @@ impl Scene {
     pub fn render(&self, cam: &Pinhole, failures: &[SensorFailure], seed: u64) -> Frame {
         let (w, h) = (cam.width, cam.height);
         let cell = (w.max(h) as f32 / 20.0).max(3.0);
-        let rows: Vec<(Vec<f32>, Vec<f32>, Vec<f32>, Vec<bool>)> = (0..h)
+        let rows: Vec<Frame> = (0..h)
             .into_par_iter()
             .map(|v| {
                 let mut rgb = Vec::with_capacity(w * 3);
@@ -190,7 +190,7 @@ impl Scene {
                         (z * 1000.0).round() / 1000.0
                     });
                 }
-                (rgb, gt, raw, mask)
+                Frame { rgb, gt, raw, mask }
             })
             .collect();
         let mut frame = Frame {
@@ -199,11 +199,11 @@ impl Scene {
             raw: Vec::with_capacity(w * h),
             mask: Vec::with_capacity(w * h),
         };
-        for (rgb, gt, raw, mask) in rows {
-            frame.rgb.extend(rgb);
-            frame.gt.extend(gt);
-            frame.raw.extend(raw);
-            frame.mask.extend(mask);
+        for row in rows {
+            frame.rgb.extend(row.rgb);
+            frame.gt.extend(row.gt);
+            frame.raw.extend(row.raw);
+            frame.mask.extend(row.mask);
         }
         drop_depth_edges(&mut frame.raw, &frame.gt, w, h, seed);
         frame

@@ -245,7 +245,7 @@ fn sphere(centre: V3, radius: f32, o: &V3, d: &V3, t_min: f32) -> Option<(f32, V
 }
 
 /// An upright cylinder (axis y) from `y0` to `y1`, with caps when `caps`.
-fn cylinder(c: V3, radius: f32, y0: f32, y1: f32, caps: bool, o: &V3, d: &V3, t_min: f32) -> Option<(f32, V3)> {
+fn cylinder(c: V3, radius: f32, (y0, y1): (f32, f32), caps: bool, o: &V3, d: &V3, t_min: f32) -> Option<(f32, V3)> {
     let (ox, oz) = (o.x - c.x, o.z - c.z);
     let mut best: Option<(f32, V3)> = None;
     let mut keep = |t: f32, n: V3| {
@@ -281,11 +281,11 @@ fn intersect(obj: &Object, o: &V3, d: &V3, t_min: f32) -> Option<(f32, V3)> {
     let b = obj.base;
     match obj.shape {
         Shape::Sphere { radius } => sphere(b + V3::y() * radius, radius, o, d, t_min),
-        Shape::Cylinder { radius, height } => cylinder(b, radius, 0.0, height, true, o, d, t_min),
+        Shape::Cylinder { radius, height } => cylinder(b, radius, (0.0, height), true, o, d, t_min),
         Shape::Capsule { radius, length } => {
             let (lo, hi) = (radius, radius + length);
             [
-                cylinder(b, radius, lo, hi, false, o, d, t_min),
+                cylinder(b, radius, (lo, hi), false, o, d, t_min),
                 sphere(b + V3::y() * lo, radius, o, d, t_min),
                 sphere(b + V3::y() * hi, radius, o, d, t_min),
             ]
