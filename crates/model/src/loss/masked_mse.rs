@@ -9,8 +9,14 @@ use burn::tensor::Tensor;
 /// valid pixel gives 0 with zero gradients (the denominator is clamped at 1), never NaN.
 pub fn masked_mse(pred: Tensor<4>, gt: Tensor<4>) -> Tensor<1> {
     let valid = gt.clone().greater_elem(0.0).float(); // [B, 1, H, W], 1 where GT is valid
-    let count = valid.clone().sum().clamp_min(1.0); // [1]
-    let err = (pred - gt) * valid; // [B, 1, H, W], 0 off the valid pixels
+    masked_mse_in(pred, gt, valid)
+}
+
+/// The same mean over a given region, `region: [B, 1, H, W]` in {0, 1} (e.g. valid GT ∧ object
+/// mask, TransCG's loss region). An empty region gives 0.
+pub fn masked_mse_in(pred: Tensor<4>, gt: Tensor<4>, region: Tensor<4>) -> Tensor<1> {
+    let count = region.clone().sum().clamp_min(1.0); // [1]
+    let err = (pred - gt) * region; // [B, 1, H, W], 0 off the region
     (err.clone() * err).sum() / count
 }
 

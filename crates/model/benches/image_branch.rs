@@ -1,0 +1,116 @@
+//! Image-branch benchmark: forward and forward + backward at 320×240, batch 1 and 4, on flex
+//! and ndarray, MSG-CHN and ResNet-18 modes, with the peak heap memory of each case and the
+//! backend's measured GEMM throughput (a 1024³ matmul), all in one run so the figures can be
+//! read against each other.
+//!
+//! `cargo bench -p model --bench image_branch` (`GAA_BENCH_QUICK=1`: batch 1 only, 1 repeat).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::{Device, Distribution, Tensor};
+use model::image::{EncoderKind, ImageBranchConfig};
+use model::loss::{ImageLossConfig, image_loss};
+
+/// Counts live heap bytes and their peak.
+struct Counting;
+
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let p = unsafe { System.alloc(layout) };
+        if !p.is_null() {
+            let now = LIVE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
+            PEAK.fetch_max(now, Ordering::Relaxed);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) };
+        LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
+    }
+}
+
+#[global_allocator]
+static ALLOC: Counting = Counting;
+
+fn reset_peak() -> usize {
+    let live = LIVE.load(Ordering::Relaxed);
+    PEAK.store(live, Ordering::Relaxed);
+    live
+}
+
+fn mib(b: usize) -> f64 {
+    b as f64 / (1024.0 * 1024.0)
+}
+
+/// Median seconds of `reps` runs of `f` (after one warm-up), and the peak heap above the
+/// starting level during them.
+fn time(reps: usize, mut f: impl FnMut()) -> (f64, f64) {
+    f();
+    let base = reset_peak();
+    let mut t = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let s = Instant::now();
+        f();
+        t.push(s.elapsed().as_secs_f64());
+    }
+    t.sort_by(f64::total_cmp);
+    (t[t.len() / 2], mib(PEAK.load(Ordering::Relaxed).saturating_sub(base)))
+}
+
+fn gemm_gflops(device: &Device) -> f64 {
+    let n = 1024;
+    let a = Tensor::<2>::random([n, n], Distribution::Uniform(-1.0, 1.0), device);
+    let b = Tensor::<2>::random([n, n], Distribution::Uniform(-1.0, 1.0), device);
+    let (s, _) = time(3, || {
+        let _ = a.clone().matmul(b.clone()).into_data();
+    });
+    2.0 * (n * n * n) as f64 / s / 1e9
+}
+
+#[allow(deprecated)]
+fn main() {
+    let quick = std::env::var_os("GAA_BENCH_QUICK").is_some();
+    let (h, w) = (240, 320);
+    let reps = if quick { 1 } else { 3 };
+    let batches: &[usize] = if quick { &[1] } else { &[1, 4] };
+    println!("image branch at {w}×{h}: median of {reps} runs; peak = heap growth during the runs");
+    println!(
+        "{:<8} {:<9} {:>2} {:>9} {:>12} {:>11} {:>12} {:>10}",
+        "backend", "encoder", "B", "params", "forward s", "peak MiB", "fwd+bwd s", "peak MiB"
+    );
+    for (name, device) in [("flex", Device::flex()), ("ndarray", Device::ndarray())] {
+        let gflops = gemm_gflops(&device);
+        for kind in [EncoderKind::Msgchn, EncoderKind::Resnet18] {
+            let cfg = ImageBranchConfig { encoder: kind, width: 32 };
+            for &b in batches {
+                let net = cfg.init([false; 3], &device);
+                let rgb = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+                let raw = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.3, 1.5), &device);
+                let (fwd, fwd_mem) = time(reps, || {
+                    let _ = net.forward(rgb.clone(), raw.clone()).depth().into_data();
+                });
+                let ad = device.clone().autodiff();
+                let net_ad = cfg.init([false; 3], &ad);
+                let (rgb_ad, raw_ad) = (rgb.clone().to_device(&ad), raw.clone().to_device(&ad));
+                let loss_cfg = ImageLossConfig::default();
+                let (bwd, bwd_mem) = time(reps, || {
+                    let out = net_ad.forward(rgb_ad.clone(), raw_ad.clone());
+                    let loss = image_loss(&loss_cfg, &out, raw_ad.clone(), raw_ad.zeros_like(), 1).total;
+                    let _ = loss.backward();
+                });
+                println!(
+                    "{name:<8} {:<9} {b:>2} {:>9} {fwd:>12.3} {fwd_mem:>11.1} {bwd:>12.3} {bwd_mem:>10.1}",
+                    format!("{kind:?}"),
+                    net.num_params()
+                );
+            }
+        }
+        println!("{name:<8} GEMM 1024³: {gflops:.1} GFLOP/s");
+    }
+}

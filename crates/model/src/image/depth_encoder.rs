@@ -1,0 +1,43 @@
+//! MSG-CHN's depth encoder (`DepthEncoder`): three scales of the stage's depth input, with the
+//! previous stage's decoder features added (bilinear ×2) at each scale — the skips between
+//! stages of the repository version.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+
+use super::layers::ConvPair;
+use super::resample::upsample;
+
+#[derive(Module, Debug)]
+pub struct DepthEncoder {
+    pub init: ConvPair,
+    pub enc1: ConvPair,
+    pub enc2: ConvPair,
+}
+
+impl DepthEncoder {
+    pub fn new(c_in: usize, w: usize, device: &Device) -> Self {
+        Self {
+            init: ConvPair::new(c_in, w, w, 1, false, device),
+            enc1: ConvPair::new(w, w, w, 2, true, device),
+            enc2: ConvPair::new(w, w, w, 2, true, device),
+        }
+    }
+
+    /// `x: [B, c_in, h, w]`; `prev = (x2, x3, x4)` of the previous stage's decoder at
+    /// (h/8, h/4, h/2) → `[d0 [B,w,h,w], d1 [B,w,h/2,w/2], d2 [B,w,h/4,w/4]]`.
+    pub fn forward(&self, x: Tensor<4>, prev: Option<[Tensor<4>; 3]>) -> [Tensor<4>; 3] {
+        let (p2, p3, p4) = match prev {
+            Some([a, b, c]) => (Some(a), Some(b), Some(c)),
+            None => (None, None, None),
+        };
+        let add = |x: Tensor<4>, p: Option<Tensor<4>>| match p {
+            Some(p) => x + upsample(p, 2),
+            None => x,
+        };
+        let d0 = add(self.init.forward(x), p4);
+        let d1 = add(self.enc1.forward(d0.clone()), p3);
+        let d2 = add(self.enc2.forward(d1.clone()), p2);
+        [d0, d1, d2]
+    }
+}

@@ -1,0 +1,19 @@
+//! The image branch of GAA-TSO (SPEC §4 items 1–3; MSG-CHN, architecture.md §2), one file per
+//! block type.
+
+pub mod basic_block;
+pub mod branch;
+pub mod depth_decoder;
+pub mod depth_encoder;
+pub mod encoder;
+pub mod head;
+pub mod hourglass;
+pub mod layers;
+pub mod msgchn_encoder;
+pub mod resample;
+pub mod resnet_encoder;
+
+pub use branch::{
+    FusionInput, HeadOutput, ImageBranch, ImageBranchConfig, ImageOutput, NoFusion, StageFusion, StageOutput,
+};
+pub use encoder::EncoderKind;

@@ -1,0 +1,87 @@
+//! Resampling used between the cascade's stages (MSG-CHN `network.forward`): bilinear
+//! up-sampling with `align_corners = true`, and the masked average pooling of sparse depth.
+
+use burn::tensor::module::avg_pool2d;
+use burn::tensor::ops::AvgPoolOptions;
+use burn::tensor::{Int, Tensor, TensorData};
+
+/// Bilinear (`align_corners = true`, as MSG-CHN) up-sampling by an integer factor:
+/// `[B, C, h, w] → [B, C, f·h, f·w]`.
+///
+/// Written as two separable linear interpolations from `select` and element-wise ops rather
+/// than Burn's `interpolate`, because the ndarray backend has no backward pass for bilinear
+/// interpolation; the result equals PyTorch's `F.interpolate(mode='bilinear', align_corners=True)`.
+pub fn upsample(x: Tensor<4>, factor: usize) -> Tensor<4> {
+    if factor == 1 {
+        return x;
+    }
+    let [_, _, h, w] = x.dims();
+    let x = lerp_axis(x, 2, h * factor);
+    lerp_axis(x, 3, w * factor)
+}
+
+/// Linear interpolation of axis `dim` (2 or 3) from `n` to `n_out` samples, corners aligned:
+/// output `i` reads source position `i·(n − 1)/(n_out − 1)`.
+fn lerp_axis(x: Tensor<4>, dim: usize, n_out: usize) -> Tensor<4> {
+    let n = x.dims()[dim];
+    let device = x.device();
+    let scale = if n_out > 1 { (n - 1) as f64 / (n_out - 1) as f64 } else { 0.0 };
+    let (mut lo, mut hi, mut t) = (Vec::with_capacity(n_out), Vec::with_capacity(n_out), Vec::with_capacity(n_out));
+    for i in 0..n_out {
+        let src = i as f64 * scale;
+        let i0 = (src.floor() as usize).min(n - 1);
+        lo.push(i0 as i64);
+        hi.push((i0 + 1).min(n - 1) as i64);
+        t.push((src - i0 as f64) as f32);
+    }
+    let index = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v, [n_out]), &device);
+    let mut shape = [1, 1, 1, 1];
+    shape[dim] = n_out;
+    let t = Tensor::<1>::from_data(TensorData::new(t, [n_out]), &device).reshape(shape);
+    let a = x.clone().select(dim, index(lo));
+    let b = x.select(dim, index(hi));
+    a.clone() + (b - a) * t
+}
+
+/// Masked average pooling of a depth map over `f×f` blocks: the mean of the valid (> 0) values
+/// of each block, `avgpool(D) / (avgpool(D > 0) + 1e-4)` as MSG-CHN, ≈ 0 for an empty block.
+/// `[B, 1, H, W] → [B, 1, H/f, W/f]`.
+pub fn masked_avg_pool(depth: Tensor<4>, factor: usize) -> Tensor<4> {
+    if factor == 1 {
+        return depth;
+    }
+    let valid = depth.clone().greater_elem(0.0).float();
+    let opts = AvgPoolOptions::new([factor, factor]).with_stride([factor, factor]);
+    avg_pool2d(depth, opts.clone()) / (avg_pool2d(valid, opts) + 1e-4)
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+    use burn::tensor::module::interpolate;
+    use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+
+    use super::*;
+
+    #[test]
+    fn upsample_equals_bilinear_with_aligned_corners() {
+        let device = Device::flex();
+        let x = Tensor::<4>::from_data(
+            TensorData::new((0..2 * 3 * 5).map(|v| (v * v % 7) as f32).collect::<Vec<_>>(), [1, 2, 3, 5]),
+            &device,
+        );
+        for f in [2, 4] {
+            let ours = upsample(x.clone(), f).into_data().try_to_vec::<f32>().unwrap();
+            let opts = InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_output_size([3 * f, 5 * f])
+                .with_align_corners(true);
+            let burn = interpolate(x.clone(), opts).into_data().try_to_vec::<f32>().unwrap();
+            for (a, b) in ours.iter().zip(&burn) {
+                assert!((a - b).abs() < 1e-5, "×{f}: {a} vs {b}");
+            }
+        }
+        // A 1-D hand check: [0, 3] → [0, 1, 2, 3].
+        let x = Tensor::<4>::from_data(TensorData::new(vec![0.0f32, 3.0], [1, 1, 1, 2]), &device);
+        assert_eq!(lerp_axis(x, 3, 4).into_data().try_to_vec::<f32>().unwrap(), vec![0.0, 1.0, 2.0, 3.0]);
+    }
+}
