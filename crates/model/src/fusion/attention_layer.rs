@@ -1,0 +1,63 @@
+//! LoFTR's encoder layer (`transformer.py`, `LoFTREncoderLayer`) with linear attention:
+//! `x + LN(MLP([x, LN(merge(attn(Wq x, Wk s, Wv s)))]))`. Self-attention is `layer(x, x)`,
+//! cross-attention `layer(x, source)`.
+
+use burn::module::Module;
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+
+use super::linear_attention::linear_attention;
+
+#[derive(Module, Debug)]
+pub struct AttentionLayer {
+    pub q: Linear,
+    pub k: Linear,
+    pub v: Linear,
+    pub merge: Linear,
+    pub mlp1: Linear,
+    pub mlp2: Linear,
+    pub norm1: LayerNorm,
+    pub norm2: LayerNorm,
+    pub heads: usize,
+}
+
+fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
+    // LoFTR: Xavier-uniform on every weight, no biases.
+    LinearConfig::new(d_in, d_out)
+        .with_bias(false)
+        .with_initializer(Initializer::XavierUniform { gain: 1.0 })
+        .init(device)
+}
+
+impl AttentionLayer {
+    /// `channels` must be divisible by `heads`.
+    pub fn new(channels: usize, heads: usize, device: &Device) -> Self {
+        assert!(heads > 0 && channels.is_multiple_of(heads), "{channels} channels cannot be split into {heads} heads");
+        Self {
+            q: linear(channels, channels, device),
+            k: linear(channels, channels, device),
+            v: linear(channels, channels, device),
+            merge: linear(channels, channels, device),
+            mlp1: linear(2 * channels, 2 * channels, device),
+            mlp2: linear(2 * channels, channels, device),
+            norm1: LayerNormConfig::new(channels).init(device),
+            norm2: LayerNormConfig::new(channels).init(device),
+            heads,
+        }
+    }
+
+    /// `x: [N, L, C]` queries, `source: [N, S, C]` keys and values → `[N, L, C]`.
+    pub fn forward(&self, x: Tensor<3>, source: Tensor<3>) -> Tensor<3> {
+        let [n, l, c] = x.dims();
+        let s = source.dims()[1];
+        let (h, d) = (self.heads, c / self.heads);
+        let q = self.q.forward(x.clone()).reshape([n, l, h, d]);
+        let k = self.k.forward(source.clone()).reshape([n, s, h, d]);
+        let v = self.v.forward(source).reshape([n, s, h, d]);
+        let m = linear_attention(q, k, v).reshape([n, l, c]); // [N, L, C]
+        let m = self.norm1.forward(self.merge.forward(m));
+        let m = self.mlp2.forward(relu(self.mlp1.forward(Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
+        x + self.norm2.forward(m)
+    }
+}

@@ -1,0 +1,90 @@
+//! Linear attention as LoFTR implements it (`linear_attention.py`, after Katharopoulos et al.,
+//! "Transformers are RNNs"), used by GCMF (paper §III-E) for both self- and cross-attention.
+
+use burn::tensor::Tensor;
+use burn::tensor::activation::elu;
+
+/// The feature map `φ(x) = elu(x) + 1` (positive, so the normaliser never vanishes).
+pub fn phi<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    elu(x, 1.0) + 1.0
+}
+
+/// GCMF's attention kernel:
+/// `out_l = Σ_s (φ(q_l)·φ(k_s)) v_s / (φ(q_l)·Σ_s φ(k_s) + 1e-6)`, per head.
+///
+/// `q: [N, L, H, D]`, `k, v: [N, S, H, D]` → `[N, L, H, D]`. Cost O((L + S)·H·D²): usable at
+/// full resolution. (LoFTR divides V by S and multiplies the result by S to avoid fp16
+/// overflow; in f32 that is the identity and is left out.)
+pub fn linear_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    let q = phi(q).swap_dims(1, 2); // [N, H, L, D]
+    let k = phi(k).swap_dims(1, 2); // [N, H, S, D]
+    let v = v.swap_dims(1, 2); // [N, H, S, D]
+    let kv = k.clone().swap_dims(2, 3).matmul(v); // [N, H, D, D]: Σ_s k_s ⊗ v_s
+    let k_sum = k.sum_dim(2).swap_dims(2, 3); // [N, H, D, 1]
+    let z = (q.clone().matmul(k_sum) + 1e-6).recip(); // [N, H, L, 1]
+    (q.matmul(kv) * z).swap_dims(1, 2) // [N, L, H, D]
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Device, TensorData};
+
+    use super::*;
+
+    fn t(v: Vec<f32>, shape: [usize; 4], device: &Device) -> Tensor<4> {
+        Tensor::from_data(TensorData::new(v, shape), device)
+    }
+
+    /// The formula evaluated directly, token by token, on values chosen by hand.
+    #[test]
+    fn equals_the_formula_on_a_tiny_input() {
+        let device = Device::flex();
+        // One head, D = 2, one query, two keys. φ of positive values is x + 1, of negative e^x.
+        let q = t(vec![1.0, 0.0], [1, 1, 1, 2], &device); // φ = (2, 1)
+        let k = t(vec![0.0, 1.0, 2.0, -1.0], [1, 2, 1, 2], &device); // φ = (1, 2), (3, e⁻¹)
+        let v = t(vec![10.0, 20.0, 30.0, 40.0], [1, 2, 1, 2], &device);
+        let out = linear_attention(q, k, v).into_data().try_to_vec::<f32>().unwrap();
+        let e = (-1f32).exp();
+        let (a1, a2) = (2.0 * 1.0 + 1.0 * 2.0, 2.0 * 3.0 + 1.0 * e); // φ(q)·φ(k_s) = 4, 6 + e⁻¹
+        let want = [(a1 * 10.0 + a2 * 30.0) / (a1 + a2 + 1e-6), (a1 * 20.0 + a2 * 40.0) / (a1 + a2 + 1e-6)];
+        for (o, w) in out.iter().zip(want) {
+            assert!((o - w).abs() < 1e-4, "{out:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn permuting_keys_and_values_together_changes_nothing() {
+        let device = Device::flex();
+        let q = t((0..2 * 3 * 2 * 4).map(|i| ((i * 37 % 11) as f32 - 5.0) / 4.0).collect(), [2, 3, 2, 4], &device);
+        let kv: Vec<f32> = (0..2 * 5 * 2 * 4).map(|i| ((i * 53 % 13) as f32 - 6.0) / 5.0).collect();
+        let k = t(kv.clone(), [2, 5, 2, 4], &device);
+        let v = t(kv.iter().map(|x| x * 2.0 + 1.0).collect(), [2, 5, 2, 4], &device);
+        let perm = burn::tensor::Tensor::<1, burn::tensor::Int>::from_data(
+            TensorData::new(vec![3i64, 0, 4, 2, 1], [5]),
+            &device,
+        );
+        let a = linear_attention(q.clone(), k.clone(), v.clone()).into_data().try_to_vec::<f32>().unwrap();
+        let b = linear_attention(q.clone(), k.select(1, perm.clone()), v.select(1, perm))
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5);
+        }
+        // Permuting the queries permutes the output rows the same way.
+        let qp =
+            burn::tensor::Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(vec![2i64, 0, 1], [3]), &device);
+        let c = linear_attention(
+            q.select(1, qp.clone()),
+            t(kv.clone(), [2, 5, 2, 4], &device),
+            t(kv.iter().map(|x| x * 2.0 + 1.0).collect(), [2, 5, 2, 4], &device),
+        );
+        let c = c.into_data().try_to_vec::<f32>().unwrap();
+        let row = |v: &[f32], n: usize, l: usize| v[(n * 3 + l) * 8..(n * 3 + l + 1) * 8].to_vec();
+        for n in 0..2 {
+            for (dst, src) in [(0, 2), (1, 0), (2, 1)] {
+                assert_eq!(row(&c, n, dst), row(&a, n, src));
+            }
+        }
+    }
+}

@@ -1,0 +1,11 @@
+//! Gated cross-modal fusion (GCMF, paper §III-E; architecture.md §5): linear self-attention
+//! over the 2D tokens, cross-attention from each pixel to its aggregated 3D features, and a
+//! ConvGRU gate.
+
+pub mod attention_layer;
+pub mod conv_gru;
+pub mod linear_attention;
+
+pub use attention_layer::AttentionLayer;
+pub use conv_gru::ConvGru;
+pub use linear_attention::linear_attention;

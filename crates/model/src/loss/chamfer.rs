@@ -1,0 +1,64 @@
+//! The squared-L2 Chamfer distance of PMP-Net's training loss (architecture.md §6.2):
+//! `CD(P, Q) = mean_i min_j ‖p_i − q_j‖² + mean_j min_i ‖p_i − q_j‖²`, batch-mean.
+//!
+//! The nearest indices come from `geom` (k-d tree, CPU, no gradient); the distances are
+//! recomputed with Burn ops from the gathered points, so gradients reach both clouds.
+
+use burn::tensor::{Int, Tensor, TensorData};
+
+/// `p: [B, N, 3]`, `q: [B, M, 3]` → `[1]`. Errors only if a cloud holds non-finite values.
+pub fn chamfer_sq(p: Tensor<3>, q: Tensor<3>) -> Result<Tensor<1>, geom::GeomError> {
+    let [b, n, _] = p.dims();
+    let m = q.dims()[1];
+    let device = p.device();
+    let pv = p.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
+    let qv = q.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
+    let as_points = |v: &[f32]| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
+    let (mut p_to_q, mut q_to_p) = (Vec::with_capacity(b * n), Vec::with_capacity(b * m));
+    for i in 0..b {
+        let c = geom::correspondences(
+            &as_points(&pv[i * n * 3..(i + 1) * n * 3]),
+            &as_points(&qv[i * m * 3..(i + 1) * m * 3]),
+        )?;
+        p_to_q.extend(c.a_to_b.iter().map(|&j| (i * m) as i64 + j as i64));
+        q_to_p.extend(c.b_to_a.iter().map(|&j| (i * n) as i64 + j as i64));
+    }
+    let pf = p.reshape([b * n, 3]);
+    let qf = q.reshape([b * m, 3]);
+    let idx = |v: Vec<i64>, len: usize| Tensor::<1, Int>::from_data(TensorData::new(v, [len]), &device);
+    let d_pq = (pf.clone() - qf.clone().select(0, idx(p_to_q, b * n))).powi_scalar(2).sum_dim(1).mean(); // [1]
+    let d_qp = (qf - pf.select(0, idx(q_to_p, b * m))).powi_scalar(2).sum_dim(1).mean();
+    Ok(d_pq + d_qp)
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+
+    use super::*;
+
+    fn cloud(device: &Device, shift: f32) -> Tensor<3> {
+        let v: Vec<f32> =
+            (0..2 * 40 * 3).map(|i| ((i * 7919 % 97) as f32 / 97.0) + if i % 3 == 0 { shift } else { 0.0 }).collect();
+        Tensor::from_data(TensorData::new(v, [2, 40, 3]), device)
+    }
+
+    #[test]
+    fn zero_against_itself_and_gradient_moves_a_perturbed_cloud_back() {
+        let device = Device::flex().autodiff();
+        let target = cloud(&device, 0.0);
+        let d = chamfer_sq(target.clone(), target.clone()).unwrap().into_data().try_to_vec::<f32>().unwrap()[0];
+        assert_eq!(d, 0.0);
+        let mut p = cloud(&device, 0.003).require_grad();
+        let start = chamfer_sq(p.clone(), target.clone()).unwrap().into_data().try_to_vec::<f32>().unwrap()[0];
+        assert!(start > 0.0);
+        for _ in 0..20 {
+            let loss = chamfer_sq(p.clone(), target.clone()).unwrap();
+            let g = p.grad(&loss.backward()).unwrap();
+            // A plain gradient step, outside the graph.
+            p = Tensor::from_inner(p.detach().inner() - g.inner() * 10.0).require_grad();
+        }
+        let end = chamfer_sq(p, target).unwrap().into_data().try_to_vec::<f32>().unwrap()[0];
+        assert!(end < start * 0.1, "{start} → {end}");
+    }
+}
