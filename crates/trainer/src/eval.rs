@@ -1,0 +1,170 @@
+//! Evaluation of saved predictions (any method's) or of the raw-depth baseline against a
+//! dataset's ground truth, with the metric protocols of [`crate::metrics`]; writes
+//! `metrics.json`, `per_image.csv` and picture panels.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use data::atomic::write_atomic;
+use data::decode::{read_exr_depth, read_png_depth};
+use data::panel::{Tile, depth_range, save_panel};
+use data::{DataError, DepthDataset, PreprocessConfig, Sample, SampleSource, SourceConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::metrics::{
+    EvalImage, ImageResult, Metrics, Protocol, average, evaluate_image, format_table, resize_nearest,
+};
+
+/// Where the predicted depth of a sample comes from.
+pub enum PredictionSource {
+    /// The raw sensor depth itself (the baseline every method must beat).
+    Raw,
+    /// Files named after the sample ids under a folder: `<id>.png` (16-bit, millimetres) or
+    /// `<id>.exr` (metres, channel R or the only channel).
+    Folder(PathBuf),
+}
+
+impl PredictionSource {
+    fn load(&self, s: &Sample) -> Result<Vec<f32>, DataError> {
+        match self {
+            Self::Raw => Ok(s.raw_depth.clone()),
+            Self::Folder(dir) => {
+                let png = dir.join(format!("{}.png", s.id));
+                let exr = dir.join(format!("{}.exr", s.id));
+                let raster = if png.exists() {
+                    read_png_depth(&png, 1e-3)?
+                } else if exr.exists() {
+                    read_exr_depth(&exr)?
+                } else {
+                    return Err(DataError::File {
+                        path: png,
+                        message: "no prediction (.png in mm or .exr in m)".into(),
+                    });
+                };
+                Ok(resize_nearest(&raster.data, raster.size(), (s.width, s.height)))
+            }
+        }
+    }
+}
+
+/// One split's results.
+#[derive(Clone, Debug, Serialize)]
+pub struct SplitReport {
+    pub split: String,
+    pub protocol: Protocol,
+    /// Object-mask pixels with valid GT (the paper's numbers).
+    pub masked: Metrics,
+    pub masked_images: usize,
+    /// Every valid GT pixel.
+    pub all: Metrics,
+    pub all_images: usize,
+    pub images: Vec<ImageResult>,
+}
+
+/// Panels of the first `panels` images of each split go under `out/panels/<split>/`.
+pub struct EvalOptions {
+    pub protocol: Protocol,
+    pub panels: usize,
+    pub progress: bool,
+}
+
+fn panel(s: &Sample, pred: &[f32], path: &Path) -> Result<(), DataError> {
+    let (w, h) = (s.width, s.height);
+    let (lo, hi) = depth_range(&s.gt_depth);
+    let err: Vec<f32> = pred
+        .iter()
+        .zip(&s.gt_depth)
+        .map(|(&p, &g)| if g > 0.0 { ((p - g).abs() / 0.1).min(1.0) } else { 0.0 })
+        .collect();
+    let tiles = [
+        Tile::rgb(&s.rgb, w, h),
+        Tile::depth(&s.raw_depth, w, h, lo, hi),
+        Tile::depth(&s.gt_depth, w, h, lo, hi),
+        Tile::depth(pred, w, h, lo, hi),
+        Tile::scalar(&err, w, h),
+    ];
+    save_panel(&tiles, path)
+}
+
+/// Evaluates one split.
+pub fn evaluate_split(
+    source: Arc<dyn SampleSource>,
+    preprocess: &PreprocessConfig,
+    predictions: &PredictionSource,
+    opts: &EvalOptions,
+    out: &Path,
+) -> Result<SplitReport, DataError> {
+    let split = source.name();
+    let dataset = DepthDataset::new(source.clone(), preprocess.clone())?;
+    let bar = if opts.progress { ProgressBar::new(source.len() as u64) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} images, {per_sec}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(split.clone());
+    let mut images = Vec::with_capacity(source.len());
+    for i in 0..source.len() {
+        let s = dataset.sample(i)?;
+        let pred = predictions.load(&s)?;
+        if i < opts.panels {
+            let name = format!("{i:04}.png");
+            panel(&s, &pred, &out.join("panels").join(split.replace('/', "_")).join(name))?;
+        }
+        let img = EvalImage { width: s.width, height: s.height, pred: &pred, gt: &s.gt_depth, mask: &s.mask };
+        images.push(evaluate_image(opts.protocol, s.id.clone(), &img));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let (masked, masked_images) = average(opts.protocol, images.iter().map(|r| r.masked));
+    let (all, all_images) = average(opts.protocol, images.iter().map(|r| r.all));
+    Ok(SplitReport { split, protocol: opts.protocol, masked, masked_images, all, all_images, images })
+}
+
+/// Evaluates every test split, prints the table, writes `metrics.json` and `per_image.csv`.
+pub fn evaluate(
+    tests: &[SourceConfig],
+    preprocess: &PreprocessConfig,
+    predictions: &PredictionSource,
+    opts: &EvalOptions,
+    out: &Path,
+) -> Result<Vec<SplitReport>, DataError> {
+    if tests.is_empty() {
+        return Err(DataError::config("data.test", "no test dataset in the config"));
+    }
+    let mut reports = Vec::new();
+    for t in tests {
+        let source: Arc<dyn SampleSource> = Arc::from(t.open()?);
+        reports.push(evaluate_split(source, preprocess, predictions, opts, out)?);
+    }
+    let rows: Vec<(String, Metrics)> = reports.iter().map(|r| (r.split.clone(), r.masked)).collect();
+    println!("object pixels ({:?} protocol):\n{}", opts.protocol, format_table(&rows));
+    let rows: Vec<(String, Metrics)> = reports.iter().map(|r| (r.split.clone(), r.all)).collect();
+    println!("all valid pixels:\n{}", format_table(&rows));
+    let json = serde_json::to_string_pretty(&reports).expect("plain values");
+    write_atomic(&out.join("metrics.json"), |w| w.write_all(json.as_bytes()))?;
+    write_atomic(&out.join("per_image.csv"), |w| {
+        writeln!(w, "split,id,region,rmse,rel,mae,delta_1.05,delta_1.10,delta_1.25")?;
+        for r in &reports {
+            for img in &r.images {
+                for (region, m) in [("object", img.masked), ("all", img.all)] {
+                    match m {
+                        Some(m) => {
+                            let v = m.values();
+                            writeln!(
+                                w,
+                                "{},{},{region},{},{},{},{},{},{}",
+                                r.split, img.id, v[0], v[1], v[2], v[3], v[4], v[5]
+                            )?
+                        }
+                        None => writeln!(w, "{},{},{region},,,,,,", r.split, img.id)?,
+                    }
+                }
+            }
+        }
+        Ok(())
+    })?;
+    Ok(reports)
+}

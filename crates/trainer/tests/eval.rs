@@ -1,0 +1,82 @@
+//! `gaa-eval` end to end on synthetic scenes written in the TransCG layout: the raw baseline,
+//! a folder of predictions (here the GT itself, so the errors are the millimetre rounding), the
+//! files it writes, and its errors.
+
+use std::path::Path;
+use std::process::Command;
+
+use data::synthetic::{SceneConfig, WriteOptions, write_transcg};
+
+fn dataset(dir: &Path) {
+    let cfg = SceneConfig { width: 64, height: 48, ..Default::default() };
+    write_transcg(dir, &cfg, &WriteOptions { scenes: 5, seed: 2, preview: false, progress: false }).unwrap();
+}
+
+fn config(dir: &Path, data: &Path) -> std::path::PathBuf {
+    let text = format!(
+        "[data]\npreprocess = {{ width = 64, height = 48 }}\n\n[[data.test]]\nkind = \"trans_cg\"\nroot = {:?}\nsplit = \"train\"\ncameras = [\"d435\"]\n",
+        data.display().to_string()
+    );
+    let path = dir.join("eval.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_gaa-eval")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+fn rmse(metrics_json: &Path) -> f64 {
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(metrics_json).unwrap()).unwrap();
+    v[0]["masked"]["rmse"].as_f64().unwrap()
+}
+
+#[test]
+fn raw_baseline_and_a_prediction_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let cfg = config(tmp.path(), &data);
+    let cfg = cfg.to_str().unwrap();
+
+    let raw_out = tmp.path().join("raw");
+    let (ok, stdout, stderr) =
+        run(&["--config", cfg, "--baseline", "raw", "--out", raw_out.to_str().unwrap(), "--panels", "2"]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("RMSE") && stdout.contains("transcg/train"), "{stdout}");
+    let raw_rmse = rmse(&raw_out.join("metrics.json"));
+    assert!(raw_rmse > 0.005, "the raw depth is wrong on the objects: {raw_rmse}");
+    let csv = std::fs::read_to_string(raw_out.join("per_image.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 4 * 2, "header + 4 images × 2 regions");
+    assert!(raw_out.join("panels/transcg_train/0001.png").exists());
+
+    // Predictions = the GT PNGs, named after the sample ids.
+    let preds = tmp.path().join("preds");
+    for scene in 1..=4 {
+        let dst = preds.join(format!("transcg/scene{scene}/0/d435.png"));
+        std::fs::create_dir_all(dst.parent().unwrap()).unwrap();
+        std::fs::copy(data.join(format!("scene{scene}/0/depth1-gt.png")), &dst).unwrap();
+    }
+    let out = tmp.path().join("gt");
+    let (ok, _, stderr) =
+        run(&["--config", cfg, "--predictions", preds.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(ok, "{stderr}");
+    assert!(rmse(&out.join("metrics.json")) < 1e-6, "GT scored against itself");
+
+    // A missing prediction names the file.
+    std::fs::remove_file(preds.join("transcg/scene3/0/d435.png")).unwrap();
+    let (ok, _, stderr) =
+        run(&["--config", cfg, "--predictions", preds.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!ok && stderr.contains("scene3/0/d435.png"), "{stderr}");
+}
+
+#[test]
+fn a_bad_config_key_is_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("bad.toml");
+    std::fs::write(&cfg, "[data]\npreprocess = { widht = 64 }\n").unwrap();
+    let (ok, _, stderr) =
+        run(&["--config", cfg.to_str().unwrap(), "--baseline", "raw", "--out", tmp.path().to_str().unwrap()]);
+    assert!(!ok && stderr.contains("widht") && stderr.contains("bad.toml"), "{stderr}");
+}
