@@ -1,5 +1,7 @@
 //! Adaptive correlation aggregation (ACA, paper §III-D, SPEC §4 item 5).
 
+pub mod aggregation;
 pub mod position_encoding;
 
+pub use aggregation::{Aca, AcaConfig, Aggregation, PixelNeighbours, adaptive_radius, back_project};
 pub use position_encoding::position_encoding;

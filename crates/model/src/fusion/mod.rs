@@ -4,8 +4,10 @@
 
 pub mod attention_layer;
 pub mod conv_gru;
+pub mod gcmf;
 pub mod linear_attention;
 
 pub use attention_layer::AttentionLayer;
 pub use conv_gru::ConvGru;
+pub use gcmf::{Gcmf, GcmfConfig, StageGeometry};
 pub use linear_attention::linear_attention;

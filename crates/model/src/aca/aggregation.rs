@@ -1,0 +1,266 @@
+//! Adaptive correlation aggregation (paper §III-D, SPEC §4 item 5): for each pixel of a stage,
+//! its point `X_p` back-projected from the pre-fusion depth `D'_k`, a radius from its
+//! confidence, its K neighbours in the point cloud `P_k` (from `geom`, on the CPU), and the
+//! gated features `A_p = {w_k ⊙ F_pk}` with `w_k = σ(MLP([F_pk, MLP(PI_k)]))`.
+//!
+//! The search runs once per stage over all pixels ([`Aca::search`]); the aggregation
+//! ([`Aca::aggregate`]) works on any range of pixels, so GCMF can process full resolution in
+//! chunks. Gradients reach the depth (through `X_p` in the position encoding), the point
+//! features and the moved points; the confidence is trained by its own loss (the radius test
+//! has no gradient).
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use geom::{Intrinsics, PointIndex, QueryLayout};
+use serde::{Deserialize, Serialize};
+
+use super::position_encoding::position_encoding;
+
+/// Paper Table 6: how a pixel gathers 3D features.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Aggregation {
+    /// The single nearest point's projected feature, no gate.
+    None,
+    /// The K nearest points, gated.
+    Knn,
+    /// The K nearest inside the fixed radius `r_max`, gated.
+    Ball,
+    /// The K nearest inside the confidence-adaptive radius, gated.
+    #[default]
+    Aca,
+}
+
+/// `[model.aca]` of a config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AcaConfig {
+    pub aggregation: Aggregation,
+    pub k: usize,
+    /// Radius at confidence 1 (metres).
+    pub r_min: f32,
+    /// Radius at confidence 0 (metres).
+    pub r_max: f32,
+}
+
+impl Default for AcaConfig {
+    fn default() -> Self {
+        Self { aggregation: Aggregation::Aca, k: 16, r_min: 0.05, r_max: 0.1 }
+    }
+}
+
+impl AcaConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.k == 0 || self.k > 256 {
+            return Err("model.aca.k must be in 1..=256".into());
+        }
+        if !(self.r_min > 0.0 && self.r_max >= self.r_min && self.r_max.is_finite()) {
+            return Err("model.aca: need 0 < r_min ≤ r_max".into());
+        }
+        Ok(())
+    }
+
+    /// Neighbours per pixel (1 for `none`).
+    pub fn slots(&self) -> usize {
+        if self.aggregation == Aggregation::None { 1 } else { self.k }
+    }
+
+    /// `point_channels` of `F_k`, `width` = the hourglass width `w`.
+    pub fn init(&self, point_channels: usize, width: usize, device: &Device) -> Aca {
+        let lin = |a, b| LinearConfig::new(a, b).init(device);
+        Aca {
+            proj: lin(point_channels, width),
+            pe1: lin(10, width),
+            pe2: lin(width, width),
+            gate1: lin(2 * width, width),
+            gate2: lin(width, width),
+            config: self.clone(),
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Aca {
+    /// `F_k` (C channels) → `w`, once per point, before grouping.
+    pub proj: Linear,
+    pub pe1: Linear,
+    pub pe2: Linear,
+    pub gate1: Linear,
+    pub gate2: Linear,
+    #[module(skip)]
+    pub config: AcaConfig,
+}
+
+/// The neighbours of every pixel of a stage, over the batch.
+#[derive(Clone, Debug)]
+pub struct PixelNeighbours {
+    /// `[B·h·w · K]` indices into the batch-flattened cloud `[B·N]`.
+    pub indices: Vec<i64>,
+    /// True in-ball neighbours per pixel `[B·h·w]` (0 = empty ball, nearest point repeated).
+    pub counts: Vec<u32>,
+    pub slots: usize,
+}
+
+/// Eq. (3) of ACA: `r = C·r_min + (1 − C)·r_max`.
+pub fn adaptive_radius(confidence: f32, r_min: f32, r_max: f32) -> f32 {
+    let c = if confidence.is_finite() { confidence.clamp(0.0, 1.0) } else { 0.0 };
+    c * r_min + (1.0 - c) * r_max
+}
+
+/// Eq. (1) over a depth map with Burn ops: `depth: [B, 1, h, w]`, one camera per batch element
+/// (at this resolution) → `[B, h·w, 3]` camera-frame points, differentiable in the depth.
+pub fn back_project(depth: Tensor<4>, cameras: &[Intrinsics]) -> Tensor<3> {
+    let [b, _, h, w] = depth.dims();
+    assert_eq!(cameras.len(), b, "one camera per batch element");
+    let device = depth.device();
+    let u = Tensor::<1>::from_data(TensorData::new((0..w).map(|x| x as f32).collect::<Vec<_>>(), [w]), &device)
+        .reshape([1, 1, 1, w]);
+    let v = Tensor::<1>::from_data(TensorData::new((0..h).map(|y| y as f32).collect::<Vec<_>>(), [h]), &device)
+        .reshape([1, 1, h, 1]);
+    let col = |f: fn(&Intrinsics) -> f32| {
+        Tensor::<1>::from_data(TensorData::new(cameras.iter().map(f).collect::<Vec<_>>(), [b]), &device)
+            .reshape([b, 1, 1, 1])
+    };
+    let x = (u - col(|k| k.cx)) * depth.clone() / col(|k| k.fx); // [B, 1, h, w]
+    let y = (v - col(|k| k.cy)) * depth.clone() / col(|k| k.fy);
+    Tensor::cat(vec![x, y, depth], 1).reshape([b, 3, h * w]).swap_dims(1, 2) // [B, h·w, 3]
+}
+
+impl Aca {
+    /// The neighbour search (no gradient): `pixels: [B, h·w, 3]`, `confidence: [B, 1, h, w]`,
+    /// `points: [B, N, 3]`, image width `w` (pixels are row-major).
+    pub fn search(
+        &self,
+        pixels: &Tensor<3>,
+        confidence: &Tensor<4>,
+        points: &Tensor<3>,
+        width: usize,
+    ) -> PixelNeighbours {
+        let [b, m, _] = pixels.dims();
+        let n = points.dims()[1];
+        let cfg = &self.config;
+        let slots = cfg.slots();
+        let to_vec = |t: Tensor<3>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
+        let px = to_vec(pixels.clone());
+        let pts = to_vec(points.clone());
+        let conf = confidence.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
+        let finite = |c: &[f32]| -> [f32; 3] {
+            std::array::from_fn(|i| if c[i].is_finite() { c[i] } else { 0.0 }) // diverged values: searched at the origin
+        };
+        let mut indices = Vec::with_capacity(b * m * slots);
+        let mut counts = Vec::with_capacity(b * m);
+        for i in 0..b {
+            let cloud: Vec<[f32; 3]> = pts[i * n * 3..(i + 1) * n * 3].chunks_exact(3).map(finite).collect();
+            let queries: Vec<[f32; 3]> = px[i * m * 3..(i + 1) * m * 3].chunks_exact(3).map(finite).collect();
+            let index = PointIndex::new(&cloud).expect("a non-empty cloud of finite points");
+            let layout = QueryLayout::image(width);
+            let found = match cfg.aggregation {
+                Aggregation::None => geom::knn_with_layout(&index, &queries, 1, layout),
+                Aggregation::Knn => geom::knn_with_layout(&index, &queries, cfg.k, layout),
+                Aggregation::Ball => geom::ball_query(&index, &queries, cfg.r_max, cfg.k, layout),
+                Aggregation::Aca => {
+                    let radii: Vec<f32> =
+                        conf[i * m..(i + 1) * m].iter().map(|&c| adaptive_radius(c, cfg.r_min, cfg.r_max)).collect();
+                    geom::adaptive_ball_query(&index, &queries, &radii, cfg.k, layout)
+                }
+            }
+            .expect("finite queries and a valid K");
+            indices.extend(found.indices.iter().map(|&j| (i * n) as i64 + j as i64));
+            counts.extend(found.counts);
+        }
+        PixelNeighbours { indices, counts, slots }
+    }
+
+    /// `F_k [B, C, N]` → projected per point `[B·N, w]` (do this once per stage).
+    pub fn project_points(&self, features: Tensor<3>) -> Tensor<2> {
+        let [b, c, n] = features.dims();
+        self.proj.forward(features.swap_dims(1, 2).reshape([b * n, c]))
+    }
+
+    /// The aggregated 3D features of pixels `range` (indices into the batch-flattened pixels):
+    /// `pixels_flat: [B·h·w, 3]`, `points_flat: [B·N, 3]`, `projected: [B·N, w]` →
+    /// `[len, K, w]` (`[len, 1, w]` for `none`).
+    pub fn aggregate(
+        &self,
+        pixels_flat: &Tensor<2>,
+        points_flat: &Tensor<2>,
+        projected: &Tensor<2>,
+        nbrs: &PixelNeighbours,
+        range: std::ops::Range<usize>,
+    ) -> Tensor<3> {
+        let (len, k) = (range.len(), nbrs.slots);
+        let device = projected.device();
+        let w = projected.dims()[1];
+        let idx = Tensor::<1, Int>::from_data(
+            TensorData::new(nbrs.indices[range.start * k..range.end * k].to_vec(), [len * k]),
+            &device,
+        );
+        let feats = projected.clone().select(0, idx.clone()).reshape([len, k, w]); // F_pk
+        if self.config.aggregation == Aggregation::None {
+            return feats;
+        }
+        let xpk = points_flat.clone().select(0, idx).reshape([len, k, 3]); // X_pk
+        let xp = pixels_flat.clone().slice([range.start..range.end, 0..3]); // X_p
+        let pe = self.pe2.forward(relu(self.pe1.forward(position_encoding(xp, xpk)))); // [len, K, w]
+        let gate = sigmoid(self.gate2.forward(relu(self.gate1.forward(Tensor::cat(vec![feats.clone(), pe], 2)))));
+        gate * feats // [len, K, w]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+
+    use super::*;
+
+    #[test]
+    fn confidence_one_searches_r_min_and_zero_r_max() {
+        let device = Device::flex();
+        // One pixel at (0, 0, 1); points along x at 0.01, 0.02, …, 0.2 m from it.
+        let pixels = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0, 1.0], [1, 1, 3]), &device);
+        let pts: Vec<f32> = (1..=20).flat_map(|i| [i as f32 * 0.01 - 0.001, 0.0, 1.0]).collect();
+        let points = Tensor::<3>::from_data(TensorData::new(pts, [1, 20, 3]), &device);
+        let aca = AcaConfig::default().init(8, 4, &device);
+        let count = |c: f32| {
+            let conf = Tensor::<4>::from_data(TensorData::new(vec![c], [1, 1, 1, 1]), &device);
+            aca.search(&pixels, &conf, &points, 1).counts[0]
+        };
+        assert_eq!(count(1.0), 5, "r = r_min = 0.05: points at 0.009 … 0.049");
+        assert_eq!(count(0.0), 10, "r = r_max = 0.1");
+        assert_eq!(count(0.5), 7, "r = 0.075");
+        assert_eq!(adaptive_radius(f32::NAN, 0.05, 0.1), 0.1);
+    }
+
+    #[test]
+    fn aggregate_shapes_and_the_none_variant() {
+        let device = Device::flex();
+        let (b, h, w, n) = (2, 3, 4, 30);
+        let depth = Tensor::<4>::full([b, 1, h, w], 1.0, &device);
+        let cams = vec![Intrinsics { fx: 4.0, fy: 4.0, cx: 1.5, cy: 1.0 }; b];
+        let pixels = back_project(depth, &cams);
+        assert_eq!(pixels.dims(), [b, h * w, 3]);
+        let p = pixels.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(&p[..3], &[-1.5 / 4.0, -0.25, 1.0], "pixel (0, 0) at z = 1");
+        let points = Tensor::<3>::random([b, n, 3], burn::tensor::Distribution::Uniform(-0.5, 1.0), &device);
+        let feats = Tensor::<3>::random([b, 16, n], burn::tensor::Distribution::Default, &device);
+        let conf = Tensor::<4>::full([b, 1, h, w], 0.5, &device);
+        for (agg, k) in
+            [(Aggregation::Aca, 16), (Aggregation::Knn, 16), (Aggregation::Ball, 16), (Aggregation::None, 1)]
+        {
+            let aca = AcaConfig { aggregation: agg, ..Default::default() }.init(16, 8, &device);
+            let nbrs = aca.search(&pixels, &conf, &points, w);
+            let proj = aca.project_points(feats.clone());
+            let out = aca.aggregate(
+                &pixels.clone().reshape([b * h * w, 3]),
+                &points.clone().reshape([b * n, 3]),
+                &proj,
+                &nbrs,
+                5..17,
+            );
+            assert_eq!(out.dims(), [12, k, 8], "{agg:?}");
+            assert!(nbrs.indices[h * w * k..].iter().all(|&j| j >= n as i64), "batch 1 indexes its own cloud");
+        }
+    }
+}

@@ -1,0 +1,131 @@
+//! GCMF at one stage (paper §III-E, SPEC §4 item 6; architecture.md §5.3): linear
+//! self-attention over the stage's 2D tokens, then cross-attention from each pixel's token to
+//! its K aggregated 3D features (ACA), then a ConvGRU with the 2D feature as hidden state and
+//! the attended feature as input. The cross-attention runs over pixel chunks, so a
+//! full-resolution stage never materialises all B·H·W·K grouped features at once in inference.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::attention_layer::AttentionLayer;
+use super::conv_gru::ConvGru;
+use crate::aca::{Aca, PixelNeighbours};
+
+/// `[model.gcmf]` of a config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GcmfConfig {
+    /// Attention heads (4 at w = 32, as LoFTR's 8 at 256 channels scaled down).
+    pub heads: usize,
+    /// Pixels per cross-attention chunk.
+    pub chunk_pixels: usize,
+}
+
+impl Default for GcmfConfig {
+    fn default() -> Self {
+        Self { heads: 4, chunk_pixels: 16_384 }
+    }
+}
+
+impl GcmfConfig {
+    pub fn validate(&self, width: usize) -> Result<(), String> {
+        if self.heads == 0 || !width.is_multiple_of(self.heads) {
+            return Err(format!("model.gcmf.heads must divide the width {width}"));
+        }
+        if self.chunk_pixels == 0 {
+            return Err("model.gcmf.chunk_pixels must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    pub fn init(&self, width: usize, device: &Device) -> Gcmf {
+        Gcmf {
+            self_attn: AttentionLayer::new(width, self.heads, device),
+            cross_attn: AttentionLayer::new(width, self.heads, device),
+            gru: ConvGru::new(width, width, device),
+            chunk_pixels: self.chunk_pixels,
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Gcmf {
+    pub self_attn: AttentionLayer,
+    pub cross_attn: AttentionLayer,
+    pub gru: ConvGru,
+    pub chunk_pixels: usize,
+}
+
+/// The stage's 3D side, prepared once: pixels, cloud, projected point features, neighbours.
+pub struct StageGeometry<'a> {
+    pub aca: &'a Aca,
+    /// `[B·h·w, 3]` back-projected pre-fusion depth.
+    pub pixels: Tensor<2>,
+    /// `[B·N, 3]` the point cloud `P_k`.
+    pub points: Tensor<2>,
+    /// `[B·N, w]` the projected point features.
+    pub projected: Tensor<2>,
+    pub neighbours: PixelNeighbours,
+}
+
+impl Gcmf {
+    /// `feature: [B, w, h, w]` → the fused feature `[B, w, h, w]`.
+    pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry) -> Tensor<4> {
+        let [b, c, h, w] = feature.dims();
+        let m = b * h * w;
+        let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, w]
+        let t1 = self.self_attn.forward(tokens.clone(), tokens).reshape([m, c]); // [B·h·w, w]
+        let mut parts = Vec::with_capacity(m.div_ceil(self.chunk_pixels));
+        let mut start = 0;
+        while start < m {
+            let end = (start + self.chunk_pixels).min(m);
+            let query = t1.clone().slice([start..end, 0..c]).reshape([end - start, 1, c]); // [len, 1, w]
+            let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, start..end); // [len, K, w]
+            parts.push(self.cross_attn.forward(query, kv).reshape([end - start, c]));
+            start = end;
+        }
+        let t2 = Tensor::cat(parts, 0).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, w, h, w]
+        self.gru.forward(feature, t2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Distribution;
+    use geom::Intrinsics;
+
+    use super::*;
+    use crate::aca::{AcaConfig, back_project};
+
+    #[test]
+    fn chunking_does_not_change_the_result_and_shapes_hold() {
+        let device = Device::flex();
+        let (b, c, h, w, n) = (2, 8, 4, 6, 40);
+        let aca = AcaConfig::default().init(16, c, &device);
+        let depth = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.8, 1.0), &device);
+        let cams = vec![Intrinsics { fx: 5.0, fy: 5.0, cx: 2.5, cy: 1.5 }; b];
+        let pixels = back_project(depth, &cams);
+        let points = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-0.3, 1.0), &device);
+        let conf = Tensor::<4>::full([b, 1, h, w], 0.3, &device);
+        let neighbours = aca.search(&pixels, &conf, &points, w);
+        let projected = aca.project_points(Tensor::random([b, 16, n], Distribution::Default, &device));
+        let geo = StageGeometry {
+            aca: &aca,
+            pixels: pixels.reshape([b * h * w, 3]),
+            points: points.reshape([b * n, 3]),
+            projected,
+            neighbours,
+        };
+        let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
+        let whole = GcmfConfig { heads: 2, chunk_pixels: 1000 }.init(c, &device);
+        let a = whole.forward(feature.clone(), &geo);
+        assert_eq!(a.dims(), [b, c, h, w]);
+        let chunked = Gcmf { chunk_pixels: 7, ..whole };
+        let b2 = chunked.forward(feature, &geo);
+        let (a, b2) = (a.into_data().try_to_vec::<f32>().unwrap(), b2.into_data().try_to_vec::<f32>().unwrap());
+        for (x, y) in a.iter().zip(&b2) {
+            assert!((x - y).abs() < 1e-5);
+        }
+    }
+}
