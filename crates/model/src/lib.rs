@@ -3,5 +3,9 @@
 
 pub mod aca;
 pub mod fusion;
+pub mod gaa_tso;
 pub mod image;
 pub mod loss;
+pub mod point;
+
+pub use gaa_tso::{FullLoss, GaaTso, GaaTsoConfig, GaaTsoOutput, Scale, full_loss};

@@ -35,6 +35,8 @@ fn default_workers() -> usize {
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
     pub data: DataConfig,
+    #[serde(default)]
+    pub model: model::GaaTsoConfig,
 }
 
 impl RunConfig {
@@ -49,6 +51,11 @@ impl RunConfig {
     pub fn validate(&self) -> Result<(), String> {
         self.data.preprocess.validate().map_err(|e| e.to_string())?;
         self.data.augment.validate().map_err(|e| e.to_string())?;
+        self.model.validate()?;
+        self.model
+            .image
+            .check_input_size(self.data.preprocess.height, self.data.preprocess.width)
+            .map_err(|e| format!("data.preprocess: {e}"))?;
         if self.data.num_workers > 64 {
             return Err("config field `data.num_workers`: at most 64".into());
         }
@@ -68,5 +75,21 @@ mod tests {
         assert!(e.contains("heigth"), "{e}");
         let cfg: RunConfig = toml::from_str("[data]\n[data.preprocess]\ndepth_min = 2.0\n").unwrap();
         assert!(cfg.validate().unwrap_err().contains("depth_max"));
+        let cfg: RunConfig = toml::from_str("[data]\npreprocess = { width = 100, height = 48 }\n").unwrap();
+        assert!(cfg.validate().unwrap_err().contains("multiples of 16"));
+        let e = toml::from_str::<RunConfig>("[data]\n[model]\nfusion_scales = [\"1/3\"]\n").unwrap_err().to_string();
+        assert!(e.contains("1/3"), "{e}");
+    }
+
+    #[test]
+    fn every_shipped_config_loads() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ablations");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let p = entry.unwrap().path();
+            RunConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
+            n += 1;
+        }
+        assert_eq!(n, 9, "five Table 5 rows and four Table 6 rows");
     }
 }

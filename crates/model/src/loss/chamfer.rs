@@ -8,6 +8,12 @@ use burn::tensor::{Int, Tensor, TensorData};
 
 /// `p: [B, N, 3]`, `q: [B, M, 3]` → `[1]`. Errors only if a cloud holds non-finite values.
 pub fn chamfer_sq(p: Tensor<3>, q: Tensor<3>) -> Result<Tensor<1>, geom::GeomError> {
+    let b = p.dims()[0];
+    chamfer_sq_masked(p, q, &vec![true; b])
+}
+
+/// As [`chamfer_sq`], averaged over the samples with `valid[b]` only (0 when none is).
+pub fn chamfer_sq_masked(p: Tensor<3>, q: Tensor<3>, valid: &[bool]) -> Result<Tensor<1>, geom::GeomError> {
     let [b, n, _] = p.dims();
     let m = q.dims()[1];
     let device = p.device();
@@ -26,9 +32,13 @@ pub fn chamfer_sq(p: Tensor<3>, q: Tensor<3>) -> Result<Tensor<1>, geom::GeomErr
     let pf = p.reshape([b * n, 3]);
     let qf = q.reshape([b * m, 3]);
     let idx = |v: Vec<i64>, len: usize| Tensor::<1, Int>::from_data(TensorData::new(v, [len]), &device);
-    let d_pq = (pf.clone() - qf.clone().select(0, idx(p_to_q, b * n))).powi_scalar(2).sum_dim(1).mean(); // [1]
-    let d_qp = (qf - pf.select(0, idx(q_to_p, b * m))).powi_scalar(2).sum_dim(1).mean();
-    Ok(d_pq + d_qp)
+    let d_pq =
+        (pf.clone() - qf.clone().select(0, idx(p_to_q, b * n))).powi_scalar(2).sum_dim(1).reshape([b, n]).mean_dim(1); // [B, 1]
+    let d_qp = (qf - pf.select(0, idx(q_to_p, b * m))).powi_scalar(2).sum_dim(1).reshape([b, m]).mean_dim(1);
+    let weights: Vec<f32> = valid.iter().map(|&v| v as u8 as f32).collect();
+    let count = weights.iter().sum::<f32>().max(1.0);
+    let w = Tensor::<2>::from_data(TensorData::new(weights, [b, 1]), &device);
+    Ok(((d_pq + d_qp) * w).sum() / count)
 }
 
 #[cfg(test)]

@@ -1,0 +1,33 @@
+//! `L_P` of SPEC §5, PMP-Net's training loss (architecture.md §6.2):
+//! `L_P = 1000·Σ_k CD²(P_k, P*) + 0.01·(Σ_k Σ_{b,n,c} Δ_k²)/3`.
+
+use burn::tensor::Tensor;
+
+use super::chamfer::chamfer_sq_masked;
+use crate::point::PmpStepOutput;
+
+/// The two terms and their weighted sum, each `[1]`.
+#[derive(Clone, Debug)]
+pub struct PointLoss {
+    pub total: Tensor<1>,
+    pub chamfer: Tensor<1>,
+    pub displacement: Tensor<1>,
+}
+
+/// `steps`: PMP-Net's outputs; `gt_points: [B, N*, 3]`; `gt_valid[b]`: whether sample b has GT
+/// points (a sample without any valid GT pixel is left out of the Chamfer term).
+pub fn point_loss(
+    steps: &[PmpStepOutput],
+    gt_points: Tensor<3>,
+    gt_valid: &[bool],
+) -> Result<PointLoss, geom::GeomError> {
+    let device = gt_points.device();
+    let mut chamfer = Tensor::<1>::zeros([1], &device);
+    let mut displacement = Tensor::<1>::zeros([1], &device);
+    for s in steps {
+        chamfer = chamfer + chamfer_sq_masked(s.points.clone(), gt_points.clone(), gt_valid)?;
+        displacement = displacement + s.delta.clone().powi_scalar(2).sum();
+    }
+    let displacement = displacement / 3.0;
+    Ok(PointLoss { total: chamfer.clone() * 1000.0 + displacement.clone() * 0.01, chamfer, displacement })
+}

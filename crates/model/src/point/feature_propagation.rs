@@ -1,0 +1,48 @@
+//! PointNet++ feature propagation as PMP-Net uses it (`PointNet_FP_Module`): features of a
+//! sparse set interpolated onto a dense set with inverse-distance weights of the three nearest
+//! (`geom::three_nn`, distances clamped at 1e-10 as PMP-Net), concatenated with the dense set's
+//! own features, then a shared MLP.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use geom::PointIndex;
+
+use super::gather::{clouds, gather_rows, global_index};
+use super::shared_mlp::PointMlp;
+
+#[derive(Module, Debug)]
+pub struct FeaturePropagation {
+    pub mlp: PointMlp,
+}
+
+impl FeaturePropagation {
+    /// `c_sparse` + `c_dense` input channels.
+    pub fn new(c_sparse: usize, c_dense: usize, mlp: &[usize], device: &Device) -> Self {
+        Self { mlp: PointMlp::new(c_sparse + c_dense, mlp, device) }
+    }
+
+    /// `dense_xyz: [B, N, 3]`, `sparse_xyz: [B, S, 3]`, `dense: [B, C1, N]`, `sparse: [B, C2, S]`
+    /// → `[B, C', N]`.
+    pub fn forward(
+        &self,
+        dense_xyz: Tensor<3>,
+        sparse_xyz: Tensor<3>,
+        dense: Tensor<3>,
+        sparse: Tensor<3>,
+    ) -> Tensor<3> {
+        let [b, n, _] = dense_xyz.dims();
+        let [_, c2, s] = sparse.dims();
+        let device = dense.device();
+        let (dense_pts, sparse_pts) = (clouds(&dense_xyz), clouds(&sparse_xyz));
+        let (mut idx, mut weights) = (Vec::with_capacity(b), Vec::with_capacity(b * n * 3));
+        for (d, sp) in dense_pts.iter().zip(&sparse_pts) {
+            let nn = geom::three_nn(&PointIndex::new(sp).expect("finite points"), d).expect("finite queries");
+            idx.push(nn.indices);
+            weights.extend(nn.weights);
+        }
+        let w = Tensor::<3>::from_data(TensorData::new(weights, [b, n, 3]), &device).reshape([b, n, 3, 1]);
+        let picked = gather_rows(sparse.swap_dims(1, 2), global_index(&idx, s, &device)).reshape([b, n, 3, c2]);
+        let interpolated = (picked * w).sum_dim(2).reshape([b, n, c2]).swap_dims(1, 2); // [B, C2, N]
+        self.mlp.forward(Tensor::cat(vec![interpolated, dense], 1))
+    }
+}

@@ -1,0 +1,10 @@
+//! The point-cloud branch: PMP-Net (SPEC §4 item 4), one file per block type.
+
+pub mod feature_propagation;
+pub mod gather;
+pub mod pmp;
+pub mod set_abstraction;
+pub mod shared_mlp;
+pub mod unit;
+
+pub use pmp::{POINT_FEATURES, PmpConfig, PmpNet, PmpStepOutput};

@@ -1,0 +1,188 @@
+//! PMP-Net (Wen et al., CVPR 2021; `models/model.py`, Completion3D configuration), the point
+//! branch of GAA-TSO (SPEC §4 item 4, architecture.md §3.2): three point-moving steps, each a
+//! PointNet++ encoder–decoder with recurrent units carrying features across steps and a
+//! displacement head, `Δ_k = tanh(·)·10^{−(k−1)}`, `P_k = P_{k−1} + Δ_k`.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv1d, Conv1dConfig};
+use burn::tensor::activation::tanh;
+use burn::tensor::{Device, Distribution, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::feature_propagation::FeaturePropagation;
+use super::set_abstraction::SetAbstraction;
+use super::shared_mlp::PointMlp;
+use super::unit::Unit;
+
+/// `[model.point]` of a config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PmpConfig {
+    pub steps: usize,
+    /// Draw the reference's noise (initial states N(0, 0.01²), displacement-head noise N(0, 1))
+    /// in training; at evaluation it is always zero, so inference is deterministic.
+    pub noise: bool,
+}
+
+impl Default for PmpConfig {
+    fn default() -> Self {
+        Self { steps: 3, noise: true }
+    }
+}
+
+/// Channels of the point features `F_k` each step returns.
+pub const POINT_FEATURES: usize = 128;
+const HEAD_NOISE: usize = 32;
+
+impl PmpConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=3).contains(&self.steps) {
+            return Err("model.point.steps must be 1, 2 or 3".into());
+        }
+        Ok(())
+    }
+
+    pub fn init(&self, device: &Device) -> PmpNet {
+        PmpNet { steps: (1..=self.steps).map(|k| PmpStep::new(k, device)).collect(), noise: self.noise }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct PmpStep {
+    pub sa1: SetAbstraction,
+    pub sa2: SetAbstraction,
+    pub sa3: SetAbstraction,
+    pub fp3: FeaturePropagation,
+    pub fp2: FeaturePropagation,
+    pub fp1: FeaturePropagation,
+    pub unit3: Unit,
+    pub unit2: Unit,
+    pub unit1: Unit,
+    pub head: PointMlp,
+    pub head_out: Conv1d,
+    pub step: usize,
+}
+
+impl PmpStep {
+    pub fn new(step: usize, device: &Device) -> Self {
+        Self {
+            sa1: SetAbstraction::new(512, 0.2, 32, 3, &[64, 64, 128], device),
+            sa2: SetAbstraction::new(128, 0.4, 32, 128, &[128, 128, 256], device),
+            sa3: SetAbstraction::group_all(256, &[256, 512, 1024], device),
+            fp3: FeaturePropagation::new(1024, 256, &[256, 256], device),
+            fp2: FeaturePropagation::new(256, 128, &[256, 128], device),
+            fp1: FeaturePropagation::new(128, 6, &[128, 128, 128], device),
+            unit3: Unit::new(step, 256, device),
+            unit2: Unit::new(step, 128, device),
+            unit1: Unit::new(step, 128, device),
+            head: PointMlp::new(POINT_FEATURES + HEAD_NOISE, &[128, 64], device),
+            head_out: Conv1dConfig::new(64, 3, 1).init(device),
+            step,
+        }
+    }
+}
+
+/// The recurrent states of the three levels: `[B, 128, N]`, `[B, 128, 512]`, `[B, 256, 128]`.
+pub struct PmpState {
+    pub l0: Tensor<3>,
+    pub l1: Tensor<3>,
+    pub l2: Tensor<3>,
+}
+
+/// One step's result.
+#[derive(Clone, Debug)]
+pub struct PmpStepOutput {
+    /// `P_k: [B, N, 3]` after the move.
+    pub points: Tensor<3>,
+    /// `Δ_k: [B, N, 3]`.
+    pub delta: Tensor<3>,
+    /// `F_k: [B, 128, N]` (level-0 features after the unit), at `points`.
+    pub features: Tensor<3>,
+}
+
+impl PmpStep {
+    /// `points: [B, N, 3]` → the moved points, displacement, features and new state.
+    pub fn forward(&self, points: Tensor<3>, state: PmpState, noise: bool) -> (PmpStepOutput, PmpState) {
+        let [b, n, _] = points.dims();
+        let device = points.device();
+        let l0_feat = points.clone().swap_dims(1, 2); // [B, 3, N]: the input features are the coordinates
+        let (l1_xyz, l1) = self.sa1.forward(points.clone(), l0_feat.clone()); // [B, 512, 3], [B, 128, 512]
+        let (l2_xyz, l2) = self.sa2.forward(l1_xyz.clone(), l1.clone()); // [B, 128, 3], [B, 256, 128]
+        let (l3_xyz, l3) = self.sa3.forward(l2_xyz.clone(), l2.clone()); // [B, 1, 3], [B, 1024, 1]
+        let l2 = self.unit3.forward(self.fp3.forward(l2_xyz.clone(), l3_xyz, l2, l3), state.l2); // [B, 256, 128]
+        let l1 = self.unit2.forward(self.fp2.forward(l1_xyz.clone(), l2_xyz, l1, l2.clone()), state.l1); // [B, 128, 512]
+        let dense = Tensor::cat(vec![l0_feat.clone(), l0_feat], 1); // [B, 6, N]: cat(l0_xyz, l0_points)
+        let l0 = self.unit1.forward(self.fp1.forward(points.clone(), l1_xyz, dense, l1.clone()), state.l0); // [B, 128, N]
+        let z = if noise {
+            Tensor::random([b, HEAD_NOISE, n], Distribution::Normal(0.0, 1.0), &device)
+        } else {
+            Tensor::zeros([b, HEAD_NOISE, n], &device)
+        };
+        let raw = self.head_out.forward(self.head.forward(Tensor::cat(vec![l0.clone(), z], 1))); // [B, 3, N]
+        let delta = (tanh(raw) * 10f32.powi(1 - self.step as i32)).swap_dims(1, 2); // [B, N, 3]
+        let out = PmpStepOutput { points: points + delta.clone(), delta, features: l0.clone() };
+        (out, PmpState { l0, l1, l2 })
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct PmpNet {
+    pub steps: Vec<PmpStep>,
+    pub noise: bool,
+}
+
+impl PmpNet {
+    /// `points: [B, N, 3]` (N ≥ 512) → one output per step. `training` enables the reference
+    /// noise (when configured); at evaluation the initial states and head noise are zero.
+    pub fn forward(&self, points: Tensor<3>, training: bool) -> Vec<PmpStepOutput> {
+        let [b, n, _] = points.dims();
+        let device = points.device();
+        let noisy = self.noise && training;
+        let init = |c: usize, m: usize| {
+            if noisy {
+                Tensor::random([b, c, m], Distribution::Normal(0.0, 0.01), &device)
+            } else {
+                Tensor::zeros([b, c, m], &device)
+            }
+        };
+        let mut state = PmpState { l0: init(POINT_FEATURES, n), l1: init(128, 512.min(n)), l2: init(256, 128.min(n)) };
+        let mut p = points;
+        let mut outs = Vec::with_capacity(self.steps.len());
+        for step in &self.steps {
+            let (out, next) = step.forward(p, state, noisy);
+            p = out.points.clone();
+            state = next;
+            outs.push(out);
+        }
+        outs
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::Module;
+
+    use super::*;
+
+    #[test]
+    fn three_steps_move_points_with_shrinking_steps() {
+        let device = Device::flex();
+        let net = PmpConfig::default().init(&device);
+        let p = Tensor::<3>::random([2, 600, 3], Distribution::Uniform(-0.3, 0.3), &device) + 0.5;
+        let outs = net.forward(p.clone(), false);
+        assert_eq!(outs.len(), 3);
+        for (k, o) in outs.iter().enumerate() {
+            assert_eq!(o.points.dims(), [2, 600, 3]);
+            assert_eq!(o.features.dims(), [2, 128, 600]);
+            let max = o.delta.clone().abs().max().into_data().try_to_vec::<f32>().unwrap()[0];
+            assert!(max <= 10f32.powi(-(k as i32)) + 1e-6, "step {k}: |Δ| ≤ 10^−k, got {max}");
+        }
+        // Evaluation is deterministic.
+        let again = net.forward(p, false);
+        assert_eq!(outs[2].points.clone().into_data(), again[2].points.clone().into_data());
+        // PMP-Net's 3 steps hold ≈ 5.4 M parameters (architecture.md §8); Burn also counts the
+        // BatchNorm running statistics.
+        let n = net.num_params();
+        assert!((5_300_000..5_600_000).contains(&n), "{n}");
+    }
+}

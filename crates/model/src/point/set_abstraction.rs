@@ -1,0 +1,69 @@
+//! PointNet++ set abstraction as PMP-Net uses it (`PointNet_SA_Module`): FPS centres, a ball
+//! query, relative coordinates concatenated with the features, a shared MLP, max over the
+//! neighbours; or `group_all` (one centre at the origin over every point).
+//!
+//! FPS and ball-query indices come from `geom` (the reference kernels' semantics for FPS; the
+//! ball query takes the K nearest inside the ball, padding with the nearest, where the CUDA
+//! kernel takes the first K in index order — the same set when fewer than K are inside).
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use geom::{PointIndex, QueryLayout};
+
+use super::gather::{clouds, gather_rows, global_index};
+use super::shared_mlp::GroupMlp;
+
+#[derive(Module, Debug)]
+pub struct SetAbstraction {
+    pub mlp: GroupMlp,
+    /// Centres (0 = group all).
+    pub npoint: usize,
+    pub nsample: usize,
+    pub radius: f32,
+}
+
+impl SetAbstraction {
+    /// `c_in` feature channels (3 relative coordinates are added).
+    pub fn new(npoint: usize, radius: f32, nsample: usize, c_in: usize, mlp: &[usize], device: &Device) -> Self {
+        Self { mlp: GroupMlp::new(c_in + 3, mlp, device), npoint, nsample, radius }
+    }
+
+    pub fn group_all(c_in: usize, mlp: &[usize], device: &Device) -> Self {
+        Self::new(0, 0.0, 0, c_in, mlp, device)
+    }
+
+    /// `xyz: [B, N, 3]`, `features: [B, C, N]` → `(new_xyz [B, S, 3], new_features [B, C', S])`.
+    pub fn forward(&self, xyz: Tensor<3>, features: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let [b, n, _] = xyz.dims();
+        let c = features.dims()[1];
+        let device = xyz.device();
+        if self.npoint == 0 {
+            // One centre at the origin: [B, 3 + C, 1, N] → max over N.
+            let x = Tensor::cat(vec![xyz.clone().swap_dims(1, 2), features], 1).reshape([b, 3 + c, 1, n]);
+            let out = self.mlp.forward(x).max_dim(3).reshape([b, 0, 1]); // [B, C', 1]
+            return (Tensor::zeros([b, 1, 3], &device), out);
+        }
+        let s = self.npoint.min(n);
+        let k = self.nsample;
+        let pts = clouds(&xyz);
+        let mut centres = Vec::with_capacity(b);
+        let mut groups = Vec::with_capacity(b);
+        for cloud in &pts {
+            let fps = geom::farthest_point_sample(cloud, s).expect("s ≤ N");
+            let queries: Vec<[f32; 3]> = fps.iter().map(|&i| cloud[i as usize]).collect();
+            let index = PointIndex::new(cloud).expect("finite points");
+            let nb =
+                geom::ball_query(&index, &queries, self.radius, k, QueryLayout::list()).expect("valid radius and K");
+            centres.push(fps);
+            groups.push(nb.indices);
+        }
+        let new_xyz = gather_rows(xyz.clone(), global_index(&centres, n, &device)).reshape([b, s, 3]);
+        let group_idx = global_index(&groups, n, &device);
+        let grouped_xyz =
+            gather_rows(xyz, group_idx.clone()).reshape([b, s, k, 3]) - new_xyz.clone().reshape([b, s, 1, 3]);
+        let grouped_feat = gather_rows(features.swap_dims(1, 2), group_idx).reshape([b, s, k, c]);
+        let x = Tensor::cat(vec![grouped_xyz, grouped_feat], 3).permute([0, 3, 1, 2]); // [B, 3 + C, S, K]
+        let out = self.mlp.forward(x).max_dim(3).reshape([b, 0, s]); // [B, C', S]
+        (new_xyz, out)
+    }
+}

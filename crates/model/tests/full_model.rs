@@ -1,0 +1,206 @@
+//! The whole GAA-TSO network: every ablation config of the paper's Tables 5 and 6 builds and
+//! runs at 48×64, every parameter of the full model gets a gradient from `L = L_I + λ·L_P`, a
+//! frame without valid raw depth runs, and the network fits a fixed batch.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use geom::Intrinsics;
+use model::loss::ImageLossConfig;
+use model::{GaaTso, GaaTsoConfig, full_loss};
+
+const H: usize = 48;
+const W: usize = 64;
+const N: usize = 512;
+
+/// The `[model]` table of each shipped ablation config.
+fn ablations() -> Vec<(String, GaaTsoConfig)> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ablations");
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        let v: toml::Value = toml::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        let model = v.get("model").cloned().unwrap_or(toml::Value::Table(Default::default()));
+        let mut cfg: GaaTsoConfig = model.try_into().unwrap();
+        cfg.image.encoder = model::image::EncoderKind::Msgchn; // small and fast for the tests
+        cfg.validate().unwrap();
+        out.push((p.file_name().unwrap().to_string_lossy().into_owned(), cfg));
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+struct Inputs {
+    rgb: Tensor<4>,
+    raw: Tensor<4>,
+    gt: Tensor<4>,
+    mask: Tensor<4>,
+    points: Tensor<3>,
+    gt_points: Tensor<3>,
+    cameras: Vec<Intrinsics>,
+}
+
+/// A plane with a box on it; raw depth missing on the box; clouds back-projected.
+fn inputs(b: usize, device: &Device) -> Inputs {
+    let k = Intrinsics { fx: 60.0, fy: 60.0, cx: 31.5, cy: 23.5 };
+    let mut gt = Vec::new();
+    let mut mask = Vec::new();
+    for i in 0..b {
+        for y in 0..H {
+            for x in 0..W {
+                let on_box = (20..40).contains(&x) && (14..30).contains(&y);
+                mask.push(on_box as u8 as f32);
+                gt.push(if on_box { 0.75 } else { 0.8 + 0.004 * y as f32 + 0.01 * i as f32 });
+            }
+        }
+    }
+    let raw: Vec<f32> = gt.iter().zip(&mask).map(|(&z, &m)| if m > 0.0 { 0.0 } else { z }).collect();
+    let cloud = |depth: &[f32]| -> Vec<f32> {
+        let mut pts = Vec::new();
+        for i in 0..b {
+            let all = geom::back_project_depth(&depth[i * H * W..(i + 1) * H * W], W, H, &k, None).unwrap();
+            pts.extend((0..N).flat_map(|j| all.points[(j * 7) % all.len()]));
+        }
+        pts
+    };
+    let t4 = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [b, 1, H, W]), device);
+    let t3 = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [b, N, 3]), device);
+    Inputs {
+        rgb: Tensor::random([b, 3, H, W], Distribution::Uniform(0.0, 1.0), device),
+        points: t3(cloud(&raw)),
+        gt_points: t3(cloud(&gt)),
+        raw: t4(raw),
+        gt: t4(gt),
+        mask: t4(mask),
+        cameras: vec![k; b],
+    }
+}
+
+fn forward(net: &GaaTso, x: &Inputs, training: bool) -> model::GaaTsoOutput {
+    net.forward(x.rgb.clone(), x.raw.clone(), x.points.clone(), &x.cameras, training)
+}
+
+fn loss(net: &GaaTso, x: &Inputs, cfg: &ImageLossConfig) -> model::FullLoss {
+    let out = forward(net, x, true);
+    let b = x.cameras.len();
+    full_loss(cfg, 0.01, &out, x.gt.clone(), x.mask.clone(), x.gt_points.clone(), &vec![true; b], 1).unwrap()
+}
+
+fn check_configs(device: &Device, which: fn(usize) -> bool) {
+    let x = inputs(2, device);
+    for (name, cfg) in ablations().into_iter().enumerate().filter(|(i, _)| which(*i)).map(|(_, c)| c) {
+        let net = cfg.init(device);
+        let out = forward(&net, &x, false);
+        assert_eq!(out.image.depth().dims(), [2, 1, H, W], "{name}");
+        assert_eq!(out.points.len(), if cfg.point_branch { 3 } else { 0 }, "{name}");
+        for s in &cfg.fusion_scales {
+            assert!(out.neighbour_counts[s.stage()].is_some(), "{name}: stage {s:?} fused");
+        }
+        assert!(out.image.depth().into_data().try_to_vec::<f32>().unwrap().iter().all(|v| v.is_finite()), "{name}");
+    }
+}
+
+#[test]
+fn every_ablation_config_runs_at_48x64() {
+    check_configs(&Device::flex(), |_| true);
+}
+
+#[test]
+#[allow(deprecated)]
+fn the_baseline_and_the_full_model_run_on_ndarray() {
+    // ndarray is several times slower than flex: two configs (Baseline, GCMF at every scale).
+    check_configs(&Device::ndarray(), |i| i <= 1); // sorted: table5_baseline, table5_gcmf_all
+}
+
+struct GradCheck<'a> {
+    grads: &'a GradientsParams,
+    seen: usize,
+    bad: Vec<String>,
+}
+
+impl ModuleVisitor for GradCheck<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if !param.val().is_require_grad() {
+            return;
+        }
+        self.seen += 1;
+        let ok = self.grads.get::<D>(param.id).is_some_and(|g| {
+            let v = g.into_data().try_to_vec::<f32>().unwrap();
+            v.iter().all(|x| x.is_finite()) && v.iter().any(|&x| x != 0.0)
+        });
+        if !ok {
+            self.bad.push(format!("{:?}", param.val().dims()));
+        }
+    }
+}
+
+fn check_gradients(device: &Device, encoder: model::image::EncoderKind) {
+    let device = device.clone().autodiff();
+    let cfg = GaaTsoConfig { image: model::image::ImageBranchConfig { encoder, width: 32 }, ..Default::default() };
+    let net = cfg.init(&device);
+    let x = inputs(2, &device);
+    let l = loss(&net, &x, &ImageLossConfig::default());
+    assert!(l.point.is_some());
+    let grads = GradientsParams::from_grads(l.total.backward(), &net);
+    let mut check = GradCheck { grads: &grads, seen: 0, bad: Vec::new() };
+    net.visit(&mut check);
+    assert!(check.seen > 100, "{}", check.seen);
+    assert!(
+        check.bad.is_empty(),
+        "{} of {} parameters without a gradient: {:?}",
+        check.bad.len(),
+        check.seen,
+        check.bad
+    );
+}
+
+#[test]
+fn every_parameter_of_the_full_model_gets_a_gradient() {
+    check_gradients(&Device::flex(), model::image::EncoderKind::Resnet18);
+}
+
+#[test]
+#[allow(deprecated)]
+fn every_parameter_of_the_full_model_gets_a_gradient_on_ndarray() {
+    check_gradients(&Device::ndarray(), model::image::EncoderKind::Msgchn);
+}
+
+#[test]
+fn a_frame_without_valid_raw_depth_runs() {
+    let device = Device::flex();
+    let net = GaaTsoConfig {
+        image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 32 },
+        ..Default::default()
+    }
+    .init(&device);
+    let mut x = inputs(1, &device);
+    x.raw = x.raw.zeros_like();
+    x.points = x.points.zeros_like(); // the batcher's zeros + flag for an empty cloud
+    let out = forward(&net, &x, false);
+    for t in [out.image.depth(), out.image.confidence()] {
+        assert!(t.into_data().try_to_vec::<f32>().unwrap().iter().all(|v| v.is_finite()));
+    }
+    assert!(out.points[2].points.clone().into_data().try_to_vec::<f32>().unwrap().iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn fifty_adam_steps_halve_the_full_loss() {
+    let device = Device::flex().autodiff();
+    let cfg = GaaTsoConfig {
+        image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 32 },
+        ..Default::default()
+    };
+    let mut net = cfg.init(&device);
+    let x = inputs(1, &device);
+    let loss_cfg = ImageLossConfig { confidence_beta: 0.0, ..Default::default() };
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut losses = Vec::new();
+    for _ in 0..50 {
+        let l = loss(&net, &x, &loss_cfg).total;
+        losses.push(l.clone().into_data().try_to_vec::<f32>().unwrap()[0]);
+        let grads = GradientsParams::from_grads(l.backward(), &net);
+        net = optim.step(1e-3, net, grads);
+    }
+    assert!(losses[49] < losses[0] / 2.0, "{losses:?}");
+    let _ = net.num_params();
+}
