@@ -5,8 +5,6 @@
 //!
 //! `cargo bench -p model --bench image_branch` (`GAA_BENCH_QUICK=1`: batch 1 only, 1 repeat).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -14,45 +12,16 @@ use burn::tensor::{Device, Distribution, Tensor};
 use model::image::{EncoderKind, ImageBranchConfig};
 use model::loss::{ImageLossConfig, image_loss};
 
-/// Counts live heap bytes and their peak.
-struct Counting;
-
-static LIVE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let p = unsafe { System.alloc(layout) };
-        if !p.is_null() {
-            let now = LIVE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
-            PEAK.fetch_max(now, Ordering::Relaxed);
-        }
-        p
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) };
-        LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
-    }
-}
+mod common;
 
 #[global_allocator]
-static ALLOC: Counting = Counting;
-
-fn reset_peak() -> usize {
-    let live = LIVE.load(Ordering::Relaxed);
-    PEAK.store(live, Ordering::Relaxed);
-    live
-}
-
-fn mib(b: usize) -> f64 {
-    b as f64 / (1024.0 * 1024.0)
-}
+static ALLOC: common::Counting = common::Counting;
 
 /// Median seconds of `reps` runs of `f` (after one warm-up), and the peak heap above the
 /// starting level during them.
 fn time(reps: usize, mut f: impl FnMut()) -> (f64, f64) {
     f();
-    let base = reset_peak();
+    let base = common::reset_peak();
     let mut t = Vec::with_capacity(reps);
     for _ in 0..reps {
         let s = Instant::now();
@@ -60,7 +29,7 @@ fn time(reps: usize, mut f: impl FnMut()) -> (f64, f64) {
         t.push(s.elapsed().as_secs_f64());
     }
     t.sort_by(f64::total_cmp);
-    (t[t.len() / 2], mib(PEAK.load(Ordering::Relaxed).saturating_sub(base)))
+    (t[t.len() / 2], common::peak_mib_since(base))
 }
 
 fn gemm_gflops(device: &Device) -> f64 {
