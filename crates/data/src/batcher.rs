@@ -9,8 +9,8 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::seq::index::sample as sample_indices;
 
-use crate::dataset::mix;
 use crate::sample::Sample;
+use crate::seed::mix;
 
 /// N points sampled from one depth map.
 #[derive(Clone, Debug, PartialEq)]

@@ -14,6 +14,7 @@ use crate::augment::AugmentConfig;
 use crate::error::DataError;
 use crate::preprocess::PreprocessConfig;
 use crate::sample::Sample;
+use crate::seed::mix;
 use crate::source::SampleSource;
 
 /// What to do with a sample that cannot be read.
@@ -123,18 +124,6 @@ impl DepthDataset {
             None => s,
         })
     }
-}
-
-/// SplitMix64 finaliser over several words: independent, well-spread seeds per (seed, epoch, index).
-pub(crate) fn mix(words: &[u64]) -> u64 {
-    let mut h = 0x9E37_79B9_7F4A_7C15u64;
-    for &w in words {
-        h ^= w.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_add(h << 6).wrapping_add(h >> 2);
-        h = (h ^ (h >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        h = (h ^ (h >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        h ^= h >> 31;
-    }
-    h
 }
 
 impl DepthDataset {

@@ -29,9 +29,6 @@ pub enum DataError {
     /// A configuration value is out of range or inconsistent.
     #[error("config field `{field}`: {message}")]
     Config { field: String, message: String },
-    /// Every sample of a batch failed to load and the policy is to skip failures.
-    #[error("every sample of the batch was unreadable and skipped: {ids:?}")]
-    EmptyBatch { ids: Vec<String> },
 }
 
 impl DataError {

@@ -14,6 +14,7 @@ pub mod merge;
 pub mod panel;
 pub mod preprocess;
 pub mod sample;
+pub mod seed;
 pub mod source;
 pub mod synthetic;
 

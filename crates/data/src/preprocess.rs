@@ -89,6 +89,12 @@ impl PreprocessConfig {
     }
 }
 
+/// Nearest-neighbour resampling (pixel centres) of a single-channel row-major map from
+/// `(w, h)` to `(tw, th)`: the resize used for depth and masks, also by the evaluation.
+pub fn resize_nearest<T: Copy>(src: &[T], (w, h): (usize, usize), (tw, th): (usize, usize)) -> Vec<T> {
+    resample_nearest(src, w, 1, &nearest_map(h, th), &nearest_map(w, tw))
+}
+
 /// For each of `dst` output positions, the source index whose pixel centre is nearest:
 /// `⌊(i + ½)·src/dst⌋` (pixel-centre aligned, so a 2× shrink takes every other pixel starting
 /// from the second of each pair, and a same-size map is the identity).

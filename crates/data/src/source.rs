@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::decode::file_error;
+use crate::decode::{Raster, file_error};
 use crate::error::DataError;
 use crate::sample::Sample;
 
@@ -53,12 +53,31 @@ pub(crate) fn require(path: &Path, what: &str) -> Result<(), DataError> {
 }
 
 /// Checks that a decoded raster matches the sample's size, naming the file otherwise.
-pub(crate) fn check_size(path: &Path, got: (usize, usize), want: (usize, usize)) -> Result<(), DataError> {
+fn check_size(path: &Path, got: (usize, usize), want: (usize, usize)) -> Result<(), DataError> {
     if got == want {
         Ok(())
     } else {
         Err(file_error(path, format!("is {}×{}, expected {}×{} like the RGB image", got.0, got.1, want.0, want.1)))
     }
+}
+
+/// Reads a file a sample needs with `read` (a missing file is an error saying what it is) and
+/// checks that it has the sample's size.
+pub(crate) fn read_sized<T>(
+    path: &Path,
+    what: &str,
+    size: (usize, usize),
+    read: impl FnOnce(&Path) -> Result<Raster<T>, DataError>,
+) -> Result<Vec<T>, DataError> {
+    require(path, what)?;
+    let r = read(path)?;
+    check_size(path, r.size(), size)?;
+    Ok(r.data)
+}
+
+/// The raw input of datasets without sensor depth: GT × (1 − mask).
+pub(crate) fn mask_out(gt: &[f32], mask: &[bool]) -> Vec<f32> {
+    gt.iter().zip(mask).map(|(&z, &m)| if m { 0.0 } else { z }).collect()
 }
 
 /// Reads a JSON file into `T`; a missing key or wrong type names the file and the key.

@@ -186,7 +186,7 @@ fn std_reader_on_a_fixture() {
     let src = StdDataset::open(dir.path(), KnownNovel::Known).unwrap();
     assert_eq!((src.len(), src.id(0).as_str()), (1, "std/known/scene_a/0000"));
     let s = src.load(0).unwrap();
-    let (w, h) = (64, 36);
+    let w = 64;
     for y in [0, 10, 35] {
         for x in [0, 30, 63] {
             let want = y >= 6 && (x < w / 3 || x > 2 * w / 3);
@@ -199,7 +199,6 @@ fn std_reader_on_a_fixture() {
     assert!((s.intrinsics.fy - 917.54395 * 36.0 / 720.0).abs() < 1e-3);
     assert_eq!((s.intrinsics.cx, s.intrinsics.cy), (31.5, 17.5));
     assert_eq!((s.rgb[0], s.rgb[1]), (10.0 / 255.0, 200.0 / 255.0));
-    let _ = h;
 }
 
 #[test]

@@ -2,12 +2,15 @@
 //! runs at 48×64, every parameter of the full model gets a gradient from `L = L_I + λ·L_P`, a
 //! frame without valid raw depth runs, and the network fits a fixed batch.
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use geom::Intrinsics;
 use model::loss::ImageLossConfig;
 use model::{GaaTso, GaaTsoConfig, full_loss};
+
+mod common;
+use common::GradCheck;
 
 const H: usize = 48;
 const W: usize = 64;
@@ -112,28 +115,6 @@ fn the_baseline_and_the_full_model_run_on_ndarray() {
     check_configs(&Device::ndarray(), |i| i <= 1); // sorted: table5_baseline, table5_gcmf_all
 }
 
-struct GradCheck<'a> {
-    grads: &'a GradientsParams,
-    seen: usize,
-    bad: Vec<String>,
-}
-
-impl ModuleVisitor for GradCheck<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if !param.val().is_require_grad() {
-            return;
-        }
-        self.seen += 1;
-        let ok = self.grads.get::<D>(param.id).is_some_and(|g| {
-            let v = g.into_data().try_to_vec::<f32>().unwrap();
-            v.iter().all(|x| x.is_finite()) && v.iter().any(|&x| x != 0.0)
-        });
-        if !ok {
-            self.bad.push(format!("{:?}", param.val().dims()));
-        }
-    }
-}
-
 fn check_gradients(device: &Device, encoder: model::image::EncoderKind) {
     let device = device.clone().autodiff();
     let cfg = GaaTsoConfig { image: model::image::ImageBranchConfig { encoder, width: 32 }, ..Default::default() };
@@ -142,7 +123,7 @@ fn check_gradients(device: &Device, encoder: model::image::EncoderKind) {
     let l = loss(&net, &x, &ImageLossConfig::default());
     assert!(l.point.is_some());
     let grads = GradientsParams::from_grads(l.total.backward(), &net);
-    let mut check = GradCheck { grads: &grads, seen: 0, bad: Vec::new() };
+    let mut check = GradCheck::new(&grads);
     net.visit(&mut check);
     assert!(check.seen > 100, "{}", check.seen);
     assert!(

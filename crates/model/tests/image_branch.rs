@@ -8,6 +8,9 @@ use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use model::image::{EncoderKind, ImageBranch, ImageBranchConfig};
 use model::loss::{ImageLossConfig, LossRegion, image_loss};
 
+mod common;
+use common::GradCheck;
+
 const ENCODERS: [EncoderKind; 3] = [EncoderKind::Msgchn, EncoderKind::Resnet18, EncoderKind::Resnet34];
 
 fn branch(kind: EncoderKind, fused: [bool; 3], device: &Device) -> ImageBranch {
@@ -121,30 +124,6 @@ fn parameter_counts_match_the_published_figures() {
 }
 
 /// Every float parameter's gradient is present, finite and not all zero.
-struct GradCheck<'a> {
-    grads: &'a GradientsParams,
-    seen: usize,
-    bad: Vec<String>,
-}
-
-impl ModuleVisitor for GradCheck<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if !param.val().is_require_grad() {
-            return; // BatchNorm running statistics
-        }
-        self.seen += 1;
-        match self.grads.get::<D>(param.id) {
-            None => self.bad.push(format!("{:?} {:?}: no gradient", param.id, param.val().dims())),
-            Some(g) => {
-                let v = g.into_data().try_to_vec::<f32>().unwrap();
-                if !v.iter().all(|x| x.is_finite()) || v.iter().all(|&x| x == 0.0) {
-                    self.bad.push(format!("{:?} {:?}: zero or non-finite gradient", param.id, param.val().dims()));
-                }
-            }
-        }
-    }
-}
-
 fn check_gradients(kind: EncoderKind, device: &Device) {
     let device = device.clone().autodiff();
     let net = branch(kind, [true, true, true], &device);
@@ -153,7 +132,7 @@ fn check_gradients(kind: EncoderKind, device: &Device) {
     let out = net.forward(rgb, raw);
     let loss = image_loss(&ImageLossConfig::default(), &out, gt, mask, 1);
     let grads = GradientsParams::from_grads(loss.total.backward(), &net);
-    let mut check = GradCheck { grads: &grads, seen: 0, bad: Vec::new() };
+    let mut check = GradCheck::new(&grads);
     net.visit(&mut check);
     assert!(check.seen > 20);
     assert!(check.bad.is_empty(), "{kind:?}: {:#?}", check.bad);

@@ -10,6 +10,7 @@
 //! TransCG's empty-image rule is its `safe_mean_without_inf` default with a test batch of one;
 //! the other references would produce NaN there, so such images are left out of their means.
 
+pub use data::preprocess::resize_nearest;
 use serde::{Deserialize, Serialize};
 
 /// The six numbers of the paper's tables, for one image or averaged.
@@ -88,15 +89,6 @@ pub fn image_metrics(pred: &[f32], gt: &[f32], select: &[bool]) -> Option<Metric
             delta_125: 100.0 * hits[2] as f64 / nf,
         }
     })
-}
-
-/// Nearest-neighbour resampling (pixel centres) of a row-major map.
-pub fn resize_nearest<T: Copy>(src: &[T], (w, h): (usize, usize), (tw, th): (usize, usize)) -> Vec<T> {
-    let map = |n: usize, t: usize| -> Vec<usize> {
-        (0..t).map(|i| (((i as f64 + 0.5) * n as f64 / t as f64) as usize).min(n - 1)).collect()
-    };
-    let (cols, rows) = (map(w, tw), map(h, th));
-    rows.iter().flat_map(|&r| cols.iter().map(move |&c| src[r * w + c])).collect()
 }
 
 /// One image's inputs to the metrics at its own resolution.

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::decode::{read_exr_depth, read_mask, read_rgb, read_yaml_intrinsics};
 use crate::error::DataError;
 use crate::sample::Sample;
-use crate::source::{SampleSource, check_size, no_samples, require, sorted_subdirs, stems_with_suffix};
+use crate::source::{SampleSource, no_samples, read_sized, require, sorted_subdirs, stems_with_suffix};
 
 /// Known objects (`*-val` folders) or novel objects (`*-test` folders), ClearGrasp's own split.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -102,23 +102,11 @@ impl SampleSource for ClearGraspReal {
         let (c, stem) = &self.items[index];
         let cam = &self.cameras[*c];
         let path = |suffix: &str| cam.dir.join(format!("{stem}{suffix}"));
-        let rgb_path = path("-transparent-rgb-img.jpg");
-        let rgb = read_rgb(&rgb_path)?;
+        let rgb = read_rgb(&path("-transparent-rgb-img.jpg"))?;
         let size = rgb.size();
-        let mut fields = Vec::new();
-        for suffix in ["-transparent-depth-img.exr", "-opaque-depth-img.exr"] {
-            let p = path(suffix);
-            require(&p, "depth file")?;
-            let d = read_exr_depth(&p)?;
-            check_size(&p, d.size(), size)?;
-            fields.push(d.data);
-        }
-        let mask_path = path("-mask.png");
-        require(&mask_path, "mask file")?;
-        let mask = read_mask(&mask_path)?;
-        check_size(&mask_path, mask.size(), size)?;
-        let gt_depth = fields.pop().expect("two depth maps");
-        let raw_depth = fields.pop().expect("two depth maps");
+        let raw_depth = read_sized(&path("-transparent-depth-img.exr"), "depth file", size, read_exr_depth)?;
+        let gt_depth = read_sized(&path("-opaque-depth-img.exr"), "depth file", size, read_exr_depth)?;
+        let mask = read_sized(&path("-mask.png"), "mask file", size, read_mask)?;
         Sample {
             id: self.id(index),
             width: size.0,
@@ -126,7 +114,7 @@ impl SampleSource for ClearGraspReal {
             rgb: rgb.data.into_iter().flatten().collect(),
             raw_depth,
             gt_depth,
-            mask: mask.data,
+            mask,
             intrinsics: cam.intrinsics.scaled(cam.size, size),
             pose: Pose::identity(),
         }

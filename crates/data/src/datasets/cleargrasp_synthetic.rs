@@ -14,7 +14,9 @@ use super::cleargrasp_real::{KnownNovel, test_val_dir};
 use crate::decode::{file_error, read_exr_depth, read_mask, read_rgb};
 use crate::error::DataError;
 use crate::sample::Sample;
-use crate::source::{SampleSource, check_size, no_samples, read_json, require, sorted_subdirs, stems_with_suffix};
+use crate::source::{
+    SampleSource, mask_out, no_samples, read_json, read_sized, require, sorted_subdirs, stems_with_suffix,
+};
 
 /// The fields of view both reference loaders fall back to when a json lacks them (radians).
 const FALLBACK_FOV: (f32, f32) = (1.211_258_5, 0.742_832_7);
@@ -118,25 +120,21 @@ impl SampleSource for ClearGraspSynthetic {
         let rgb = read_rgb(&object.join("rgb-imgs").join(format!("{stem}-rgb.jpg")))?;
         let size = rgb.size();
         let depth_path = object.join("depth-imgs-rectified").join(format!("{stem}-depth-rectified.exr"));
-        require(&depth_path, "ground-truth depth")?;
-        let gt = read_exr_depth(&depth_path)?;
-        check_size(&depth_path, gt.size(), size)?;
+        let gt_depth = read_sized(&depth_path, "ground-truth depth", size, read_exr_depth)?;
         let mask_path = object.join("segmentation-masks").join(format!("{stem}-segmentation-mask.png"));
-        require(&mask_path, "segmentation mask")?;
-        let mask = read_mask(&mask_path)?;
-        check_size(&mask_path, mask.size(), size)?;
+        let mask = read_sized(&mask_path, "segmentation mask", size, read_mask)?;
         let json_path = object.join("json-files").join(format!("{stem}-masks.json"));
         require(&json_path, "camera json")?;
         let intrinsics = Self::intrinsics(&json_path, size)?;
-        let raw_depth = gt.data.iter().zip(&mask.data).map(|(&z, &m)| if m { 0.0 } else { z }).collect();
+        let raw_depth = mask_out(&gt_depth, &mask);
         Sample {
             id: self.id(index),
             width: size.0,
             height: size.1,
             rgb: rgb.data.into_iter().flatten().collect(),
             raw_depth,
-            gt_depth: gt.data,
-            mask: mask.data,
+            gt_depth,
+            mask,
             intrinsics,
             pose: Pose::identity(),
         }

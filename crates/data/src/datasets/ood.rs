@@ -17,7 +17,7 @@ use super::transcg::TrainTest;
 use crate::decode::file_error;
 use crate::error::DataError;
 use crate::sample::Sample;
-use crate::source::{SampleSource, no_samples, sorted_entries, sorted_subdirs};
+use crate::source::{SampleSource, mask_out, no_samples, sorted_entries, sorted_subdirs};
 
 /// 1-based semantic class of transparent objects.
 const TRANSPARENT_CLASS: usize = 2;
@@ -96,7 +96,7 @@ pub fn read_ood_file(path: &Path, id: String) -> Result<Sample, DataError> {
     )
     .map_err(|e| file_error(path, format!("camera group: {e}")))?;
     let gt_depth: Vec<f32> = stored.iter().map(|&d| 0.01 / (d + 1e-8)).collect();
-    let raw_depth = gt_depth.iter().zip(&mask).map(|(&z, &m)| if m { 0.0 } else { z }).collect();
+    let raw_depth = mask_out(&gt_depth, &mask);
     Sample {
         id,
         width: w,

@@ -12,7 +12,7 @@ use super::cleargrasp_real::KnownNovel;
 use crate::decode::{file_error, read_exr_depth, read_labels, read_rgb};
 use crate::error::DataError;
 use crate::sample::Sample;
-use crate::source::{SampleSource, check_size, no_samples, require, sorted_subdirs, stems_with_suffix};
+use crate::source::{SampleSource, no_samples, read_sized, require, sorted_subdirs, stems_with_suffix};
 
 /// D415 focal lengths at 1280×720 (SwinDRNet `trainer.py`); the principal point is not
 /// calibrated there and is taken as the image centre `W/2 − ½, H/2 − ½`.
@@ -89,18 +89,9 @@ impl SampleSource for StdDataset {
         let path = |suffix: &str| scene.join(format!("{stem}{suffix}"));
         let rgb = read_rgb(&path("_color.png"))?;
         let size = rgb.size();
-        let mut depth = Vec::new();
-        for suffix in ["_depth_415.exr", "_gt_depth.exr"] {
-            let p = path(suffix);
-            require(&p, "depth file")?;
-            let d = read_exr_depth(&p)?;
-            check_size(&p, d.size(), size)?;
-            depth.push(d.data);
-        }
-        let mask_path = path("_mask.png");
-        require(&mask_path, "instance mask")?;
-        let labels = read_labels(&mask_path)?;
-        check_size(&mask_path, labels.size(), size)?;
+        let raw_depth = read_sized(&path("_depth_415.exr"), "depth file", size, read_exr_depth)?;
+        let gt_depth = read_sized(&path("_gt_depth.exr"), "depth file", size, read_exr_depth)?;
+        let labels = read_sized(&path("_mask.png"), "instance mask", size, read_labels)?;
         let meta_path = path("_meta.txt");
         require(&meta_path, "instance materials")?;
         let ids = masked_instances(&meta_path)?;
@@ -112,15 +103,14 @@ impl SampleSource for StdDataset {
             h as f32 * 0.5 - 0.5,
         )
         .map_err(|e| file_error(&path("_color.png"), e))?;
-        let gt_depth = depth.pop().expect("two depth maps");
         Sample {
             id: self.id(index),
             width: w,
             height: h,
             rgb: rgb.data.into_iter().flatten().collect(),
-            raw_depth: depth.pop().expect("two depth maps"),
+            raw_depth,
             gt_depth,
-            mask: labels.data.iter().map(|l| ids.contains(l)).collect(),
+            mask: labels.iter().map(|l| ids.contains(l)).collect(),
             intrinsics: k,
             pose: Pose::identity(),
         }

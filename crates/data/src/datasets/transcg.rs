@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::decode::{read_mask, read_npy_intrinsics, read_png_depth, read_rgb};
 use crate::error::DataError;
 use crate::sample::Sample;
-use crate::source::{SampleSource, check_size, no_samples, read_json, require};
+use crate::source::{SampleSource, no_samples, read_json, read_sized, require};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -156,29 +156,20 @@ impl SampleSource for TransCg {
         let rgb = read_rgb(&dir.join(format!("rgb{c}.png")))?;
         let size = rgb.size();
         let unit = it.camera.metres_per_unit();
-        let mut depth = Vec::new();
-        for name in [format!("depth{c}.png"), format!("depth{c}-gt.png")] {
-            let p = dir.join(name);
-            require(&p, "depth file")?;
-            let d = read_png_depth(&p, unit)?;
-            check_size(&p, d.size(), size)?;
-            depth.push(d.data);
-        }
-        let mask_path = dir.join(format!("depth{c}-gt-mask.png"));
-        require(&mask_path, "object mask")?;
-        let mask = read_mask(&mask_path)?;
-        check_size(&mask_path, mask.size(), size)?;
+        let depth = |name: String| read_sized(&dir.join(name), "depth file", size, |p| read_png_depth(p, unit));
+        let raw_depth = depth(format!("depth{c}.png"))?;
+        let gt_depth = depth(format!("depth{c}-gt.png"))?;
+        let mask = read_sized(&dir.join(format!("depth{c}-gt-mask.png")), "object mask", size, read_mask)?;
         let intrinsics =
             self.intrinsics.iter().find(|(k, _)| *k == it.camera).expect("listed cameras have intrinsics").1;
-        let gt_depth = depth.pop().expect("two depth maps");
         Sample {
             id: self.id(index),
             width: size.0,
             height: size.1,
             rgb: rgb.data.into_iter().flatten().collect(),
-            raw_depth: depth.pop().expect("two depth maps"),
+            raw_depth,
             gt_depth,
-            mask: mask.data,
+            mask,
             intrinsics,
             pose: Pose::identity(),
         }

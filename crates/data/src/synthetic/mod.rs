@@ -16,9 +16,9 @@ use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::mix;
 use crate::error::DataError;
 use crate::sample::Sample;
+use crate::seed::mix;
 use crate::source::SampleSource;
 
 /// `[data.synthetic]`: image size, camera and scene content.
@@ -172,7 +172,7 @@ mod tests {
     fn masks_mark_where_the_sensor_fails() {
         let mut in_mask = 0;
         let mut wrong_in_mask = 0;
-        let (mut outside, mut wrong_outside) = (0, 0);
+        let mut wrong_outside = 0;
         for i in 0..6 {
             let s = generate(&small(), 11, i).validated().unwrap();
             assert!(s.valid_gt_pixels() == s.width * s.height, "the table or floor is everywhere");
@@ -184,7 +184,6 @@ mod tests {
                     in_mask += 1;
                     wrong_in_mask += (raw == 0.0 || wrong) as usize;
                 } else {
-                    outside += 1;
                     wrong_outside += wrong as usize;
                 }
             }
@@ -193,7 +192,6 @@ mod tests {
         assert_eq!(wrong_outside, 0, "outside the mask the raw depth is GT plus noise (or a hole)");
         let share = wrong_in_mask as f64 / in_mask as f64;
         assert!(share > 0.4, "most mask pixels are holes or wrong depth ({share:.2})");
-        let _ = outside;
     }
 
     #[test]

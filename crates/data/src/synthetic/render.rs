@@ -8,7 +8,7 @@
 use rayon::prelude::*;
 
 use super::scene::{Hit, Material, Scene, V3};
-use crate::dataset::mix;
+use crate::seed::mix;
 
 /// A uniform number in [0, 1) from a hash of `words`.
 fn unit(words: &[u64]) -> f32 {

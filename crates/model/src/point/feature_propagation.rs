@@ -7,7 +7,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use geom::PointIndex;
 
-use super::gather::{clouds, gather_rows, global_index};
+use super::gather::{gather_rows, global_index};
 use super::shared_mlp::PointMlp;
 
 #[derive(Module, Debug)]
@@ -21,21 +21,20 @@ impl FeaturePropagation {
         Self { mlp: PointMlp::new(c_sparse + c_dense, mlp, device) }
     }
 
-    /// `dense_xyz: [B, N, 3]`, `sparse_xyz: [B, S, 3]`, `dense: [B, C1, N]`, `sparse: [B, C2, S]`
-    /// → `[B, C', N]`.
+    /// Host copies of the dense `[B][N]` and sparse `[B][S]` positions (only the neighbour
+    /// search needs positions), `dense: [B, C1, N]`, `sparse: [B, C2, S]` → `[B, C', N]`.
     pub fn forward(
         &self,
-        dense_xyz: Tensor<3>,
-        sparse_xyz: Tensor<3>,
+        dense_xyz: &[Vec<[f32; 3]>],
+        sparse_xyz: &[Vec<[f32; 3]>],
         dense: Tensor<3>,
         sparse: Tensor<3>,
     ) -> Tensor<3> {
-        let [b, n, _] = dense_xyz.dims();
+        let [b, _, n] = dense.dims();
         let [_, c2, s] = sparse.dims();
         let device = dense.device();
-        let (dense_pts, sparse_pts) = (clouds(&dense_xyz), clouds(&sparse_xyz));
         let (mut idx, mut weights) = (Vec::with_capacity(b), Vec::with_capacity(b * n * 3));
-        for (d, sp) in dense_pts.iter().zip(&sparse_pts) {
+        for (d, sp) in dense_xyz.iter().zip(sparse_xyz) {
             let nn = geom::three_nn(&PointIndex::new(sp).expect("finite points"), d).expect("finite queries");
             idx.push(nn.indices);
             weights.extend(nn.weights);

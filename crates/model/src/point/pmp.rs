@@ -10,6 +10,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::feature_propagation::FeaturePropagation;
+use super::gather::clouds;
 use super::set_abstraction::SetAbstraction;
 use super::shared_mlp::PointMlp;
 use super::unit::Unit;
@@ -106,13 +107,14 @@ impl PmpStep {
         let [b, n, _] = points.dims();
         let device = points.device();
         let l0_feat = points.clone().swap_dims(1, 2); // [B, 3, N]: the input features are the coordinates
-        let (l1_xyz, l1) = self.sa1.forward(points.clone(), l0_feat.clone()); // [B, 512, 3], [B, 128, 512]
-        let (l2_xyz, l2) = self.sa2.forward(l1_xyz.clone(), l1.clone()); // [B, 128, 3], [B, 256, 128]
-        let (l3_xyz, l3) = self.sa3.forward(l2_xyz.clone(), l2.clone()); // [B, 1, 3], [B, 1024, 1]
-        let l2 = self.unit3.forward(self.fp3.forward(l2_xyz.clone(), l3_xyz, l2, l3), state.l2); // [B, 256, 128]
-        let l1 = self.unit2.forward(self.fp2.forward(l1_xyz.clone(), l2_xyz, l1, l2.clone()), state.l1); // [B, 128, 512]
+        let l0_host = clouds(&points); // the one read of this step's cloud from the device
+        let (l1_xyz, l1_host, l1) = self.sa1.forward(points.clone(), &l0_host, l0_feat.clone()); // [B, 512, 3], [B, 128, 512]
+        let (l2_xyz, l2_host, l2) = self.sa2.forward(l1_xyz, &l1_host, l1.clone()); // [B, 128, 3], [B, 256, 128]
+        let (_, l3_host, l3) = self.sa3.forward(l2_xyz, &l2_host, l2.clone()); // [B, 1, 3], [B, 1024, 1]
+        let l2 = self.unit3.forward(self.fp3.forward(&l2_host, &l3_host, l2, l3), state.l2); // [B, 256, 128]
+        let l1 = self.unit2.forward(self.fp2.forward(&l1_host, &l2_host, l1, l2.clone()), state.l1); // [B, 128, 512]
         let dense = Tensor::cat(vec![l0_feat.clone(), l0_feat], 1); // [B, 6, N]: cat(l0_xyz, l0_points)
-        let l0 = self.unit1.forward(self.fp1.forward(points.clone(), l1_xyz, dense, l1.clone()), state.l0); // [B, 128, N]
+        let l0 = self.unit1.forward(self.fp1.forward(&l0_host, &l1_host, dense, l1.clone()), state.l0); // [B, 128, N]
         let z = if noise {
             Tensor::random([b, HEAD_NOISE, n], Distribution::Normal(0.0, 1.0), &device)
         } else {

@@ -10,7 +10,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use geom::{PointIndex, QueryLayout};
 
-use super::gather::{clouds, gather_rows, global_index};
+use super::gather::{gather_rows, global_index};
 use super::shared_mlp::GroupMlp;
 
 #[derive(Module, Debug)]
@@ -32,8 +32,16 @@ impl SetAbstraction {
         Self::new(0, 0.0, 0, c_in, mlp, device)
     }
 
-    /// `xyz: [B, N, 3]`, `features: [B, C, N]` → `(new_xyz [B, S, 3], new_features [B, C', S])`.
-    pub fn forward(&self, xyz: Tensor<3>, features: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+    /// `xyz: [B, N, 3]` with its host copy `xyz_host` (one list per batch element, as
+    /// [`super::gather::clouds`] reads it), `features: [B, C, N]` → `(new_xyz [B, S, 3]`, its host copy,
+    /// `new_features [B, C', S])`. Passing the host copies along reads each cloud from the
+    /// device once per step.
+    pub fn forward(
+        &self,
+        xyz: Tensor<3>,
+        xyz_host: &[Vec<[f32; 3]>],
+        features: Tensor<3>,
+    ) -> (Tensor<3>, Vec<Vec<[f32; 3]>>, Tensor<3>) {
         let [b, n, _] = xyz.dims();
         let c = features.dims()[1];
         let device = xyz.device();
@@ -41,20 +49,21 @@ impl SetAbstraction {
             // One centre at the origin: [B, 3 + C, 1, N] → max over N.
             let x = Tensor::cat(vec![xyz.clone().swap_dims(1, 2), features], 1).reshape([b, 3 + c, 1, n]);
             let out = self.mlp.forward(x).max_dim(3).reshape([b, 0, 1]); // [B, C', 1]
-            return (Tensor::zeros([b, 1, 3], &device), out);
+            return (Tensor::zeros([b, 1, 3], &device), vec![vec![[0.0; 3]]; b], out);
         }
         let s = self.npoint.min(n);
         let k = self.nsample;
-        let pts = clouds(&xyz);
         let mut centres = Vec::with_capacity(b);
+        let mut centres_host = Vec::with_capacity(b);
         let mut groups = Vec::with_capacity(b);
-        for cloud in &pts {
+        for cloud in xyz_host {
             let fps = geom::farthest_point_sample(cloud, s).expect("s ≤ N");
             let queries: Vec<[f32; 3]> = fps.iter().map(|&i| cloud[i as usize]).collect();
             let index = PointIndex::new(cloud).expect("finite points");
             let nb =
                 geom::ball_query(&index, &queries, self.radius, k, QueryLayout::list()).expect("valid radius and K");
             centres.push(fps);
+            centres_host.push(queries);
             groups.push(nb.indices);
         }
         let new_xyz = gather_rows(xyz.clone(), global_index(&centres, n, &device)).reshape([b, s, 3]);
@@ -64,6 +73,6 @@ impl SetAbstraction {
         let grouped_feat = gather_rows(features.swap_dims(1, 2), group_idx).reshape([b, s, k, c]);
         let x = Tensor::cat(vec![grouped_xyz, grouped_feat], 3).permute([0, 3, 1, 2]); // [B, 3 + C, S, K]
         let out = self.mlp.forward(x).max_dim(3).reshape([b, 0, s]); // [B, C', S]
-        (new_xyz, out)
+        (new_xyz, centres_host, out)
     }
 }
