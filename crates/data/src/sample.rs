@@ -2,6 +2,7 @@
 
 use geom::{BackProjected, Intrinsics, Pose, back_project_depth};
 
+use crate::decode::Raster;
 use crate::error::DataError;
 
 /// One RGB-D frame with its ground truth, at one resolution `width × height`, row-major.
@@ -38,6 +39,21 @@ fn sanitise_depth(depth: &mut [f32]) {
 }
 
 impl Sample {
+    /// A validated sample from a decoded RGB image and the other fields at its size, with the
+    /// identity pose: how every file-based reader builds its samples.
+    pub fn from_rgb_raster(
+        id: String,
+        rgb: Raster<[f32; 3]>,
+        raw_depth: Vec<f32>,
+        gt_depth: Vec<f32>,
+        mask: Vec<bool>,
+        intrinsics: Intrinsics,
+    ) -> Result<Self, DataError> {
+        let (width, height) = rgb.size();
+        let rgb = rgb.data.into_iter().flatten().collect();
+        Self { id, width, height, rgb, raw_depth, gt_depth, mask, intrinsics, pose: Pose::identity() }.validated()
+    }
+
     /// Checks sizes and camera, and sanitises values as the type's invariants say.
     pub fn validated(self) -> Result<Self, DataError> {
         let Self { id, width, height, mut rgb, mut raw_depth, mut gt_depth, mask, intrinsics, pose } = self;

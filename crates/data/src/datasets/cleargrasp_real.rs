@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use geom::{Intrinsics, Pose};
+use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
 use crate::decode::{read_exr_depth, read_mask, read_rgb, read_yaml_intrinsics};
@@ -107,17 +107,6 @@ impl SampleSource for ClearGraspReal {
         let raw_depth = read_sized(&path("-transparent-depth-img.exr"), "depth file", size, read_exr_depth)?;
         let gt_depth = read_sized(&path("-opaque-depth-img.exr"), "depth file", size, read_exr_depth)?;
         let mask = read_sized(&path("-mask.png"), "mask file", size, read_mask)?;
-        Sample {
-            id: self.id(index),
-            width: size.0,
-            height: size.1,
-            rgb: rgb.data.into_iter().flatten().collect(),
-            raw_depth,
-            gt_depth,
-            mask,
-            intrinsics: cam.intrinsics.scaled(cam.size, size),
-            pose: Pose::identity(),
-        }
-        .validated()
+        Sample::from_rgb_raster(self.id(index), rgb, raw_depth, gt_depth, mask, cam.intrinsics.scaled(cam.size, size))
     }
 }

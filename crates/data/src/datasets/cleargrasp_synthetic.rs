@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use geom::{Intrinsics, Pose};
+use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
 use super::cleargrasp_real::{KnownNovel, test_val_dir};
@@ -127,17 +127,6 @@ impl SampleSource for ClearGraspSynthetic {
         require(&json_path, "camera json")?;
         let intrinsics = Self::intrinsics(&json_path, size)?;
         let raw_depth = mask_out(&gt_depth, &mask);
-        Sample {
-            id: self.id(index),
-            width: size.0,
-            height: size.1,
-            rgb: rgb.data.into_iter().flatten().collect(),
-            raw_depth,
-            gt_depth,
-            mask,
-            intrinsics,
-            pose: Pose::identity(),
-        }
-        .validated()
+        Sample::from_rgb_raster(self.id(index), rgb, raw_depth, gt_depth, mask, intrinsics)
     }
 }

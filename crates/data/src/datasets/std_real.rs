@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use geom::{Intrinsics, Pose};
+use geom::Intrinsics;
 
 use super::cleargrasp_real::KnownNovel;
 use crate::decode::{file_error, read_exr_depth, read_labels, read_rgb};
@@ -103,17 +103,13 @@ impl SampleSource for StdDataset {
             h as f32 * 0.5 - 0.5,
         )
         .map_err(|e| file_error(&path("_color.png"), e))?;
-        Sample {
-            id: self.id(index),
-            width: w,
-            height: h,
-            rgb: rgb.data.into_iter().flatten().collect(),
+        Sample::from_rgb_raster(
+            self.id(index),
+            rgb,
             raw_depth,
             gt_depth,
-            mask: labels.iter().map(|l| ids.contains(l)).collect(),
-            intrinsics: k,
-            pose: Pose::identity(),
-        }
-        .validated()
+            labels.iter().map(|l| ids.contains(l)).collect(),
+            k,
+        )
     }
 }

@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use geom::{Intrinsics, Pose};
+use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
 use crate::decode::{read_mask, read_npy_intrinsics, read_png_depth, read_rgb};
@@ -162,17 +162,6 @@ impl SampleSource for TransCg {
         let mask = read_sized(&dir.join(format!("depth{c}-gt-mask.png")), "object mask", size, read_mask)?;
         let intrinsics =
             self.intrinsics.iter().find(|(k, _)| *k == it.camera).expect("listed cameras have intrinsics").1;
-        Sample {
-            id: self.id(index),
-            width: size.0,
-            height: size.1,
-            rgb: rgb.data.into_iter().flatten().collect(),
-            raw_depth,
-            gt_depth,
-            mask,
-            intrinsics,
-            pose: Pose::identity(),
-        }
-        .validated()
+        Sample::from_rgb_raster(self.id(index), rgb, raw_depth, gt_depth, mask, intrinsics)
     }
 }
