@@ -25,6 +25,17 @@ pub struct DataConfig {
     /// Test datasets, each evaluated and reported separately.
     #[serde(default)]
     pub test: Vec<SourceConfig>,
+    /// Validation datasets scored after every epoch (the best checkpoint is chosen on the first
+    /// one's object RMSE). Empty = validate on `test`, as the reference code does.
+    #[serde(default)]
+    pub val: Vec<SourceConfig>,
+}
+
+impl DataConfig {
+    /// The splits validated after each epoch.
+    pub fn validation(&self) -> &[SourceConfig] {
+        if self.val.is_empty() { &self.test } else { &self.val }
+    }
 }
 
 fn default_workers() -> usize {
@@ -37,21 +48,136 @@ pub struct RunConfig {
     pub data: DataConfig,
     #[serde(default)]
     pub model: model::GaaTsoConfig,
+    #[serde(default)]
+    pub train: TrainConfig,
+}
+
+/// `[train]`: the optimisation recipe. The defaults are the paper's (SPEC §5).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Adam's initial learning rate.
+    pub lr: f64,
+    /// Epochs (counted from 0) at whose start the learning rate is multiplied by `lr_gamma`.
+    pub lr_milestones: Vec<usize>,
+    pub lr_gamma: f64,
+    pub adam_beta1: f32,
+    pub adam_beta2: f32,
+    /// PyTorch's default (burn's is 1e-5).
+    pub adam_epsilon: f32,
+    /// λ of `L = L_I + λ·L_P`.
+    pub lambda: f32,
+    /// Points sampled from each raw depth map for the point branch.
+    pub num_points: usize,
+    /// Seeds the epoch order, the augmentation, the point sampling and PMP-Net's noise.
+    pub seed: u64,
+    /// Validate (and keep the best checkpoint) every this many epochs; the last epoch always.
+    pub val_every: usize,
+    /// At most this many images per validation split (0 = all).
+    pub val_max_images: usize,
+    /// Batches kept ready ahead of the training step.
+    pub prefetch_batches: usize,
+    /// Protocol of the validation metrics.
+    pub protocol: crate::metrics::Protocol,
+    pub loss: LossConfig,
+}
+
+/// `[train.loss]`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    pub image: model::loss::ImageLossConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 40,
+            batch_size: 16,
+            lr: 1e-3,
+            lr_milestones: vec![5, 15, 25, 35],
+            lr_gamma: 0.2,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_epsilon: 1e-8,
+            lambda: 0.01,
+            num_points: 2048,
+            seed: 0,
+            val_every: 1,
+            val_max_images: 0,
+            prefetch_batches: 2,
+            protocol: crate::metrics::Protocol::Transcg,
+            loss: LossConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let field = |name: &str, msg: &str| Err(format!("config field `train.{name}`: {msg}"));
+        if self.epochs == 0 {
+            return field("epochs", "must be at least 1");
+        }
+        if self.batch_size == 0 {
+            return field("batch_size", "must be at least 1");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return field("lr", "must be a positive number");
+        }
+        if !(self.lr_gamma.is_finite() && self.lr_gamma > 0.0) {
+            return field("lr_gamma", "must be a positive number");
+        }
+        if self.lr_milestones.windows(2).any(|w| w[0] >= w[1]) || self.lr_milestones.first() == Some(&0) {
+            return field("lr_milestones", "must be strictly increasing epochs above 0");
+        }
+        for (name, v) in [("adam_beta1", self.adam_beta1), ("adam_beta2", self.adam_beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                return field(name, "must be in [0, 1)");
+            }
+        }
+        if !(self.adam_epsilon.is_finite() && self.adam_epsilon > 0.0) {
+            return field("adam_epsilon", "must be a positive number");
+        }
+        if !(self.lambda.is_finite() && self.lambda >= 0.0) {
+            return field("lambda", "must be a number ≥ 0");
+        }
+        if self.num_points == 0 {
+            return field("num_points", "must be at least 1");
+        }
+        if self.val_every == 0 {
+            return field("val_every", "must be at least 1");
+        }
+        self.loss.image.validate().map_err(|e| format!("train.{e}"))?;
+        Ok(())
+    }
 }
 
 impl RunConfig {
     /// Reads and checks a TOML config; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let cfg: Self = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-        cfg.validate().map_err(|e| format!("{}: {e}", path.display()))?;
+        Self::parse(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Parses and checks TOML text.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let cfg: Self = toml::from_str(text).map_err(|e| e.to_string())?;
+        cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// The resolved config (every default written out), as saved beside a run.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a config is plain data")
     }
 
     pub fn validate(&self) -> Result<(), String> {
         self.data.preprocess.validate().map_err(|e| e.to_string())?;
         self.data.augment.validate().map_err(|e| e.to_string())?;
         self.model.validate()?;
+        self.train.validate()?;
         self.model
             .image
             .check_input_size(self.data.preprocess.height, self.data.preprocess.width)
@@ -91,5 +217,12 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, 9, "five Table 5 rows and four Table 6 rows");
+        let top = dir.parent().unwrap();
+        for name in ["quickstart", "transcg", "cleargrasp_ood", "std"] {
+            let cfg = RunConfig::load(&top.join(format!("{name}.toml"))).unwrap_or_else(|e| panic!("{e}"));
+            assert!(!cfg.data.train.is_empty() && !cfg.data.test.is_empty(), "{name}");
+        }
+        let paper = RunConfig::load(&top.join("transcg.toml")).unwrap();
+        assert_eq!(paper.train, TrainConfig::default(), "transcg.toml spells out the paper's recipe");
     }
 }

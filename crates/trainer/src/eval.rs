@@ -13,9 +13,11 @@ use data::{DataError, DepthDataset, PreprocessConfig, Sample, SampleSource, Sour
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use crate::error::TrainError;
 use crate::metrics::{
     EvalImage, ImageResult, Metrics, Protocol, average, evaluate_image, format_table, resize_nearest,
 };
+use crate::predict::Predictor;
 
 /// Where the predicted depth of a sample comes from.
 pub enum PredictionSource {
@@ -24,29 +26,33 @@ pub enum PredictionSource {
     /// Files named after the sample ids under a folder: `<id>.png` (16-bit, millimetres) or
     /// `<id>.exr` (metres, channel R or the only channel).
     Folder(PathBuf),
+    /// A trained GAA-TSO model, run on batches of samples.
+    Model(Box<Predictor>),
 }
 
 impl PredictionSource {
-    fn load(&self, s: &Sample) -> Result<Vec<f32>, DataError> {
+    /// Predictions for a chunk of samples.
+    fn predict(&self, samples: &[Sample]) -> Result<Vec<Vec<f32>>, TrainError> {
         match self {
-            Self::Raw => Ok(s.raw_depth.clone()),
-            Self::Folder(dir) => {
-                let png = dir.join(format!("{}.png", s.id));
-                let exr = dir.join(format!("{}.exr", s.id));
-                let raster = if png.exists() {
-                    read_png_depth(&png, 1e-3)?
-                } else if exr.exists() {
-                    read_exr_depth(&exr)?
-                } else {
-                    return Err(DataError::File {
-                        path: png,
-                        message: "no prediction (.png in mm or .exr in m)".into(),
-                    });
-                };
-                Ok(resize_nearest(&raster.data, raster.size(), (s.width, s.height)))
-            }
+            Self::Raw => Ok(samples.iter().map(|s| s.raw_depth.clone()).collect()),
+            Self::Folder(dir) => samples.iter().map(|s| Ok(load_saved(dir, s)?)).collect(),
+            Self::Model(p) => Ok(p.predict(samples.to_vec())?.into_iter().map(|p| p.depth).collect()),
         }
     }
+}
+
+/// A saved prediction of `s`, resized (nearest) to the sample's size.
+fn load_saved(dir: &Path, s: &Sample) -> Result<Vec<f32>, DataError> {
+    let png = dir.join(format!("{}.png", s.id));
+    let exr = dir.join(format!("{}.exr", s.id));
+    let raster = if png.exists() {
+        read_png_depth(&png, 1e-3)?
+    } else if exr.exists() {
+        read_exr_depth(&exr)?
+    } else {
+        return Err(DataError::File { path: png, message: "no prediction (.png in mm or .exr in m)".into() });
+    };
+    Ok(resize_nearest(&raster.data, raster.size(), (s.width, s.height)))
 }
 
 /// One split's results.
@@ -68,6 +74,17 @@ pub struct EvalOptions {
     pub protocol: Protocol,
     pub panels: usize,
     pub progress: bool,
+    /// Samples per model batch.
+    pub batch_size: usize,
+    /// At most this many images per split (0 = all).
+    pub max_images: usize,
+}
+
+impl EvalOptions {
+    /// The options of a plain evaluation: every image, 8 panels, a progress bar.
+    pub fn new(protocol: Protocol) -> Self {
+        Self { protocol, panels: 8, progress: true, batch_size: 4, max_images: 0 }
+    }
 }
 
 fn panel(s: &Sample, pred: &[f32], path: &Path) -> Result<(), DataError> {
@@ -95,27 +112,31 @@ pub fn evaluate_split(
     predictions: &PredictionSource,
     opts: &EvalOptions,
     out: &Path,
-) -> Result<SplitReport, DataError> {
+) -> Result<SplitReport, TrainError> {
     let split = source.name();
     let dataset = DepthDataset::new(source.clone(), preprocess.clone())?;
-    let bar = if opts.progress { ProgressBar::new(source.len() as u64) } else { ProgressBar::hidden() };
+    let n = if opts.max_images > 0 { source.len().min(opts.max_images) } else { source.len() };
+    let bar = if opts.progress { ProgressBar::new(n as u64) } else { ProgressBar::hidden() };
     bar.set_style(
         ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} images, {per_sec}")
             .expect("template")
             .progress_chars("=> "),
     );
     bar.set_message(split.clone());
-    let mut images = Vec::with_capacity(source.len());
-    for i in 0..source.len() {
-        let s = dataset.sample(i)?;
-        let pred = predictions.load(&s)?;
-        if i < opts.panels {
-            let name = format!("{i:04}.png");
-            panel(&s, &pred, &out.join("panels").join(split.replace('/', "_")).join(name))?;
+    let mut images = Vec::with_capacity(n);
+    let indices: Vec<usize> = (0..n).collect();
+    for chunk in indices.chunks(opts.batch_size.max(1)) {
+        let samples = chunk.iter().map(|&i| dataset.sample(i)).collect::<Result<Vec<_>, _>>()?;
+        let preds = predictions.predict(&samples)?;
+        for ((&i, s), pred) in chunk.iter().zip(&samples).zip(&preds) {
+            if i < opts.panels {
+                let name = format!("{i:04}.png");
+                panel(s, pred, &out.join("panels").join(split.replace('/', "_")).join(name))?;
+            }
+            let img = EvalImage { width: s.width, height: s.height, pred, gt: &s.gt_depth, mask: &s.mask };
+            images.push(evaluate_image(opts.protocol, s.id.clone(), &img));
+            bar.inc(1);
         }
-        let img = EvalImage { width: s.width, height: s.height, pred: &pred, gt: &s.gt_depth, mask: &s.mask };
-        images.push(evaluate_image(opts.protocol, s.id.clone(), &img));
-        bar.inc(1);
     }
     bar.finish_and_clear();
     let (masked, masked_images) = average(opts.protocol, images.iter().map(|r| r.masked));
@@ -130,9 +151,9 @@ pub fn evaluate(
     predictions: &PredictionSource,
     opts: &EvalOptions,
     out: &Path,
-) -> Result<Vec<SplitReport>, DataError> {
+) -> Result<Vec<SplitReport>, TrainError> {
     if tests.is_empty() {
-        return Err(DataError::config("data.test", "no test dataset in the config"));
+        return Err(DataError::config("data.test", "no test dataset in the config").into());
     }
     let mut reports = Vec::new();
     for t in tests {

@@ -1,9 +1,20 @@
 //! Training, evaluation and inference for GAA-TSO. The binaries (`gaa-train`, `gaa-eval`,
 //! `gaa-infer`) are thin: they parse arguments, pick a [`device::DeviceSpec`] and call in here.
 
+pub mod checkpoint;
 pub mod config;
 pub mod device;
+pub mod error;
 pub mod eval;
+pub mod history;
+pub mod infer;
+pub mod loader;
 pub mod metrics;
+pub mod plot;
+pub mod predict;
+pub mod schedule;
+pub mod step;
+pub mod train;
 
 pub use device::{DeviceError, DeviceSpec, parse_device_list};
+pub use error::TrainError;

@@ -1,0 +1,91 @@
+//! Training and evaluation throughput at 320×240, batch 4, through the trainer's own step
+//! (`step::gradients` + Adam) and predictor, on synthetic scenes: GAA-TSO (ResNet-18, fusion at
+//! 1/4, 1/2, 1/1, 2,048 points) beside the image-only Baseline measured in the same run.
+//!
+//! `cargo bench -p trainer --bench throughput` (`GAA_BENCH_NDARRAY=0` skips ndarray;
+//! `GAA_BENCH_STEPS=N` sets the timed training steps, default 2).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::optim::AdamConfig;
+use burn::tensor::Device;
+use data::synthetic::{SceneConfig, SyntheticScenes};
+use data::{DepthBatcher, DepthDataset, PreprocessConfig, Sample, SampleSource};
+use model::GaaTsoConfig;
+use model::image::{EncoderKind, ImageBranchConfig};
+use model::loss::ImageLossConfig;
+use trainer::predict::Predictor;
+use trainer::step::{StepContext, gradients};
+
+const B: usize = 4;
+
+fn batch() -> Vec<Sample> {
+    let source: Arc<dyn SampleSource> = Arc::new(SyntheticScenes::new(SceneConfig::default(), B, 11));
+    let ds = DepthDataset::new(source, PreprocessConfig::default()).unwrap();
+    (0..B).map(|i| ds.sample(i).unwrap()).collect()
+}
+
+/// Training samples/s over `steps` steps after a warm-up step.
+fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize) -> f64 {
+    let ad = device.clone().autodiff();
+    let mut model = cfg.init(&ad);
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let loss = ImageLossConfig::default();
+    let batcher = DepthBatcher::default();
+    let devices = [ad];
+    let mut run = |model: model::GaaTso| {
+        let ctx = StepContext { loss: &loss, lambda: 0.01, epoch: 1, batcher: &batcher, seed: 0 };
+        let (g, _) = gradients(&model, samples.to_vec(), &devices, &ctx).unwrap();
+        optim.step_multi(1e-3, model, g)
+    };
+    model = run(model);
+    let t = Instant::now();
+    for _ in 0..steps {
+        model = run(model);
+    }
+    (steps * B) as f64 / t.elapsed().as_secs_f64()
+}
+
+/// Evaluation samples/s (forward without autodiff, outputs read back) over two batches.
+fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample]) -> f64 {
+    let p = Predictor::new(cfg.init(device), device.clone(), 2048, 0);
+    drop(p.predict(samples.to_vec()).unwrap());
+    let t = Instant::now();
+    for _ in 0..2 {
+        drop(p.predict(samples.to_vec()).unwrap());
+    }
+    (2 * B) as f64 / t.elapsed().as_secs_f64()
+}
+
+#[allow(deprecated)]
+fn main() {
+    let with_ndarray = std::env::var("GAA_BENCH_NDARRAY").map(|v| v != "0").unwrap_or(true);
+    let steps: usize = std::env::var("GAA_BENCH_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
+    let mut devices = vec![("flex", Device::flex())];
+    if with_ndarray {
+        devices.push(("ndarray", Device::ndarray()));
+    }
+    let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32 };
+    let full = GaaTsoConfig { image: image.clone(), ..Default::default() };
+    let base = GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
+    let samples = batch();
+    println!(
+        "320×240, batch {B}; training: {steps} timed steps after a warm-up; evaluation: 2 batches after a warm-up"
+    );
+    println!("{:<8} {:<9} {:>14} {:>14}", "backend", "model", "train samp/s", "eval samp/s");
+    for (name, device) in devices {
+        let mut rates = Vec::new();
+        for (label, cfg) in [("Baseline", &base), ("GAA-TSO", &full)] {
+            let tr = train_rate(cfg, &device, &samples, steps);
+            let ev = eval_rate(cfg, &device, &samples);
+            println!("{name:<8} {label:<9} {tr:>14.3} {ev:>14.3}");
+            rates.push((tr, ev));
+        }
+        println!(
+            "{name:<8} GAA-TSO / Baseline: training {:.3}×, evaluation {:.3}×",
+            rates[1].0 / rates[0].0,
+            rates[1].1 / rates[0].1
+        );
+    }
+}

@@ -1,0 +1,232 @@
+//! Training checkpoints: model, optimiser, scheduler and loop state (epoch, batch, step, the
+//! seed every random draw derives from, the metric history), one folder per checkpoint under
+//! `RUN/checkpoints/`:
+//!
+//! ```text
+//! RUN/checkpoints/epoch-0003/{model.bpk, optim.bpk, scheduler.bpk, state.json, config.toml}
+//! RUN/checkpoints/step-000123/…      (written on Ctrl-C, mid-epoch)
+//! RUN/checkpoints/last.json          {"dir": "epoch-0003"}
+//! RUN/checkpoints/best.json          {"dir": "epoch-0002"}  (best validation RMSE)
+//! ```
+//!
+//! A checkpoint is written into a hidden temporary folder which is then renamed into place, and
+//! only then do the pointers (each written atomically) name it: a crash at any point leaves
+//! the previous `last.json` naming a complete checkpoint. Folders neither pointer names are
+//! removed afterwards.
+//!
+//! The RNG state is the seed plus the position (epoch, batch): the epoch order, augmentation,
+//! point sampling and PMP-Net's noise are all drawn from generators seeded by them, so nothing
+//! else needs saving for a resumed run to repeat the uninterrupted one.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::ModuleOptimizer;
+use burn::optim::lr_scheduler::{LrScheduler, LrSchedulerRecord};
+use burn::store::ModuleRecord;
+use data::atomic::write_bytes_atomic;
+use model::GaaTso;
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+use crate::history::EpochRecord;
+use crate::schedule::MultiStepLr;
+
+pub const MODEL_FILE: &str = "model.bpk";
+const OPTIM_FILE: &str = "optim.bpk";
+const SCHEDULER_FILE: &str = "scheduler.bpk";
+const STATE_FILE: &str = "state.json";
+/// The run's resolved config, copied into each checkpoint so that one is self-contained.
+pub const CONFIG_FILE: &str = "config.toml";
+
+/// Sums over the batches of the epoch in progress.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunningLoss {
+    pub total: f64,
+    pub image: f64,
+    pub point: f64,
+    pub samples: usize,
+    pub batches: usize,
+    pub seconds: f64,
+}
+
+/// The best validation result so far.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Best {
+    pub epoch: usize,
+    pub rmse: f64,
+}
+
+/// Where the loop is.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// The seed all draws derive from (`train.seed`).
+    pub seed: u64,
+    /// The epoch in progress, from 0; equal to the epochs done when `batch` is 0.
+    pub epoch: usize,
+    /// Batches of `epoch` already trained.
+    pub batch: usize,
+    /// Optimiser steps so far.
+    pub step: u64,
+    pub running: RunningLoss,
+    pub best: Option<Best>,
+    pub history: Vec<EpochRecord>,
+}
+
+impl TrainState {
+    pub fn new(seed: u64) -> Self {
+        Self { seed, epoch: 0, batch: 0, step: 0, running: RunningLoss::default(), best: None, history: Vec::new() }
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct Pointer {
+    dir: String,
+}
+
+/// The checkpoints of one run.
+pub struct Checkpoints {
+    root: PathBuf,
+}
+
+/// What [`Checkpoints::save`] writes.
+pub struct Snapshot<'a> {
+    pub model: &'a GaaTso,
+    pub optim: &'a ModuleOptimizer,
+    pub scheduler: &'a MultiStepLr,
+    pub state: &'a TrainState,
+    pub config_toml: &'a str,
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::checkpoint(path, e)
+}
+
+impl Checkpoints {
+    pub fn new(run: &Path) -> Self {
+        Self { root: run.join("checkpoints") }
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// Writes checkpoint `name` and points `last` (and `best` if asked) at it.
+    pub fn save(&self, name: &str, snap: &Snapshot, best: bool) -> Result<PathBuf, TrainError> {
+        std::fs::create_dir_all(&self.root).map_err(|e| io(&self.root, e))?;
+        let tmp = tempfile::Builder::new().prefix(".writing-").tempdir_in(&self.root).map_err(|e| io(&self.root, e))?;
+        // `valid()` first: it folds the batch-norm running statistics that training steps left
+        // per thread into the values the record reads.
+        let model = snap.model.valid().into_record().into_bytes().map_err(|e| io(tmp.path(), e))?;
+        write_bytes_atomic(&tmp.path().join(MODEL_FILE), &model)?;
+        let optim = snap.optim.into_bytes().map_err(|e| io(tmp.path(), e))?;
+        write_bytes_atomic(&tmp.path().join(OPTIM_FILE), &optim)?;
+        let sched = snap.scheduler.to_record().into_bytes().map_err(|e| io(tmp.path(), e))?;
+        write_bytes_atomic(&tmp.path().join(SCHEDULER_FILE), &sched)?;
+        let state = serde_json::to_vec_pretty(snap.state).expect("plain data");
+        write_bytes_atomic(&tmp.path().join(STATE_FILE), &state)?;
+        write_bytes_atomic(&tmp.path().join(CONFIG_FILE), snap.config_toml.as_bytes())?;
+        let dir = self.root.join(name);
+        if dir.exists() {
+            // Only a checkpoint no pointer names can share the name (an epoch redone after a
+            // crash between its save and its pointer update).
+            std::fs::remove_dir_all(&dir).map_err(|e| io(&dir, e))?;
+        }
+        let kept = tmp.keep();
+        std::fs::rename(&kept, &dir).map_err(|e| io(&dir, e))?;
+        self.point("last", name)?;
+        if best {
+            self.point("best", name)?;
+        }
+        self.prune()?;
+        Ok(dir)
+    }
+
+    fn point(&self, which: &str, name: &str) -> Result<(), TrainError> {
+        let json = serde_json::to_vec(&Pointer { dir: name.into() }).expect("plain data");
+        write_bytes_atomic(&self.root.join(format!("{which}.json")), &json)?;
+        Ok(())
+    }
+
+    fn pointed(&self, which: &str) -> Result<Option<PathBuf>, TrainError> {
+        let path = self.root.join(format!("{which}.json"));
+        if !path.exists() {
+            return Ok(None);
+        }
+        let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
+        let p: Pointer = serde_json::from_slice(&bytes).map_err(|e| io(&path, format!("unreadable pointer: {e}")))?;
+        let dir = self.root.join(&p.dir);
+        if !dir.join(STATE_FILE).exists() {
+            return Err(io(&path, format!("names `{}`, which is missing or incomplete", p.dir)));
+        }
+        Ok(Some(dir))
+    }
+
+    /// The latest checkpoint, if any.
+    pub fn last(&self) -> Result<Option<PathBuf>, TrainError> {
+        self.pointed("last")
+    }
+
+    /// The checkpoint with the best validation RMSE, if any.
+    pub fn best(&self) -> Result<Option<PathBuf>, TrainError> {
+        self.pointed("best")
+    }
+
+    /// Removes checkpoint folders (and leftovers of interrupted writes) that no pointer names.
+    fn prune(&self) -> Result<(), TrainError> {
+        let keep: Vec<PathBuf> = [self.last()?, self.best()?].into_iter().flatten().collect();
+        let entries = std::fs::read_dir(&self.root).map_err(|e| io(&self.root, e))?;
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.is_dir() && !keep.contains(&path) {
+                std::fs::remove_dir_all(&path).map_err(|e| io(&path, e))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A checkpoint folder from what a user names: the folder itself (it holds `model.bpk`) or a
+/// run folder, whose best checkpoint is taken (its last one when it has no best yet).
+pub fn resolve(path: &Path) -> Result<PathBuf, TrainError> {
+    if path.join(MODEL_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let cks = Checkpoints::new(path);
+    if let Some(dir) = cks.best()? {
+        return Ok(dir);
+    }
+    if let Some(dir) = cks.last()? {
+        return Ok(dir);
+    }
+    Err(io(path, "neither a checkpoint folder (with model.bpk) nor a run folder with checkpoints/"))
+}
+
+pub fn load_state(dir: &Path) -> Result<TrainState, TrainError> {
+    let path = dir.join(STATE_FILE);
+    let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| io(&path, format!("unreadable state: {e}")))
+}
+
+/// Loads the weights into `model` (built from the checkpoint's config).
+pub fn load_model(dir: &Path, model: GaaTso) -> Result<GaaTso, TrainError> {
+    let path = dir.join(MODEL_FILE);
+    let record = ModuleRecord::load(&path).map_err(|e| io(&path, e))?;
+    model.try_load_record(record).map_err(|e| io(&path, format!("does not fit the configured model: {e}")))
+}
+
+pub fn load_optim(dir: &Path, optim: ModuleOptimizer) -> Result<ModuleOptimizer, TrainError> {
+    let path = dir.join(OPTIM_FILE);
+    optim.load(&path).map_err(|e| io(&path, e))
+}
+
+pub fn load_scheduler(dir: &Path, scheduler: &mut MultiStepLr) -> Result<(), TrainError> {
+    let path = dir.join(SCHEDULER_FILE);
+    scheduler.load_record(LrSchedulerRecord::load(&path).map_err(|e| io(&path, e))?);
+    Ok(())
+}
+
+/// The config a checkpoint was trained with.
+pub fn load_config(dir: &Path) -> Result<crate::config::RunConfig, TrainError> {
+    crate::config::RunConfig::load(&dir.join(CONFIG_FILE)).map_err(TrainError::Config)
+}

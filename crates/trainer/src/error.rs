@@ -1,0 +1,32 @@
+//! Errors of the training, evaluation and inference commands. Each names the file, field,
+//! epoch or batch it is about.
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Data(#[from] data::DataError),
+    #[error(transparent)]
+    Device(#[from] crate::DeviceError),
+    #[error("{0}")]
+    Config(String),
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint { path: PathBuf, message: String },
+    #[error("{0}")]
+    Geometry(#[from] geom::GeomError),
+    #[error(
+        "non-finite loss ({value}) at epoch {epoch}, batch {batch}: training stopped; the last good checkpoint is {last}"
+    )]
+    NonFinite { value: f64, epoch: usize, batch: usize, last: String },
+    #[error("interrupted; checkpoint saved to {0} (continue with --resume)")]
+    Interrupted(PathBuf),
+}
+
+impl TrainError {
+    pub fn checkpoint(path: impl Into<PathBuf>, message: impl std::fmt::Display) -> Self {
+        Self::Checkpoint { path: path.into(), message: message.to_string() }
+    }
+}

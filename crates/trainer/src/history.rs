@@ -1,0 +1,173 @@
+//! The per-epoch record of a run: `metrics.csv` (one row per epoch) and `loss_curve.png`
+//! (training loss and validation RMSE against the epoch), both rewritten atomically after
+//! every epoch from the history kept in the checkpoint state.
+
+use std::io::Write;
+use std::path::Path;
+
+use data::DataError;
+use data::atomic::write_atomic;
+use serde::{Deserialize, Serialize};
+
+use crate::metrics::Metrics;
+use crate::plot::{BLACK, Canvas, GREY, WHITE, label};
+
+/// Validation of one split after an epoch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ValRecord {
+    pub split: String,
+    /// Object pixels (the paper's numbers).
+    pub masked: Metrics,
+    /// All valid pixels.
+    pub all: Metrics,
+}
+
+/// One epoch of training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// 1-based.
+    pub epoch: usize,
+    /// Learning rate of the epoch's last step.
+    pub lr: f64,
+    /// Mean over the epoch's samples of `L`, `L_I` and `L_P`.
+    pub loss: f64,
+    pub image_loss: f64,
+    pub point_loss: f64,
+    pub samples: usize,
+    pub seconds: f64,
+    /// Empty on epochs without validation.
+    pub val: Vec<ValRecord>,
+}
+
+fn csv_name(split: &str) -> String {
+    split.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+/// Writes `metrics.csv`: epoch, lr, losses, throughput, then the six object-pixel metrics of
+/// each validation split (empty on epochs without validation).
+pub fn write_csv(path: &Path, history: &[EpochRecord]) -> Result<(), DataError> {
+    let splits: Vec<String> = history
+        .iter()
+        .find(|r| !r.val.is_empty())
+        .map_or(Vec::new(), |r| r.val.iter().map(|v| v.split.clone()).collect());
+    write_atomic(path, |w| {
+        write!(w, "epoch,lr,loss,image_loss,point_loss,samples,seconds,samples_per_s")?;
+        for s in &splits {
+            let s = csv_name(s);
+            for m in ["rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25"] {
+                write!(w, ",{s}.{m}")?;
+            }
+        }
+        writeln!(w)?;
+        for r in history {
+            let rate = if r.seconds > 0.0 { r.samples as f64 / r.seconds } else { 0.0 };
+            write!(
+                w,
+                "{},{:e},{},{},{},{},{:.3},{:.3}",
+                r.epoch, r.lr, r.loss, r.image_loss, r.point_loss, r.samples, r.seconds, rate
+            )?;
+            for s in &splits {
+                match r.val.iter().find(|v| &v.split == s) {
+                    Some(v) => {
+                        for x in v.masked.values() {
+                            write!(w, ",{x}")?;
+                        }
+                    }
+                    None => write!(w, ",,,,,,")?,
+                }
+            }
+            writeln!(w)?;
+        }
+        Ok(())
+    })
+}
+
+const PLOT_W: i64 = 360;
+const PLOT_H: i64 = 200;
+const MARGIN_L: i64 = 80;
+const MARGIN_T: i64 = 24;
+const MARGIN_B: i64 = 28;
+
+/// One plot of `values` against epochs 1..=n, with its title and y range written out.
+fn plot(c: &mut Canvas, x0: i64, title: &str, points: &[(usize, f64)], n_epochs: usize, colour: image::Rgb<u8>) {
+    let finite: Vec<f64> = points.iter().map(|p| p.1).filter(|v| v.is_finite()).collect();
+    let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let (lo, hi) = if lo.is_finite() { (lo, if hi > lo { hi } else { lo + 1e-9 }) } else { (0.0, 1.0) };
+    let left = x0 + MARGIN_L;
+    c.text(left, 6, title, BLACK);
+    c.fill(left, MARGIN_T, PLOT_W, PLOT_H, WHITE);
+    for k in 0..=4 {
+        let y = MARGIN_T + PLOT_H * k / 4;
+        c.line((left, y), (left + PLOT_W, y), GREY);
+        c.text(x0 + 4, y - 4, &label(hi - (hi - lo) * k as f64 / 4.0), BLACK);
+    }
+    c.line((left, MARGIN_T), (left, MARGIN_T + PLOT_H), BLACK);
+    c.line((left, MARGIN_T + PLOT_H), (left + PLOT_W, MARGIN_T + PLOT_H), BLACK);
+    let span = (n_epochs.max(2) - 1) as f64;
+    let px = |e: usize| left + ((e.saturating_sub(1)) as f64 / span * PLOT_W as f64).round() as i64;
+    let py = |v: f64| MARGIN_T + ((hi - v) / (hi - lo) * PLOT_H as f64).round() as i64;
+    c.text(left, MARGIN_T + PLOT_H + 8, "epoch 1", BLACK);
+    let last = format!("{n_epochs}");
+    c.text(left + PLOT_W - Canvas::text_width(&last), MARGIN_T + PLOT_H + 8, &last, BLACK);
+    let pts: Vec<(i64, i64)> = points.iter().filter(|p| p.1.is_finite()).map(|&(e, v)| (px(e), py(v))).collect();
+    for w in pts.windows(2) {
+        c.line(w[0], w[1], colour);
+    }
+    for &(x, y) in &pts {
+        c.fill(x - 2, y - 2, 5, 5, colour);
+    }
+}
+
+/// Writes `loss_curve.png`: the training loss and, when validated, the first validation
+/// split's object RMSE, per epoch.
+pub fn write_curve(path: &Path, history: &[EpochRecord], total_epochs: usize) -> Result<(), DataError> {
+    let width = 2 * (MARGIN_L + PLOT_W + 16);
+    let mut c = Canvas::new(width as u32, (MARGIN_T + PLOT_H + MARGIN_B) as u32, image::Rgb([245, 245, 245]));
+    let loss: Vec<(usize, f64)> = history.iter().map(|r| (r.epoch, r.loss)).collect();
+    let n = total_epochs.max(history.last().map_or(1, |r| r.epoch));
+    plot(&mut c, 0, "training loss L", &loss, n, image::Rgb([20, 90, 200]));
+    let val: Vec<(usize, f64)> =
+        history.iter().filter_map(|r| r.val.first().map(|v| (r.epoch, v.masked.rmse))).collect();
+    let title = history
+        .iter()
+        .find_map(|r| r.val.first())
+        .map_or("validation RMSE (m)".to_string(), |v| format!("val RMSE (m), {}", v.split));
+    plot(&mut c, MARGIN_L + PLOT_W + 16, &title, &val, n, image::Rgb([200, 60, 20]));
+    write_atomic(path, |w| c.img.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(epoch: usize, val: bool) -> EpochRecord {
+        let m = Metrics { rmse: 0.1 / epoch as f64, ..Default::default() };
+        EpochRecord {
+            epoch,
+            lr: 1e-3,
+            loss: 1.0 / epoch as f64,
+            image_loss: 0.9,
+            point_loss: 0.1,
+            samples: 8,
+            seconds: 2.0,
+            val: if val { vec![ValRecord { split: "synthetic test".into(), masked: m, all: m }] } else { vec![] },
+        }
+    }
+
+    #[test]
+    fn csv_has_a_row_per_epoch_and_blank_unvalidated_cells() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("metrics.csv");
+        write_csv(&p, &[record(1, true), record(2, false)]).unwrap();
+        let text = std::fs::read_to_string(&p).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 3);
+        assert!(lines[0].ends_with("synthetic_test.delta_1.25"), "{}", lines[0]);
+        assert!(lines[1].starts_with("1,1e-3,1,0.9,0.1,8,2.000,4.000,0.1,"), "{}", lines[1]);
+        assert!(lines[2].ends_with(",,,,,,"), "{}", lines[2]);
+        let png = dir.path().join("curve.png");
+        write_curve(&png, &[record(1, true), record(2, false), record(3, true)], 5).unwrap();
+        let img = image::open(&png).unwrap();
+        assert_eq!(img.width() as i64, 2 * (MARGIN_L + PLOT_W + 16));
+    }
+}

@@ -1,0 +1,345 @@
+//! `gaa-infer`: a trained model on live frames (SPEC §7). For each frame (an RGB image and its
+//! raw depth) it writes, at the frame's own resolution:
+//!
+//! | file | content |
+//! |---|---|
+//! | `<name>_depth.png` | completed depth, 16-bit, millimetres (0 = none) |
+//! | `<name>_depth.exr` | completed depth, 32-bit float, metres (channel `Z`) |
+//! | `<name>_confidence.png` | the final head's confidence, 8-bit, 0..255 for 0..1 |
+//! | `<name>.ply` | the completed depth back-projected (camera frame, metres), with the RGB colours; binary little-endian |
+//! | `<name>_panel.png` | RGB \| raw \| completed \| confidence, with colour bars |
+//!
+//! The network runs at the config's resolution (320×240 by default); its outputs are resized
+//! back to the frame (nearest neighbour, so no depth is invented between a foreground edge and
+//! the background behind it) and the point cloud uses the frame's intrinsics.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use data::atomic::write_atomic;
+use data::decode::{read_exr_depth, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics};
+use data::panel::{Tile, depth_range, ramp};
+use data::preprocess::resize_nearest;
+use data::{DataError, PreprocessConfig, Sample};
+use geom::Intrinsics;
+
+use crate::error::TrainError;
+use crate::plot::{BLACK, Canvas, label};
+use crate::predict::Predictor;
+
+/// Where the camera intrinsics come from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum IntrinsicsArg {
+    /// `fx,fy,cx,cy` in pixels at the frame's resolution.
+    Values(Intrinsics),
+    /// A ClearGrasp `camera_intrinsics.yaml` (scaled to the frame), a TransCG `.npy` 3×3
+    /// matrix, or a JSON object `{"fx": …, "fy": …, "cx": …, "cy": …}`.
+    File(PathBuf),
+}
+
+impl std::str::FromStr for IntrinsicsArg {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+        if parts.len() == 4 {
+            let v: Result<Vec<f32>, _> = parts.iter().map(|p| p.parse::<f32>()).collect();
+            let v = v.map_err(|e| format!("--intrinsics `{s}`: {e}"))?;
+            let k = Intrinsics::new(v[0], v[1], v[2], v[3]).map_err(|e| format!("--intrinsics `{s}`: {e}"))?;
+            return Ok(Self::Values(k));
+        }
+        Ok(Self::File(PathBuf::from(s)))
+    }
+}
+
+impl IntrinsicsArg {
+    /// The intrinsics at a `width × height` frame.
+    pub fn resolve(&self, width: usize, height: usize) -> Result<Intrinsics, DataError> {
+        let path = match self {
+            Self::Values(k) => return Ok(*k),
+            Self::File(p) => p,
+        };
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        match ext.as_str() {
+            "yaml" | "yml" => {
+                let (k, size) = read_yaml_intrinsics(path)?;
+                Ok(k.scaled(size, (width, height)))
+            }
+            "npy" => read_npy_intrinsics(path),
+            "json" => {
+                let text = std::fs::read_to_string(path).map_err(|e| file(path, e))?;
+                #[derive(serde::Deserialize)]
+                #[serde(deny_unknown_fields)]
+                struct K {
+                    fx: f32,
+                    fy: f32,
+                    cx: f32,
+                    cy: f32,
+                }
+                let k: K = serde_json::from_str(&text).map_err(|e| file(path, e))?;
+                Intrinsics::new(k.fx, k.fy, k.cx, k.cy).map_err(|e| file(path, e))
+            }
+            _ => Err(file(path, "intrinsics must be fx,fy,cx,cy or a .yaml, .npy or .json file")),
+        }
+    }
+}
+
+fn file(path: &Path, e: impl std::fmt::Display) -> DataError {
+    DataError::File { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// One frame to complete.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    /// Output file prefix.
+    pub name: String,
+    pub rgb: PathBuf,
+    pub depth: PathBuf,
+}
+
+fn stem(p: &Path) -> String {
+    p.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned())
+}
+
+/// The frames of `--rgb` and `--depth`: two files, or two folders whose images are paired by
+/// file stem (`rgb/0001.png` with `depth/0001.png` or `depth/0001.exr`).
+pub fn frames(rgb: &Path, depth: &Path) -> Result<Vec<Frame>, DataError> {
+    if !rgb.is_dir() {
+        return Ok(vec![Frame { name: stem(rgb), rgb: rgb.to_path_buf(), depth: depth.to_path_buf() }]);
+    }
+    if !depth.is_dir() {
+        return Err(file(depth, "--rgb names a folder, so --depth must name one too"));
+    }
+    let mut out = Vec::new();
+    let mut entries: Vec<PathBuf> =
+        std::fs::read_dir(rgb).map_err(|e| file(rgb, e))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    entries.sort();
+    for p in entries {
+        let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        if !matches!(ext.as_str(), "png" | "jpg" | "jpeg") {
+            continue;
+        }
+        let name = stem(&p);
+        let d = ["png", "exr"].iter().map(|e| depth.join(format!("{name}.{e}"))).find(|d| d.is_file());
+        let d = d.ok_or_else(|| {
+            file(&depth.join(format!("{name}.png")), "no depth frame (.png or .exr) for this RGB frame")
+        })?;
+        out.push(Frame { name, rgb: p, depth: d });
+    }
+    if out.is_empty() {
+        return Err(file(rgb, "no .png or .jpg frames in this folder"));
+    }
+    Ok(out)
+}
+
+/// Reads a frame: `depth_scale` metres per unit of a 16-bit PNG (0.001 for millimetres); EXR
+/// depth is in metres.
+pub fn read_frame(frame: &Frame, depth_scale: f32, intrinsics: &IntrinsicsArg) -> Result<Sample, DataError> {
+    let rgb = read_rgb(&frame.rgb)?;
+    let is_exr = frame.depth.extension().is_some_and(|e| e.eq_ignore_ascii_case("exr"));
+    let depth = if is_exr { read_exr_depth(&frame.depth)? } else { read_png_depth(&frame.depth, depth_scale)? };
+    if depth.size() != rgb.size() {
+        return Err(file(
+            &frame.depth,
+            format!("depth is {}×{} but the RGB frame is {}×{}", depth.width, depth.height, rgb.width, rgb.height),
+        ));
+    }
+    let (w, h) = rgb.size();
+    let k = intrinsics.resolve(w, h)?;
+    let n = w * h;
+    Sample::from_rgb_raster(frame.name.clone(), rgb, depth.data, vec![0.0; n], vec![false; n], k)
+}
+
+/// What was written for one frame.
+#[derive(Clone, Debug)]
+pub struct FrameOutput {
+    pub depth_png: PathBuf,
+    pub depth_exr: PathBuf,
+    pub confidence: PathBuf,
+    pub ply: PathBuf,
+    pub panel: PathBuf,
+    /// Points in the PLY file.
+    pub points: usize,
+}
+
+/// Completes one frame and writes its files under `out`.
+pub fn complete_frame(
+    predictor: &Predictor,
+    preprocess: &PreprocessConfig,
+    frame: Sample,
+    out: &Path,
+) -> Result<FrameOutput, TrainError> {
+    let (w, h) = (frame.width, frame.height);
+    let input = preprocess.apply(frame.clone())?;
+    let pred = predictor.predict(vec![input.clone()])?.remove(0);
+    let size = (input.width, input.height);
+    let depth = resize_nearest(&pred.depth, size, (w, h));
+    let conf = resize_nearest(&pred.confidence, size, (w, h));
+    let name = &frame.id;
+    let o = FrameOutput {
+        depth_png: out.join(format!("{name}_depth.png")),
+        depth_exr: out.join(format!("{name}_depth.exr")),
+        confidence: out.join(format!("{name}_confidence.png")),
+        ply: out.join(format!("{name}.ply")),
+        panel: out.join(format!("{name}_panel.png")),
+        points: 0,
+    };
+    write_depth_png(&o.depth_png, &depth, w, h)?;
+    write_depth_exr(&o.depth_exr, &depth, w, h)?;
+    let conf8: Vec<u8> = conf.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let img = image::GrayImage::from_raw(w as u32, h as u32, conf8).expect("w·h values");
+    write_atomic(&o.confidence, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))?;
+    let points = write_ply(&o.ply, &depth, &frame)?;
+    write_panel(&o.panel, &frame, &depth, &conf)?;
+    Ok(FrameOutput { points, ..o })
+}
+
+/// 16-bit PNG in millimetres; depth beyond 65.535 m is clamped, missing depth is 0.
+pub fn write_depth_png(path: &Path, depth: &[f32], w: usize, h: usize) -> Result<(), DataError> {
+    let mm: Vec<u16> = depth
+        .iter()
+        .map(|&z| if z.is_finite() && z > 0.0 { (z * 1000.0).round().min(65535.0) as u16 } else { 0 })
+        .collect();
+    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w as u32, h as u32, mm).expect("w·h values");
+    write_atomic(path, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))
+}
+
+/// One-channel (`Z`) 32-bit float EXR in metres.
+pub fn write_depth_exr(path: &Path, depth: &[f32], w: usize, h: usize) -> Result<(), DataError> {
+    use exr::prelude::*;
+    let pixels =
+        SpecificChannels::build().with_channel("Z").with_pixel_fn(|p: Vec2<usize>| (depth[p.y() * w + p.x()],));
+    let image = Image::from_channels((w, h), pixels);
+    write_atomic(path, |wr| {
+        let mut buf = std::io::Cursor::new(Vec::new());
+        image.write().to_buffered(&mut buf).map_err(std::io::Error::other)?;
+        wr.write_all(buf.get_ref())
+    })
+}
+
+/// Binary little-endian PLY of the valid completed pixels: `x y z` (float, metres, camera
+/// frame) and `red green blue` (uchar). Returns the number of points.
+pub fn write_ply(path: &Path, depth: &[f32], frame: &Sample) -> Result<usize, TrainError> {
+    let cloud = geom::back_project_depth(depth, frame.width, frame.height, &frame.intrinsics, None)?;
+    write_atomic(path, |w| {
+        write!(
+            w,
+            "ply\nformat binary_little_endian 1.0\ncomment GAA-TSO completed depth, camera frame, metres\n\
+             element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
+             property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
+            cloud.len()
+        )?;
+        for (p, &px) in cloud.points.iter().zip(&cloud.pixels) {
+            for c in p {
+                w.write_all(&c.to_le_bytes())?;
+            }
+            let i = px as usize * 3;
+            let rgb: [u8; 3] = std::array::from_fn(|c| (frame.rgb[i + c].clamp(0.0, 1.0) * 255.0).round() as u8);
+            w.write_all(&rgb)?;
+        }
+        Ok(())
+    })?;
+    Ok(cloud.len())
+}
+
+const BAR_H: i64 = 14;
+const GAP: i64 = 4;
+
+/// RGB | raw | completed | confidence, with a depth colour bar (metres) under the two depth
+/// tiles and a 0..1 bar under the confidence.
+fn write_panel(path: &Path, frame: &Sample, depth: &[f32], conf: &[f32]) -> Result<(), DataError> {
+    let (w, h) = (frame.width, frame.height);
+    let (lo, hi) = depth_range(depth);
+    let tiles = [
+        Tile::rgb(&frame.rgb, w, h),
+        Tile::depth(&frame.raw_depth, w, h, lo, hi),
+        Tile::depth(depth, w, h, lo, hi),
+        Tile::scalar(conf, w, h),
+    ];
+    let (wi, hi_px) = (w as i64, h as i64);
+    let total_w = 4 * wi + 3 * GAP;
+    let mut c = Canvas::new(total_w as u32, (hi_px + GAP + BAR_H + 12 + 4) as u32, image::Rgb([255, 255, 255]));
+    for (t, tile) in tiles.iter().enumerate() {
+        let x0 = t as i64 * (wi + GAP);
+        for (i, p) in tile.pixels.iter().enumerate() {
+            c.put(x0 + (i % w) as i64, (i / w) as i64, image::Rgb(*p));
+        }
+    }
+    let y0 = hi_px + GAP;
+    let bar = |c: &mut Canvas, x0: i64, width: i64, lo_text: &str, hi_text: &str| {
+        for x in 0..width {
+            c.fill(x0 + x, y0, 1, BAR_H, image::Rgb(ramp(x as f32 / (width - 1).max(1) as f32)));
+        }
+        c.text(x0, y0 + BAR_H + 2, lo_text, BLACK);
+        c.text(x0 + width - Canvas::text_width(hi_text), y0 + BAR_H + 2, hi_text, BLACK);
+    };
+    bar(&mut c, wi + GAP, 2 * wi + GAP, &format!("{} m", label(lo as f64)), &format!("{} m", label(hi as f64)));
+    bar(&mut c, 3 * (wi + GAP), wi, "0", "1");
+    write_atomic(path, |wr| c.img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn intrinsics_argument_forms() {
+        let k: IntrinsicsArg = "600, 600, 319.5, 239.5".parse().unwrap();
+        assert_eq!(k, IntrinsicsArg::Values(Intrinsics { fx: 600.0, fy: 600.0, cx: 319.5, cy: 239.5 }));
+        assert!("600,x,1,2".parse::<IntrinsicsArg>().unwrap_err().contains("--intrinsics"));
+        let dir = tempfile::tempdir().unwrap();
+        let j = dir.path().join("k.json");
+        std::fs::write(&j, r#"{"fx": 100, "fy": 110, "cx": 31.5, "cy": 23.5}"#).unwrap();
+        let k = IntrinsicsArg::File(j.clone()).resolve(64, 48).unwrap();
+        assert_eq!((k.fx, k.fy, k.cx, k.cy), (100.0, 110.0, 31.5, 23.5));
+        std::fs::write(&j, r#"{"fx": 100, "fy": 110, "cx": 31.5}"#).unwrap();
+        let e = IntrinsicsArg::File(j.clone()).resolve(64, 48).unwrap_err().to_string();
+        assert!(e.contains("k.json") && e.contains("cy"), "{e}");
+        let e = IntrinsicsArg::File(dir.path().join("k.txt")).resolve(64, 48).unwrap_err().to_string();
+        assert!(e.contains(".yaml"), "{e}");
+    }
+
+    #[test]
+    fn depth_files_round_trip_through_the_readers() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (5, 3);
+        let depth: Vec<f32> = (0..w * h).map(|i| if i == 4 { 0.0 } else { 0.5 + i as f32 * 0.0101 }).collect();
+        let png = dir.path().join("d.png");
+        write_depth_png(&png, &depth, w, h).unwrap();
+        let back = read_png_depth(&png, 1e-3).unwrap();
+        for (a, b) in back.data.iter().zip(&depth) {
+            assert!((a - b).abs() <= 0.0005 + 1e-6, "{a} vs {b}");
+        }
+        let exr = dir.path().join("d.exr");
+        write_depth_exr(&exr, &depth, w, h).unwrap();
+        assert_eq!(read_exr_depth(&exr).unwrap().data, depth);
+    }
+
+    #[test]
+    fn ply_header_counts_the_valid_pixels() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (4, 2);
+        let mut depth = vec![1.0f32; w * h];
+        depth[3] = 0.0;
+        depth[5] = f32::NAN;
+        let rgb = vec![0.5f32; w * h * 3];
+        let k = Intrinsics { fx: 2.0, fy: 2.0, cx: 1.5, cy: 0.5 };
+        let s = Sample::from_rgb_raster(
+            "f".into(),
+            data::decode::Raster { width: w, height: h, data: rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect() },
+            depth.clone(),
+            vec![0.0; w * h],
+            vec![false; w * h],
+            k,
+        )
+        .unwrap();
+        let p = dir.path().join("c.ply");
+        assert_eq!(write_ply(&p, &depth, &s).unwrap(), 6);
+        let bytes = std::fs::read(&p).unwrap();
+        let end = bytes.windows(11).position(|x| x == b"end_header\n").unwrap() + 11;
+        assert!(String::from_utf8_lossy(&bytes[..end]).contains("element vertex 6\n"));
+        assert_eq!(bytes.len() - end, 6 * (3 * 4 + 3));
+        let x0 = f32::from_le_bytes(bytes[end..end + 4].try_into().unwrap());
+        assert_eq!(x0, (0.0 - 1.5) / 2.0);
+    }
+}

@@ -1,0 +1,81 @@
+//! A trained model applied to samples: completed depth and confidence, in batches, without
+//! autodiff and with PMP-Net's noise off. Used by validation, `gaa-eval --checkpoint` and
+//! `gaa-infer`.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use data::{DepthBatcher, Sample};
+use model::GaaTso;
+
+use crate::checkpoint;
+use crate::config::RunConfig;
+use crate::error::TrainError;
+
+/// One sample's outputs at the sample's size, row-major.
+#[derive(Clone, Debug)]
+pub struct Prediction {
+    /// Metres.
+    pub depth: Vec<f32>,
+    /// 0..1.
+    pub confidence: Vec<f32>,
+}
+
+pub struct Predictor {
+    model: GaaTso,
+    device: Device,
+    batcher: DepthBatcher,
+}
+
+fn host(t: Tensor<4>) -> Result<Vec<f32>, TrainError> {
+    t.try_to_vec_as::<f32>().map_err(|e| TrainError::Config(format!("reading the prediction back: {e}")))
+}
+
+impl Predictor {
+    /// `model` on `device` (a device without autodiff; [`Module::valid`] of a training model
+    /// gives one). `seed` fixes the point sampling.
+    pub fn new(model: GaaTso, device: Device, num_points: usize, seed: u64) -> Self {
+        Self { model, device, batcher: DepthBatcher { num_points, seed } }
+    }
+
+    /// The model of a checkpoint (a checkpoint folder or a run folder, see
+    /// [`checkpoint::resolve`]), with the config it was trained with.
+    pub fn from_checkpoint(path: &Path, device: Device) -> Result<(Self, RunConfig, PathBuf), TrainError> {
+        let dir = checkpoint::resolve(path)?;
+        let cfg = checkpoint::load_config(&dir)?;
+        let model = checkpoint::load_model(&dir, cfg.model.init(&device))?;
+        let p = Self::new(model, device, cfg.train.num_points, cfg.train.seed);
+        Ok((p, cfg, dir))
+    }
+
+    /// Samples of one size (the dataset's preprocessing guarantees it).
+    pub fn predict(&self, samples: Vec<Sample>) -> Result<Vec<Prediction>, TrainError> {
+        if samples.is_empty() {
+            return Ok(Vec::new());
+        }
+        let b = samples.len();
+        let batch = self.batcher.build(samples, &self.device);
+        let out = self.model.forward(batch.rgb, batch.raw_depth, batch.points, &batch.cameras, false);
+        let [_, _, h, w] = out.image.depth().dims();
+        let depth = host(out.image.depth())?;
+        let conf = host(out.image.confidence())?;
+        Ok((0..b)
+            .map(|i| Prediction {
+                depth: depth[i * h * w..(i + 1) * h * w].to_vec(),
+                confidence: conf[i * h * w..(i + 1) * h * w].to_vec(),
+            })
+            .collect())
+    }
+
+    pub fn model(&self) -> &GaaTso {
+        &self.model
+    }
+
+    /// A predictor from a training model (autodiff device) for validation.
+    pub fn from_training(model: &GaaTso, num_points: usize, seed: u64) -> Self {
+        let valid = model.valid();
+        let device = valid.devices().into_iter().next().unwrap_or_else(Device::flex);
+        Self::new(valid, device, num_points, seed)
+    }
+}

@@ -1,0 +1,159 @@
+//! One training step's gradients, on one device or data-parallel over several.
+//!
+//! With several devices the batch is split into near-equal shares, one per device; each device
+//! forks the model (Burn's `Module::fork` gives it its own autodiff graph), runs forward and
+//! backward on its share in its own thread, and moves its gradients to the main device. The
+//! gradients are handed to [`ModuleOptimizer::step_multi`](burn::optim::ModuleOptimizer::step_multi)
+//! as one [`MultiGradientsParams`], which sums them — the mechanism behind burn-train's
+//! `MultiDevice` strategy with the optimiser on the main device. Each share's loss is weighted
+//! by its fraction of the batch. The losses are means over valid pixels, so the result equals
+//! the one-device gradient when the shares hold equal numbers of valid pixels (tested), and
+//! otherwise weighs pixels per share, as PyTorch's `DataParallel` does; batch norm normalises
+//! each share with its own statistics, also as `DataParallel` does.
+
+use burn::module::Module;
+use burn::optim::{GradientsParams, MultiGradientsParams};
+use burn::tensor::{Device, Tensor};
+use data::seed::mix;
+use data::{DepthBatcher, Sample};
+use model::GaaTso;
+use model::loss::ImageLossConfig;
+
+use crate::error::TrainError;
+
+/// Batch means of the loss terms.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepLosses {
+    pub total: f64,
+    pub image: f64,
+    pub point: f64,
+}
+
+impl StepLosses {
+    pub fn is_finite(&self) -> bool {
+        self.total.is_finite() && self.image.is_finite() && self.point.is_finite()
+    }
+}
+
+/// What a step needs besides the model and the samples.
+pub struct StepContext<'a> {
+    pub loss: &'a ImageLossConfig,
+    pub lambda: f32,
+    /// 1-based (the loss's scale schedule counts epochs from 1).
+    pub epoch: usize,
+    pub batcher: &'a DepthBatcher,
+    /// Seeds PMP-Net's noise on each device for this step.
+    pub seed: u64,
+}
+
+pub(crate) fn scalar(t: Tensor<1>) -> f64 {
+    t.into_scalar::<f32>() as f64
+}
+
+/// Forward and backward of one share on `device`; gradients end up on `main`.
+fn share_gradients(
+    model: GaaTso,
+    samples: Vec<Sample>,
+    device: &Device,
+    main: &Device,
+    weight: f64,
+    ctx: &StepContext,
+    index: u64,
+) -> Result<(GradientsParams, StepLosses), TrainError> {
+    device.seed(mix(&[ctx.seed, index]));
+    let batch = ctx.batcher.build(samples, device);
+    let gt_valid: Vec<bool> = batch
+        .gt_points_valid
+        .try_to_vec_as::<f32>()
+        .map_err(|e| TrainError::Config(e.to_string()))?
+        .iter()
+        .map(|&v| v > 0.5)
+        .collect();
+    let out = model.forward(batch.rgb, batch.raw_depth, batch.points, &batch.cameras, true);
+    let l = model::full_loss(
+        ctx.loss,
+        ctx.lambda,
+        &out,
+        batch.gt_depth,
+        batch.mask,
+        batch.gt_points,
+        &gt_valid,
+        ctx.epoch,
+    )?;
+    let losses = StepLosses {
+        total: scalar(l.total.clone()) * weight,
+        image: scalar(l.image.total.clone()) * weight,
+        point: l.point.as_ref().map_or(0.0, |p| scalar(p.total.clone())) * weight,
+    };
+    let grads = GradientsParams::from_grads((l.total * weight as f32).backward(), &model);
+    let grads = if device == main { grads } else { grads.to_device(main, &model) };
+    Ok((grads, losses))
+}
+
+/// Splits `n` items into `parts` near-equal consecutive shares (the first ones one larger).
+pub fn shares(n: usize, parts: usize) -> Vec<usize> {
+    let parts = parts.max(1);
+    (0..parts).map(|i| n / parts + usize::from(i < n % parts)).collect()
+}
+
+/// The gradients of the batch's mean loss over `devices` (autodiff devices; the first is the
+/// main one, where `model` lives and the gradients are gathered).
+pub fn gradients(
+    model: &GaaTso,
+    samples: Vec<Sample>,
+    devices: &[Device],
+    ctx: &StepContext,
+) -> Result<(MultiGradientsParams, StepLosses), TrainError> {
+    let main = &devices[0];
+    let n = samples.len();
+    if devices.len() == 1 {
+        let (g, l) = share_gradients(model.clone(), samples, main, main, 1.0, ctx, 0)?;
+        return Ok((MultiGradientsParams { grads: vec![(g, main.clone())] }, l));
+    }
+    let mut rest = samples;
+    let mut work = Vec::new();
+    for (i, (device, size)) in devices.iter().zip(shares(n, devices.len())).enumerate() {
+        let tail = rest.split_off(size.min(rest.len()));
+        let share = std::mem::replace(&mut rest, tail);
+        if !share.is_empty() {
+            let m = if device == main { model.clone() } else { model.clone().fork(device) };
+            work.push((i as u64, device, share, m));
+        }
+    }
+    let results: Vec<Result<(GradientsParams, StepLosses), TrainError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = work
+            .into_iter()
+            .map(|(i, device, share, m)| {
+                let weight = share.len() as f64 / n as f64;
+                scope.spawn(move || share_gradients(m, share, device, main, weight, ctx, i))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(TrainError::Config("a device worker panicked".into()))))
+            .collect()
+    });
+    let mut grads = Vec::new();
+    let mut total = StepLosses::default();
+    for r in results {
+        let (g, l) = r?;
+        grads.push((g, main.clone()));
+        total.total += l.total;
+        total.image += l.image;
+        total.point += l.point;
+    }
+    Ok((MultiGradientsParams { grads }, total))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shares_cover_the_batch() {
+        assert_eq!(shares(16, 2), vec![8, 8]);
+        assert_eq!(shares(5, 2), vec![3, 2]);
+        assert_eq!(shares(1, 3), vec![1, 0, 0]);
+        assert_eq!(shares(7, 1), vec![7]);
+    }
+}

@@ -1,0 +1,341 @@
+//! The training loop behind `gaa-train` (SPEC §5): Adam with the paper's multi-step schedule,
+//! validation after each epoch, `metrics.csv` and `loss_curve.png`, checkpoints after each
+//! epoch (last and best kept) and on interruption, `--resume` from the last one.
+//!
+//! Run folder:
+//! ```text
+//! RUN/config.toml       the resolved config (every default written out)
+//! RUN/metrics.csv       one row per epoch
+//! RUN/loss_curve.png    training loss and validation RMSE per epoch
+//! RUN/checkpoints/      see crate::checkpoint
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use burn::optim::AdamConfig;
+use burn::optim::lr_scheduler::LrScheduler;
+use burn::tensor::Device;
+use data::atomic::write_bytes_atomic;
+use data::seed::mix;
+use data::{DepthBatcher, DepthDataset, SampleSource, open_all};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use crate::checkpoint::{self, Best, Checkpoints, RunningLoss, Snapshot, TrainState};
+use crate::config::RunConfig;
+use crate::device::DeviceSpec;
+use crate::error::TrainError;
+use crate::eval::{EvalOptions, PredictionSource, evaluate_split};
+use crate::history::{EpochRecord, ValRecord, write_csv, write_curve};
+use crate::loader::{EpochBatches, LoaderOptions, batches_per_epoch};
+use crate::predict::Predictor;
+use crate::schedule::MultiStepLr;
+use crate::step::{StepContext, gradients};
+
+/// How `gaa-train` runs (everything that is not the config).
+pub struct TrainOptions {
+    /// The run folder.
+    pub out: PathBuf,
+    /// One device, or several for data-parallel training (the first is the main one).
+    pub devices: Vec<DeviceSpec>,
+    /// Continue from the run's last checkpoint.
+    pub resume: bool,
+    /// Progress bars on stderr (hidden anyway when stderr is not a terminal).
+    pub progress: bool,
+    /// Set by the Ctrl-C handler: the loop saves a checkpoint after the current step and stops.
+    pub interrupt: Arc<AtomicBool>,
+    /// Stop as on Ctrl-C after this many steps of this invocation (tests of the interrupted path).
+    pub stop_after_steps: Option<u64>,
+}
+
+impl TrainOptions {
+    pub fn new(out: PathBuf, devices: Vec<DeviceSpec>) -> Self {
+        Self {
+            out,
+            devices,
+            resume: false,
+            progress: true,
+            interrupt: Arc::new(AtomicBool::new(false)),
+            stop_after_steps: None,
+        }
+    }
+}
+
+/// What a finished run left.
+#[derive(Debug)]
+pub struct TrainSummary {
+    pub last: PathBuf,
+    pub best: Option<PathBuf>,
+    pub history: Vec<EpochRecord>,
+}
+
+fn config_error(msg: impl Into<String>) -> TrainError {
+    TrainError::Config(msg.into())
+}
+
+/// The config to use for `--resume`: the run's saved one; a config given on the command line
+/// must match it except for `train.epochs` (which may grow to extend a finished run).
+pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, TrainError> {
+    let saved_path = run.join(checkpoint::CONFIG_FILE);
+    let saved = RunConfig::load(&saved_path).map_err(TrainError::Config)?;
+    let Some(given) = given else { return Ok(saved) };
+    let mut cmp = given.clone();
+    cmp.train.epochs = saved.train.epochs;
+    if cmp != saved {
+        let section = if cmp.data != saved.data {
+            "data"
+        } else if cmp.model != saved.model {
+            "model"
+        } else {
+            "train"
+        };
+        return Err(config_error(format!(
+            "--resume: the config's [{section}] differs from the run's {} (only train.epochs may change)",
+            saved_path.display()
+        )));
+    }
+    Ok(given)
+}
+
+fn bar_style(template: &str) -> ProgressStyle {
+    ProgressStyle::with_template(template).expect("static template").progress_chars("=> ")
+}
+
+/// Trains `cfg` into `opts.out`.
+pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
+    cfg.validate().map_err(TrainError::Config)?;
+    let tc = &cfg.train;
+    let cks = Checkpoints::new(&opts.out);
+    let resume_from = if opts.resume {
+        Some(cks.last()?.ok_or_else(|| {
+            config_error(format!("--resume: {} has no checkpoint to resume from", opts.out.display()))
+        })?)
+    } else {
+        if cks.last()?.is_some() {
+            return Err(config_error(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another --out",
+                opts.out.display()
+            )));
+        }
+        None
+    };
+    let config_toml = cfg.to_toml();
+    write_bytes_atomic(&opts.out.join(checkpoint::CONFIG_FILE), config_toml.as_bytes())?;
+
+    // Devices: the first is the main one (model, optimiser, validation).
+    if opts.devices.is_empty() {
+        return Err(crate::DeviceError::Empty.into());
+    }
+    let plain: Vec<Device> = opts.devices.iter().map(DeviceSpec::device).collect::<Result<_, _>>()?;
+    let devices: Vec<Device> = plain.iter().map(|d| d.clone().autodiff()).collect();
+
+    // Data.
+    if cfg.data.train.is_empty() {
+        return Err(data::DataError::config("data.train", "no training dataset in the config").into());
+    }
+    let train_source: Arc<dyn SampleSource> = Arc::from(open_all(&cfg.data.train)?);
+    let train_set = Arc::new(
+        DepthDataset::new(train_source.clone(), cfg.data.preprocess.clone())?
+            .with_augmentation(cfg.data.augment.clone(), tc.seed)?
+            .with_on_unreadable(cfg.data.on_unreadable),
+    );
+    let val_sources: Vec<Arc<dyn SampleSource>> =
+        cfg.data.validation().iter().map(|s| s.open().map(Arc::from)).collect::<Result<_, data::DataError>>()?;
+    let n = train_source.len();
+    let steps_per_epoch = batches_per_epoch(n, tc.batch_size);
+
+    // Model, optimiser, schedule, state.
+    let mut model = cfg.model.init(&devices[0]);
+    let mut optim =
+        AdamConfig::new().with_beta_1(tc.adam_beta1).with_beta_2(tc.adam_beta2).with_epsilon(tc.adam_epsilon).init();
+    let mut scheduler = MultiStepLr::new(tc.lr, tc.lr_gamma, &tc.lr_milestones, steps_per_epoch);
+    let mut state = TrainState::new(tc.seed);
+    if let Some(dir) = &resume_from {
+        state = checkpoint::load_state(dir)?;
+        if state.seed != tc.seed {
+            return Err(config_error("--resume: train.seed differs from the checkpoint's"));
+        }
+        model = checkpoint::load_model(dir, model)?;
+        optim = checkpoint::load_optim(dir, optim)?;
+        checkpoint::load_scheduler(dir, &mut scheduler)?;
+    }
+    let last_name = |dir: &Option<PathBuf>| {
+        dir.as_ref().map_or("none (no epoch finished)".to_string(), |d| d.display().to_string())
+    };
+    let mut last_saved = resume_from.clone();
+    let mut best_saved = cks.best()?;
+
+    let multi = MultiProgress::with_draw_target(if opts.progress {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    });
+    let epoch_bar = multi.add(ProgressBar::new(tc.epochs as u64));
+    epoch_bar.set_style(bar_style("epoch {pos}/{len} [{bar:24}] {elapsed_precise} (eta {eta}) {msg}"));
+    epoch_bar.set_position(state.epoch as u64);
+    let batch_bar = multi.add(ProgressBar::new(steps_per_epoch as u64));
+    batch_bar.set_style(bar_style("batch {pos}/{len} [{bar:24}] {msg}"));
+    let report = |line: String| {
+        if opts.progress {
+            let _ = multi.println(&line);
+        } else {
+            println!("{line}");
+        }
+    };
+    if resume_from.is_some() {
+        report(format!(
+            "resuming {} at epoch {}, batch {} (step {})",
+            opts.out.display(),
+            state.epoch + 1,
+            state.batch,
+            state.step
+        ));
+    }
+    let batcher = DepthBatcher { num_points: tc.num_points, seed: tc.seed };
+    let loader = LoaderOptions {
+        batch_size: tc.batch_size,
+        workers: cfg.data.num_workers,
+        prefetch: tc.prefetch_batches,
+        seed: tc.seed,
+    };
+    let mut steps_this_run = 0u64;
+
+    while state.epoch < tc.epochs {
+        let epoch = state.epoch;
+        batch_bar.set_position(state.batch as u64);
+        batch_bar.reset_eta();
+        let mut last_lr = scheduler.current();
+        let mut tick = Instant::now();
+        for (b, samples) in EpochBatches::start(train_set.clone(), epoch, state.batch, loader) {
+            let samples = samples?;
+            let count = samples.len();
+            let ctx = StepContext {
+                loss: &tc.loss.image,
+                lambda: tc.lambda,
+                epoch: epoch + 1,
+                batcher: &batcher,
+                seed: mix(&[tc.seed, 0x9015E, epoch as u64, b as u64]),
+            };
+            let (grads, losses) = gradients(&model, samples, &devices, &ctx)?;
+            if !losses.is_finite() {
+                return Err(TrainError::NonFinite {
+                    value: losses.total,
+                    epoch: epoch + 1,
+                    batch: b + 1,
+                    last: last_name(&last_saved),
+                });
+            }
+            last_lr = scheduler.step();
+            model = optim.step_multi(last_lr, model, grads);
+            let seconds = tick.elapsed().as_secs_f64();
+            tick = Instant::now();
+            let r = &mut state.running;
+            r.total += losses.total * count as f64;
+            r.image += losses.image * count as f64;
+            r.point += losses.point * count as f64;
+            r.samples += count;
+            r.batches += 1;
+            r.seconds += seconds;
+            state.batch = b + 1;
+            state.step += 1;
+            steps_this_run += 1;
+            batch_bar.set_position(state.batch as u64);
+            batch_bar.set_message(format!(
+                "loss {:.4}  lr {:.1e}  {:.2} samples/s",
+                losses.total,
+                last_lr,
+                count as f64 / seconds.max(1e-9)
+            ));
+            let stop = opts.interrupt.load(Ordering::SeqCst) || opts.stop_after_steps == Some(steps_this_run);
+            if stop {
+                let snap = Snapshot {
+                    model: &model,
+                    optim: &optim,
+                    scheduler: &scheduler,
+                    state: &state,
+                    config_toml: &config_toml,
+                };
+                let dir = cks.save(&format!("step-{:07}", state.step), &snap, false)?;
+                multi.clear().ok();
+                return Err(TrainError::Interrupted(dir));
+            }
+        }
+
+        // The epoch is done: validate, record, checkpoint.
+        let validate = (epoch + 1).is_multiple_of(tc.val_every) || epoch + 1 == tc.epochs;
+        let mut val = Vec::new();
+        if validate && !val_sources.is_empty() {
+            batch_bar.set_message("validating");
+            let predictor = Predictor::from_training(&model, tc.num_points, tc.seed);
+            let source = PredictionSource::Model(Box::new(predictor));
+            let eval = EvalOptions {
+                protocol: tc.protocol,
+                panels: 0,
+                progress: false,
+                batch_size: tc.batch_size,
+                max_images: tc.val_max_images,
+            };
+            for vs in &val_sources {
+                let r = evaluate_split(vs.clone(), &cfg.data.preprocess, &source, &eval, &opts.out)?;
+                val.push(ValRecord { split: r.split, masked: r.masked, all: r.all });
+            }
+        }
+        let r = std::mem::take(&mut state.running);
+        let mean = |x: f64| if r.samples > 0 { x / r.samples as f64 } else { 0.0 };
+        let record = EpochRecord {
+            epoch: epoch + 1,
+            lr: last_lr,
+            loss: mean(r.total),
+            image_loss: mean(r.image),
+            point_loss: mean(r.point),
+            samples: r.samples,
+            seconds: r.seconds,
+            val: val.clone(),
+        };
+        let is_best = match (val.first(), &state.best) {
+            (Some(v), Some(b)) => v.masked.rmse < b.rmse,
+            (Some(_), None) => true,
+            (None, _) => false,
+        };
+        if is_best {
+            state.best = Some(Best { epoch: epoch + 1, rmse: val[0].masked.rmse });
+        }
+        state.history.push(record.clone());
+        state.epoch = epoch + 1;
+        state.batch = 0;
+        state.running = RunningLoss::default();
+        let snap =
+            Snapshot { model: &model, optim: &optim, scheduler: &scheduler, state: &state, config_toml: &config_toml };
+        let dir = cks.save(&format!("epoch-{:04}", epoch + 1), &snap, is_best)?;
+        if is_best {
+            best_saved = Some(dir.clone());
+        }
+        last_saved = Some(dir);
+        write_csv(&opts.out.join("metrics.csv"), &state.history)?;
+        write_curve(&opts.out.join("loss_curve.png"), &state.history, tc.epochs)?;
+        let val_text = val.first().map_or(String::new(), |v| {
+            format!(
+                "  val {} RMSE {:.4} MAE {:.4} δ1.05 {:.1}%",
+                v.split, v.masked.rmse, v.masked.mae, v.masked.delta_105
+            )
+        });
+        report(format!(
+            "epoch {}/{}  loss {:.5}  lr {:.1e}  {:.2} samples/s{val_text}{}",
+            epoch + 1,
+            tc.epochs,
+            record.loss,
+            record.lr,
+            record.samples as f64 / record.seconds.max(1e-9),
+            if is_best { "  (best)" } else { "" }
+        ));
+        epoch_bar.set_position(state.epoch as u64);
+    }
+    multi.clear().ok();
+    if let Some(s) = train_set.skip_log().summary() {
+        report(format!("warning: {s}"));
+    }
+    let last = last_saved.ok_or_else(|| config_error("no epoch was trained"))?;
+    Ok(TrainSummary { last, best: best_saved, history: state.history })
+}

@@ -1,0 +1,34 @@
+//! Helpers shared by the trainer's integration tests.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::Tensor;
+
+/// Parameter values, flattened in visiting order (only the trained ones if asked).
+struct Collect(Vec<f32>, bool);
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+        let t = p.val();
+        if !self.1 || t.is_require_grad() {
+            self.0.extend(t.try_to_vec_as::<f32>().unwrap());
+        }
+    }
+}
+
+/// All parameter values of a model (the records hold random parameter ids, so two runs' files
+/// differ in bytes even when their weights are equal).
+#[allow(dead_code)] // used by some of the test files only
+pub fn params(m: &model::GaaTso) -> Vec<f32> {
+    let mut c = Collect(Vec::new(), false);
+    m.visit(&mut c);
+    c.0
+}
+
+/// The trained parameters of a model on an autodiff device (without the batch-norm running
+/// statistics, which are buffers, not gradient targets).
+#[allow(dead_code)]
+pub fn trained_params(m: &model::GaaTso) -> Vec<f32> {
+    let mut c = Collect(Vec::new(), true);
+    m.visit(&mut c);
+    c.0
+}

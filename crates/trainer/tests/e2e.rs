@@ -1,0 +1,244 @@
+//! End to end through the real binaries, on the quickstart's synthetic scenes at a tiny size:
+//! `gaa-train` then `gaa-eval` then `gaa-infer`; an interrupted run resumed to the same
+//! result as an uninterrupted one; bad configs rejected with the key named.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use data::synthetic::{SceneConfig, generate};
+
+mod common;
+use common::params;
+
+const TRAIN: &str = env!("CARGO_BIN_EXE_gaa-train");
+const EVAL: &str = env!("CARGO_BIN_EXE_gaa-eval");
+const INFER: &str = env!("CARGO_BIN_EXE_gaa-infer");
+
+/// The quickstart recipe shrunk to seconds: 64×48 scenes, a narrow MSG-CHN, 8 training scenes.
+fn tiny_config(epochs: usize) -> String {
+    format!(
+        r#"
+[data]
+preprocess = {{ width = 64, height = 48 }}
+num_workers = 2
+
+[[data.train]]
+kind = "synthetic"
+scenes = 8
+seed = 1
+scene = {{ width = 64, height = 48 }}
+
+[[data.test]]
+kind = "synthetic"
+scenes = 4
+seed = 2
+scene = {{ width = 64, height = 48 }}
+
+[model]
+image = {{ encoder = "msgchn", width = 8 }}
+
+[train]
+epochs = {epochs}
+batch_size = 4
+lr = 2e-3
+lr_milestones = [2]
+num_points = 128
+"#
+    )
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn run(bin: &str, args: &[&str]) -> Output {
+    let out = Command::new(bin).args(args).output().unwrap();
+    eprintln!("{bin} {args:?}\n{}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn ok(bin: &str, args: &[&str]) -> Output {
+    let out = run(bin, args);
+    assert!(out.status.success(), "{bin} {args:?} failed");
+    out
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn object_rmse(metrics_json: &Path) -> f64 {
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(metrics_json).unwrap()).unwrap();
+    v[0]["masked"]["rmse"].as_f64().unwrap()
+}
+
+#[test]
+fn train_eval_infer_through_the_binaries() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write(dir.path(), "tiny.toml", &tiny_config(3));
+    let run_dir = dir.path().join("run");
+    ok(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&run_dir)]);
+    for f in ["config.toml", "metrics.csv", "loss_curve.png", "checkpoints/last.json", "checkpoints/best.json"] {
+        assert!(run_dir.join(f).is_file(), "{f} missing");
+    }
+    assert!(run_dir.join("checkpoints/epoch-0003/model.bpk").is_file());
+    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "header + 3 epochs:\n{csv}");
+    // Only the last and the best checkpoints are kept.
+    let kept = std::fs::read_dir(run_dir.join("checkpoints")).unwrap().filter(|e| e.as_ref().unwrap().path().is_dir());
+    assert!(kept.count() <= 2);
+    // The saved config is the resolved one: every default written out, and it loads.
+    let saved = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(saved.contains("adam_epsilon") && saved.contains("r_max"), "{saved}");
+
+    // A run folder is not overwritten without --resume.
+    let again = run(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&run_dir)]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+
+    // gaa-eval: the trained model against the raw-depth baseline, same code, same images.
+    let ev = dir.path().join("eval");
+    let out = ok(EVAL, &["--checkpoint", s(&run_dir), "--device", "flex", "--panels", "2", "--out", s(&ev)]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("RMSE"));
+    for f in ["metrics.json", "per_image.csv", "panels/synthetic_s2/0000.png"] {
+        assert!(ev.join(f).is_file(), "{f} missing");
+    }
+    let raw = dir.path().join("raw");
+    ok(EVAL, &["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&raw)]);
+    let (model_rmse, raw_rmse) = (object_rmse(&ev.join("metrics.json")), object_rmse(&raw.join("metrics.json")));
+    assert!(model_rmse < raw_rmse, "trained {model_rmse} vs raw {raw_rmse}");
+
+    // gaa-infer, folder mode: frames written as a robot would record them.
+    let (rgb_dir, depth_dir) = (dir.path().join("rgb"), dir.path().join("depth"));
+    std::fs::create_dir_all(&rgb_dir).unwrap();
+    std::fs::create_dir_all(&depth_dir).unwrap();
+    let scene = SceneConfig { width: 80, height: 60, ..Default::default() };
+    for i in 0..2 {
+        let f = generate(&scene, 7, i);
+        let rgb: Vec<u8> = f.rgb.iter().map(|v| (v * 255.0).round() as u8).collect();
+        image::RgbImage::from_raw(80, 60, rgb).unwrap().save(rgb_dir.join(format!("frame{i}.png"))).unwrap();
+        trainer::infer::write_depth_png(&depth_dir.join(format!("frame{i}.png")), &f.raw_depth, 80, 60).unwrap();
+    }
+    let k = scene.intrinsics();
+    let kstr = format!("{},{},{},{}", k.fx, k.fy, k.cx, k.cy);
+    let inf = dir.path().join("infer");
+    ok(
+        INFER,
+        &[
+            "--checkpoint",
+            s(&run_dir),
+            "--rgb",
+            s(&rgb_dir),
+            "--depth",
+            s(&depth_dir),
+            "--intrinsics",
+            &kstr,
+            "--device",
+            "flex",
+            "--out",
+            s(&inf),
+        ],
+    );
+    for i in 0..2 {
+        for suffix in ["_depth.png", "_depth.exr", "_confidence.png", ".ply", "_panel.png"] {
+            assert!(inf.join(format!("frame{i}{suffix}")).is_file(), "frame{i}{suffix} missing");
+        }
+    }
+    let depth = data::decode::read_png_depth(&inf.join("frame0_depth.png"), 1e-3).unwrap();
+    assert_eq!(depth.size(), (80, 60), "outputs are at the frame's resolution");
+    assert!(depth.data.iter().filter(|&&z| z > 0.0).count() > 80 * 60 / 2);
+    let ply = std::fs::read(inf.join("frame0.ply")).unwrap();
+    let header = String::from_utf8_lossy(&ply[..200.min(ply.len())]).to_string();
+    assert!(header.starts_with("ply\nformat binary_little_endian 1.0"), "{header}");
+
+    // A missing depth frame is named.
+    std::fs::remove_file(depth_dir.join("frame1.png")).unwrap();
+    let bad = run(
+        INFER,
+        &[
+            "--checkpoint",
+            s(&run_dir),
+            "--rgb",
+            s(&rgb_dir),
+            "--depth",
+            s(&depth_dir),
+            "--intrinsics",
+            &kstr,
+            "--out",
+            s(&inf),
+        ],
+    );
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("frame1.png"));
+}
+
+#[test]
+fn an_interrupted_run_resumes_to_the_uninterrupted_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write(dir.path(), "tiny.toml", &tiny_config(2));
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    ok(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&a)]);
+    // 8 scenes in batches of 4: two steps an epoch, so step 3 stops in the middle of epoch 2.
+    let stopped =
+        run(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&b), "--stop-after-steps", "3"]);
+    assert_eq!(stopped.status.code(), Some(130));
+    assert!(String::from_utf8_lossy(&stopped.stderr).contains("--resume"));
+    let last = std::fs::read_to_string(b.join("checkpoints/last.json")).unwrap();
+    assert!(last.contains("step-0000003"), "{last}");
+    ok(TRAIN, &["--resume", "--device", "flex", "--quiet", "--out", s(&b)]);
+    let weights = |run: &Path| {
+        let dir = run.join("checkpoints/epoch-0002");
+        let cfg = trainer::checkpoint::load_config(&dir).unwrap();
+        params(&trainer::checkpoint::load_model(&dir, cfg.model.init(&burn::tensor::Device::flex())).unwrap())
+    };
+    let (wa, wb) = (weights(&a), weights(&b));
+    assert_eq!(wa.len(), wb.len());
+    let differ: Vec<(usize, f32)> =
+        wa.iter().zip(&wb).enumerate().filter(|(_, (x, y))| x != y).map(|(i, (x, y))| (i, (x - y).abs())).collect();
+    assert!(
+        differ.is_empty(),
+        "the resumed run's weights differ from the uninterrupted run's at {} of {} values: first {:?}, max {:?}",
+        differ.len(),
+        wa.len(),
+        &differ[..differ.len().min(5)],
+        differ.iter().map(|d| d.1).fold(0f32, f32::max)
+    );
+    let losses = |run: &Path| -> Vec<String> {
+        let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+        csv.lines().map(|l| l.split(',').take(6).collect::<Vec<_>>().join(",")).collect()
+    };
+    assert_eq!(losses(&a), losses(&b));
+    // Resuming a finished run with more epochs extends it.
+    let cfg3 = write(dir.path(), "tiny3.toml", &tiny_config(3));
+    ok(TRAIN, &["--config", s(&cfg3), "--resume", "--device", "flex", "--quiet", "--out", s(&b)]);
+    assert!(b.join("checkpoints/epoch-0003/model.bpk").is_file());
+    // …but not with another model.
+    let other = write(dir.path(), "other.toml", &tiny_config(3).replace("width = 8", "width = 16"));
+    let e = run(TRAIN, &["--config", s(&other), "--resume", "--device", "flex", "--quiet", "--out", s(&b)]);
+    assert!(!e.status.success());
+    assert!(String::from_utf8_lossy(&e.stderr).contains("[model]"));
+}
+
+#[test]
+fn bad_configs_are_rejected_with_the_key_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        (tiny_config(2).replace("batch_size = 4", "batch_sise = 4"), "batch_sise"),
+        (tiny_config(2).replace("batch_size = 4", "batch_size = 0"), "train.batch_size"),
+        (tiny_config(2).replace("lr = 2e-3", "lr = -1.0"), "train.lr"),
+        (tiny_config(2).replace("lr_milestones = [2]", "lr_milestones = [3, 2]"), "train.lr_milestones"),
+        (tiny_config(2).replace("encoder = \"msgchn\"", "encoder = \"vgg\""), "vgg"),
+        (tiny_config(2).replace("scenes = 8", "scenes = 0"), "scenes"),
+    ];
+    for (i, (text, key)) in cases.iter().enumerate() {
+        let cfg = write(dir.path(), &format!("bad{i}.toml"), text);
+        let out = run(TRAIN, &["--config", s(&cfg), "--device", "flex", "--out", s(&dir.path().join(format!("r{i}")))]);
+        assert!(!out.status.success(), "case {i} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(key), "case {i}: `{key}` not named in: {err}");
+    }
+    let out = run(TRAIN, &["--config", "/nonexistent/x.toml"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/x.toml"));
+}

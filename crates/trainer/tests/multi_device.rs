@@ -1,0 +1,107 @@
+//! Data-parallel training over several devices, on the CPU: a flex and an ndarray device
+//! together. The split batch gives the same gradients whichever backends hold the shares, and
+//! a whole run trains through `train::train`.
+
+use burn::module::Module;
+use burn::optim::{MultiGradientsParams, SgdConfig};
+use burn::store::ModuleRecord;
+use burn::tensor::Device;
+use data::synthetic::{SceneConfig, SyntheticScenes};
+use data::{DepthBatcher, DepthDataset, PreprocessConfig, Sample, SampleSource};
+use model::GaaTsoConfig;
+use model::loss::ImageLossConfig;
+use std::sync::Arc;
+use trainer::DeviceSpec;
+use trainer::step::{StepContext, gradients};
+
+mod common;
+use common::trained_params;
+
+fn samples(n: usize) -> Vec<Sample> {
+    let scene = SceneConfig { width: 64, height: 48, ..Default::default() };
+    let source: Arc<dyn SampleSource> = Arc::new(SyntheticScenes::new(scene, n, 4));
+    let ds = DepthDataset::new(source, PreprocessConfig { width: 64, height: 48, ..Default::default() }).unwrap();
+    (0..n).map(|i| ds.sample(i).unwrap()).collect()
+}
+
+/// The image-only network with MSG-CHN's encoder: no batch norm, so a batch split over devices
+/// must give exactly the gradient of the whole batch on one device.
+fn small_model() -> GaaTsoConfig {
+    let mut cfg = GaaTsoConfig { point_branch: false, fusion_scales: vec![], ..Default::default() };
+    cfg.image.encoder = model::image::EncoderKind::Msgchn;
+    cfg.image.width = 8;
+    cfg
+}
+
+#[allow(deprecated)]
+fn one_step(devices: &[Device], start: &ModuleRecord) -> (Vec<f32>, f64) {
+    let main = &devices[0];
+    let model = small_model().init(main).load_record(start.clone());
+    let loss = ImageLossConfig::default();
+    let batcher = DepthBatcher { num_points: 128, seed: 0 };
+    let ctx = StepContext { loss: &loss, lambda: 0.01, epoch: 1, batcher: &batcher, seed: 1 };
+    // One scene four times: the losses are means over valid pixels, so shares with different
+    // pixel counts would weigh pixels differently from the whole batch.
+    let batch = vec![samples(1).remove(0); 4];
+    let (grads, l): (MultiGradientsParams, _) = gradients(&model, batch, devices, &ctx).unwrap();
+    // Plain SGD with rate 1: the weights move by exactly the merged gradient.
+    let mut optim = SgdConfig::new().init();
+    let model = optim.step_multi(1.0, model, grads);
+    (trained_params(&model), l.total)
+}
+
+#[test]
+#[allow(deprecated)]
+fn a_batch_split_over_flex_and_ndarray_gives_the_one_device_gradient() {
+    let one = [Device::flex().autodiff()];
+    let two_flex = [Device::flex().autodiff(), Device::flex().autodiff()];
+    let mixed = [Device::flex().autodiff(), Device::ndarray().autodiff()];
+    let start = small_model().init(&Device::flex()).into_record(); // the same weights for all
+    let before = trained_params(&small_model().init(&one[0]).load_record(start.clone()));
+    let (g1, l1) = one_step(&one, &start);
+    for (name, devices) in [("flex + flex", &two_flex[..]), ("flex + ndarray", &mixed[..])] {
+        let (g, l) = one_step(devices, &start);
+        assert!((l - l1).abs() < 1e-4 * l1.abs(), "{name}: loss {l} vs {l1} on one device");
+        let (mut diff, mut norm) = (0f64, 0f64);
+        for ((x, y), w) in g.iter().zip(&g1).zip(&before) {
+            diff += ((x - y) as f64).powi(2);
+            norm += ((y - w) as f64).powi(2);
+        }
+        assert!(norm > 0.0, "the step did nothing");
+        let rel = (diff / norm).sqrt();
+        assert!(rel < 1e-3, "{name}: the merged gradient differs from one device's by {rel} (relative L2)");
+    }
+}
+
+#[test]
+fn a_run_on_flex_and_ndarray_together() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = r#"
+[data]
+preprocess = { width = 64, height = 48 }
+[[data.train]]
+kind = "synthetic"
+scenes = 4
+seed = 1
+scene = { width = 64, height = 48 }
+[[data.test]]
+kind = "synthetic"
+scenes = 2
+seed = 2
+scene = { width = 64, height = 48 }
+[model]
+image = { encoder = "msgchn", width = 8 }
+[train]
+epochs = 1
+batch_size = 4
+num_points = 128
+"#;
+    let cfg = trainer::config::RunConfig::parse(text).unwrap();
+    let devices = vec![DeviceSpec::Flex, DeviceSpec::NdArray];
+    let mut opts = trainer::train::TrainOptions::new(dir.path().join("run"), devices);
+    opts.progress = false;
+    let summary = trainer::train::train(&cfg, &opts).unwrap();
+    assert_eq!(summary.history.len(), 1);
+    assert!(summary.history[0].loss.is_finite());
+    assert_eq!(summary.history[0].val.len(), 1);
+}
