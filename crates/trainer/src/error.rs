@@ -17,10 +17,10 @@ pub enum TrainError {
     Checkpoint { path: PathBuf, message: String },
     #[error("{0}")]
     Geometry(#[from] geom::GeomError),
-    #[error(
-        "non-finite loss ({value}) at epoch {epoch}, batch {batch}: training stopped; the last good checkpoint is {last}"
-    )]
-    NonFinite { value: f64, epoch: usize, batch: usize, last: String },
+    /// Training diverged: a NaN or infinite loss, or non-finite values met inside the network
+    /// (PMP-Net's moved points, say) before the loss.
+    #[error("{what} at epoch {epoch}, batch {batch}: training stopped; the last good checkpoint is {last}")]
+    NonFinite { what: String, epoch: usize, batch: usize, last: String },
     #[error("interrupted; checkpoint saved to {0} (continue with --resume)")]
     Interrupted(PathBuf),
 }

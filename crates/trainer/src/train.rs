@@ -218,14 +218,22 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
                 batcher: &batcher,
                 seed: mix(&[tc.seed, 0x9015E, epoch as u64, b as u64]),
             };
-            let (grads, losses) = gradients(&model, samples, &devices, &ctx)?;
+            let diverged = |what: String| TrainError::NonFinite {
+                what,
+                epoch: epoch + 1,
+                batch: b + 1,
+                last: last_name(&last_saved),
+            };
+            let (grads, losses) = match gradients(&model, samples, &devices, &ctx) {
+                Ok(r) => r,
+                // The neighbour searches refuse NaN coordinates: the network has diverged.
+                Err(TrainError::Geometry(e)) => {
+                    return Err(diverged(format!("non-finite values inside the network ({e})")));
+                }
+                Err(e) => return Err(e),
+            };
             if !losses.is_finite() {
-                return Err(TrainError::NonFinite {
-                    value: losses.total,
-                    epoch: epoch + 1,
-                    batch: b + 1,
-                    last: last_name(&last_saved),
-                });
+                return Err(diverged(format!("non-finite loss ({})", losses.total)));
             }
             last_lr = scheduler.step();
             model = optim.step_multi(last_lr, model, grads);

@@ -242,3 +242,15 @@ fn bad_configs_are_rejected_with_the_key_named() {
     let out = run(TRAIN, &["--config", "/nonexistent/x.toml"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/x.toml"));
 }
+
+#[test]
+fn a_non_finite_loss_stops_training_naming_the_epoch_and_batch() {
+    let dir = tempfile::tempdir().unwrap();
+    // Adam's first step moves every weight by about lr: 1e30 overflows the next forward.
+    let cfg = write(dir.path(), "blowup.toml", &tiny_config(2).replace("lr = 2e-3", "lr = 1e30"));
+    let out = run(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&dir.path().join("r"))]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("non-finite") && err.contains("epoch 1, batch 2"), "{err}");
+    assert!(err.contains("no epoch finished"), "no checkpoint was written yet: {err}");
+}
