@@ -97,7 +97,7 @@ fn id_hash(id: &str) -> u64 {
 impl DepthBatcher {
     /// The batch on `device`. Every sample must have the first one's size (the dataset's
     /// preprocessing guarantees it); a mismatch panics with both ids, as it is a programming error.
-    pub fn build(&self, items: Vec<Sample>, device: &Device) -> DepthBatch {
+    pub fn build(&self, items: &[Sample], device: &Device) -> DepthBatch {
         let b = items.len();
         assert!(b > 0, "a batch needs at least one sample");
         let (w, h, n) = (items[0].width, items[0].height, self.num_points);
@@ -161,7 +161,7 @@ impl DepthBatcher {
 
 impl Batcher<Sample, DepthBatch> for DepthBatcher {
     fn batch(&self, items: Vec<Sample>, device: &Device) -> DepthBatch {
-        self.build(items, device)
+        self.build(&items, device)
     }
 }
 
@@ -192,7 +192,7 @@ mod tests {
         let a = sample("a", vec![0.5, 0.0, 0.7, 0.0, 0.0, 0.9]);
         let z = sample("z", vec![0.0; 6]);
         let batcher = DepthBatcher { num_points: 5, seed: 3 };
-        let batch = batcher.build(vec![a.clone(), z], &device);
+        let batch = batcher.build(&[a.clone(), z], &device);
         assert_eq!(batch.rgb.dims(), [2, 3, 2, 3]);
         let rgb = batch.rgb.clone().into_data().try_to_vec_as::<f32>().unwrap();
         assert_eq!(rgb[1], a.rgb[3], "channel 0 of pixel 1");
@@ -225,8 +225,8 @@ mod tests {
         assert_ne!(c.pixels, draw(2).pixels);
         let device = Device::flex();
         let b = DepthBatcher { num_points: 50, seed: 9 };
-        let p1 = b.build(vec![s.clone()], &device).point_pixels.into_data();
-        let p2 = b.build(vec![s], &device).point_pixels.into_data();
+        let p1 = b.build(std::slice::from_ref(&s), &device).point_pixels.into_data();
+        let p2 = b.build(&[s], &device).point_pixels.into_data();
         assert_eq!(p1, p2, "same seed and id, same points, whatever the worker");
     }
 }

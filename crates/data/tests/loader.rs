@@ -127,7 +127,7 @@ fn an_all_zero_depth_map_batches_to_zero_points_and_a_flag() {
         }
     }
     let ds = DepthDataset::new(Arc::new(Empty(scenes(1))), preprocess()).unwrap();
-    let batch = DepthBatcher { num_points: 16, seed: 0 }.build(vec![ds.get(0).unwrap()], &Device::flex());
+    let batch = DepthBatcher { num_points: 16, seed: 0 }.build(&[ds.get(0).unwrap()], &Device::flex());
     assert_eq!(batch.points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![0.0]);
     assert!(batch.points.into_data().try_to_vec_as::<f32>().unwrap().iter().all(|&v| v == 0.0));
     assert_eq!(batch.gt_points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![1.0]);

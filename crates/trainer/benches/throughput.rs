@@ -50,10 +50,10 @@ fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: us
 /// Evaluation samples/s (forward without autodiff, outputs read back) over two batches.
 fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample]) -> f64 {
     let p = Predictor::new(cfg.init(device), device.clone(), 2048, 0);
-    drop(p.predict(samples.to_vec()).unwrap());
+    drop(p.predict(samples).unwrap());
     let t = Instant::now();
     for _ in 0..2 {
-        drop(p.predict(samples.to_vec()).unwrap());
+        drop(p.predict(samples).unwrap());
     }
     (2 * B) as f64 / t.elapsed().as_secs_f64()
 }

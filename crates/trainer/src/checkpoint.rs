@@ -107,10 +107,6 @@ impl Checkpoints {
         Self { root: run.join("checkpoints") }
     }
 
-    pub fn root(&self) -> &Path {
-        &self.root
-    }
-
     /// Writes checkpoint `name` and points `last` (and `best` if asked) at it.
     pub fn save(&self, name: &str, snap: &Snapshot, best: bool) -> Result<PathBuf, TrainError> {
         std::fs::create_dir_all(&self.root).map_err(|e| io(&self.root, e))?;

@@ -25,6 +25,22 @@ pub enum TrainError {
     Interrupted(PathBuf),
 }
 
+/// The exit status of a binary: 0 on success, 130 after an interruption (as a shell reports
+/// Ctrl-C), 1 on an error, which is printed.
+pub fn exit_code(result: Result<(), TrainError>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e @ TrainError::Interrupted(_)) => {
+            eprintln!("{e}");
+            std::process::ExitCode::from(130)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 impl TrainError {
     pub fn checkpoint(path: impl Into<PathBuf>, message: impl std::fmt::Display) -> Self {
         Self::Checkpoint { path: path.into(), message: message.to_string() }

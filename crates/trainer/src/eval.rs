@@ -36,7 +36,7 @@ impl PredictionSource {
         match self {
             Self::Raw => Ok(samples.iter().map(|s| s.raw_depth.clone()).collect()),
             Self::Folder(dir) => samples.iter().map(|s| Ok(load_saved(dir, s)?)).collect(),
-            Self::Model(p) => Ok(p.predict(samples.to_vec())?.into_iter().map(|p| p.depth).collect()),
+            Self::Model(p) => Ok(p.predict(samples)?.into_iter().map(|p| p.depth).collect()),
         }
     }
 }
@@ -144,21 +144,25 @@ pub fn evaluate_split(
     Ok(SplitReport { split, protocol: opts.protocol, masked, masked_images, all, all_images, images })
 }
 
-/// Evaluates every test split, prints the table, writes `metrics.json` and `per_image.csv`.
+/// Opens the test splits of a config (listing each once; samples are read while evaluating).
+pub fn open_tests(tests: &[SourceConfig]) -> Result<Vec<Arc<dyn SampleSource>>, TrainError> {
+    if tests.is_empty() {
+        return Err(DataError::config("data.test", "no test dataset in the config").into());
+    }
+    Ok(tests.iter().map(|t| t.open().map(Arc::from)).collect::<Result<_, DataError>>()?)
+}
+
+/// Evaluates every split, prints the table, writes `metrics.json` and `per_image.csv`.
 pub fn evaluate(
-    tests: &[SourceConfig],
+    sources: &[Arc<dyn SampleSource>],
     preprocess: &PreprocessConfig,
     predictions: &PredictionSource,
     opts: &EvalOptions,
     out: &Path,
 ) -> Result<Vec<SplitReport>, TrainError> {
-    if tests.is_empty() {
-        return Err(DataError::config("data.test", "no test dataset in the config").into());
-    }
     let mut reports = Vec::new();
-    for t in tests {
-        let source: Arc<dyn SampleSource> = Arc::from(t.open()?);
-        reports.push(evaluate_split(source, preprocess, predictions, opts, out)?);
+    for source in sources {
+        reports.push(evaluate_split(source.clone(), preprocess, predictions, opts, out)?);
     }
     let rows: Vec<(String, Metrics)> = reports.iter().map(|r| (r.split.clone(), r.masked)).collect();
     println!("object pixels ({:?} protocol):\n{}", opts.protocol, format_table(&rows));

@@ -17,7 +17,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use data::atomic::write_atomic;
-use data::decode::{read_exr_depth, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics};
+use data::decode::{
+    file_error as file, read_exr_depth, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics,
+};
 use data::panel::{Tile, depth_range, ramp};
 use data::preprocess::resize_nearest;
 use data::{DataError, PreprocessConfig, Sample};
@@ -82,10 +84,6 @@ impl IntrinsicsArg {
             _ => Err(file(path, "intrinsics must be fx,fy,cx,cy or a .yaml, .npy or .json file")),
         }
     }
-}
-
-fn file(path: &Path, e: impl std::fmt::Display) -> DataError {
-    DataError::File { path: path.to_path_buf(), message: e.to_string() }
 }
 
 /// One frame to complete.
@@ -171,7 +169,7 @@ pub fn complete_frame(
 ) -> Result<FrameOutput, TrainError> {
     let (w, h) = (frame.width, frame.height);
     let input = preprocess.apply(frame.clone())?;
-    let pred = predictor.predict(vec![input.clone()])?.remove(0);
+    let pred = predictor.predict(std::slice::from_ref(&input))?.remove(0);
     let size = (input.width, input.height);
     let depth = resize_nearest(&pred.depth, size, (w, h));
     let conf = resize_nearest(&pred.confidence, size, (w, h));

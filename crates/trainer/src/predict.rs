@@ -4,7 +4,6 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use data::{DepthBatcher, Sample};
 use model::GaaTso;
@@ -50,7 +49,7 @@ impl Predictor {
     }
 
     /// Samples of one size (the dataset's preprocessing guarantees it).
-    pub fn predict(&self, samples: Vec<Sample>) -> Result<Vec<Prediction>, TrainError> {
+    pub fn predict(&self, samples: &[Sample]) -> Result<Vec<Prediction>, TrainError> {
         if samples.is_empty() {
             return Ok(Vec::new());
         }
@@ -66,16 +65,5 @@ impl Predictor {
                 confidence: conf[i * h * w..(i + 1) * h * w].to_vec(),
             })
             .collect())
-    }
-
-    pub fn model(&self) -> &GaaTso {
-        &self.model
-    }
-
-    /// A predictor from a training model (autodiff device) for validation.
-    pub fn from_training(model: &GaaTso, num_points: usize, seed: u64) -> Self {
-        let valid = model.valid();
-        let device = valid.devices().into_iter().next().unwrap_or_else(Device::flex);
-        Self::new(valid, device, num_points, seed)
     }
 }

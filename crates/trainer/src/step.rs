@@ -61,7 +61,7 @@ fn share_gradients(
     index: u64,
 ) -> Result<(GradientsParams, StepLosses), TrainError> {
     device.seed(mix(&[ctx.seed, index]));
-    let batch = ctx.batcher.build(samples, device);
+    let batch = ctx.batcher.build(&samples, device);
     let gt_valid: Vec<bool> = batch
         .gt_points_valid
         .try_to_vec_as::<f32>()

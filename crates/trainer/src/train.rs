@@ -15,6 +15,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+use burn::module::Module;
 use burn::optim::AdamConfig;
 use burn::optim::lr_scheduler::LrScheduler;
 use burn::tensor::Device;
@@ -276,7 +277,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         let mut val = Vec::new();
         if validate && !val_sources.is_empty() {
             batch_bar.set_message("validating");
-            let predictor = Predictor::from_training(&model, tc.num_points, tc.seed);
+            let predictor = Predictor::new(model.valid(), plain[0].clone(), tc.num_points, tc.seed);
             let source = PredictionSource::Model(Box::new(predictor));
             let eval = EvalOptions {
                 protocol: tc.protocol,

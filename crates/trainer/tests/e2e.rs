@@ -124,23 +124,21 @@ fn train_eval_infer_through_the_binaries() {
     let k = scene.intrinsics();
     let kstr = format!("{},{},{},{}", k.fx, k.fy, k.cx, k.cy);
     let inf = dir.path().join("infer");
-    ok(
-        INFER,
-        &[
-            "--checkpoint",
-            s(&run_dir),
-            "--rgb",
-            s(&rgb_dir),
-            "--depth",
-            s(&depth_dir),
-            "--intrinsics",
-            &kstr,
-            "--device",
-            "flex",
-            "--out",
-            s(&inf),
-        ],
-    );
+    let infer_args = [
+        "--checkpoint",
+        s(&run_dir),
+        "--rgb",
+        s(&rgb_dir),
+        "--depth",
+        s(&depth_dir),
+        "--intrinsics",
+        &kstr,
+        "--device",
+        "flex",
+        "--out",
+        s(&inf),
+    ];
+    ok(INFER, &infer_args);
     for i in 0..2 {
         for suffix in ["_depth.png", "_depth.exr", "_confidence.png", ".ply", "_panel.png"] {
             assert!(inf.join(format!("frame{i}{suffix}")).is_file(), "frame{i}{suffix} missing");
@@ -155,21 +153,7 @@ fn train_eval_infer_through_the_binaries() {
 
     // A missing depth frame is named.
     std::fs::remove_file(depth_dir.join("frame1.png")).unwrap();
-    let bad = run(
-        INFER,
-        &[
-            "--checkpoint",
-            s(&run_dir),
-            "--rgb",
-            s(&rgb_dir),
-            "--depth",
-            s(&depth_dir),
-            "--intrinsics",
-            &kstr,
-            "--out",
-            s(&inf),
-        ],
-    );
+    let bad = run(INFER, &infer_args);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("frame1.png"));
 }

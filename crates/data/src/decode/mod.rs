@@ -22,7 +22,7 @@ use std::path::Path;
 use crate::error::DataError;
 
 /// A [`DataError::File`] for `path`.
-pub(crate) fn file_error(path: &Path, message: impl std::fmt::Display) -> DataError {
+pub fn file_error(path: &Path, message: impl std::fmt::Display) -> DataError {
     DataError::File { path: path.to_path_buf(), message: message.to_string() }
 }
 

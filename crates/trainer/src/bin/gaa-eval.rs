@@ -7,7 +7,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, ValueEnum};
 use trainer::config::RunConfig;
-use trainer::eval::{EvalOptions, PredictionSource, evaluate};
+use trainer::eval::{EvalOptions, PredictionSource, evaluate, open_tests};
 use trainer::metrics::Protocol;
 use trainer::predict::Predictor;
 use trainer::{DeviceSpec, TrainError};
@@ -84,21 +84,13 @@ fn run(a: Args) -> Result<(), TrainError> {
             ));
         }
     };
-    let mut tests = cfg.data.test.clone();
+    let mut tests = open_tests(&cfg.data.test)?;
     if let Some(want) = &a.split {
-        let mut kept = Vec::new();
-        let mut names = Vec::new();
-        for t in tests {
-            let name = t.open()?.name();
-            if name.contains(want.as_str()) {
-                kept.push(t);
-            }
-            names.push(name);
-        }
-        if kept.is_empty() {
+        let names: Vec<String> = tests.iter().map(|t| t.name()).collect();
+        tests.retain(|t| t.name().contains(want.as_str()));
+        if tests.is_empty() {
             return Err(TrainError::Config(format!("--split `{want}` matches none of the test splits: {names:?}")));
         }
-        tests = kept;
     }
     let protocol = match a.protocol {
         ProtocolArg::Transcg => Protocol::Transcg,
@@ -121,11 +113,5 @@ fn need_config(c: Option<RunConfig>) -> Result<RunConfig, TrainError> {
 }
 
 fn main() -> ExitCode {
-    match run(Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    trainer::error::exit_code(run(Args::parse()))
 }

@@ -61,11 +61,5 @@ fn run(a: Args) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
-    match run(Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    trainer::error::exit_code(run(Args::parse()))
 }
