@@ -82,8 +82,8 @@ pub(crate) fn enumerate(points: &[[f32; 3]]) -> impl Iterator<Item = (u32, &[f32
 
 /// A candidate list in structure-of-arrays form, so the distance loop of
 /// [`Candidates::k_smallest`] vectorises. It computes `sq_dist` with the same expression as the
-/// scalar scan and selects by packed (distance, index) keys, so its rows are bit-identical to
-/// [`k_smallest`]'s whatever the candidates' order.
+/// scalar scan and orders by (distance, index) as the packed keys do, so its rows are
+/// bit-identical to [`k_smallest`]'s whatever the candidates' order.
 #[derive(Default)]
 pub(crate) struct Candidates {
     index: Vec<u32>,
@@ -93,6 +93,13 @@ pub(crate) struct Candidates {
     d: Vec<f32>,
     /// Distance of each candidate to the centre, ascending.
     centre_dist: Vec<f32>,
+    /// The in-ball candidates of the last member scanned: squared distances and indices.
+    ball_d: Vec<f32>,
+    ball_i: Vec<u32>,
+    /// Its best keys, nearest first: `RANK_MAX + 1` places by rank,
+    keys: Vec<u64>,
+    /// or a sorted list when more than `RANK_MAX` are in the ball.
+    long: Vec<u64>,
 }
 
 impl Candidates {
@@ -115,29 +122,84 @@ impl Candidates {
             self.z.push(z);
         }
         self.d.resize(pairs.len(), 0.0);
+        self.ball_d.resize(pairs.len() + LANES, 0.0);
+        self.ball_i.resize(pairs.len() + LANES, 0);
+        self.keys.resize(RANK_MAX + 1, 0);
     }
 
-    /// As [`k_smallest`] over this list: the `k` nearest to `q` with squared distance `< r2`.
-    /// `reach` bounds the distance from the centre of any candidate that can be in the ball
+    /// As [`k_smallest`] over this list: the `k` nearest to `q` with squared distance `< r2`,
+    /// as packed keys sorted nearest first (at most `k`; empty when the ball is). `reach`
+    /// bounds the distance from the centre of any candidate that can be in the ball
     /// (`r + ‖q − centre‖`, slightly inflated; infinite for KNN), so the scan stops there.
     #[inline]
-    pub(crate) fn k_smallest(&mut self, q: &[f32; 3], k: usize, r2: f32, reach: f32, found: &mut Vec<u64>) {
+    pub(crate) fn k_smallest(&mut self, q: &[f32; 3], k: usize, r2: f32, reach: f32) -> &[u64] {
         let [qx, qy, qz] = *q;
         let cut = self.centre_dist.partition_point(|&d| d <= reach);
-        for (((d, x), y), z) in self.d[..cut].iter_mut().zip(&self.x).zip(&self.y).zip(&self.z) {
+        let d = &mut self.d[..cut];
+        for (((d, x), y), z) in d.iter_mut().zip(&self.x).zip(&self.y).zip(&self.z) {
             let (dx, dy, dz) = (qx - x, qy - y, qz - z);
             *d = dx * dx + dy * dy + dz * dz;
         }
-        // Branchless compaction of the in-ball keys: every slot is written, the cursor moves
-        // only past accepted ones (in/out is close to random, so a branch would mispredict).
-        found.clear();
-        found.resize(cut, 0);
+        // Branchless compaction of the in-ball candidates: every slot is written, the cursor
+        // moves only past accepted ones (in/out is close to random, so a branch would
+        // mispredict). The buffers are padded to whole vectors with infinite distances.
+        let (bd, bi) = (&mut self.ball_d[..cut + LANES], &mut self.ball_i[..cut + LANES]);
         let mut n = 0;
-        for (&i, &d) in self.index.iter().zip(&self.d[..cut]) {
-            found[n] = pack(i, d);
+        for (&i, &d) in self.index.iter().zip(d.iter()) {
+            bd[n] = d;
+            bi[n] = i;
             n += (d < r2) as usize;
         }
-        found.truncate(n);
-        keep_best(found, k);
+        let padded = n.next_multiple_of(LANES);
+        bd[n..padded].fill(f32::INFINITY);
+        let (bd, bi) = (&bd[..padded], &bi[..n]);
+        let m = n.min(k);
+        if n <= RANK_MAX {
+            // Each key's rank by distance alone is its place in the answer, found with
+            // compares of f32 that vectorise (the packed u64 keys do not, before AVX-512).
+            // Equal distances give equal ranks; the check below catches that, and the ranking
+            // by (distance, index) after it breaks the tie by index.
+            let (mut mask, mut hits) = (0u64, 0);
+            for (&i, &di) in bi.iter().zip(bd) {
+                let rank = bd.iter().map(|&dj| (dj < di) as u32).sum::<u32>() as usize;
+                let slot = if rank < m { rank } else { RANK_MAX };
+                self.keys[slot] = pack(i, di);
+                mask |= 1 << slot;
+                hits += (rank < m) as usize;
+            }
+            // Without ties, exactly `m` keys rank below `m`, one in each place. A tie either
+            // leaves a place empty or, at place `m − 1`, puts two keys in it.
+            let full = (1u64 << m) - 1;
+            if hits == m && mask & full == full {
+                return &self.keys[..m];
+            }
+        }
+        if n > RANK_MAX {
+            let long = &mut self.long;
+            long.clear();
+            long.extend(bi.iter().zip(bd).map(|(&i, &d)| pack(i, d)));
+            keep_best(long, k);
+            return long;
+        }
+        // A tie: rank by (distance, index), still vectorised (duplicate points, which sampling
+        // with replacement produces, make this common).
+        let bi_padded = &mut self.ball_i[..padded];
+        bi_padded[n..].fill(u32::MAX);
+        for (&i, &di) in bi_padded.iter().zip(bd).take(n) {
+            let rank = bd
+                .iter()
+                .zip(bi_padded.iter())
+                .map(|(&dj, &ij)| ((dj < di) | ((dj == di) & (ij < i))) as u32)
+                .sum::<u32>() as usize;
+            self.keys[if rank < m { rank } else { RANK_MAX }] = pack(i, di);
+        }
+        &self.keys[..m]
     }
 }
+
+/// Scans of at most this many candidates are ranked by [`Candidates::k_smallest`]'s vectorised
+/// count (one slot more takes the ranks beyond `k`); longer ones by [`keep_best`].
+const RANK_MAX: usize = 63;
+
+/// The candidate lists are padded to a multiple of this many entries.
+const LANES: usize = 8;

@@ -40,9 +40,9 @@ impl QueryLayout {
     }
 
     /// Row-major pixels of an image `width` pixels wide (e.g. the back-projected depth of one
-    /// stage): tiles of 4×4 pixels.
+    /// stage): tiles of 8×8 pixels.
     pub fn image(width: usize) -> Self {
-        Self { width: width.max(1), band_rows: 4, tile_cols: 4 }
+        Self { width: width.max(1), band_rows: 8, tile_cols: 8 }
     }
 }
 
@@ -149,10 +149,10 @@ fn tile(
             let q = &queries[j];
             let r = radius(j);
             let reach = (r + sq_dist(q, &c).sqrt()) * (1.0 + 1e-4) + 1e-6;
-            soa.k_smallest(q, kk, r * r, reach, found);
-            let fallback = if found.is_empty() { cloud.nearest(q) } else { unpack(found[0]) };
+            let best = soa.k_smallest(q, kk, r * r, reach);
+            let fallback = if best.is_empty() { cloud.nearest(q) } else { unpack(best[0]) };
             let slots = j * kk..(j + 1) * kk;
-            out.cnt[j] = fill_row(found, fallback, &mut out.idx[slots.clone()], &mut out.dist[slots]);
+            out.cnt[j] = fill_row(best, fallback, &mut out.idx[slots.clone()], &mut out.dist[slots]);
         }
     }
 }

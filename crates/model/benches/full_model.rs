@@ -3,7 +3,14 @@
 //! the forward broken down by component (encoder, hourglasses, PMP-Net, neighbour search,
 //! ACA aggregation, GCMF), and the peak heap growth of each run.
 //!
-//! `cargo bench -p model --bench full_model` (`GAA_BENCH_NDARRAY=0` skips ndarray).
+//! The training runs are measured with Burn's plain autodiff and with its balanced gradient
+//! checkpointing (`Device::autodiff().gradient_checkpointing()`, `train.gradient_checkpointing`
+//! in a config).
+//!
+//! `cargo bench -p model --bench full_model`. Environment: `GAA_BENCH_NDARRAY=0` skips ndarray;
+//! `GAA_BENCH_PARTS=forward,train,components` (the default) picks the sections, and
+//! `GAA_BENCH_PARTS=checkpointed` runs only the checkpointed GAA-TSO training step (to read the
+//! resident peak of that step alone, e.g. under `/usr/bin/time -v`).
 
 use std::time::Instant;
 
@@ -38,6 +45,8 @@ fn sync<const D: usize>(t: Tensor<D>) {
 fn main() {
     let (h, w, n) = (240, 320, 2048);
     let with_ndarray = std::env::var("GAA_BENCH_NDARRAY").map(|v| v != "0").unwrap_or(true);
+    let parts = std::env::var("GAA_BENCH_PARTS").unwrap_or_else(|_| "forward,train,components".into());
+    let part = |p: &str| parts.split(',').any(|x| x.trim() == p);
     let mut devices = vec![("flex", Device::flex())];
     if with_ndarray {
         devices.push(("ndarray", Device::ndarray()));
@@ -53,17 +62,31 @@ fn main() {
         let pts = back_project(raw.clone(), &cams).slice([0..1, 0..n, 0..3]); // a real-looking cloud
         println!("\n[{name}]");
         println!("{:<34} {:>10} {:>10}", "run", "seconds", "peak MiB");
-        for (label, cfg) in [("Baseline forward", &base_cfg), ("GAA-TSO forward", &full_cfg)] {
+        let forward_runs = if part("forward") {
+            vec![("Baseline forward", &base_cfg), ("GAA-TSO forward", &full_cfg)]
+        } else {
+            vec![]
+        };
+        for (label, cfg) in forward_runs {
             let net = cfg.init(&device);
             let (t, m) =
                 measure(|| sync(net.forward(rgb.clone(), raw.clone(), pts.clone(), &cams, false).image.depth()));
             println!("{label:<34} {t:>10.3} {m:>10.1}");
         }
         let ad = device.clone().autodiff();
-        let (rgb_a, raw_a, pts_a) =
-            (rgb.clone().to_device(&ad), raw.clone().to_device(&ad), pts.clone().to_device(&ad));
-        for (label, cfg) in [("Baseline forward+backward", &base_cfg), ("GAA-TSO forward+backward", &full_cfg)] {
-            let net = cfg.init(&ad);
+        let ck = device.clone().autodiff().gradient_checkpointing();
+        let mut train_runs = Vec::new();
+        if part("train") {
+            train_runs.push(("Baseline forward+backward", &base_cfg, &ad));
+            train_runs.push(("GAA-TSO forward+backward", &full_cfg, &ad));
+        }
+        if part("train") || part("checkpointed") {
+            train_runs.push(("GAA-TSO f+b, checkpointing", &full_cfg, &ck));
+        }
+        for (label, cfg, ad) in train_runs {
+            let (rgb_a, raw_a, pts_a) =
+                (rgb.clone().to_device(ad), raw.clone().to_device(ad), pts.clone().to_device(ad));
+            let net = cfg.init(ad);
             let (t, m) = measure(|| {
                 let out = net.forward(rgb_a.clone(), raw_a.clone(), pts_a.clone(), &cams, true);
                 let l = full_loss(
@@ -82,6 +105,9 @@ fn main() {
             println!("{label:<34} {t:>10.3} {m:>10.1}");
         }
 
+        if !part("components") {
+            continue;
+        }
         // Forward by component.
         let net = full_cfg.init(&device);
         println!("{:<34} {:>10} {:>10}", "component (forward)", "seconds", "peak MiB");

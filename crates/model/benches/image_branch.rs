@@ -3,7 +3,8 @@
 //! backend's measured GEMM throughput (a 1024³ matmul), all in one run so the figures can be
 //! read against each other.
 //!
-//! `cargo bench -p model --bench image_branch` (`GAA_BENCH_QUICK=1`: batch 1 only, 1 repeat).
+//! `cargo bench -p model --bench image_branch` (`GAA_BENCH_QUICK=1`: batch 1 only, 1 repeat;
+//! `GAA_BENCH_BACKENDS=flex` or `ndarray`: that backend only).
 
 use std::time::Instant;
 
@@ -53,7 +54,10 @@ fn main() {
         "{:<8} {:<9} {:>2} {:>9} {:>12} {:>11} {:>12} {:>10}",
         "backend", "encoder", "B", "params", "forward s", "peak MiB", "fwd+bwd s", "peak MiB"
     );
-    for (name, device) in [("flex", Device::flex()), ("ndarray", Device::ndarray())] {
+    let backends = std::env::var("GAA_BENCH_BACKENDS").unwrap_or_else(|_| "flex,ndarray".into());
+    let chosen = |name: &str| backends.split(',').any(|b| b.trim() == name);
+    let devices = [("flex", Device::flex()), ("ndarray", Device::ndarray())];
+    for (name, device) in devices.into_iter().filter(|(name, _)| chosen(name)) {
         let gflops = gemm_gflops(&device);
         for kind in [EncoderKind::Msgchn, EncoderKind::Resnet18] {
             let cfg = ImageBranchConfig { encoder: kind, width: 32 };

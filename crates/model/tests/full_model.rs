@@ -147,6 +147,46 @@ fn every_parameter_of_the_full_model_gets_a_gradient_on_ndarray() {
 }
 
 #[test]
+fn gradient_checkpointing_gives_the_same_gradients() {
+    // The trainer's default: Burn's balanced checkpointing recomputes element-wise results in
+    // the backward pass. Same network, same inputs, same PMP-Net noise (the device is reseeded).
+    let plain = Device::flex();
+    let (ad, ck) = (plain.clone().autodiff(), plain.clone().autodiff().gradient_checkpointing());
+    let cfg = GaaTsoConfig {
+        image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 16 },
+        ..Default::default()
+    };
+    let net = cfg.init(&ad);
+    let x = inputs(1, &plain);
+    let grads_on = |device: Device| {
+        let net = net.clone().fork(&device);
+        let x = Inputs {
+            rgb: x.rgb.clone().to_device(&device),
+            raw: x.raw.clone().to_device(&device),
+            gt: x.gt.clone().to_device(&device),
+            mask: x.mask.clone().to_device(&device),
+            points: x.points.clone().to_device(&device),
+            gt_points: x.gt_points.clone().to_device(&device),
+            cameras: x.cameras.clone(),
+        };
+        device.seed(5);
+        let grads = GradientsParams::from_grads(loss(&net, &x, &ImageLossConfig::default()).total.backward(), &net);
+        let mut v = common::GradValues { grads: &grads, values: Vec::new() };
+        net.visit(&mut v);
+        v.values
+    };
+    let a = grads_on(ad);
+    let b = grads_on(ck);
+    assert_eq!(a.len(), b.len());
+    for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(a.len(), b.len(), "parameter {i}");
+        let diff: f32 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f32>().sqrt();
+        let norm: f32 = a.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!(diff <= 1e-5 * norm.max(1e-12), "parameter {i}: |Δ| {diff} of |g| {norm}");
+    }
+}
+
+#[test]
 fn a_frame_without_valid_raw_depth_runs() {
     let device = Device::flex();
     let net = GaaTsoConfig {

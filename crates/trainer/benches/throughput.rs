@@ -2,8 +2,11 @@
 //! (`step::gradients` + Adam) and predictor, on synthetic scenes: GAA-TSO (ResNet-18, fusion at
 //! 1/4, 1/2, 1/1, 2,048 points) beside the image-only Baseline measured in the same run.
 //!
-//! `cargo bench -p trainer --bench throughput` (`GAA_BENCH_NDARRAY=0` skips ndarray;
-//! `GAA_BENCH_STEPS=N` sets the timed training steps, default 2).
+//! `cargo bench -p trainer --bench throughput`. Environment: `GAA_BENCH_BACKENDS=flex,ndarray`
+//! (the default; `GAA_BENCH_NDARRAY=0` also skips ndarray), `GAA_BENCH_STEPS=N` timed training
+//! steps (default 2), `GAA_BENCH_WARMUP=0` skips the untimed warm-up step and batch (for the slow
+//! ndarray runs; the CPU backends have no autotuning, so the first step differs only by its
+//! allocations).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -27,7 +30,7 @@ fn batch() -> Vec<Sample> {
 }
 
 /// Training samples/s over `steps` steps after a warm-up step.
-fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize) -> f64 {
+fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
     let ad = device.clone().autodiff();
     let mut model = cfg.init(&ad);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
@@ -39,7 +42,9 @@ fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: us
         let (g, _) = gradients(&model, samples.to_vec(), &devices, &ctx).unwrap();
         optim.step_multi(1e-3, model, g)
     };
-    model = run(model);
+    if warm_up {
+        model = run(model);
+    }
     let t = Instant::now();
     for _ in 0..steps {
         model = run(model);
@@ -48,9 +53,11 @@ fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: us
 }
 
 /// Evaluation samples/s (forward without autodiff, outputs read back) over two batches.
-fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample]) -> f64 {
+fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], warm_up: bool) -> f64 {
     let p = Predictor::new(cfg.init(device), device.clone(), 2048, 0);
-    drop(p.predict(samples).unwrap());
+    if warm_up {
+        drop(p.predict(samples).unwrap());
+    }
     let t = Instant::now();
     for _ in 0..2 {
         drop(p.predict(samples).unwrap());
@@ -62,23 +69,31 @@ fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample]) -> f64 {
 fn main() {
     let with_ndarray = std::env::var("GAA_BENCH_NDARRAY").map(|v| v != "0").unwrap_or(true);
     let steps: usize = std::env::var("GAA_BENCH_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
-    let mut devices = vec![("flex", Device::flex())];
-    if with_ndarray {
-        devices.push(("ndarray", Device::ndarray()));
+    let warm_up = std::env::var("GAA_BENCH_WARMUP").map(|v| v != "0").unwrap_or(true);
+    let backends = std::env::var("GAA_BENCH_BACKENDS").unwrap_or_else(|_| "flex,ndarray".into());
+    let mut devices = Vec::new();
+    for name in backends.split(',').map(str::trim) {
+        match name {
+            "flex" => devices.push(("flex", Device::flex())),
+            "ndarray" if with_ndarray => devices.push(("ndarray", Device::ndarray())),
+            "ndarray" => {}
+            other => panic!("GAA_BENCH_BACKENDS: unknown backend {other:?} (flex, ndarray)"),
+        }
     }
     let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32 };
     let full = GaaTsoConfig { image: image.clone(), ..Default::default() };
     let base = GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
     let samples = batch();
     println!(
-        "320×240, batch {B}; training: {steps} timed steps after a warm-up; evaluation: 2 batches after a warm-up"
+        "320×240, batch {B}; training: {steps} timed steps, evaluation: 2 batches, {}",
+        if warm_up { "each after a warm-up" } else { "without a warm-up" }
     );
     println!("{:<8} {:<9} {:>14} {:>14}", "backend", "model", "train samp/s", "eval samp/s");
     for (name, device) in devices {
         let mut rates = Vec::new();
         for (label, cfg) in [("Baseline", &base), ("GAA-TSO", &full)] {
-            let tr = train_rate(cfg, &device, &samples, steps);
-            let ev = eval_rate(cfg, &device, &samples);
+            let tr = train_rate(cfg, &device, &samples, steps, warm_up);
+            let ev = eval_rate(cfg, &device, &samples, warm_up);
             println!("{name:<8} {label:<9} {tr:>14.3} {ev:>14.3}");
             rates.push((tr, ev));
         }

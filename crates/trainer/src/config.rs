@@ -81,6 +81,10 @@ pub struct TrainConfig {
     pub prefetch_batches: usize,
     /// Protocol of the validation metrics.
     pub protocol: crate::metrics::Protocol,
+    /// Burn's balanced gradient checkpointing: element-wise results are recomputed in the
+    /// backward pass instead of kept. The same gradients; at 320×240, batch 1, the step peaks at
+    /// about 3.0 GiB instead of 4.0 GiB for about 5% more time.
+    pub gradient_checkpointing: bool,
     pub loss: LossConfig,
 }
 
@@ -109,6 +113,7 @@ impl Default for TrainConfig {
             val_max_images: 0,
             prefetch_batches: 2,
             protocol: crate::metrics::Protocol::Transcg,
+            gradient_checkpointing: true,
             loss: LossConfig::default(),
         }
     }

@@ -77,13 +77,15 @@ fn config_error(msg: impl Into<String>) -> TrainError {
 }
 
 /// The config to use for `--resume`: the run's saved one; a config given on the command line
-/// must match it except for `train.epochs` (which may grow to extend a finished run).
+/// must match it except for `train.epochs` (which may grow to extend a finished run) and
+/// `train.gradient_checkpointing` (which changes memory, not results).
 pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, TrainError> {
     let saved_path = run.join(checkpoint::CONFIG_FILE);
     let saved = RunConfig::load(&saved_path).map_err(TrainError::Config)?;
     let Some(given) = given else { return Ok(saved) };
     let mut cmp = given.clone();
     cmp.train.epochs = saved.train.epochs;
+    cmp.train.gradient_checkpointing = saved.train.gradient_checkpointing;
     if cmp != saved {
         let section = if cmp.data != saved.data {
             "data"
@@ -93,7 +95,7 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
             "train"
         };
         return Err(config_error(format!(
-            "--resume: the config's [{section}] differs from the run's {} (only train.epochs may change)",
+            "--resume: the config's [{section}] differs from the run's {} (only train.epochs and train.gradient_checkpointing may change)",
             saved_path.display()
         )));
     }
@@ -130,7 +132,11 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         return Err(crate::DeviceError::Empty.into());
     }
     let plain: Vec<Device> = opts.devices.iter().map(DeviceSpec::device).collect::<Result<_, _>>()?;
-    let devices: Vec<Device> = plain.iter().map(|d| d.clone().autodiff()).collect();
+    let autodiff = |d: &Device| match cfg.train.gradient_checkpointing {
+        true => d.clone().autodiff().gradient_checkpointing(),
+        false => d.clone().autodiff(),
+    };
+    let devices: Vec<Device> = plain.iter().map(autodiff).collect();
 
     // Data.
     if cfg.data.train.is_empty() {

@@ -12,6 +12,7 @@
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::module::linear;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use geom::{Intrinsics, PointIndex, QueryLayout};
 use serde::{Deserialize, Serialize};
@@ -204,8 +205,19 @@ impl Aca {
         let xpk = points_flat.clone().select(0, idx).reshape([len, k, 3]); // X_pk
         let xp = pixels_flat.clone().slice([range.start..range.end, 0..3]); // X_p
         let pe = self.pe2.forward(relu(self.pe1.forward(position_encoding(xp, xpk)))); // [len, K, w]
-        let gate = sigmoid(self.gate2.forward(relu(self.gate1.forward(Tensor::cat(vec![feats.clone(), pe], 2)))));
+        let gate = sigmoid(self.gate2.forward(relu(self.gate_hidden(feats.clone(), pe))));
         gate * feats // [len, K, w]
+    }
+
+    /// `gate1([F_pk, MLP(PI_k)])` as `F_pk·W_a + MLP(PI_k)·W_b + b`, the same linear map without
+    /// materialising the concatenation (which autodiff would keep for the backward pass: 0.3 GB
+    /// at full resolution). `feats, pe: [len, K, w]` → `[len, K, w]`.
+    fn gate_hidden(&self, feats: Tensor<3>, pe: Tensor<3>) -> Tensor<3> {
+        let w = feats.dims()[2];
+        let weight = self.gate1.weight.val(); // [2w, w] (the default row layout: input × output)
+        let out = weight.dims()[1];
+        let (wa, wb) = (weight.clone().slice([0..w, 0..out]), weight.slice([w..2 * w, 0..out]));
+        linear(feats, wa, self.gate1.bias.as_ref().map(|b| b.val())) + linear(pe, wb, None)
     }
 }
 
@@ -231,6 +243,21 @@ mod tests {
         assert_eq!(count(0.0), 10, "r = r_max = 0.1");
         assert_eq!(count(0.5), 7, "r = 0.075");
         assert_eq!(adaptive_radius(f32::NAN, 0.05, 0.1), 0.1);
+    }
+
+    #[test]
+    fn the_split_gate_layer_equals_the_layer_on_the_concatenation() {
+        let device = Device::flex();
+        let aca = AcaConfig::default().init(8, 6, &device);
+        let feats = Tensor::<3>::random([5, 4, 6], burn::tensor::Distribution::Default, &device);
+        let pe = Tensor::<3>::random([5, 4, 6], burn::tensor::Distribution::Default, &device);
+        let want = aca.gate1.forward(Tensor::cat(vec![feats.clone(), pe.clone()], 2));
+        let got = aca.gate_hidden(feats, pe);
+        assert_eq!(got.dims(), [5, 4, 6]);
+        let (got, want) = (got.into_data().try_to_vec::<f32>().unwrap(), want.into_data().try_to_vec::<f32>().unwrap());
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-5, "{g} vs {w}");
+        }
     }
 
     #[test]

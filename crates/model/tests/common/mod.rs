@@ -36,3 +36,19 @@ impl ModuleVisitor for GradCheck<'_> {
         }
     }
 }
+
+/// Collects the gradient of every trainable parameter, in visiting order (0 values when a
+/// parameter has none), to compare two backward passes of the same network.
+pub struct GradValues<'a> {
+    pub grads: &'a GradientsParams,
+    pub values: Vec<Vec<f32>>,
+}
+
+impl ModuleVisitor for GradValues<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if param.val().is_require_grad() {
+            let g = self.grads.get::<D>(param.id).map(|g| g.into_data().try_to_vec::<f32>().unwrap());
+            self.values.push(g.unwrap_or_default());
+        }
+    }
+}
