@@ -83,7 +83,7 @@ pub struct TrainConfig {
     pub protocol: crate::metrics::Protocol,
     /// Burn's balanced gradient checkpointing: element-wise results are recomputed in the
     /// backward pass instead of kept. The same gradients; at 320×240, batch 1, the step peaks at
-    /// about 3.0 GiB instead of 4.0 GiB for about 5% more time.
+    /// about 3.0 GiB of heap instead of 4.0 GiB, in about the same time.
     pub gradient_checkpointing: bool,
     pub loss: LossConfig,
 }
