@@ -149,7 +149,7 @@ fn every_parameter_of_the_full_model_gets_a_gradient_on_ndarray() {
 #[test]
 fn gradient_checkpointing_gives_the_same_gradients() {
     // The trainer's default: Burn's balanced checkpointing recomputes element-wise results in
-    // the backward pass. Same network, same inputs, same PMP-Net noise (the device is reseeded).
+    // the backward pass. Same network, same inputs.
     let plain = Device::flex();
     let (ad, ck) = (plain.clone().autodiff(), plain.clone().autodiff().gradient_checkpointing());
     let cfg = GaaTsoConfig {
@@ -169,8 +169,21 @@ fn gradient_checkpointing_gives_the_same_gradients() {
             gt_points: x.gt_points.clone().to_device(&device),
             cameras: x.cameras.clone(),
         };
-        device.seed(5);
-        let grads = GradientsParams::from_grads(loss(&net, &x, &ImageLossConfig::default()).total.backward(), &net);
+        // Without PMP-Net's training noise: the backend's generator is shared with the tests
+        // running beside this one, so reseeding would not give both passes the same noise.
+        let out = forward(&net, &x, false);
+        let l = full_loss(
+            &ImageLossConfig::default(),
+            0.01,
+            &out,
+            x.gt.clone(),
+            x.mask.clone(),
+            x.gt_points.clone(),
+            &[true],
+            1,
+        )
+        .unwrap();
+        let grads = GradientsParams::from_grads(l.total.backward(), &net);
         let mut v = common::GradValues { grads: &grads, values: Vec::new() };
         net.visit(&mut v);
         v.values
