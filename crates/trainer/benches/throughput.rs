@@ -6,7 +6,8 @@
 //! (the default; `GAA_BENCH_NDARRAY=0` also skips ndarray), `GAA_BENCH_STEPS=N` timed training
 //! steps (default 2), `GAA_BENCH_WARMUP=0` skips the untimed warm-up step and batch (for the slow
 //! ndarray runs; the CPU backends have no autotuning, so the first step differs only by its
-//! allocations).
+//! allocations), `GAA_BENCH_CHECKPOINTING=0` trains without gradient checkpointing (on by
+//! default, as `train.gradient_checkpointing` is in `gaa-train`).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -31,7 +32,11 @@ fn batch() -> Vec<Sample> {
 
 /// Training samples/s over `steps` steps after a warm-up step.
 fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
-    let ad = device.clone().autodiff();
+    let checkpointing = std::env::var("GAA_BENCH_CHECKPOINTING").map(|v| v != "0").unwrap_or(true);
+    let ad = match checkpointing {
+        true => device.clone().autodiff().gradient_checkpointing(),
+        false => device.clone().autodiff(),
+    };
     let mut model = cfg.init(&ad);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let loss = ImageLossConfig::default();
