@@ -154,32 +154,30 @@ impl Candidates {
         bd[n..padded].fill(f32::INFINITY);
         let (bd, bi) = (&bd[..padded], &bi[..n]);
         let m = n.min(k);
-        if n <= RANK_MAX {
-            // Each key's rank by distance alone is its place in the answer, found with
-            // compares of f32 that vectorise (the packed u64 keys do not, before AVX-512).
-            // Equal distances give equal ranks; the check below catches that, and the ranking
-            // by (distance, index) after it breaks the tie by index.
-            let (mut mask, mut hits) = (0u64, 0);
-            for (&i, &di) in bi.iter().zip(bd) {
-                let rank = bd.iter().map(|&dj| (dj < di) as u32).sum::<u32>() as usize;
-                let slot = if rank < m { rank } else { RANK_MAX };
-                self.keys[slot] = pack(i, di);
-                mask |= 1 << slot;
-                hits += (rank < m) as usize;
-            }
-            // Without ties, exactly `m` keys rank below `m`, one in each place. A tie either
-            // leaves a place empty or, at place `m − 1`, puts two keys in it.
-            let full = (1u64 << m) - 1;
-            if hits == m && mask & full == full {
-                return &self.keys[..m];
-            }
-        }
         if n > RANK_MAX {
             let long = &mut self.long;
             long.clear();
             long.extend(bi.iter().zip(bd).map(|(&i, &d)| pack(i, d)));
             keep_best(long, k);
             return long;
+        }
+        // Each key's rank by distance alone is its place in the answer, found with compares of
+        // f32 that vectorise (the packed u64 keys do not, before AVX-512). Equal distances give
+        // equal ranks; the check below catches that, and the ranking by (distance, index) after
+        // it breaks the tie by index.
+        let (mut mask, mut hits) = (0u64, 0);
+        for (&i, &di) in bi.iter().zip(bd) {
+            let rank = bd.iter().map(|&dj| (dj < di) as u32).sum::<u32>() as usize;
+            let slot = if rank < m { rank } else { RANK_MAX };
+            self.keys[slot] = pack(i, di);
+            mask |= 1 << slot;
+            hits += (rank < m) as usize;
+        }
+        // Without ties, exactly `m` keys rank below `m`, one in each place. A tie either leaves
+        // a place empty or, at place `m − 1`, puts two keys in it.
+        let full = (1u64 << m) - 1;
+        if hits == m && mask & full == full {
+            return &self.keys[..m];
         }
         // A tie: rank by (distance, index), still vectorised (duplicate points, which sampling
         // with replacement produces, make this common).
@@ -197,8 +195,8 @@ impl Candidates {
     }
 }
 
-/// Scans of at most this many candidates are ranked by [`Candidates::k_smallest`]'s vectorised
-/// count (one slot more takes the ranks beyond `k`); longer ones by [`keep_best`].
+/// Balls of at most this many candidates are ranked by [`Candidates::k_smallest`]'s vectorised
+/// count (one slot more takes the ranks beyond `k`); fuller ones are sorted by [`keep_best`].
 const RANK_MAX: usize = 63;
 
 /// The candidate lists are padded to a multiple of this many entries.

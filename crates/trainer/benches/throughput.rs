@@ -19,6 +19,7 @@ use data::{DepthBatcher, DepthDataset, PreprocessConfig, Sample, SampleSource};
 use model::GaaTsoConfig;
 use model::image::{EncoderKind, ImageBranchConfig};
 use model::loss::ImageLossConfig;
+use trainer::config::TrainConfig;
 use trainer::predict::Predictor;
 use trainer::step::{StepContext, gradients};
 
@@ -32,11 +33,8 @@ fn batch() -> Vec<Sample> {
 
 /// Training samples/s over `steps` steps after a warm-up step.
 fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
-    let checkpointing = std::env::var("GAA_BENCH_CHECKPOINTING").map(|v| v != "0").unwrap_or(true);
-    let ad = match checkpointing {
-        true => device.clone().autodiff().gradient_checkpointing(),
-        false => device.clone().autodiff(),
-    };
+    let gradient_checkpointing = std::env::var("GAA_BENCH_CHECKPOINTING").map(|v| v != "0").unwrap_or(true);
+    let ad = TrainConfig { gradient_checkpointing, ..Default::default() }.autodiff(device);
     let mut model = cfg.init(&ad);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let loss = ImageLossConfig::default();

@@ -120,6 +120,15 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The autodiff device a training step runs on: `device` with autodiff, and with Burn's
+    /// balanced gradient checkpointing when `gradient_checkpointing` is set.
+    pub fn autodiff(&self, device: &burn::tensor::Device) -> burn::tensor::Device {
+        match self.gradient_checkpointing {
+            true => device.clone().autodiff().gradient_checkpointing(),
+            false => device.clone().autodiff(),
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         let field = |name: &str, msg: &str| Err(format!("config field `train.{name}`: {msg}"));
         if self.epochs == 0 {

@@ -132,11 +132,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         return Err(crate::DeviceError::Empty.into());
     }
     let plain: Vec<Device> = opts.devices.iter().map(DeviceSpec::device).collect::<Result<_, _>>()?;
-    let autodiff = |d: &Device| match cfg.train.gradient_checkpointing {
-        true => d.clone().autodiff().gradient_checkpointing(),
-        false => d.clone().autodiff(),
-    };
-    let devices: Vec<Device> = plain.iter().map(autodiff).collect();
+    let devices: Vec<Device> = plain.iter().map(|d| cfg.train.autodiff(d)).collect();
 
     // Data.
     if cfg.data.train.is_empty() {

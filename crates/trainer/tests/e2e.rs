@@ -69,11 +69,6 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-fn object_rmse(metrics_json: &Path) -> f64 {
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(metrics_json).unwrap()).unwrap();
-    v[0]["masked"]["rmse"].as_f64().unwrap()
-}
-
 #[test]
 fn train_eval_infer_through_the_binaries() {
     let dir = tempfile::tempdir().unwrap();
@@ -107,7 +102,8 @@ fn train_eval_infer_through_the_binaries() {
     }
     let raw = dir.path().join("raw");
     ok(EVAL, &["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&raw)]);
-    let (model_rmse, raw_rmse) = (object_rmse(&ev.join("metrics.json")), object_rmse(&raw.join("metrics.json")));
+    let (model_rmse, raw_rmse) =
+        (common::object_rmse(&ev.join("metrics.json")), common::object_rmse(&raw.join("metrics.json")));
     assert!(model_rmse < raw_rmse, "trained {model_rmse} vs raw {raw_rmse}");
 
     // gaa-infer, folder mode: frames written as a robot would record them.

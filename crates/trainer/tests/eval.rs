@@ -7,6 +7,8 @@ use std::process::Command;
 
 use data::synthetic::{SceneConfig, WriteOptions, write_transcg};
 
+mod common;
+
 fn dataset(dir: &Path) {
     let cfg = SceneConfig { width: 64, height: 48, ..Default::default() };
     write_transcg(dir, &cfg, &WriteOptions { scenes: 5, seed: 2, preview: false, progress: false }).unwrap();
@@ -27,11 +29,6 @@ fn run(args: &[&str]) -> (bool, String, String) {
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
-fn rmse(metrics_json: &Path) -> f64 {
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(metrics_json).unwrap()).unwrap();
-    v[0]["masked"]["rmse"].as_f64().unwrap()
-}
-
 #[test]
 fn raw_baseline_and_a_prediction_folder() {
     let tmp = tempfile::tempdir().unwrap();
@@ -45,7 +42,7 @@ fn raw_baseline_and_a_prediction_folder() {
         run(&["--config", cfg, "--baseline", "raw", "--out", raw_out.to_str().unwrap(), "--panels", "2"]);
     assert!(ok, "{stderr}");
     assert!(stdout.contains("RMSE") && stdout.contains("transcg/train"), "{stdout}");
-    let raw_rmse = rmse(&raw_out.join("metrics.json"));
+    let raw_rmse = common::object_rmse(&raw_out.join("metrics.json"));
     assert!(raw_rmse > 0.005, "the raw depth is wrong on the objects: {raw_rmse}");
     let csv = std::fs::read_to_string(raw_out.join("per_image.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 4 * 2, "header + 4 images × 2 regions");
@@ -62,7 +59,7 @@ fn raw_baseline_and_a_prediction_folder() {
     let (ok, _, stderr) =
         run(&["--config", cfg, "--predictions", preds.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(ok, "{stderr}");
-    assert!(rmse(&out.join("metrics.json")) < 1e-6, "GT scored against itself");
+    assert!(common::object_rmse(&out.join("metrics.json")) < 1e-6, "GT scored against itself");
 
     // A missing prediction names the file.
     std::fs::remove_file(preds.join("transcg/scene3/0/d435.png")).unwrap();

@@ -32,3 +32,10 @@ pub fn trained_params(m: &model::GaaTso) -> Vec<f32> {
     m.visit(&mut c);
     c.0
 }
+
+/// The object-pixel RMSE of the first split in a `metrics.json` written by `gaa-eval`.
+#[allow(dead_code)] // used by some of the test files only
+pub fn object_rmse(metrics_json: &std::path::Path) -> f64 {
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(metrics_json).unwrap()).unwrap();
+    v[0]["masked"]["rmse"].as_f64().unwrap()
+}
