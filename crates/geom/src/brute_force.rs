@@ -20,8 +20,7 @@ pub fn adaptive_ball_query(points: &[[f32; 3]], queries: &[[f32; 3]], radii: &[f
     par_rows(queries.len(), k, |i, found, idx, dist| {
         let r2 = radii[i] * radii[i];
         k_smallest(enumerate(points), &queries[i], k, |d| d < r2, found);
-        let fallback = if found.is_empty() { nearest_one(points, &queries[i]) } else { unpack(found[0]) };
-        fill_row(found, fallback, idx, dist)
+        fill_row(found.iter().map(|&key| unpack(key)), || nearest_one(points, &queries[i]), idx, dist)
     })
 }
 
@@ -32,7 +31,7 @@ pub fn ball_query(points: &[[f32; 3]], queries: &[[f32; 3]], radius: f32, k: usi
 pub fn knn(points: &[[f32; 3]], queries: &[[f32; 3]], k: usize) -> Neighbourhoods {
     par_rows(queries.len(), k, |i, found, idx, dist| {
         k_smallest(enumerate(points), &queries[i], k, |_| true, found);
-        fill_row(found, unpack(found[0]), idx, dist)
+        fill_row(found.iter().map(|&key| unpack(key)), || unpack(found[0]), idx, dist)
     })
 }
 

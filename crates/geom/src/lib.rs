@@ -10,6 +10,7 @@
 pub mod backproject;
 pub mod ball_query;
 pub mod brute_force;
+mod candidates;
 pub mod chamfer;
 pub mod cloud;
 pub mod error;

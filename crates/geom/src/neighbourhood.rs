@@ -1,7 +1,5 @@
 //! Flat `[M × K]` neighbour buffers, ready to become Burn tensors (`TensorData::new(v, [m, k])`).
 
-use crate::scan::unpack;
-
 /// The result of a batched neighbour query over `M` queries with `K` slots each.
 ///
 /// Row `i` (slots `i·K .. (i+1)·K`) holds the neighbours of query `i`, nearest first. Rows with
@@ -50,18 +48,32 @@ impl Neighbourhoods {
     }
 }
 
-/// Writes one row from `found` (packed (distance, index) keys sorted nearest first, at most `K`,
-/// all true neighbours), padding with the first entry; `found` empty means "use `fallback` in
-/// every slot". Returns the count.
+/// Writes one row from `found` ((index, squared distance) pairs sorted nearest first, at most
+/// `K`, all true neighbours), padded by [`pad_row`]. Returns the count.
 #[inline]
-pub(crate) fn fill_row(found: &[u64], fallback: (u32, f32), idx: &mut [u32], dist: &mut [f32]) -> u32 {
-    let pad = found.first().map(|&key| unpack(key)).unwrap_or(fallback);
-    for (slot, (i, d)) in idx.iter_mut().zip(dist.iter_mut()).enumerate() {
-        let (fi, fd) = found.get(slot).map(|&key| unpack(key)).unwrap_or(pad);
+pub(crate) fn fill_row(
+    found: impl IntoIterator<Item = (u32, f32)>,
+    fallback: impl FnOnce() -> (u32, f32),
+    idx: &mut [u32],
+    dist: &mut [f32],
+) -> u32 {
+    let mut n = 0;
+    for ((fi, fd), (i, d)) in found.into_iter().zip(idx.iter_mut().zip(dist.iter_mut())) {
         *i = fi;
         *d = fd;
+        n += 1;
     }
-    found.len() as u32
+    pad_row(n, fallback, idx, dist)
+}
+
+/// Pads a row whose first `n` slots hold its true neighbours by repeating the first; with
+/// `n == 0`, every slot gets `fallback()`. Returns the count `n`.
+#[inline]
+pub(crate) fn pad_row(n: usize, fallback: impl FnOnce() -> (u32, f32), idx: &mut [u32], dist: &mut [f32]) -> u32 {
+    let (pi, pd) = if n > 0 { (idx[0], dist[0]) } else { fallback() };
+    idx[n..].fill(pi);
+    dist[n..].fill(pd);
+    n as u32
 }
 
 /// Runs `row(i, scratch, indices, sq_dists) -> count` for every query `i` in parallel on the

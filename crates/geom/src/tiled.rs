@@ -9,7 +9,7 @@
 //! ball empty it is truly empty. One `within(r̂ + t)` search fetches a superset; when it holds
 //! more than K points, `d_K(c)` is read off it and the set is tightened. Selection uses packed
 //! (distance, index) keys with distances computed by the same expression as the brute-force scan
-//! ([`crate::scan`]), so rows are bit-identical to [`crate::brute_force`], ties included.
+//! ([`crate::scan`], [`crate::candidates`]), so rows are bit-identical to [`crate::brute_force`], ties included.
 //!
 //! Speed. A tile across a depth edge holds far-apart surfaces and would fetch a large candidate
 //! set for every member: such groups are split in two along their widest axis until each is
@@ -20,9 +20,10 @@ use std::num::NonZeroUsize;
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 
+use crate::candidates::Candidates;
 use crate::cloud::{PointIndex, sq_dist};
-use crate::neighbourhood::{Neighbourhoods, fill_row};
-use crate::scan::{Candidates, pack, unpack};
+use crate::neighbourhood::{Neighbourhoods, pad_row};
+use crate::scan::{pack, unpack};
 
 /// How the queries are laid out, which decides how they are grouped into tiles.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -52,6 +53,7 @@ struct Scratch {
     /// Member ranges still to process (tiles split at depth edges).
     work: Vec<(usize, usize)>,
     candidates: Vec<(u32, [f32; 3])>,
+    candidate_index: Vec<u32>,
     soa: Candidates,
     found: Vec<u64>,
 }
@@ -118,7 +120,7 @@ fn tile(
     s: &mut Scratch,
     out: Rows<'_>,
 ) {
-    let Scratch { members, work, candidates, soa, found } = s;
+    let Scratch { members, work, candidates, candidate_index, soa, found } = s;
     let kk = k.get();
     work.clear();
     work.push((0, members.len()));
@@ -143,16 +145,18 @@ fn tile(
             continue;
         }
         gather(cloud, &c, spread, r_hat, scale, k, candidates, found);
-        soa.set(candidates, &c, found);
+        candidate_index.clear();
+        candidate_index.extend(candidates.iter().map(|&(i, _)| i));
+        soa.set(candidate_index, cloud.points(), &c, found);
         for &j in group.iter() {
             let j = j as usize;
             let q = &queries[j];
             let r = radius(j);
             let reach = (r + sq_dist(q, &c).sqrt()) * (1.0 + 1e-4) + 1e-6;
-            let best = soa.k_smallest(q, kk, r * r, reach);
-            let fallback = if best.is_empty() { cloud.nearest(q) } else { unpack(best[0]) };
             let slots = j * kk..(j + 1) * kk;
-            out.cnt[j] = fill_row(best, fallback, &mut out.idx[slots.clone()], &mut out.dist[slots]);
+            let (idx, dist) = (&mut out.idx[slots.clone()], &mut out.dist[slots]);
+            let n = soa.k_nearest(q, r * r, reach, idx, dist);
+            out.cnt[j] = pad_row(n, || cloud.nearest(q), idx, dist);
         }
     }
 }

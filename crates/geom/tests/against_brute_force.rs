@@ -119,6 +119,35 @@ fn duplicate_points() {
 }
 
 #[test]
+fn equal_distances_from_distinct_points() {
+    // A lattice with a power-of-two spacing: every coordinate and difference is exact, so a
+    // query on or between lattice points is at exactly the same distance from many distinct
+    // points (ties that must be broken by index, whatever order a search meets them in).
+    let h = 1.0 / 32.0;
+    let mut points = Vec::new();
+    for a in -6..=6 {
+        for b in -6..=6 {
+            for c in 0..=4 {
+                points.push([a as f32 * h, b as f32 * h, 0.5 + c as f32 * h]);
+            }
+        }
+    }
+    // Shuffle, so that index order differs from any spatial order.
+    let mut rng = StdRng::seed_from_u64(12);
+    for i in (1..points.len()).rev() {
+        points.swap(i, rng.random_range(0..=i));
+    }
+    let mut queries = points[..60].to_vec();
+    queries.extend((0..60).map(|i| {
+        let [x, y, z] = points[i];
+        [x + 0.5 * h, y, z + 0.5 * h]
+    }));
+    for k in [4, 16, 40] {
+        check_all(&format!("lattice k={k}"), &points, &queries, k, &mut rng);
+    }
+}
+
+#[test]
 fn identical_points_at_the_origin() {
     // Every zero-depth pixel of a naive back-projection lands on the origin.
     let points = vec![[0.0f32; 3]; 5000];
