@@ -16,6 +16,8 @@ use crate::scan::{keep_best, pack, unpack};
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 /// Entries per block of the vectorised loops (one AVX register of f32, two of SSE2).
 const LANES: usize = 8;
@@ -66,6 +68,9 @@ pub(crate) struct Candidates {
     slot: Vec<u32>,
     /// The answer of a ball with more than `RANK_MAX` points, as sorted keys.
     long: Vec<u64>,
+    /// The in-ball keys of the AVX-512 selection.
+    #[cfg(target_arch = "x86_64")]
+    packed: Vec<u64>,
 }
 
 impl Candidates {
@@ -112,6 +117,13 @@ impl Candidates {
     pub(crate) fn k_nearest(&mut self, q: &[f32; 3], r2: f32, reach: f32, idx: &mut [u32], dist: &mut [f32]) -> usize {
         let k = idx.len();
         let scan = self.within_reach(reach).next_multiple_of(LANES);
+        #[cfg(target_arch = "x86_64")]
+        if scan <= avx512::MAX_SCAN && std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            if let Some(m) = unsafe { avx512::k_nearest(self, q, r2, scan, idx, dist) } {
+                return m;
+            }
+        }
         let n = self.distances(q, r2, scan);
         if n == 0 {
             return 0;
