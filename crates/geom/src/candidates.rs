@@ -79,7 +79,14 @@ impl Candidates {
     pub(crate) fn set(&mut self, indices: &[u32], points: &[[f32; 3]], centre: &[f32; 3], order: &mut Vec<u64>) {
         order.clear();
         order.extend(indices.iter().map(|&i| pack(i, sq_dist(centre, &points[i as usize]))));
-        order.sort_unstable();
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU has AVX-512F.
+        let sorted = std::is_x86_feature_detected!("avx512f") && unsafe { avx512::sort_keys(order) };
+        #[cfg(not(target_arch = "x86_64"))]
+        let sorted = false;
+        if !sorted {
+            order.sort_unstable();
+        }
         let padded = indices.len().next_multiple_of(LANES);
         for v in [&mut self.x, &mut self.y, &mut self.z, &mut self.centre_sq] {
             v.clear();
@@ -116,14 +123,18 @@ impl Candidates {
     #[inline]
     pub(crate) fn k_nearest(&mut self, q: &[f32; 3], r2: f32, reach: f32, idx: &mut [u32], dist: &mut [f32]) -> usize {
         let k = idx.len();
-        let scan = self.within_reach(reach).next_multiple_of(LANES);
         #[cfg(target_arch = "x86_64")]
-        if scan <= avx512::MAX_SCAN && std::is_x86_feature_detected!("avx512f") {
+        if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F.
-            if let Some(m) = unsafe { avx512::k_nearest(self, q, r2, scan, idx, dist) } {
-                return m;
+            let scan = unsafe { avx512::within_reach(&self.centre_sq, reach * reach) }.next_multiple_of(LANES);
+            if scan <= avx512::MAX_SCAN {
+                // SAFETY: as above.
+                if let Some(m) = unsafe { avx512::k_nearest(self, q, r2, scan, idx, dist) } {
+                    return m;
+                }
             }
         }
+        let scan = self.within_reach(reach).next_multiple_of(LANES);
         let n = self.distances(q, r2, scan);
         if n == 0 {
             return 0;

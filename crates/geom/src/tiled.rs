@@ -163,14 +163,13 @@ fn tile(
 
 /// The centroid of a group of queries and the largest member distance from it.
 fn centre_and_spread(queries: &[[f32; 3]], group: &[u32]) -> ([f32; 3], f32) {
-    let n = group.len() as f64;
-    let mut centre = [0.0f64; 3];
+    let mut sum = [0.0f64; 3];
     for &j in group {
-        for (a, x) in centre.iter_mut().zip(queries[j as usize]) {
-            *a += x as f64 / n;
+        for (a, x) in sum.iter_mut().zip(queries[j as usize]) {
+            *a += x as f64;
         }
     }
-    let c = centre.map(|x| x as f32);
+    let c = sum.map(|x| (x / group.len() as f64) as f32);
     let spread = group.iter().map(|&j| sq_dist(&c, &queries[j as usize])).fold(0.0, f32::max).sqrt();
     (c, spread)
 }

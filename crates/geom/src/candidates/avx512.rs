@@ -4,11 +4,12 @@
 //! are packed together and up to 64 of them sorted in eight registers by a bitonic network.
 
 use std::arch::x86_64::{
-    __m256, __m256i, __m512i, _CMP_LT_OQ, _mm256_add_ps, _mm256_castps_si256, _mm256_cmp_ps, _mm256_loadu_ps,
-    _mm256_loadu_si256, _mm256_movemask_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_sub_ps, _mm512_cvtepu32_epi64,
-    _mm512_loadu_epi64, _mm512_mask_blend_epi64, _mm512_mask_compressstoreu_epi64, _mm512_max_epu64, _mm512_min_epu64,
-    _mm512_or_si512, _mm512_permutexvar_epi64, _mm512_set1_epi64, _mm512_setr_epi64, _mm512_slli_epi64,
-    _mm512_storeu_epi64,
+    __m256, __m256i, __m512i, _CMP_LE_OQ, _CMP_LT_OQ, _mm256_add_ps, _mm256_castps_si256, _mm256_cmp_ps,
+    _mm256_loadu_ps, _mm256_loadu_si256, _mm256_movemask_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_sub_ps,
+    _mm512_cvtepu32_epi64, _mm512_loadu_epi64, _mm512_mask_blend_epi64, _mm512_mask_cmp_ps_mask,
+    _mm512_mask_compressstoreu_epi64, _mm512_mask_loadu_epi64, _mm512_mask_storeu_epi64, _mm512_maskz_loadu_ps,
+    _mm512_max_epu64, _mm512_min_epu64, _mm512_or_si512, _mm512_permutexvar_epi64, _mm512_set1_epi64, _mm512_set1_ps,
+    _mm512_setr_epi64, _mm512_slli_epi64, _mm512_storeu_epi64,
 };
 
 use super::{Candidates, LANES};
@@ -60,6 +61,25 @@ const TAKE_MIN: [[u8; REGISTERS]; LAYERS.len()] = {
     }
     masks
 };
+
+/// How many entries of `centre_sq` (ascending, a whole number of blocks) are at most
+/// `reach2`: 16 compares to a mask register at a time, stopping at the first block past it.
+#[target_feature(enable = "avx512f")]
+pub(super) fn within_reach(centre_sq: &[f32], reach2: f32) -> usize {
+    let reach2 = _mm512_set1_ps(reach2);
+    let mut count = 0;
+    for b in centre_sq.chunks(2 * LANES) {
+        let live = ((1u32 << b.len()) - 1) as u16;
+        // SAFETY: only the lanes of `live`, which lie inside `b`, are read.
+        let v = unsafe { _mm512_maskz_loadu_ps(live, b.as_ptr()) };
+        let within = _mm512_mask_cmp_ps_mask::<_CMP_LE_OQ>(live, v, reach2);
+        count += within.count_ones() as usize;
+        if within != live {
+            break;
+        }
+    }
+    count
+}
 
 /// Loads the block at `at` of `v` (which holds it).
 #[inline]
@@ -119,13 +139,13 @@ pub(super) fn k_nearest(
         // SAFETY: `b` holds the eight u64 read.
         *key = unsafe { _mm512_loadu_epi64(b.as_ptr().cast()) };
     }
-    match n.div_ceil(LANES) {
-        1 => sort::<1>(&mut keys),
-        2 => sort::<2>(&mut keys),
-        3 | 4 => sort::<4>(&mut keys),
-        _ => sort::<8>(&mut keys),
-    }
     let m = n.min(idx.len());
+    match n.div_ceil(LANES) {
+        1 => sort::<1>(&mut keys, m),
+        2 => sort::<2>(&mut keys, m),
+        3 | 4 => sort::<4>(&mut keys, m),
+        _ => sort::<8>(&mut keys, m),
+    }
     let mut sorted = [0u64; MAX_IN_BALL];
     for (chunk, key) in sorted.chunks_exact_mut(LANES).zip(keys) {
         // SAFETY: `chunk` holds the eight u64 written.
@@ -137,17 +157,66 @@ pub(super) fn k_nearest(
     Some(m)
 }
 
+/// Sorts `keys` ascending when there are at most [`MAX_IN_BALL`] of them; returns whether it did.
+#[target_feature(enable = "avx512f")]
+pub(super) fn sort_keys(keys: &mut [u64]) -> bool {
+    let n = keys.len();
+    if n > MAX_IN_BALL {
+        return false;
+    }
+    let mut v = [_mm512_set1_epi64(-1); REGISTERS];
+    for (r, b) in keys.chunks(LANES).enumerate() {
+        let live = ((1u32 << b.len()) - 1) as u8;
+        // SAFETY: only the lanes of `live`, which lie inside `b`, are read.
+        v[r] = unsafe { _mm512_mask_loadu_epi64(v[r], live, b.as_ptr().cast()) };
+    }
+    match n.div_ceil(LANES) {
+        0 | 1 => sort::<1>(&mut v, n),
+        2 => sort::<2>(&mut v, n),
+        3 | 4 => sort::<4>(&mut v, n),
+        _ => sort::<8>(&mut v, n),
+    }
+    for (r, b) in keys.chunks_mut(LANES).enumerate() {
+        let live = ((1u32 << b.len()) - 1) as u8;
+        // SAFETY: only the lanes of `live`, which lie inside `b`, are written.
+        unsafe { _mm512_mask_storeu_epi64(b.as_mut_ptr().cast(), live, v[r]) };
+    }
+    true
+}
+
 /// Sorts the `8R` keys of the first `R` registers ascending (the bitonic network's layers with
-/// `k ≤ 8R`). Keys that are not candidates are `u64::MAX`, so they sort last.
+/// `k ≤ 8R`), or at least the `keep` smallest of them into the first `⌈keep / 8⌉` registers.
+/// Keys that are not candidates are `u64::MAX`, so they sort last.
 #[inline]
 #[target_feature(enable = "avx512f")]
-fn sort<const R: usize>(keys: &mut [__m512i; REGISTERS]) {
+fn sort<const R: usize>(keys: &mut [__m512i; REGISTERS], keep: usize) {
     // Unrolled, so that the layers' constants fold and the keys stay in registers.
     let mut v = *keys;
+    // Registers still merged in the last stage: its first layer leaves the smaller half of the
+    // keys, a bitonic sequence, in the lower half of the registers, and when `keep` fits there
+    // the upper half is dropped (and so on down).
+    let mut width = R;
     macro_rules! layers {
         ($($layer:literal)*) => {
-            $(if LAYERS[$layer].0 <= R * LANES {
-                layer::<R>(&mut v, $layer);
+            $({
+                let (k, j) = LAYERS[$layer];
+                if k < R * LANES {
+                    layer::<R>(&mut v, $layer);
+                } else if k == R * LANES {
+                    if width > 1 && j == width * LANES / 2 && keep <= j {
+                        width /= 2;
+                        for r in 0..width {
+                            v[r] = _mm512_min_epu64(v[r], v[r + width]);
+                        }
+                    } else {
+                        match width {
+                            1 => layer::<1>(&mut v, $layer),
+                            2 => layer::<2>(&mut v, $layer),
+                            4 => layer::<4>(&mut v, $layer),
+                            _ => layer::<8>(&mut v, $layer),
+                        }
+                    }
+                }
             })*
         };
     }
@@ -192,13 +261,15 @@ mod tests {
     use rand::{RngExt, SeedableRng};
 
     #[test]
-    fn the_network_sorts_8_to_64_keys() {
+    fn the_network_sorts_8_to_64_keys_or_their_smallest() {
         if !std::is_x86_feature_detected!("avx512f") {
             return;
         }
         let mut rng = StdRng::seed_from_u64(5);
         for case in 0..500 {
             let count = [8, 16, 32, 64][case % 4];
+            // The whole sort, or only the smallest half or fewer.
+            let keep = [count, count / 2, rng.random_range(1..=count)][case % 3];
             let mut v: Vec<u64> = (0..count).map(|_| rng.random_range(0..40u64) << rng.random_range(0..40)).collect();
             let mut padded = v.clone();
             padded.resize(MAX_IN_BALL, u64::MAX);
@@ -207,17 +278,23 @@ mod tests {
                 let mut keys: [__m512i; REGISTERS] =
                     std::array::from_fn(|r| _mm512_loadu_epi64(padded[r * LANES..].as_ptr().cast()));
                 match count {
-                    8 => sort::<1>(&mut keys),
-                    16 => sort::<2>(&mut keys),
-                    32 => sort::<4>(&mut keys),
-                    _ => sort::<8>(&mut keys),
+                    8 => sort::<1>(&mut keys, keep),
+                    16 => sort::<2>(&mut keys, keep),
+                    32 => sort::<4>(&mut keys, keep),
+                    _ => sort::<8>(&mut keys, keep),
                 }
                 for (r, key) in keys.iter().enumerate() {
                     _mm512_storeu_epi64(padded[r * LANES..].as_mut_ptr().cast(), *key);
                 }
             }
             v.sort_unstable();
-            assert_eq!(padded[..count], v[..], "case {case}");
+            assert_eq!(padded[..keep], v[..keep], "case {case}, keeping {keep}");
+            let mut w: Vec<u64> = v.iter().rev().copied().take(rng.random_range(0..=count)).collect();
+            let mut want = w.clone();
+            want.sort_unstable();
+            // SAFETY: the CPU has AVX-512F.
+            assert!(unsafe { sort_keys(&mut w) });
+            assert_eq!(w, want, "sort_keys, case {case}");
         }
     }
 }
