@@ -15,6 +15,7 @@
 //! set for every member: such groups are split in two along their widest axis until each is
 //! compact compared with its search radius.
 
+use std::mem::MaybeUninit;
 use std::num::NonZeroUsize;
 
 use kiddo::SquaredEuclidean;
@@ -56,6 +57,9 @@ struct Scratch {
     candidate_index: Vec<u32>,
     soa: Candidates,
     found: Vec<u64>,
+    /// One row, before it is copied to the output.
+    row_i: Vec<u32>,
+    row_d: Vec<f32>,
 }
 
 /// Runs the query for every row, bands of the layout in parallel on the current rayon pool.
@@ -71,17 +75,21 @@ pub(crate) fn tiled_query<R>(
 where
     R: Fn(usize) -> f32 + Sync,
 {
-    let kk = k.get();
+    let (kk, m) = (k.get(), queries.len());
     let band = layout.width * layout.band_rows;
-    let mut out = Neighbourhoods::zeroed(queries.len(), kk);
-    let Neighbourhoods { indices, sq_dists, counts, .. } = &mut out;
-    indices
+    // The rows are written once each, straight into uninitialised buffers: zeroing 2·M·K
+    // values first would cost a pass over memory as long as the writes themselves.
+    let mut indices: Vec<u32> = Vec::with_capacity(m * kk);
+    let mut sq_dists: Vec<f32> = Vec::with_capacity(m * kk);
+    let mut counts = vec![0u32; m];
+    indices.spare_capacity_mut()[..m * kk]
         .par_chunks_mut(band * kk)
-        .zip(sq_dists.par_chunks_mut(band * kk))
+        .zip(sq_dists.spare_capacity_mut()[..m * kk].par_chunks_mut(band * kk))
         .zip(counts.par_chunks_mut(band))
         .enumerate()
         .for_each_init(Scratch::default, |s, (b, ((idx, dist), cnt))| {
             let start = b * band;
+            let mut written = 0;
             for col0 in (0..layout.width).step_by(layout.tile_cols) {
                 s.members.clear();
                 for r in 0..layout.band_rows {
@@ -93,18 +101,28 @@ where
                     }
                 }
                 if !s.members.is_empty() {
+                    written += s.members.len();
                     let rows = Rows { idx: &mut *idx, dist: &mut *dist, cnt: &mut *cnt };
                     tile(cloud, &queries[start..], |j| radius(start + j), k, s, rows);
                 }
             }
+            // The tiles are disjoint (each (row, column) of the band is listed once), so
+            // covering the band's length means every row of it was written.
+            assert_eq!(written, cnt.len(), "the tiles of band {b} cover its rows");
         });
-    out
+    // SAFETY: every band wrote each of its rows in full (asserted above; a panic there
+    // propagates out of the parallel loop before this point).
+    unsafe {
+        indices.set_len(m * kk);
+        sq_dists.set_len(m * kk);
+    }
+    Neighbourhoods { k: kk, indices, sq_dists, counts }
 }
 
-/// The output rows of one band.
+/// The output rows of one band, not yet written.
 struct Rows<'a> {
-    idx: &'a mut [u32],
-    dist: &'a mut [f32],
+    idx: &'a mut [MaybeUninit<u32>],
+    dist: &'a mut [MaybeUninit<f32>],
     cnt: &'a mut [u32],
 }
 
@@ -120,7 +138,7 @@ fn tile(
     s: &mut Scratch,
     out: Rows<'_>,
 ) {
-    let Scratch { members, work, candidates, candidate_index, soa, found } = s;
+    let Scratch { members, work, candidates, candidate_index, soa, found, row_i, row_d } = s;
     let kk = k.get();
     work.clear();
     work.push((0, members.len()));
@@ -153,10 +171,18 @@ fn tile(
             let q = &queries[j];
             let r = radius(j);
             let reach = (r + sq_dist(q, &c).sqrt()) * (1.0 + 1e-4) + 1e-6;
+            row_i.resize(kk, 0);
+            row_d.resize(kk, 0.0);
+            let n = soa.k_nearest(q, r * r, reach, row_i, row_d);
+            out.cnt[j] = pad_row(n, || cloud.nearest(q), row_i, row_d);
             let slots = j * kk..(j + 1) * kk;
-            let (idx, dist) = (&mut out.idx[slots.clone()], &mut out.dist[slots]);
-            let n = soa.k_nearest(q, r * r, reach, idx, dist);
-            out.cnt[j] = pad_row(n, || cloud.nearest(q), idx, dist);
+            // Element by element: a row is short, and `copy_from_slice` would call `memcpy`.
+            for ((i, d), (&ri, &rd)) in
+                out.idx[slots.clone()].iter_mut().zip(&mut out.dist[slots]).zip(row_i.iter().zip(row_d.iter()))
+            {
+                i.write(ri);
+                d.write(rd);
+            }
         }
     }
 }

@@ -141,10 +141,10 @@ pub(super) fn k_nearest(
     }
     let m = n.min(idx.len());
     match n.div_ceil(LANES) {
-        1 => sort::<1>(&mut keys, m),
-        2 => sort::<2>(&mut keys, m),
-        3 | 4 => sort::<4>(&mut keys, m),
-        _ => sort::<8>(&mut keys, m),
+        1 => sort::<1, 0>(&mut keys, m),
+        2 => sort::<2, 0>(&mut keys, m),
+        3 | 4 => sort::<4, 0>(&mut keys, m),
+        _ => sort::<8, 0>(&mut keys, m),
     }
     let mut sorted = [0u64; MAX_IN_BALL];
     for (chunk, key) in sorted.chunks_exact_mut(LANES).zip(keys) {
@@ -171,10 +171,10 @@ pub(super) fn sort_keys(keys: &mut [u64]) -> bool {
         v[r] = unsafe { _mm512_mask_loadu_epi64(v[r], live, b.as_ptr().cast()) };
     }
     match n.div_ceil(LANES) {
-        0 | 1 => sort::<1>(&mut v, n),
-        2 => sort::<2>(&mut v, n),
-        3 | 4 => sort::<4>(&mut v, n),
-        _ => sort::<8>(&mut v, n),
+        0 | 1 => sort::<1, 1>(&mut v, n),
+        2 => sort::<2, 1>(&mut v, n),
+        3 | 4 => sort::<4, 1>(&mut v, n),
+        _ => sort::<8, 1>(&mut v, n),
     }
     for (r, b) in keys.chunks_mut(LANES).enumerate() {
         let live = ((1u32 << b.len()) - 1) as u8;
@@ -187,9 +187,12 @@ pub(super) fn sort_keys(keys: &mut [u64]) -> bool {
 /// Sorts the `8R` keys of the first `R` registers ascending (the bitonic network's layers with
 /// `k ≤ 8R`), or at least the `keep` smallest of them into the first `⌈keep / 8⌉` registers.
 /// Keys that are not candidates are `u64::MAX`, so they sort last.
+///
+/// `CALLER` tells the callers' instances apart: with one call site each, every instance is
+/// inlined into its caller, where the keys stay in registers.
 #[inline]
 #[target_feature(enable = "avx512f")]
-fn sort<const R: usize>(keys: &mut [__m512i; REGISTERS], keep: usize) {
+fn sort<const R: usize, const CALLER: usize>(keys: &mut [__m512i; REGISTERS], keep: usize) {
     // Unrolled, so that the layers' constants fold and the keys stay in registers.
     let mut v = *keys;
     // Registers still merged in the last stage: its first layer leaves the smaller half of the
@@ -278,10 +281,10 @@ mod tests {
                 let mut keys: [__m512i; REGISTERS] =
                     std::array::from_fn(|r| _mm512_loadu_epi64(padded[r * LANES..].as_ptr().cast()));
                 match count {
-                    8 => sort::<1>(&mut keys, keep),
-                    16 => sort::<2>(&mut keys, keep),
-                    32 => sort::<4>(&mut keys, keep),
-                    _ => sort::<8>(&mut keys, keep),
+                    8 => sort::<1, 2>(&mut keys, keep),
+                    16 => sort::<2, 2>(&mut keys, keep),
+                    32 => sort::<4, 2>(&mut keys, keep),
+                    _ => sort::<8, 2>(&mut keys, keep),
                 }
                 for (r, key) in keys.iter().enumerate() {
                     _mm512_storeu_epi64(padded[r * LANES..].as_mut_ptr().cast(), *key);
