@@ -252,8 +252,8 @@ fn gather(
     };
     // Ball: everything is within r̂ + t. KNN: within d_K(c) + 2t.
     let reach = inflate(if r_hat.is_finite() { r_hat + spread } else { scale + 2.0 * spread });
-    let hits = tree.query(c).within::<SquaredEuclidean<f32>>(reach * reach).unsorted().execute();
-    candidates.extend(hits.iter().map(|h| (h.item, points[h.item as usize])));
+    let within = tree.query(c).within::<SquaredEuclidean<f32>>(reach * reach).unsorted();
+    within.visit(|h| candidates.push((h.item, points[h.item as usize])));
     // With more than K candidates, c's K nearest are among them: tighten to
     // min(d_K(c) + t, r̂) + t.
     if r_hat.is_finite() && candidates.len() > 2 * kk {
