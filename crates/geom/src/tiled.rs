@@ -2,14 +2,17 @@
 //! share one tree search, then each query scans only its tile's candidates.
 //!
 //! Exactness. For a group with centroid `c`, members within `t` of `c`, largest radius `r̂`, and
-//! `d_K(c)` the distance from `c` to its K-th nearest point, every one of the K nearest in-ball
-//! points `p` of a member `q` satisfies `‖p − c‖ ≤ min(d_K(c) + t, r̂) + t` (triangle inequality:
-//! `q` has K points within `d_K(c) + t`, and `p` is inside `q`'s ball). So the candidates within
-//! that reach of `c` contain every answer, including ties, and when a member's scan finds its
-//! ball empty it is truly empty. One `within(r̂ + t)` search fetches a superset; when it holds
-//! more than K points, `d_K(c)` is read off it and the set is tightened. Selection uses packed
-//! (distance, index) keys with distances computed by the same expression as the brute-force scan
-//! ([`crate::scan`], [`crate::candidates`]), so rows are bit-identical to [`crate::brute_force`], ties included.
+//! `d_K(c)` the distance from `c` to its K-th nearest point: a member `q` at `δ = ‖q − c‖ ≤ t`
+//! with radius `r` has K points within `d_K(c) + δ` (triangle inequality), so when that is below
+//! `r` they are all in its ball, and every one of its K nearest in-ball points `p` satisfies
+//! `‖p − q‖ ≤ min(r, d_K(c) + δ)`, hence `‖p − c‖ ≤ min(r, d_K(c) + δ) + δ`, which is at most
+//! `min(r̂, d_K(c) + t) + t` for the whole group. So the candidates within that reach of `c`
+//! contain every answer, ties included, and each member's scan stops at its own reach; when a
+//! scan finds the ball empty, the bound was `r` and the ball is truly empty. One `within(r̂ + t)`
+//! search fetches a superset; when it holds more than 2K points, `d_K(c)` is read off it and the
+//! set is tightened. Selection orders by (distance, index), with distances computed by the same
+//! expression as the brute-force scan ([`crate::scan`], [`crate::candidates`]), so rows are
+//! bit-identical to [`crate::brute_force`], ties included.
 //!
 //! Speed. A tile across a depth edge holds far-apart surfaces and would fetch a large candidate
 //! set for every member: such groups are split in two along their widest axis until each is
@@ -162,7 +165,7 @@ fn tile(
             work.push((mid, b));
             continue;
         }
-        gather(cloud, &c, spread, r_hat, scale, k, candidates, found);
+        let d_k = gather(cloud, &c, spread, r_hat, scale, k, candidates, found);
         candidate_index.clear();
         candidate_index.extend(candidates.iter().map(|&(i, _)| i));
         soa.set(candidate_index, cloud.points(), &c, found);
@@ -170,7 +173,11 @@ fn tile(
             let j = j as usize;
             let q = &queries[j];
             let r = radius(j);
-            let reach = (r + sq_dist(q, &c).sqrt()) * (1.0 + 1e-4) + 1e-6;
+            // The member's answer lies within min(r, d_K(c) + δ) of it, δ = ‖q − c‖ (see the
+            // module documentation), so within that plus δ of the centre.
+            let delta = sq_dist(q, &c).sqrt();
+            let bound = d_k.map_or(r, |d_k| r.min(d_k + delta));
+            let reach = (bound + delta) * (1.0 + 1e-4) + 1e-6;
             row_i.resize(kk, 0);
             row_d.resize(kk, 0.0);
             let n = soa.k_nearest(q, r * r, reach, row_i, row_d);
@@ -231,7 +238,7 @@ fn kth_distance(cloud: &PointIndex, c: &[f32; 3], k: NonZeroUsize) -> f32 {
 /// Collects into `candidates` every point any member of a group (centroid `c`, spread `t`,
 /// largest radius `r̂`, infinite for KNN) can need: see the module documentation. `scale` is
 /// `None` for a cloud of at most K points (all of it is taken), else `r̂`, or `d_K(c)` for KNN.
-#[allow(clippy::too_many_arguments)]
+/// Returns `d_K(c)` when it is known (KNN, or a ball search that found more than 2K points).
 fn gather(
     cloud: &PointIndex,
     c: &[f32; 3],
@@ -241,14 +248,14 @@ fn gather(
     k: NonZeroUsize,
     candidates: &mut Vec<(u32, [f32; 3])>,
     keys: &mut Vec<u64>,
-) {
+) -> Option<f32> {
     let (points, tree, kk) = (cloud.points(), cloud.tree(), k.get());
     // Inflated a little so rounding in the bound never drops a candidate.
     let inflate = |r: f32| r * (1.0 + 1e-4) + 1e-6;
     candidates.clear();
     let Some(scale) = scale else {
         candidates.extend(points.iter().enumerate().map(|(i, p)| (i as u32, *p)));
-        return;
+        return None;
     };
     // Ball: everything is within r̂ + t. KNN: within d_K(c) + 2t.
     let reach = inflate(if r_hat.is_finite() { r_hat + spread } else { scale + 2.0 * spread });
@@ -260,8 +267,11 @@ fn gather(
         keys.clear();
         keys.extend(candidates.iter().map(|(i, p)| pack(*i, sq_dist(c, p))));
         let (_, kth, _) = keys.select_nth_unstable(kk - 1);
-        let tight = inflate((unpack(*kth).1.sqrt() + spread).min(r_hat) + spread);
+        let d_k = unpack(*kth).1.sqrt();
+        let tight = inflate((d_k + spread).min(r_hat) + spread);
         let t2 = tight * tight;
         candidates.retain(|(_, p)| sq_dist(c, p) <= t2);
+        return Some(d_k);
     }
+    r_hat.is_infinite().then_some(scale)
 }

@@ -7,7 +7,7 @@ use std::arch::x86_64::{
     __m256, __m256i, __m512i, _CMP_LE_OQ, _CMP_LT_OQ, _mm256_add_ps, _mm256_castps_si256, _mm256_cmp_ps,
     _mm256_loadu_ps, _mm256_loadu_si256, _mm256_movemask_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_sub_ps,
     _mm512_cvtepu32_epi64, _mm512_loadu_epi64, _mm512_mask_blend_epi64, _mm512_mask_cmp_ps_mask,
-    _mm512_maskz_compress_epi64, _mm512_mask_loadu_epi64, _mm512_mask_storeu_epi64, _mm512_maskz_loadu_ps,
+    _mm512_mask_loadu_epi64, _mm512_mask_storeu_epi64, _mm512_maskz_compress_epi64, _mm512_maskz_loadu_ps,
     _mm512_max_epu64, _mm512_min_epu64, _mm512_or_si512, _mm512_permutexvar_epi64, _mm512_set1_epi64, _mm512_set1_ps,
     _mm512_setr_epi64, _mm512_slli_epi64, _mm512_storeu_epi64,
 };
@@ -124,7 +124,9 @@ pub(super) fn k_nearest(
             _mm512_cvtepu32_epi64(index),
         );
         // SAFETY: `n + 8 ≤ scan ≤ MAX_SCAN`, so the (at most eight) keys stored fit.
-        unsafe { _mm512_storeu_epi64(packed[n..n + LANES].as_mut_ptr().cast(), _mm512_maskz_compress_epi64(inside, keys)) };
+        unsafe {
+            _mm512_storeu_epi64(packed[n..n + LANES].as_mut_ptr().cast(), _mm512_maskz_compress_epi64(inside, keys))
+        };
         n += inside.count_ones() as usize;
     }
     if n == 0 || n > MAX_IN_BALL {
