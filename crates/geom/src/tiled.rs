@@ -148,7 +148,7 @@ fn tile(
     while let Some((a, b)) = work.pop() {
         let group = &mut members[a..b];
         let (c, spread) = centre_and_spread(queries, group);
-        let r_hat = group.iter().map(|&j| radius(j as usize)).fold(0.0, f32::max);
+        let r_hat = max_over(group, &radius);
         // The search scale: the radius, or for KNN the centre's K-th neighbour distance.
         // A cloud of at most K points is taken whole, so there is nothing to split for.
         let scale = match cloud.len() > kk {
@@ -196,15 +196,35 @@ fn tile(
 
 /// The centroid of a group of queries and the largest member distance from it.
 fn centre_and_spread(queries: &[[f32; 3]], group: &[u32]) -> ([f32; 3], f32) {
-    let mut sum = [0.0f64; 3];
-    for &j in group {
-        for (a, x) in sum.iter_mut().zip(queries[j as usize]) {
+    // Four running sums, so that the additions overlap.
+    let mut sums = [[0.0f64; 3]; 4];
+    for (n, &j) in group.iter().enumerate() {
+        for (a, x) in sums[n % 4].iter_mut().zip(queries[j as usize]) {
             *a += x as f64;
         }
     }
-    let c = sum.map(|x| (x / group.len() as f64) as f32);
-    let spread = group.iter().map(|&j| sq_dist(&c, &queries[j as usize])).fold(0.0, f32::max).sqrt();
+    let c = std::array::from_fn(|a| (sums.iter().map(|s| s[a]).sum::<f64>() / group.len() as f64) as f32);
+    let spread = max_over(group, |j| sq_dist(&c, &queries[j])).sqrt();
     (c, spread)
+}
+
+/// The largest `value(j)` over the members `j` of `group` (0 for none; values are finite),
+/// with four running maxima, so that the compares overlap.
+fn max_over(group: &[u32], value: impl Fn(usize) -> f32) -> f32 {
+    let mut m = [0.0f32; 4];
+    let blocks = group.chunks_exact(4);
+    for &j in blocks.remainder() {
+        m[0] = m[0].max(value(j as usize));
+    }
+    for block in blocks {
+        for (m, &j) in m.iter_mut().zip(block) {
+            let v = value(j as usize);
+            if v > *m {
+                *m = v;
+            }
+        }
+    }
+    m[0].max(m[1]).max(m[2].max(m[3]))
 }
 
 /// Partitions `group` in place at the midpoint of its widest axis; returns the size of the
