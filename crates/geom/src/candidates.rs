@@ -8,6 +8,8 @@
 //! as the scalar scan of [`crate::scan`], and ties are broken by index, so rows are bit-identical
 //! to the brute-force references.
 
+use std::mem::MaybeUninit;
+
 use bytemuck::cast;
 use wide::{f32x8, i32x8};
 
@@ -71,6 +73,9 @@ pub(crate) struct Candidates {
     /// The in-ball keys of the AVX-512 selection.
     #[cfg(target_arch = "x86_64")]
     packed: Vec<u64>,
+    /// One row of the portable selection, before it is copied to the output.
+    row_i: Vec<u32>,
+    row_d: Vec<f32>,
 }
 
 impl Candidates {
@@ -115,25 +120,47 @@ impl Candidates {
         self.slot.resize(RANK_MAX + 1, 0);
     }
 
-    /// Writes to `idx`/`dist` the `k = idx.len()` nearest candidates to `q` with squared
-    /// distance `< r2`, sorted by (distance, index), and returns how many there are (at most
-    /// `k`, 0 when the ball is empty; the slots after them are left as they were). `reach`
-    /// bounds the distance from the centre of any candidate that can be in the ball
-    /// (`r + ‖q − centre‖`, slightly inflated; infinite for KNN), so the scan stops there.
+    /// Writes the row of `q` to `idx`/`dist` (its `k = idx.len()` slots): the nearest
+    /// candidates with squared distance `< r2`, sorted by (distance, index), padded by
+    /// repeating the nearest, or `fallback()` in every slot when the ball is empty; returns the
+    /// count of true neighbours. `reach` bounds the distance from the centre of any candidate
+    /// that can be in the answer (see [`crate::tiled`]; infinite for KNN), so the scan stops there.
     #[inline]
-    pub(crate) fn k_nearest(&mut self, q: &[f32; 3], r2: f32, reach: f32, idx: &mut [u32], dist: &mut [f32]) -> usize {
-        let k = idx.len();
+    pub(crate) fn row(
+        &mut self,
+        q: &[f32; 3],
+        r2: f32,
+        reach: f32,
+        idx: &mut [MaybeUninit<u32>],
+        dist: &mut [MaybeUninit<f32>],
+        fallback: impl FnOnce() -> (u32, f32),
+    ) -> u32 {
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F.
-            let scan = unsafe { avx512::within_reach(&self.centre_sq, reach * reach) }.next_multiple_of(LANES);
-            if scan <= avx512::MAX_SCAN {
-                // SAFETY: as above.
-                if let Some(m) = unsafe { avx512::k_nearest(self, q, r2, scan, idx, dist) } {
-                    return m;
-                }
+            if let Some((m, first)) = unsafe { avx512::k_nearest(self, q, r2, reach * reach, idx, dist) } {
+                return pad(m, first, fallback, idx, dist);
             }
         }
+        let k = idx.len();
+        let (mut row_i, mut row_d) = (std::mem::take(&mut self.row_i), std::mem::take(&mut self.row_d));
+        row_i.resize(k, 0);
+        row_d.resize(k, 0.0);
+        let m = self.k_nearest(q, r2, reach, &mut row_i, &mut row_d);
+        for ((i, d), (&ri, &rd)) in idx.iter_mut().zip(dist.iter_mut()).zip(row_i.iter().zip(&row_d)).take(m) {
+            i.write(ri);
+            d.write(rd);
+        }
+        let first = (row_i[0], row_d[0]);
+        (self.row_i, self.row_d) = (row_i, row_d);
+        pad(m, first, fallback, idx, dist)
+    }
+
+    /// Writes to `idx`/`dist` the `k = idx.len()` nearest candidates to `q` with squared
+    /// distance `< r2`, sorted by (distance, index), and returns how many there are (at most
+    /// `k`, 0 when the ball is empty; the slots after them are left as they were).
+    fn k_nearest(&mut self, q: &[f32; 3], r2: f32, reach: f32, idx: &mut [u32], dist: &mut [f32]) -> usize {
+        let k = idx.len();
         let scan = self.within_reach(reach).next_multiple_of(LANES);
         let n = self.distances(q, r2, scan);
         if n == 0 {
@@ -267,6 +294,24 @@ impl Candidates {
         }
         self.long.len()
     }
+}
+
+/// Pads a row whose first `m` slots are written, `first` being the nearest, by repeating it;
+/// with `m == 0`, every slot gets `fallback()`. Returns the count `m`.
+#[inline]
+fn pad(
+    m: usize,
+    first: (u32, f32),
+    fallback: impl FnOnce() -> (u32, f32),
+    idx: &mut [MaybeUninit<u32>],
+    dist: &mut [MaybeUninit<f32>],
+) -> u32 {
+    let (pi, pd) = if m > 0 { first } else { fallback() };
+    for (i, d) in idx.iter_mut().zip(dist.iter_mut()).skip(m) {
+        i.write(pi);
+        d.write(pd);
+    }
+    m as u32
 }
 
 /// Sorts the indices within each run of equal distances of a row sorted by distance (an

@@ -26,7 +26,7 @@ use rayon::prelude::*;
 
 use crate::candidates::Candidates;
 use crate::cloud::{PointIndex, sq_dist};
-use crate::neighbourhood::{Neighbourhoods, pad_row};
+use crate::neighbourhood::Neighbourhoods;
 use crate::scan::{pack, unpack};
 
 /// How the queries are laid out, which decides how they are grouped into tiles.
@@ -60,9 +60,6 @@ struct Scratch {
     candidate_index: Vec<u32>,
     soa: Candidates,
     found: Vec<u64>,
-    /// One row, before it is copied to the output.
-    row_i: Vec<u32>,
-    row_d: Vec<f32>,
 }
 
 /// Runs the query for every row, bands of the layout in parallel on the current rayon pool.
@@ -141,7 +138,7 @@ fn tile(
     s: &mut Scratch,
     out: Rows<'_>,
 ) {
-    let Scratch { members, work, candidates, candidate_index, soa, found, row_i, row_d } = s;
+    let Scratch { members, work, candidates, candidate_index, soa, found } = s;
     let kk = k.get();
     work.clear();
     work.push((0, members.len()));
@@ -178,18 +175,9 @@ fn tile(
             let delta = sq_dist(q, &c).sqrt();
             let bound = d_k.map_or(r, |d_k| r.min(d_k + delta));
             let reach = (bound + delta) * (1.0 + 1e-4) + 1e-6;
-            row_i.resize(kk, 0);
-            row_d.resize(kk, 0.0);
-            let n = soa.k_nearest(q, r * r, reach, row_i, row_d);
-            out.cnt[j] = pad_row(n, || cloud.nearest(q), row_i, row_d);
             let slots = j * kk..(j + 1) * kk;
-            // Element by element: a row is short, and `copy_from_slice` would call `memcpy`.
-            for ((i, d), (&ri, &rd)) in
-                out.idx[slots.clone()].iter_mut().zip(&mut out.dist[slots]).zip(row_i.iter().zip(row_d.iter()))
-            {
-                i.write(ri);
-                d.write(rd);
-            }
+            let (idx, dist) = (&mut out.idx[slots.clone()], &mut out.dist[slots]);
+            out.cnt[j] = soa.row(q, r * r, reach, idx, dist, || cloud.nearest(q));
         }
     }
 }

@@ -4,13 +4,15 @@
 //! are packed together and up to 64 of them sorted in eight registers by a bitonic network.
 
 use std::arch::x86_64::{
-    __m256, __m256i, __m512i, _CMP_LE_OQ, _CMP_LT_OQ, _mm256_add_ps, _mm256_castps_si256, _mm256_cmp_ps,
+    __m256, __m256i, __m512i, _CMP_LT_OQ, _mm_cvtsi128_si64, _mm256_add_ps, _mm256_castps_si256, _mm256_cmp_ps,
     _mm256_loadu_ps, _mm256_loadu_si256, _mm256_movemask_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_sub_ps,
-    _mm512_cvtepu32_epi64, _mm512_loadu_epi64, _mm512_mask_blend_epi64, _mm512_mask_cmp_ps_mask,
-    _mm512_mask_loadu_epi64, _mm512_mask_storeu_epi64, _mm512_maskz_compress_epi64, _mm512_maskz_loadu_ps,
-    _mm512_max_epu64, _mm512_min_epu64, _mm512_or_si512, _mm512_permutexvar_epi64, _mm512_set1_epi64, _mm512_set1_ps,
-    _mm512_setr_epi64, _mm512_slli_epi64, _mm512_storeu_epi64,
+    _mm512_castsi512_si128, _mm512_cvtepu32_epi64, _mm512_loadu_epi64, _mm512_mask_blend_epi64,
+    _mm512_mask_cvtepi64_storeu_epi32, _mm512_mask_loadu_epi64, _mm512_mask_storeu_epi64, _mm512_maskz_compress_epi64,
+    _mm512_max_epu64, _mm512_min_epu64, _mm512_or_si512, _mm512_permutexvar_epi64, _mm512_set1_epi64,
+    _mm512_setr_epi64, _mm512_slli_epi64, _mm512_srli_epi64, _mm512_storeu_epi64,
 };
+
+use std::mem::MaybeUninit;
 
 use super::{Candidates, LANES};
 
@@ -62,25 +64,6 @@ const TAKE_MIN: [[u8; REGISTERS]; LAYERS.len()] = {
     masks
 };
 
-/// How many entries of `centre_sq` (ascending, a whole number of blocks) are at most
-/// `reach2`: 16 compares to a mask register at a time, stopping at the first block past it.
-#[target_feature(enable = "avx512f")]
-pub(super) fn within_reach(centre_sq: &[f32], reach2: f32) -> usize {
-    let reach2 = _mm512_set1_ps(reach2);
-    let mut count = 0;
-    for b in centre_sq.chunks(2 * LANES) {
-        let live = ((1u32 << b.len()) - 1) as u16;
-        // SAFETY: only the lanes of `live`, which lie inside `b`, are read.
-        let v = unsafe { _mm512_maskz_loadu_ps(live, b.as_ptr()) };
-        let within = _mm512_mask_cmp_ps_mask::<_CMP_LE_OQ>(live, v, reach2);
-        count += within.count_ones() as usize;
-        if within != live {
-            break;
-        }
-    }
-    count
-}
-
 /// Loads the block at `at` of `v` (which holds it).
 #[inline]
 #[target_feature(enable = "avx512f")]
@@ -90,18 +73,19 @@ fn block(v: &[f32], at: usize) -> __m256 {
     unsafe { _mm256_loadu_ps(b.as_ptr()) }
 }
 
-/// [`super::Candidates::k_nearest`] for a scan of at most [`MAX_SCAN`] entries (`scan`, a whole
-/// number of blocks); `None` when more than [`MAX_IN_BALL`] are in the ball.
+/// [`super::Candidates::row`]'s selection: writes to `idx`/`dist` the `m` nearest candidates to
+/// `q` inside the ball (`< r2`), sorted, scanning the list's blocks while their first entry is
+/// within `reach2` of the centre, and returns `m` with the nearest (index, squared distance).
+/// `None` when the scan or the ball is too long for this path ([`MAX_SCAN`], [`MAX_IN_BALL`]).
 #[target_feature(enable = "avx512f")]
 pub(super) fn k_nearest(
     c: &mut Candidates,
     q: &[f32; 3],
     r2: f32,
-    scan: usize,
-    idx: &mut [u32],
-    dist: &mut [f32],
-) -> Option<usize> {
-    debug_assert!(scan <= MAX_SCAN && scan.is_multiple_of(LANES));
+    reach2: f32,
+    idx: &mut [MaybeUninit<u32>],
+    dist: &mut [MaybeUninit<f32>],
+) -> Option<(usize, (u32, f32))> {
     let (qx, qy, qz) = (_mm256_set1_ps(q[0]), _mm256_set1_ps(q[1]), _mm256_set1_ps(q[2]));
     let r2 = _mm256_set1_ps(r2);
     let none = _mm512_set1_epi64(-1);
@@ -109,7 +93,12 @@ pub(super) fn k_nearest(
     let packed = &mut c.packed;
     packed.resize(MAX_SCAN + LANES, u64::MAX);
     let mut n = 0;
-    for at in (0..scan).step_by(LANES) {
+    // The list is sorted by distance to the centre and padded with `+∞`: a block whose first
+    // entry is out of reach ends the scan.
+    for at in (0..c.centre_sq.len()).step_by(LANES).take_while(|&at| c.centre_sq[at] <= reach2) {
+        if at == MAX_SCAN {
+            return None;
+        }
         let dx = _mm256_sub_ps(qx, block(&c.x, at));
         let dy = _mm256_sub_ps(qy, block(&c.y, at));
         let dz = _mm256_sub_ps(qz, block(&c.z, at));
@@ -123,14 +112,13 @@ pub(super) fn k_nearest(
             _mm512_slli_epi64::<32>(_mm512_cvtepu32_epi64(_mm256_castps_si256(d))),
             _mm512_cvtepu32_epi64(index),
         );
-        // SAFETY: `n + 8 ≤ scan ≤ MAX_SCAN`, so the (at most eight) keys stored fit.
-        unsafe {
-            _mm512_storeu_epi64(packed[n..n + LANES].as_mut_ptr().cast(), _mm512_maskz_compress_epi64(inside, keys))
-        };
+        let to = &mut packed[n..n + LANES];
+        // SAFETY: `to` holds the eight u64 written (`n ≤ at < MAX_SCAN`).
+        unsafe { _mm512_storeu_epi64(to.as_mut_ptr().cast(), _mm512_maskz_compress_epi64(inside, keys)) };
         n += inside.count_ones() as usize;
     }
     if n == 0 || n > MAX_IN_BALL {
-        return (n == 0).then_some(0);
+        return (n == 0).then_some((0, (0, 0.0)));
     }
     let pad = &mut packed[n..n + LANES];
     // SAFETY: `pad` holds the eight u64 written.
@@ -148,15 +136,18 @@ pub(super) fn k_nearest(
         3 | 4 => sort::<4, 0>(&mut keys, m),
         _ => sort::<8, 0>(&mut keys, m),
     }
-    let mut sorted = [0u64; MAX_IN_BALL];
-    for (chunk, key) in sorted.chunks_exact_mut(LANES).zip(keys) {
-        // SAFETY: `chunk` holds the eight u64 written.
-        unsafe { _mm512_storeu_epi64(chunk.as_mut_ptr().cast(), key) };
+    // The low halves of the keys are the indices, the high halves the distances' bits.
+    for (r, key) in keys.iter().enumerate().take(m.div_ceil(LANES)) {
+        let live = ((1u32 << (m - r * LANES).min(LANES)) - 1) as u8;
+        let (i, d) = (&mut idx[r * LANES..], &mut dist[r * LANES..]);
+        // SAFETY: the `live` lanes written lie inside `idx[..m]` and `dist[..m]`.
+        unsafe {
+            _mm512_mask_cvtepi64_storeu_epi32(i.as_mut_ptr().cast(), live, *key);
+            _mm512_mask_cvtepi64_storeu_epi32(d.as_mut_ptr().cast(), live, _mm512_srli_epi64::<32>(*key));
+        }
     }
-    for ((key, i), d) in sorted[..m].iter().zip(idx.iter_mut()).zip(dist.iter_mut()) {
-        (*i, *d) = (*key as u32, f32::from_bits((key >> 32) as u32));
-    }
-    Some(m)
+    let first = _mm_cvtsi128_si64(_mm512_castsi512_si128(keys[0])) as u64;
+    Some((m, (first as u32, f32::from_bits((first >> 32) as u32))))
 }
 
 /// Sorts `keys` ascending when there are at most [`MAX_IN_BALL`] of them; returns whether it did.
