@@ -5,7 +5,8 @@
 //! tilted table plane plus spherical and box-like object clusters, metres, camera frame). The
 //! tree-based query runs on one thread and on all threads, beside the brute-force scan on the
 //! same pools (the tree query with the image layout it gets from ACA, and with the layout-free
-//! list tiling); FPS 2,048 → 512 and the tree build are timed too.
+//! list tiling); then the image-tile query on one thread with each vector instruction set the
+//! CPU has ([`geom::SimdLevel`]); FPS 2,048 → 512 and the tree build are timed too.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use geom::{Intrinsics, PointIndex, QueryLayout, back_project_depth, brute_force};
@@ -115,6 +116,23 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    g.finish();
+
+    // The image-tile query on one thread with each vector instruction set this CPU has.
+    let mut g = c.benchmark_group("adaptive_query_simd_levels");
+    g.sample_size(10);
+    for level in geom::SimdLevel::available() {
+        g.bench_function(BenchmarkId::new("kd-tree image-tiles 1 thread", format!("{level:?}")), |b| {
+            geom::set_simd_level(level);
+            let layout = QueryLayout::image(W);
+            b.iter(|| {
+                one.install(|| {
+                    geom::adaptive_ball_query(&index, black_box(&wl.queries), &wl.radii, 16, layout).unwrap()
+                })
+            })
+        });
+    }
+    geom::set_simd_level(geom::detected_simd_level());
     g.finish();
 
     let mut g = c.benchmark_group("cloud_2048");

@@ -2,11 +2,16 @@
 //! the `k` nearest candidates inside a member's ball, sorted by (distance, index).
 //!
 //! The work is laid out for the vector units: the list is held as structure-of-arrays padded to
-//! whole blocks of [`LANES`], distances are computed a block at a time, and the order is found by
-//! counting, for each in-ball candidate, the candidates nearer than it (its rank is its place in
-//! the answer), with blocks of f32 compares and no branches. Distances use the same expression
-//! as the scalar scan of [`crate::scan`], and ties are broken by index, so rows are bit-identical
-//! to the brute-force references.
+//! whole blocks of [`LANES`], and distances are computed a block at a time. The order is found
+//! in one of two ways, by the CPU's [`crate::SimdLevel`]:
+//! - AVX-512 ([`avx512`]): each in-ball candidate becomes a (distance bits, index) key, and the
+//!   keys are sorted by a bitonic network in registers.
+//! - Otherwise, by counting for each in-ball candidate the candidates nearer than it (its rank
+//!   is its place in the answer), with blocks of f32 compares and no branches (portable `wide`
+//!   vectors, or [`avx2`]); ties are then repaired by index.
+//!
+//! Distances use the same expression as the scalar scan of [`crate::scan`], and ties are broken
+//! by index, so rows are bit-identical to the brute-force references on every path.
 
 use std::mem::MaybeUninit;
 
@@ -15,6 +20,8 @@ use wide::{f32x8, i32x8};
 
 use crate::cloud::sq_dist;
 use crate::scan::{keep_best, pack, unpack};
+#[cfg(target_arch = "x86_64")]
+use crate::simd::{SimdLevel, simd_level};
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -86,7 +93,7 @@ impl Candidates {
         order.extend(indices.iter().map(|&i| pack(i, sq_dist(centre, &points[i as usize]))));
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the CPU has AVX-512F.
-        let sorted = std::is_x86_feature_detected!("avx512f") && unsafe { avx512::sort_keys(order) };
+        let sorted = simd_level() >= SimdLevel::Avx512 && unsafe { avx512::sort_keys(order) };
         #[cfg(not(target_arch = "x86_64"))]
         let sorted = false;
         if !sorted {
@@ -136,7 +143,7 @@ impl Candidates {
         fallback: impl FnOnce() -> (u32, f32),
     ) -> u32 {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx512f") {
+        if simd_level() >= SimdLevel::Avx512 {
             // SAFETY: the CPU has AVX-512F.
             if let Some((m, first)) = unsafe { avx512::k_nearest(self, q, r2, reach * reach, idx, dist) } {
                 return pad(m, first, fallback, idx, dist);
@@ -181,7 +188,7 @@ impl Candidates {
             }
         };
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
+        if simd_level() >= SimdLevel::Avx2 {
             // SAFETY: the CPU has AVX2.
             unsafe { avx2::rank_by_distance_then_position(d, p, top, &mut self.slot) };
         } else {

@@ -20,6 +20,7 @@ pub mod knn;
 pub mod neighbourhood;
 pub mod pose;
 mod scan;
+pub mod simd;
 pub mod three_nn;
 pub mod tiled;
 
@@ -33,5 +34,6 @@ pub use intrinsics::Intrinsics;
 pub use knn::{knn, knn_with_layout, nearest};
 pub use neighbourhood::Neighbourhoods;
 pub use pose::Pose;
+pub use simd::{SimdLevel, detected_simd_level, set_simd_level, simd_level};
 pub use three_nn::{ThreeNn, three_nn};
 pub use tiled::QueryLayout;

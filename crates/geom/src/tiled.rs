@@ -162,7 +162,7 @@ fn tile(
             work.push((mid, b));
             continue;
         }
-        let d_k = gather(cloud, &c, spread, r_hat, scale, k, candidates, found);
+        let d_k = gather(cloud, &Group { centre: c, spread, r_hat, scale }, k, candidates, found);
         candidate_index.clear();
         candidate_index.extend(candidates.iter().map(|&(i, _)| i));
         soa.set(candidate_index, cloud.points(), &c, found);
@@ -243,21 +243,33 @@ fn kth_distance(cloud: &PointIndex, c: &[f32; 3], k: NonZeroUsize) -> f32 {
     hits.iter().map(|h| sq_dist(c, &cloud.points()[h.item as usize])).fold(0.0, f32::max).sqrt()
 }
 
-/// Collects into `candidates` every point any member of a group (centroid `c`, spread `t`,
-/// largest radius `r̂`, infinite for KNN) can need: see the module documentation. `scale` is
-/// `None` for a cloud of at most K points (all of it is taken), else `r̂`, or `d_K(c)` for KNN.
-/// Returns `d_K(c)` when it is known (KNN, or a ball search that found more than 2K points).
+/// What the candidate search of a group needs to know of it.
+#[derive(Clone, Copy)]
+struct Group {
+    /// The centroid `c` of the members.
+    centre: [f32; 3],
+    /// The largest member distance `t` from `c`.
+    spread: f32,
+    /// The largest radius `r̂`, infinite for KNN.
+    r_hat: f32,
+    /// `None` for a cloud of at most K points (all of it is taken), else `r̂`, or `d_K(c)` for
+    /// KNN.
+    scale: Option<f32>,
+}
+
+/// Collects into `candidates` every point any member of `group` can need: see the module
+/// documentation. Returns `d_K(c)` when it is known (KNN, or a ball search that found more than
+/// 2K points).
 fn gather(
     cloud: &PointIndex,
-    c: &[f32; 3],
-    spread: f32,
-    r_hat: f32,
-    scale: Option<f32>,
+    group: &Group,
     k: NonZeroUsize,
     candidates: &mut Vec<(u32, [f32; 3])>,
     keys: &mut Vec<u64>,
 ) -> Option<f32> {
     let (points, tree, kk) = (cloud.points(), cloud.tree(), k.get());
+    let Group { centre: c, spread, r_hat, scale } = *group;
+    let c = &c;
     // Inflated a little so rounding in the bound never drops a candidate.
     let inflate = |r: f32| r * (1.0 + 1e-4) + 1e-6;
     candidates.clear();

@@ -148,6 +148,24 @@ fn equal_distances_from_distinct_points() {
 }
 
 #[test]
+fn every_simd_level_gives_the_same_rows() {
+    // The level is process-wide, so other tests may run on any of them meanwhile: all are exact.
+    let mut rng = StdRng::seed_from_u64(13);
+    let points = random_cloud(&mut rng, 2048, 0.3);
+    let mut dup = points[..500].to_vec();
+    dup.extend_from_within(..200);
+    let queries = random_cloud(&mut rng, 400, 0.3);
+    for level in geom::SimdLevel::available() {
+        assert_eq!(geom::set_simd_level(level), level);
+        for k in [1, 16, 70] {
+            check_all(&format!("{level:?} k={k}"), &points, &queries, k, &mut rng);
+            check_all(&format!("{level:?} duplicates k={k}"), &dup, &queries, k, &mut rng);
+        }
+    }
+    geom::set_simd_level(geom::detected_simd_level());
+}
+
+#[test]
 fn identical_points_at_the_origin() {
     // Every zero-depth pixel of a naive back-projection lands on the origin.
     let points = vec![[0.0f32; 3]; 5000];
