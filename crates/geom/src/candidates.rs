@@ -87,7 +87,7 @@ pub(crate) struct Candidates {
 
 impl Candidates {
     /// Replaces the list with the cloud points `indices`, ordered by (distance to `centre`,
-    /// index), so that each member's scan can stop at its reach (see [`Candidates::k_nearest`]).
+    /// index), so that each member's scan can stop at its reach (see [`Candidates::row`]).
     pub(crate) fn set(&mut self, indices: &[u32], points: &[[f32; 3]], centre: &[f32; 3], order: &mut Vec<u64>) {
         order.clear();
         order.extend(indices.iter().map(|&i| pack(i, sq_dist(centre, &points[i as usize]))));
@@ -383,8 +383,8 @@ fn place(ranks: [i32; LANES], p: &[u32], top: usize, slot: &mut [u32]) {
 }
 
 /// As [`rank_by_distance_then_position`] for the `m` first places, ranking by (distance, cloud
-/// index `i`): the fallback when equal distances meet out of index order. Padding entries are
-/// `+∞` with index `u32::MAX`, so they rank last.
+/// index `i`): the fallback when a tie crosses the `m`-th place, so that the index decides which
+/// entries are kept. Padding entries are `+∞` with index `u32::MAX`, so they rank last.
 #[inline]
 fn rank_by_distance_then_index(d: &[f32], p: &[u32], i: &[u32], m: usize, slot: &mut [u32]) {
     // Indices compared as signed i32 after flipping the top bit, which keeps their order.
@@ -419,6 +419,14 @@ mod tests {
             .collect()
     }
 
+    /// One random case: whole blocks of distances, and how many of them are finite.
+    fn random_case(rng: &mut StdRng) -> (Vec<f32>, usize) {
+        let blocks = rng.random_range(1..9);
+        let d = distances(rng, blocks);
+        let finite = d.iter().filter(|x| x.is_finite()).count();
+        (d, finite)
+    }
+
     /// The reference: a stable sort by distance is (distance, position) order.
     fn reference(d: &[f32], top: usize) -> Vec<u32> {
         let mut order: Vec<u32> = (0..d.len() as u32).collect();
@@ -431,9 +439,7 @@ mod tests {
     fn ranking_by_distance_then_position_is_a_stable_sort() {
         let mut rng = StdRng::seed_from_u64(3);
         for case in 0..300 {
-            let blocks = rng.random_range(1..9);
-            let d = distances(&mut rng, blocks);
-            let finite = d.iter().filter(|x| x.is_finite()).count();
+            let (d, finite) = random_case(&mut rng);
             let top = rng.random_range(0..=finite.min(RANK_MAX));
             let p: Vec<u32> = (0..d.len() as u32).collect();
             let want = reference(&d, top);
@@ -454,9 +460,7 @@ mod tests {
     fn ranking_by_distance_then_index_breaks_ties_by_index() {
         let mut rng = StdRng::seed_from_u64(4);
         for case in 0..300 {
-            let blocks = rng.random_range(1..9);
-            let d = distances(&mut rng, blocks);
-            let finite = d.iter().filter(|x| x.is_finite()).count();
+            let (d, finite) = random_case(&mut rng);
             let m = rng.random_range(0..=finite.min(RANK_MAX));
             let mut index: Vec<u32> = (0..d.len() as u32).collect();
             for i in (1..index.len()).rev() {

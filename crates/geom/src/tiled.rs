@@ -56,8 +56,8 @@ struct Scratch {
     members: Vec<u32>,
     /// Member ranges still to process (tiles split at depth edges).
     work: Vec<(usize, usize)>,
-    candidates: Vec<(u32, [f32; 3])>,
-    candidate_index: Vec<u32>,
+    /// Cloud indices of the current group's candidates.
+    candidates: Vec<u32>,
     soa: Candidates,
     found: Vec<u64>,
 }
@@ -138,7 +138,7 @@ fn tile(
     s: &mut Scratch,
     out: Rows<'_>,
 ) {
-    let Scratch { members, work, candidates, candidate_index, soa, found } = s;
+    let Scratch { members, work, candidates, soa, found } = s;
     let kk = k.get();
     work.clear();
     work.push((0, members.len()));
@@ -163,9 +163,7 @@ fn tile(
             continue;
         }
         let d_k = gather(cloud, &Group { centre: c, spread, r_hat, scale }, k, candidates, found);
-        candidate_index.clear();
-        candidate_index.extend(candidates.iter().map(|&(i, _)| i));
-        soa.set(candidate_index, cloud.points(), &c, found);
+        soa.set(candidates, cloud.points(), &c, found);
         for &j in group.iter() {
             let j = j as usize;
             let q = &queries[j];
@@ -264,7 +262,7 @@ fn gather(
     cloud: &PointIndex,
     group: &Group,
     k: NonZeroUsize,
-    candidates: &mut Vec<(u32, [f32; 3])>,
+    candidates: &mut Vec<u32>,
     keys: &mut Vec<u64>,
 ) -> Option<f32> {
     let (points, tree, kk) = (cloud.points(), cloud.tree(), k.get());
@@ -274,23 +272,24 @@ fn gather(
     let inflate = |r: f32| r * (1.0 + 1e-4) + 1e-6;
     candidates.clear();
     let Some(scale) = scale else {
-        candidates.extend(points.iter().enumerate().map(|(i, p)| (i as u32, *p)));
+        candidates.extend(0..points.len() as u32);
         return None;
     };
     // Ball: everything is within r̂ + t. KNN: within d_K(c) + 2t.
     let reach = inflate(if r_hat.is_finite() { r_hat + spread } else { scale + 2.0 * spread });
     let within = tree.query(c).within::<SquaredEuclidean<f32>>(reach * reach).unsorted();
-    within.visit(|h| candidates.push((h.item, points[h.item as usize])));
+    within.visit(|h| candidates.push(h.item));
     // With more than K candidates, c's K nearest are among them: tighten to
     // min(d_K(c) + t, r̂) + t.
     if r_hat.is_finite() && candidates.len() > 2 * kk {
         keys.clear();
-        keys.extend(candidates.iter().map(|(i, p)| pack(*i, sq_dist(c, p))));
+        keys.extend(candidates.iter().map(|&i| pack(i, sq_dist(c, &points[i as usize]))));
         let (_, kth, _) = keys.select_nth_unstable(kk - 1);
         let d_k = unpack(*kth).1.sqrt();
         let tight = inflate((d_k + spread).min(r_hat) + spread);
         let t2 = tight * tight;
-        candidates.retain(|(_, p)| sq_dist(c, p) <= t2);
+        candidates.clear();
+        candidates.extend(keys.iter().map(|&key| unpack(key)).filter(|&(_, d)| d <= t2).map(|(i, _)| i));
         return Some(d_k);
     }
     r_hat.is_infinite().then_some(scale)
