@@ -79,13 +79,39 @@ pub struct DepthBatch {
 pub struct DepthBatcher {
     /// Points per cloud (SPEC default 2,048).
     pub num_points: usize,
-    /// Seed of the point sampling; each sample's draw depends only on it and the sample id.
+    /// Seed of the point sampling.
     pub seed: u64,
+    /// `Some(epoch)` in training: each sample's points are drawn afresh every epoch, from
+    /// (seed, epoch, sample id), as PMP-Net re-samples every iteration. `None` (evaluation): the
+    /// draw depends only on (seed, sample id), so every evaluation sees the same points. Either
+    /// way a draw never depends on the worker or the batch a sample lands in, so `--resume`
+    /// repeats it exactly.
+    pub epoch: Option<u64>,
 }
 
 impl Default for DepthBatcher {
     fn default() -> Self {
-        Self { num_points: 2048, seed: 0 }
+        Self { num_points: 2048, seed: 0, epoch: None }
+    }
+}
+
+impl DepthBatcher {
+    /// The evaluation batcher: points fixed by (seed, id).
+    pub fn fixed(num_points: usize, seed: u64) -> Self {
+        Self { num_points, seed, epoch: None }
+    }
+
+    /// The same batcher drawing the points of training epoch `epoch` (0-based).
+    pub fn for_epoch(&self, epoch: usize) -> Self {
+        Self { epoch: Some(epoch as u64), ..self.clone() }
+    }
+
+    /// The seed of one sample's draw.
+    fn draw_seed(&self, id: &str) -> u64 {
+        match self.epoch {
+            None => mix(&[self.seed, id_hash(id)]),
+            Some(e) => mix(&[self.seed, 0x0E90C, e, id_hash(id)]),
+        }
     }
 }
 
@@ -132,7 +158,7 @@ impl DepthBatcher {
             mask.extend(s.mask.iter().map(|&m| m as u8 as f32));
             let c = s.intrinsics;
             k.extend([c.fx, c.fy, c.cx, c.cy]);
-            let mut rng = StdRng::seed_from_u64(mix(&[self.seed, id_hash(&s.id)]));
+            let mut rng = StdRng::seed_from_u64(self.draw_seed(&s.id));
             let cloud = sample_cloud(&s.raw_depth, s, n, &mut rng);
             pts.extend(cloud.points.iter().flatten());
             pix.extend(cloud.pixels.iter().map(|&p| p as i64));
@@ -191,7 +217,7 @@ mod tests {
         let device = Device::flex();
         let a = sample("a", vec![0.5, 0.0, 0.7, 0.0, 0.0, 0.9]);
         let z = sample("z", vec![0.0; 6]);
-        let batcher = DepthBatcher { num_points: 5, seed: 3 };
+        let batcher = DepthBatcher::fixed(5, 3);
         let batch = batcher.build(&[a.clone(), z], &device);
         assert_eq!(batch.rgb.dims(), [2, 3, 2, 3]);
         let rgb = batch.rgb.clone().into_data().try_to_vec_as::<f32>().unwrap();
@@ -224,9 +250,26 @@ mod tests {
         assert_eq!(c, draw(1));
         assert_ne!(c.pixels, draw(2).pixels);
         let device = Device::flex();
-        let b = DepthBatcher { num_points: 50, seed: 9 };
+        let b = DepthBatcher::fixed(50, 9);
         let p1 = b.build(std::slice::from_ref(&s), &device).point_pixels.into_data();
         let p2 = b.build(&[s], &device).point_pixels.into_data();
         assert_eq!(p1, p2, "same seed and id, same points, whatever the worker");
+    }
+
+    #[test]
+    fn training_draws_are_fresh_every_epoch_and_repeat_for_the_same_epoch() {
+        let s = sample("c", (0..400).map(|i| 0.5 + i as f32 * 0.001).collect());
+        let device = Device::flex();
+        let pixels = |b: &DepthBatcher| b.build(std::slice::from_ref(&s), &device).point_pixels.into_data();
+        let fixed = DepthBatcher::fixed(64, 5);
+        let (e0, e1) = (fixed.for_epoch(0), fixed.for_epoch(1));
+        assert_ne!(pixels(&e0), pixels(&e1), "a new draw each epoch");
+        assert_eq!(pixels(&e1), pixels(&fixed.for_epoch(1)), "equal (seed, epoch, id): equal draw");
+        assert_ne!(pixels(&e1), pixels(&DepthBatcher::fixed(64, 6).for_epoch(1)), "the seed matters");
+        assert_ne!(pixels(&fixed), pixels(&e0), "evaluation draws are their own");
+        assert_eq!(pixels(&fixed), pixels(&DepthBatcher::fixed(64, 5)), "evaluation is fixed");
+        let other = sample("d", s.raw_depth.clone());
+        let both = e1.build(&[s.clone(), other], &device).point_pixels.into_data().try_to_vec_as::<i64>().unwrap();
+        assert_ne!(both[..64], both[64..], "the sample id matters");
     }
 }

@@ -1,4 +1,4 @@
-//! Preprocessing of SPEC §3.3: resize to the network resolution (nearest for depth and masks,
+//! Preprocessing (`docs/datasets.md`, "Preprocessing"): resize to the network resolution (nearest for depth and masks,
 //! bilinear or nearest for RGB), intrinsics scaled per axis once, depth outside
 //! `[depth_min, depth_max]` set to 0 in raw and GT.
 
@@ -20,6 +20,20 @@ pub enum RgbResize {
     Nearest,
 }
 
+/// Which source pixel a nearest-neighbour resize takes for output index `i` (of `dst`, from
+/// `src`): the rule decides which raw-depth and mask pixels survive a 4× shrink.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NearestRule {
+    /// OpenCV's `INTER_NEAREST`, `⌊i · src/dst⌋` (1280 → 320 takes columns 0, 4, 8, …): what
+    /// `cv2.resize` does in every reference pipeline (TransCG, ClearGrasp, LIDF), so the same
+    /// pixels survive as in their numbers.
+    #[default]
+    OpenCv,
+    /// Pixel-centre aligned, `⌊(i + ½) · src/dst⌋` (1280 → 320 takes columns 2, 6, 10, …).
+    Centre,
+}
+
 /// `[data.preprocess]` of a config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -33,11 +47,20 @@ pub struct PreprocessConfig {
     /// Depth above this (metres) becomes 0 in raw and GT.
     pub depth_max: f32,
     pub rgb_resize: RgbResize,
+    /// The nearest-neighbour rule for depth, masks (and RGB with `rgb_resize = "nearest"`).
+    pub nearest: NearestRule,
 }
 
 impl Default for PreprocessConfig {
     fn default() -> Self {
-        Self { width: 320, height: 240, depth_min: 0.3, depth_max: 1.5, rgb_resize: RgbResize::Bilinear }
+        Self {
+            width: 320,
+            height: 240,
+            depth_min: 0.3,
+            depth_max: 1.5,
+            rgb_resize: RgbResize::Bilinear,
+            nearest: NearestRule::OpenCv,
+        }
     }
 }
 
@@ -63,8 +86,8 @@ impl PreprocessConfig {
         let mut out = if (sw, sh) == (w, h) {
             sample
         } else {
-            let cols = nearest_map(sw, w);
-            let rows = nearest_map(sh, h);
+            let cols = nearest_map(sw, w, self.nearest);
+            let rows = nearest_map(sh, h, self.nearest);
             let rgb = match self.rgb_resize {
                 RgbResize::Nearest => resample_nearest(&sample.rgb, sw, 3, &rows, &cols),
                 RgbResize::Bilinear => resize_rgb_bilinear(&sample.rgb, sw, sh, w, h),
@@ -89,18 +112,38 @@ impl PreprocessConfig {
     }
 }
 
-/// Nearest-neighbour resampling (pixel centres) of a single-channel row-major map from
-/// `(w, h)` to `(tw, th)`: the resize used for depth and masks, also by the evaluation.
-pub fn resize_nearest<T: Copy>(src: &[T], (w, h): (usize, usize), (tw, th): (usize, usize)) -> Vec<T> {
-    resample_nearest(src, w, 1, &nearest_map(h, th), &nearest_map(w, tw))
+/// Nearest-neighbour resampling of a single-channel row-major map from `(w, h)` to `(tw, th)`
+/// by OpenCV's rule ([`NearestRule::OpenCv`]): the resize of the evaluation protocols and of
+/// `gaa-infer`'s outputs, as `cv2.resize(…, INTER_NEAREST)` in the reference code.
+pub fn resize_nearest<T: Copy>(src: &[T], size: (usize, usize), to: (usize, usize)) -> Vec<T> {
+    resize_nearest_by(src, size, to, NearestRule::OpenCv)
 }
 
-/// For each of `dst` output positions, the source index whose pixel centre is nearest:
-/// `⌊(i + ½)·src/dst⌋` (pixel-centre aligned, so a 2× shrink takes every other pixel starting
-/// from the second of each pair, and a same-size map is the identity).
-fn nearest_map(src: usize, dst: usize) -> Vec<usize> {
-    let scale = src as f64 / dst as f64;
-    (0..dst).map(|i| (((i as f64 + 0.5) * scale) as usize).min(src - 1)).collect()
+/// As [`resize_nearest`], by a chosen rule.
+pub fn resize_nearest_by<T: Copy>(
+    src: &[T],
+    (w, h): (usize, usize),
+    (tw, th): (usize, usize),
+    rule: NearestRule,
+) -> Vec<T> {
+    resample_nearest(src, w, 1, &nearest_map(h, th, rule), &nearest_map(w, tw, rule))
+}
+
+/// For each of `dst` output positions, its source index (see [`NearestRule`]). OpenCV's rule
+/// is computed as `resizeNN` does (`ifx = 1 / (dst / src)` in f64, then `⌊i · ifx⌋`), so
+/// non-integer ratios round the same way; both clamp to `src − 1`, and a same-size map is the
+/// identity.
+fn nearest_map(src: usize, dst: usize, rule: NearestRule) -> Vec<usize> {
+    match rule {
+        NearestRule::OpenCv => {
+            let ifx = 1.0 / (dst as f64 / src as f64);
+            (0..dst).map(|i| ((i as f64 * ifx).floor() as usize).min(src - 1)).collect()
+        }
+        NearestRule::Centre => {
+            let scale = src as f64 / dst as f64;
+            (0..dst).map(|i| (((i as f64 + 0.5) * scale) as usize).min(src - 1)).collect()
+        }
+    }
 }
 
 /// Gathers rows × cols of a row-major image with `channels` values per pixel.
@@ -145,11 +188,41 @@ mod tests {
     }
 
     #[test]
-    fn nearest_map_is_centre_aligned() {
-        assert_eq!(nearest_map(4, 2), vec![1, 3]);
-        assert_eq!(nearest_map(5, 5), vec![0, 1, 2, 3, 4]);
-        assert_eq!(nearest_map(2, 4), vec![0, 0, 1, 1]);
-        assert_eq!(nearest_map(1280, 320).last(), Some(&1278));
+    fn the_centre_rule_is_centre_aligned() {
+        let c = |s, d| nearest_map(s, d, NearestRule::Centre);
+        assert_eq!(c(4, 2), vec![1, 3]);
+        assert_eq!(c(5, 5), vec![0, 1, 2, 3, 4]);
+        assert_eq!(c(2, 4), vec![0, 0, 1, 1]);
+        assert_eq!(c(1280, 320).last(), Some(&1278));
+    }
+
+    /// OpenCV's `INTER_NEAREST` picks `⌊i · src/dst⌋`, here computed exactly in integers.
+    #[test]
+    fn the_default_rule_is_opencvs() {
+        for (src, dst) in [(1280, 320), (720, 240), (640, 320), (480, 240), (1920, 320), (1080, 240), (7, 3), (3, 7)] {
+            let want: Vec<usize> = (0..dst).map(|i| i * src / dst).collect();
+            assert_eq!(nearest_map(src, dst, NearestRule::OpenCv), want, "{src} → {dst}");
+        }
+        assert_eq!(&nearest_map(1280, 320, NearestRule::OpenCv)[..3], &[0, 4, 8], "column 4i, not 4i + 2");
+        assert_eq!(&nearest_map(1080, 240, NearestRule::OpenCv)[..4], &[0, 4, 9, 13], "a ratio of 4.5");
+        assert_eq!(nearest_map(5, 5, NearestRule::OpenCv), vec![0, 1, 2, 3, 4]);
+        assert_eq!(PreprocessConfig::default().nearest, NearestRule::OpenCv);
+    }
+
+    /// Whole frames of the three sensor sizes: every output pixel is the source pixel of the
+    /// formula, in both axes.
+    #[test]
+    fn frames_resize_by_the_formula() {
+        for (sw, sh) in [(1280, 720), (640, 480), (1920, 1080)] {
+            let src: Vec<u32> = (0..sw * sh).map(|i| i as u32).collect();
+            let got = resize_nearest(&src, (sw, sh), (320, 240));
+            for y in 0..240 {
+                for x in 0..320 {
+                    let want = (y * sh / 240) * sw + x * sw / 320;
+                    assert_eq!(got[y * 320 + x] as usize, want, "{sw}×{sh} at ({x}, {y})");
+                }
+            }
+        }
     }
 
     #[test]
@@ -157,10 +230,14 @@ mod tests {
         let cfg = PreprocessConfig { width: 4, height: 2, depth_min: 0.0, depth_max: 100.0, ..Default::default() };
         let s = cfg.apply(sample(8, 4)).unwrap();
         assert_eq!((s.width, s.height), (4, 2));
-        // rows 1 and 3, cols 1,3,5,7 of an 8-wide map whose value at i is 0.2 + 0.1·i.
-        let want: Vec<f32> = [9, 11, 13, 15, 25, 27, 29, 31].iter().map(|&i| 0.2 + i as f32 * 0.1).collect();
+        // OpenCV's rule: rows 0 and 2, cols 0,2,4,6 of an 8-wide map whose value at i is 0.2 + 0.1·i.
+        let want: Vec<f32> = [0, 2, 4, 6, 16, 18, 20, 22].iter().map(|&i| 0.2 + i as f32 * 0.1).collect();
         assert_eq!(s.raw_depth, want);
-        assert_eq!(s.mask, [9, 11, 13, 15, 25, 27, 29, 31].map(|i| i % 3 == 0).to_vec());
+        assert_eq!(s.mask, [0, 2, 4, 6, 16, 18, 20, 22].map(|i| i % 3 == 0).to_vec());
+        let centre = PreprocessConfig { nearest: NearestRule::Centre, ..cfg };
+        let s = centre.apply(sample(8, 4)).unwrap();
+        let want: Vec<f32> = [9, 11, 13, 15, 25, 27, 29, 31].iter().map(|&i| 0.2 + i as f32 * 0.1).collect();
+        assert_eq!(s.raw_depth, want, "the centre rule: rows 1 and 3, cols 1, 3, 5, 7");
         assert_eq!((s.intrinsics.fx, s.intrinsics.fy, s.intrinsics.cx, s.intrinsics.cy), (50.0, 40.0, 2.0, 1.0));
         assert_eq!(s.rgb.len(), 4 * 2 * 3);
         assert!(s.rgb.iter().all(|c| (0.0..=1.0).contains(c)));

@@ -23,7 +23,7 @@ fn preprocess() -> PreprocessConfig {
 #[test]
 fn two_workers_deliver_every_sample_once_in_batches() {
     let dataset = DepthDataset::new(scenes(7), preprocess()).unwrap();
-    let loader = DataLoaderBuilder::new(DepthBatcher { num_points: 128, seed: 1 })
+    let loader = DataLoaderBuilder::new(DepthBatcher::fixed(128, 1))
         .batch_size(3)
         .num_workers(2)
         .set_device(Device::flex())
@@ -127,7 +127,7 @@ fn an_all_zero_depth_map_batches_to_zero_points_and_a_flag() {
         }
     }
     let ds = DepthDataset::new(Arc::new(Empty(scenes(1))), preprocess()).unwrap();
-    let batch = DepthBatcher { num_points: 16, seed: 0 }.build(&[ds.get(0).unwrap()], &Device::flex());
+    let batch = DepthBatcher::fixed(16, 0).build(&[ds.get(0).unwrap()], &Device::flex());
     assert_eq!(batch.points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![0.0]);
     assert!(batch.points.into_data().try_to_vec_as::<f32>().unwrap().iter().all(|&v| v == 0.0));
     assert_eq!(batch.gt_points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![1.0]);

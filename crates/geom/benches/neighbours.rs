@@ -135,6 +135,23 @@ fn bench(c: &mut Criterion) {
     geom::set_simd_level(geom::detected_simd_level());
     g.finish();
 
+    // PMP-Net's first set abstraction: 512 FPS centres of the 2,048-point cloud, r = 0.2 m,
+    // K = 32, grouped as PointNet++'s kernel does (first K in index order) and by the K nearest.
+    let centres: Vec<[f32; 3]> =
+        geom::farthest_point_sample(&wl.cloud, 512).unwrap().iter().map(|&i| wl.cloud[i as usize]).collect();
+    let mut g = c.benchmark_group("sa_grouping_512x2048_k32");
+    g.sample_size(20);
+    g.bench_function("brute-force first-k", |b| {
+        b.iter(|| brute_force::ball_query_first_k(&wl.cloud, black_box(&centres), 0.2, 32))
+    });
+    g.bench_function("kd-tree first-k", |b| {
+        b.iter(|| geom::ball_query_first_k(&index, black_box(&centres), 0.2, 32).unwrap())
+    });
+    g.bench_function("kd-tree nearest", |b| {
+        b.iter(|| geom::ball_query(&index, black_box(&centres), 0.2, 32, QueryLayout::list()).unwrap())
+    });
+    g.finish();
+
     let mut g = c.benchmark_group("cloud_2048");
     g.bench_function("fps_2048_to_512", |b| b.iter(|| geom::farthest_point_sample(black_box(&wl.cloud), 512).unwrap()));
     g.bench_function("tree_build", |b| b.iter(|| PointIndex::new(black_box(&wl.cloud)).unwrap()));

@@ -1,7 +1,7 @@
-//! Ball queries: the adaptive-radius query of ACA (paper Eq. (4)) and the fixed-radius query of
-//! PointNet++ set abstraction (paper "Ball Query").
+//! Ball queries: the adaptive-radius query of ACA (paper Eq. (4)), the fixed-radius query, and
+//! the first-K query of PointNet++ set abstraction ([`ball_query_first_k`]).
 //!
-//! Semantics (shared by both): a point is inside the ball when `‖p − q‖² < r²` (strict, as
+//! Semantics (of the first two): a point is inside the ball when `‖p − q‖² < r²` (strict, as
 //! PointNet++'s `ball_query` kernel); the row holds the `K` nearest inside points sorted by
 //! (distance, index), padded to `K` by repeating the nearest; an empty ball falls back to the
 //! single nearest point of the cloud repeated `K` times, with a count of 0. This differs from
@@ -10,9 +10,11 @@
 
 use std::num::NonZeroUsize;
 
-use crate::cloud::{PointIndex, check_queries};
+use kiddo::SquaredEuclidean;
+
+use crate::cloud::{PointIndex, check_queries, sq_dist};
 use crate::error::{GeomError, Result};
-use crate::neighbourhood::Neighbourhoods;
+use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
 use crate::tiled::{QueryLayout, tiled_query};
 
 pub(crate) fn check_k(k: usize) -> Result<NonZeroUsize> {
@@ -59,4 +61,58 @@ pub fn ball_query(
     check_radius(0, radius)?;
     check_queries(queries)?;
     Ok(tiled_query(cloud, queries, |_| radius, k, layout))
+}
+
+/// The ball query of PointNet++'s CUDA kernel (`ball_query_gpu.cu`), as PMP-Net's set
+/// abstraction groups: for each query, the *first* `K` points of `cloud` in index order with
+/// `‖p − q‖ < r` (not the `K` nearest), the first hit repeated to fill `K`. The cloud's order is
+/// random in PMP-Net, so on a dense cloud the group is a random sample of the whole ball, where
+/// [`ball_query`] would keep only its core.
+///
+/// `queries: [M]` → `[M × K]`, each row in increasing index order; `sq_dists` are the slots'
+/// squared distances and `counts[i]` the true hits (at most K). An empty ball (possible only
+/// when the query is not a cloud point) falls back to the nearest point repeated, count 0, as
+/// [`ball_query`]; the kernel would return point 0 there. Errors as [`ball_query`].
+pub fn ball_query_first_k(cloud: &PointIndex, queries: &[[f32; 3]], radius: f32, k: usize) -> Result<Neighbourhoods> {
+    let k = check_k(k)?.get();
+    check_radius(0, radius)?;
+    check_queries(queries)?;
+    let points = cloud.points();
+    let r2 = radius * radius;
+    // kiddo's `within` may include the boundary; the strict test below decides.
+    let probe = r2 * (1.0 + 1e-5) + f32::MIN_POSITIVE;
+    Ok(par_rows(queries.len(), k, |i, hits, idx, dist| {
+        let q = &queries[i];
+        hits.extend(
+            cloud
+                .tree()
+                .query(q)
+                .within::<SquaredEuclidean<f32>>(probe)
+                .unsorted()
+                .execute()
+                .iter()
+                .filter(|h| sq_dist(q, &points[h.item as usize]) < r2)
+                .map(|h| h.item as u64),
+        );
+        first_k_row(hits, k, |j| sq_dist(q, &points[j as usize]), || cloud.nearest(q), idx, dist)
+    }))
+}
+
+/// Writes one row of [`ball_query_first_k`] from the unordered in-ball indices `hits`: the `k`
+/// lowest in increasing order, padded with the first. Shared with the brute-force reference.
+pub(crate) fn first_k_row(
+    hits: &mut [u64],
+    k: usize,
+    sq_dist_of: impl Fn(u32) -> f32,
+    fallback: impl FnOnce() -> (u32, f32),
+    idx: &mut [u32],
+    dist: &mut [f32],
+) -> u32 {
+    let n = hits.len().min(k);
+    if hits.len() > k {
+        hits.select_nth_unstable(k - 1);
+    }
+    let first = &mut hits[..n];
+    first.sort_unstable();
+    fill_row(first.iter().map(|&j| (j as u32, sq_dist_of(j as u32))), fallback, idx, dist)
 }

@@ -3,6 +3,7 @@
 //! tree-based queries against these, and the benchmark uses them as its baseline. Inputs are
 //! assumed valid (the tree-based entry points validate).
 
+use crate::ball_query::first_k_row;
 use crate::cloud::sq_dist;
 use crate::fps::FPS_SKIP_SQ_NORM;
 use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
@@ -26,6 +27,16 @@ pub fn adaptive_ball_query(points: &[[f32; 3]], queries: &[[f32; 3]], radii: &[f
 
 pub fn ball_query(points: &[[f32; 3]], queries: &[[f32; 3]], radius: f32, k: usize) -> Neighbourhoods {
     adaptive_ball_query(points, queries, &vec![radius; queries.len()], k)
+}
+
+/// [`crate::ball_query_first_k`] by a scan in index order.
+pub fn ball_query_first_k(points: &[[f32; 3]], queries: &[[f32; 3]], radius: f32, k: usize) -> Neighbourhoods {
+    let r2 = radius * radius;
+    par_rows(queries.len(), k, |i, hits, idx, dist| {
+        let q = &queries[i];
+        hits.extend((0..points.len() as u64).filter(|&j| sq_dist(q, &points[j as usize]) < r2));
+        first_k_row(hits, k, |j| sq_dist(q, &points[j as usize]), || nearest_one(points, q), idx, dist)
+    })
 }
 
 pub fn knn(points: &[[f32; 3]], queries: &[[f32; 3]], k: usize) -> Neighbourhoods {

@@ -37,6 +37,34 @@ fn assert_same(what: &str, points: &[[f32; 3]], queries: &[[f32; 3]], got: &Neig
     }
 }
 
+/// As [`assert_same`] for the first-K query, whose rows are in index order: each row is the
+/// lowest in-ball indices, increasing, padded with the first hit.
+fn assert_same_first_k(
+    what: &str,
+    points: &[[f32; 3]],
+    queries: &[[f32; 3]],
+    r: f32,
+    got: &Neighbourhoods,
+    want: &Neighbourhoods,
+) {
+    assert_eq!(got, want, "{what}");
+    for (i, q) in queries.iter().enumerate() {
+        let real = got.counts[i] as usize;
+        let row = got.row(i);
+        let inside: Vec<u32> = (0..points.len() as u32).filter(|&j| sq_dist(q, &points[j as usize]) < r * r).collect();
+        assert_eq!(real, inside.len().min(got.k), "{what}: count of query {i}");
+        assert_eq!(&row[..real], &inside[..real], "{what}: query {i} takes the first hits in index order");
+        if real > 0 {
+            assert!(row[real..].iter().all(|&j| j == row[0]), "{what}: query {i} pads with the first hit");
+        } else {
+            assert!(row.iter().all(|&j| j == brute_force::nearest_one(points, q).0), "{what}: empty ball of {i}");
+        }
+        for (&j, &d) in row.iter().zip(got.row_sq_dists(i)) {
+            assert_eq!(sq_dist(q, &points[j as usize]), d, "{what}: query {i} distance of {j}");
+        }
+    }
+}
+
 fn check_all(what: &str, points: &[[f32; 3]], queries: &[[f32; 3]], k: usize, rng: &mut StdRng) {
     let index = PointIndex::new(points).unwrap();
     let radii: Vec<f32> = queries.iter().map(|_| rng.random_range(0.0..0.15)).collect();
@@ -54,6 +82,13 @@ fn check_all(what: &str, points: &[[f32; 3]], queries: &[[f32; 3]], k: usize, rn
         }
 
         let got = geom::knn_with_layout(&index, queries, k, layout).unwrap();
+        if layout == QueryLayout::list() {
+            for r in [0.0, 0.05, 0.2, 1.0] {
+                let got = geom::ball_query_first_k(&index, queries, r, k).unwrap();
+                let want = brute_force::ball_query_first_k(points, queries, r, k);
+                assert_same_first_k(&format!("{what} first-k r={r}"), points, queries, r, &got, &want);
+            }
+        }
         let want = brute_force::knn(points, queries, k);
         assert_same(&format!("{what} knn"), points, queries, &got, &want);
     }
@@ -305,6 +340,13 @@ fn bad_input_is_an_error_not_a_panic() {
     assert!(matches!(geom::farthest_point_sample(&good, 3).unwrap_err(), GeomError::SampleTooLarge { .. }));
     assert!(geom::farthest_point_sample(&[[f32::NAN, 0.0, 0.0]], 1).is_err());
     assert!(geom::farthest_point_sample(&good, 0).unwrap().is_empty());
+    assert_eq!(geom::ball_query_first_k(&index, &q, 0.1, 0).unwrap_err(), GeomError::ZeroK);
+    assert!(matches!(geom::ball_query_first_k(&index, &q, -1.0, 4).unwrap_err(), GeomError::BadRadius { .. }));
+    assert!(matches!(geom::ball_query_first_k(&index, &q, f32::NAN, 4).unwrap_err(), GeomError::BadRadius { .. }));
+    assert!(matches!(
+        geom::ball_query_first_k(&index, &nan_q, 0.1, 4).unwrap_err(),
+        GeomError::NonFiniteQuery { index: 1, .. }
+    ));
     // No queries is not an error: an empty result.
     assert!(geom::knn(&index, &[], 4).unwrap().is_empty());
 }

@@ -1,7 +1,9 @@
-//! The whole network (SPEC §4): the image branch, PMP-Net on the back-projected raw depth, and
-//! at each fused stage k, ACA from the stage's pre-fusion depth and confidence into `P_k`
-//! followed by GCMF, whose output feeds the stage's post-fusion head. Configs reproduce the
-//! paper's Table 5 (Baseline, +3D, GCMF at 1/4, 1/4+1/2, all three) and Table 6 (aggregation).
+//! The whole network (`docs/design.md`, "The network"): the image branch, PMP-Net on the
+//! back-projected raw depth, and at each fused stage k, ACA from the stage's pre-fusion depth and
+//! confidence into `P_k` followed by GCMF, whose output feeds the stage's post-fusion head; at
+//! the other stages, with the point branch on, plain fusion (the nearest point's feature). Configs
+//! reproduce the paper's Table 5 as increments (Baseline; +3D = plain fusion everywhere; GCMF at
+//! 1/4; at 1/4 and 1/2; everywhere) and Table 6 (aggregation).
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -9,7 +11,7 @@ use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
 use crate::aca::{Aca, AcaConfig, back_project};
-use crate::fusion::{Gcmf, GcmfConfig, StageGeometry};
+use crate::fusion::{Gcmf, GcmfConfig, PlainFusion, StageGeometry};
 use crate::image::branch::STAGE_FACTORS;
 use crate::image::{FusionInput, ImageBranch, ImageBranchConfig, ImageOutput, StageFusion};
 use crate::loss::{ImageLoss, ImageLossConfig, PointLoss, image_loss, point_loss};
@@ -47,8 +49,11 @@ pub struct GaaTsoConfig {
     pub image: ImageBranchConfig,
     /// `false` = the image-only Baseline (then `fusion_scales` must be empty).
     pub point_branch: bool,
-    /// Stages that fuse the point branch (any subset of "1/4", "1/2", "1/1").
+    /// Stages that fuse the point branch with GCMF (any subset of "1/4", "1/2", "1/1").
     pub fusion_scales: Vec<Scale>,
+    /// With the point branch on, the stages outside `fusion_scales` add their pixels' nearest
+    /// point feature (Table 5's "+3D"); `false` leaves them image-only.
+    pub plain_fusion: bool,
     pub point: PmpConfig,
     pub aca: AcaConfig,
     pub gcmf: GcmfConfig,
@@ -60,6 +65,7 @@ impl Default for GaaTsoConfig {
             image: ImageBranchConfig::default(),
             point_branch: true,
             fusion_scales: all_scales(),
+            plain_fusion: true,
             point: PmpConfig::default(),
             aca: AcaConfig::default(),
             gcmf: GcmfConfig::default(),
@@ -75,6 +81,12 @@ impl GaaTsoConfig {
         if self.point_branch && self.point.steps < 3 && self.fusion_scales.iter().any(|s| s.stage() >= self.point.steps)
         {
             return Err("model.fusion_scales: stage k fuses P_k, so it needs at least k PMP-Net steps".into());
+        }
+        if self.point_branch && self.fusion_scales.is_empty() && !self.plain_fusion {
+            return Err("model: point_branch = true with no fusion_scales and plain_fusion = false gives the point \
+                 branch no path into the depth (only L_P would reach it, so the output equals the Baseline's); \
+                 set plain_fusion = true (Table 5's +3D), add fusion_scales, or set point_branch = false"
+                .into());
         }
         self.point.validate()?;
         self.aca.validate()?;
@@ -93,14 +105,23 @@ impl GaaTsoConfig {
         f
     }
 
-    pub fn init(&self, device: &Device) -> GaaTso {
+    /// Stages with plain fusion: the point branch on, no GCMF there, `plain_fusion`.
+    fn plain(&self) -> [bool; 3] {
         let fused = self.fused();
+        std::array::from_fn(|k| self.point_branch && self.plain_fusion && !fused[k])
+    }
+
+    pub fn init(&self, device: &Device) -> GaaTso {
+        let (fused, plain) = (self.fused(), self.plain());
         let w = self.image.width;
+        // Both kinds of fusion place their pixels with the stage's pre-fusion depth.
+        let pre_heads = std::array::from_fn(|k| fused[k] || plain[k]);
         GaaTso {
-            image: self.image.init(fused, device),
+            image: self.image.init(pre_heads, device),
             point: self.point_branch.then(|| self.point.init(device)),
             aca: fused.iter().map(|&f| f.then(|| self.aca.init(POINT_FEATURES, w, device))).collect(),
             gcmf: fused.iter().map(|&f| f.then(|| self.gcmf.init(w, device))).collect(),
+            plain: plain.iter().map(|&p| p.then(|| PlainFusion::new(POINT_FEATURES, w, device))).collect(),
         }
     }
 }
@@ -112,6 +133,8 @@ pub struct GaaTso {
     /// Per stage, present where fused.
     pub aca: Vec<Option<Aca>>,
     pub gcmf: Vec<Option<Gcmf>>,
+    /// Per stage, present where plain fusion runs.
+    pub plain: Vec<Option<PlainFusion>>,
 }
 
 /// Everything the losses and the outputs need.
@@ -124,7 +147,8 @@ pub struct GaaTsoOutput {
     pub neighbour_counts: Vec<Option<Vec<u32>>>,
 }
 
-/// The fusion hook: ACA + GCMF at each fused stage, against that stage's PMP-Net step.
+/// The fusion hook: ACA + GCMF at each fused stage, plain fusion at the others, against that
+/// stage's PMP-Net step (the last step where PMP-Net has fewer than the stage's index).
 struct GeometryFusion<'a> {
     model: &'a GaaTso,
     steps: &'a [PmpStepOutput],
@@ -135,12 +159,17 @@ struct GeometryFusion<'a> {
 impl StageFusion for GeometryFusion<'_> {
     fn fuse(&mut self, input: FusionInput) -> Tensor<4> {
         let k = input.stage;
-        let (Some(aca), Some(gcmf)) = (&self.model.aca[k], &self.model.gcmf[k]) else { return input.feature };
-        let step = &self.steps[k];
+        let Some(step) = self.steps.get(k).or(self.steps.last()) else { return input.feature };
         let [b, _, h, w] = input.pre_depth.dims();
         let f = 1.0 / STAGE_FACTORS[k] as f32;
         let cams: Vec<Intrinsics> = self.cameras.iter().map(|c| c.scaled_by(f, f)).collect();
         let pixels = back_project(input.pre_depth, &cams); // [B, h·w, 3]
+        let (Some(aca), Some(gcmf)) = (&self.model.aca[k], &self.model.gcmf[k]) else {
+            return match &self.model.plain[k] {
+                Some(plain) => plain.forward(input.feature, &pixels, &step.points, step.features.clone()),
+                None => input.feature,
+            };
+        };
         let neighbours = aca.search(&pixels, &input.pre_confidence, &step.points, w);
         let n = step.points.dims()[1];
         self.counts[k] = Some(neighbours.counts.clone());
@@ -152,6 +181,10 @@ impl StageFusion for GeometryFusion<'_> {
             neighbours,
         };
         gcmf.forward(input.feature, &geo)
+    }
+
+    fn feeds_next_stage(&self, stage: usize) -> bool {
+        self.model.gcmf[stage].as_ref().is_some_and(|g| g.feeds_next_stage)
     }
 }
 
@@ -204,4 +237,32 @@ pub fn full_loss(
     }
     let point = point_loss(&out.points, gt_points, gt_valid)?;
     Ok(FullLoss { total: image.total.clone() + point.total.clone() * lambda, image, point: Some(point) })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_point_branch_without_a_path_into_the_depth_is_rejected() {
+        let cfg = GaaTsoConfig { fusion_scales: vec![], plain_fusion: false, ..Default::default() };
+        let e = cfg.validate().unwrap_err();
+        assert!(e.contains("no path into the depth") && e.contains("plain_fusion"), "{e}");
+        // +3D (plain fusion everywhere) and the Baseline are fine.
+        GaaTsoConfig { fusion_scales: vec![], ..Default::default() }.validate().unwrap();
+        GaaTsoConfig { point_branch: false, fusion_scales: vec![], plain_fusion: false, ..Default::default() }
+            .validate()
+            .unwrap();
+    }
+
+    #[test]
+    fn plain_fusion_fills_the_stages_without_gcmf() {
+        let device = Device::flex();
+        let net = GaaTsoConfig { fusion_scales: vec![Scale::Quarter], ..Default::default() }.init(&device);
+        assert_eq!(net.plain.iter().map(Option::is_some).collect::<Vec<_>>(), [false, true, true]);
+        assert_eq!(net.gcmf.iter().map(Option::is_some).collect::<Vec<_>>(), [true, false, false]);
+        assert!(net.image.stages.iter().all(|s| s.pre_head.is_some()), "plain stages place X_p with D'_k");
+        let base = GaaTsoConfig { point_branch: false, fusion_scales: vec![], ..Default::default() }.init(&device);
+        assert!(base.plain.iter().all(Option::is_none) && base.image.stages.iter().all(|s| s.pre_head.is_none()));
+    }
 }

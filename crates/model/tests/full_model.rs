@@ -115,6 +115,47 @@ fn the_baseline_and_the_full_model_run_on_ndarray() {
     check_configs(&Device::ndarray(), |i| i <= 1); // sorted: table5_baseline, table5_gcmf_all
 }
 
+/// Table 5's rows are increments: wherever the point branch is on, the completed depth depends
+/// on the cloud (so the row can differ from the Baseline), and every parameter — PMP-Net, plain
+/// fusion, ACA, GCMF — gets a gradient from the loss.
+#[test]
+fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
+    let plain = Device::flex();
+    let device = plain.clone().autodiff();
+    let x = inputs(1, &device);
+    let mut moved = inputs(1, &device);
+    moved.rgb = x.rgb.clone();
+    // The same cloud pulled 5 cm towards the camera, and shuffled in x.
+    moved.points = x.points.clone().flip([1])
+        - Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0, 0.05], [1, 1, 3]), &device);
+    let mut checked = 0;
+    for (name, mut cfg) in ablations() {
+        if !cfg.point_branch {
+            continue;
+        }
+        cfg.image.width = 16;
+        cfg.point.noise = false;
+        let net = cfg.init(&device);
+        let depth = |x: &Inputs| forward(&net, x, false).image.depth().into_data().try_to_vec::<f32>().unwrap();
+        let (a, b) = (depth(&x), depth(&moved));
+        let change = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+        assert!(change > 1e-6, "{name}: the depth output does not depend on the cloud");
+        let l = loss(&net, &x, &ImageLossConfig::default());
+        let grads = GradientsParams::from_grads(l.total.backward(), &net);
+        let mut check = GradCheck::new(&grads);
+        net.visit(&mut check);
+        assert!(
+            check.bad.is_empty(),
+            "{name}: {} of {} parameters without a gradient: {:?}",
+            check.bad.len(),
+            check.seen,
+            check.bad
+        );
+        checked += 1;
+    }
+    assert_eq!(checked, 8, "every shipped config but the Baseline has the point branch");
+}
+
 fn check_gradients(device: &Device, encoder: model::image::EncoderKind) {
     let device = device.clone().autodiff();
     let cfg = GaaTsoConfig { image: model::image::ImageBranchConfig { encoder, width: 32 }, ..Default::default() };

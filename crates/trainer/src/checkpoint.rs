@@ -3,7 +3,7 @@
 //! `RUN/checkpoints/`:
 //!
 //! ```text
-//! RUN/checkpoints/epoch-0003/{model.bpk, optim.bpk, scheduler.bpk, state.json, config.toml}
+//! RUN/checkpoints/epoch-0003/{model.bpk, optim.bpk, scheduler.bpk, state.toml, config.toml}
 //! RUN/checkpoints/step-000123/…      (written on Ctrl-C, mid-epoch)
 //! RUN/checkpoints/last.json          {"dir": "epoch-0003"}
 //! RUN/checkpoints/best.json          {"dir": "epoch-0002"}  (best validation RMSE)
@@ -35,7 +35,12 @@ use crate::schedule::MultiStepLr;
 pub const MODEL_FILE: &str = "model.bpk";
 const OPTIM_FILE: &str = "optim.bpk";
 const SCHEDULER_FILE: &str = "scheduler.bpk";
-const STATE_FILE: &str = "state.json";
+/// The loop state, in TOML: its floats are written shortest-round-trip and read back by Rust's
+/// correctly rounded parser, so a resumed run continues from bit-identical sums (serde_json's
+/// default float parser can be one ulp off, which showed in the resumed losses).
+const STATE_FILE: &str = "state.toml";
+/// The state file of checkpoints written before `state.toml`; still read.
+const OLD_STATE_FILE: &str = "state.json";
 /// The run's resolved config, copied into each checkpoint so that one is self-contained.
 pub const CONFIG_FILE: &str = "config.toml";
 
@@ -119,8 +124,8 @@ impl Checkpoints {
         write_bytes_atomic(&tmp.path().join(OPTIM_FILE), &optim)?;
         let sched = snap.scheduler.to_record().into_bytes().map_err(|e| io(tmp.path(), e))?;
         write_bytes_atomic(&tmp.path().join(SCHEDULER_FILE), &sched)?;
-        let state = serde_json::to_vec_pretty(snap.state).expect("plain data");
-        write_bytes_atomic(&tmp.path().join(STATE_FILE), &state)?;
+        let state = toml::to_string(snap.state).map_err(|e| io(tmp.path(), format!("writing the state: {e}")))?;
+        write_bytes_atomic(&tmp.path().join(STATE_FILE), state.as_bytes())?;
         write_bytes_atomic(&tmp.path().join(CONFIG_FILE), snap.config_toml.as_bytes())?;
         let dir = self.root.join(name);
         if dir.exists() {
@@ -199,9 +204,14 @@ pub fn resolve(path: &Path) -> Result<PathBuf, TrainError> {
 }
 
 pub fn load_state(dir: &Path) -> Result<TrainState, TrainError> {
+    let old = dir.join(OLD_STATE_FILE);
+    if !dir.join(STATE_FILE).exists() && old.exists() {
+        let bytes = std::fs::read(&old).map_err(|e| io(&old, e))?;
+        return serde_json::from_slice(&bytes).map_err(|e| io(&old, format!("unreadable state: {e}")));
+    }
     let path = dir.join(STATE_FILE);
-    let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
-    serde_json::from_slice(&bytes).map_err(|e| io(&path, format!("unreadable state: {e}")))
+    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+    toml::from_str(&text).map_err(|e| io(&path, format!("unreadable state: {e}")))
 }
 
 /// Loads the weights into `model` (built from the checkpoint's config).
@@ -225,4 +235,52 @@ pub fn load_scheduler(dir: &Path, scheduler: &mut MultiStepLr) -> Result<(), Tra
 /// The config a checkpoint was trained with.
 pub fn load_config(dir: &Path) -> Result<crate::config::RunConfig, TrainError> {
     crate::config::RunConfig::load(&dir.join(CONFIG_FILE)).map_err(TrainError::Config)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::history::ValRecord;
+    use crate::metrics::Metrics;
+
+    /// A resumed run must continue from the very sums it saved: every float comes back bit for
+    /// bit, including the value whose JSON read-back was one ulp off.
+    #[test]
+    fn the_state_file_round_trips_every_float_exactly() {
+        let m = Metrics { rmse: 0.1 + 0.2, rel: f64::MIN_POSITIVE, mae: 1.0 / 3.0, ..Default::default() };
+        let state = TrainState {
+            seed: 7,
+            epoch: 1,
+            batch: 2,
+            step: 5,
+            running: RunningLoss {
+                total: 3.8759599924087524,
+                image: 2.0f64.sqrt(),
+                point: 1e-300,
+                samples: 8,
+                batches: 2,
+                seconds: 0.7,
+            },
+            best: Some(Best { epoch: 1, rmse: std::f64::consts::PI }),
+            history: vec![EpochRecord {
+                epoch: 1,
+                lr: 2e-3,
+                loss: 3.8759599924087524,
+                image_loss: 1.7972997426986694,
+                point_loss: 629.7745361328125,
+                samples: 8,
+                seconds: 1.25,
+                val: vec![ValRecord { split: "synthetic/s2".into(), masked: m, all: m }],
+            }],
+        };
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(STATE_FILE), toml::to_string(&state).unwrap()).unwrap();
+        let back = load_state(dir.path()).unwrap();
+        assert_eq!(back, state);
+        assert_eq!(back.running.total.to_bits(), 3.8759599924087524f64.to_bits());
+        // A checkpoint of an older release (state.json) still loads.
+        let old = tempfile::tempdir().unwrap();
+        std::fs::write(old.path().join(OLD_STATE_FILE), serde_json::to_vec(&state).unwrap()).unwrap();
+        assert_eq!(load_state(old.path()).unwrap().step, 5);
+    }
 }

@@ -1,6 +1,8 @@
 //! Training, evaluation and inference for GAA-TSO. The binaries (`gaa-train`, `gaa-eval`,
 //! `gaa-infer`) are thin: they parse arguments, pick a [`device::DeviceSpec`] and call in here.
 
+pub mod ablation;
+pub mod ablation_report;
 pub mod checkpoint;
 pub mod config;
 pub mod device;

@@ -1,4 +1,4 @@
-//! Depth-completion metrics (datasets.md §5): RMSE, REL, MAE (metres), δ1.05, δ1.10, δ1.25 (%),
+//! Depth-completion metrics (`docs/datasets.md`, "Evaluation"): RMSE, REL, MAE (metres), δ1.05, δ1.10, δ1.25 (%),
 //! per image over a pixel set, then averaged over images, under the reference protocols.
 //!
 //! | protocol | resolution | pixels | image with no pixel |
@@ -56,6 +56,21 @@ impl Protocol {
     }
 }
 
+/// The δ thresholds of the paper's tables.
+const DELTAS: [f32; 3] = [1.05, 1.10, 1.25];
+
+/// Whether `max(p/g, g/p) < t`, computed as TransCG's `_threshold` does in torch: float32
+/// throughout, `gt + 1e-8` in the first quotient, the threshold a float32. On millimetre depth
+/// many ratios are exactly 1.05, 1.10 or 1.25 in real numbers (420/400), and only this
+/// arithmetic decides them as the reference does (0.42f32 / 0.4f32 rounds to 1.05f32, which is
+/// not below 1.05f32; in f64 it would count). `p = 0` fails (the ratio is infinite).
+fn delta_hit(p: f32, g: f32, t: f32) -> bool {
+    if p <= 0.0 {
+        return false;
+    }
+    (p / (g + 1e-8)).max(g / p) < t
+}
+
 /// Metrics of one image over the pixels where `select` is true and GT is valid (> 0, finite).
 /// `None` when there is no such pixel. A prediction ≤ 0 or non-finite at a selected pixel is
 /// an error of `gt` metres for RMSE/MAE/REL and fails every δ threshold.
@@ -66,17 +81,16 @@ pub fn image_metrics(pred: &[f32], gt: &[f32], select: &[bool]) -> Option<Metric
         if !(s && g.is_finite() && g > 0.0) {
             continue;
         }
-        let (p, g) = (p as f64, g as f64);
         let p = if p.is_finite() && p > 0.0 { p } else { 0.0 };
+        for (h, t) in hits.iter_mut().zip(DELTAS) {
+            *h += delta_hit(p, g, t) as usize;
+        }
+        let (p, g) = (p as f64, g as f64);
         let e = (p - g).abs();
         n += 1;
         se += e * e;
         ae += e;
         rel += e / g;
-        let ratio = if p > 0.0 { (p / g).max(g / p) } else { f64::INFINITY };
-        for (h, t) in hits.iter_mut().zip([1.05, 1.10, 1.25]) {
-            *h += (ratio < t) as usize;
-        }
     }
     (n > 0).then(|| {
         let nf = n as f64;
@@ -228,7 +242,7 @@ mod tests {
             &EvalImage { width: w, height: h, pred: &gt, gt: &gt, mask: &vec![true; w * h] },
         );
         assert_eq!(r.masked.unwrap().rmse, 0.0);
-        assert_eq!(resize_nearest(&[1, 2, 3, 4], (4, 1), (2, 1)), vec![2, 4]);
+        assert_eq!(resize_nearest(&[1, 2, 3, 4], (4, 1), (2, 1)), vec![1, 3], "OpenCV's rule");
         assert_eq!(Protocol::Std.size(), Some((126, 224)));
     }
 
@@ -236,5 +250,21 @@ mod tests {
     fn the_table_has_the_paper_columns() {
         let t = format_table(&[("transcg/test".into(), Metrics { rmse: 0.012, ..Default::default() })]);
         assert!(t.starts_with("split") && t.contains("δ1.05") && t.contains("0.0120"), "{t}");
+    }
+
+    /// Exact ties on millimetre depth are decided by float32 arithmetic, as TransCG's torch code
+    /// does (values checked with NumPy float32): 420/400 and 315/300 are not below 1.05, 341/310
+    /// is below 1.10, and in f64 all three would count.
+    #[test]
+    fn delta_ties_follow_the_references_float32_arithmetic() {
+        assert!(!delta_hit(0.42, 0.4, 1.05));
+        assert!(!delta_hit(0.4, 0.42, 1.05), "both directions");
+        assert!(!delta_hit(0.315, 0.3, 1.05));
+        assert!(delta_hit(0.341, 0.31, 1.10));
+        let (p, g) = std::hint::black_box((0.42f32 as f64, 0.4f32 as f64));
+        assert!(p / g < 1.05, "f64 arithmetic on the same values would count it");
+        assert!(delta_hit(0.4, 0.4, 1.05) && !delta_hit(0.0, 0.4, 1.25));
+        let m = image_metrics(&[0.42, 0.4, 0.341, 0.5], &[0.4, 0.4, 0.31, 0.7], &[true; 4]).unwrap();
+        assert_eq!((m.delta_105, m.delta_110, m.delta_125), (25.0, 75.0, 75.0));
     }
 }

@@ -35,7 +35,7 @@ impl Predictor {
     /// `model` on `device` (a device without autodiff; [`Module::valid`] of a training model
     /// gives one). `seed` fixes the point sampling.
     pub fn new(model: GaaTso, device: Device, num_points: usize, seed: u64) -> Self {
-        Self { model, device, batcher: DepthBatcher { num_points, seed } }
+        Self { model, device, batcher: DepthBatcher::fixed(num_points, seed) }
     }
 
     /// The model of a checkpoint (a checkpoint folder or a run folder, see
@@ -46,6 +46,11 @@ impl Predictor {
         let model = checkpoint::load_model(&dir, cfg.model.init(&device))?;
         let p = Self::new(model, device, cfg.train.num_points, cfg.train.seed);
         Ok((p, cfg, dir))
+    }
+
+    /// The model it runs.
+    pub fn model(&self) -> &GaaTso {
+        &self.model
     }
 
     /// Samples of one size (the dataset's preprocessing guarantees it).

@@ -196,7 +196,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
             state.step
         ));
     }
-    let batcher = DepthBatcher { num_points: tc.num_points, seed: tc.seed };
+    let batcher = DepthBatcher::fixed(tc.num_points, tc.seed);
     let loader = LoaderOptions {
         batch_size: tc.batch_size,
         workers: cfg.data.num_workers,
@@ -207,6 +207,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
 
     while state.epoch < tc.epochs {
         let epoch = state.epoch;
+        let epoch_batcher = batcher.for_epoch(epoch); // fresh points every epoch
         batch_bar.set_position(state.batch as u64);
         batch_bar.reset_eta();
         let mut last_lr = scheduler.current();
@@ -218,7 +219,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
                 loss: &tc.loss.image,
                 lambda: tc.lambda,
                 epoch: epoch + 1,
-                batcher: &batcher,
+                batcher: &epoch_batcher,
                 seed: mix(&[tc.seed, 0x9015E, epoch as u64, b as u64]),
             };
             let diverged = |what: String| TrainError::NonFinite {

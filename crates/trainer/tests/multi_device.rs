@@ -38,7 +38,7 @@ fn one_step(devices: &[Device], start: &ModuleRecord) -> (Vec<f32>, f64) {
     let main = &devices[0];
     let model = small_model().init(main).load_record(start.clone());
     let loss = ImageLossConfig::default();
-    let batcher = DepthBatcher { num_points: 128, seed: 0 };
+    let batcher = DepthBatcher::fixed(128, 0);
     let ctx = StepContext { loss: &loss, lambda: 0.01, epoch: 1, batcher: &batcher, seed: 1 };
     // One scene four times: the losses are means over valid pixels, so shares with different
     // pixel counts would weigh pixels differently from the whole batch.

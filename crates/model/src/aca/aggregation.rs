@@ -25,9 +25,9 @@ use super::position_encoding::position_encoding;
 pub enum Aggregation {
     /// The single nearest point's projected feature, no gate.
     None,
-    /// The K nearest points, gated.
+    /// The K nearest points (ungated unless `aca.gated = true`).
     Knn,
-    /// The K nearest inside the fixed radius `r_max`, gated.
+    /// The K nearest inside the fixed radius `r_max` (ungated unless `aca.gated = true`).
     Ball,
     /// The K nearest inside the confidence-adaptive radius, gated.
     #[default]
@@ -44,11 +44,15 @@ pub struct AcaConfig {
     pub r_min: f32,
     /// Radius at confidence 0 (metres).
     pub r_max: f32,
+    /// Whether the K features pass the position-encoded gates `w_k` (Eqs. (5)–(7)). Unset: only
+    /// `aca` is gated — the paper credits ACA's gain to the adaptive radius *and* the weights, so
+    /// Table 6's `knn` and `ball` rows are plain groupings. `none` is never gated.
+    pub gated: Option<bool>,
 }
 
 impl Default for AcaConfig {
     fn default() -> Self {
-        Self { aggregation: Aggregation::Aca, k: 16, r_min: 0.05, r_max: 0.1 }
+        Self { aggregation: Aggregation::Aca, k: 16, r_min: 0.05, r_max: 0.1, gated: None }
     }
 }
 
@@ -60,7 +64,19 @@ impl AcaConfig {
         if !(self.r_min > 0.0 && self.r_max >= self.r_min && self.r_max.is_finite()) {
             return Err("model.aca: need 0 < r_min ≤ r_max".into());
         }
+        if self.aggregation == Aggregation::None && self.gated == Some(true) {
+            return Err("model.aca.gated = true needs K neighbours: aggregation \"none\" has a single one".into());
+        }
         Ok(())
+    }
+
+    /// Whether the gates of Eqs. (5)–(7) apply (see [`AcaConfig::gated`]).
+    pub fn is_gated(&self) -> bool {
+        match self.aggregation {
+            Aggregation::None => false,
+            Aggregation::Aca => self.gated.unwrap_or(true),
+            Aggregation::Knn | Aggregation::Ball => self.gated.unwrap_or(false),
+        }
     }
 
     /// Neighbours per pixel (1 for `none`).
@@ -71,14 +87,13 @@ impl AcaConfig {
     /// `point_channels` of `F_k`, `width` = the hourglass width `w`.
     pub fn init(&self, point_channels: usize, width: usize, device: &Device) -> Aca {
         let lin = |a, b| LinearConfig::new(a, b).init(device);
-        Aca {
-            proj: lin(point_channels, width),
+        let gate = self.is_gated().then(|| AcaGate {
             pe1: lin(10, width),
             pe2: lin(width, width),
             gate1: lin(2 * width, width),
             gate2: lin(width, width),
-            config: self.clone(),
-        }
+        });
+        Aca { proj: lin(point_channels, width), gate, config: self.clone() }
     }
 }
 
@@ -86,12 +101,19 @@ impl AcaConfig {
 pub struct Aca {
     /// `F_k` (C channels) → `w`, once per point, before grouping.
     pub proj: Linear,
+    /// The position encoding and gate MLPs (absent when ungated).
+    pub gate: Option<AcaGate>,
+    #[module(skip)]
+    pub config: AcaConfig,
+}
+
+/// `w_k = σ(MLP([F_pk, MLP(PI_k)]))`: the two-layer position-encoding MLP and the two-layer gate.
+#[derive(Module, Debug)]
+pub struct AcaGate {
     pub pe1: Linear,
     pub pe2: Linear,
     pub gate1: Linear,
     pub gate2: Linear,
-    #[module(skip)]
-    pub config: AcaConfig,
 }
 
 /// The neighbours of every pixel of a stage, over the batch.
@@ -129,9 +151,55 @@ pub fn back_project(depth: Tensor<4>, cameras: &[Intrinsics]) -> Tensor<3> {
     Tensor::cat(vec![x, y, depth], 1).reshape([b, 3, h * w]).swap_dims(1, 2) // [B, h·w, 3]
 }
 
+/// The neighbour search (no gradient): `pixels: [B, h·w, 3]`, `confidence: [B, 1, h, w]` (read
+/// only by [`Aggregation::Aca`]), `points: [B, N, 3]`, image width `w` (pixels are row-major).
+/// Non-finite coordinates (a diverged network) are searched at the origin.
+pub fn search(
+    cfg: &AcaConfig,
+    pixels: &Tensor<3>,
+    confidence: &Tensor<4>,
+    points: &Tensor<3>,
+    width: usize,
+) -> PixelNeighbours {
+    let [b, m, _] = pixels.dims();
+    let n = points.dims()[1];
+    let slots = cfg.slots();
+    let to_vec = |t: Tensor<3>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
+    let px = to_vec(pixels.clone());
+    let pts = to_vec(points.clone());
+    let conf = match cfg.aggregation {
+        Aggregation::Aca => {
+            confidence.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert")
+        }
+        _ => Vec::new(),
+    };
+    let finite = |c: &[f32]| -> [f32; 3] { std::array::from_fn(|i| if c[i].is_finite() { c[i] } else { 0.0 }) };
+    let mut indices = Vec::with_capacity(b * m * slots);
+    let mut counts = Vec::with_capacity(b * m);
+    for i in 0..b {
+        let cloud: Vec<[f32; 3]> = pts[i * n * 3..(i + 1) * n * 3].chunks_exact(3).map(finite).collect();
+        let queries: Vec<[f32; 3]> = px[i * m * 3..(i + 1) * m * 3].chunks_exact(3).map(finite).collect();
+        let index = PointIndex::new(&cloud).expect("a non-empty cloud of finite points");
+        let layout = QueryLayout::image(width);
+        let found = match cfg.aggregation {
+            Aggregation::None => geom::knn_with_layout(&index, &queries, 1, layout),
+            Aggregation::Knn => geom::knn_with_layout(&index, &queries, cfg.k, layout),
+            Aggregation::Ball => geom::ball_query(&index, &queries, cfg.r_max, cfg.k, layout),
+            Aggregation::Aca => {
+                let radii: Vec<f32> =
+                    conf[i * m..(i + 1) * m].iter().map(|&c| adaptive_radius(c, cfg.r_min, cfg.r_max)).collect();
+                geom::adaptive_ball_query(&index, &queries, &radii, cfg.k, layout)
+            }
+        }
+        .expect("finite queries and a valid K");
+        indices.extend(found.indices.iter().map(|&j| (i * n) as i64 + j as i64));
+        counts.extend(found.counts);
+    }
+    PixelNeighbours { indices, counts, slots }
+}
+
 impl Aca {
-    /// The neighbour search (no gradient): `pixels: [B, h·w, 3]`, `confidence: [B, 1, h, w]`,
-    /// `points: [B, N, 3]`, image width `w` (pixels are row-major).
+    /// The neighbour search of this stage's [`Aggregation`] (no gradient); see [`search`].
     pub fn search(
         &self,
         pixels: &Tensor<3>,
@@ -139,39 +207,7 @@ impl Aca {
         points: &Tensor<3>,
         width: usize,
     ) -> PixelNeighbours {
-        let [b, m, _] = pixels.dims();
-        let n = points.dims()[1];
-        let cfg = &self.config;
-        let slots = cfg.slots();
-        let to_vec = |t: Tensor<3>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
-        let px = to_vec(pixels.clone());
-        let pts = to_vec(points.clone());
-        let conf = confidence.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
-        let finite = |c: &[f32]| -> [f32; 3] {
-            std::array::from_fn(|i| if c[i].is_finite() { c[i] } else { 0.0 }) // diverged values: searched at the origin
-        };
-        let mut indices = Vec::with_capacity(b * m * slots);
-        let mut counts = Vec::with_capacity(b * m);
-        for i in 0..b {
-            let cloud: Vec<[f32; 3]> = pts[i * n * 3..(i + 1) * n * 3].chunks_exact(3).map(finite).collect();
-            let queries: Vec<[f32; 3]> = px[i * m * 3..(i + 1) * m * 3].chunks_exact(3).map(finite).collect();
-            let index = PointIndex::new(&cloud).expect("a non-empty cloud of finite points");
-            let layout = QueryLayout::image(width);
-            let found = match cfg.aggregation {
-                Aggregation::None => geom::knn_with_layout(&index, &queries, 1, layout),
-                Aggregation::Knn => geom::knn_with_layout(&index, &queries, cfg.k, layout),
-                Aggregation::Ball => geom::ball_query(&index, &queries, cfg.r_max, cfg.k, layout),
-                Aggregation::Aca => {
-                    let radii: Vec<f32> =
-                        conf[i * m..(i + 1) * m].iter().map(|&c| adaptive_radius(c, cfg.r_min, cfg.r_max)).collect();
-                    geom::adaptive_ball_query(&index, &queries, &radii, cfg.k, layout)
-                }
-            }
-            .expect("finite queries and a valid K");
-            indices.extend(found.indices.iter().map(|&j| (i * n) as i64 + j as i64));
-            counts.extend(found.counts);
-        }
-        PixelNeighbours { indices, counts, slots }
+        search(&self.config, pixels, confidence, points, width)
     }
 
     /// `F_k [B, C, N]` → projected per point `[B·N, w]` (do this once per stage).
@@ -199,20 +235,20 @@ impl Aca {
             &device,
         );
         let feats = projected.clone().select(0, idx.clone()).reshape([len, k, w]); // F_pk
-        if self.config.aggregation == Aggregation::None {
-            return feats;
-        }
+        let Some(g) = &self.gate else { return feats };
         let xpk = points_flat.clone().select(0, idx).reshape([len, k, 3]); // X_pk
         let xp = pixels_flat.clone().slice([range.start..range.end, 0..3]); // X_p
-        let pe = self.pe2.forward(relu(self.pe1.forward(position_encoding(xp, xpk)))); // [len, K, w]
-        let gate = sigmoid(self.gate2.forward(relu(self.gate_hidden(feats.clone(), pe))));
+        let pe = g.pe2.forward(relu(g.pe1.forward(position_encoding(xp, xpk)))); // [len, K, w]
+        let gate = sigmoid(g.gate2.forward(relu(g.hidden(feats.clone(), pe))));
         gate * feats // [len, K, w]
     }
+}
 
+impl AcaGate {
     /// `gate1([F_pk, MLP(PI_k)])` as `F_pk·W_a + MLP(PI_k)·W_b + b`, the same linear map without
     /// materialising the concatenation (which autodiff would keep for the backward pass: 0.3 GB
     /// at full resolution). `feats, pe: [len, K, w]` → `[len, K, w]`.
-    fn gate_hidden(&self, feats: Tensor<3>, pe: Tensor<3>) -> Tensor<3> {
+    fn hidden(&self, feats: Tensor<3>, pe: Tensor<3>) -> Tensor<3> {
         let w = feats.dims()[2];
         let weight = self.gate1.weight.val(); // [2w, w] (the default row layout: input × output)
         let out = weight.dims()[1];
@@ -251,8 +287,9 @@ mod tests {
         let aca = AcaConfig::default().init(8, 6, &device);
         let feats = Tensor::<3>::random([5, 4, 6], burn::tensor::Distribution::Default, &device);
         let pe = Tensor::<3>::random([5, 4, 6], burn::tensor::Distribution::Default, &device);
-        let want = aca.gate1.forward(Tensor::cat(vec![feats.clone(), pe.clone()], 2));
-        let got = aca.gate_hidden(feats, pe);
+        let want = aca.gate.as_ref().unwrap().gate1.forward(Tensor::cat(vec![feats.clone(), pe.clone()], 2));
+        let gate = aca.gate.as_ref().unwrap();
+        let got = gate.hidden(feats, pe);
         assert_eq!(got.dims(), [5, 4, 6]);
         let (got, want) = (got.into_data().try_to_vec::<f32>().unwrap(), want.into_data().try_to_vec::<f32>().unwrap());
         for (g, w) in got.iter().zip(&want) {

@@ -1,4 +1,4 @@
-//! GCMF at one stage (paper §III-E, SPEC §4 item 6; architecture.md §5.3): linear
+//! GCMF at one stage (paper §III-E; `docs/design.md`, "GCMF"): linear
 //! self-attention over the stage's 2D tokens, then cross-attention from each pixel's token to
 //! its K aggregated 3D features (ACA), then a ConvGRU with the 2D feature as hidden state and
 //! the attended feature as input. The cross-attention runs over pixel chunks, so a
@@ -20,11 +20,15 @@ pub struct GcmfConfig {
     pub heads: usize,
     /// Pixels per cross-attention chunk.
     pub chunk_pixels: usize,
+    /// Where the fused feature goes: `false` (default) only to the stage's post-fusion head;
+    /// `true` also to the next stage's encoder, in place of the decoder output `x4` it would
+    /// receive (`docs/design.md`, "Where GCMF's output goes").
+    pub feeds_next_stage: bool,
 }
 
 impl Default for GcmfConfig {
     fn default() -> Self {
-        Self { heads: 4, chunk_pixels: 16_384 }
+        Self { heads: 4, chunk_pixels: 16_384, feeds_next_stage: false }
     }
 }
 
@@ -45,6 +49,7 @@ impl GcmfConfig {
             cross_attn: AttentionLayer::new(width, self.heads, device),
             gru: ConvGru::new(width, width, device),
             chunk_pixels: self.chunk_pixels,
+            feeds_next_stage: self.feeds_next_stage,
         }
     }
 }
@@ -55,6 +60,8 @@ pub struct Gcmf {
     pub cross_attn: AttentionLayer,
     pub gru: ConvGru,
     pub chunk_pixels: usize,
+    #[module(skip)]
+    pub feeds_next_stage: bool,
 }
 
 /// The stage's 3D side, prepared once: pixels, cloud, projected point features, neighbours.
@@ -118,7 +125,7 @@ mod tests {
             neighbours,
         };
         let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
-        let whole = GcmfConfig { heads: 2, chunk_pixels: 1000 }.init(c, &device);
+        let whole = GcmfConfig { heads: 2, chunk_pixels: 1000, ..Default::default() }.init(c, &device);
         let a = whole.forward(feature.clone(), &geo);
         assert_eq!(a.dims(), [b, c, h, w]);
         let chunked = Gcmf { chunk_pixels: 7, ..whole };

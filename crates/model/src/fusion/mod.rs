@@ -1,13 +1,15 @@
 //! Gated cross-modal fusion (GCMF, paper §III-E; architecture.md §5): linear self-attention
 //! over the 2D tokens, cross-attention from each pixel to its aggregated 3D features, and a
-//! ConvGRU gate.
+//! ConvGRU gate; and the plain fusion of Table 5's "+3D" row at stages without GCMF.
 
 pub mod attention_layer;
 pub mod conv_gru;
 pub mod gcmf;
 pub mod linear_attention;
+pub mod plain;
 
 pub use attention_layer::AttentionLayer;
 pub use conv_gru::ConvGru;
 pub use gcmf::{Gcmf, GcmfConfig, StageGeometry};
 pub use linear_attention::linear_attention;
+pub use plain::PlainFusion;

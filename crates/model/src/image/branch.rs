@@ -30,15 +30,16 @@ impl Default for ImageBranchConfig {
 pub const STAGE_FACTORS: [usize; 3] = [4, 2, 1];
 
 impl ImageBranchConfig {
-    /// `fused[k]`: whether stage k gets a pre-fusion head (fusion inserted by the full model).
-    pub fn init(&self, fused: [bool; 3], device: &Device) -> ImageBranch {
+    /// `pre_heads[k]`: whether stage k gets a pre-fusion head (where the full model inserts
+    /// GCMF or plain fusion).
+    pub fn init(&self, pre_heads: [bool; 3], device: &Device) -> ImageBranch {
         let w = self.width;
         ImageBranch {
             encoder: Encoder::new(self.encoder, w, device),
             stages: vec![
-                Hourglass::new(1, w, fused[0], device),
-                Hourglass::new(2, w, fused[1], device),
-                Hourglass::new(2, w, fused[2], device),
+                Hourglass::new(1, w, pre_heads[0], device),
+                Hourglass::new(2, w, pre_heads[1], device),
+                Hourglass::new(2, w, pre_heads[2], device),
             ],
         }
     }
@@ -79,6 +80,14 @@ pub struct FusionInput {
 pub trait StageFusion {
     /// Returns the feature the post-fusion head sees, `[B, w, h, w]`.
     fn fuse(&mut self, input: FusionInput) -> Tensor<4>;
+
+    /// Whether the fused feature of `stage` also replaces the decoder output `x4` that the next
+    /// stage's encoder receives (the second reading of the paper's "sent to the decoder of the
+    /// hourglass network"; `docs/design.md`, "Where GCMF's output goes"). Default: it feeds only
+    /// the post-fusion head.
+    fn feeds_next_stage(&self, _stage: usize) -> bool {
+        false
+    }
 }
 
 /// The identity hook (part 1: the pre-fusion head is computed, the feature passes unchanged).
@@ -163,18 +172,22 @@ impl ImageBranch {
             };
             let decoded = stage.decode(input, guidance, prev_feats.take());
             let mut feature = decoded.feature; // [B, w, H/f, W/f]
+            let mut x4 = decoded.x4;
             let pre = match &stage.pre_head {
                 Some(head) => {
                     let (d, c) = head.forward(feature.clone(), base.clone());
                     feature =
                         fusion.fuse(FusionInput { stage: k, feature, pre_depth: d.clone(), pre_confidence: c.clone() });
+                    if fusion.feeds_next_stage(k) {
+                        x4 = feature.clone();
+                    }
                     Some(head_output(d, c, f))
                 }
                 None => None,
             };
             let (d, c) = stage.post_head.forward(feature, base); // [B, 1, H/f, W/f] each
             prev_depth = Some(d.clone());
-            prev_feats = Some([decoded.x2, decoded.x3, decoded.x4]);
+            prev_feats = Some([decoded.x2, decoded.x3, x4]);
             stages.push(StageOutput { pre, post: head_output(d, c, f) });
         }
         ImageOutput { stages }

@@ -1,5 +1,5 @@
-//! `L_I` of SPEC §5 (MSG-CHN's multi-scale loss, architecture.md §6.1) with the confidence
-//! term: `L_I = Σ_k s_k(epoch)·[MSE(up(D_k), D*) + MSE(up(D'_k), D*)] + β·Σ_heads L_C`.
+//! `L_I` (MSG-CHN's multi-scale loss with the confidence term; `docs/design.md`, "Loss"):
+//! `L_I = Σ_k s_k(epoch)·MSE(up(D_k), D*) + Σ_k max(s_k, s_min)·MSE(up(D'_k), D*) + β·Σ_heads L_C`.
 
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
@@ -39,6 +39,10 @@ pub struct ImageLossConfig {
     /// τ of the confidence target, metres.
     pub confidence_tau: f32,
     pub region: LossRegion,
+    /// Floor of the pre-fusion heads' depth weight, `max(s_k, pre_head_min_weight)`: those heads
+    /// place ACA's query points and set its radius, so the schedule's late `s_k = 0` must not
+    /// leave them unsupervised. 0 gives MSG-CHN's schedule unchanged.
+    pub pre_head_min_weight: f32,
 }
 
 impl Default for ImageLossConfig {
@@ -52,6 +56,7 @@ impl Default for ImageLossConfig {
             confidence_beta: 0.1,
             confidence_tau: 0.05,
             region: LossRegion::Valid,
+            pre_head_min_weight: 0.1,
         }
     }
 }
@@ -79,6 +84,9 @@ impl ImageLossConfig {
         }
         if !(self.confidence_beta.is_finite() && self.confidence_beta >= 0.0) {
             return Err("loss.image.confidence_beta must be finite and ≥ 0".into());
+        }
+        if !(self.pre_head_min_weight.is_finite() && self.pre_head_min_weight >= 0.0) {
+            return Err("loss.image.pre_head_min_weight must be finite and ≥ 0".into());
         }
         if !(self.confidence_tau.is_finite() && self.confidence_tau > 0.0) {
             return Err("loss.image.confidence_tau must be finite and > 0".into());
@@ -122,8 +130,9 @@ pub fn image_loss(
     let mut depth = Tensor::<1>::zeros([1], &device);
     let mut conf = Tensor::<1>::zeros([1], &device);
     for (stage, &s) in out.stages.iter().zip(&weights) {
-        let heads: Vec<&HeadOutput> = stage.pre.iter().chain(std::iter::once(&stage.post)).collect();
-        for head in heads {
+        let pre = stage.pre.iter().map(|h| (h, s.max(cfg.pre_head_min_weight)));
+        let heads: Vec<(&HeadOutput, f32)> = pre.chain(std::iter::once((&stage.post, s))).collect();
+        for (head, s) in heads {
             if s > 0.0 {
                 depth = depth + masked_mse_in(head.depth_full.clone(), gt.clone(), region.clone()) * s;
             }
@@ -141,4 +150,47 @@ pub fn image_loss(
     }
     let confidence = conf * cfg.confidence_beta;
     ImageLoss { total: depth.clone() + confidence.clone(), depth, confidence }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Device, TensorData};
+
+    use super::*;
+    use crate::image::StageOutput;
+
+    fn head(depth: f32, device: &Device) -> HeadOutput {
+        let t = |v: f32| Tensor::<4>::from_data(TensorData::new(vec![v; 4], [1, 1, 2, 2]), device);
+        HeadOutput { depth: t(depth), confidence: t(0.5), depth_full: t(depth), confidence_full: t(0.5) }
+    }
+
+    /// GT 1 m everywhere; every head predicts a constant, so each MSE is (d − 1)².
+    #[test]
+    fn pre_fusion_heads_keep_their_floor_weight_when_the_schedule_drops_them() {
+        let device = Device::flex();
+        let out = ImageOutput {
+            stages: vec![
+                StageOutput { pre: Some(head(2.0, &device)), post: head(3.0, &device) }, // 1, 4
+                StageOutput { pre: Some(head(1.5, &device)), post: head(0.0, &device) }, // 0.25, 1
+                StageOutput { pre: Some(head(1.1, &device)), post: head(1.2, &device) }, // 0.01, 0.04
+            ],
+        };
+        let gt = Tensor::<4>::ones([1, 1, 2, 2], &device);
+        let cfg = ImageLossConfig { confidence_beta: 0.0, ..Default::default() };
+        let loss = |cfg: &ImageLossConfig, epoch| {
+            image_loss(cfg, &out, gt.clone(), gt.zeros_like(), epoch).total.into_data().try_to_vec::<f32>().unwrap()[0]
+        };
+        let close = |got: f32, want: f32| assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        // Epoch 20, s = (0, 0, 1): pre-heads of stages 1–2 at 0.1, post-heads at 0.
+        close(loss(&cfg, 20), 0.1 * 1.0 + 0.1 * 0.25 + 0.01 + 0.04);
+        // Epoch 7, s = (0.1, 0.1, 1): the floor changes nothing.
+        close(loss(&cfg, 7), 0.1 * (1.0 + 4.0) + 0.1 * (0.25 + 1.0) + 0.01 + 0.04);
+        // Floor 0: MSG-CHN's schedule as published.
+        close(loss(&ImageLossConfig { pre_head_min_weight: 0.0, ..cfg.clone() }, 20), 0.01 + 0.04);
+        // A floor above s_k lifts only the pre-fusion heads.
+        close(
+            loss(&ImageLossConfig { pre_head_min_weight: 0.5, ..cfg.clone() }, 7),
+            0.5 + 0.1 * 4.0 + 0.125 + 0.1 + 0.01 + 0.04,
+        );
+    }
 }

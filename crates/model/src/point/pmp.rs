@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::feature_propagation::FeaturePropagation;
 use super::gather::clouds;
-use super::set_abstraction::SetAbstraction;
+use super::set_abstraction::{SaGrouping, SetAbstraction};
 use super::shared_mlp::PointMlp;
 use super::unit::Unit;
 
@@ -23,11 +23,13 @@ pub struct PmpConfig {
     /// Draw the reference's noise (initial states N(0, 0.01²), displacement-head noise N(0, 1))
     /// in training; at evaluation it is always zero, so inference is deterministic.
     pub noise: bool,
+    /// Set-abstraction grouping: `first_k` (PointNet++'s kernel, the default) or `nearest`.
+    pub sa_grouping: SaGrouping,
 }
 
 impl Default for PmpConfig {
     fn default() -> Self {
-        Self { steps: 3, noise: true }
+        Self { steps: 3, noise: true, sa_grouping: SaGrouping::FirstK }
     }
 }
 
@@ -44,7 +46,10 @@ impl PmpConfig {
     }
 
     pub fn init(&self, device: &Device) -> PmpNet {
-        PmpNet { steps: (1..=self.steps).map(|k| PmpStep::new(k, device)).collect(), noise: self.noise }
+        PmpNet {
+            steps: (1..=self.steps).map(|k| PmpStep::new(k, self.sa_grouping, device)).collect(),
+            noise: self.noise,
+        }
     }
 }
 
@@ -65,10 +70,10 @@ pub struct PmpStep {
 }
 
 impl PmpStep {
-    pub fn new(step: usize, device: &Device) -> Self {
+    pub fn new(step: usize, grouping: SaGrouping, device: &Device) -> Self {
         Self {
-            sa1: SetAbstraction::new(512, 0.2, 32, 3, &[64, 64, 128], device),
-            sa2: SetAbstraction::new(128, 0.4, 32, 128, &[128, 128, 256], device),
+            sa1: SetAbstraction::new(512, 0.2, 32, 3, &[64, 64, 128], grouping, device),
+            sa2: SetAbstraction::new(128, 0.4, 32, 128, &[128, 128, 256], grouping, device),
             sa3: SetAbstraction::group_all(256, &[256, 512, 1024], device),
             fp3: FeaturePropagation::new(1024, 256, &[256, 256], device),
             fp2: FeaturePropagation::new(256, 128, &[256, 128], device),

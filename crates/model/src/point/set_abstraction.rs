@@ -2,16 +2,30 @@
 //! query, relative coordinates concatenated with the features, a shared MLP, max over the
 //! neighbours; or `group_all` (one centre at the origin over every point).
 //!
-//! FPS and ball-query indices come from `geom` (the reference kernels' semantics for FPS; the
-//! ball query takes the K nearest inside the ball, padding with the nearest, where the CUDA
-//! kernel takes the first K in index order — the same set when fewer than K are inside).
+//! FPS and ball-query indices come from `geom`, with the reference kernels' semantics: the
+//! group is the first K points in index order inside the ball (`geom::ball_query_first_k`,
+//! PointNet++'s `ball_query` kernel), or, as an option, the K nearest inside it.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use geom::{PointIndex, QueryLayout};
+use serde::{Deserialize, Serialize};
 
 use super::gather::{gather_rows, global_index};
 use super::shared_mlp::GroupMlp;
+
+/// Which points of the ball a set-abstraction group takes (`model.point.sa_grouping`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SaGrouping {
+    /// PointNet++'s kernel: the first K in index order. The cloud's order is random, so the
+    /// group samples the whole ball (0.2 m, 0.4 m) — the reference's receptive field.
+    #[default]
+    FirstK,
+    /// The K nearest inside the ball: on a dense metre-scale cloud only the ball's core (a few
+    /// centimetres), a receptive field about 3× smaller than the reference's.
+    Nearest,
+}
 
 #[derive(Module, Debug)]
 pub struct SetAbstraction {
@@ -20,16 +34,26 @@ pub struct SetAbstraction {
     pub npoint: usize,
     pub nsample: usize,
     pub radius: f32,
+    #[module(skip)]
+    pub grouping: SaGrouping,
 }
 
 impl SetAbstraction {
     /// `c_in` feature channels (3 relative coordinates are added).
-    pub fn new(npoint: usize, radius: f32, nsample: usize, c_in: usize, mlp: &[usize], device: &Device) -> Self {
-        Self { mlp: GroupMlp::new(c_in + 3, mlp, device), npoint, nsample, radius }
+    pub fn new(
+        npoint: usize,
+        radius: f32,
+        nsample: usize,
+        c_in: usize,
+        mlp: &[usize],
+        grouping: SaGrouping,
+        device: &Device,
+    ) -> Self {
+        Self { mlp: GroupMlp::new(c_in + 3, mlp, device), npoint, nsample, radius, grouping }
     }
 
     pub fn group_all(c_in: usize, mlp: &[usize], device: &Device) -> Self {
-        Self::new(0, 0.0, 0, c_in, mlp, device)
+        Self::new(0, 0.0, 0, c_in, mlp, SaGrouping::FirstK, device)
     }
 
     /// `xyz: [B, N, 3]` with its host copy `xyz_host` (one list per batch element, as
@@ -60,8 +84,11 @@ impl SetAbstraction {
             let fps = geom::farthest_point_sample(cloud, s).expect("s ≤ N");
             let queries: Vec<[f32; 3]> = fps.iter().map(|&i| cloud[i as usize]).collect();
             let index = PointIndex::new(cloud).expect("finite points");
-            let nb =
-                geom::ball_query(&index, &queries, self.radius, k, QueryLayout::list()).expect("valid radius and K");
+            let nb = match self.grouping {
+                SaGrouping::FirstK => geom::ball_query_first_k(&index, &queries, self.radius, k),
+                SaGrouping::Nearest => geom::ball_query(&index, &queries, self.radius, k, QueryLayout::list()),
+            }
+            .expect("valid radius and K");
             centres.push(fps);
             centres_host.push(queries);
             groups.push(nb.indices);

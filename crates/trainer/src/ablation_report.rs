@@ -1,0 +1,244 @@
+//! The report of the synthetic ablation benchmark ([`crate::ablation`]): a Markdown page with
+//! mean ± standard deviation per row (object pixels and all valid pixels), the per-seed
+//! figures, the mean learning curves, and a PNG chart of RMSE and δ1.05 per row with each seed
+//! and the spread.
+
+use std::io::Write;
+use std::path::Path;
+
+use data::DataError;
+use data::atomic::write_atomic;
+use image::Rgb;
+
+use crate::ablation::{RowResults, RunResult, mean_sd, summarise};
+use crate::metrics::Metrics;
+use crate::plot::{BLACK, Canvas, GREY, label};
+
+/// Everything the page states besides the results.
+pub struct ReportContext<'a> {
+    pub command: &'a str,
+    pub machine: &'a str,
+    pub setup: &'a str,
+    pub wall_minutes: f64,
+    /// The chart's file name, relative to the page.
+    pub chart: &'a str,
+}
+
+fn cell((m, s): (f64, f64), digits: usize) -> String {
+    format!("{m:.digits$} ± {s:.digits$}")
+}
+
+fn metrics_row(name: &str, stats: &[(f64, f64); 6]) -> String {
+    let c: Vec<String> = stats.iter().enumerate().map(|(i, &v)| cell(v, if i < 3 { 4 } else { 2 })).collect();
+    format!("| {name} | {} |\n", c.join(" | "))
+}
+
+fn raw_row(m: &Metrics) -> String {
+    let v = m.values();
+    format!(
+        "| raw sensor depth | {:.4} | {:.4} | {:.4} | {:.2} | {:.2} | {:.2} |\n",
+        v[0], v[1], v[2], v[3], v[4], v[5]
+    )
+}
+
+const HEADER: &str =
+    "| row | RMSE (m) | REL | MAE (m) | δ1.05 (%) | δ1.10 (%) | δ1.25 (%) |\n|---|---|---|---|---|---|---|\n";
+
+/// The table of one paper table (`"5"` or `"6"`) for one pixel set.
+fn table(rows: &RowResults, which: &str, raw: &Metrics, pick: fn(&RunResult) -> Metrics) -> String {
+    let mut s = String::from(HEADER);
+    s += &raw_row(raw);
+    for (row, results) in rows {
+        if results.is_empty() {
+            continue;
+        }
+        for (t, name) in row.labels {
+            if *t == which {
+                s += &metrics_row(name, &summarise(results, pick));
+            }
+        }
+    }
+    s
+}
+
+/// The page: the tables, per-seed figures and learning curves, with the context.
+pub fn markdown(rows: &RowResults, raw: (&Metrics, &Metrics), ctx: &ReportContext) -> String {
+    let mut s = String::new();
+    s += "# Ablations on synthetic scenes: the paper's Tables 5 and 6\n\n";
+    s += "Written by `gaa-ablation`; every figure below comes from the runs it lists. Mean ± sample \
+          standard deviation over the seeds of each row; object pixels use the TransCG protocol \
+          (per image, then averaged), as the paper's tables.\n\n";
+    s += &format!(
+        "- Command: `{}`\n- Machine: {}\n- Wall time: {:.1} min\n- Setup: {}\n\n",
+        ctx.command, ctx.machine, ctx.wall_minutes, ctx.setup
+    );
+    s +=
+        &format!("![RMSE and δ1.05 per row, each seed a dot, the bar the mean, the whisker ± 1 sd]({})\n\n", ctx.chart);
+    for (which, title) in
+        [("5", "Table 5: where the point branch enters"), ("6", "Table 6: how a pixel gathers 3D features")]
+    {
+        s += &format!("## {title}\n\nObject pixels:\n\n{}\n", table(rows, which, raw.0, |r| r.masked));
+        s += &format!("All valid pixels:\n\n{}\n", table(rows, which, raw.1, |r| r.all));
+    }
+    s += "## Per seed (object pixels)\n\n| row | seed | RMSE | REL | MAE | δ1.05 | δ1.10 | δ1.25 | params | training (s) |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    for (row, results) in rows {
+        for r in results {
+            let v = r.masked.values();
+            s += &format!(
+                "| {} | {} | {:.4} | {:.4} | {:.4} | {:.2} | {:.2} | {:.2} | {} | {:.0} |\n",
+                row.slug, r.seed, v[0], v[1], v[2], v[3], v[4], v[5], r.params, r.train_seconds
+            );
+        }
+    }
+    s += "\n## Learning curves\n\nMean over seeds of the training loss `L` per epoch, and of the validation \
+          object RMSE (m) where validated:\n\n";
+    let epochs = rows.iter().flat_map(|(_, rs)| rs.iter().map(|r| r.history.len())).max().unwrap_or(0);
+    s += &format!(
+        "| row | {} |\n|---|{}\n",
+        (1..=epochs).map(|e| format!("epoch {e}")).collect::<Vec<_>>().join(" | "),
+        "---|".repeat(epochs)
+    );
+    for (row, results) in rows {
+        if results.is_empty() {
+            continue;
+        }
+        let cells: Vec<String> = (0..epochs)
+            .map(|e| {
+                let loss: Vec<f64> = results.iter().filter_map(|r| r.history.get(e).map(|h| h.loss)).collect();
+                let val: Vec<f64> = results
+                    .iter()
+                    .filter_map(|r| r.history.get(e).and_then(|h| h.val.first()).map(|v| v.masked.rmse))
+                    .collect();
+                let l = mean_sd(&loss).0;
+                if val.is_empty() { format!("{l:.4}") } else { format!("{l:.4} / {:.4}", mean_sd(&val).0) }
+            })
+            .collect();
+        s += &format!("| {} | {} |\n", row.slug, cells.join(" | "));
+    }
+    s
+}
+
+const PANEL_W: i64 = 420;
+const PANEL_H: i64 = 300;
+const LEFT: i64 = 70;
+const TOP: i64 = 30;
+const BOTTOM: i64 = 90;
+
+/// One panel: a bar per row at its mean, a whisker of ± 1 sd, a dot per seed; the raw depth as
+/// a dashed reference line.
+fn panel(c: &mut Canvas, x0: i64, title: &str, names: &[String], values: &[Vec<f64>], raw: f64) {
+    let top = values.iter().flatten().copied().chain([raw]).fold(0.0f64, f64::max) * 1.1;
+    let top = if top > 0.0 { top } else { 1.0 };
+    let (px, py) = (x0 + LEFT, TOP);
+    let y_of = |v: f64| py + PANEL_H - ((v / top) * PANEL_H as f64).round() as i64;
+    c.text(px, 8, title, BLACK);
+    c.line((px, py), (px, py + PANEL_H), BLACK);
+    c.line((px, py + PANEL_H), (px + PANEL_W, py + PANEL_H), BLACK);
+    for i in 0..=4 {
+        let v = top * i as f64 / 4.0;
+        let y = y_of(v);
+        c.line((px - 4, y), (px, y), BLACK);
+        let l = label(v);
+        c.text(px - 8 - Canvas::text_width(&l), y - 4, &l, BLACK);
+    }
+    let slot = PANEL_W / names.len().max(1) as i64;
+    for (i, (name, v)) in names.iter().zip(values).enumerate() {
+        let cx = px + slot * i as i64 + slot / 2;
+        if !v.is_empty() {
+            let (m, sd) = mean_sd(v);
+            c.fill(cx - slot / 3, y_of(m), 2 * slot / 3, py + PANEL_H - y_of(m), Rgb([120, 160, 220]));
+            c.line((cx, y_of(m + sd)), (cx, y_of((m - sd).max(0.0))), BLACK);
+            c.line((cx - 5, y_of(m + sd)), (cx + 5, y_of(m + sd)), BLACK);
+            c.line((cx - 5, y_of((m - sd).max(0.0))), (cx + 5, y_of((m - sd).max(0.0))), BLACK);
+            for &x in v {
+                c.fill(cx + slot / 4 - 2, y_of(x) - 2, 5, 5, Rgb([200, 60, 20]));
+            }
+        }
+        // Row names written down the slot, one character per line would be unreadable: 2 lines.
+        let (a, b) = name.split_at(name.len().min(9));
+        c.text(cx - Canvas::text_width(a) / 2, py + PANEL_H + 8, a, BLACK);
+        c.text(cx - Canvas::text_width(b) / 2, py + PANEL_H + 20, b, BLACK);
+    }
+    let y = y_of(raw);
+    let mut x = px;
+    while x < px + PANEL_W {
+        c.line((x, y), ((x + 6).min(px + PANEL_W), y), GREY);
+        x += 12;
+    }
+    c.text(px + PANEL_W - Canvas::text_width("raw"), y - 12, "raw", Rgb([110, 110, 110]));
+}
+
+/// The chart: RMSE (m) and δ1.05 (%) on object pixels, one bar per row.
+pub fn chart(path: &Path, rows: &RowResults, raw: &Metrics) -> Result<(), DataError> {
+    let names: Vec<String> = rows.iter().map(|(r, _)| r.slug.replace('_', " ")).collect();
+    let rmse: Vec<Vec<f64>> = rows.iter().map(|(_, rs)| rs.iter().map(|r| r.masked.rmse).collect()).collect();
+    let d105: Vec<Vec<f64>> = rows.iter().map(|(_, rs)| rs.iter().map(|r| r.masked.delta_105).collect()).collect();
+    let w = 2 * (LEFT + PANEL_W + 20);
+    let mut c = Canvas::new(w as u32, (TOP + PANEL_H + BOTTOM) as u32, Rgb([250, 250, 250]));
+    panel(&mut c, 0, "object RMSE (m), lower is better", &names, &rmse, raw.rmse);
+    panel(&mut c, LEFT + PANEL_W + 20, "object δ1.05 (%), higher is better", &names, &d105, raw.delta_105);
+    write_atomic(path, |w| c.img.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))
+}
+
+/// Writes the page and the chart beside it.
+pub fn write(
+    page: &Path,
+    chart_name: &str,
+    rows: &RowResults,
+    raw: (&Metrics, &Metrics),
+    ctx: &ReportContext,
+) -> Result<(), DataError> {
+    let dir = page.parent().unwrap_or(Path::new("."));
+    chart(&dir.join(chart_name), rows, raw.0)?;
+    let text = markdown(rows, raw, ctx);
+    write_atomic(page, |w| w.write_all(text.as_bytes()))
+}
+
+#[cfg(test)]
+mod tests {
+    use model::GaaTsoConfig;
+
+    use super::*;
+    use crate::ablation::rows;
+
+    fn result(row: &str, seed: u64, rmse: f64) -> RunResult {
+        let m = Metrics { rmse, delta_105: 100.0 * (1.0 - rmse), ..Default::default() };
+        RunResult {
+            row: row.into(),
+            seed,
+            masked: m,
+            all: m,
+            train_seconds: 1.0,
+            eval_seconds: 1.0,
+            params: 10,
+            history: vec![],
+        }
+    }
+
+    #[test]
+    fn the_page_has_mean_and_spread_per_row_and_the_raw_row() {
+        let rs: RowResults = rows(&GaaTsoConfig::default())
+            .into_iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let slug = r.slug;
+                (r, vec![result(slug, 0, 0.1 + i as f64 * 0.01), result(slug, 1, 0.12 + i as f64 * 0.01)])
+            })
+            .collect();
+        let raw = Metrics { rmse: 0.5, ..Default::default() };
+        let ctx = ReportContext {
+            command: "gaa-ablation",
+            machine: "test",
+            setup: "tiny",
+            wall_minutes: 1.0,
+            chart: "c.png",
+        };
+        let page = markdown(&rs, (&raw, &raw), &ctx);
+        assert!(page.contains("| Baseline | 0.1100 ± 0.0141 |"), "{page}");
+        assert!(page.contains("| ACA | 0.1500 ± 0.0141 |"), "Table 6's ACA row is Table 5's Ours");
+        assert!(page.contains("| raw sensor depth | 0.5000 |"));
+        let dir = tempfile::tempdir().unwrap();
+        write(&dir.path().join("a.md"), "c.png", &rs, (&raw, &raw), &ctx).unwrap();
+        assert!(image::open(dir.path().join("c.png")).unwrap().width() > 800);
+    }
+}

@@ -1,0 +1,89 @@
+//! `gaa-ablation --config configs/ablation_synthetic.toml [--seeds 0,1,2] [--out runs/ablation]
+//! [--report docs/results/ablation.md]`: trains every row of the paper's Tables 5 and 6 with each
+//! seed on the config's synthetic scenes, scores them on its test scenes, and writes the report
+//! and its chart. Finished runs are reused, so an interrupted benchmark continues.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::Parser;
+use trainer::ablation::{AblationOptions, AblationResults, load_saved, run, score_raw};
+use trainer::ablation_report::{ReportContext, write};
+use trainer::config::RunConfig;
+use trainer::{DeviceSpec, TrainError};
+
+#[derive(Parser)]
+#[command(version, about = "Train and score the ablations of the paper's Tables 5 and 6 on synthetic scenes")]
+struct Args {
+    /// Base run config: data, training recipe and the `[model]` every row starts from.
+    #[arg(long, default_value = "configs/ablation_synthetic.toml")]
+    config: PathBuf,
+    /// Seeds, comma-separated; each row is trained once per seed.
+    #[arg(long, default_value = "0,1,2", value_delimiter = ',')]
+    seeds: Vec<u64>,
+    /// Folder of the runs (`<row>/seed<S>/`).
+    #[arg(long, default_value = "runs/ablation")]
+    out: PathBuf,
+    /// The Markdown report; the chart `ablation.png` is written beside it.
+    #[arg(long, default_value = "docs/results/ablation.md")]
+    report: PathBuf,
+    /// Device of every run.
+    #[arg(long, default_value = "flex")]
+    device: String,
+    /// Only these rows (by folder name: baseline, plus_3d, gcmf_q, gcmf_qh, ours, agg_none,
+    /// agg_knn, agg_ball).
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+    /// Rewrite the report from the saved results without training.
+    #[arg(long)]
+    report_only: bool,
+    /// Text for the report's "Setup" line.
+    #[arg(long, default_value = "see the config")]
+    setup: String,
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cores} cores, {cpu}; flex backend")
+}
+
+fn main_inner(a: Args) -> Result<(), TrainError> {
+    let cfg = RunConfig::load(&a.config).map_err(TrainError::Config)?;
+    let device: DeviceSpec = a.device.parse()?;
+    let started = Instant::now();
+    let AblationResults { rows, raw_masked, raw_all } = if a.report_only {
+        let (raw_masked, raw_all) = score_raw(&cfg, &a.out)?;
+        let mut rows = load_saved(&a.out, &cfg.model, &a.seeds);
+        rows.retain(|(r, runs)| !runs.is_empty() && (a.only.is_empty() || a.only.iter().any(|o| o == r.slug)));
+        AblationResults { rows, raw_masked, raw_all }
+    } else {
+        let opts = AblationOptions { out: a.out.clone(), seeds: a.seeds.clone(), device, only: a.only.clone() };
+        run(&cfg, &opts)?
+    };
+    let train_minutes: f64 =
+        rows.iter().flat_map(|(_, r)| r.iter().map(|x| (x.train_seconds + x.eval_seconds) / 60.0)).sum();
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let ctx = ReportContext {
+        command: &command,
+        machine: &machine(),
+        setup: &a.setup,
+        wall_minutes: if a.report_only { train_minutes } else { started.elapsed().as_secs_f64() / 60.0 },
+        chart: "ablation.png",
+    };
+    write(&a.report, "ablation.png", &rows, (&raw_masked, &raw_all), &ctx)?;
+    eprintln!("wrote {}", a.report.display());
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    trainer::error::exit_code(main_inner(Args::parse()))
+}
