@@ -122,9 +122,13 @@ fn the_baseline_and_the_full_model_run_on_ndarray() {
 fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
     let plain = Device::flex();
     let device = plain.clone().autodiff();
-    let x = inputs(1, &device);
+    // 128 of the 512 points: PMP-Net's cost scales with them, and every path is still exercised.
+    let mut x = inputs(1, &device);
+    x.points = x.points.slice([0..1, 0..128, 0..3]);
+    x.gt_points = x.gt_points.slice([0..1, 0..128, 0..3]);
     let mut moved = inputs(1, &device);
     moved.rgb = x.rgb.clone();
+    moved.gt_points = x.gt_points.clone();
     // The same cloud pulled 5 cm towards the camera, and shuffled in x.
     moved.points = x.points.clone().flip([1])
         - Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0, 0.05], [1, 1, 3]), &device);
