@@ -95,6 +95,11 @@ impl Default for DepthBatcher {
     }
 }
 
+fn id_hash(id: &str) -> u64 {
+    // FNV-1a: a stable hash (std's is randomised per process).
+    id.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
 impl DepthBatcher {
     /// The evaluation batcher: points fixed by (seed, id).
     pub fn fixed(num_points: usize, seed: u64) -> Self {
@@ -113,14 +118,7 @@ impl DepthBatcher {
             Some(e) => mix(&[self.seed, 0x0E90C, e, id_hash(id)]),
         }
     }
-}
 
-fn id_hash(id: &str) -> u64 {
-    // FNV-1a: a stable hash (std's is randomised per process).
-    id.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
-
-impl DepthBatcher {
     /// The batch on `device`. Every sample must have the first one's size (the dataset's
     /// preprocessing guarantees it); a mismatch panics with both ids, as it is a programming error.
     pub fn build(&self, items: &[Sample], device: &Device) -> DepthBatch {

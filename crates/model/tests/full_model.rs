@@ -144,17 +144,7 @@ fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
         let (a, b) = (depth(&x), depth(&moved));
         let change = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
         assert!(change > 1e-6, "{name}: the depth output does not depend on the cloud");
-        let l = loss(&net, &x, &ImageLossConfig::default());
-        let grads = GradientsParams::from_grads(l.total.backward(), &net);
-        let mut check = GradCheck::new(&grads);
-        net.visit(&mut check);
-        assert!(
-            check.bad.is_empty(),
-            "{name}: {} of {} parameters without a gradient: {:?}",
-            check.bad.len(),
-            check.seen,
-            check.bad
-        );
+        every_parameter_has_a_gradient(&name, &net, loss(&net, &x, &ImageLossConfig::default()));
         checked += 1;
     }
     assert_eq!(checked, 8, "every shipped config but the Baseline has the point branch");
@@ -167,17 +157,24 @@ fn check_gradients(device: &Device, encoder: model::image::EncoderKind) {
     let x = inputs(2, &device);
     let l = loss(&net, &x, &ImageLossConfig::default());
     assert!(l.point.is_some());
-    let grads = GradientsParams::from_grads(l.total.backward(), &net);
+    let seen = every_parameter_has_a_gradient("the full model", &net, l);
+    assert!(seen > 100, "{seen}");
+}
+
+/// Backpropagates `l` and checks every parameter of `net` got a gradient; returns how many
+/// parameters were seen.
+fn every_parameter_has_a_gradient(name: &str, net: &GaaTso, l: model::FullLoss) -> usize {
+    let grads = GradientsParams::from_grads(l.total.backward(), net);
     let mut check = GradCheck::new(&grads);
     net.visit(&mut check);
-    assert!(check.seen > 100, "{}", check.seen);
     assert!(
         check.bad.is_empty(),
-        "{} of {} parameters without a gradient: {:?}",
+        "{name}: {} of {} parameters without a gradient: {:?}",
         check.bad.len(),
         check.seen,
         check.bad
     );
+    check.seen
 }
 
 #[test]

@@ -144,9 +144,13 @@ pub struct AblationResults {
     pub raw_all: Metrics,
 }
 
-/// Scores the raw sensor depth on the first test split (the reference row).
-pub fn score_raw(base: &RunConfig, out: &Path) -> Result<(Metrics, Metrics), TrainError> {
-    let test = open_tests(&base.data.test)?.remove(0);
+/// The split every row is scored on: the config's first test split.
+pub fn test_split(base: &RunConfig) -> Result<Arc<dyn SampleSource>, TrainError> {
+    Ok(open_tests(&base.data.test)?.remove(0))
+}
+
+/// Scores the raw sensor depth on `test` (the reference row).
+pub fn score_raw(base: &RunConfig, test: Arc<dyn SampleSource>, out: &Path) -> Result<(Metrics, Metrics), TrainError> {
     let opts = EvalOptions { panels: 0, progress: false, ..EvalOptions::new(base.train.protocol) };
     let raw = evaluate_split(test, &base.data.preprocess, &PredictionSource::Raw, &opts, &out.join("raw"))?;
     Ok((raw.masked, raw.all))
@@ -154,8 +158,7 @@ pub fn score_raw(base: &RunConfig, out: &Path) -> Result<(Metrics, Metrics), Tra
 
 /// The whole benchmark: every row × seed, then the raw-depth row.
 pub fn run(base: &RunConfig, opts: &AblationOptions) -> Result<AblationResults, TrainError> {
-    let tests = open_tests(&base.data.test)?;
-    let test = tests[0].clone();
+    let test = test_split(base)?;
     let mut out = Vec::new();
     let selected: Vec<Row> = rows(&base.model)
         .into_iter()
@@ -181,7 +184,7 @@ pub fn run(base: &RunConfig, opts: &AblationOptions) -> Result<AblationResults, 
         }
         out.push((row, results));
     }
-    let (raw_masked, raw_all) = score_raw(base, &opts.out)?;
+    let (raw_masked, raw_all) = score_raw(base, test, &opts.out)?;
     Ok(AblationResults { rows: out, raw_masked, raw_all })
 }
 

@@ -151,13 +151,14 @@ pub fn back_project(depth: Tensor<4>, cameras: &[Intrinsics]) -> Tensor<3> {
     Tensor::cat(vec![x, y, depth], 1).reshape([b, 3, h * w]).swap_dims(1, 2) // [B, h·w, 3]
 }
 
-/// The neighbour search (no gradient): `pixels: [B, h·w, 3]`, `confidence: [B, 1, h, w]` (read
-/// only by [`Aggregation::Aca`]), `points: [B, N, 3]`, image width `w` (pixels are row-major).
+/// The neighbour search (no gradient): `pixels: [B, h·w, 3]`, `confidence: [B, 1, h, w]` (needed,
+/// and read, only by [`Aggregation::Aca`]; `None` searches at `r_max`), `points: [B, N, 3]`,
+/// image width `w` (pixels are row-major).
 /// Non-finite coordinates (a diverged network) are searched at the origin.
 pub fn search(
     cfg: &AcaConfig,
     pixels: &Tensor<3>,
-    confidence: &Tensor<4>,
+    confidence: Option<&Tensor<4>>,
     points: &Tensor<3>,
     width: usize,
 ) -> PixelNeighbours {
@@ -167,10 +168,11 @@ pub fn search(
     let to_vec = |t: Tensor<3>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
     let px = to_vec(pixels.clone());
     let pts = to_vec(points.clone());
-    let conf = match cfg.aggregation {
-        Aggregation::Aca => {
-            confidence.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert")
+    let conf = match (cfg.aggregation, confidence) {
+        (Aggregation::Aca, Some(c)) => {
+            c.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert")
         }
+        (Aggregation::Aca, None) => vec![0.0; b * m], // confidence 0: radius r_max
         _ => Vec::new(),
     };
     let finite = |c: &[f32]| -> [f32; 3] { std::array::from_fn(|i| if c[i].is_finite() { c[i] } else { 0.0 }) };
@@ -207,7 +209,7 @@ impl Aca {
         points: &Tensor<3>,
         width: usize,
     ) -> PixelNeighbours {
-        search(&self.config, pixels, confidence, points, width)
+        search(&self.config, pixels, Some(confidence), points, width)
     }
 
     /// `F_k [B, C, N]` → projected per point `[B·N, w]` (do this once per stage).

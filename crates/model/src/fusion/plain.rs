@@ -40,9 +40,7 @@ impl PlainFusion {
         let [b, c, h, w] = feature.dims();
         let [_, cp, n] = features.dims();
         let nearest = AcaConfig { aggregation: Aggregation::None, ..Default::default() };
-        // The confidence is not read by a nearest-point search.
-        let unused = Tensor::<4>::zeros([b, 1, 1, 1], &feature.device());
-        let found = search(&nearest, pixels, &unused, points, w);
+        let found = search(&nearest, pixels, None, points, w);
         let idx = Tensor::<1, Int>::from_data(TensorData::new(found.indices, [b * h * w]), &feature.device());
         let projected = self.proj.forward(features.swap_dims(1, 2).reshape([b * n, cp])); // [B·N, w]
         let gathered = projected.select(0, idx).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]);

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::Parser;
-use trainer::ablation::{AblationOptions, AblationResults, load_saved, run, score_raw};
+use trainer::ablation::{AblationOptions, AblationResults, load_saved, run, score_raw, test_split};
 use trainer::ablation_report::{ReportContext, write};
 use trainer::config::RunConfig;
 use trainer::{DeviceSpec, TrainError};
@@ -61,7 +61,7 @@ fn main_inner(a: Args) -> Result<(), TrainError> {
     let device: DeviceSpec = a.device.parse()?;
     let started = Instant::now();
     let AblationResults { rows, raw_masked, raw_all } = if a.report_only {
-        let (raw_masked, raw_all) = score_raw(&cfg, &a.out)?;
+        let (raw_masked, raw_all) = score_raw(&cfg, test_split(&cfg)?, &a.out)?;
         let mut rows = load_saved(&a.out, &cfg.model, &a.seeds);
         rows.retain(|(r, runs)| !runs.is_empty() && (a.only.is_empty() || a.only.iter().any(|o| o == r.slug)));
         AblationResults { rows, raw_masked, raw_all }
