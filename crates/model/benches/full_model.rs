@@ -8,9 +8,14 @@
 //! in a config).
 //!
 //! `cargo bench -p model --bench full_model`. Environment: `GAA_BENCH_NDARRAY=0` skips ndarray;
-//! `GAA_BENCH_PARTS=forward,train,components` (the default) picks the sections, and
+//! `GAA_BENCH_PARTS=forward,train,components,fusion` (the default) picks the sections, and
 //! `GAA_BENCH_PARTS=checkpointed` runs only the checkpointed GAA-TSO training step (to read the
 //! resident peak of that step alone, e.g. under `/usr/bin/time -v`).
+//!
+//! `fusion` times one full-resolution fusion stage (ACA + GCMF at 1/1) forward and forward +
+//! backward, with its multiply-add count from the layer shapes and the achieved GFLOP/s beside
+//! the GEMM rate of the same backend measured in the same run, so the distance to the compute
+//! floor is visible.
 
 use std::time::Instant;
 
@@ -45,7 +50,7 @@ fn sync<const D: usize>(t: Tensor<D>) {
 fn main() {
     let (h, w, n) = (240, 320, 2048);
     let with_ndarray = std::env::var("GAA_BENCH_NDARRAY").map(|v| v != "0").unwrap_or(true);
-    let parts = std::env::var("GAA_BENCH_PARTS").unwrap_or_else(|_| "forward,train,components".into());
+    let parts = std::env::var("GAA_BENCH_PARTS").unwrap_or_else(|_| "forward,train,components,fusion".into());
     let part = |p: &str| parts.split(',').any(|x| x.trim() == p);
     let mut devices = vec![("flex", Device::flex())];
     if with_ndarray {
@@ -105,6 +110,9 @@ fn main() {
             println!("{label:<34} {t:>10.3} {m:>10.1}");
         }
 
+        if part("fusion") {
+            fusion_stage(&device, &full_cfg, &pts, &cams, h, w);
+        }
         if !part("components") {
             continue;
         }
@@ -147,4 +155,123 @@ fn main() {
             println!("{:<34} {t:>10.3} {m:>10.1}", format!("stage 1/{f}: GCMF (incl. ACA)"));
         }
     }
+}
+
+/// FLOP (2 per multiply-add) of the linear layers and attention products of one fused stage of
+/// `m` pixels, `k` neighbours, width `c`, `heads` heads, gated ACA: the ACA gate MLPs per
+/// (pixel, neighbour), GCMF's self-attention over the stage's tokens, its cross-attention of each
+/// pixel against its `k` features, and the ConvGRU's three 3×3 convolutions. The point
+/// projection (`N` points) and element-wise passes are left out.
+fn fusion_flop(m: usize, k: usize, c: usize, heads: usize) -> f64 {
+    let (m, k, c, d) = (m as f64, k as f64, c as f64, (c / heads) as f64);
+    let aca = m * k * (10.0 * c + c * c + 2.0 * c * c + c * c); // pe1, pe2, gate1, gate2
+    let layer_tail = 7.0 * c * c; // merge (c²), mlp1 (2c→2c: 4c²), mlp2 (2c→c: 2c²) per query
+    let self_attn = m * (3.0 * c * c + 2.0 * c * d + layer_tail); // q, k, v; k⊗v and q·(kv)
+    let cross = m * (c * c + 2.0 * k * c * c + 2.0 * k * c + layer_tail); // q; k, v per neighbour; a_s and Σ a_s v_s
+    let gru = m * 3.0 * 9.0 * 2.0 * c * c;
+    2.0 * (aca + self_attn + cross + gru)
+}
+
+/// GFLOP/s of a square `size³` matrix product on `device` (one timed run after a warm-up).
+fn gemm_rate(device: &Device, size: usize) -> f64 {
+    let a = Tensor::<2>::random([size, size], Distribution::Default, device);
+    let b = Tensor::<2>::random([size, size], Distribution::Default, device);
+    let (t, _) = measure(|| sync(a.clone().matmul(b.clone())));
+    2.0 * (size as f64).powi(3) / t / 1e9
+}
+
+/// The full-resolution stage (ACA + GCMF at 1/1) on its own: forward, and forward + backward of
+/// the sum of its output, with the FLOP model of [`fusion_flop`].
+fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[Intrinsics], h: usize, w: usize) {
+    let n = pts.dims()[1];
+    let c = cfg.image.width;
+    let mut cfg = cfg.clone();
+    if let Some(chunk) = std::env::var("GAA_BENCH_CHUNK").ok().and_then(|v| v.parse().ok()) {
+        cfg.gcmf.chunk_pixels = chunk;
+    }
+    println!("(fusion: gcmf.chunk_pixels = {})", cfg.gcmf.chunk_pixels);
+    let gemm = gemm_rate(device, 1024);
+    let flop = fusion_flop(h * w, cfg.aca.k, c, cfg.gcmf.heads);
+    println!(
+        "{:<34} {:>10} {:>10} {:>8} {:>8}",
+        "fusion stage 1/1 (ACA + GCMF)", "seconds", "peak MiB", "GFLOP", "GFLOP/s"
+    );
+    for (label, dev, backward) in
+        [("forward", device.clone(), false), ("forward+backward", device.clone().autodiff(), true)]
+    {
+        let net = cfg.init(&dev);
+        let (aca, gcmf) = (net.aca[2].as_ref().expect("fused"), net.gcmf[2].as_ref().expect("fused"));
+        let depth = Tensor::<4>::random([1, 1, h, w], Distribution::Uniform(0.6, 1.0), &dev);
+        let conf = Tensor::<4>::random([1, 1, h, w], Distribution::Uniform(0.0, 1.0), &dev);
+        let pixels = back_project(depth, cams);
+        let points = pts.clone().to_device(&dev);
+        let features = Tensor::<3>::random([1, cfg.point.width, n], Distribution::Default, &dev);
+        let feature = Tensor::<4>::random([1, c, h, w], Distribution::Default, &dev);
+        let (feature, features) =
+            if backward { (feature.require_grad(), features.require_grad()) } else { (feature, features) };
+        let nbrs = aca.search(&pixels, &conf, &points, w);
+        let run = || {
+            let geo = StageGeometry {
+                aca,
+                pixels: pixels.clone().reshape([h * w, 3]),
+                points: points.clone().reshape([n, 3]),
+                projected: aca.project_points(features.clone()),
+                neighbours: nbrs.clone(),
+            };
+            let out = gcmf.forward(feature.clone(), &geo);
+            if backward {
+                drop(out.sum().backward());
+            } else {
+                sync(out);
+            }
+        };
+        if !backward {
+            fusion_parts(aca, gcmf, &pixels, &points, &features, &feature, &nbrs, cfg.gcmf.chunk_pixels);
+        }
+        let (t, m) = measure(run);
+        // A backward pass costs about twice the forward's multiply-adds.
+        let f = if backward { 3.0 * flop } else { flop } / 1e9;
+        println!("{:<34} {t:>10.3} {m:>10.1} {f:>8.1} {:>8.1}", format!("  {label}"), f / t);
+    }
+    println!("{:<34} {:>10} {:>10} {:>8} {:>8.1}", "  GEMM 1024³ (same backend)", "", "", "", gemm);
+}
+
+/// The forward of the stage part by part: self-attention, the chunked ACA aggregation alone,
+/// the cross-attention on the aggregated features, the ConvGRU.
+#[allow(clippy::too_many_arguments)]
+fn fusion_parts(
+    aca: &model::aca::Aca,
+    gcmf: &model::fusion::Gcmf,
+    pixels: &Tensor<3>,
+    points: &Tensor<3>,
+    features: &Tensor<3>,
+    feature: &Tensor<4>,
+    nbrs: &model::aca::PixelNeighbours,
+    chunk: usize,
+) {
+    let [b, c, h, w] = feature.dims();
+    let (m, n) = (b * h * w, points.dims()[1]);
+    let px = pixels.clone().reshape([m, 3]);
+    let cloud = points.clone().reshape([b * n, 3]);
+    let projected = aca.project_points(features.clone());
+    let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2);
+    let (t, _) = measure(|| sync(gcmf.self_attn.forward(tokens.clone(), tokens.clone())));
+    println!("{:<34} {t:>10.3}", "    self-attention");
+    let chunks: Vec<_> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
+    let (t, _) = measure(|| {
+        for r in &chunks {
+            sync(aca.aggregate(&px, &cloud, &projected, nbrs, r.clone()));
+        }
+    });
+    println!("{:<34} {t:>10.3}", "    ACA aggregation (chunked)");
+    let kvs: Vec<_> = chunks.iter().map(|r| aca.aggregate(&px, &cloud, &projected, nbrs, r.clone())).collect();
+    let query = Tensor::<3>::random([chunk, 1, c], Distribution::Default, &feature.device());
+    let (t, _) = measure(|| {
+        for (r, kv) in chunks.iter().zip(&kvs) {
+            sync(gcmf.cross_attn.forward(query.clone().slice([0..r.len(), 0..1, 0..c]), kv.clone()));
+        }
+    });
+    println!("{:<34} {t:>10.3}", "    cross-attention (chunked)");
+    let (t, _) = measure(|| sync(gcmf.gru.forward(feature.clone(), feature.clone())));
+    println!("{:<34} {t:>10.3}", "    ConvGRU");
 }

@@ -15,7 +15,7 @@ use crate::fusion::{Gcmf, GcmfConfig, PlainFusion, StageGeometry};
 use crate::image::branch::STAGE_FACTORS;
 use crate::image::{FusionInput, ImageBranch, ImageBranchConfig, ImageOutput, StageFusion};
 use crate::loss::{ImageLoss, ImageLossConfig, PointLoss, image_loss, point_loss};
-use crate::point::{POINT_FEATURES, PmpConfig, PmpNet, PmpStepOutput};
+use crate::point::{PmpConfig, PmpNet, PmpStepOutput};
 
 /// A cascade stage by its scale.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -119,9 +119,9 @@ impl GaaTsoConfig {
         GaaTso {
             image: self.image.init(pre_heads, device),
             point: self.point_branch.then(|| self.point.init(device)),
-            aca: fused.iter().map(|&f| f.then(|| self.aca.init(POINT_FEATURES, w, device))).collect(),
+            aca: fused.iter().map(|&f| f.then(|| self.aca.init(self.point.width, w, device))).collect(),
             gcmf: fused.iter().map(|&f| f.then(|| self.gcmf.init(w, device))).collect(),
-            plain: plain.iter().map(|&p| p.then(|| PlainFusion::new(POINT_FEATURES, w, device))).collect(),
+            plain: plain.iter().map(|&p| p.then(|| PlainFusion::new(self.point.width, w, device))).collect(),
         }
     }
 }

@@ -6,6 +6,7 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::attention_layer::AttentionLayer;
@@ -18,7 +19,10 @@ use crate::aca::{Aca, PixelNeighbours};
 pub struct GcmfConfig {
     /// Attention heads (4 at w = 32, as LoFTR's 8 at 256 channels scaled down).
     pub heads: usize,
-    /// Pixels per cross-attention chunk.
+    /// Pixels per cross-attention chunk. Small chunks keep each grouped `[pixels, K, w]`
+    /// tensor a few MB, so the allocator reuses memory instead of mapping fresh pages for every
+    /// tensor: 2,048 ran the full-resolution stage about 1.8× faster than 16,384
+    /// (docs/design.md, "Fusion cost").
     pub chunk_pixels: usize,
     /// Where the fused feature goes: `false` (default) only to the stage's post-fusion head;
     /// `true` also to the next stage's encoder, in place of the decoder output `x4` it would
@@ -28,7 +32,7 @@ pub struct GcmfConfig {
 
 impl Default for GcmfConfig {
     fn default() -> Self {
-        Self { heads: 4, chunk_pixels: 16_384, feeds_next_stage: false }
+        Self { heads: 4, chunk_pixels: 2048, feeds_next_stage: false }
     }
 }
 
@@ -83,15 +87,19 @@ impl Gcmf {
         let m = b * h * w;
         let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, w]
         let t1 = self.self_attn.forward(tokens.clone(), tokens).reshape([m, c]); // [B·h·w, w]
-        let mut parts = Vec::with_capacity(m.div_ceil(self.chunk_pixels));
-        let mut start = 0;
-        while start < m {
-            let end = (start + self.chunk_pixels).min(m);
-            let query = t1.clone().slice([start..end, 0..c]).reshape([end - start, 1, c]); // [len, 1, w]
-            let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, start..end); // [len, K, w]
-            parts.push(self.cross_attn.forward(query, kv).reshape([end - start, c]));
-            start = end;
-        }
+        // The chunks are independent, so they run side by side: Burn's CPU backends take
+        // exp and sigmoid on one core, and those are much of a chunk's time (docs/design.md,
+        // "Fusion cost"). The result does not depend on the order they finish in.
+        let chunks: Vec<_> = (0..m).step_by(self.chunk_pixels).map(|s| s..(s + self.chunk_pixels).min(m)).collect();
+        let parts: Vec<Tensor<2>> = chunks
+            .into_par_iter()
+            .map(|range| {
+                let len = range.len();
+                let query = t1.clone().slice([range.clone(), 0..c]).reshape([len, 1, c]); // [len, 1, w]
+                let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, range); // [len, K, w]
+                self.cross_attn.forward(query, kv).reshape([len, c])
+            })
+            .collect();
         let t2 = Tensor::cat(parts, 0).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, w, h, w]
         self.gru.forward(feature, t2)
     }

@@ -2,11 +2,13 @@
 //! "Transformers are RNNs"), used by GCMF (paper §III-E) for both self- and cross-attention.
 
 use burn::tensor::Tensor;
-use burn::tensor::activation::elu;
+use burn::tensor::activation::relu;
 
-/// The feature map `φ(x) = elu(x) + 1` (positive, so the normaliser never vanishes).
+/// The feature map `φ(x) = elu(x) + 1` (positive, so the normaliser never vanishes), taken as
+/// `exp(min(x, 0)) + max(x, 0)`: the same function in four element-wise passes instead of the
+/// six of `elu` (mask, exp, −1, ·α, select) and `+ 1`.
 pub fn phi<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    elu(x, 1.0) + 1.0
+    x.clone().clamp_max(0.0).exp() + relu(x)
 }
 
 /// GCMF's attention kernel:
@@ -15,7 +17,15 @@ pub fn phi<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// `q: [N, L, H, D]`, `k, v: [N, S, H, D]` → `[N, L, H, D]`. Cost O((L + S)·H·D²): usable at
 /// full resolution. (LoFTR divides V by S and multiplies the result by S to avoid fp16
 /// overflow; in f32 that is the identity and is left out.)
+///
+/// With one query per row (`L = 1`, GCMF's cross-attention: a pixel against its K aggregated
+/// features) the same sum is taken in the other order, `Σ_s a_s v_s / (Σ_s a_s + 1e-6)` with
+/// `a_s = φ(q)·φ(k_s)`: element-wise products and sums over `[N, S, H, D]` instead of
+/// `N·H` tiny `D × S × D` matrix products (docs/design.md, "Fusion cost").
 pub fn linear_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    if q.dims()[1] == 1 {
+        return single_query(phi(q), phi(k), v);
+    }
     let q = phi(q).swap_dims(1, 2); // [N, H, L, D]
     let k = phi(k).swap_dims(1, 2); // [N, H, S, D]
     let v = v.swap_dims(1, 2); // [N, H, S, D]
@@ -23,6 +33,14 @@ pub fn linear_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
     let k_sum = k.sum_dim(2).swap_dims(2, 3); // [N, H, D, 1]
     let z = (q.clone().matmul(k_sum) + 1e-6).recip(); // [N, H, L, 1]
     (q.matmul(kv) * z).swap_dims(1, 2) // [N, L, H, D]
+}
+
+/// [`linear_attention`] for `L = 1` on the feature-mapped `q: [N, 1, H, D]`, `k: [N, S, H, D]`
+/// and `v: [N, S, H, D]` → `[N, 1, H, D]`.
+fn single_query(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    let a = (k * q).sum_dim(3); // [N, S, H, 1]: φ(q)·φ(k_s) per head
+    let num = (v * a.clone()).sum_dim(1); // [N, 1, H, D]
+    num / (a.sum_dim(1) + 1e-6) // [N, 1, H, 1] broadcast over D
 }
 
 #[cfg(test)]
@@ -49,6 +67,53 @@ mod tests {
         let want = [(a1 * 10.0 + a2 * 30.0) / (a1 + a2 + 1e-6), (a1 * 20.0 + a2 * 40.0) / (a1 + a2 + 1e-6)];
         for (o, w) in out.iter().zip(want) {
             assert!((o - w).abs() < 1e-4, "{out:?} vs {want:?}");
+        }
+    }
+
+    /// The single-query order equals the matrix-product order (the general path, taken with
+    /// a duplicated query row), values and gradients.
+    #[test]
+    fn the_single_query_order_equals_the_matrix_product_order() {
+        let device = Device::flex().autodiff();
+        let val = |n: usize, seed: usize| -> Vec<f32> {
+            (0..n).map(|i| (((i + seed) * 7919 % 23) as f32 - 11.0) / 6.0).collect()
+        };
+        let (n, s, h, d) = (5, 16, 4, 8);
+        let q = t(val(n * h * d, 1), [n, 1, h, d], &device).require_grad();
+        let k = t(val(n * s * h * d, 2), [n, s, h, d], &device).require_grad();
+        let v = t(val(n * s * h * d, 3), [n, s, h, d], &device).require_grad();
+        let fast = linear_attention(q.clone(), k.clone(), v.clone()); // [N, 1, H, D]
+        // L = 2 takes the matrix-product path; each row is the one query.
+        let general = linear_attention(Tensor::cat(vec![q.clone(), q.clone()], 1), k.clone(), v.clone());
+        let general = general.slice([0..n, 0..1, 0..h, 0..d]);
+        let close = |a: Tensor<4>, b: Tensor<4>| {
+            let (a, b) = (a.into_data().try_to_vec::<f32>().unwrap(), b.into_data().try_to_vec::<f32>().unwrap());
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{x} vs {y}");
+            }
+        };
+        close(fast.clone(), general.clone());
+        let weights = t(val(n * h * d, 4), [n, 1, h, d], &device);
+        let gf = (fast * weights.clone()).sum().backward();
+        let gg = (general * weights).sum().backward();
+        for x in [&q, &k, &v] {
+            close(x.grad(&gf).unwrap(), x.grad(&gg).unwrap());
+        }
+    }
+
+    #[test]
+    fn phi_is_elu_plus_one_and_so_is_its_gradient() {
+        let device = Device::flex().autodiff();
+        let xs: Vec<f32> = (0..41).map(|i| (i as f32 - 20.0) / 4.0).collect();
+        let x = Tensor::<1>::from_data(TensorData::new(xs.clone(), [41]), &device).require_grad();
+        let y = phi(x.clone());
+        let g = x.grad(&y.clone().sum().backward()).unwrap().into_data().try_to_vec::<f32>().unwrap();
+        let y = y.into_data().try_to_vec::<f32>().unwrap();
+        for ((&x, y), g) in xs.iter().zip(y).zip(g) {
+            let (want, dwant) = if x > 0.0 { (x + 1.0, 1.0) } else { (x.exp(), x.exp()) };
+            assert!((y - want).abs() <= 1e-6 * want, "φ({x}) = {y}, want {want}");
+            // At 0 both one-sided slopes are 1.
+            assert!((g - dwant).abs() <= 1e-6, "φ'({x}) = {g}, want {dwant}");
         }
     }
 

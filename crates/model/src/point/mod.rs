@@ -7,4 +7,4 @@ pub mod set_abstraction;
 pub mod shared_mlp;
 pub mod unit;
 
-pub use pmp::{POINT_FEATURES, PmpConfig, PmpNet, PmpStepOutput};
+pub use pmp::{PmpConfig, PmpNet, PmpStepOutput, REFERENCE_WIDTH};

@@ -25,16 +25,21 @@ pub struct PmpConfig {
     pub noise: bool,
     /// Set-abstraction grouping: `first_k` (PointNet++'s kernel, the default) or `nearest`.
     pub sa_grouping: SaGrouping,
+    /// Channels of the point features `F_k`; every layer of PMP-Net scales with it. The
+    /// reference is 128 (5.4 M parameters); a multiple of 16. Smaller widths are a departure
+    /// for toy-scale runs (docs/design.md, "Point-branch width").
+    pub width: usize,
 }
 
 impl Default for PmpConfig {
     fn default() -> Self {
-        Self { steps: 3, noise: true, sa_grouping: SaGrouping::FirstK }
+        Self { steps: 3, noise: true, sa_grouping: SaGrouping::FirstK, width: REFERENCE_WIDTH }
     }
 }
 
-/// Channels of the point features `F_k` each step returns.
-pub const POINT_FEATURES: usize = 128;
+/// PMP-Net's width: the channels of the point features `F_k` in the reference.
+pub const REFERENCE_WIDTH: usize = 128;
+/// Channels of the head's noise input (the reference's 32, scaled with the width).
 const HEAD_NOISE: usize = 32;
 
 impl PmpConfig {
@@ -42,13 +47,20 @@ impl PmpConfig {
         if !(1..=3).contains(&self.steps) {
             return Err("model.point.steps must be 1, 2 or 3".into());
         }
+        if self.width == 0 || !self.width.is_multiple_of(16) {
+            return Err(format!(
+                "model.point.width must be a positive multiple of 16 (the reference is 128), got {}",
+                self.width
+            ));
+        }
         Ok(())
     }
 
     pub fn init(&self, device: &Device) -> PmpNet {
         PmpNet {
-            steps: (1..=self.steps).map(|k| PmpStep::new(k, self.sa_grouping, device)).collect(),
+            steps: (1..=self.steps).map(|k| PmpStep::new(k, self.sa_grouping, self.width, device)).collect(),
             noise: self.noise,
+            width: self.width,
         }
     }
 }
@@ -67,28 +79,35 @@ pub struct PmpStep {
     pub head: PointMlp,
     pub head_out: Conv1d,
     pub step: usize,
+    /// Channels of the noise the head takes beside `F_k`.
+    pub head_noise: usize,
 }
 
 impl PmpStep {
-    pub fn new(step: usize, grouping: SaGrouping, device: &Device) -> Self {
+    /// The reference's layers (`width` = 128); every channel count is scaled by `width / 128`.
+    pub fn new(step: usize, grouping: SaGrouping, width: usize, device: &Device) -> Self {
+        let c = |reference: usize| reference * width / REFERENCE_WIDTH;
+        let head_noise = c(HEAD_NOISE);
         Self {
-            sa1: SetAbstraction::new(512, 0.2, 32, 3, &[64, 64, 128], grouping, device),
-            sa2: SetAbstraction::new(128, 0.4, 32, 128, &[128, 128, 256], grouping, device),
-            sa3: SetAbstraction::group_all(256, &[256, 512, 1024], device),
-            fp3: FeaturePropagation::new(1024, 256, &[256, 256], device),
-            fp2: FeaturePropagation::new(256, 128, &[256, 128], device),
-            fp1: FeaturePropagation::new(128, 6, &[128, 128, 128], device),
-            unit3: Unit::new(step, 256, device),
-            unit2: Unit::new(step, 128, device),
-            unit1: Unit::new(step, 128, device),
-            head: PointMlp::new(POINT_FEATURES + HEAD_NOISE, &[128, 64], device),
-            head_out: Conv1dConfig::new(64, 3, 1).init(device),
+            sa1: SetAbstraction::new(512, 0.2, 32, 3, &[c(64), c(64), c(128)], grouping, device),
+            sa2: SetAbstraction::new(128, 0.4, 32, c(128), &[c(128), c(128), c(256)], grouping, device),
+            sa3: SetAbstraction::group_all(c(256), &[c(256), c(512), c(1024)], device),
+            fp3: FeaturePropagation::new(c(1024), c(256), &[c(256), c(256)], device),
+            fp2: FeaturePropagation::new(c(256), c(128), &[c(256), c(128)], device),
+            fp1: FeaturePropagation::new(c(128), 6, &[c(128), c(128), c(128)], device),
+            unit3: Unit::new(step, c(256), device),
+            unit2: Unit::new(step, c(128), device),
+            unit1: Unit::new(step, c(128), device),
+            head: PointMlp::new(width + head_noise, &[c(128), c(64)], device),
+            head_out: Conv1dConfig::new(c(64), 3, 1).init(device),
             step,
+            head_noise,
         }
     }
 }
 
-/// The recurrent states of the three levels: `[B, 128, N]`, `[B, 128, 512]`, `[B, 256, 128]`.
+/// The recurrent states of the three levels (reference width `w` = 128): `[B, w, N]`,
+/// `[B, w, 512]`, `[B, 2w, 128]`.
 pub struct PmpState {
     pub l0: Tensor<3>,
     pub l1: Tensor<3>,
@@ -102,7 +121,7 @@ pub struct PmpStepOutput {
     pub points: Tensor<3>,
     /// `Δ_k: [B, N, 3]`.
     pub delta: Tensor<3>,
-    /// `F_k: [B, 128, N]` (level-0 features after the unit), at `points`.
+    /// `F_k: [B, width, N]` (level-0 features after the unit), at `points`.
     pub features: Tensor<3>,
 }
 
@@ -113,6 +132,7 @@ impl PmpStep {
         let device = points.device();
         let l0_feat = points.clone().swap_dims(1, 2); // [B, 3, N]: the input features are the coordinates
         let l0_host = clouds(&points); // the one read of this step's cloud from the device
+        // Channel counts below are the reference's (w = 128); they scale with the width.
         let (l1_xyz, l1_host, l1) = self.sa1.forward(points.clone(), &l0_host, l0_feat.clone()); // [B, 512, 3], [B, 128, 512]
         let (l2_xyz, l2_host, l2) = self.sa2.forward(l1_xyz, &l1_host, l1.clone()); // [B, 128, 3], [B, 256, 128]
         let (_, l3_host, l3) = self.sa3.forward(l2_xyz, &l2_host, l2.clone()); // [B, 1, 3], [B, 1024, 1]
@@ -121,9 +141,9 @@ impl PmpStep {
         let dense = Tensor::cat(vec![l0_feat.clone(), l0_feat], 1); // [B, 6, N]: cat(l0_xyz, l0_points)
         let l0 = self.unit1.forward(self.fp1.forward(&l0_host, &l1_host, dense, l1.clone()), state.l0); // [B, 128, N]
         let z = if noise {
-            Tensor::random([b, HEAD_NOISE, n], Distribution::Normal(0.0, 1.0), &device)
+            Tensor::random([b, self.head_noise, n], Distribution::Normal(0.0, 1.0), &device)
         } else {
-            Tensor::zeros([b, HEAD_NOISE, n], &device)
+            Tensor::zeros([b, self.head_noise, n], &device)
         };
         let raw = self.head_out.forward(self.head.forward(Tensor::cat(vec![l0.clone(), z], 1))); // [B, 3, N]
         let delta = (tanh(raw) * 10f32.powi(1 - self.step as i32)).swap_dims(1, 2); // [B, N, 3]
@@ -136,6 +156,8 @@ impl PmpStep {
 pub struct PmpNet {
     pub steps: Vec<PmpStep>,
     pub noise: bool,
+    /// Channels of `F_k`.
+    pub width: usize,
 }
 
 impl PmpNet {
@@ -152,7 +174,8 @@ impl PmpNet {
                 Tensor::zeros([b, c, m], &device)
             }
         };
-        let mut state = PmpState { l0: init(POINT_FEATURES, n), l1: init(128, 512.min(n)), l2: init(256, 128.min(n)) };
+        let w = self.width;
+        let mut state = PmpState { l0: init(w, n), l1: init(w, 512.min(n)), l2: init(2 * w, 128.min(n)) };
         let mut p = points;
         let mut outs = Vec::with_capacity(self.steps.len());
         for step in &self.steps {
@@ -191,5 +214,24 @@ mod tests {
         // BatchNorm running statistics.
         let n = net.num_params();
         assert!((5_300_000..5_600_000).contains(&n), "{n}");
+    }
+
+    #[test]
+    fn a_narrower_width_scales_every_layer() {
+        let device = Device::flex();
+        let cfg = PmpConfig { width: 32, ..PmpConfig::default() };
+        cfg.validate().unwrap();
+        let net = cfg.init(&device);
+        let p = Tensor::<3>::random([1, 520, 3], Distribution::Uniform(-0.3, 0.3), &device) + 0.5;
+        let outs = net.forward(p, true);
+        assert_eq!(outs[2].features.dims(), [1, 32, 520]);
+        assert_eq!(outs[2].points.dims(), [1, 520, 3]);
+        // Parameters scale about with the square of the width: ÷ 16 at a quarter of it.
+        let n = net.num_params();
+        assert!((5_300_000 / 20..5_600_000 / 12).contains(&n), "{n}");
+        for width in [0, 24, 100] {
+            let err = PmpConfig { width, ..PmpConfig::default() }.validate().unwrap_err();
+            assert!(err.contains("model.point.width"), "{err}");
+        }
     }
 }
