@@ -87,19 +87,21 @@ impl Gcmf {
         let m = b * h * w;
         let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, w]
         let t1 = self.self_attn.forward(tokens.clone(), tokens).reshape([m, c]); // [B·h·w, w]
-        // The chunks are independent, so they run side by side: Burn's CPU backends take
-        // exp and sigmoid on one core, and those are much of a chunk's time (docs/design.md,
-        // "Fusion cost"). The result does not depend on the order they finish in.
         let chunks: Vec<_> = (0..m).step_by(self.chunk_pixels).map(|s| s..(s + self.chunk_pixels).min(m)).collect();
-        let parts: Vec<Tensor<2>> = chunks
-            .into_par_iter()
-            .map(|range| {
-                let len = range.len();
-                let query = t1.clone().slice([range.clone(), 0..c]).reshape([len, 1, c]); // [len, 1, w]
-                let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, range); // [len, K, w]
-                self.cross_attn.forward(query, kv).reshape([len, c])
-            })
-            .collect();
+        let chunk = |range: std::ops::Range<usize>| {
+            let len = range.len();
+            let query = t1.clone().slice([range.clone(), 0..c]).reshape([len, 1, c]); // [len, 1, w]
+            let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, range); // [len, K, w]
+            self.cross_attn.forward(query, kv).reshape([len, c])
+        };
+        // Without gradients the chunks run side by side: Burn's CPU backends take exp and
+        // sigmoid on one core, and those are much of a chunk's time (docs/design.md, "Fusion
+        // cost"); the result does not depend on the order they finish in. Burn's autodiff graph
+        // must be built from one thread (built from several, a backward pass found its tape
+        // consumed), so with gradients they run in order.
+        let tracked = [&t1, &geo.projected, &geo.pixels, &geo.points].iter().any(|t| t.is_autodiff());
+        let parts: Vec<Tensor<2>> =
+            if tracked { chunks.into_iter().map(chunk).collect() } else { chunks.into_par_iter().map(chunk).collect() };
         let t2 = Tensor::cat(parts, 0).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, w, h, w]
         self.gru.forward(feature, t2)
     }
