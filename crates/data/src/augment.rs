@@ -1,4 +1,4 @@
-//! Training augmentation (SPEC §3.3): horizontal flip with the principal point mirrored, and
+//! Training augmentation (docs/datasets.md, "Augmentation"): horizontal flip with the principal point mirrored, and
 //! colour jitter on RGB only. Off for evaluation. Reproducible: every draw comes from the
 //! generator the caller passes, which the dataset seeds from (seed, epoch, sample index).
 

@@ -1,4 +1,4 @@
-//! The Burn [`Batcher`] (SPEC §3.5): one tensor per field, each built from a single buffer,
+//! The Burn [`Batcher`] (docs/datasets.md, "The batch"): one tensor per field, each built from a single buffer,
 //! plus the point-branch inputs: N back-projected valid raw-depth points per image and N
 //! ground-truth points. Runs on the loader's worker threads.
 
@@ -77,7 +77,7 @@ pub struct DepthBatch {
 /// Stacks samples of one size into a [`DepthBatch`].
 #[derive(Clone, Debug)]
 pub struct DepthBatcher {
-    /// Points per cloud (SPEC default 2,048).
+    /// Points per cloud (default 2,048).
     pub num_points: usize,
     /// Seed of the point sampling.
     pub seed: u64,

@@ -1,7 +1,7 @@
 //! Everything between files on disk and a batch of tensors for GAA-TSO: the [`Sample`] type
-//! every dataset reader returns (SPEC §3.1), the decoders of the datasets' file formats, one
-//! reader per dataset, preprocessing and augmentation (SPEC §3.3), synthetic scenes (SPEC
-//! §3.4), and the Burn dataset and batcher (SPEC §3.5).
+//! every dataset reader returns, the decoders of the datasets' file formats, one
+//! reader per dataset, preprocessing and augmentation, synthetic scenes, and the Burn
+//! dataset and batcher (docs/datasets.md).
 
 pub mod atomic;
 pub mod augment;

@@ -1,4 +1,4 @@
-//! The one sample type every reader returns (SPEC §3.1), so the model never knows the dataset.
+//! The one sample type every reader returns (docs/datasets.md, "The sample"), so the model never knows the dataset.
 
 use geom::{BackProjected, Intrinsics, Pose, back_project_depth};
 

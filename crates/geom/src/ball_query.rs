@@ -6,7 +6,7 @@
 //! (distance, index), padded to `K` by repeating the nearest; an empty ball falls back to the
 //! single nearest point of the cloud repeated `K` times, with a count of 0. This differs from
 //! PointNet++, which takes the first `K` hits in index order and returns point 0 for an empty
-//! ball (`architecture.md` §3.3); the nearest-first choice is the one SPEC §4 item 5 fixes.
+//! ball; the nearest-first choice is ACA's (docs/design.md, "ACA").
 
 use std::num::NonZeroUsize;
 

@@ -1,5 +1,5 @@
 //! Farthest point sampling with the semantics of the PointNet++ CUDA kernel used by PMP-Net
-//! (`pointnet2_ops` `furthest_point_sampling`, `architecture.md` §3.3).
+//! (`pointnet2_ops` `furthest_point_sampling`).
 
 use crate::cloud::sq_dist;
 use crate::error::{GeomError, Result};

@@ -65,7 +65,7 @@ impl Intrinsics {
     }
 
     /// The intrinsics after resizing the image from `from = (W, H)` to `to = (W', H')`, per axis:
-    /// `fx·W'/W, cx·W'/W, fy·H'/H, cy·H'/H` (SPEC §3.3).
+    /// `fx·W'/W, cx·W'/W, fy·H'/H, cy·H'/H` (docs/datasets.md, "Preprocessing").
     pub fn scaled(&self, from: (usize, usize), to: (usize, usize)) -> Self {
         self.scaled_by(to.0 as f32 / from.0 as f32, to.1 as f32 / from.1 as f32)
     }

@@ -219,7 +219,7 @@ pub struct FullLoss {
     pub point: Option<PointLoss>,
 }
 
-/// SPEC §5: `L = L_I + λ·L_P` (λ = 0.01 by default). `gt_points: [B, N, 3]` with `gt_valid`.
+/// docs/design.md, "Loss": `L = L_I + λ·L_P` (λ = 0.01 by default). `gt_points: [B, N, 3]` with `gt_valid`.
 #[allow(clippy::too_many_arguments)]
 pub fn full_loss(
     cfg: &ImageLossConfig,

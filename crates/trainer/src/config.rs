@@ -52,7 +52,7 @@ pub struct RunConfig {
     pub train: TrainConfig,
 }
 
-/// `[train]`: the optimisation recipe. The defaults are the paper's (SPEC §5).
+/// `[train]`: the optimisation recipe. The defaults are the paper's (README, "Training").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {

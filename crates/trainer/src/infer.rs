@@ -1,10 +1,10 @@
-//! `gaa-infer`: a trained model on live frames (SPEC §7). For each frame (an RGB image and its
+//! `gaa-infer`: a trained model on live frames (docs/design.md, "From a frame to a grasp planner's point cloud"). For each frame (an RGB image and its
 //! raw depth) it writes, at the frame's own resolution:
 //!
 //! | file | content |
 //! |---|---|
 //! | `<name>_depth.png` | completed depth, 16-bit, millimetres (0 = none) |
-//! | `<name>_depth.exr` | completed depth, 32-bit float, metres (channel `Z`) |
+//! | `<name>_depth.exr` | completed depth, 32-bit float, metres (channel `R`, as ClearGrasp and TransCG read it) |
 //! | `<name>_confidence.png` | the final head's confidence, 8-bit, 0..255 for 0..1 |
 //! | `<name>.ply` | the completed depth back-projected (camera frame, metres), with the RGB colours; binary little-endian |
 //! | `<name>_panel.png` | RGB \| raw \| completed \| confidence, with colour bars |
@@ -202,11 +202,12 @@ pub fn write_depth_png(path: &Path, depth: &[f32], w: usize, h: usize) -> Result
     write_atomic(path, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))
 }
 
-/// One-channel (`Z`) 32-bit float EXR in metres.
+/// One-channel 32-bit float EXR in metres. The channel is `R`: the ClearGrasp and TransCG
+/// loaders (`exr_loader(path, ['R'])`) read that one, so they open our files as their own.
 pub fn write_depth_exr(path: &Path, depth: &[f32], w: usize, h: usize) -> Result<(), DataError> {
     use exr::prelude::*;
     let pixels =
-        SpecificChannels::build().with_channel("Z").with_pixel_fn(|p: Vec2<usize>| (depth[p.y() * w + p.x()],));
+        SpecificChannels::build().with_channel("R").with_pixel_fn(|p: Vec2<usize>| (depth[p.y() * w + p.x()],));
     let image = Image::from_channels((w, h), pixels);
     write_atomic(path, |wr| {
         let mut buf = std::io::Cursor::new(Vec::new());
@@ -311,6 +312,10 @@ mod tests {
         let exr = dir.path().join("d.exr");
         write_depth_exr(&exr, &depth, w, h).unwrap();
         assert_eq!(read_exr_depth(&exr).unwrap().data, depth);
+        // The channel the field's EXR loaders ask for by name.
+        let meta = exr::meta::MetaData::read_from_file(&exr, false).unwrap();
+        let names: Vec<String> = meta.headers[0].channels.list.iter().map(|c| c.name.to_string()).collect();
+        assert_eq!(names, ["R"]);
     }
 
     #[test]

@@ -234,3 +234,36 @@ fn a_non_finite_loss_stops_training_naming_the_epoch_and_batch() {
     assert!(err.contains("non-finite") && err.contains("epoch 1, batch 2"), "{err}");
     assert!(err.contains("no epoch finished"), "no checkpoint was written yet: {err}");
 }
+
+/// The GPU path end to end: `gaa-train --device wgpu-cpu` trains an epoch and writes a
+/// checkpoint that `gaa-eval` scores the same on flex as on wgpu-cpu. The image network, so that
+/// lavapipe trains it in about a minute (the whole network's forward on wgpu is checked in
+/// `wgpu_network.rs`). Distances to 1e-3 relative; a δ may move by one pixel in a hundred (a ratio on a
+/// threshold can land either side), so δ to 1 percentage point.
+#[cfg(feature = "wgpu")]
+#[test]
+fn a_run_trained_on_wgpu_scores_the_same_on_flex() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = tiny_config(1)
+        .replace("scenes = 8", "scenes = 4")
+        .replace("scenes = 4\nseed = 2", "scenes = 2\nseed = 2")
+        .replace("[model]\n", "[model]\npoint_branch = false\nfusion_scales = []\n");
+    let cfg = write(dir.path(), "tiny.toml", &text);
+    let run_dir = dir.path().join("run");
+    ok(TRAIN, &["--config", s(&cfg), "--device", "wgpu-cpu", "--quiet", "--out", s(&run_dir)]);
+    assert!(run_dir.join("checkpoints/epoch-0001/model.bpk").is_file());
+    let score = |device: &str| {
+        let ev = dir.path().join(format!("eval-{device}"));
+        ok(EVAL, &["--checkpoint", s(&run_dir), "--device", device, "--panels", "0", "--out", s(&ev)]);
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(ev.join("metrics.json")).unwrap()).unwrap();
+        v[0].clone()
+    };
+    let (flex, gpu) = (score("flex"), score("wgpu-cpu"));
+    for part in ["masked", "all"] {
+        for key in ["rmse", "rel", "mae", "delta_105", "delta_110", "delta_125"] {
+            let (a, b) = (flex[part][key].as_f64().unwrap(), gpu[part][key].as_f64().unwrap());
+            let tol = if key.starts_with("delta") { 1.0 } else { 1e-3 * a.abs().max(1e-6) };
+            assert!((a - b).abs() <= tol, "{part}.{key}: flex {a}, wgpu-cpu {b}");
+        }
+    }
+}

@@ -6,23 +6,14 @@ use burn::module::Module;
 use burn::optim::{MultiGradientsParams, SgdConfig};
 use burn::store::ModuleRecord;
 use burn::tensor::Device;
-use data::synthetic::{SceneConfig, SyntheticScenes};
-use data::{DepthBatcher, DepthDataset, PreprocessConfig, Sample, SampleSource};
+use data::DepthBatcher;
 use model::GaaTsoConfig;
 use model::loss::ImageLossConfig;
-use std::sync::Arc;
 use trainer::DeviceSpec;
 use trainer::step::{StepContext, gradients};
 
 mod common;
-use common::trained_params;
-
-fn samples(n: usize) -> Vec<Sample> {
-    let scene = SceneConfig { width: 64, height: 48, ..Default::default() };
-    let source: Arc<dyn SampleSource> = Arc::new(SyntheticScenes::new(scene, n, 4));
-    let ds = DepthDataset::new(source, PreprocessConfig { width: 64, height: 48, ..Default::default() }).unwrap();
-    (0..n).map(|i| ds.sample(i).unwrap()).collect()
-}
+use common::{synthetic_samples, trained_params};
 
 /// The image-only network with MSG-CHN's encoder: no batch norm, so a batch split over devices
 /// must give exactly the gradient of the whole batch on one device.
@@ -42,7 +33,7 @@ fn one_step(devices: &[Device], start: &ModuleRecord) -> (Vec<f32>, f64) {
     let ctx = StepContext { loss: &loss, lambda: 0.01, epoch: 1, batcher: &batcher, seed: 1 };
     // One scene four times: the losses are means over valid pixels, so shares with different
     // pixel counts would weigh pixels differently from the whole batch.
-    let batch = vec![samples(1).remove(0); 4];
+    let batch = vec![synthetic_samples(1).remove(0); 4];
     let (grads, l): (MultiGradientsParams, _) = gradients(&model, batch, devices, &ctx).unwrap();
     // Plain SGD with rate 1: the weights move by exactly the merged gradient.
     let mut optim = SgdConfig::new().init();

@@ -1,4 +1,4 @@
-//! ClearGrasp real (`real-val` = known objects, `real-test` = novel objects), datasets.md §1.
+//! ClearGrasp real (`real-val` = known objects, `real-test` = novel objects) (docs/datasets.md, "ClearGrasp").
 //! Per camera folder (`d415`, `d435`): `NNN-transparent-rgb-img.jpg` (input RGB),
 //! `NNN-transparent-depth-img.exr` (raw sensor depth), `NNN-opaque-depth-img.exr` (GT, taken
 //! with spray-painted copies; invalid = 0 or NaN), `NNN-mask.png` (0/255) and one

@@ -1,4 +1,4 @@
-//! ClearGrasp synthetic (datasets.md §1): the training download's object folders, and
+//! ClearGrasp synthetic (docs/datasets.md, "ClearGrasp"): the training download's object folders, and
 //! `synthetic-val` (known objects) / `synthetic-test` (novel objects). Per object folder:
 //! `rgb-imgs/NNN-rgb.jpg`, `depth-imgs-rectified/NNN-depth-rectified.exr` (GT, planar z in
 //! metres), `segmentation-masks/NNN-segmentation-mask.png`, `json-files/NNN-masks.json` (camera

@@ -1,4 +1,4 @@
-//! One reader per dataset (datasets.md), all returning [`crate::Sample`], and the
+//! One reader per dataset (docs/datasets.md, "Readers"), all returning [`crate::Sample`], and the
 //! `[[data.train]]` / `[[data.test]]` entries of a config that open them.
 
 pub mod cleargrasp_real;

@@ -1,4 +1,4 @@
-//! OOD, the Omniverse Object Dataset of LIDF (datasets.md §2): one HDF5 file per sample under
+//! OOD, the Omniverse Object Dataset of LIDF (docs/datasets.md, "OOD"): one HDF5 file per sample under
 //! `<root>/<folder>/*.h5` with `rgb_glass` (H×W×3, RGB), `depth` (stored as 1/(depth in cm):
 //! metres = 0.01/(d + 1e-8)), `semantic_seg` (C×H×W one-hot; 1-based class 2 = transparent)
 //! and a `camera` group (`focal_length`, `horizontal_aperture`, `vertical_aperture`). Raw depth

@@ -1,4 +1,4 @@
-//! STD (Dai et al., ECCV 2022; datasets.md §4), the real test set of DREDS: `STD-CatKnown` and
+//! STD (Dai et al., ECCV 2022; docs/datasets.md, "STD"), the real test set of DREDS: `STD-CatKnown` and
 //! `STD-CatNovel`, scene folders holding `NNNN_color.png`, `NNNN_depth_415.exr` (RealSense D415
 //! raw depth, metres), `NNNN_gt_depth.exr`, `NNNN_mask.png` (instance ids) and `NNNN_meta.txt`
 //! (one line per instance: `id label folder name scale material quat(4) trans(3)`). The object

@@ -1,4 +1,4 @@
-//! TransCG (datasets.md §3): a root `metadata.json` with the `train` and `test` scene lists,
+//! TransCG (docs/datasets.md, "TransCG"): a root `metadata.json` with the `train` and `test` scene lists,
 //! a `metadata.json` per scene with each camera's valid perspectives, and per perspective
 //! `rgb{c}.png`, `depth{c}.png`, `depth{c}-gt.png`, `depth{c}-gt-mask.png` for camera c = 1
 //! (RealSense D435, depth in mm) and c = 2 (RealSense L515, depth in 1/4000 m); intrinsics in

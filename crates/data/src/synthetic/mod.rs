@@ -1,5 +1,5 @@
 //! Synthetic tabletop scenes with transparent and specular objects and a simulated depth
-//! sensor (SPEC §3.4): for trying the project without a dataset, for tests, and for the
+//! sensor (docs/datasets.md, "Synthetic scenes"): for trying the project without a dataset, for tests, and for the
 //! quickstart. Deterministic from a seed at any resolution; streamed in memory
 //! ([`SyntheticScenes`]) or written in the TransCG layout ([`write_transcg`]).
 

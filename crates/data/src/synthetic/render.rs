@@ -1,5 +1,5 @@
 //! Per-pixel rendering of a [`Scene`]: exact GT depth, a shaded RGB image, the object mask, and
-//! the simulated sensor depth of SPEC §3.4 (holes and see-through depth on transparent and
+//! the simulated sensor depth of docs/datasets.md, "Synthetic scenes" (holes and see-through depth on transparent and
 //! specular objects, depth-dependent noise and edge dropout elsewhere).
 //!
 //! Every random choice per pixel is a hash of (scene seed, pixel, purpose), so rows render in

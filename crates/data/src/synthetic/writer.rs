@@ -1,4 +1,4 @@
-//! Writes synthetic scenes in the TransCG layout (datasets.md §3.1), so the TransCG reader is
+//! Writes synthetic scenes in the TransCG layout (docs/datasets.md, "TransCG"), so the TransCG reader is
 //! exercised on them: `metadata.json`, `camera_intrinsics/*.npy`, and per scene
 //! `scene{N}/metadata.json` and `scene{N}/0/{rgb1,depth1,depth1-gt,depth1-gt-mask}.png`
 //! (camera 1, D435 units: depth in millimetres). Every file is written atomically.

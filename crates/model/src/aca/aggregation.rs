@@ -1,4 +1,4 @@
-//! Adaptive correlation aggregation (paper §III-D, SPEC §4 item 5): for each pixel of a stage,
+//! Adaptive correlation aggregation (paper §III-D, docs/design.md, "ACA"): for each pixel of a stage,
 //! its point `X_p` back-projected from the pre-fusion depth `D'_k`, a radius from its
 //! confidence, its K neighbours in the point cloud `P_k` (from `geom`, on the CPU), and the
 //! gated features `A_p = {w_k ⊙ F_pk}` with `w_k = σ(MLP([F_pk, MLP(PI_k)]))`.

@@ -1,4 +1,4 @@
-//! Adaptive correlation aggregation (ACA, paper §III-D, SPEC §4 item 5).
+//! Adaptive correlation aggregation (ACA, paper §III-D, docs/design.md, "ACA").
 
 pub mod aggregation;
 pub mod position_encoding;

@@ -1,4 +1,4 @@
-//! ACA's relative position encoding (paper §III-D, SPEC §4 item 5; the same ten values as
+//! ACA's relative position encoding (paper §III-D, docs/design.md, "ACA"; the same ten values as
 //! RandLA-Net's `relative_pos_encoding`, in the paper's order):
 //! `PI = [X_p, X_pk, X_p − X_pk, ‖X_p − X_pk‖]`.
 

@@ -1,4 +1,4 @@
-//! Gated cross-modal fusion (GCMF, paper §III-E; architecture.md §5): linear self-attention
+//! Gated cross-modal fusion (GCMF, paper §III-E; docs/design.md, "GCMF"): linear self-attention
 //! over the 2D tokens, cross-attention from each pixel to its aggregated 3D features, and a
 //! ConvGRU gate; and the plain fusion of Table 5's "+3D" row at stages without GCMF.
 

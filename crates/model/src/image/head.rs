@@ -1,4 +1,4 @@
-//! A stage head (MSG-CHN's `prdct` with a second output channel, architecture.md §2.2):
+//! A stage head (MSG-CHN's `prdct` with a second output channel; docs/design.md, "The network"):
 //! ReLU → conv3×3 → ReLU → conv3×3(w → 2); channel 0 is depth (a residual on the up-sampled
 //! previous depth in stages 2 and 3), channel 1 the confidence logit (`C = sigmoid`).
 

@@ -1,5 +1,5 @@
 //! One stage of the cascade: MSG-CHN's depth encoder + decoder, the pre-fusion head (only when
-//! this stage is fused, SPEC §4 item 3) and the post-fusion head.
+//! this stage is fused, docs/design.md, "Where GCMF's output goes") and the post-fusion head.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};

@@ -1,4 +1,4 @@
-//! The image branch of GAA-TSO (SPEC §4 items 1–3; MSG-CHN, architecture.md §2), one file per
+//! The image branch of GAA-TSO (paper §III-B; MSG-CHN; docs/design.md, "The network"), one file per
 //! block type.
 
 pub mod basic_block;

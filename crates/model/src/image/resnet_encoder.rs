@@ -1,4 +1,4 @@
-//! GAA-TSO's image feature extractor (architecture.md §2.2): a torchvision-layout ResNet
+//! GAA-TSO's image feature extractor (paper §III-B): a torchvision-layout ResNet
 //! (18 or 34, BasicBlocks) on the 4-channel `cat(normalised RGB, raw depth)`, stem 7×7 s2 + BN +
 //! ReLU + max-pool, taps at 1/2 (stem), 1/4 (layer1), 1/8 (layer2) and 1/16 (layer3), a
 //! full-resolution MSG-CHN-style block for the 1/1 guidance, and 1×1 projections of every tap

@@ -1,4 +1,4 @@
-//! The squared-L2 Chamfer distance of PMP-Net's training loss (architecture.md §6.2):
+//! The squared-L2 Chamfer distance of PMP-Net's training loss (docs/design.md, "Loss"):
 //! `CD(P, Q) = mean_i min_j ‖p_i − q_j‖² + mean_j min_i ‖p_i − q_j‖²`, batch-mean.
 //!
 //! The nearest indices come from `geom` (k-d tree, CPU, no gradient); the distances are

@@ -1,4 +1,4 @@
-//! The confidence loss of SPEC §5: `L_C = β · mean_region |C − exp(−|D − D*| / τ)|`.
+//! The confidence loss of docs/design.md, "Loss": `L_C = β · mean_region |C − exp(−|D − D*| / τ)|`.
 //!
 //! The radius test of ACA has no gradient, so the confidence is supervised directly: its
 //! target is 1 where the depth is exact and decays with the error on a scale of τ metres. The

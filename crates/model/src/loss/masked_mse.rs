@@ -1,4 +1,4 @@
-//! The masked depth MSE of the image loss `L_I` (SPEC §5), MSG-CHN's per-stage term.
+//! The masked depth MSE of the image loss `L_I` (docs/design.md, "Loss"), MSG-CHN's per-stage term.
 
 use burn::tensor::Tensor;
 

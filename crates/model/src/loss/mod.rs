@@ -1,4 +1,4 @@
-//! Losses of SPEC §5. Each equation lives in one file.
+//! Losses (docs/design.md, "Loss"). Each equation lives in one file.
 
 pub mod chamfer;
 pub mod confidence;

@@ -1,4 +1,4 @@
-//! `L_P` of SPEC §5, PMP-Net's training loss (architecture.md §6.2):
+//! `L_P`, PMP-Net's training loss (docs/design.md, "Loss"):
 //! `L_P = 1000·Σ_k CD²(P_k, P*) + 0.01·(Σ_k Σ_{b,n,c} Δ_k²)/3`.
 
 use burn::tensor::Tensor;

@@ -1,4 +1,4 @@
-//! The point-cloud branch: PMP-Net (SPEC §4 item 4), one file per block type.
+//! The point-cloud branch: PMP-Net (paper §III-C), one file per block type.
 
 pub mod feature_propagation;
 pub mod gather;

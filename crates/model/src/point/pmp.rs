@@ -1,5 +1,5 @@
 //! PMP-Net (Wen et al., CVPR 2021; `models/model.py`, Completion3D configuration), the point
-//! branch of GAA-TSO (SPEC §4 item 4, architecture.md §3.2): three point-moving steps, each a
+//! branch of GAA-TSO (paper §III-C; docs/design.md, "Point-branch grouping" and "Point-branch width"): three point-moving steps, each a
 //! PointNet++ encoder–decoder with recurrent units carrying features across steps and a
 //! displacement head, `Δ_k = tanh(·)·10^{−(k−1)}`, `P_k = P_{k−1} + Δ_k`.
 
@@ -210,7 +210,7 @@ mod tests {
         // Evaluation is deterministic.
         let again = net.forward(p, false);
         assert_eq!(outs[2].points.clone().into_data(), again[2].points.clone().into_data());
-        // PMP-Net's 3 steps hold ≈ 5.4 M parameters (architecture.md §8); Burn also counts the
+        // PMP-Net's 3 steps hold ≈ 5.4 M parameters; Burn also counts the
         // BatchNorm running statistics.
         let n = net.num_params();
         assert!((5_300_000..5_600_000).contains(&n), "{n}");

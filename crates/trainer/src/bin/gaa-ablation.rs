@@ -25,7 +25,8 @@ struct Args {
     /// Folder of the runs (`<row>/seed<S>/`).
     #[arg(long, default_value = "runs/ablation")]
     out: PathBuf,
-    /// The Markdown report; the chart `ablation.png` is written beside it.
+    /// The Markdown report; its chart is written beside it, named after it (`ablation.md` →
+    /// `ablation.png`).
     #[arg(long, default_value = "docs/results/ablation.md")]
     report: PathBuf,
     /// Device of every run.
@@ -71,15 +72,16 @@ fn main_inner(a: Args) -> Result<(), TrainError> {
     };
     let train_minutes: f64 =
         rows.iter().flat_map(|(_, r)| r.iter().map(|x| (x.train_seconds + x.eval_seconds) / 60.0)).sum();
+    let chart = format!("{}.png", a.report.file_stem().map_or("ablation".into(), |s| s.to_string_lossy()));
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let ctx = ReportContext {
         command: &command,
         machine: &machine(),
         setup: &a.setup,
         wall_minutes: if a.report_only { train_minutes } else { started.elapsed().as_secs_f64() / 60.0 },
-        chart: "ablation.png",
+        chart: &chart,
     };
-    write(&a.report, "ablation.png", &rows, (&raw_masked, &raw_all), &ctx)?;
+    write(&a.report, &chart, &rows, (&raw_masked, &raw_all), &ctx)?;
     eprintln!("wrote {}", a.report.display());
     Ok(())
 }

@@ -1,7 +1,11 @@
 //! Helpers shared by the trainer's integration tests.
 
+use std::sync::Arc;
+
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::Tensor;
+use data::synthetic::{SceneConfig, SyntheticScenes};
+use data::{DepthDataset, PreprocessConfig, Sample, SampleSource};
 
 /// Parameter values, flattened in visiting order (only the trained ones if asked).
 struct Collect(Vec<f32>, bool);
@@ -38,4 +42,13 @@ pub fn trained_params(m: &model::GaaTso) -> Vec<f32> {
 pub fn object_rmse(metrics_json: &std::path::Path) -> f64 {
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(metrics_json).unwrap()).unwrap();
     v[0]["masked"]["rmse"].as_f64().unwrap()
+}
+
+/// `n` preprocessed synthetic scenes of 64×48 (scene seed 4), as the loader hands them out.
+#[allow(dead_code)]
+pub fn synthetic_samples(n: usize) -> Vec<Sample> {
+    let scene = SceneConfig { width: 64, height: 48, ..Default::default() };
+    let source: Arc<dyn SampleSource> = Arc::new(SyntheticScenes::new(scene, n, 4));
+    let ds = DepthDataset::new(source, PreprocessConfig { width: 64, height: 48, ..Default::default() }).unwrap();
+    (0..n).map(|i| ds.sample(i).unwrap()).collect()
 }

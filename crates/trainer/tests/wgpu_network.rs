@@ -1,0 +1,162 @@
+//! The whole network on the GPU code path: wgpu on a software Vulkan adapter (Mesa lavapipe,
+//! selected by `scripts/test.sh`), against flex with identical weights.
+//!
+//! - every row of the paper's Table 5 (the synthetic benchmark's rows): an evaluation forward at
+//!   48×64 gives the same depth and confidence on both backends (measured: within 5e-7 m);
+//! - the image network: one training step (forward, backward, Adam) gives the same loss and the
+//!   same updated weights (measured: loss equal, weights within 7e-6);
+//! - the full model's training step, which does **not** yet agree (ignored; see its comment).
+//!
+//! Sized for lavapipe, which runs every kernel on the CPU: MSG-CHN at width 8, PMP-Net at
+//! width 16, 128 points, one scene. Built only with `--features wgpu`; without an adapter wgpu
+//! cannot start and these tests fail, so the GPU path never silently goes untested.
+#![cfg(feature = "wgpu")]
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, MultiGradientsParams};
+use burn::store::ModuleRecord;
+use burn::tensor::Device;
+use data::DepthBatcher;
+use model::GaaTsoConfig;
+use model::loss::ImageLossConfig;
+use trainer::DeviceSpec;
+use trainer::predict::Predictor;
+use trainer::step::{StepContext, StepLosses, gradients};
+
+mod common;
+use common::{synthetic_samples, trained_params};
+
+const POINTS: usize = 128;
+
+fn wgpu() -> Device {
+    DeviceSpec::WgpuCpu.device().expect("wgpu is compiled in")
+}
+
+/// The benchmark's model, shrunk for lavapipe.
+fn small(mut cfg: GaaTsoConfig) -> GaaTsoConfig {
+    cfg.image.encoder = model::image::EncoderKind::Msgchn;
+    cfg.image.width = 8;
+    cfg.point.width = 16;
+    cfg.validate().unwrap();
+    cfg
+}
+
+/// Largest absolute difference, and how many entries differ by more than `tol`.
+fn compare(a: &[f32], b: &[f32], tol: f32) -> (f32, usize) {
+    assert_eq!(a.len(), b.len());
+    let d = a.iter().zip(b).map(|(x, y)| (x - y).abs());
+    d.clone().fold((0.0f32, 0), |(m, n), v| (m.max(v), n + usize::from(v.is_nan() || v > tol)))
+}
+
+/// Eval forward of every Table 5 row (Table 6's rows differ from "Ours" only in the host-side
+/// neighbour search). Depth is in metres (~0.5–1.5 here); the tolerance is 1e-5 m. The neighbour search runs on the host from each backend's own depth,
+/// so a point right on a ball's border could fall in on one backend and out on the other: a
+/// handful of pixels (at most 0.5%) may differ by more, none by more than 1 cm.
+#[test]
+fn every_table5_row_on_wgpu_equals_flex() {
+    let flex = Device::flex();
+    let gpu = wgpu();
+    let samples = synthetic_samples(1);
+    let base = small(GaaTsoConfig::default());
+    for row in trainer::ablation::rows(&base).into_iter().filter(|r| r.labels.iter().any(|(t, _)| *t == "5")) {
+        let t0 = std::time::Instant::now();
+        let cfg = small(row.model);
+        let record = cfg.init(&flex).into_record();
+        let predict = |device: &Device| {
+            let net = cfg.init(device).load_record(record.clone());
+            Predictor::new(net, device.clone(), POINTS, 0).predict(&samples).unwrap()
+        };
+        let (a, b) = (predict(&flex), predict(&gpu));
+        for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+            let (worst, off) = compare(&a.depth, &b.depth, 1e-5);
+            eprintln!(
+                "{} sample {i}: depth max |Δ| {worst:.2e} m, {off} of {} pixels above 1e-5 ({:.1} s)",
+                row.slug,
+                a.depth.len(),
+                t0.elapsed().as_secs_f64()
+            );
+            assert!(b.depth.iter().all(|v| v.is_finite()), "{}: non-finite depth on wgpu", row.slug);
+            assert!(
+                off * 200 <= a.depth.len() && worst <= 1e-2,
+                "{}: depth differs, max {worst} m at {off} pixels",
+                row.slug
+            );
+            let (worst, off) = compare(&a.confidence, &b.confidence, 1e-5);
+            assert!(
+                off * 200 <= a.depth.len() && worst <= 1e-2,
+                "{}: confidence differs, max {worst} at {off} pixels",
+                row.slug
+            );
+        }
+    }
+}
+
+/// One training step of `cfg`, PMP-Net's noise off so both backends see the same function.
+fn train_step(device: &Device, record: &ModuleRecord, cfg: &GaaTsoConfig) -> (StepLosses, Vec<f32>, Vec<f32>) {
+    let model = cfg.init(device).load_record(record.clone());
+    let loss = ImageLossConfig::default();
+    let batcher = DepthBatcher::fixed(POINTS, 0);
+    let ctx = StepContext { loss: &loss, lambda: 0.01, epoch: 1, batcher: &batcher, seed: 1 };
+    let before = trained_params(&model);
+    let (grads, l): (MultiGradientsParams, _) =
+        gradients(&model, synthetic_samples(1), std::slice::from_ref(device), &ctx).unwrap();
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let model = optim.step_multi(LR, model, grads);
+    let after = trained_params(&model);
+    let step: Vec<f32> = after.iter().zip(&before).map(|(a, b)| a - b).collect();
+    (l, after, step)
+}
+
+const LR: f64 = 1e-3;
+
+/// The same step on flex and on wgpu-cpu: the loss to 1e-5 relative, every weight after one
+/// Adam step to 2e-5, and the steps taken (`w_after − w_before`) to 1e-3 relative (L2).
+fn check_training_step(mut cfg: GaaTsoConfig) {
+    cfg.point.noise = false;
+    let record = cfg.init(&Device::flex()).into_record();
+    let t0 = std::time::Instant::now();
+    let (flex, w_flex, s_flex) = train_step(&Device::flex().autodiff(), &record, &cfg);
+    let t1 = std::time::Instant::now();
+    let (gpu, w_gpu, s_gpu) = train_step(&wgpu().autodiff(), &record, &cfg);
+    eprintln!(
+        "loss: flex {flex:?} ({:.1} s), wgpu {gpu:?} ({:.1} s)",
+        (t1 - t0).as_secs_f64(),
+        t1.elapsed().as_secs_f64()
+    );
+    let (worst, off) = compare(&w_flex, &w_gpu, 2e-5);
+    let (diff, norm) = s_flex
+        .iter()
+        .zip(&s_gpu)
+        .fold((0f64, 0f64), |(d, n), (a, b)| (d + ((a - b) as f64).powi(2), n + (*a as f64).powi(2)));
+    let rel = (diff / norm).sqrt();
+    eprintln!(
+        "weights: max |Δ| {worst:.2e}, {off} of {} above 2e-5; steps differ by {rel:.2e} (relative L2)",
+        w_flex.len()
+    );
+    let (a, b) = (flex.total, gpu.total);
+    assert!(b.is_finite() && (a - b).abs() <= 1e-5 * a.abs(), "loss: flex {a}, wgpu {b}");
+    assert!(norm > 0.0, "the step did nothing");
+    assert_eq!(off, 0, "weights after the step: max |Δ| {worst}");
+    assert!(rel <= 1e-3, "the Adam steps differ by {rel} (relative L2)");
+}
+
+#[test]
+fn one_training_step_of_the_image_network_on_wgpu_equals_flex() {
+    let mut cfg = small(GaaTsoConfig::default());
+    cfg.point_branch = false;
+    cfg.fusion_scales = vec![];
+    check_training_step(cfg);
+}
+
+/// Not yet equal, so not run by default (`cargo test --features wgpu -- --ignored` runs it;
+/// about 5 minutes on lavapipe). With the point branch, training-mode forward passes differ
+/// although evaluation passes agree to 5e-7: measured on 48×64 with 128 points, the full model's
+/// loss was 21.7128 on flex and 21.7022 on wgpu-cpu (`L_I` 3.6491 vs 3.6550, `L_P` 1806.4 vs
+/// 1804.7), and "+3D" (plain fusion only) 12.7750 vs 12.7905, so GCMF is not the cause. What
+/// training mode changes in PMP-Net is batch normalisation (batch statistics instead of the
+/// running ones); that is where the search should start.
+#[test]
+#[ignore = "the point branch's training step differs between flex and wgpu (see the comment)"]
+fn one_training_step_of_the_full_model_on_wgpu_equals_flex() {
+    check_training_step(small(GaaTsoConfig::default()));
+}
