@@ -154,10 +154,12 @@ fn panel(c: &mut Canvas, x0: i64, title: &str, names: &[String], values: &[Vec<f
                 c.fill(cx + slot / 4 - 2, y_of(x) - 2, 5, 5, Rgb([200, 60, 20]));
             }
         }
-        // Row names written down the slot, one character per line would be unreadable: 2 lines.
-        let (a, b) = name.split_at(name.len().min(9));
-        c.text(cx - Canvas::text_width(a) / 2, py + PANEL_H + 8, a, BLACK);
-        c.text(cx - Canvas::text_width(b) / 2, py + PANEL_H + 20, b, BLACK);
+        // One word per line, and every other row's name lower down, so that a name may be as
+        // wide as two slots without touching its neighbours'.
+        let top = py + PANEL_H + 8 + 28 * (i as i64 % 2);
+        for (j, word) in name.split(' ').enumerate() {
+            c.text(cx - Canvas::text_width(word) / 2, top + 12 * j as i64, word, BLACK);
+        }
     }
     let y = y_of(raw);
     let mut x = px;
