@@ -154,7 +154,10 @@ fn one_training_step_of_the_image_network_on_wgpu_equals_flex() {
 /// loss was 21.7128 on flex and 21.7022 on wgpu-cpu (`L_I` 3.6491 vs 3.6550, `L_P` 1806.4 vs
 /// 1804.7), and "+3D" (plain fusion only) 12.7750 vs 12.7905, so GCMF is not the cause. What
 /// training mode changes in PMP-Net is batch normalisation (batch statistics instead of the
-/// running ones); that is where the search should start.
+/// running ones), and a lead: one `BatchNorm` in training mode on `[1, 16, 128]` agrees between
+/// the backends to 4.8e-7 on uniform inputs in [0, 1), but only to 2.8e-5 on inputs of mean 1 and
+/// spread 0.01 (coordinate-like: metres with centimetre detail), so the cancellation in
+/// `x − mean` amplifies rounding differences, and PMP-Net stacks such layers.
 #[test]
 #[ignore = "the point branch's training step differs between flex and wgpu (see the comment)"]
 fn one_training_step_of_the_full_model_on_wgpu_equals_flex() {
