@@ -5,6 +5,7 @@
 //! |---|---|
 //! | `<name>_depth.png` | completed depth, 16-bit, millimetres (0 = none) |
 //! | `<name>_depth.exr` | completed depth, 32-bit float, metres (channel `R`, as ClearGrasp and TransCG read it) |
+//! | `<name>_depth.npy` | completed depth, `[H, W]` float32 NumPy array, metres |
 //! | `<name>_confidence.png` | the final head's confidence, 8-bit, 0..255 for 0..1 |
 //! | `<name>.ply` | the completed depth back-projected (camera frame, metres), with the RGB colours; binary little-endian |
 //! | `<name>_panel.png` | RGB \| raw \| completed \| confidence, with colour bars |
@@ -153,6 +154,7 @@ pub fn read_frame(frame: &Frame, depth_scale: f32, intrinsics: &IntrinsicsArg) -
 pub struct FrameOutput {
     pub depth_png: PathBuf,
     pub depth_exr: PathBuf,
+    pub depth_npy: PathBuf,
     pub confidence: PathBuf,
     pub ply: PathBuf,
     pub panel: PathBuf,
@@ -177,6 +179,7 @@ pub fn complete_frame(
     let o = FrameOutput {
         depth_png: out.join(format!("{name}_depth.png")),
         depth_exr: out.join(format!("{name}_depth.exr")),
+        depth_npy: out.join(format!("{name}_depth.npy")),
         confidence: out.join(format!("{name}_confidence.png")),
         ply: out.join(format!("{name}.ply")),
         panel: out.join(format!("{name}_panel.png")),
@@ -184,6 +187,7 @@ pub fn complete_frame(
     };
     write_depth_png(&o.depth_png, &depth, w, h)?;
     write_depth_exr(&o.depth_exr, &depth, w, h)?;
+    write_depth_npy(&o.depth_npy, &depth, w, h)?;
     let conf8: Vec<u8> = conf.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
     let img = image::GrayImage::from_raw(w as u32, h as u32, conf8).expect("w·h values");
     write_atomic(&o.confidence, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))?;
@@ -200,6 +204,17 @@ pub fn write_depth_png(path: &Path, depth: &[f32], w: usize, h: usize) -> Result
         .collect();
     let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w as u32, h as u32, mm).expect("w·h values");
     write_atomic(path, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))
+}
+
+/// `[H, W]` float32 NumPy array in metres, row-major (`numpy.load` gives the depth map as it
+/// is); missing depth is 0.
+pub fn write_depth_npy(path: &Path, depth: &[f32], w: usize, h: usize) -> Result<(), DataError> {
+    use npyz::WriterBuilder;
+    write_atomic(path, |wr| {
+        let mut npy = npyz::WriteOptions::new().default_dtype().shape(&[h as u64, w as u64]).writer(wr).begin_nd()?;
+        npy.extend(depth.iter().copied())?;
+        npy.finish()
+    })
 }
 
 /// One-channel 32-bit float EXR in metres. The channel is `R`: the ClearGrasp and TransCG
@@ -316,6 +331,15 @@ mod tests {
         let meta = exr::meta::MetaData::read_from_file(&exr, false).unwrap();
         let names: Vec<String> = meta.headers[0].channels.list.iter().map(|c| c.name.to_string()).collect();
         assert_eq!(names, ["R"]);
+        // NumPy: float32, shape [H, W], C order, the values as they are.
+        let npy = dir.path().join("d.npy");
+        write_depth_npy(&npy, &depth, w, h).unwrap();
+        let bytes = std::fs::read(&npy).unwrap();
+        let file = npyz::NpyFile::new(&bytes[..]).unwrap();
+        assert_eq!(file.shape(), &[h as u64, w as u64]);
+        assert_eq!(file.order(), npyz::Order::C);
+        assert_eq!(file.dtype(), npyz::DType::Plain("<f4".parse().unwrap()));
+        assert_eq!(file.into_vec::<f32>().unwrap(), depth);
     }
 
     #[test]

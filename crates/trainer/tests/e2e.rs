@@ -136,7 +136,7 @@ fn train_eval_infer_through_the_binaries() {
     ];
     ok(INFER, &infer_args);
     for i in 0..2 {
-        for suffix in ["_depth.png", "_depth.exr", "_confidence.png", ".ply", "_panel.png"] {
+        for suffix in ["_depth.png", "_depth.exr", "_depth.npy", "_confidence.png", ".ply", "_panel.png"] {
             assert!(inf.join(format!("frame{i}{suffix}")).is_file(), "frame{i}{suffix} missing");
         }
     }
