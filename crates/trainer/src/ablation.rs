@@ -37,10 +37,11 @@ pub struct Row {
     pub model: GaaTsoConfig,
 }
 
-/// The rows, from the base config's `[model]` (encoder, width, PMP-Net, ACA settings): Table 5
-/// as increments (docs/design.md, "Plain fusion": Baseline; +3D = plain fusion everywhere; GCMF at 1/4 with plain fusion at
-/// 1/2 and 1/1; GCMF at 1/4 and 1/2 with plain at 1/1; GCMF everywhere), Table 6 with GCMF
-/// everywhere and each aggregation. Table 6's ACA row is Table 5's last row: trained once.
+/// The rows, from the base config's `[model]` (encoder, width, PMP-Net, ACA settings): Table 5 as
+/// increments (docs/design.md, "Plain fusion": Baseline; +3D = plain fusion everywhere; GCMF at 1/4
+/// with plain fusion at 1/2 and 1/1; GCMF at 1/4 and 1/2 with plain at 1/1; GCMF everywhere),
+/// Table 6 with GCMF everywhere and each aggregation. Table 6's ACA row is Table 5's last row:
+/// trained once.
 pub fn rows(base: &GaaTsoConfig) -> Vec<Row> {
     use Scale::{Full, Half, Quarter};
     let with = |point_branch: bool, scales: Vec<Scale>, agg: Aggregation| {

@@ -1,5 +1,6 @@
-//! `gaa-infer`: a trained model on live frames (docs/design.md, "From a frame to a grasp planner's point cloud"). For each frame (an RGB image and its
-//! raw depth) it writes, at the frame's own resolution:
+//! `gaa-infer`: a trained model on live frames (docs/design.md, "From a frame to a grasp
+//! planner's point cloud"). For each frame (an RGB image and its raw depth) it writes, at the
+//! frame's own resolution:
 //!
 //! | file | content |
 //! |---|---|

@@ -44,14 +44,17 @@ fn small(mut cfg: GaaTsoConfig) -> GaaTsoConfig {
 /// Largest absolute difference, and how many entries differ by more than `tol`.
 fn compare(a: &[f32], b: &[f32], tol: f32) -> (f32, usize) {
     assert_eq!(a.len(), b.len());
-    let d = a.iter().zip(b).map(|(x, y)| (x - y).abs());
-    d.clone().fold((0.0f32, 0), |(m, n), v| (m.max(v), n + usize::from(v.is_nan() || v > tol)))
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold((0.0f32, 0), |(m, n), v| (m.max(v), n + usize::from(v.is_nan() || v > tol)))
 }
 
 /// Eval forward of every Table 5 row (Table 6's rows differ from "Ours" only in the host-side
-/// neighbour search). Depth is in metres (~0.5–1.5 here); the tolerance is 1e-5 m. The neighbour search runs on the host from each backend's own depth,
-/// so a point right on a ball's border could fall in on one backend and out on the other: a
-/// handful of pixels (at most 0.5%) may differ by more, none by more than 1 cm.
+/// neighbour search). Depth is in metres (~0.5–1.5 here); the tolerance is 1e-5 m. The neighbour
+/// search runs on the host from each backend's own depth, so a point right on a ball's border could
+/// fall in on one backend and out on the other: a handful of pixels (at most 0.5%) may differ by
+/// more, none by more than 1 cm.
 #[test]
 fn every_table5_row_on_wgpu_equals_flex() {
     let flex = Device::flex();
@@ -60,7 +63,7 @@ fn every_table5_row_on_wgpu_equals_flex() {
     let base = small(GaaTsoConfig::default());
     for row in trainer::ablation::rows(&base).into_iter().filter(|r| r.labels.iter().any(|(t, _)| *t == "5")) {
         let t0 = std::time::Instant::now();
-        let cfg = small(row.model);
+        let cfg = row.model; // already shrunk: the rows derive from `base`
         let record = cfg.init(&flex).into_record();
         let predict = |device: &Device| {
             let net = cfg.init(device).load_record(record.clone());

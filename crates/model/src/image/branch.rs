@@ -1,7 +1,7 @@
-//! The image branch (paper §III-B; docs/design.md, "The network"): encoder, then three cascaded hourglasses at 1/4, 1/2
-//! and 1/1 exactly as MSG-CHN's `network.forward`, each with depth + confidence heads and a
-//! slot for fusion between the pre- and post-fusion heads. With fusion off everywhere this is
-//! the paper's Baseline (Table 5, first row).
+//! The image branch (paper §III-B; docs/design.md, "The network"): encoder, then three cascaded
+//! hourglasses at 1/4, 1/2 and 1/1 exactly as MSG-CHN's `network.forward`, each with depth +
+//! confidence heads and a slot for fusion between the pre- and post-fusion heads. With fusion off
+//! everywhere this is the paper's Baseline (Table 5, first row).
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};

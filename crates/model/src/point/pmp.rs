@@ -1,7 +1,8 @@
-//! PMP-Net (Wen et al., CVPR 2021; `models/model.py`, Completion3D configuration), the point
-//! branch of GAA-TSO (paper §III-C; docs/design.md, "Point-branch grouping" and "Point-branch width"): three point-moving steps, each a
-//! PointNet++ encoder–decoder with recurrent units carrying features across steps and a
-//! displacement head, `Δ_k = tanh(·)·10^{−(k−1)}`, `P_k = P_{k−1} + Δ_k`.
+//! PMP-Net (Wen et al., CVPR 2021; `models/model.py`, Completion3D configuration), the point branch
+//! of GAA-TSO (paper §III-C; docs/design.md, "Point-branch grouping" and "Point-branch width"):
+//! three point-moving steps, each a PointNet++ encoder–decoder with recurrent units carrying
+//! features across steps and a displacement head, `Δ_k = tanh(·)·10^{−(k−1)}`,
+//! `P_k = P_{k−1} + Δ_k`.
 
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
