@@ -1,4 +1,4 @@
-//! Full-model benchmark at 320×240, batch 1, on flex and ndarray: forward and forward +
+//! Full-model benchmark at 320×240, batch 1 (`GAA_BENCH_BATCH` for another), on flex and ndarray: forward and forward +
 //! backward of GAA-TSO (ResNet-18, fusion at 1/4, 1/2, 1/1) beside the image-only Baseline,
 //! the forward broken down by component (encoder, hourglasses, PMP-Net, neighbour search,
 //! ACA aggregation, GCMF), and the peak heap growth of each run.
@@ -8,7 +8,9 @@
 //! in a config).
 //!
 //! `cargo bench -p model --bench full_model`. Environment: `GAA_BENCH_NDARRAY=0` skips ndarray;
-//! `GAA_BENCH_PARTS=forward,train,components,fusion` (the default) picks the sections, and
+//! `GAA_BENCH_PARTS=forward,train,components,fusion` (the default) picks the sections
+//! (`GAA_BENCH_BATCH` applies to `forward`, `train` and `checkpointed`; the other two stay at
+//! batch 1), and
 //! `GAA_BENCH_PARTS=checkpointed` runs only the checkpointed GAA-TSO training step (to read the
 //! resident peak of that step alone, e.g. under `/usr/bin/time -v`).
 //!
@@ -56,15 +58,16 @@ fn main() {
     if with_ndarray {
         devices.push(("ndarray", Device::ndarray()));
     }
-    let cams = vec![Intrinsics { fx: 230.0, fy: 307.0, cx: 160.0, cy: 120.0 }];
-    println!("GAA-TSO at {w}×{h}, batch 1, N = {n} points; one timed run after a warm-up; peak = heap growth");
+    let batch: usize = std::env::var("GAA_BENCH_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let cams = vec![Intrinsics { fx: 230.0, fy: 307.0, cx: 160.0, cy: 120.0 }; batch];
+    println!("GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; one timed run after a warm-up; peak = heap growth");
     for (name, device) in devices {
         let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32 };
         let full_cfg = GaaTsoConfig { image: image.clone(), ..Default::default() };
         let base_cfg = GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
-        let rgb = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
-        let raw = Tensor::<4>::random([1, 1, h, w], Distribution::Uniform(0.6, 1.0), &device);
-        let pts = back_project(raw.clone(), &cams).slice([0..1, 0..n, 0..3]); // a real-looking cloud
+        let rgb = Tensor::<4>::random([batch, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+        let raw = Tensor::<4>::random([batch, 1, h, w], Distribution::Uniform(0.6, 1.0), &device);
+        let pts = back_project(raw.clone(), &cams).slice([0..batch, 0..n, 0..3]); // a real-looking cloud
         println!("\n[{name}]");
         println!("{:<34} {:>10} {:>10}", "run", "seconds", "peak MiB");
         let forward_runs = if part("forward") {
@@ -101,7 +104,7 @@ fn main() {
                     raw_a.clone(),
                     raw_a.zeros_like(),
                     pts_a.clone(),
-                    &[true],
+                    &vec![true; batch],
                     1,
                 )
                 .expect("finite clouds");
@@ -110,6 +113,9 @@ fn main() {
             println!("{label:<34} {t:>10.3} {m:>10.1}");
         }
 
+        if batch > 1 {
+            continue; // the per-component and per-stage runs are at batch 1
+        }
         if part("fusion") {
             fusion_stage(&device, &full_cfg, &pts, &cams, h, w);
         }

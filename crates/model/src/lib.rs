@@ -7,5 +7,6 @@ pub mod gaa_tso;
 pub mod image;
 pub mod loss;
 pub mod point;
+pub mod row_linear;
 
 pub use gaa_tso::{FullLoss, GaaTso, GaaTsoConfig, GaaTsoOutput, Scale, full_loss};

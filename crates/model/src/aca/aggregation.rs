@@ -17,7 +17,8 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use geom::{Intrinsics, PointIndex, QueryLayout};
 use serde::{Deserialize, Serialize};
 
-use super::position_encoding::position_encoding;
+use super::position_encoding::first_layer;
+use crate::row_linear::{forward_rows, linear_rows};
 
 /// Paper Table 6: how a pixel gathers 3D features.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -238,24 +239,45 @@ impl Aca {
         );
         let feats = projected.clone().select(0, idx.clone()).reshape([len, k, w]); // F_pk
         let Some(g) = &self.gate else { return feats };
-        let xpk = points_flat.clone().select(0, idx).reshape([len, k, 3]); // X_pk
         let xp = pixels_flat.clone().slice([range.start..range.end, 0..3]); // X_p
-        let pe = g.pe2.forward(relu(g.pe1.forward(position_encoding(xp, xpk)))); // [len, K, w]
-        let gate = sigmoid(g.gate2.forward(relu(g.hidden(feats.clone(), pe))));
+        let pe_hidden = relu(first_layer(&g.pe1, xp, points_flat, idx.clone())); // relu(pe1(PI_k)): [len, K, w]
+        let gate = sigmoid(forward_rows(&g.gate2, relu(g.hidden(projected, idx, pe_hidden))));
         gate * feats // [len, K, w]
     }
 }
 
 impl AcaGate {
-    /// `gate1([F_pk, MLP(PI_k)])` as `F_pk·W_a + MLP(PI_k)·W_b + b`, the same linear map without
-    /// materialising the concatenation (which autodiff would keep for the backward pass: 0.3 GB
-    /// at full resolution). `feats, pe: [len, K, w]` → `[len, K, w]`.
-    fn hidden(&self, feats: Tensor<3>, pe: Tensor<3>) -> Tensor<3> {
-        let w = feats.dims()[2];
+    /// The gate's first layer, `gate1([F_pk, MLP(PI_k)])`, from the projected point features
+    /// `F = projected: [B·N, w]`, the neighbour indices `idx: [len·K]` (so `F_pk = F[idx]`) and
+    /// the hidden layer `ρ = relu(pe1(PI_k)): [len, K, w]` of the position-encoding MLP
+    /// (`MLP(PI_k) = ρ·W_pe2 + b_pe2`) → `[len, K, w]`.
+    ///
+    /// With `gate1`'s weight split as `[W_a; W_b]` over its two inputs, the layer is
+    /// `F_pk·W_a + (ρ·W_pe2 + b_pe2)·W_b + b = (F·W_a + b + b_pe2·W_b)[idx] + ρ·(W_pe2·W_b)`:
+    /// - the `F_pk` half depends on the point only, so it is computed once per point and
+    ///   gathered, instead of once per (pixel, neighbour);
+    /// - `pe2` and the `W_b` half compose into one `w × w` product, so `MLP(PI_k)` and the
+    ///   concatenation are never materialised.
+    ///
+    /// Two matrix products over the `[len·K, w]` rows become one, and the layer keeps one
+    /// tensor for the backward pass instead of three (docs/design.md, "Fusion cost"). The
+    /// parameters are the paper's layers unchanged.
+    fn hidden(&self, projected: &Tensor<2>, idx: Tensor<1, Int>, pe_hidden: Tensor<3>) -> Tensor<3> {
+        let [len, k, w] = pe_hidden.dims();
         let weight = self.gate1.weight.val(); // [2w, w] (the default row layout: input × output)
         let out = weight.dims()[1];
         let (wa, wb) = (weight.clone().slice([0..w, 0..out]), weight.slice([w..2 * w, 0..out]));
-        linear(feats, wa, self.gate1.bias.as_ref().map(|b| b.val())) + linear(pe, wb, None)
+        let folded = self.pe2.weight.val().matmul(wb.clone()); // [w, out]
+        let mut bias = self.gate1.bias.as_ref().map(|b| b.val());
+        if let Some(b_pe2) = &self.pe2.bias {
+            let shifted = b_pe2.val().reshape([1, w]).matmul(wb).reshape([out]);
+            bias = Some(match bias {
+                Some(b) => b + shifted,
+                None => shifted,
+            });
+        }
+        let per_point = linear(projected.clone(), wa, bias); // [B·N, out]
+        per_point.select(0, idx).reshape([len, k, out]) + linear_rows(pe_hidden, folded, None)
     }
 }
 
@@ -264,6 +286,7 @@ mod tests {
     use burn::tensor::Device;
 
     use super::*;
+    use crate::aca::position_encoding;
 
     #[test]
     fn confidence_one_searches_r_min_and_zero_r_max() {
@@ -283,19 +306,64 @@ mod tests {
         assert_eq!(adaptive_radius(f32::NAN, 0.05, 0.1), 0.1);
     }
 
+    /// The gate as the paper writes it, `σ(gate2(relu(gate1([F_pk, pe2(relu(pe1(PI_k)))]))))`,
+    /// with the concatenation materialised and every layer applied by Burn's own `Linear`.
+    fn reference_aggregate(
+        aca: &Aca,
+        pixels: &Tensor<2>,
+        points: &Tensor<2>,
+        projected: &Tensor<2>,
+        nbrs: &PixelNeighbours,
+        range: std::ops::Range<usize>,
+    ) -> Tensor<3> {
+        let (len, k, w) = (range.len(), nbrs.slots, projected.dims()[1]);
+        let idx: Vec<i64> = nbrs.indices[range.start * k..range.end * k].to_vec();
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [len * k]), &projected.device());
+        let feats = projected.clone().select(0, idx.clone()).reshape([len, k, w]);
+        let xpk = points.clone().select(0, idx).reshape([len, k, 3]);
+        let xp = pixels.clone().slice([range.start..range.end, 0..3]);
+        let g = aca.gate.as_ref().unwrap();
+        let pe = g.pe2.forward(relu(g.pe1.forward(position_encoding(xp, xpk))));
+        let hidden = relu(g.gate1.forward(Tensor::cat(vec![feats.clone(), pe], 2)));
+        sigmoid(g.gate2.forward(hidden)) * feats
+    }
+
+    /// The folded gate layer and the row-wise products give the reference's values and the
+    /// same gradients for every gate parameter and every input.
     #[test]
-    fn the_split_gate_layer_equals_the_layer_on_the_concatenation() {
-        let device = Device::flex();
-        let aca = AcaConfig::default().init(8, 6, &device);
-        let feats = Tensor::<3>::random([5, 4, 6], burn::tensor::Distribution::Default, &device);
-        let pe = Tensor::<3>::random([5, 4, 6], burn::tensor::Distribution::Default, &device);
-        let want = aca.gate.as_ref().unwrap().gate1.forward(Tensor::cat(vec![feats.clone(), pe.clone()], 2));
-        let gate = aca.gate.as_ref().unwrap();
-        let got = gate.hidden(feats, pe);
-        assert_eq!(got.dims(), [5, 4, 6]);
-        let (got, want) = (got.into_data().try_to_vec::<f32>().unwrap(), want.into_data().try_to_vec::<f32>().unwrap());
-        for (g, w) in got.iter().zip(&want) {
-            assert!((g - w).abs() < 1e-5, "{g} vs {w}");
+    fn the_gated_aggregation_equals_the_paper_formulation_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        let (b, h, w, n, c) = (1, 4, 5, 40, 6);
+        let depth = Tensor::<4>::random([b, 1, h, w], burn::tensor::Distribution::Uniform(0.8, 1.0), &device);
+        let cams = vec![Intrinsics { fx: 5.0, fy: 5.0, cx: 2.0, cy: 1.5 }; b];
+        let pixels = back_project(depth, &cams).reshape([b * h * w, 3]).require_grad();
+        let points =
+            Tensor::<2>::random([b * n, 3], burn::tensor::Distribution::Uniform(-0.3, 1.0), &device).require_grad();
+        let projected = Tensor::<2>::random([b * n, c], burn::tensor::Distribution::Default, &device).require_grad();
+        let aca = AcaConfig::default().init(8, c, &device);
+        let conf = Tensor::<4>::full([b, 1, h, w], 0.2, &device);
+        let nbrs = aca.search(&pixels.clone().reshape([b, h * w, 3]), &conf, &points.clone().reshape([b, n, 3]), w);
+        let got = aca.aggregate(&pixels, &points, &projected, &nbrs, 3..17);
+        let want = reference_aggregate(&aca, &pixels, &points, &projected, &nbrs, 3..17);
+        let v = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
+        let close = |a: Vec<f32>, b: Vec<f32>, what: &str| {
+            assert_eq!(a.len(), b.len(), "{what}");
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{what}: {x} vs {y}");
+            }
+        };
+        close(v(got.clone()), v(want.clone()), "values");
+        let weights = Tensor::<3>::random(got.dims(), burn::tensor::Distribution::Default, &device);
+        let (gg, gw) = ((got * weights.clone()).sum().backward(), (want * weights).sum().backward());
+        let flat = |t: Option<Tensor<2>>| t.unwrap().into_data().try_to_vec::<f32>().unwrap();
+        for (x, what) in [(&pixels, "pixels"), (&points, "points"), (&projected, "projected")] {
+            close(flat(x.grad(&gg)), flat(x.grad(&gw)), what);
+        }
+        let g = aca.gate.as_ref().unwrap();
+        for (layer, what) in [(&g.pe1, "pe1"), (&g.pe2, "pe2"), (&g.gate1, "gate1"), (&g.gate2, "gate2")] {
+            close(flat(layer.weight.grad(&gg)), flat(layer.weight.grad(&gw)), what);
+            let bias = |gr| layer.bias.as_ref().unwrap().grad(gr).unwrap().into_data().try_to_vec::<f32>().unwrap();
+            close(bias(&gg), bias(&gw), what);
         }
     }
 

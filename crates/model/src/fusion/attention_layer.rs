@@ -8,6 +8,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use super::linear_attention::linear_attention;
+use crate::row_linear::forward_rows;
 
 #[derive(Module, Debug)]
 pub struct AttentionLayer {
@@ -52,12 +53,12 @@ impl AttentionLayer {
         let [n, l, c] = x.dims();
         let s = source.dims()[1];
         let (h, d) = (self.heads, c / self.heads);
-        let q = self.q.forward(x.clone()).reshape([n, l, h, d]);
-        let k = self.k.forward(source.clone()).reshape([n, s, h, d]);
-        let v = self.v.forward(source).reshape([n, s, h, d]);
+        let q = forward_rows(&self.q, x.clone()).reshape([n, l, h, d]);
+        let k = forward_rows(&self.k, source.clone()).reshape([n, s, h, d]);
+        let v = forward_rows(&self.v, source).reshape([n, s, h, d]);
         let m = linear_attention(q, k, v).reshape([n, l, c]); // [N, L, C]
-        let m = self.norm1.forward(self.merge.forward(m));
-        let m = self.mlp2.forward(relu(self.mlp1.forward(Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
+        let m = self.norm1.forward(forward_rows(&self.merge, m));
+        let m = forward_rows(&self.mlp2, relu(forward_rows(&self.mlp1, Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
         x + self.norm2.forward(m)
     }
 }
