@@ -14,13 +14,13 @@ else
   "$BIN/gaa-train" --config configs/quickstart.toml --device "$DEVICE" --out "$RUN"
 fi
 echo; echo "== raw sensor depth (the baseline) =="
-"$BIN/gaa-eval" --config configs/quickstart.toml --baseline raw --panels 0 --out "$RUN/eval_raw"
+"$BIN/gaa-eval" --config configs/quickstart.toml --baseline raw --panels 0 --overwrite --out "$RUN/eval_raw"
 echo; echo "== GAA-TSO =="
-"$BIN/gaa-eval" --checkpoint "$RUN" --device "$DEVICE" --panels 4 --out "$RUN/eval"
+"$BIN/gaa-eval" --checkpoint "$RUN" --device "$DEVICE" --panels 4 --overwrite --out "$RUN/eval"
 # One frame through gaa-infer, as a robot would send it.
 "$BIN/gaa-synth" --out "$RUN/frames" --scenes 1 --seed 99 --width 320 --height 240 >/dev/null
 F="$RUN/frames/scene1/0"
 "$BIN/gaa-infer" --checkpoint "$RUN" --device "$DEVICE" --rgb "$F/rgb1.png" --depth "$F/depth1.png" \
-  --intrinsics "$RUN/frames/camera_intrinsics/1-camIntrinsics-D435.npy" --out "$RUN/infer"
+  --intrinsics "$RUN/frames/camera_intrinsics/1-camIntrinsics-D435.npy" --overwrite --out "$RUN/infer"
 echo
 echo "pictures: $RUN/eval/panels/  $RUN/infer/rgb1_panel.png  $RUN/loss_curve.png"

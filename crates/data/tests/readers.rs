@@ -146,6 +146,40 @@ fn synthetic_scenes_round_trip_through_the_transcg_reader() {
     }
 }
 
+/// gaa-synth writes into an empty folder, or again over its own output of the same settings;
+/// a folder with anything else is refused and left as it was.
+#[test]
+fn synthetic_scenes_never_replace_another_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SceneConfig { width: 32, height: 24, ..Default::default() };
+    let opts = WriteOptions { scenes: 2, seed: 5, preview: false, progress: false };
+    let root = dir.path().join("synth");
+    write_transcg(&root, &cfg, &opts).unwrap();
+    let before = std::fs::read(root.join("metadata.json")).unwrap();
+    write_transcg(&root, &cfg, &opts).unwrap();
+    assert_eq!(std::fs::read(root.join("metadata.json")).unwrap(), before, "the same settings again");
+    for other in [WriteOptions { seed: 6, ..opts.clone() }, WriteOptions { scenes: 3, ..opts.clone() }] {
+        let e = write_transcg(&root, &cfg, &other).unwrap_err().to_string();
+        assert!(e.contains("synth") && e.contains("other settings"), "{e}");
+    }
+    let wider = SceneConfig { width: 40, ..cfg.clone() };
+    assert!(write_transcg(&root, &wider, &opts).unwrap_err().to_string().contains("other settings"));
+    assert_eq!(std::fs::read(root.join("metadata.json")).unwrap(), before);
+    assert!(!root.join("scene3").exists());
+    // Another dataset's folder (a TransCG root of its own), and a folder with a stray file.
+    let transcg = dir.path().join("transcg");
+    std::fs::create_dir(&transcg).unwrap();
+    std::fs::write(transcg.join("metadata.json"), r#"{"total_scenes": 130}"#).unwrap();
+    let e = write_transcg(&transcg, &cfg, &opts).unwrap_err().to_string();
+    assert!(e.contains("not a gaa-synth output"), "{e}");
+    assert_eq!(std::fs::read_to_string(transcg.join("metadata.json")).unwrap(), r#"{"total_scenes": 130}"#);
+    let stray = dir.path().join("stray");
+    std::fs::create_dir(&stray).unwrap();
+    std::fs::write(stray.join("notes.txt"), "mine").unwrap();
+    assert!(write_transcg(&stray, &cfg, &opts).is_err());
+    assert_eq!(std::fs::read_dir(&stray).unwrap().count(), 1);
+}
+
 /// Writes a 3-channel float EXR with the same depth in R, G, B (as DREDS and ClearGrasp do).
 fn write_depth_exr(path: &Path, w: usize, h: usize, depth: &[f32]) {
     use exr::prelude::*;

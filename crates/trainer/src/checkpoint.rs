@@ -24,7 +24,7 @@ use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::optim::lr_scheduler::{LrScheduler, LrSchedulerRecord};
 use burn::store::ModuleRecord;
-use data::atomic::write_bytes_atomic;
+use data::atomic::{staging_dir, sync_dir, write_bytes_atomic};
 use model::GaaTso;
 use serde::{Deserialize, Serialize};
 
@@ -114,8 +114,7 @@ impl Checkpoints {
 
     /// Writes checkpoint `name` and points `last` (and `best` if asked) at it.
     pub fn save(&self, name: &str, snap: &Snapshot, best: bool) -> Result<PathBuf, TrainError> {
-        std::fs::create_dir_all(&self.root).map_err(|e| io(&self.root, e))?;
-        let tmp = tempfile::Builder::new().prefix(".writing-").tempdir_in(&self.root).map_err(|e| io(&self.root, e))?;
+        let tmp = staging_dir(&self.root)?;
         // `valid()` first: it folds the batch-norm running statistics that training steps left
         // per thread into the values the record reads.
         let model = snap.model.valid().into_record().into_bytes().map_err(|e| io(tmp.path(), e))?;
@@ -135,6 +134,7 @@ impl Checkpoints {
         }
         let kept = tmp.keep();
         std::fs::rename(&kept, &dir).map_err(|e| io(&dir, e))?;
+        sync_dir(&self.root)?;
         self.point("last", name)?;
         if best {
             self.point("best", name)?;

@@ -152,6 +152,30 @@ pub fn open_tests(tests: &[SourceConfig]) -> Result<Vec<Arc<dyn SampleSource>>, 
     Ok(tests.iter().map(|t| t.open().map(Arc::from)).collect::<Result<_, DataError>>()?)
 }
 
+/// What [`evaluate`] writes under its output folder.
+pub const REPORT_ENTRIES: [&str; 3] = ["metrics.json", "per_image.csv", "panels"];
+
+/// Checks `gaa-eval --out` before anything is computed: a folder holding an earlier report
+/// (any of [`REPORT_ENTRIES`]) is refused unless `overwrite`; with it, the old `panels/` is
+/// removed, so the new report does not mix with pictures of the old one (the two files are
+/// replaced as they are written).
+pub fn prepare_report_folder(out: &Path, overwrite: bool) -> Result<(), TrainError> {
+    let existing: Vec<PathBuf> = REPORT_ENTRIES.iter().map(|e| out.join(e)).filter(|p| p.exists()).collect();
+    let Some(first) = existing.first() else { return Ok(()) };
+    if !overwrite {
+        return Err(data::decode::file_error(
+            first,
+            "is part of an earlier report: pass --overwrite to replace it, or choose another --out",
+        )
+        .into());
+    }
+    let panels = out.join("panels");
+    if panels.is_dir() {
+        std::fs::remove_dir_all(&panels).map_err(|e| data::decode::file_error(&panels, e))?;
+    }
+    Ok(())
+}
+
 /// Evaluates every split, prints the table, writes `metrics.json` and `per_image.csv`.
 pub fn evaluate(
     sources: &[Arc<dyn SampleSource>],
@@ -192,4 +216,27 @@ pub fn evaluate(
         Ok(())
     })?;
     Ok(reports)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_earlier_report_is_kept_unless_overwrite() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        prepare_report_folder(out, false).unwrap();
+        std::fs::write(out.join("notes.txt"), "mine").unwrap();
+        prepare_report_folder(out, false).expect("other files are not a report");
+        std::fs::create_dir_all(out.join("panels/split")).unwrap();
+        std::fs::write(out.join("panels/split/0000.png"), "old").unwrap();
+        std::fs::write(out.join("metrics.json"), "{}").unwrap();
+        let e = prepare_report_folder(out, false).unwrap_err().to_string();
+        assert!(e.contains("metrics.json") && e.contains("--overwrite"), "{e}");
+        assert!(out.join("panels/split/0000.png").is_file());
+        prepare_report_folder(out, true).unwrap();
+        assert!(!out.join("panels").exists(), "the old pictures go");
+        assert!(out.join("notes.txt").is_file() && out.join("metrics.json").is_file());
+    }
 }

@@ -14,6 +14,11 @@
 //! The network runs at the config's resolution (320×240 by default); its outputs are resized
 //! back to the frame (nearest neighbour, so no depth is invented between a foreground edge and
 //! the background behind it) and the point cloud uses the frame's intrinsics.
+//!
+//! Nothing is overwritten unasked ([`plan_outputs`], before the first frame is read): an output
+//! that exists already needs `--overwrite`, an output that would replace an input (the raw
+//! depth, an RGB frame, the intrinsics file) or another frame's output is refused outright, and
+//! a folder's previous outputs are never read as frames ([`frames`]).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -101,25 +106,48 @@ fn stem(p: &Path) -> String {
     p.file_stem().map_or_else(String::new, |s| s.to_string_lossy().into_owned())
 }
 
+/// The frames of `--rgb` and `--depth`, and the files of the `--rgb` folder left out because
+/// they are this tool's own outputs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameList {
+    pub frames: Vec<Frame>,
+    /// Images named like the outputs of another frame of the folder (`a_depth.png`,
+    /// `a_confidence.png`, `a_panel.png` beside `a.png`): a previous run's results, never
+    /// read as frames.
+    pub skipped: Vec<PathBuf>,
+}
+
 /// The frames of `--rgb` and `--depth`: two files, or two folders whose images are paired by
-/// file stem (`rgb/0001.png` with `depth/0001.png` or `depth/0001.exr`).
-pub fn frames(rgb: &Path, depth: &Path) -> Result<Vec<Frame>, DataError> {
+/// file stem (`rgb/0001.png` with `depth/0001.png` or `depth/0001.exr`). In a folder, images
+/// named like this tool's outputs of another image there are skipped ([`FrameList::skipped`]).
+pub fn frames(rgb: &Path, depth: &Path) -> Result<FrameList, DataError> {
     if !rgb.is_dir() {
-        return Ok(vec![Frame { name: stem(rgb), rgb: rgb.to_path_buf(), depth: depth.to_path_buf() }]);
+        let frames = vec![Frame { name: stem(rgb), rgb: rgb.to_path_buf(), depth: depth.to_path_buf() }];
+        return Ok(FrameList { frames, skipped: Vec::new() });
     }
     if !depth.is_dir() {
         return Err(file(depth, "--rgb names a folder, so --depth must name one too"));
     }
-    let mut out = Vec::new();
-    let mut entries: Vec<PathBuf> =
-        std::fs::read_dir(rgb).map_err(|e| file(rgb, e))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(rgb)
+        .map_err(|e| file(rgb, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+            matches!(ext.as_str(), "png" | "jpg" | "jpeg")
+        })
+        .collect();
     entries.sort();
+    let stems: std::collections::HashSet<String> = entries.iter().map(|p| stem(p)).collect();
+    let is_output = |name: &str| {
+        IMAGE_OUTPUT_SUFFIXES.iter().any(|sfx| name.strip_suffix(sfx).is_some_and(|base| stems.contains(base)))
+    };
+    let (mut out, mut skipped) = (Vec::new(), Vec::new());
     for p in entries {
-        let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-        if !matches!(ext.as_str(), "png" | "jpg" | "jpeg") {
+        let name = stem(&p);
+        if is_output(&name) {
+            skipped.push(p);
             continue;
         }
-        let name = stem(&p);
         let d = ["png", "exr"].iter().map(|e| depth.join(format!("{name}.{e}"))).find(|d| d.is_file());
         let d = d.ok_or_else(|| {
             file(&depth.join(format!("{name}.png")), "no depth frame (.png or .exr) for this RGB frame")
@@ -129,7 +157,96 @@ pub fn frames(rgb: &Path, depth: &Path) -> Result<Vec<Frame>, DataError> {
     if out.is_empty() {
         return Err(file(rgb, "no .png or .jpg frames in this folder"));
     }
-    Ok(out)
+    Ok(FrameList { frames: out, skipped })
+}
+
+/// The stem suffixes of the image files a frame writes (`<name>_depth.png`, …).
+const IMAGE_OUTPUT_SUFFIXES: [&str; 3] = ["_depth", "_confidence", "_panel"];
+
+/// The files one frame writes under the output folder.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OutputPaths {
+    pub depth_png: PathBuf,
+    pub depth_exr: PathBuf,
+    pub depth_npy: PathBuf,
+    pub confidence: PathBuf,
+    pub ply: PathBuf,
+    pub panel: PathBuf,
+}
+
+impl OutputPaths {
+    pub fn new(out: &Path, name: &str) -> Self {
+        Self {
+            depth_png: out.join(format!("{name}_depth.png")),
+            depth_exr: out.join(format!("{name}_depth.exr")),
+            depth_npy: out.join(format!("{name}_depth.npy")),
+            confidence: out.join(format!("{name}_confidence.png")),
+            ply: out.join(format!("{name}.ply")),
+            panel: out.join(format!("{name}_panel.png")),
+        }
+    }
+
+    pub fn all(&self) -> [&Path; 6] {
+        [&self.depth_png, &self.depth_exr, &self.depth_npy, &self.confidence, &self.ply, &self.panel]
+    }
+}
+
+/// Where each frame's outputs go, checked before any frame is read:
+/// - two frames that would write the same file (`a.png` and `a.jpg`) are an error;
+/// - an output that is one of the inputs (a frame, or the intrinsics file: `--out` at the
+///   input folder with a raw depth named `shot_depth.png`) is an error, `overwrite` or not;
+/// - an output file that exists already is an error unless `overwrite`.
+pub fn plan_outputs(
+    frames: &[Frame],
+    intrinsics: &IntrinsicsArg,
+    out: &Path,
+    overwrite: bool,
+) -> Result<Vec<OutputPaths>, DataError> {
+    let plans: Vec<OutputPaths> = frames.iter().map(|f| OutputPaths::new(out, &f.name)).collect();
+    let mut writers = std::collections::HashMap::new();
+    for (f, plan) in frames.iter().zip(&plans) {
+        if let Some(other) = writers.insert(plan.depth_png.clone(), &f.rgb) {
+            return Err(file(
+                &f.rgb,
+                format!(
+                    "writes the same outputs as {} ({}, …): rename one of the two",
+                    other.display(),
+                    plan.depth_png.display()
+                ),
+            ));
+        }
+    }
+    // Inputs exist, so comparing canonical paths finds an output that is an input whatever
+    // the spelling (`.`, `..`, links); an output folder that does not exist holds no input.
+    let canonical_out = std::fs::canonicalize(out).ok();
+    let mut inputs = std::collections::HashSet::new();
+    let intrinsics_file = match intrinsics {
+        IntrinsicsArg::File(p) => Some(p.as_path()),
+        IntrinsicsArg::Values(_) => None,
+    };
+    for p in frames.iter().flat_map(|f| [f.rgb.as_path(), f.depth.as_path()]).chain(intrinsics_file) {
+        if let Ok(c) = std::fs::canonicalize(p) {
+            inputs.insert(c);
+        }
+    }
+    let mut existing = Vec::new();
+    for path in plans.iter().flat_map(OutputPaths::all) {
+        if let (Some(dir), Some(name)) = (&canonical_out, path.file_name())
+            && inputs.contains(&dir.join(name))
+        {
+            return Err(file(path, "is one of this run's inputs: choose another --out (inputs are never overwritten)"));
+        }
+        if path.exists() {
+            existing.push(path);
+        }
+    }
+    if let (Some(first), false) = (existing.first(), overwrite) {
+        return Err(file(
+            first,
+            format!("already exists ({} of this run's outputs do): pass --overwrite to replace them", existing.len()),
+        ));
+    }
+    Ok(plans)
 }
 
 /// Reads a frame: `depth_scale` metres per unit of a 16-bit PNG (0.001 for millimetres); EXR
@@ -153,22 +270,17 @@ pub fn read_frame(frame: &Frame, depth_scale: f32, intrinsics: &IntrinsicsArg) -
 /// What was written for one frame.
 #[derive(Clone, Debug)]
 pub struct FrameOutput {
-    pub depth_png: PathBuf,
-    pub depth_exr: PathBuf,
-    pub depth_npy: PathBuf,
-    pub confidence: PathBuf,
-    pub ply: PathBuf,
-    pub panel: PathBuf,
+    pub paths: OutputPaths,
     /// Points in the PLY file.
     pub points: usize,
 }
 
-/// Completes one frame and writes its files under `out`.
+/// Completes one frame and writes its files to `paths` (from [`plan_outputs`]).
 pub fn complete_frame(
     predictor: &Predictor,
     preprocess: &PreprocessConfig,
     frame: Sample,
-    out: &Path,
+    paths: &OutputPaths,
 ) -> Result<FrameOutput, TrainError> {
     let (w, h) = (frame.width, frame.height);
     let input = preprocess.apply(frame.clone())?;
@@ -176,25 +288,15 @@ pub fn complete_frame(
     let size = (input.width, input.height);
     let depth = resize_nearest(&pred.depth, size, (w, h));
     let conf = resize_nearest(&pred.confidence, size, (w, h));
-    let name = &frame.id;
-    let o = FrameOutput {
-        depth_png: out.join(format!("{name}_depth.png")),
-        depth_exr: out.join(format!("{name}_depth.exr")),
-        depth_npy: out.join(format!("{name}_depth.npy")),
-        confidence: out.join(format!("{name}_confidence.png")),
-        ply: out.join(format!("{name}.ply")),
-        panel: out.join(format!("{name}_panel.png")),
-        points: 0,
-    };
-    write_depth_png(&o.depth_png, &depth, w, h)?;
-    write_depth_exr(&o.depth_exr, &depth, w, h)?;
-    write_depth_npy(&o.depth_npy, &depth, w, h)?;
+    write_depth_png(&paths.depth_png, &depth, w, h)?;
+    write_depth_exr(&paths.depth_exr, &depth, w, h)?;
+    write_depth_npy(&paths.depth_npy, &depth, w, h)?;
     let conf8: Vec<u8> = conf.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
     let img = image::GrayImage::from_raw(w as u32, h as u32, conf8).expect("w·h values");
-    write_atomic(&o.confidence, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))?;
-    let points = write_ply(&o.ply, &depth, &frame)?;
-    write_panel(&o.panel, &frame, &depth, &conf)?;
-    Ok(FrameOutput { points, ..o })
+    write_atomic(&paths.confidence, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))?;
+    let points = write_ply(&paths.ply, &depth, &frame)?;
+    write_panel(&paths.panel, &frame, &depth, &conf)?;
+    Ok(FrameOutput { paths: paths.clone(), points })
 }
 
 /// 16-bit PNG in millimetres; depth beyond 65.535 m is clamped, missing depth is 0.
@@ -341,6 +443,89 @@ mod tests {
         assert_eq!(file.order(), npyz::Order::C);
         assert_eq!(file.dtype(), npyz::DType::Plain("<f4".parse().unwrap()));
         assert_eq!(file.into_vec::<f32>().unwrap(), depth);
+    }
+
+    fn touch(p: &Path) -> PathBuf {
+        std::fs::write(p, b"x").unwrap();
+        p.to_path_buf()
+    }
+
+    /// `--out` at the input folder, with the raw depth named `shot_depth.png`: the depth output
+    /// would replace the input, which is refused even with `--overwrite`.
+    #[test]
+    fn an_output_that_is_an_input_is_refused_even_with_overwrite() {
+        let dir = tempfile::tempdir().unwrap();
+        let rgb = touch(&dir.path().join("shot.png"));
+        let depth = touch(&dir.path().join("shot_depth.png"));
+        let list = frames(&rgb, &depth).unwrap();
+        let k = IntrinsicsArg::Values(Intrinsics { fx: 1.0, fy: 1.0, cx: 0.5, cy: 0.5 });
+        // Spelled differently from the inputs (`sub/..`): compared as canonical paths.
+        let sub = dir.path().join("sub");
+        std::fs::create_dir(&sub).unwrap();
+        for overwrite in [false, true] {
+            let e = plan_outputs(&list.frames, &k, &sub.join(".."), overwrite).unwrap_err().to_string();
+            assert!(e.contains("shot_depth.png") && e.contains("inputs"), "{e}");
+        }
+        // The intrinsics file is an input too.
+        let kfile = IntrinsicsArg::File(touch(&dir.path().join("frame_panel.png")));
+        let list = frames(&rgb, &depth).unwrap();
+        let frame = [Frame { name: "frame".into(), ..list.frames[0].clone() }];
+        let e = plan_outputs(&frame, &kfile, dir.path(), true).unwrap_err().to_string();
+        assert!(e.contains("frame_panel.png"), "{e}");
+        std::fs::remove_file(dir.path().join("frame_panel.png")).unwrap();
+        // Elsewhere the plan stands, and names every file.
+        let out = dir.path().join("out");
+        let plans = plan_outputs(&list.frames, &k, &out, false).unwrap();
+        assert_eq!(plans, vec![OutputPaths::new(&out, "shot")]);
+        assert_eq!(plans[0].depth_npy, out.join("shot_depth.npy"));
+    }
+
+    #[test]
+    fn existing_outputs_need_overwrite_and_colliding_frames_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let (rgb, depth, out) = (dir.path().join("rgb"), dir.path().join("depth"), dir.path().join("out"));
+        for d in [&rgb, &depth, &out] {
+            std::fs::create_dir(d).unwrap();
+        }
+        for n in ["a", "b"] {
+            touch(&rgb.join(format!("{n}.png")));
+            touch(&depth.join(format!("{n}.png")));
+        }
+        let k = IntrinsicsArg::Values(Intrinsics { fx: 1.0, fy: 1.0, cx: 0.5, cy: 0.5 });
+        let list = frames(&rgb, &depth).unwrap();
+        assert_eq!(list.frames.len(), 2);
+        plan_outputs(&list.frames, &k, &out, false).unwrap();
+        touch(&out.join("b.ply"));
+        let e = plan_outputs(&list.frames, &k, &out, false).unwrap_err().to_string();
+        assert!(e.contains("b.ply") && e.contains("--overwrite") && e.contains("1 of"), "{e}");
+        assert_eq!(plan_outputs(&list.frames, &k, &out, true).unwrap().len(), 2);
+        // a.png and a.jpg would write the same files.
+        touch(&rgb.join("a.jpg"));
+        let list = frames(&rgb, &depth).unwrap();
+        let e = plan_outputs(&list.frames, &k, &out, true).unwrap_err().to_string();
+        assert!(e.contains("a.jpg") && e.contains("a.png") && e.contains("rename"), "{e}");
+    }
+
+    /// Outputs written into the RGB folder by an earlier run are not frames the next time; an
+    /// image whose name only looks like an output (no `x.png` beside `x_depth.png`) still is.
+    #[test]
+    fn a_folder_s_own_outputs_are_not_read_as_frames() {
+        let dir = tempfile::tempdir().unwrap();
+        let (rgb, depth) = (dir.path().join("rgb"), dir.path().join("depth"));
+        std::fs::create_dir(&rgb).unwrap();
+        std::fs::create_dir(&depth).unwrap();
+        for n in ["a", "lone_panel"] {
+            touch(&rgb.join(format!("{n}.png")));
+            touch(&depth.join(format!("{n}.png")));
+        }
+        for sfx in ["_depth.png", "_confidence.png", "_panel.png"] {
+            touch(&rgb.join(format!("a{sfx}")));
+        }
+        touch(&rgb.join("a.ply"));
+        let list = frames(&rgb, &depth).unwrap();
+        let names: Vec<&str> = list.frames.iter().map(|f| f.name.as_str()).collect();
+        assert_eq!(names, ["a", "lone_panel"]);
+        assert_eq!(list.skipped.len(), 3, "{:?}", list.skipped);
     }
 
     #[test]

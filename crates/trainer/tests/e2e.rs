@@ -100,6 +100,12 @@ fn train_eval_infer_through_the_binaries() {
     for f in ["metrics.json", "per_image.csv", "panels/synthetic_s2/0000.png"] {
         assert!(ev.join(f).is_file(), "{f} missing");
     }
+    // An earlier report is replaced only with --overwrite (and its old panels go with it).
+    let raw_args = ["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&ev)];
+    let again = run(EVAL, &raw_args);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--overwrite"));
+    assert!(ev.join("panels/synthetic_s2/0000.png").is_file(), "a refused run leaves the report as it was");
     let raw = dir.path().join("raw");
     ok(EVAL, &["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&raw)]);
     let (model_rmse, raw_rmse) =
@@ -146,6 +152,16 @@ fn train_eval_infer_through_the_binaries() {
     let ply = std::fs::read(inf.join("frame0.ply")).unwrap();
     let header = String::from_utf8_lossy(&ply[..200.min(ply.len())]).to_string();
     assert!(header.starts_with("ply\nformat binary_little_endian 1.0"), "{header}");
+
+    // Run again into the same folder: refused (nothing written) unless --overwrite.
+    let before = std::fs::read(inf.join("frame0_depth.png")).unwrap();
+    let again = run(INFER, &infer_args);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--overwrite"));
+    let mut overwrite = infer_args.to_vec();
+    overwrite.push("--overwrite");
+    ok(INFER, &overwrite);
+    assert_eq!(std::fs::read(inf.join("frame0_depth.png")).unwrap(), before, "the same model, the same depth");
 
     // A missing depth frame is named.
     std::fs::remove_file(depth_dir.join("frame1.png")).unwrap();

@@ -61,10 +61,17 @@ fn raw_baseline_and_a_prediction_folder() {
     assert!(ok, "{stderr}");
     assert!(common::object_rmse(&out.join("metrics.json")) < 1e-6, "GT scored against itself");
 
-    // A missing prediction names the file.
+    // A missing prediction names the file (over the earlier report, which needs --overwrite).
     std::fs::remove_file(preds.join("transcg/scene3/0/d435.png")).unwrap();
-    let (ok, _, stderr) =
-        run(&["--config", cfg, "--predictions", preds.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (ok, _, stderr) = run(&[
+        "--config",
+        cfg,
+        "--predictions",
+        preds.to_str().unwrap(),
+        "--overwrite",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!ok && stderr.contains("scene3/0/d435.png"), "{stderr}");
 }
 

@@ -11,11 +11,12 @@ use image::{GrayImage, ImageBuffer, ImageFormat, Luma, RgbImage};
 use indicatif::{ProgressBar, ProgressStyle};
 use npyz::WriterBuilder;
 use rayon::prelude::*;
-use serde_json::json;
+use serde_json::{Value, json};
 
 use super::{SceneConfig, generate};
 use crate::atomic::{write_atomic, write_bytes_atomic};
 use crate::datasets::transcg::TransCgCamera;
+use crate::decode::file_error;
 use crate::error::DataError;
 use crate::panel::{Tile, depth_range, save_panel};
 use crate::sample::Sample;
@@ -46,7 +47,7 @@ fn write_png(
     encode: impl FnOnce(&mut std::io::Cursor<Vec<u8>>) -> image::ImageResult<()>,
 ) -> Result<(), DataError> {
     let mut buf = std::io::Cursor::new(Vec::new());
-    encode(&mut buf).map_err(|e| crate::decode::file_error(path, e))?;
+    encode(&mut buf).map_err(|e| file_error(path, e))?;
     write_bytes_atomic(path, buf.get_ref())
 }
 
@@ -103,12 +104,54 @@ fn write_scene(root: &Path, scene_id: u32, s: &Sample, split: &str, preview: boo
     Ok(())
 }
 
-/// Renders and writes `opts.scenes` scenes under `root` (created if needed).
+/// `root` must be missing, empty, or an earlier output of the same settings: its
+/// `metadata.json` names `gaa-synth` with the same seed, scene settings and scene count, so
+/// writing again gives the same bytes. A folder holding anything else — another dataset,
+/// scenes of other settings, a stray file — is refused, never merged into or replaced.
+fn check_target(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Result<(), DataError> {
+    let mut entries = match std::fs::read_dir(root) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(file_error(root, e)),
+    };
+    if entries.next().is_none() {
+        return Ok(());
+    }
+    let refuse = |why: String| {
+        Err(file_error(
+            root,
+            format!(
+                "{why}; gaa-synth writes only into an empty folder or over its own output of the same \
+                 settings (choose another --out, or remove this folder)"
+            ),
+        ))
+    };
+    let meta_path = root.join("metadata.json");
+    let meta = std::fs::read_to_string(&meta_path).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok());
+    let Some(meta) = meta.filter(|m| m["generator"]["name"] == "gaa-synth") else {
+        return refuse("is not empty and is not a gaa-synth output (no gaa-synth metadata.json)".into());
+    };
+    let generator = &meta["generator"];
+    let same = generator["seed"] == json!(opts.seed)
+        && generator["config"] == json!(cfg)
+        && meta["total_scenes"] == json!(opts.scenes);
+    if !same {
+        return refuse(format!(
+            "holds gaa-synth scenes of other settings ({} scenes, seed {})",
+            meta["total_scenes"], generator["seed"]
+        ));
+    }
+    Ok(())
+}
+
+/// Renders and writes `opts.scenes` scenes under `root` (created if needed; see
+/// [`check_target`] for what an existing folder may hold).
 pub fn write_transcg(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Result<(), DataError> {
     cfg.validate()?;
     if opts.scenes == 0 {
         return Err(DataError::config("scenes", "must be at least 1"));
     }
+    check_target(root, cfg, opts)?;
     let (train, test) = split_scenes(opts.scenes);
     let k = cfg.intrinsics();
     for cam in TransCgCamera::ALL {

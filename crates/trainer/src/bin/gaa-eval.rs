@@ -7,7 +7,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, ValueEnum};
 use trainer::config::RunConfig;
-use trainer::eval::{EvalOptions, PredictionSource, evaluate, open_tests};
+use trainer::eval::{EvalOptions, PredictionSource, evaluate, open_tests, prepare_report_folder};
 use trainer::metrics::Protocol;
 use trainer::predict::Predictor;
 use trainer::{DeviceSpec, TrainError};
@@ -59,12 +59,17 @@ struct Args {
     /// At most this many images per split (0 = all).
     #[arg(long, default_value_t = 0)]
     max_images: usize,
-    /// Output folder for metrics.json, per_image.csv and panels/.
+    /// Output folder for metrics.json, per_image.csv and panels/. An earlier report there is
+    /// an error unless --overwrite.
     #[arg(long)]
     out: PathBuf,
+    /// Replace an earlier report in --out (its old panels/ are removed).
+    #[arg(long)]
+    overwrite: bool,
 }
 
 fn run(a: Args) -> Result<(), TrainError> {
+    prepare_report_folder(&a.out, a.overwrite)?;
     let given = a.config.as_ref().map(|p| RunConfig::load(p)).transpose().map_err(TrainError::Config)?;
     let (predictions, cfg) = match (&a.checkpoint, &a.predictions, a.baseline) {
         (Some(ck), _, _) => {

@@ -1,13 +1,14 @@
 //! `gaa-infer --checkpoint RUN --rgb FRAME --depth FRAME --intrinsics fx,fy,cx,cy|FILE --out DIR`:
 //! completes the depth of one frame, or of every frame of two folders paired by file name, and
-//! writes depth (PNG mm, EXR m), confidence, a PLY point cloud and a picture per frame.
+//! writes depth (PNG mm, EXR m, NPY m), confidence, a PLY point cloud and a picture per frame;
+//! `--overwrite` lets it replace an earlier run's files.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use trainer::infer::{IntrinsicsArg, complete_frame, frames, read_frame};
+use trainer::infer::{IntrinsicsArg, complete_frame, frames, plan_outputs, read_frame};
 use trainer::predict::Predictor;
 use trainer::{DeviceSpec, TrainError};
 
@@ -33,9 +34,13 @@ struct Args {
     depth_scale: f32,
     #[arg(long, default_value = "auto")]
     device: String,
-    /// Output folder.
+    /// Output folder. Files of a frame that exist already are an error unless --overwrite;
+    /// inputs are never overwritten.
     #[arg(long)]
     out: PathBuf,
+    /// Replace output files left by an earlier run.
+    #[arg(long)]
+    overwrite: bool,
 }
 
 fn run(a: Args) -> Result<(), TrainError> {
@@ -43,16 +48,25 @@ fn run(a: Args) -> Result<(), TrainError> {
         return Err(TrainError::Config("--depth-scale must be a positive number".into()));
     }
     let list = frames(&a.rgb, &a.depth)?;
+    if let Some(first) = list.skipped.first() {
+        eprintln!(
+            "skipped {} image(s) named like this tool's outputs of another frame there (e.g. {})",
+            list.skipped.len(),
+            first.display()
+        );
+    }
+    let plans = plan_outputs(&list.frames, &a.intrinsics, &a.out, a.overwrite)?;
+    let list = list.frames;
     let device = a.device.parse::<DeviceSpec>()?.device()?;
     let (predictor, cfg, dir) = Predictor::from_checkpoint(&a.checkpoint, device)?;
     eprintln!("model: {}", dir.display());
     let bar = ProgressBar::new(list.len() as u64);
     bar.set_style(ProgressStyle::with_template("[{bar:30}] {pos}/{len} frames, {per_sec} {msg}").expect("template"));
-    for f in &list {
+    for (f, paths) in list.iter().zip(&plans) {
         bar.set_message(f.name.clone());
         let frame = read_frame(f, a.depth_scale, &a.intrinsics)?;
-        let o = complete_frame(&predictor, &cfg.data.preprocess, frame, &a.out)?;
-        bar.println(format!("{}: {} points → {}", f.name, o.points, o.ply.display()));
+        let o = complete_frame(&predictor, &cfg.data.preprocess, frame, paths)?;
+        bar.println(format!("{}: {} points → {}", f.name, o.points, o.paths.ply.display()));
         bar.inc(1);
     }
     bar.finish_and_clear();
