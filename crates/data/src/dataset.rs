@@ -113,7 +113,16 @@ impl DepthDataset {
         &self.source
     }
 
+    /// [`Self::load_unguarded`], with a panic of the reader turned into
+    /// [`DataError::Panicked`] naming the sample, so the unreadable-sample policy applies to it
+    /// as to a decode error.
     fn load_one(&self, index: usize) -> Result<Sample, DataError> {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.load_unguarded(index))).unwrap_or_else(|p| {
+            Err(DataError::Panicked { id: self.source.id(index), message: crate::error::panic_message(p.as_ref()) })
+        })
+    }
+
+    fn load_unguarded(&self, index: usize) -> Result<Sample, DataError> {
         let s = self.preprocess.apply(self.source.load(index)?)?;
         Ok(match &self.augment {
             Some(aug) => {

@@ -29,6 +29,22 @@ pub enum DataError {
     /// A configuration value is out of range or inconsistent.
     #[error("config field `{field}`: {message}")]
     Config { field: String, message: String },
+    /// Reading a sample panicked (a bug in a decoder or reader, met on this file): caught and
+    /// handled like an unreadable sample.
+    #[error("sample `{id}`: reading it panicked ({message}); please report this with the file")]
+    Panicked { id: String, message: String },
+    /// The loader's thread ended before it delivered every batch of the epoch.
+    #[error("the data loader stopped before batch {batch} of the epoch: {message}")]
+    LoaderStopped { batch: usize, message: String },
+}
+
+/// The message of a caught panic's payload (`panic!` gives a `&str` or a `String`).
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    match (payload.downcast_ref::<&str>(), payload.downcast_ref::<String>()) {
+        (Some(s), _) => (*s).to_string(),
+        (_, Some(s)) => s.clone(),
+        _ => "no message".to_string(),
+    }
 }
 
 impl DataError {

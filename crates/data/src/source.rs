@@ -23,6 +23,26 @@ pub trait SampleSource: Send + Sync {
     fn load(&self, index: usize) -> Result<Sample, DataError>;
 }
 
+/// A fingerprint of what `source` lists: its sample count and a 64-bit hash of its ids in
+/// order (the project's [`mix`](crate::seed::mix), stable across platforms and releases), e.g.
+/// `"104 samples, ids 5f0e2c1a9b3d4e77"`. Two listings with the same fingerprint give the same
+/// epoch order and learning-rate schedule; a resumed run compares them (the files' contents
+/// are not read).
+pub fn fingerprint(source: &dyn SampleSource) -> String {
+    let mut h = crate::seed::mix(&[source.len() as u64]);
+    for i in 0..source.len() {
+        let id = source.id(i);
+        let mut words = vec![h, id.len() as u64];
+        words.extend(id.as_bytes().chunks(8).map(|c| {
+            let mut w = [0u8; 8];
+            w[..c.len()].copy_from_slice(c);
+            u64::from_le_bytes(w)
+        }));
+        h = crate::seed::mix(&words);
+    }
+    format!("{} samples, ids {h:016x}", source.len())
+}
+
 /// The entries of `dir`, sorted by name, failing with the directory's name.
 pub(crate) fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let read = std::fs::read_dir(dir).map_err(|e| file_error(dir, format!("cannot list the folder: {e}")))?;

@@ -107,6 +107,44 @@ fn unreadable_samples_fail_or_are_skipped_with_a_count() {
     assert!(log.entries()[0].1.contains("/data/1.exr"));
 }
 
+/// Sample 2's reader panics (a decoder bug met on one file).
+struct Panicky(Arc<dyn SampleSource>);
+
+impl SampleSource for Panicky {
+    fn name(&self) -> String {
+        "panicky".into()
+    }
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+    fn id(&self, i: usize) -> String {
+        self.0.id(i)
+    }
+    fn load(&self, i: usize) -> Result<Sample, DataError> {
+        if i == 2 {
+            panic!("index out of bounds in a decoder");
+        }
+        self.0.load(i)
+    }
+}
+
+/// A panic while reading one sample is that sample's error, under the same policy as a decode
+/// error: named and failing by default, skipped and counted with `skip`.
+#[test]
+fn a_reader_panic_is_an_unreadable_sample() {
+    let fail = DepthDataset::new(Arc::new(Panicky(scenes(4))), preprocess()).unwrap();
+    let id = fail.source().id(2);
+    let e = fail.sample(2).unwrap_err().to_string();
+    assert!(e.contains(&id) && e.contains("panicked") && e.contains("index out of bounds"), "{e}");
+    assert!(fail.sample(1).is_ok(), "the other samples still read");
+    let skip =
+        DepthDataset::new(Arc::new(Panicky(scenes(4))), preprocess()).unwrap().with_on_unreadable(OnUnreadable::Skip);
+    let s = skip.sample(2).unwrap();
+    assert_ne!(s.id, id);
+    assert_eq!(skip.skip_log().count(), 1);
+    assert!(skip.skip_log().entries()[0].1.contains("panicked"));
+}
+
 #[test]
 fn an_all_zero_depth_map_batches_to_zero_points_and_a_flag() {
     struct Empty(Arc<dyn SampleSource>);

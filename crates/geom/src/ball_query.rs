@@ -17,8 +17,25 @@ use crate::error::{GeomError, Result};
 use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
 use crate::tiled::{QueryLayout, tiled_query};
 
-pub(crate) fn check_k(k: usize) -> Result<NonZeroUsize> {
-    NonZeroUsize::new(k).ok_or(GeomError::ZeroK)
+/// The most neighbours one query may ask for. PointNet++ groups 16–64 and ACA 16; the bound
+/// only keeps a mistaken value from allocating `queries × k` slots.
+pub const MAX_K: usize = 4096;
+
+/// The most slots (`queries × k`) one search may return: 2³¹, 8 GiB of indices and as much of
+/// distances.
+pub const MAX_NEIGHBOUR_SLOTS: usize = 1 << 31;
+
+/// `k` of a search of `queries` queries: at least 1, at most [`MAX_K`], and `queries × k` at
+/// most [`MAX_NEIGHBOUR_SLOTS`].
+pub(crate) fn check_k(k: usize, queries: usize) -> Result<NonZeroUsize> {
+    let nz = NonZeroUsize::new(k).ok_or(GeomError::ZeroK)?;
+    if k > MAX_K {
+        return Err(GeomError::KTooLarge { k, max: MAX_K });
+    }
+    if queries.checked_mul(k).is_none_or(|slots| slots > MAX_NEIGHBOUR_SLOTS) {
+        return Err(GeomError::TooManySlots { queries, k, max: MAX_NEIGHBOUR_SLOTS });
+    }
+    Ok(nz)
 }
 
 pub(crate) fn check_radius(index: usize, radius: f32) -> Result<()> {
@@ -39,7 +56,7 @@ pub fn adaptive_ball_query(
     k: usize,
     layout: QueryLayout,
 ) -> Result<Neighbourhoods> {
-    let k = check_k(k)?;
+    let k = check_k(k, queries.len())?;
     if radii.len() != queries.len() {
         return Err(GeomError::RadiusCountMismatch { queries: queries.len(), radii: radii.len() });
     }
@@ -57,7 +74,7 @@ pub fn ball_query(
     k: usize,
     layout: QueryLayout,
 ) -> Result<Neighbourhoods> {
-    let k = check_k(k)?;
+    let k = check_k(k, queries.len())?;
     check_radius(0, radius)?;
     check_queries(queries)?;
     Ok(tiled_query(cloud, queries, |_| radius, k, layout))
@@ -74,7 +91,7 @@ pub fn ball_query(
 /// when the query is not a cloud point) falls back to the nearest point repeated, count 0, as
 /// [`ball_query`]; the kernel would return point 0 there. Errors as [`ball_query`].
 pub fn ball_query_first_k(cloud: &PointIndex, queries: &[[f32; 3]], radius: f32, k: usize) -> Result<Neighbourhoods> {
-    let k = check_k(k)?.get();
+    let k = check_k(k, queries.len())?.get();
     check_radius(0, radius)?;
     check_queries(queries)?;
     let points = cloud.points();

@@ -17,6 +17,12 @@ pub enum GeomError {
     /// `k` (neighbours per query) was 0.
     #[error("k = 0: a neighbour query must ask for at least one neighbour")]
     ZeroK,
+    /// `k` is above [`MAX_K`](crate::MAX_K).
+    #[error("k = {k}: at most {max} neighbours per query")]
+    KTooLarge { k: usize, max: usize },
+    /// `queries × k` rows would exceed [`MAX_NEIGHBOUR_SLOTS`](crate::MAX_NEIGHBOUR_SLOTS).
+    #[error("{queries} queries × k = {k} neighbours is more than the {max} slots one search may return")]
+    TooManySlots { queries: usize, k: usize, max: usize },
     /// A radius was negative, NaN or infinite.
     #[error("radius {index} is {radius}: radii must be finite and >= 0")]
     BadRadius { index: usize, radius: f32 },

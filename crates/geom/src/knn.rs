@@ -20,7 +20,7 @@ pub fn knn_with_layout(
     k: usize,
     layout: QueryLayout,
 ) -> Result<Neighbourhoods> {
-    let k = check_k(k)?;
+    let k = check_k(k, queries.len())?;
     check_queries(queries)?;
     Ok(tiled_query(cloud, queries, |_| f32::INFINITY, k, layout))
 }

@@ -25,7 +25,7 @@ pub mod three_nn;
 pub mod tiled;
 
 pub use backproject::{BackProjected, back_project_depth, back_project_depth_into, is_valid_depth};
-pub use ball_query::{adaptive_ball_query, ball_query, ball_query_first_k};
+pub use ball_query::{MAX_K, MAX_NEIGHBOUR_SLOTS, adaptive_ball_query, ball_query, ball_query_first_k};
 pub use chamfer::{Correspondences, correspondences, correspondences_indexed};
 pub use cloud::{PointIndex, sq_dist};
 pub use error::{GeomError, Result};

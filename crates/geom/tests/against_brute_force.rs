@@ -317,6 +317,16 @@ fn bad_input_is_an_error_not_a_panic() {
     ));
     assert_eq!(geom::knn(&index, &q, 0).unwrap_err(), GeomError::ZeroK);
     assert_eq!(geom::ball_query(&index, &q, 0.1, 0, QueryLayout::list()).unwrap_err(), GeomError::ZeroK);
+    // K is bounded, and so is queries × K (checked before anything is allocated).
+    let e = geom::knn(&index, &q, geom::MAX_K + 1).unwrap_err();
+    assert_eq!(e, GeomError::KTooLarge { k: geom::MAX_K + 1, max: geom::MAX_K });
+    assert!(e.to_string().contains(&format!("at most {}", geom::MAX_K)), "{e}");
+    assert!(matches!(geom::ball_query_first_k(&index, &q, 0.1, usize::MAX).unwrap_err(), GeomError::KTooLarge { .. }));
+    let many = vec![q[0]; geom::MAX_NEIGHBOUR_SLOTS / geom::MAX_K + 1];
+    assert!(matches!(
+        geom::adaptive_ball_query(&index, &many, &vec![0.1; many.len()], geom::MAX_K, QueryLayout::list()).unwrap_err(),
+        GeomError::TooManySlots { k: geom::MAX_K, .. }
+    ));
     assert!(matches!(
         geom::ball_query(&index, &q, -0.1, 4, QueryLayout::list()).unwrap_err(),
         GeomError::BadRadius { .. }

@@ -24,12 +24,13 @@ use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::optim::lr_scheduler::{LrScheduler, LrSchedulerRecord};
 use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
 use data::atomic::{staging_dir, sync_dir, write_bytes_atomic};
 use model::GaaTso;
 use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
-use crate::history::EpochRecord;
+use crate::history::{EpochRecord, ValRecord};
 use crate::schedule::MultiStepLr;
 
 pub const MODEL_FILE: &str = "model.bpk";
@@ -55,11 +56,50 @@ pub struct RunningLoss {
     pub seconds: f64,
 }
 
-/// The best validation result so far.
+/// The best validation result so far. `rmse` is NaN while no validation has given a score
+/// (see [`choose_best`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Best {
     pub epoch: usize,
     pub rmse: f64,
+}
+
+/// What an epoch's validation does to the best checkpoint.
+#[derive(Clone, Debug, PartialEq)]
+pub enum BestChoice {
+    /// This epoch's checkpoint becomes the best.
+    New(Best),
+    /// The best stays where it is.
+    Keep,
+}
+
+/// The best-checkpoint rule, on the first validation split's object RMSE:
+/// - a finite score strictly below the best's replaces it (a tie keeps the earlier epoch);
+/// - an epoch without a score — no validation, a split without object pixels (which the
+///   TransCG rule scores 0), a NaN — never replaces a scored best; but while no epoch has had a
+///   score, the best follows the last validated checkpoint, so `best.json` is never stuck at
+///   epoch 1. The second element is a warning to print, for an epoch validated without a score.
+pub fn choose_best(epoch: usize, val: Option<&ValRecord>, best: Option<&Best>) -> (BestChoice, Option<String>) {
+    let Some(v) = val else { return (BestChoice::Keep, None) };
+    let score = Some(v.masked.rmse).filter(|r| r.is_finite() && v.masked_images > 0);
+    let scored_best = best.filter(|b| b.rmse.is_finite());
+    match (score, scored_best) {
+        (Some(r), Some(b)) if r < b.rmse => (BestChoice::New(Best { epoch, rmse: r }), None),
+        (Some(_), Some(_)) => (BestChoice::Keep, None),
+        (Some(r), None) => (BestChoice::New(Best { epoch, rmse: r }), None),
+        (None, found) => {
+            let why = if v.masked_images == 0 { "has no object pixels" } else { "gave a non-finite RMSE" };
+            let then = if found.is_some() {
+                "the best checkpoint stays"
+            } else {
+                "no epoch has a score yet, so the best checkpoint is the last"
+            };
+            let warning = format!("epoch {epoch}: validation split {} {why}; {then}", v.split);
+            let choice =
+                if found.is_some() { BestChoice::Keep } else { BestChoice::New(Best { epoch, rmse: f64::NAN }) };
+            (choice, Some(warning))
+        }
+    }
 }
 
 /// Where the loop is.
@@ -76,11 +116,24 @@ pub struct TrainState {
     pub running: RunningLoss,
     pub best: Option<Best>,
     pub history: Vec<EpochRecord>,
+    /// [`data::source::fingerprint`] of the training data the run was trained on (absent in
+    /// checkpoints of older releases, which are not checked).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_fingerprint: Option<String>,
 }
 
 impl TrainState {
     pub fn new(seed: u64) -> Self {
-        Self { seed, epoch: 0, batch: 0, step: 0, running: RunningLoss::default(), best: None, history: Vec::new() }
+        Self {
+            seed,
+            epoch: 0,
+            batch: 0,
+            step: 0,
+            running: RunningLoss::default(),
+            best: None,
+            history: Vec::new(),
+            data_fingerprint: None,
+        }
     }
 }
 
@@ -177,9 +230,13 @@ impl Checkpoints {
     fn prune(&self) -> Result<(), TrainError> {
         let keep: Vec<PathBuf> = [self.last()?, self.best()?].into_iter().flatten().collect();
         let entries = std::fs::read_dir(&self.root).map_err(|e| io(&self.root, e))?;
+        // Only what this module writes: epoch and step checkpoints, and leftovers of
+        // interrupted writes; anything else a user put here stays.
+        let ours = |name: &str| ["epoch-", "step-", ".writing-"].iter().any(|p| name.starts_with(p));
         for entry in entries.flatten() {
             let path = entry.path();
-            if path.is_dir() && !keep.contains(&path) {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if path.is_dir() && ours(&name) && !keep.contains(&path) {
                 std::fs::remove_dir_all(&path).map_err(|e| io(&path, e))?;
             }
         }
@@ -217,19 +274,26 @@ pub fn load_state(dir: &Path) -> Result<TrainState, TrainError> {
 /// Loads the weights into `model` (built from the checkpoint's config).
 pub fn load_model(dir: &Path, model: GaaTso) -> Result<GaaTso, TrainError> {
     let path = dir.join(MODEL_FILE);
-    let record = ModuleRecord::load(&path).map_err(|e| io(&path, e))?;
+    let record = ModuleRecord::from_bytes(read_bytes(&path)?).map_err(|e| io(&path, e))?;
     model.try_load_record(record).map_err(|e| io(&path, format!("does not fit the configured model: {e}")))
 }
 
 pub fn load_optim(dir: &Path, optim: ModuleOptimizer) -> Result<ModuleOptimizer, TrainError> {
     let path = dir.join(OPTIM_FILE);
-    optim.load(&path).map_err(|e| io(&path, e))
+    optim.from_bytes(read_bytes(&path)?).map_err(|e| io(&path, e))
 }
 
 pub fn load_scheduler(dir: &Path, scheduler: &mut MultiStepLr) -> Result<(), TrainError> {
     let path = dir.join(SCHEDULER_FILE);
-    scheduler.load_record(LrSchedulerRecord::load(&path).map_err(|e| io(&path, e))?);
+    scheduler.load_record(LrSchedulerRecord::from_bytes(read_bytes(&path)?).map_err(|e| io(&path, e))?);
     Ok(())
+}
+
+/// A record file read whole into memory. Burn's file loaders may keep a record backed by its
+/// file and reopen it by path on first use; a loaded model must not depend on a checkpoint
+/// that a running trainer can prune a moment later.
+fn read_bytes(path: &Path) -> Result<Bytes, TrainError> {
+    Ok(Bytes::from_bytes_vec(std::fs::read(path).map_err(|e| io(path, e))?))
 }
 
 /// The config a checkpoint was trained with.
@@ -240,7 +304,6 @@ pub fn load_config(dir: &Path) -> Result<crate::config::RunConfig, TrainError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::history::ValRecord;
     use crate::metrics::Metrics;
 
     /// A resumed run must continue from the very sums it saved: every float comes back bit for
@@ -270,8 +333,9 @@ mod tests {
                 point_loss: 629.7745361328125,
                 samples: 8,
                 seconds: 1.25,
-                val: vec![ValRecord { split: "synthetic/s2".into(), masked: m, all: m }],
+                val: vec![ValRecord { split: "synthetic/s2".into(), masked: m, masked_images: 3, all: m }],
             }],
+            data_fingerprint: Some("8 samples, ids 0123abcd".into()),
         };
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join(STATE_FILE), toml::to_string(&state).unwrap()).unwrap();
@@ -282,5 +346,72 @@ mod tests {
         let old = tempfile::tempdir().unwrap();
         std::fs::write(old.path().join(OLD_STATE_FILE), serde_json::to_vec(&state).unwrap()).unwrap();
         assert_eq!(load_state(old.path()).unwrap().step, 5);
+    }
+
+    /// A loaded model holds its weights in memory: the checkpoint can be pruned (by a trainer
+    /// running beside an evaluation) and the model still runs, with the same weights.
+    #[test]
+    fn a_loaded_model_outlives_its_checkpoint_files() {
+        use burn::tensor::{Device, Distribution, Tensor};
+        let device = Device::flex();
+        let cfg = model::GaaTsoConfig {
+            image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 8 },
+            point_branch: false,
+            fusion_scales: vec![],
+            ..Default::default()
+        };
+        let trained = cfg.init(&device);
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("epoch-0001");
+        std::fs::create_dir(&ck).unwrap();
+        std::fs::write(ck.join(MODEL_FILE), &*trained.clone().into_record().into_bytes().unwrap()).unwrap();
+        let loaded = load_model(&ck, cfg.init(&device)).unwrap();
+        std::fs::remove_dir_all(&ck).unwrap();
+        let rgb = Tensor::<4>::random([1, 3, 16, 16], Distribution::Default, &device);
+        let raw = Tensor::<4>::random([1, 1, 16, 16], Distribution::Uniform(0.5, 1.0), &device);
+        let points = Tensor::<3>::zeros([1, 8, 3], &device);
+        let cams = [geom::Intrinsics { fx: 10.0, fy: 10.0, cx: 8.0, cy: 8.0 }];
+        let run = |m: &GaaTso| {
+            m.forward(rgb.clone(), raw.clone(), points.clone(), &cams, false)
+                .image
+                .depth()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
+        assert_eq!(run(&loaded), run(&trained));
+    }
+
+    #[test]
+    fn the_best_checkpoint_rule() {
+        let v = |rmse: f64, images: usize| ValRecord {
+            split: "s".into(),
+            masked: Metrics { rmse, ..Default::default() },
+            masked_images: images,
+            all: Metrics::default(),
+        };
+        let best = |epoch, rmse| Best { epoch, rmse };
+        // The first score, a better one, a tie and a worse one.
+        assert_eq!(choose_best(1, Some(&v(0.2, 4)), None).0, BestChoice::New(best(1, 0.2)));
+        assert_eq!(choose_best(2, Some(&v(0.1, 4)), Some(&best(1, 0.2))).0, BestChoice::New(best(2, 0.1)));
+        assert_eq!(choose_best(3, Some(&v(0.1, 4)), Some(&best(2, 0.1))), (BestChoice::Keep, None));
+        assert_eq!(choose_best(3, Some(&v(0.3, 4)), Some(&best(2, 0.1))).0, BestChoice::Keep);
+        // No validation this epoch.
+        assert_eq!(choose_best(4, None, Some(&best(2, 0.1))), (BestChoice::Keep, None));
+        // A split without object pixels scores 0 under the TransCG rule: no score, not a best.
+        let (c, w) = choose_best(5, Some(&v(0.0, 0)), Some(&best(2, 0.1)));
+        assert_eq!(c, BestChoice::Keep);
+        assert!(w.unwrap().contains("no object pixels"));
+        // Never a score: the best follows the last checkpoint (not stuck at epoch 1) …
+        let (c, w) = choose_best(1, Some(&v(0.0, 0)), None);
+        assert!(matches!(c, BestChoice::New(Best { epoch: 1, rmse }) if rmse.is_nan()));
+        assert!(w.unwrap().contains("is the last"));
+        let (c, _) = choose_best(2, Some(&v(0.0, 0)), Some(&best(1, f64::NAN)));
+        assert!(matches!(c, BestChoice::New(Best { epoch: 2, .. })));
+        // … until one comes; a NaN score is no score.
+        assert_eq!(choose_best(3, Some(&v(0.5, 2)), Some(&best(2, f64::NAN))).0, BestChoice::New(best(3, 0.5)));
+        let (c, w) = choose_best(4, Some(&v(f64::NAN, 2)), Some(&best(3, 0.5)));
+        assert_eq!(c, BestChoice::Keep);
+        assert!(w.unwrap().contains("non-finite"));
     }
 }

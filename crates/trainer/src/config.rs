@@ -83,8 +83,15 @@ pub struct TrainConfig {
     pub protocol: crate::metrics::Protocol,
     /// Burn's balanced gradient checkpointing: element-wise results are recomputed in the
     /// backward pass instead of kept. The same gradients; at 320×240, batch 1, the step peaks at
-    /// about 3.0 GiB of heap instead of 4.0 GiB, in about the same time.
+    /// about 1.9 GiB of heap instead of 3.6 GiB, in about the same time (README, "Performance").
     pub gradient_checkpointing: bool,
+    /// Also save a checkpoint every this many steps within an epoch (0 = only at epoch ends), so
+    /// a hard kill (`kill -9`, the OOM killer, a power loss) loses at most that much work. A
+    /// step checkpoint is written like an epoch's, atomically, and `--resume` continues from it
+    /// bit for bit. The default, 1,000 steps, is roughly ten minutes of the paper's training
+    /// (batch 16 at 320×240 on one GPU); a checkpoint costs about a second. May be changed on
+    /// `--resume`.
+    pub checkpoint_every_steps: u64,
     pub loss: LossConfig,
 }
 
@@ -114,6 +121,7 @@ impl Default for TrainConfig {
             prefetch_batches: 2,
             protocol: crate::metrics::Protocol::Transcg,
             gradient_checkpointing: true,
+            checkpoint_every_steps: 1000,
             loss: LossConfig::default(),
         }
     }

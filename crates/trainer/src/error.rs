@@ -23,6 +23,9 @@ pub enum TrainError {
     NonFinite { what: String, epoch: usize, batch: usize, last: String },
     #[error("interrupted; checkpoint saved to {0} (continue with --resume)")]
     Interrupted(PathBuf),
+    /// An evaluation ended early because its stop flag was set (see `EvalOptions::stop`).
+    #[error("stopped before the evaluation finished")]
+    Stopped,
 }
 
 /// The exit status of a binary: 0 on success, 130 after an interruption (as a shell reports

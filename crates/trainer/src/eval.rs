@@ -5,6 +5,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use data::atomic::write_atomic;
 use data::decode::{read_exr_depth, read_png_depth};
@@ -78,12 +79,15 @@ pub struct EvalOptions {
     pub batch_size: usize,
     /// At most this many images per split (0 = all).
     pub max_images: usize,
+    /// Checked before each batch: once set, the evaluation ends with
+    /// [`TrainError::Stopped`] (training's validation, on Ctrl-C or SIGTERM).
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl EvalOptions {
     /// The options of a plain evaluation: every image, 8 panels, a progress bar.
     pub fn new(protocol: Protocol) -> Self {
-        Self { protocol, panels: 8, progress: true, batch_size: 4, max_images: 0 }
+        Self { protocol, panels: 8, progress: true, batch_size: 4, max_images: 0, stop: None }
     }
 }
 
@@ -126,6 +130,9 @@ pub fn evaluate_split(
     let mut images = Vec::with_capacity(n);
     let indices: Vec<usize> = (0..n).collect();
     for chunk in indices.chunks(opts.batch_size.max(1)) {
+        if opts.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst)) {
+            return Err(TrainError::Stopped);
+        }
         let samples = chunk.iter().map(|&i| dataset.sample(i)).collect::<Result<Vec<_>, _>>()?;
         let preds = predictions.predict(&samples)?;
         for ((&i, s), pred) in chunk.iter().zip(&samples).zip(&preds) {
@@ -221,6 +228,22 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_set_stop_flag_ends_the_evaluation() {
+        let cfg = data::synthetic::SceneConfig { width: 16, height: 12, ..Default::default() };
+        let source: Arc<dyn SampleSource> = Arc::new(data::synthetic::SyntheticScenes::new(cfg, 3, 1));
+        let pre = PreprocessConfig { width: 16, height: 12, ..Default::default() };
+        let stop = Arc::new(AtomicBool::new(false));
+        let opts =
+            EvalOptions { panels: 0, progress: false, stop: Some(stop.clone()), ..EvalOptions::new(Protocol::Transcg) };
+        let dir = tempfile::tempdir().unwrap();
+        let r = evaluate_split(source.clone(), &pre, &PredictionSource::Raw, &opts, dir.path()).unwrap();
+        assert_eq!(r.images.len(), 3);
+        stop.store(true, Ordering::SeqCst);
+        let e = evaluate_split(source, &pre, &PredictionSource::Raw, &opts, dir.path()).unwrap_err();
+        assert!(matches!(e, TrainError::Stopped), "{e}");
+    }
 
     #[test]
     fn an_earlier_report_is_kept_unless_overwrite() {

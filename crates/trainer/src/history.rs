@@ -18,6 +18,10 @@ pub struct ValRecord {
     pub split: String,
     /// Object pixels (the paper's numbers).
     pub masked: Metrics,
+    /// Images with object pixels that `masked` averages; 0 when the split has none, and then
+    /// `masked` is no score (runs of older releases read as 0 here).
+    #[serde(default)]
+    pub masked_images: usize,
     /// All valid pixels.
     pub all: Metrics,
 }
@@ -150,7 +154,11 @@ mod tests {
             point_loss: 0.1,
             samples: 8,
             seconds: 2.0,
-            val: if val { vec![ValRecord { split: "synthetic test".into(), masked: m, all: m }] } else { vec![] },
+            val: if val {
+                vec![ValRecord { split: "synthetic test".into(), masked: m, masked_images: 1, all: m }]
+            } else {
+                vec![]
+            },
         }
     }
 

@@ -14,7 +14,9 @@ pub mod loader;
 pub mod metrics;
 pub mod plot;
 pub mod predict;
+pub mod run_lock;
 pub mod schedule;
+pub mod signals;
 pub mod step;
 pub mod train;
 

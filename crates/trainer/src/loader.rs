@@ -35,10 +35,18 @@ pub fn batches_per_epoch(n: usize, batch_size: usize) -> usize {
 /// A batch's index within its epoch and its samples.
 pub type LoadedBatch = (usize, Result<Vec<Sample>, DataError>);
 
-/// One epoch's batches, in order, read ahead on background threads.
+/// One epoch's batches, in order, read ahead on background threads. If the reading thread
+/// dies (a panic outside a sample's reader, which [`DepthDataset::sample`] catches itself), the
+/// iterator ends with a [`DataError::LoaderStopped`] batch instead of ending the epoch early
+/// as if it were complete.
 pub struct EpochBatches {
     rx: Option<Receiver<LoadedBatch>>,
     handle: Option<JoinHandle<()>>,
+    /// The index of the next batch to deliver, and one past the epoch's last.
+    next: usize,
+    end: usize,
+    /// An error batch was delivered (the thread stops after it).
+    failed: bool,
 }
 
 /// How an epoch is read.
@@ -57,6 +65,7 @@ impl EpochBatches {
     pub fn start(dataset: Arc<DepthDataset>, epoch: usize, skip: usize, opts: LoaderOptions) -> Self {
         dataset.epoch_handle().store(epoch as u64, Ordering::Relaxed);
         let order = epoch_order(dataset.source().len(), opts.seed, epoch);
+        let end = batches_per_epoch(order.len(), opts.batch_size);
         let (tx, rx) = sync_channel(opts.prefetch.max(1));
         let handle = std::thread::Builder::new()
             .name("gaa-loader".into())
@@ -82,7 +91,7 @@ impl EpochBatches {
                 }
             })
             .expect("spawning the loader thread");
-        Self { rx: Some(rx), handle: Some(handle) }
+        Self { rx: Some(rx), handle: Some(handle), next: skip, end, failed: false }
     }
 }
 
@@ -90,7 +99,25 @@ impl Iterator for EpochBatches {
     type Item = LoadedBatch;
 
     fn next(&mut self) -> Option<Self::Item> {
-        self.rx.as_ref()?.recv().ok()
+        match self.rx.as_ref()?.recv() {
+            Ok(item) => {
+                self.next = item.0 + 1;
+                self.failed |= item.1.is_err();
+                Some(item)
+            }
+            Err(_) => {
+                // The thread has finished: after the last batch, after an error it sent, or
+                // because it died.
+                self.rx = None;
+                let joined = self.handle.take()?.join();
+                let message = match joined {
+                    Err(payload) => data::error::panic_message(payload.as_ref()),
+                    Ok(()) if self.next < self.end && !self.failed => "it ended without an error".to_string(),
+                    Ok(()) => return None,
+                };
+                Some((self.next, Err(DataError::LoaderStopped { batch: self.next + 1, message })))
+            }
+        }
     }
 }
 
@@ -107,13 +134,53 @@ impl Drop for EpochBatches {
 mod tests {
     use super::*;
     use data::synthetic::{SceneConfig, SyntheticScenes};
-    use data::{AugmentConfig, PreprocessConfig};
+    use data::{AugmentConfig, PreprocessConfig, SampleSource};
 
     fn dataset(n: usize) -> Arc<DepthDataset> {
         let scene = SceneConfig { width: 64, height: 48, ..Default::default() };
         let source = Arc::new(SyntheticScenes::new(scene, n, 3));
         let pre = PreprocessConfig { width: 32, height: 16, ..Default::default() };
         Arc::new(DepthDataset::new(source, pre).unwrap().with_augmentation(AugmentConfig::default(), 5).unwrap())
+    }
+
+    /// A source whose sample 4 panics even when asked its id, so the panic escapes the
+    /// per-sample guard and kills the loader thread.
+    struct Broken(Arc<dyn SampleSource>);
+
+    impl SampleSource for Broken {
+        fn name(&self) -> String {
+            "broken".into()
+        }
+        fn len(&self) -> usize {
+            self.0.len()
+        }
+        fn id(&self, i: usize) -> String {
+            assert!(i != 4, "no id for sample 4");
+            self.0.id(i)
+        }
+        fn load(&self, i: usize) -> Result<Sample, DataError> {
+            assert!(i != 4, "sample 4 cannot be read");
+            self.0.load(i)
+        }
+    }
+
+    /// A dead loader thread ends the epoch with an error naming the batch, not silently.
+    #[test]
+    fn a_dead_loader_thread_is_an_error_not_a_short_epoch() {
+        let scene = SceneConfig { width: 32, height: 24, ..Default::default() };
+        let source = Arc::new(Broken(Arc::new(SyntheticScenes::new(scene, 6, 3))));
+        let pre = PreprocessConfig { width: 16, height: 12, ..Default::default() };
+        let ds = Arc::new(DepthDataset::new(source, pre).unwrap());
+        let opts = LoaderOptions { batch_size: 1, workers: 1, prefetch: 1, seed: 9 };
+        let order = epoch_order(6, 9, 0);
+        let at = order.iter().position(|&i| i == 4).unwrap();
+        let batches: Vec<LoadedBatch> = EpochBatches::start(ds, 0, 0, opts).collect();
+        assert_eq!(batches.len(), at + 1, "the batches before it, then the error");
+        let (b, last) = batches.last().unwrap();
+        assert_eq!(*b, at);
+        let e = last.as_ref().unwrap_err().to_string();
+        assert!(e.contains(&format!("batch {}", at + 1)) && e.contains("no id for sample 4"), "{e}");
+        assert!(batches[..at].iter().all(|(_, r)| r.is_ok()));
     }
 
     #[test]

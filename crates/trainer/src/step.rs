@@ -11,7 +11,7 @@
 //! otherwise weighs pixels per share, as PyTorch's `DataParallel` does; batch norm normalises
 //! each share with its own statistics, also as `DataParallel` does.
 
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{GradientsParams, MultiGradientsParams};
 use burn::tensor::{Device, Tensor};
 use data::seed::mix;
@@ -90,6 +90,34 @@ fn share_gradients(
     Ok((grads, losses))
 }
 
+/// Whether every gradient of `model`'s parameters in `grads` is finite. A finite loss can
+/// still give NaN or infinite gradients (an exploding backward pass), and an optimiser step
+/// with them writes NaN into the weights. The check is one sum per gradient tensor, added up on
+/// the device, and a single read: NaN and ±∞ survive the sum (so does a total beyond the f32
+/// range, which is as unusable).
+pub fn gradients_are_finite(model: &GaaTso, grads: &MultiGradientsParams) -> bool {
+    struct Sum<'a> {
+        grads: &'a MultiGradientsParams,
+        total: Option<Tensor<1>>,
+    }
+    impl ModuleVisitor for Sum<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            for (g, _) in &self.grads.grads {
+                if let Some(t) = g.get::<D>(param.id) {
+                    let s = t.sum();
+                    self.total = Some(match self.total.take() {
+                        Some(total) => total + s,
+                        None => s,
+                    });
+                }
+            }
+        }
+    }
+    let mut sum = Sum { grads, total: None };
+    model.visit(&mut sum);
+    sum.total.is_none_or(|t| scalar(t).is_finite())
+}
+
 /// Splits `n` items into `parts` near-equal consecutive shares (the first ones one larger).
 pub fn shares(n: usize, parts: usize) -> Vec<usize> {
     let parts = parts.max(1);
@@ -148,6 +176,36 @@ pub fn gradients(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_nan_or_infinite_gradient_is_found() {
+        struct FirstVector(Option<(burn::module::ParamId, usize)>);
+        impl ModuleVisitor for FirstVector {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                if D == 1 && self.0.is_none() {
+                    self.0 = Some((param.id, param.val().dims()[0]));
+                }
+            }
+        }
+        let device = Device::flex();
+        let cfg = model::GaaTsoConfig {
+            image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 8 },
+            ..Default::default()
+        };
+        let model = cfg.init(&device);
+        let mut first = FirstVector(None);
+        model.visit(&mut first);
+        let (id, len) = first.0.expect("the model has a bias");
+        let with = |v: f32| {
+            let mut g = GradientsParams::new();
+            g.register::<1>(id, Tensor::full([len], v, &device));
+            MultiGradientsParams { grads: vec![(g, device.clone())] }
+        };
+        assert!(gradients_are_finite(&model, &with(0.5)));
+        assert!(!gradients_are_finite(&model, &with(f32::NAN)));
+        assert!(!gradients_are_finite(&model, &with(f32::INFINITY)));
+        assert!(gradients_are_finite(&model, &MultiGradientsParams { grads: vec![] }));
+    }
 
     #[test]
     fn shares_cover_the_batch() {

@@ -24,7 +24,7 @@ use data::seed::mix;
 use data::{DepthBatcher, DepthDataset, SampleSource, open_all};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::checkpoint::{self, Best, Checkpoints, RunningLoss, Snapshot, TrainState};
+use crate::checkpoint::{self, BestChoice, Checkpoints, RunningLoss, Snapshot, TrainState, choose_best};
 use crate::config::RunConfig;
 use crate::device::DeviceSpec;
 use crate::error::TrainError;
@@ -32,8 +32,9 @@ use crate::eval::{EvalOptions, PredictionSource, evaluate_split};
 use crate::history::{EpochRecord, ValRecord, write_csv, write_curve};
 use crate::loader::{EpochBatches, LoaderOptions, batches_per_epoch};
 use crate::predict::Predictor;
+use crate::run_lock::RunLock;
 use crate::schedule::MultiStepLr;
-use crate::step::{StepContext, gradients};
+use crate::step::{StepContext, gradients, gradients_are_finite};
 
 /// How `gaa-train` runs (everything that is not the config).
 pub struct TrainOptions {
@@ -47,6 +48,9 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Set by the Ctrl-C handler: the loop saves a checkpoint after the current step and stops.
     pub interrupt: Arc<AtomicBool>,
+    /// `--resume` even when the training data's listing differs from the checkpoint's
+    /// (`--allow-changed-data`).
+    pub allow_changed_data: bool,
     /// Stop as on Ctrl-C after this many steps of this invocation (tests of the interrupted path).
     pub stop_after_steps: Option<u64>,
 }
@@ -59,6 +63,7 @@ impl TrainOptions {
             resume: false,
             progress: true,
             interrupt: Arc::new(AtomicBool::new(false)),
+            allow_changed_data: false,
             stop_after_steps: None,
         }
     }
@@ -77,8 +82,9 @@ fn config_error(msg: impl Into<String>) -> TrainError {
 }
 
 /// The config to use for `--resume`: the run's saved one; a config given on the command line
-/// must match it except for `train.epochs` (which may grow to extend a finished run) and
-/// `train.gradient_checkpointing` (which changes memory, not results).
+/// must match it except for `train.epochs` (which may grow to extend a finished run),
+/// `train.gradient_checkpointing` (which changes memory, not results) and
+/// `train.checkpoint_every_steps` (which changes only how often a checkpoint is saved).
 pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, TrainError> {
     let saved_path = run.join(checkpoint::CONFIG_FILE);
     let saved = RunConfig::load(&saved_path).map_err(TrainError::Config)?;
@@ -86,6 +92,7 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
     let mut cmp = given.clone();
     cmp.train.epochs = saved.train.epochs;
     cmp.train.gradient_checkpointing = saved.train.gradient_checkpointing;
+    cmp.train.checkpoint_every_steps = saved.train.checkpoint_every_steps;
     if cmp != saved {
         let section = if cmp.data != saved.data {
             "data"
@@ -95,11 +102,18 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
             "train"
         };
         return Err(config_error(format!(
-            "--resume: the config's [{section}] differs from the run's {} (only train.epochs and train.gradient_checkpointing may change)",
+            "--resume: the config's [{section}] differs from the run's {} (only train.epochs, train.gradient_checkpointing and train.checkpoint_every_steps may change)",
             saved_path.display()
         )));
     }
     Ok(given)
+}
+
+/// Saves the checkpoint of an interrupted run (named after its step) and returns the error
+/// that reports it.
+fn interrupted(cks: &Checkpoints, snap: &Snapshot) -> Result<TrainError, TrainError> {
+    let dir = cks.save(&format!("step-{:07}", snap.state.step), snap, false)?;
+    Ok(TrainError::Interrupted(dir))
 }
 
 fn bar_style(template: &str) -> ProgressStyle {
@@ -110,6 +124,8 @@ fn bar_style(template: &str) -> ProgressStyle {
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
     cfg.validate().map_err(TrainError::Config)?;
     let tc = &cfg.train;
+    // Held until training returns: a second trainer on this folder stops here.
+    let _lock = RunLock::acquire(&opts.out)?;
     let cks = Checkpoints::new(&opts.out);
     let resume_from = if opts.resume {
         Some(cks.last()?.ok_or_else(|| {
@@ -148,6 +164,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         cfg.data.validation().iter().map(|s| s.open().map(Arc::from)).collect::<Result<_, data::DataError>>()?;
     let n = train_source.len();
     let steps_per_epoch = batches_per_epoch(n, tc.batch_size);
+    let fingerprint = data::source::fingerprint(train_source.as_ref());
 
     // Model, optimiser, schedule, state.
     let mut model = cfg.model.init(&devices[0]);
@@ -160,10 +177,20 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         if state.seed != tc.seed {
             return Err(config_error("--resume: train.seed differs from the checkpoint's"));
         }
+        if let Some(saved) = state.data_fingerprint.as_ref().filter(|f| **f != fingerprint)
+            && !opts.allow_changed_data
+        {
+            return Err(config_error(format!(
+                "--resume: the training data are not those of the checkpoint ({saved} then, {fingerprint} now); \
+                 the epoch order and the learning-rate milestones depend on them. Pass --allow-changed-data \
+                 to resume anyway"
+            )));
+        }
         model = checkpoint::load_model(dir, model)?;
         optim = checkpoint::load_optim(dir, optim)?;
         checkpoint::load_scheduler(dir, &mut scheduler)?;
     }
+    state.data_fingerprint = Some(fingerprint);
     let last_name = |dir: &Option<PathBuf>| {
         dir.as_ref().map_or("none (no epoch finished)".to_string(), |d| d.display().to_string())
     };
@@ -204,6 +231,12 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         seed: tc.seed,
     };
     let mut steps_this_run = 0u64;
+    // What a checkpoint saves, borrowed at the moment it is written.
+    macro_rules! snapshot {
+        () => {
+            Snapshot { model: &model, optim: &optim, scheduler: &scheduler, state: &state, config_toml: &config_toml }
+        };
+    }
 
     while state.epoch < tc.epochs {
         let epoch = state.epoch;
@@ -239,6 +272,9 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
             if !losses.is_finite() {
                 return Err(diverged(format!("non-finite loss ({})", losses.total)));
             }
+            if !gradients_are_finite(&model, &grads) {
+                return Err(diverged(format!("non-finite gradients (with a finite loss, {})", losses.total)));
+            }
             last_lr = scheduler.step();
             model = optim.step_multi(last_lr, model, grads);
             let seconds = tick.elapsed().as_secs_f64();
@@ -261,17 +297,17 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
                 count as f64 / seconds.max(1e-9)
             ));
             let stop = opts.interrupt.load(Ordering::SeqCst) || opts.stop_after_steps == Some(steps_this_run);
+            let periodic = tc.checkpoint_every_steps > 0
+                && state.step.is_multiple_of(tc.checkpoint_every_steps)
+                && state.batch < steps_per_epoch; // an epoch's end saves its own checkpoint
+            if periodic && !stop {
+                let snap = snapshot!();
+                last_saved = Some(cks.save(&format!("step-{:07}", state.step), &snap, false)?);
+            }
             if stop {
-                let snap = Snapshot {
-                    model: &model,
-                    optim: &optim,
-                    scheduler: &scheduler,
-                    state: &state,
-                    config_toml: &config_toml,
-                };
-                let dir = cks.save(&format!("step-{:07}", state.step), &snap, false)?;
+                let snap = snapshot!();
                 multi.clear().ok();
-                return Err(TrainError::Interrupted(dir));
+                return Err(interrupted(&cks, &snap)?);
             }
         }
 
@@ -288,10 +324,21 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
                 progress: false,
                 batch_size: tc.batch_size,
                 max_images: tc.val_max_images,
+                stop: Some(opts.interrupt.clone()),
             };
             for vs in &val_sources {
-                let r = evaluate_split(vs.clone(), &cfg.data.preprocess, &source, &eval, &opts.out)?;
-                val.push(ValRecord { split: r.split, masked: r.masked, all: r.all });
+                let r = match evaluate_split(vs.clone(), &cfg.data.preprocess, &source, &eval, &opts.out) {
+                    Ok(r) => r,
+                    // Stopped during validation: the epoch's steps are all done and saved as a
+                    // step checkpoint; `--resume` validates the epoch again from there.
+                    Err(TrainError::Stopped) => {
+                        let snap = snapshot!();
+                        multi.clear().ok();
+                        return Err(interrupted(&cks, &snap)?);
+                    }
+                    Err(e) => return Err(e),
+                };
+                val.push(ValRecord { split: r.split, masked: r.masked, masked_images: r.masked_images, all: r.all });
             }
         }
         let r = std::mem::take(&mut state.running);
@@ -306,20 +353,19 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
             seconds: r.seconds,
             val: val.clone(),
         };
-        let is_best = match (val.first(), &state.best) {
-            (Some(v), Some(b)) => v.masked.rmse < b.rmse,
-            (Some(_), None) => true,
-            (None, _) => false,
-        };
-        if is_best {
-            state.best = Some(Best { epoch: epoch + 1, rmse: val[0].masked.rmse });
+        let (choice, warning) = choose_best(epoch + 1, val.first(), state.best.as_ref());
+        if let Some(w) = warning {
+            report(format!("warning: {w}"));
+        }
+        let is_best = matches!(choice, BestChoice::New(_));
+        if let BestChoice::New(b) = choice {
+            state.best = Some(b);
         }
         state.history.push(record.clone());
         state.epoch = epoch + 1;
         state.batch = 0;
         state.running = RunningLoss::default();
-        let snap =
-            Snapshot { model: &model, optim: &optim, scheduler: &scheduler, state: &state, config_toml: &config_toml };
+        let snap = snapshot!();
         let dir = cks.save(&format!("epoch-{:04}", epoch + 1), &snap, is_best)?;
         if is_best {
             best_saved = Some(dir.clone());

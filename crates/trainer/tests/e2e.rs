@@ -74,7 +74,10 @@ fn train_eval_infer_through_the_binaries() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = write(dir.path(), "tiny.toml", &tiny_config(3));
     let run_dir = dir.path().join("run");
+    // A folder of the user's among the checkpoints is not the trainer's to prune.
+    std::fs::create_dir_all(run_dir.join("checkpoints/my-notes")).unwrap();
     ok(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&run_dir)]);
+    assert!(run_dir.join("checkpoints/my-notes").is_dir());
     for f in ["config.toml", "metrics.csv", "loss_curve.png", "checkpoints/last.json", "checkpoints/best.json"] {
         assert!(run_dir.join(f).is_file(), "{f} missing");
     }
@@ -82,7 +85,9 @@ fn train_eval_infer_through_the_binaries() {
     let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count(), 4, "header + 3 epochs:\n{csv}");
     // Only the last and the best checkpoints are kept.
-    let kept = std::fs::read_dir(run_dir.join("checkpoints")).unwrap().filter(|e| e.as_ref().unwrap().path().is_dir());
+    let kept = std::fs::read_dir(run_dir.join("checkpoints"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("epoch-"));
     assert!(kept.count() <= 2);
     // The saved config is the resolved one: every default written out, and it loads.
     let saved = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
@@ -206,6 +211,16 @@ fn an_interrupted_run_resumes_to_the_uninterrupted_result() {
         csv.lines().map(|l| l.split(',').take(6).collect::<Vec<_>>().join(",")).collect()
     };
     assert_eq!(losses(&a), losses(&b));
+    // Stopped after an epoch's last step (as a stop during validation saves it): the resumed
+    // run validates that epoch and goes on to the same result.
+    let c = dir.path().join("c");
+    let stopped =
+        run(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&c), "--stop-after-steps", "2"]);
+    assert_eq!(stopped.status.code(), Some(130));
+    assert!(!c.join("checkpoints/epoch-0001").exists(), "stopped before the epoch's validation");
+    ok(TRAIN, &["--resume", "--device", "flex", "--quiet", "--out", s(&c)]);
+    assert!(weights(&c) == wa, "resumed from an epoch's end, the weights differ");
+    assert_eq!(losses(&a), losses(&c));
     // Resuming a finished run with more epochs extends it.
     let cfg3 = write(dir.path(), "tiny3.toml", &tiny_config(3));
     ok(TRAIN, &["--config", s(&cfg3), "--resume", "--device", "flex", "--quiet", "--out", s(&b)]);
@@ -215,6 +230,111 @@ fn an_interrupted_run_resumes_to_the_uninterrupted_result() {
     let e = run(TRAIN, &["--config", s(&other), "--resume", "--device", "flex", "--quiet", "--out", s(&b)]);
     assert!(!e.status.success());
     assert!(String::from_utf8_lossy(&e.stderr).contains("[model]"));
+}
+
+/// `kill -9` after a periodic step checkpoint (`train.checkpoint_every_steps`): `--resume`
+/// continues from it to the uninterrupted run's weights, bit for bit.
+#[cfg(unix)]
+#[test]
+fn a_run_killed_with_sigkill_resumes_from_its_step_checkpoint() {
+    use std::process::Stdio;
+    let dir = tempfile::tempdir().unwrap();
+    let text = tiny_config(3).replace("num_points = 128", "num_points = 128\ncheckpoint_every_steps = 1");
+    let cfg = write(dir.path(), "tiny.toml", &text);
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    ok(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&a)]);
+    let mut child = Command::new(TRAIN)
+        .args(["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&b)])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Step 3 is the first step of epoch 2 (two steps an epoch): a checkpoint no epoch end wrote.
+    let last = b.join("checkpoints/last.json");
+    let start = std::time::Instant::now();
+    while !std::fs::read_to_string(&last).is_ok_and(|t| t.contains("step-0000003")) {
+        assert!(start.elapsed().as_secs() < 300, "no step checkpoint appeared");
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    ok(TRAIN, &["--resume", "--device", "flex", "--quiet", "--out", s(&b)]);
+    let weights = |run: &Path| {
+        let dir = run.join("checkpoints/epoch-0003");
+        let cfg = trainer::checkpoint::load_config(&dir).unwrap();
+        params(&trainer::checkpoint::load_model(&dir, cfg.model.init(&burn::tensor::Device::flex())).unwrap())
+    };
+    assert!(weights(&a) == weights(&b), "the resumed run's weights differ from the uninterrupted run's");
+}
+
+/// SIGTERM (what Slurm, Docker and Kubernetes send) saves a checkpoint like Ctrl-C, exits with
+/// 143, and the run resumes from it.
+#[cfg(unix)]
+#[test]
+fn sigterm_saves_a_checkpoint_and_exits_143() {
+    use std::process::Stdio;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write(dir.path(), "tiny.toml", &tiny_config(3));
+    let out = dir.path().join("run");
+    let child = Command::new(TRAIN)
+        .args(["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&out)])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The listener is installed before training starts, and training writes the run's config
+    // before its first step.
+    let start = std::time::Instant::now();
+    while !out.join("config.toml").exists() {
+        assert!(start.elapsed().as_secs() < 120, "gaa-train never started");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let kill = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(143), "{err}");
+    assert!(err.contains("SIGTERM") && err.contains("--resume"), "{err}");
+    let last = std::fs::read_to_string(out.join("checkpoints/last.json")).unwrap();
+    assert!(last.contains("step-"), "{last}");
+    ok(TRAIN, &["--resume", "--device", "flex", "--quiet", "--out", s(&out)]);
+    assert!(out.join("checkpoints/epoch-0003/model.bpk").is_file());
+}
+
+/// The epoch order and the schedule depend on the training data's listing: `--resume` over a
+/// dataset that gained a scene is refused, unless `--allow-changed-data`.
+#[test]
+fn resuming_on_changed_data_needs_a_flag() {
+    use data::synthetic::{WriteOptions, write_transcg};
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("transcg");
+    let scene = SceneConfig { width: 64, height: 48, ..Default::default() };
+    let scenes = |n| WriteOptions { scenes: n, seed: 1, preview: false, progress: false };
+    write_transcg(&root, &scene, &scenes(5)).unwrap();
+    let config = |epochs: usize| {
+        format!(
+            "[data]\npreprocess = {{ width = 64, height = 48 }}\nnum_workers = 1\n\n\
+             [[data.train]]\nkind = \"trans_cg\"\nroot = {root:?}\nsplit = \"train\"\n\n\
+             [[data.test]]\nkind = \"trans_cg\"\nroot = {root:?}\nsplit = \"test\"\n\n\
+             [model]\nimage = {{ encoder = \"msgchn\", width = 8 }}\n\n\
+             [train]\nepochs = {epochs}\nbatch_size = 4\nlr_milestones = [2]\nnum_points = 128\n"
+        )
+    };
+    let (one, two) = (write(dir.path(), "one.toml", &config(1)), write(dir.path(), "two.toml", &config(2)));
+    let run_dir = dir.path().join("run");
+    ok(TRAIN, &["--config", s(&one), "--device", "flex", "--quiet", "--out", s(&run_dir)]);
+    // The same folder, one scene more.
+    std::fs::remove_dir_all(&root).unwrap();
+    write_transcg(&root, &scene, &scenes(6)).unwrap();
+    let resume = ["--config", s(&two), "--resume", "--device", "flex", "--quiet", "--out", s(&run_dir)];
+    let refused = run(TRAIN, &resume);
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("--allow-changed-data") && err.contains("4 samples") && err.contains("5 samples"), "{err}");
+    let mut allowed = resume.to_vec();
+    allowed.push("--allow-changed-data");
+    ok(TRAIN, &allowed);
+    assert!(run_dir.join("checkpoints/epoch-0002/model.bpk").is_file());
 }
 
 #[test]

@@ -15,6 +15,13 @@ use trainer::step::{StepContext, gradients};
 mod common;
 use common::{synthetic_samples, trained_params};
 
+/// The two tests run one at a time. Each builds autodiff graphs from two threads at once, and
+/// Burn 0.22.1's graph runtime can deadlock when several threads register and run backward
+/// passes together (a lock-order inversion between a graph's state and the global graph
+/// locator, seen once with both tests running side by side: every thread parked in
+/// `burn_autodiff::runtime::graph`). One test at a time halves the threads.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// The image-only network with MSG-CHN's encoder: no batch norm, so a batch split over devices
 /// must give exactly the gradient of the whole batch on one device.
 fn small_model() -> GaaTsoConfig {
@@ -44,6 +51,7 @@ fn one_step(devices: &[Device], start: &ModuleRecord) -> (Vec<f32>, f64) {
 #[test]
 #[allow(deprecated)]
 fn a_batch_split_over_flex_and_ndarray_gives_the_one_device_gradient() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let one = [Device::flex().autodiff()];
     let two_flex = [Device::flex().autodiff(), Device::flex().autodiff()];
     let mixed = [Device::flex().autodiff(), Device::ndarray().autodiff()];
@@ -66,6 +74,7 @@ fn a_batch_split_over_flex_and_ndarray_gives_the_one_device_gradient() {
 
 #[test]
 fn a_run_on_flex_and_ndarray_together() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let text = r#"
 [data]

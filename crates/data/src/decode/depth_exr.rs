@@ -5,12 +5,21 @@ use std::path::Path;
 
 use exr::prelude::{ReadChannels, ReadLayers};
 
-use super::{Raster, file_error};
+use super::{Raster, check_pixels, file_error};
 use crate::error::DataError;
 
 /// Reads the depth channel of the first layer as f32 metres. HALF and UINT samples are
-/// converted; NaN and inf are kept as they are (`Sample::validated` turns them into 0).
+/// converted; NaN and inf are kept as they are (`Sample::validated` turns them into 0). A file
+/// whose header declares more pixels than [`max_pixels`](super::max_pixels) is refused unread.
 pub fn read_exr_depth(path: &Path) -> Result<Raster<f32>, DataError> {
+    // The header first: every layer's declared size against the pixel limit, before the
+    // decoder allocates its channels.
+    let meta = exr::meta::MetaData::read_from_file(path, false)
+        .map_err(|e| file_error(path, format!("cannot read EXR: {e}")))?;
+    for header in &meta.headers {
+        let size = header.layer_size;
+        check_pixels(path, size.width() as u64, size.height() as u64)?;
+    }
     let image = exr::prelude::read()
         .no_deep_data()
         .largest_resolution_level()

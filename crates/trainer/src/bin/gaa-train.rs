@@ -1,12 +1,15 @@
 //! `gaa-train --config C.toml [--device flex|ndarray|wgpu[:N]|…[,…]] [--resume] [--out RUN]`:
-//! trains GAA-TSO with the config's recipe; Ctrl-C saves a checkpoint that `--resume` continues.
+//! trains GAA-TSO with the config's recipe; Ctrl-C or SIGTERM saves a checkpoint that `--resume`
+//! continues (exit status 130 or 143).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 
 use clap::Parser;
 use trainer::config::RunConfig;
+use trainer::signals::{EXIT_INTERRUPTED, StopSignals};
 use trainer::train::{TrainOptions, resume_config, train};
 use trainer::{TrainError, parse_device_list};
 
@@ -22,6 +25,10 @@ struct Args {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// With --resume: continue even though the training data's listing (sample count and ids)
+    /// differs from the checkpoint's (the epoch order and the schedule then differ too).
+    #[arg(long, requires = "resume")]
+    allow_changed_data: bool,
     /// Run folder (default: runs/<config file stem>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -33,7 +40,7 @@ struct Args {
     stop_after_steps: Option<u64>,
 }
 
-fn run(a: Args) -> Result<(), TrainError> {
+fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
     let given = a.config.as_ref().map(|p| RunConfig::load(p)).transpose().map_err(TrainError::Config)?;
     let out = match (&a.out, &a.config) {
         (Some(o), _) => o.clone(),
@@ -44,19 +51,10 @@ fn run(a: Args) -> Result<(), TrainError> {
     let devices = parse_device_list(&a.device)?;
     let mut opts = TrainOptions::new(out.clone(), devices);
     opts.resume = a.resume;
+    opts.allow_changed_data = a.allow_changed_data;
     opts.progress = !a.quiet;
     opts.stop_after_steps = a.stop_after_steps;
-    let flag = opts.interrupt.clone();
-    let handler = ctrlc::set_handler(move || {
-        if flag.swap(true, Ordering::SeqCst) {
-            eprintln!("\nsecond interrupt: exiting without a checkpoint");
-            std::process::exit(130);
-        }
-        eprintln!("\ninterrupt: saving a checkpoint after the current step (Ctrl-C again to quit now)");
-    });
-    if let Err(e) = handler {
-        eprintln!("warning: Ctrl-C will not save a checkpoint: {e}");
-    }
+    opts.interrupt = interrupt;
     let summary = train(&cfg, &opts)?;
     eprintln!("last checkpoint: {}", summary.last.display());
     if let Some(b) = summary.best {
@@ -67,5 +65,16 @@ fn run(a: Args) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
-    trainer::error::exit_code(run(Args::parse()))
+    let args = Args::parse();
+    let interrupt = Arc::new(AtomicBool::new(false));
+    let signals = StopSignals::install(interrupt.clone())
+        .inspect_err(|e| eprintln!("warning: Ctrl-C and SIGTERM will not save a checkpoint: {e}"))
+        .ok();
+    match run(args, interrupt) {
+        Err(e @ TrainError::Interrupted(_)) => {
+            eprintln!("{e}");
+            ExitCode::from(signals.map_or(EXIT_INTERRUPTED, |s| s.exit_status()))
+        }
+        result => trainer::error::exit_code(result),
+    }
 }
