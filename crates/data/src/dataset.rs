@@ -29,19 +29,39 @@ pub enum OnUnreadable {
     Skip,
 }
 
+/// Where a [`SkipLog`] prints its warnings (stderr unless [`SkipLog::set_sink`] says otherwise,
+/// e.g. through live progress bars).
+pub type WarningSink = Arc<dyn Fn(&str) + Send + Sync>;
+
 /// The samples skipped so far, each with its error (shared by every loader thread).
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub struct SkipLog {
     skipped: Mutex<BTreeMap<String, String>>,
+    sink: Mutex<Option<WarningSink>>,
+}
+
+impl std::fmt::Debug for SkipLog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SkipLog").field("skipped", &self.skipped).finish_non_exhaustive()
+    }
 }
 
 impl SkipLog {
     fn record(&self, id: String, error: &DataError) {
         let mut map = self.skipped.lock().unwrap_or_else(|e| e.into_inner());
         if let std::collections::btree_map::Entry::Vacant(slot) = map.entry(id) {
-            eprintln!("warning: skipping unreadable sample `{}`: {error}", slot.key());
+            let warning = format!("warning: skipping unreadable sample `{}`: {error}", slot.key());
+            match self.sink.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
+                Some(sink) => sink(&warning),
+                None => eprintln!("{warning}"),
+            }
             slot.insert(error.to_string());
         }
+    }
+
+    /// Sends the warnings to `sink` instead of stderr.
+    pub fn set_sink(&self, sink: WarningSink) {
+        *self.sink.lock().unwrap_or_else(|e| e.into_inner()) = Some(sink);
     }
 
     /// Number of distinct samples skipped.

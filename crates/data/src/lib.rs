@@ -17,6 +17,7 @@ pub mod sample;
 pub mod seed;
 pub mod source;
 pub mod synthetic;
+pub mod upsample;
 
 pub use augment::AugmentConfig;
 pub use batcher::{DepthBatch, DepthBatcher};

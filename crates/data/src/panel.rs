@@ -8,14 +8,12 @@ use image::{ImageBuffer, Rgb, RgbImage};
 use crate::atomic::write_atomic;
 use crate::error::DataError;
 
-/// A perceptually ordered colour ramp (dark blue → cyan → yellow → red) at `t ∈ [0, 1]`.
+/// The colour of `t ∈ [0, 1]` on viridis, a perceptually uniform map that stays readable in
+/// grey and to colour-blind eyes (dark purple → blue → green → yellow); missing depth is drawn
+/// black beside it.
 pub fn ramp(t: f32) -> [u8; 3] {
-    const STOPS: [[f32; 3]; 5] =
-        [[0.05, 0.03, 0.35], [0.0, 0.45, 0.85], [0.2, 0.85, 0.75], [0.98, 0.85, 0.15], [0.8, 0.1, 0.05]];
-    let t = t.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
-    let i = (t.floor() as usize).min(STOPS.len() - 2);
-    let f = t - i as f32;
-    std::array::from_fn(|c| ((STOPS[i][c] * (1.0 - f) + STOPS[i + 1][c] * f) * 255.0).round() as u8)
+    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    colorous::VIRIDIS.eval_continuous(f64::from(t)).as_array()
 }
 
 /// One image of a panel.

@@ -11,7 +11,7 @@ use data::synthetic::{SceneConfig, WriteOptions, generate, write_transcg};
 use data::{SampleSource, SourceConfig};
 
 mod common;
-use common::{cg_real, link, names_file, shared, transcg};
+use common::{cg_real, link, names_file, shared, transcg_layout};
 
 fn zeros(v: &[f32]) -> usize {
     v.iter().filter(|&&z| z == 0.0).count()
@@ -47,29 +47,6 @@ fn cleargrasp_synthetic_known() {
     for ((&raw, &gt), &m) in s.raw_depth.iter().zip(&s.gt_depth).zip(&s.mask) {
         assert_eq!(raw, if m { 0.0 } else { gt }, "raw = GT × (1 − mask)");
     }
-}
-
-/// The collector's D435 perspective inside a TransCG layout built around it: a root and a
-/// scene metadata.json, and a mask derived from where GT and raw differ (the sample predates
-/// the released dataset's masks).
-fn transcg_layout(dir: &Path) {
-    let view = dir.join("scene0/0");
-    for f in ["rgb1.png", "depth1.png", "depth1-gt.png", "rgb2.png", "depth2.png"] {
-        link(&transcg(&format!("scene0/0/{f}")), &view.join(f));
-    }
-    for f in ["1-camIntrinsics-D435.npy", "2-camIntrinsics-L515.npy"] {
-        link(&transcg(&format!("camera_intrinsics/{f}")), &dir.join("camera_intrinsics").join(f));
-    }
-    let raw = data::decode::read_png_depth(&view.join("depth1.png"), 1.0).unwrap();
-    let gt = data::decode::read_png_depth(&view.join("depth1-gt.png"), 1.0).unwrap();
-    let mask: Vec<u8> = raw.data.iter().zip(&gt.data).map(|(r, g)| if r != g { 255 } else { 0 }).collect();
-    image::GrayImage::from_raw(1280, 720, mask).unwrap().save(view.join("depth1-gt-mask.png")).unwrap();
-    std::fs::write(dir.join("metadata.json"), r#"{"total_scenes": 1, "train": [], "test": [0]}"#).unwrap();
-    std::fs::write(
-        dir.join("scene0/metadata.json"),
-        r#"{"type": "cluttered", "split": "test", "D435_valid_perspective_list": [0], "L515_valid_perspective_list": [0]}"#,
-    )
-    .unwrap();
 }
 
 #[test]
@@ -321,40 +298,8 @@ fn config_entries_open_readers_and_reject_unknown_keys() {
 #[cfg(feature = "ood")]
 mod ood {
     use super::*;
+    use common::write_h5;
     use data::datasets::ood::Ood;
-
-    /// Writes one OOD-style file with the HDF5 C library (as h5py would).
-    fn write_h5(path: &Path, w: usize, h: usize, depth_m: f32) {
-        let f = hdf5::File::create(path).unwrap();
-        let rgb: Vec<u8> = (0..h * w * 3).map(|i| (i % 256) as u8).collect();
-        f.new_dataset_builder()
-            .with_data(&ndarray::Array3::from_shape_vec((h, w, 3), rgb).unwrap())
-            .create("rgb_glass")
-            .unwrap();
-        let stored: Vec<f32> = (0..h * w).map(|_| 1.0 / (depth_m * 100.0)).collect();
-        f.new_dataset_builder()
-            .deflate(4)
-            .chunk((h, w))
-            .with_data(&ndarray::Array2::from_shape_vec((h, w), stored).unwrap())
-            .create("depth")
-            .unwrap();
-        // 3 classes, one-hot; class index 1 (1-based 2 = transparent) on the left half.
-        let mut seg = vec![0u8; 3 * h * w];
-        for y in 0..h {
-            for x in 0..w {
-                let c = if x < w / 2 { 1 } else { 0 };
-                seg[(c * h + y) * w + x] = 1;
-            }
-        }
-        f.new_dataset_builder()
-            .with_data(&ndarray::Array3::from_shape_vec((3, h, w), seg).unwrap())
-            .create("semantic_seg")
-            .unwrap();
-        let cam = f.create_group("camera").unwrap();
-        cam.new_dataset_builder().with_data(&ndarray::arr0(2.0f64)).create("focal_length").unwrap();
-        cam.new_dataset_builder().with_data(&ndarray::arr0(4.0f64)).create("horizontal_aperture").unwrap();
-        cam.new_dataset_builder().with_data(&ndarray::arr0(3.0f64)).create("vertical_aperture").unwrap();
-    }
 
     #[test]
     fn ood_reader_on_fixtures() {

@@ -108,7 +108,7 @@ fn run_one(
     cfg.model = row.model.clone();
     cfg.train.seed = seed;
     let mut topts = TrainOptions::new(dir.clone(), vec![opts.device.clone()]);
-    topts.progress = false;
+    topts.progress = crate::progress::ProgressMode::Quiet;
     topts.resume = dir.join(crate::checkpoint::CONFIG_FILE).exists();
     let t0 = Instant::now();
     let summary = train(&cfg, &topts)?;
@@ -118,7 +118,7 @@ fn run_one(
     let params = burn::module::Module::num_params(predictor.model());
     let eval_opts = EvalOptions { panels: 2, progress: false, ..EvalOptions::new(cfg.train.protocol) };
     let source = PredictionSource::Model(Box::new(predictor));
-    let report = evaluate_split(test.clone(), &cfg.data.preprocess, &source, &eval_opts, &dir.join("eval"))?;
+    let report = evaluate_split(test.clone(), &cfg.data.preprocess, &source, &eval_opts, &dir.join("eval/panels"))?;
     let result = RunResult {
         row: row.slug.into(),
         seed,
@@ -153,7 +153,7 @@ pub fn test_split(base: &RunConfig) -> Result<Arc<dyn SampleSource>, TrainError>
 /// Scores the raw sensor depth on `test` (the reference row).
 pub fn score_raw(base: &RunConfig, test: Arc<dyn SampleSource>, out: &Path) -> Result<(Metrics, Metrics), TrainError> {
     let opts = EvalOptions { panels: 0, progress: false, ..EvalOptions::new(base.train.protocol) };
-    let raw = evaluate_split(test, &base.data.preprocess, &PredictionSource::Raw, &opts, &out.join("raw"))?;
+    let raw = evaluate_split(test, &base.data.preprocess, &PredictionSource::Raw, &opts, &out.join("raw/panels"))?;
     Ok((raw.masked, raw.all))
 }
 

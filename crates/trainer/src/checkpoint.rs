@@ -3,7 +3,8 @@
 //! `RUN/checkpoints/`:
 //!
 //! ```text
-//! RUN/checkpoints/epoch-0003/{model.bpk, optim.bpk, scheduler.bpk, state.toml, config.toml}
+//! RUN/checkpoints/epoch-0003/{model.bpk, optim.bpk, scheduler.bpk, state.toml, config.toml,
+//!                             checksums.json}
 //! RUN/checkpoints/step-000123/…      (written on Ctrl-C, mid-epoch)
 //! RUN/checkpoints/last.json          {"dir": "epoch-0003"}
 //! RUN/checkpoints/best.json          {"dir": "epoch-0002"}  (best validation RMSE)
@@ -12,12 +13,16 @@
 //! A checkpoint is written into a hidden temporary folder which is then renamed into place, and
 //! only then do the pointers (each written atomically) name it: a crash at any point leaves
 //! the previous `last.json` naming a complete checkpoint. Folders neither pointer names are
-//! removed afterwards.
+//! removed afterwards. `checksums.json` ([`manifest`]) holds every file's size and CRC-32, and
+//! each load checks them, so a damaged file is refused rather than loaded as other weights.
 //!
 //! The RNG state is the seed plus the position (epoch, batch): the epoch order, augmentation,
 //! point sampling and PMP-Net's noise are all drawn from generators seeded by them, so nothing
 //! else needs saving for a resumed run to repeat the uninterrupted one.
 
+mod manifest;
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
@@ -32,6 +37,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::TrainError;
 use crate::history::{EpochRecord, ValRecord};
 use crate::schedule::MultiStepLr;
+use manifest::{MANIFEST_FILE, Manifest, read_checked};
 
 pub const MODEL_FILE: &str = "model.bpk";
 const OPTIM_FILE: &str = "optim.bpk";
@@ -171,14 +177,21 @@ impl Checkpoints {
         // `valid()` first: it folds the batch-norm running statistics that training steps left
         // per thread into the values the record reads.
         let model = snap.model.valid().into_record().into_bytes().map_err(|e| io(tmp.path(), e))?;
-        write_bytes_atomic(&tmp.path().join(MODEL_FILE), &model)?;
         let optim = snap.optim.into_bytes().map_err(|e| io(tmp.path(), e))?;
-        write_bytes_atomic(&tmp.path().join(OPTIM_FILE), &optim)?;
         let sched = snap.scheduler.to_record().into_bytes().map_err(|e| io(tmp.path(), e))?;
-        write_bytes_atomic(&tmp.path().join(SCHEDULER_FILE), &sched)?;
         let state = toml::to_string(snap.state).map_err(|e| io(tmp.path(), format!("writing the state: {e}")))?;
-        write_bytes_atomic(&tmp.path().join(STATE_FILE), state.as_bytes())?;
-        write_bytes_atomic(&tmp.path().join(CONFIG_FILE), snap.config_toml.as_bytes())?;
+        let mut sums = Manifest::default();
+        for (name, bytes) in [
+            (MODEL_FILE, &model[..]),
+            (OPTIM_FILE, &optim[..]),
+            (SCHEDULER_FILE, &sched[..]),
+            (STATE_FILE, state.as_bytes()),
+            (CONFIG_FILE, snap.config_toml.as_bytes()),
+        ] {
+            write_bytes_atomic(&tmp.path().join(name), bytes)?;
+            sums.add(name, bytes);
+        }
+        write_bytes_atomic(&tmp.path().join(MANIFEST_FILE), &sums.to_json())?;
         let dir = self.root.join(name);
         if dir.exists() {
             // Only a checkpoint no pointer names can share the name (an epoch redone after a
@@ -267,37 +280,57 @@ pub fn load_state(dir: &Path) -> Result<TrainState, TrainError> {
         return serde_json::from_slice(&bytes).map_err(|e| io(&old, format!("unreadable state: {e}")));
     }
     let path = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+    let text = String::from_utf8(read_checked(dir, STATE_FILE)?).map_err(|e| io(&path, e))?;
     toml::from_str(&text).map_err(|e| io(&path, format!("unreadable state: {e}")))
 }
 
 /// Loads the weights into `model` (built from the checkpoint's config).
 pub fn load_model(dir: &Path, model: GaaTso) -> Result<GaaTso, TrainError> {
     let path = dir.join(MODEL_FILE);
-    let record = ModuleRecord::from_bytes(read_bytes(&path)?).map_err(|e| io(&path, e))?;
-    model.try_load_record(record).map_err(|e| io(&path, format!("does not fit the configured model: {e}")))
+    let bytes = read_bytes(dir, MODEL_FILE)?;
+    decode(&path, || {
+        let record = ModuleRecord::from_bytes(bytes).map_err(|e| io(&path, e))?;
+        model.try_load_record(record).map_err(|e| io(&path, format!("does not fit the configured model: {e}")))
+    })
 }
 
 pub fn load_optim(dir: &Path, optim: ModuleOptimizer) -> Result<ModuleOptimizer, TrainError> {
     let path = dir.join(OPTIM_FILE);
-    optim.from_bytes(read_bytes(&path)?).map_err(|e| io(&path, e))
+    let bytes = read_bytes(dir, OPTIM_FILE)?;
+    decode(&path, || optim.from_bytes(bytes).map_err(|e| io(&path, e)))
 }
 
 pub fn load_scheduler(dir: &Path, scheduler: &mut MultiStepLr) -> Result<(), TrainError> {
     let path = dir.join(SCHEDULER_FILE);
-    scheduler.load_record(LrSchedulerRecord::from_bytes(read_bytes(&path)?).map_err(|e| io(&path, e))?);
+    let bytes = read_bytes(dir, SCHEDULER_FILE)?;
+    let record = decode(&path, || LrSchedulerRecord::from_bytes(bytes).map_err(|e| io(&path, e)))?;
+    scheduler.load_record(record);
     Ok(())
 }
 
-/// A record file read whole into memory. Burn's file loaders may keep a record backed by its
-/// file and reopen it by path on first use; a loaded model must not depend on a checkpoint
-/// that a running trainer can prune a moment later.
-fn read_bytes(path: &Path) -> Result<Bytes, TrainError> {
-    Ok(Bytes::from_bytes_vec(std::fs::read(path).map_err(|e| io(path, e))?))
+/// A record file read whole into memory and checked against the manifest. Burn's file loaders
+/// may keep a record backed by its file and reopen it by path on first use; a loaded model must
+/// not depend on a checkpoint that a running trainer can prune a moment later.
+fn read_bytes(dir: &Path, name: &str) -> Result<Bytes, TrainError> {
+    Ok(Bytes::from_bytes_vec(read_checked(dir, name)?))
+}
+
+/// Runs one of Burn's record decoders. Some of them panic on malformed input (an optimiser
+/// record whose tensors lost their parameter ids, say): that is an error naming the file.
+fn decode<T>(path: &Path, f: impl FnOnce() -> Result<T, TrainError>) -> Result<T, TrainError> {
+    catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "the decoder panicked".into());
+        Err(io(path, format!("malformed record: {what}")))
+    })
 }
 
 /// The config a checkpoint was trained with.
 pub fn load_config(dir: &Path) -> Result<crate::config::RunConfig, TrainError> {
+    read_checked(dir, CONFIG_FILE)?;
     crate::config::RunConfig::load(&dir.join(CONFIG_FILE)).map_err(TrainError::Config)
 }
 

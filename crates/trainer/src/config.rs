@@ -77,6 +77,10 @@ pub struct TrainConfig {
     pub val_every: usize,
     /// At most this many images per validation split (0 = all).
     pub val_max_images: usize,
+    /// Picture panels of the first this many images of each validation split, written every
+    /// validated epoch under `RUN/val_panels/epoch-NNNN/` (the same images each time, so the
+    /// model's progress shows; 0 = none).
+    pub val_panels: usize,
     /// Batches kept ready ahead of the training step.
     pub prefetch_batches: usize,
     /// Protocol of the validation metrics.
@@ -118,6 +122,7 @@ impl Default for TrainConfig {
             seed: 0,
             val_every: 1,
             val_max_images: 0,
+            val_panels: 4,
             prefetch_batches: 2,
             protocol: crate::metrics::Protocol::Transcg,
             gradient_checkpointing: true,
@@ -179,7 +184,14 @@ impl TrainConfig {
 impl RunConfig {
     /// Reads and checks a TOML config; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Self, String> {
+        Self::load_with(path, &[])
+    }
+
+    /// Reads and checks a config file with command-line overrides applied first
+    /// ([`crate::overrides`]: `--set train.lr=5e-4`).
+    pub fn load_with(path: &Path, overrides: &[String]) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let text = crate::overrides::apply(&text, overrides).map_err(|e| format!("{}: {e}", path.display()))?;
         Self::parse(&text).map_err(|e| format!("{}: {e}", path.display()))
     }
 

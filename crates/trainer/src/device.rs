@@ -33,7 +33,7 @@ pub enum DeviceSpec {
 pub enum DeviceError {
     #[error("unknown device `{0}`: expected flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto")]
     Unknown(String),
-    #[error("device `{0}` needs the GPU backend, which this build lacks: rebuild with `--features wgpu`")]
+    #[error("device `{0}` needs the GPU backend, which this build lacks: rebuild with `--features trainer/wgpu`")]
     NotCompiled(String),
     #[error("empty device list: name at least one device")]
     Empty,
@@ -112,6 +112,40 @@ impl DeviceSpec {
     }
 }
 
+impl DeviceSpec {
+    /// Parses `name` (one device), opens it, and unless `quiet` prints on stderr what the run
+    /// uses, and for `auto` why: the binaries' first line, so a log says which backend ran.
+    pub fn open(name: &str, quiet: bool) -> Result<Device, DeviceError> {
+        let spec: DeviceSpec = name.parse()?;
+        let device = spec.device()?;
+        if !quiet {
+            eprintln!("device: {}", spec.describe());
+        }
+        Ok(device)
+    }
+
+    /// What this spec runs on here, in words (for `auto`, with the reason of its choice).
+    pub fn describe(&self) -> String {
+        let what = |s: &DeviceSpec| match s {
+            Self::Flex => "flex (CPU, pure Rust)".to_string(),
+            Self::NdArray => "ndarray (CPU)".to_string(),
+            Self::Wgpu(None) => "wgpu, its preferred adapter".to_string(),
+            Self::Wgpu(Some(n)) => format!("wgpu, discrete GPU {n}"),
+            Self::WgpuCpu => "wgpu on a software (CPU) adapter".to_string(),
+            Self::Auto => "auto".to_string(),
+        };
+        match (self, self.resolve()) {
+            (Self::Auto, r @ Self::Wgpu(_)) => format!("{} (auto: a wgpu adapter was found)", what(&r)),
+            (Self::Auto, r) if wgpu_compiled() => format!("{} (auto: wgpu found no adapter)", what(&r)),
+            (Self::Auto, r) => format!(
+                "{} (auto: this build has no GPU backend; rebuild with `--features trainer/wgpu` for one)",
+                what(&r)
+            ),
+            (s, _) => what(s),
+        }
+    }
+}
+
 #[cfg(feature = "wgpu")]
 fn wgpu_adapter_present() -> bool {
     use burn::tensor::DeviceType;
@@ -151,13 +185,22 @@ mod tests {
     }
 
     #[test]
+    fn the_description_names_the_backend() {
+        assert_eq!(DeviceSpec::Flex.describe(), "flex (CPU, pure Rust)");
+        assert!(DeviceSpec::Auto.describe().contains("(auto: "), "{}", DeviceSpec::Auto.describe());
+        assert_eq!(DeviceSpec::open("flex", true).unwrap(), Device::flex());
+        assert!(DeviceSpec::open("cuda", true).is_err());
+    }
+
+    #[test]
     fn cpu_devices_always_resolve() {
         assert!(DeviceSpec::Flex.device().is_ok());
         assert!(DeviceSpec::NdArray.device().is_ok());
         if !wgpu_compiled() {
             assert_eq!(DeviceSpec::Auto.resolve(), DeviceSpec::Flex);
             let e = DeviceSpec::WgpuCpu.device().unwrap_err();
-            assert!(e.to_string().contains("--features wgpu"), "{e}");
+            assert!(e.to_string().contains("--features trainer/wgpu"), "{e}");
+            assert!(DeviceSpec::Auto.describe().contains("rebuild with `--features trainer/wgpu`"));
         }
     }
 }

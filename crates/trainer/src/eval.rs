@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use data::atomic::write_atomic;
-use data::decode::{read_exr_depth, read_png_depth};
+use data::decode::{read_exr_depth, read_npy_depth, read_png_depth};
 use data::panel::{Tile, depth_range, save_panel};
 use data::{DataError, DepthDataset, PreprocessConfig, Sample, SampleSource, SourceConfig};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -24,9 +24,10 @@ use crate::predict::Predictor;
 pub enum PredictionSource {
     /// The raw sensor depth itself (the baseline every method must beat).
     Raw,
-    /// Files named after the sample ids under a folder: `<id>.png` (16-bit, millimetres) or
-    /// `<id>.exr` (metres, channel R or the only channel).
-    Folder(PathBuf),
+    /// Files named after the sample ids under a folder, the first found of `<id>.npy` (`[H, W]`
+    /// float, metres), `<id>.exr` (metres, channel R or the only channel) and `<id>.png` (16-bit,
+    /// `depth_scale` metres a unit: 0.001 for millimetres).
+    Folder { dir: PathBuf, depth_scale: f32 },
     /// A trained GAA-TSO model, run on batches of samples.
     Model(Box<Predictor>),
 }
@@ -36,24 +37,37 @@ impl PredictionSource {
     fn predict(&self, samples: &[Sample]) -> Result<Vec<Vec<f32>>, TrainError> {
         match self {
             Self::Raw => Ok(samples.iter().map(|s| s.raw_depth.clone()).collect()),
-            Self::Folder(dir) => samples.iter().map(|s| Ok(load_saved(dir, s)?)).collect(),
+            Self::Folder { dir, depth_scale } => {
+                samples.iter().map(|s| Ok(load_saved(dir, s, *depth_scale)?)).collect()
+            }
             Self::Model(p) => Ok(p.predict(samples)?.into_iter().map(|p| p.depth).collect()),
         }
     }
 }
 
 /// A saved prediction of `s`, resized (nearest) to the sample's size.
-fn load_saved(dir: &Path, s: &Sample) -> Result<Vec<f32>, DataError> {
-    let png = dir.join(format!("{}.png", s.id));
-    let exr = dir.join(format!("{}.exr", s.id));
-    let raster = if png.exists() {
-        read_png_depth(&png, 1e-3)?
+fn load_saved(dir: &Path, s: &Sample, depth_scale: f32) -> Result<Vec<f32>, DataError> {
+    let path = |ext: &str| dir.join(format!("{}.{ext}", s.id));
+    let (npy, exr, png) = (path("npy"), path("exr"), path("png"));
+    let raster = if npy.exists() {
+        read_npy_depth(&npy)?
     } else if exr.exists() {
         read_exr_depth(&exr)?
+    } else if png.exists() {
+        read_png_depth(&png, depth_scale)?
     } else {
-        return Err(DataError::File { path: png, message: "no prediction (.png in mm or .exr in m)".into() });
+        let message = "missing: no prediction there, nor beside it as .npy or .exr".into();
+        return Err(DataError::File { path: png, message });
     };
     Ok(resize_nearest(&raster.data, raster.size(), (s.width, s.height)))
+}
+
+/// Writes the prediction of `s` under `dir` as `<id>.png` (16-bit, millimetres) and `<id>.npy`
+/// (float32, metres), the forms `--predictions` reads back.
+fn save_prediction(dir: &Path, s: &Sample, pred: &[f32]) -> Result<(), DataError> {
+    let path = |ext: &str| dir.join(format!("{}.{ext}", s.id));
+    crate::infer::write_depth_png(&path("png"), pred, s.width, s.height)?;
+    crate::infer::write_depth_npy(&path("npy"), pred, s.width, s.height)
 }
 
 /// One split's results.
@@ -82,12 +96,14 @@ pub struct EvalOptions {
     /// Checked before each batch: once set, the evaluation ends with
     /// [`TrainError::Stopped`] (training's validation, on Ctrl-C or SIGTERM).
     pub stop: Option<Arc<AtomicBool>>,
+    /// Write every prediction under this folder, named by sample id (see [`save_prediction`]).
+    pub save_predictions: Option<PathBuf>,
 }
 
 impl EvalOptions {
     /// The options of a plain evaluation: every image, 8 panels, a progress bar.
     pub fn new(protocol: Protocol) -> Self {
-        Self { protocol, panels: 8, progress: true, batch_size: 4, max_images: 0, stop: None }
+        Self { protocol, panels: 8, progress: true, batch_size: 4, max_images: 0, stop: None, save_predictions: None }
     }
 }
 
@@ -109,13 +125,13 @@ fn panel(s: &Sample, pred: &[f32], path: &Path) -> Result<(), DataError> {
     save_panel(&tiles, path)
 }
 
-/// Evaluates one split.
+/// Evaluates one split; its panels go under `panels/<split>/`.
 pub fn evaluate_split(
     source: Arc<dyn SampleSource>,
     preprocess: &PreprocessConfig,
     predictions: &PredictionSource,
     opts: &EvalOptions,
-    out: &Path,
+    panels: &Path,
 ) -> Result<SplitReport, TrainError> {
     let split = source.name();
     let dataset = DepthDataset::new(source.clone(), preprocess.clone())?;
@@ -136,9 +152,12 @@ pub fn evaluate_split(
         let samples = chunk.iter().map(|&i| dataset.sample(i)).collect::<Result<Vec<_>, _>>()?;
         let preds = predictions.predict(&samples)?;
         for ((&i, s), pred) in chunk.iter().zip(&samples).zip(&preds) {
+            if let Some(dir) = &opts.save_predictions {
+                save_prediction(dir, s, pred)?;
+            }
             if i < opts.panels {
                 let name = format!("{i:04}.png");
-                panel(s, pred, &out.join("panels").join(split.replace('/', "_")).join(name))?;
+                panel(s, pred, &panels.join(split.replace('/', "_")).join(name))?;
             }
             let img = EvalImage { width: s.width, height: s.height, pred, gt: &s.gt_depth, mask: &s.mask };
             images.push(evaluate_image(opts.protocol, s.id.clone(), &img));
@@ -193,7 +212,7 @@ pub fn evaluate(
 ) -> Result<Vec<SplitReport>, TrainError> {
     let mut reports = Vec::new();
     for source in sources {
-        reports.push(evaluate_split(source.clone(), preprocess, predictions, opts, out)?);
+        reports.push(evaluate_split(source.clone(), preprocess, predictions, opts, &out.join("panels"))?);
     }
     let rows: Vec<(String, Metrics)> = reports.iter().map(|r| (r.split.clone(), r.masked)).collect();
     println!("object pixels ({:?} protocol):\n{}", opts.protocol, format_table(&rows));

@@ -92,13 +92,29 @@ const MARGIN_L: i64 = 80;
 const MARGIN_T: i64 = 24;
 const MARGIN_B: i64 = 28;
 
-/// One plot of `values` against epochs 1..=n, with its title and y range written out.
-fn plot(c: &mut Canvas, x0: i64, title: &str, points: &[(usize, f64)], n_epochs: usize, colour: image::Rgb<u8>) {
-    let finite: Vec<f64> = points.iter().map(|p| p.1).filter(|v| v.is_finite()).collect();
+/// Colours of the validation splits in the curve, in config order (then repeated).
+const SPLIT_COLOURS: [[u8; 3]; 4] = [[200, 60, 20], [20, 150, 60], [140, 40, 170], [200, 150, 0]];
+
+/// One series of a plot: its name (empty for a lone series), points and colour.
+struct Series {
+    name: String,
+    points: Vec<(usize, f64)>,
+    colour: image::Rgb<u8>,
+}
+
+/// One plot of `series` against epochs 1..=n on a shared y range, with its title (followed by
+/// the series' names in their colours) and y range written out.
+fn plot(c: &mut Canvas, x0: i64, title: &str, series: &[Series], n_epochs: usize) {
+    let finite: Vec<f64> = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|v| v.is_finite()).collect();
     let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     let (lo, hi) = if lo.is_finite() { (lo, if hi > lo { hi } else { lo + 1e-9 }) } else { (0.0, 1.0) };
     let left = x0 + MARGIN_L;
     c.text(left, 6, title, BLACK);
+    let mut x = left + Canvas::text_width(title) + 8;
+    for s in series.iter().filter(|s| !s.name.is_empty()) {
+        c.text(x, 6, &s.name, s.colour);
+        x += Canvas::text_width(&s.name) + 8;
+    }
     c.fill(left, MARGIN_T, PLOT_W, PLOT_H, WHITE);
     for k in 0..=4 {
         let y = MARGIN_T + PLOT_H * k / 4;
@@ -113,30 +129,50 @@ fn plot(c: &mut Canvas, x0: i64, title: &str, points: &[(usize, f64)], n_epochs:
     c.text(left, MARGIN_T + PLOT_H + 8, "epoch 1", BLACK);
     let last = format!("{n_epochs}");
     c.text(left + PLOT_W - Canvas::text_width(&last), MARGIN_T + PLOT_H + 8, &last, BLACK);
-    let pts: Vec<(i64, i64)> = points.iter().filter(|p| p.1.is_finite()).map(|&(e, v)| (px(e), py(v))).collect();
-    for w in pts.windows(2) {
-        c.line(w[0], w[1], colour);
-    }
-    for &(x, y) in &pts {
-        c.fill(x - 2, y - 2, 5, 5, colour);
+    for s in series {
+        let pts: Vec<(i64, i64)> = s.points.iter().filter(|p| p.1.is_finite()).map(|&(e, v)| (px(e), py(v))).collect();
+        for w in pts.windows(2) {
+            c.line(w[0], w[1], s.colour);
+        }
+        for &(x, y) in &pts {
+            c.fill(x - 2, y - 2, 5, 5, s.colour);
+        }
     }
 }
 
-/// Writes `loss_curve.png`: the training loss and, when validated, the first validation
-/// split's object RMSE, per epoch.
+/// Writes `loss_curve.png`: the training loss and, when validated, every validation split's
+/// object RMSE, per epoch (splits named in the title in their colours).
 pub fn write_curve(path: &Path, history: &[EpochRecord], total_epochs: usize) -> Result<(), DataError> {
     let width = 2 * (MARGIN_L + PLOT_W + 16);
     let mut c = Canvas::new(width as u32, (MARGIN_T + PLOT_H + MARGIN_B) as u32, image::Rgb([245, 245, 245]));
-    let loss: Vec<(usize, f64)> = history.iter().map(|r| (r.epoch, r.loss)).collect();
+    let loss = Series {
+        name: String::new(),
+        points: history.iter().map(|r| (r.epoch, r.loss)).collect(),
+        colour: image::Rgb([20, 90, 200]),
+    };
     let n = total_epochs.max(history.last().map_or(1, |r| r.epoch));
-    plot(&mut c, 0, "training loss L", &loss, n, image::Rgb([20, 90, 200]));
-    let val: Vec<(usize, f64)> =
-        history.iter().filter_map(|r| r.val.first().map(|v| (r.epoch, v.masked.rmse))).collect();
-    let title = history
+    plot(&mut c, 0, "training loss L", &[loss], n);
+    let splits: Vec<String> = history
         .iter()
-        .find_map(|r| r.val.first())
-        .map_or("validation RMSE (m)".to_string(), |v| format!("val RMSE (m), {}", v.split));
-    plot(&mut c, MARGIN_L + PLOT_W + 16, &title, &val, n, image::Rgb([200, 60, 20]));
+        .find(|r| !r.val.is_empty())
+        .map_or(Vec::new(), |r| r.val.iter().map(|v| v.split.clone()).collect());
+    let val: Vec<Series> = splits
+        .iter()
+        .enumerate()
+        .map(|(k, split)| Series {
+            name: if splits.len() > 1 { split.clone() } else { String::new() },
+            points: history
+                .iter()
+                .filter_map(|r| r.val.iter().find(|v| &v.split == split).map(|v| (r.epoch, v.masked.rmse)))
+                .collect(),
+            colour: image::Rgb(SPLIT_COLOURS[k % SPLIT_COLOURS.len()]),
+        })
+        .collect();
+    let title = match &splits[..] {
+        [one] => format!("val RMSE (m), {one}"),
+        _ => "val RMSE (m):".to_string(),
+    };
+    plot(&mut c, MARGIN_L + PLOT_W + 16, &title, &val, n);
     write_atomic(path, |w| c.img.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))
 }
 
@@ -177,5 +213,24 @@ mod tests {
         write_curve(&png, &[record(1, true), record(2, false), record(3, true)], 5).unwrap();
         let img = image::open(&png).unwrap();
         assert_eq!(img.width() as i64, 2 * (MARGIN_L + PLOT_W + 16));
+    }
+
+    /// Two validation splits: both are drawn, each in its colour.
+    #[test]
+    fn the_curve_draws_every_validation_split() {
+        let dir = tempfile::tempdir().unwrap();
+        let two = |epoch| {
+            let mut r = record(epoch, true);
+            let mut other = r.val[0].clone();
+            other.split = "other".into();
+            other.masked.rmse *= 3.0;
+            r.val.push(other);
+            r
+        };
+        let png = dir.path().join("curve.png");
+        write_curve(&png, &[two(1), two(2), two(3)], 3).unwrap();
+        let img = image::open(&png).unwrap().to_rgb8();
+        let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
+        assert!(count(SPLIT_COLOURS[0]) > 20 && count(SPLIT_COLOURS[1]) > 20, "both splits drawn");
     }
 }

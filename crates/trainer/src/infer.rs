@@ -12,8 +12,11 @@
 //! | `<name>_panel.png` | RGB \| raw \| completed \| confidence, with colour bars |
 //!
 //! The network runs at the config's resolution (320×240 by default); its outputs are resized
-//! back to the frame (nearest neighbour, so no depth is invented between a foreground edge and
-//! the background behind it) and the point cloud uses the frame's intrinsics.
+//! back to the frame — the depth bilinearly on smooth surfaces and by the nearest value across
+//! depth edges ([`data::upsample`]: no blocks, and no depth invented between a foreground edge
+//! and the background behind it), the confidence bilinearly — and the point cloud uses the
+//! frame's intrinsics. `--keep-raw M` keeps the sensor's depth where it agrees with the
+//! completion to M metres ([`CompleteOptions`]). [`Completer`] does the same in memory.
 //!
 //! Nothing is overwritten unasked ([`plan_outputs`], before the first frame is read): an output
 //! that exists already needs `--overwrite`, an output that would replace an input (the raw
@@ -23,14 +26,15 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use burn::tensor::Device;
 use data::atomic::write_atomic;
 use data::decode::{
     file_error as file, read_exr_depth, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics,
 };
 use data::panel::{Tile, depth_range, ramp};
-use data::preprocess::resize_nearest;
+use data::upsample::{DEFAULT_EDGE_JUMP, resize_bilinear, resize_depth_edge_aware};
 use data::{DataError, PreprocessConfig, Sample};
-use geom::Intrinsics;
+use geom::{BackProjected, Intrinsics, Pose};
 
 use crate::error::TrainError;
 use crate::plot::{BLACK, Canvas, label};
@@ -267,6 +271,118 @@ pub fn read_frame(frame: &Frame, depth_scale: f32, intrinsics: &IntrinsicsArg) -
     Sample::from_rgb_raster(frame.name.clone(), rgb, depth.data, vec![0.0; n], vec![false; n], k)
 }
 
+/// How a completion is brought to the frame's resolution.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CompleteOptions {
+    /// Keep the sensor's depth wherever it is valid and within this many metres of the
+    /// completion (`--keep-raw M`): the sensor's detail where the network agrees it is right,
+    /// the completion where they disagree (glass, metal, holes). `None`: the completion
+    /// everywhere.
+    pub keep_raw: Option<f32>,
+    /// The edge test of the depth upsampling ([`data::upsample::resize_depth_edge_aware`]).
+    pub edge_jump: f32,
+}
+
+impl Default for CompleteOptions {
+    fn default() -> Self {
+        Self { keep_raw: None, edge_jump: DEFAULT_EDGE_JUMP }
+    }
+}
+
+/// A completed frame at the frame's resolution, in memory.
+#[derive(Clone, Debug)]
+pub struct Completion {
+    pub width: usize,
+    pub height: usize,
+    /// `[H, W]`, metres, 0 = none.
+    pub depth: Vec<f32>,
+    /// `[H, W]`, the final head's confidence, 0..1.
+    pub confidence: Vec<f32>,
+    /// The completed depth back-projected (camera frame, metres), with each point's pixel.
+    pub cloud: BackProjected,
+}
+
+/// A trained model ready to complete frames: loaded once, then [`Completer::complete`] per
+/// frame, with no file in between (what a ROS node or a Python binding wraps).
+///
+/// ```no_run
+/// use burn::tensor::Device;
+/// use geom::Intrinsics;
+/// use trainer::infer::Completer;
+///
+/// let (completer, _dir) = Completer::from_checkpoint("runs/quickstart".as_ref(), Device::flex())?;
+/// let (w, h) = (640, 480);
+/// let rgb = vec![0.5f32; w * h * 3]; // [H, W, 3], 0..1
+/// let depth = vec![1.0f32; w * h]; // [H, W], metres, 0 = none
+/// let k = Intrinsics::new(600.0, 600.0, 320.0, 240.0)?;
+/// let done = completer.complete(&rgb, &depth, w, h, k)?;
+/// println!("{} points, depth at the centre {} m", done.cloud.len(), done.depth[240 * w + 320]);
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
+pub struct Completer {
+    predictor: Predictor,
+    preprocess: PreprocessConfig,
+    pub options: CompleteOptions,
+}
+
+impl Completer {
+    pub fn new(predictor: Predictor, preprocess: PreprocessConfig) -> Self {
+        Self { predictor, preprocess, options: CompleteOptions::default() }
+    }
+
+    /// The model of a checkpoint (or of a run folder's best checkpoint) with its training's
+    /// preprocessing; also returns the checkpoint folder used.
+    pub fn from_checkpoint(path: &Path, device: Device) -> Result<(Self, PathBuf), TrainError> {
+        let (predictor, cfg, dir) = Predictor::from_checkpoint(path, device)?;
+        Ok((Self::new(predictor, cfg.data.preprocess), dir))
+    }
+
+    /// Completes one frame: `rgb` `[H, W, 3]` in 0..1, `depth` `[H, W]` in metres (0, NaN or
+    /// negative = none), `intrinsics` at this resolution.
+    pub fn complete(
+        &self,
+        rgb: &[f32],
+        depth: &[f32],
+        width: usize,
+        height: usize,
+        intrinsics: Intrinsics,
+    ) -> Result<Completion, TrainError> {
+        let n = width * height;
+        let frame = Sample {
+            id: "frame".into(),
+            width,
+            height,
+            rgb: rgb.to_vec(),
+            raw_depth: depth.to_vec(),
+            gt_depth: vec![0.0; n],
+            mask: vec![false; n],
+            intrinsics,
+            pose: Pose::identity(),
+        }
+        .validated()?;
+        self.complete_sample(&frame)
+    }
+
+    /// As [`Completer::complete`], on a frame read by [`read_frame`].
+    pub fn complete_sample(&self, frame: &Sample) -> Result<Completion, TrainError> {
+        let (w, h) = (frame.width, frame.height);
+        let input = self.preprocess.apply(frame.clone())?;
+        let pred = self.predictor.predict(std::slice::from_ref(&input))?.remove(0);
+        let size = (input.width, input.height);
+        let mut depth = resize_depth_edge_aware(&pred.depth, size, (w, h), self.options.edge_jump);
+        let confidence = resize_bilinear(&pred.confidence, size, (w, h));
+        if let Some(tol) = self.options.keep_raw {
+            for (z, &raw) in depth.iter_mut().zip(&frame.raw_depth) {
+                if raw > 0.0 && (*z - raw).abs() <= tol {
+                    *z = raw;
+                }
+            }
+        }
+        let cloud = geom::back_project_depth(&depth, w, h, &frame.intrinsics, None)?;
+        Ok(Completion { width: w, height: h, depth, confidence, cloud })
+    }
+}
+
 /// What was written for one frame.
 #[derive(Clone, Debug)]
 pub struct FrameOutput {
@@ -276,27 +392,18 @@ pub struct FrameOutput {
 }
 
 /// Completes one frame and writes its files to `paths` (from [`plan_outputs`]).
-pub fn complete_frame(
-    predictor: &Predictor,
-    preprocess: &PreprocessConfig,
-    frame: Sample,
-    paths: &OutputPaths,
-) -> Result<FrameOutput, TrainError> {
-    let (w, h) = (frame.width, frame.height);
-    let input = preprocess.apply(frame.clone())?;
-    let pred = predictor.predict(std::slice::from_ref(&input))?.remove(0);
-    let size = (input.width, input.height);
-    let depth = resize_nearest(&pred.depth, size, (w, h));
-    let conf = resize_nearest(&pred.confidence, size, (w, h));
-    write_depth_png(&paths.depth_png, &depth, w, h)?;
-    write_depth_exr(&paths.depth_exr, &depth, w, h)?;
-    write_depth_npy(&paths.depth_npy, &depth, w, h)?;
-    let conf8: Vec<u8> = conf.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+pub fn complete_frame(completer: &Completer, frame: &Sample, paths: &OutputPaths) -> Result<FrameOutput, TrainError> {
+    let done = completer.complete_sample(frame)?;
+    let (w, h) = (done.width, done.height);
+    write_depth_png(&paths.depth_png, &done.depth, w, h)?;
+    write_depth_exr(&paths.depth_exr, &done.depth, w, h)?;
+    write_depth_npy(&paths.depth_npy, &done.depth, w, h)?;
+    let conf8: Vec<u8> = done.confidence.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
     let img = image::GrayImage::from_raw(w as u32, h as u32, conf8).expect("w·h values");
     write_atomic(&paths.confidence, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))?;
-    let points = write_ply(&paths.ply, &depth, &frame)?;
-    write_panel(&paths.panel, &frame, &depth, &conf)?;
-    Ok(FrameOutput { paths: paths.clone(), points })
+    write_ply(&paths.ply, &done.cloud, frame)?;
+    write_panel(&paths.panel, frame, &done.depth, &done.confidence)?;
+    Ok(FrameOutput { paths: paths.clone(), points: done.cloud.len() })
 }
 
 /// 16-bit PNG in millimetres; depth beyond 65.535 m is clamped, missing depth is 0.
@@ -334,10 +441,9 @@ pub fn write_depth_exr(path: &Path, depth: &[f32], w: usize, h: usize) -> Result
     })
 }
 
-/// Binary little-endian PLY of the valid completed pixels: `x y z` (float, metres, camera
-/// frame) and `red green blue` (uchar). Returns the number of points.
-pub fn write_ply(path: &Path, depth: &[f32], frame: &Sample) -> Result<usize, TrainError> {
-    let cloud = geom::back_project_depth(depth, frame.width, frame.height, &frame.intrinsics, None)?;
+/// Binary little-endian PLY of a back-projected depth map: `x y z` (float, metres, camera
+/// frame) and `red green blue` (uchar, from `frame`'s RGB at each point's pixel).
+pub fn write_ply(path: &Path, cloud: &BackProjected, frame: &Sample) -> Result<(), DataError> {
     write_atomic(path, |w| {
         write!(
             w,
@@ -355,8 +461,7 @@ pub fn write_ply(path: &Path, depth: &[f32], frame: &Sample) -> Result<usize, Tr
             w.write_all(&rgb)?;
         }
         Ok(())
-    })?;
-    Ok(cloud.len())
+    })
 }
 
 const BAR_H: i64 = 14;
@@ -528,14 +633,16 @@ mod tests {
         assert_eq!(list.skipped.len(), 3, "{:?}", list.skipped);
     }
 
+    /// The PLY as open3d and PCL read it: parsed back by its own header (binary little-endian,
+    /// float x y z, uchar red green blue), every point equals the back-projection and its colour.
     #[test]
-    fn ply_header_counts_the_valid_pixels() {
+    fn the_ply_parses_back_by_its_header() {
         let dir = tempfile::tempdir().unwrap();
         let (w, h) = (4, 2);
         let mut depth = vec![1.0f32; w * h];
         depth[3] = 0.0;
         depth[5] = f32::NAN;
-        let rgb = vec![0.5f32; w * h * 3];
+        let rgb: Vec<f32> = (0..w * h * 3).map(|i| i as f32 / 23.0).collect();
         let k = Intrinsics { fx: 2.0, fy: 2.0, cx: 1.5, cy: 0.5 };
         let s = Sample::from_rgb_raster(
             "f".into(),
@@ -546,13 +653,38 @@ mod tests {
             k,
         )
         .unwrap();
+        let cloud = geom::back_project_depth(&depth, w, h, &k, None).unwrap();
+        assert_eq!(cloud.len(), 6);
         let p = dir.path().join("c.ply");
-        assert_eq!(write_ply(&p, &depth, &s).unwrap(), 6);
+        write_ply(&p, &cloud, &s).unwrap();
         let bytes = std::fs::read(&p).unwrap();
         let end = bytes.windows(11).position(|x| x == b"end_header\n").unwrap() + 11;
-        assert!(String::from_utf8_lossy(&bytes[..end]).contains("element vertex 6\n"));
-        assert_eq!(bytes.len() - end, 6 * (3 * 4 + 3));
-        let x0 = f32::from_le_bytes(bytes[end..end + 4].try_into().unwrap());
-        assert_eq!(x0, (0.0 - 1.5) / 2.0);
+        let header = String::from_utf8(bytes[..end].to_vec()).unwrap();
+        let mut lines = header.lines();
+        assert_eq!(lines.next(), Some("ply"));
+        assert_eq!(lines.next(), Some("format binary_little_endian 1.0"));
+        let (mut count, mut props) = (0usize, Vec::new());
+        for l in lines {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            match f[..] {
+                ["element", "vertex", n] => count = n.parse().unwrap(),
+                ["property", ty, name] => props.push((ty, name)),
+                _ => {}
+            }
+        }
+        assert_eq!(count, 6);
+        let want =
+            [("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"), ("uchar", "blue")];
+        assert_eq!(props, want);
+        let body = &bytes[end..];
+        assert_eq!(body.len(), count * (3 * 4 + 3));
+        for (i, rec) in body.chunks(15).enumerate() {
+            let xyz: [f32; 3] = std::array::from_fn(|c| f32::from_le_bytes(rec[4 * c..4 * c + 4].try_into().unwrap()));
+            assert_eq!(xyz, cloud.points[i]);
+            let px = cloud.pixels[i] as usize;
+            let colour: [u8; 3] = std::array::from_fn(|c| (s.rgb[px * 3 + c] * 255.0).round() as u8);
+            assert_eq!(&rec[12..], &colour);
+        }
+        assert_eq!(cloud.points[0][0], (0.0 - 1.5) / 2.0, "x = (u − cx)·z / fx");
     }
 }

@@ -6,6 +6,9 @@
 //! ```text
 //! RUN/config.toml       the resolved config (every default written out)
 //! RUN/metrics.csv       one row per epoch
+//! RUN/steps.csv         one row per optimiser step (crate::run_record)
+//! RUN/run.json          one entry per invocation: version, commit, command, devices, times, end
+//! RUN/val_panels/epoch-NNNN/<split>/NNNN.png   the first `train.val_panels` images
 //! RUN/loss_curve.png    training loss and validation RMSE per epoch
 //! RUN/checkpoints/      see crate::checkpoint
 //! ```
@@ -22,7 +25,6 @@ use burn::tensor::Device;
 use data::atomic::write_bytes_atomic;
 use data::seed::mix;
 use data::{DepthBatcher, DepthDataset, SampleSource, open_all};
-use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::checkpoint::{self, BestChoice, Checkpoints, RunningLoss, Snapshot, TrainState, choose_best};
 use crate::config::RunConfig;
@@ -32,7 +34,9 @@ use crate::eval::{EvalOptions, PredictionSource, evaluate_split};
 use crate::history::{EpochRecord, ValRecord, write_csv, write_curve};
 use crate::loader::{EpochBatches, LoaderOptions, batches_per_epoch};
 use crate::predict::Predictor;
+use crate::progress::{ProgressMode, StepReport, TrainProgress};
 use crate::run_lock::RunLock;
+use crate::run_record::{RunRecord, StepLog, StepRow};
 use crate::schedule::MultiStepLr;
 use crate::step::{StepContext, gradients, gradients_are_finite};
 
@@ -44,8 +48,10 @@ pub struct TrainOptions {
     pub devices: Vec<DeviceSpec>,
     /// Continue from the run's last checkpoint.
     pub resume: bool,
-    /// Progress bars on stderr (hidden anyway when stderr is not a terminal).
-    pub progress: bool,
+    /// Bars, log lines or only the epoch lines ([`ProgressMode::detect`]).
+    pub progress: ProgressMode,
+    /// In [`ProgressMode::Lines`], a step line every this many steps (0: none).
+    pub log_every: u64,
     /// Set by the Ctrl-C handler: the loop saves a checkpoint after the current step and stops.
     pub interrupt: Arc<AtomicBool>,
     /// `--resume` even when the training data's listing differs from the checkpoint's
@@ -61,7 +67,8 @@ impl TrainOptions {
             out,
             devices,
             resume: false,
-            progress: true,
+            progress: ProgressMode::detect(false),
+            log_every: 100,
             interrupt: Arc::new(AtomicBool::new(false)),
             allow_changed_data: false,
             stop_after_steps: None,
@@ -116,16 +123,26 @@ fn interrupted(cks: &Checkpoints, snap: &Snapshot) -> Result<TrainError, TrainEr
     Ok(TrainError::Interrupted(dir))
 }
 
-fn bar_style(template: &str) -> ProgressStyle {
-    ProgressStyle::with_template(template).expect("static template").progress_chars("=> ")
-}
-
 /// Trains `cfg` into `opts.out`.
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
     cfg.validate().map_err(TrainError::Config)?;
-    let tc = &cfg.train;
     // Held until training returns: a second trainer on this folder stops here.
     let _lock = RunLock::acquire(&opts.out)?;
+    let mut record = None;
+    let result = train_locked(cfg, opts, &mut record);
+    if let Some(r) = record {
+        r.finish(&result)?;
+    }
+    result
+}
+
+/// [`train`] once the run folder is locked; starts `run.json`'s entry in `record`.
+fn train_locked(
+    cfg: &RunConfig,
+    opts: &TrainOptions,
+    record: &mut Option<RunRecord>,
+) -> Result<TrainSummary, TrainError> {
+    let tc = &cfg.train;
     let cks = Checkpoints::new(&opts.out);
     let resume_from = if opts.resume {
         Some(cks.last()?.ok_or_else(|| {
@@ -191,31 +208,19 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         checkpoint::load_scheduler(dir, &mut scheduler)?;
     }
     state.data_fingerprint = Some(fingerprint);
+    let descriptions = opts.devices.iter().map(DeviceSpec::describe).collect();
+    *record = Some(RunRecord::start(&opts.out, &config_toml, descriptions, state.step)?);
+    let mut step_log = StepLog::open(&opts.out, state.step)?;
     let last_name = |dir: &Option<PathBuf>| {
         dir.as_ref().map_or("none (no epoch finished)".to_string(), |d| d.display().to_string())
     };
     let mut last_saved = resume_from.clone();
     let mut best_saved = cks.best()?;
 
-    let multi = MultiProgress::with_draw_target(if opts.progress {
-        ProgressDrawTarget::stderr()
-    } else {
-        ProgressDrawTarget::hidden()
-    });
-    let epoch_bar = multi.add(ProgressBar::new(tc.epochs as u64));
-    epoch_bar.set_style(bar_style("epoch {pos}/{len} [{bar:24}] {elapsed_precise} (eta {eta}) {msg}"));
-    epoch_bar.set_position(state.epoch as u64);
-    let batch_bar = multi.add(ProgressBar::new(steps_per_epoch as u64));
-    batch_bar.set_style(bar_style("batch {pos}/{len} [{bar:24}] {msg}"));
-    let report = |line: String| {
-        if opts.progress {
-            let _ = multi.println(&line);
-        } else {
-            println!("{line}");
-        }
-    };
+    let mut progress = TrainProgress::new(opts.progress, tc.epochs, steps_per_epoch, opts.log_every);
+    train_set.skip_log().set_sink(progress.sink());
     if resume_from.is_some() {
-        report(format!(
+        progress.line(&format!(
             "resuming {} at epoch {}, batch {} (step {})",
             opts.out.display(),
             state.epoch + 1,
@@ -241,8 +246,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
     while state.epoch < tc.epochs {
         let epoch = state.epoch;
         let epoch_batcher = batcher.for_epoch(epoch); // fresh points every epoch
-        batch_bar.set_position(state.batch as u64);
-        batch_bar.reset_eta();
+        progress.start_epoch(epoch, state.batch);
         let mut last_lr = scheduler.current();
         let mut tick = Instant::now();
         for (b, samples) in EpochBatches::start(train_set.clone(), epoch, state.batch, loader) {
@@ -289,13 +293,24 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
             state.batch = b + 1;
             state.step += 1;
             steps_this_run += 1;
-            batch_bar.set_position(state.batch as u64);
-            batch_bar.set_message(format!(
-                "loss {:.4}  lr {:.1e}  {:.2} samples/s",
-                losses.total,
-                last_lr,
-                count as f64 / seconds.max(1e-9)
-            ));
+            step_log.append(&StepRow {
+                step: state.step,
+                epoch: epoch + 1,
+                batch: state.batch,
+                loss: losses.total,
+                image_loss: losses.image,
+                point_loss: losses.point,
+                lr: last_lr,
+                samples_per_second: count as f64 / seconds.max(1e-9),
+            })?;
+            progress.step(&StepReport {
+                epoch: epoch + 1,
+                batch: state.batch,
+                step: state.step,
+                loss: losses.total,
+                lr: last_lr,
+                samples_per_second: count as f64 / seconds.max(1e-9),
+            });
             let stop = opts.interrupt.load(Ordering::SeqCst) || opts.stop_after_steps == Some(steps_this_run);
             let periodic = tc.checkpoint_every_steps > 0
                 && state.step.is_multiple_of(tc.checkpoint_every_steps)
@@ -306,7 +321,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
             }
             if stop {
                 let snap = snapshot!();
-                multi.clear().ok();
+                progress.clear();
                 return Err(interrupted(&cks, &snap)?);
             }
         }
@@ -315,31 +330,35 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         let validate = (epoch + 1).is_multiple_of(tc.val_every) || epoch + 1 == tc.epochs;
         let mut val = Vec::new();
         if validate && !val_sources.is_empty() {
-            batch_bar.set_message("validating");
             let predictor = Predictor::new(model.valid(), plain[0].clone(), tc.num_points, tc.seed);
             let source = PredictionSource::Model(Box::new(predictor));
             let eval = EvalOptions {
                 protocol: tc.protocol,
-                panels: 0,
+                panels: tc.val_panels,
                 progress: false,
                 batch_size: tc.batch_size,
                 max_images: tc.val_max_images,
                 stop: Some(opts.interrupt.clone()),
+                save_predictions: None,
             };
+            let started = Instant::now();
             for vs in &val_sources {
-                let r = match evaluate_split(vs.clone(), &cfg.data.preprocess, &source, &eval, &opts.out) {
+                progress.validating(epoch + 1, &vs.name());
+                let panels = opts.out.join("val_panels").join(format!("epoch-{:04}", epoch + 1));
+                let r = match evaluate_split(vs.clone(), &cfg.data.preprocess, &source, &eval, &panels) {
                     Ok(r) => r,
                     // Stopped during validation: the epoch's steps are all done and saved as a
                     // step checkpoint; `--resume` validates the epoch again from there.
                     Err(TrainError::Stopped) => {
                         let snap = snapshot!();
-                        multi.clear().ok();
+                        progress.clear();
                         return Err(interrupted(&cks, &snap)?);
                     }
                     Err(e) => return Err(e),
                 };
                 val.push(ValRecord { split: r.split, masked: r.masked, masked_images: r.masked_images, all: r.all });
             }
+            progress.validated_for(started.elapsed());
         }
         let r = std::mem::take(&mut state.running);
         let mean = |x: f64| if r.samples > 0 { x / r.samples as f64 } else { 0.0 };
@@ -355,7 +374,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
         };
         let (choice, warning) = choose_best(epoch + 1, val.first(), state.best.as_ref());
         if let Some(w) = warning {
-            report(format!("warning: {w}"));
+            progress.line(&format!("warning: {w}"));
         }
         let is_best = matches!(choice, BestChoice::New(_));
         if let BestChoice::New(b) = choice {
@@ -379,7 +398,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
                 v.split, v.masked.rmse, v.masked.mae, v.masked.delta_105
             )
         });
-        report(format!(
+        progress.line(&format!(
             "epoch {}/{}  loss {:.5}  lr {:.1e}  {:.2} samples/s{val_text}{}",
             epoch + 1,
             tc.epochs,
@@ -388,11 +407,11 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, Train
             record.samples as f64 / record.seconds.max(1e-9),
             if is_best { "  (best)" } else { "" }
         ));
-        epoch_bar.set_position(state.epoch as u64);
+        progress.end_epoch(state.epoch);
     }
-    multi.clear().ok();
+    progress.clear();
     if let Some(s) = train_set.skip_log().summary() {
-        report(format!("warning: {s}"));
+        progress.line(&format!("warning: {s}"));
     }
     let last = last_saved.ok_or_else(|| config_error("no epoch was trained"))?;
     Ok(TrainSummary { last, best: best_saved, history: state.history })

@@ -2,72 +2,14 @@
 //! `gaa-train` then `gaa-eval` then `gaa-infer`; an interrupted run resumed to the same
 //! result as an uninterrupted one; bad configs rejected with the key named.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Command;
 
 use data::synthetic::{SceneConfig, generate};
 
 mod common;
+use common::cli::{EVAL, INFER, TRAIN, ok, run, s, tiny_config, write};
 use common::params;
-
-const TRAIN: &str = env!("CARGO_BIN_EXE_gaa-train");
-const EVAL: &str = env!("CARGO_BIN_EXE_gaa-eval");
-const INFER: &str = env!("CARGO_BIN_EXE_gaa-infer");
-
-/// The quickstart recipe shrunk to seconds: 64×48 scenes, a narrow MSG-CHN, 8 training scenes.
-fn tiny_config(epochs: usize) -> String {
-    format!(
-        r#"
-[data]
-preprocess = {{ width = 64, height = 48 }}
-num_workers = 2
-
-[[data.train]]
-kind = "synthetic"
-scenes = 8
-seed = 1
-scene = {{ width = 64, height = 48 }}
-
-[[data.test]]
-kind = "synthetic"
-scenes = 4
-seed = 2
-scene = {{ width = 64, height = 48 }}
-
-[model]
-image = {{ encoder = "msgchn", width = 8 }}
-
-[train]
-epochs = {epochs}
-batch_size = 4
-lr = 2e-3
-lr_milestones = [2]
-num_points = 128
-"#
-    )
-}
-
-fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
-    let p = dir.join(name);
-    std::fs::write(&p, text).unwrap();
-    p
-}
-
-fn run(bin: &str, args: &[&str]) -> Output {
-    let out = Command::new(bin).args(args).output().unwrap();
-    eprintln!("{bin} {args:?}\n{}", String::from_utf8_lossy(&out.stderr));
-    out
-}
-
-fn ok(bin: &str, args: &[&str]) -> Output {
-    let out = run(bin, args);
-    assert!(out.status.success(), "{bin} {args:?} failed");
-    out
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 #[test]
 fn train_eval_infer_through_the_binaries() {
@@ -100,11 +42,38 @@ fn train_eval_infer_through_the_binaries() {
 
     // gaa-eval: the trained model against the raw-depth baseline, same code, same images.
     let ev = dir.path().join("eval");
-    let out = ok(EVAL, &["--checkpoint", s(&run_dir), "--device", "flex", "--panels", "2", "--out", s(&ev)]);
+    let preds = dir.path().join("preds");
+    let out = ok(
+        EVAL,
+        &[
+            "--checkpoint",
+            s(&run_dir),
+            "--device",
+            "flex",
+            "--panels",
+            "2",
+            "--out",
+            s(&ev),
+            "--save-predictions",
+            s(&preds),
+        ],
+    );
     assert!(String::from_utf8_lossy(&out.stdout).contains("RMSE"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("device: flex (CPU, pure Rust)"));
     for f in ["metrics.json", "per_image.csv", "panels/synthetic_s2/0000.png"] {
         assert!(ev.join(f).is_file(), "{f} missing");
     }
+    // The saved predictions, scored as any method's, give the model's own table.
+    for f in ["synthetic/s2/000000.png", "synthetic/s2/000000.npy", "synthetic/s2/000003.npy"] {
+        assert!(preds.join(f).is_file(), "{f} missing");
+    }
+    let rescored = dir.path().join("rescored");
+    ok(EVAL, &["--config", s(&cfg), "--predictions", s(&preds), "--panels", "0", "--quiet", "--out", s(&rescored)]);
+    let table = |d: &Path| {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("metrics.json")).unwrap()).unwrap();
+        (v[0]["masked"].clone(), v[0]["all"].clone())
+    };
+    assert_eq!(table(&ev), table(&rescored), "the saved predictions score differently");
     // An earlier report is replaced only with --overwrite (and its old panels go with it).
     let raw_args = ["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&ev)];
     let again = run(EVAL, &raw_args);
@@ -402,4 +371,83 @@ fn a_run_trained_on_wgpu_scores_the_same_on_flex() {
             assert!((a - b).abs() <= tol, "{part}.{key}: flex {a}, wgpu-cpu {b}");
         }
     }
+}
+
+/// With stderr going to a file (nohup, Slurm, `2>log`), `gaa-train` writes plain lines: one
+/// every `--log-every` steps with loss, lr, samples/s and ETA, one per validation and per epoch,
+/// and the resume line. `--set` overrides a config value (checked like the file, recorded in the
+/// run's config); `run.json` has an entry per invocation and `steps.csv` a row per step.
+#[test]
+fn logs_overrides_and_the_run_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let two = write(dir.path(), "two.toml", &tiny_config(2));
+    let out = dir.path().join("run");
+    let log_path = dir.path().join("train.log");
+    let train_logged = |args: &[&str]| {
+        let log = std::fs::File::create(&log_path).unwrap();
+        let status = Command::new(TRAIN).args(args).stderr(log).stdout(std::process::Stdio::null()).status().unwrap();
+        let text = std::fs::read_to_string(&log_path).unwrap();
+        (status, text)
+    };
+    let (status, log) = train_logged(&["--config", s(&two), "--set", "train.lr=-1", "--out", s(&out)]);
+    assert!(!status.success() && log.contains("train.lr"), "{log}");
+    let (status, log) = train_logged(&[
+        "--config",
+        s(&two),
+        "--device",
+        "flex",
+        "--out",
+        s(&out),
+        "--log-every",
+        "1",
+        "--set",
+        "train.epochs=1",
+    ]);
+    assert!(status.success(), "{log}");
+    for want in [
+        "device: flex (CPU, pure Rust)",
+        "epoch 1/1  batch 1/2  step 1  loss ",
+        "epoch 1/1  batch 2/2  step 2  loss ",
+        " samples/s  eta 0:",
+        "epoch 1/1: validating on synthetic/s2",
+        "epoch 1/1  loss ",
+        "last checkpoint: ",
+    ] {
+        assert!(log.contains(want), "`{want}` missing from the log:\n{log}");
+    }
+    let saved = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(saved.contains("epochs = 1\n"), "the override is recorded: {saved}");
+
+    // Resumed with the saved config and an override of what a resume may change.
+    let (status, log) = train_logged(&[
+        "--resume",
+        "--set",
+        "train.epochs=2",
+        "--device",
+        "flex",
+        "--out",
+        s(&out),
+        "--log-every",
+        "2",
+    ]);
+    assert!(status.success(), "{log}");
+    assert!(log.contains(&format!("resuming {} at epoch 2, batch 0 (step 2)", out.display())), "{log}");
+    assert!(log.contains("epoch 2/2  batch 2/2  step 4  loss ") && !log.contains("step 3  loss"), "{log}");
+    assert!(log.contains("epoch 2/2  loss "), "{log}");
+
+    let steps = std::fs::read_to_string(out.join("steps.csv")).unwrap();
+    let col: Vec<&str> = steps.lines().map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(col, ["step", "1", "2", "3", "4"], "{steps}");
+    let run: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("run.json")).unwrap()).unwrap();
+    let inv = run["invocations"].as_array().unwrap();
+    assert_eq!(inv.len(), 2, "{run}");
+    assert_eq!((inv[0]["state"].as_str(), inv[1]["state"].as_str()), (Some("finished"), Some("finished")));
+    assert_eq!((inv[0]["from_step"].as_u64(), inv[1]["from_step"].as_u64()), (Some(0), Some(2)));
+    assert_eq!(inv[0]["version"], env!("CARGO_PKG_VERSION"));
+    assert!(inv[1]["command"].as_array().unwrap().iter().any(|a| a == "--resume"));
+    for epoch in [1, 2] {
+        let first = out.join(format!("val_panels/epoch-{epoch:04}/synthetic_s2/0000.png"));
+        assert!(first.is_file(), "{} missing", first.display());
+    }
+    assert_eq!(inv[1]["devices"][0], "flex (CPU, pure Rust)");
 }

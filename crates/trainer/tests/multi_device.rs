@@ -99,7 +99,7 @@ num_points = 128
     let cfg = trainer::config::RunConfig::parse(text).unwrap();
     let devices = vec![DeviceSpec::Flex, DeviceSpec::NdArray];
     let mut opts = trainer::train::TrainOptions::new(dir.path().join("run"), devices);
-    opts.progress = false;
+    opts.progress = trainer::progress::ProgressMode::Quiet;
     let summary = trainer::train::train(&cfg, &opts).unwrap();
     assert_eq!(summary.history.len(), 1);
     assert!(summary.history[0].loss.is_finite());

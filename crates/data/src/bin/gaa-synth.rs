@@ -19,8 +19,10 @@ struct Args {
     /// Seed: the same seed gives the same files, byte for byte.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Image width in pixels.
     #[arg(long, default_value_t = 640)]
     width: usize,
+    /// Image height in pixels.
     #[arg(long, default_value_t = 480)]
     height: usize,
     /// Horizontal field of view in degrees.
@@ -29,15 +31,20 @@ struct Args {
     /// Also write preview/scene{N}.png panels (RGB | raw | GT | mask).
     #[arg(long)]
     preview: bool,
+    /// No progress bar and no final line (errors are still printed).
+    #[arg(long)]
+    quiet: bool,
 }
 
 fn main() -> ExitCode {
     let a = Args::parse();
     let cfg = SceneConfig { width: a.width, height: a.height, fov_x_deg: a.fov, ..Default::default() };
-    let opts = WriteOptions { scenes: a.scenes, seed: a.seed, preview: a.preview, progress: true };
+    let opts = WriteOptions { scenes: a.scenes, seed: a.seed, preview: a.preview, progress: !a.quiet };
     match write_transcg(&a.out, &cfg, &opts) {
         Ok(()) => {
-            eprintln!("wrote {} scenes to {}", a.scenes, a.out.display());
+            if !a.quiet {
+                eprintln!("wrote {} scenes to {}", a.scenes, a.out.display());
+            }
             ExitCode::SUCCESS
         }
         Err(e) => {

@@ -85,7 +85,9 @@ impl ClearGraspSynthetic {
         Ok(Self { split, items })
     }
 
-    fn intrinsics(json_path: &Path, size: (usize, usize)) -> Result<Intrinsics, DataError> {
+    /// The intrinsics of an image of `size` from its `*-masks.json` (the camera's field of view
+    /// and the rendered size); public for tests and tools that read single files.
+    pub fn read_intrinsics(json_path: &Path, size: (usize, usize)) -> Result<Intrinsics, DataError> {
         let meta: MasksJson = read_json(json_path)?;
         let (fx, fy) =
             meta.camera.and_then(|c| c.field_of_view).map(|f| (f.x_axis_rads, f.y_axis_rads)).unwrap_or(FALLBACK_FOV);
@@ -125,7 +127,7 @@ impl SampleSource for ClearGraspSynthetic {
         let mask = read_sized(&mask_path, "segmentation mask", size, read_mask)?;
         let json_path = object.join("json-files").join(format!("{stem}-masks.json"));
         require(&json_path, "camera json")?;
-        let intrinsics = Self::intrinsics(&json_path, size)?;
+        let intrinsics = Self::read_intrinsics(&json_path, size)?;
         let raw_depth = mask_out(&gt_depth, &mask);
         Sample::from_rgb_raster(self.id(index), rgb, raw_depth, gt_depth, mask, intrinsics)
     }

@@ -14,13 +14,16 @@ use std::path::{Path, PathBuf};
 use geom::{Intrinsics, Pose};
 
 use super::transcg::TrainTest;
-use crate::decode::file_error;
+use crate::decode::{check_pixels, file_error};
 use crate::error::DataError;
 use crate::sample::Sample;
 use crate::source::{SampleSource, mask_out, no_samples, sorted_entries, sorted_subdirs};
 
 /// 1-based semantic class of transparent objects.
 const TRANSPARENT_CLASS: usize = 2;
+/// The most semantic classes a file may declare (OOD has a handful): more is a corrupt header,
+/// refused before `semantic_seg` (C×H×W bytes) is allocated.
+const MAX_CLASSES: usize = 256;
 
 pub struct Ood {
     split: TrainTest,
@@ -67,6 +70,8 @@ pub fn read_ood_file(path: &Path, id: String) -> Result<Sample, DataError> {
     let [h, w, 3] = shape[..] else {
         return Err(file_error(path, format!("`rgb_glass` has shape {shape:?}, expected H×W×3")));
     };
+    // The header's sizes are checked before any dataset is read into memory.
+    check_pixels(path, w as u64, h as u64)?;
     let rgb: Vec<u8> = rgb_ds.read_raw().map_err(|e| h5_error(path, "rgb_glass", e))?;
     let depth_ds = file.dataset("depth").map_err(|e| h5_error(path, "depth", e))?;
     if depth_ds.size() != w * h {
@@ -76,8 +81,13 @@ pub fn read_ood_file(path: &Path, id: String) -> Result<Sample, DataError> {
     let seg_ds = file.dataset("semantic_seg").map_err(|e| h5_error(path, "semantic_seg", e))?;
     let seg_shape = seg_ds.shape();
     let classes = match seg_shape[..] {
-        [c, sh, sw] if sh == h && sw == w => c,
-        _ => return Err(file_error(path, format!("`semantic_seg` has shape {seg_shape:?}, expected C×{h}×{w}"))),
+        [c, sh, sw] if sh == h && sw == w && c <= MAX_CLASSES => c,
+        _ => {
+            return Err(file_error(
+                path,
+                format!("`semantic_seg` has shape {seg_shape:?}, expected C×{h}×{w} with C ≤ {MAX_CLASSES}"),
+            ));
+        }
     };
     let seg: Vec<u8> = seg_ds.read_raw().map_err(|e| h5_error(path, "semantic_seg", e))?;
     let mask: Vec<bool> = if classes >= TRANSPARENT_CLASS {

@@ -2,6 +2,7 @@
 //! error names the file (and field); nothing panics on corrupt, truncated or mislabelled files.
 
 mod depth_exr;
+mod depth_npy;
 mod depth_png;
 mod intrinsics_npy;
 mod intrinsics_yaml;
@@ -10,6 +11,7 @@ mod raster;
 mod rgb;
 
 pub use depth_exr::read_exr_depth;
+pub use depth_npy::read_npy_depth;
 pub use depth_png::read_png_depth;
 pub use intrinsics_npy::read_npy_intrinsics;
 pub use intrinsics_yaml::{CameraYaml, read_yaml_intrinsics};

@@ -29,7 +29,7 @@ struct Args {
     /// `ablation.png`).
     #[arg(long, default_value = "docs/results/ablation.md")]
     report: PathBuf,
-    /// Device of every run.
+    /// Device of every run: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto.
     #[arg(long, default_value = "flex")]
     device: String,
     /// Only these rows (by folder name: baseline, plus_3d, gcmf_q, gcmf_qh, ours, agg_none,

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, ValueEnum};
+use clap::{ArgGroup, Parser, ValueEnum};
 use trainer::config::RunConfig;
 use trainer::eval::{EvalOptions, PredictionSource, evaluate, open_tests, prepare_report_folder};
 use trainer::metrics::Protocol;
@@ -18,39 +18,41 @@ enum Baseline {
     Raw,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum ProtocolArg {
-    Transcg,
-    Cleargrasp,
-    Std,
-}
-
 #[derive(Parser)]
-#[command(version, about = "Evaluate depth completion (RMSE, REL, MAE, δ1.05/1.10/1.25) on the config's test datasets")]
+#[command(
+    version,
+    about = "Evaluate depth completion (RMSE, REL, MAE, δ1.05/1.10/1.25) on the config's test datasets",
+    group(ArgGroup::new("what").required(true).args(["checkpoint", "predictions", "baseline"]))
+)]
 struct Args {
     /// A trained model: a run folder (its best checkpoint) or a checkpoint folder.
-    #[arg(long, conflicts_with_all = ["predictions", "baseline"])]
+    #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// Folder of predictions named after the sample ids: `<id>.png` (16-bit mm) or `<id>.exr` (m).
-    #[arg(long, conflicts_with = "baseline")]
+    /// Folder of predictions named after the sample ids: `<id>.npy` (float, m), `<id>.exr` (m)
+    /// or `<id>.png` (16-bit, see --depth-scale), the first found.
+    #[arg(long)]
     predictions: Option<PathBuf>,
     /// Score a built-in baseline.
     #[arg(long, value_enum)]
     baseline: Option<Baseline>,
+    /// Metres per unit of a 16-bit PNG prediction (0.001 = millimetres).
+    #[arg(long, default_value_t = 0.001, requires = "predictions")]
+    depth_scale: f32,
     /// Config (TOML) whose `[[data.test]]` entries are evaluated; with --checkpoint, defaults to
     /// the checkpoint's own config.
-    #[arg(long, visible_alias = "dataset")]
+    #[arg(long)]
     config: Option<PathBuf>,
     /// Evaluate only the test splits whose name contains this text.
     #[arg(long)]
     split: Option<String>,
-    /// Metric protocol (resolution and empty-mask rule of the reference code).
-    #[arg(long, value_enum, default_value = "transcg")]
-    protocol: ProtocolArg,
+    /// Metric protocol (resolution and empty-mask rule of the reference code); default: the
+    /// config's `train.protocol`.
+    #[arg(long, value_enum)]
+    protocol: Option<Protocol>,
     /// Picture panels (RGB | raw | GT | prediction | error) for the first N images of each split.
     #[arg(long, default_value_t = 8)]
     panels: usize,
-    /// Device for --checkpoint.
+    /// Device for --checkpoint: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto.
     #[arg(long, default_value = "auto")]
     device: String,
     /// Images per model batch (--checkpoint).
@@ -59,35 +61,59 @@ struct Args {
     /// At most this many images per split (0 = all).
     #[arg(long, default_value_t = 0)]
     max_images: usize,
+    /// With --checkpoint: write every prediction to this folder as `<id>.png` (16-bit, mm) and
+    /// `<id>.npy` (float32, m), at the evaluated resolution, for other tools to score (and
+    /// `gaa-eval --predictions` to read back). An existing non-empty folder needs --overwrite.
+    #[arg(long, requires = "checkpoint", value_name = "DIR")]
+    save_predictions: Option<PathBuf>,
     /// Output folder for metrics.json, per_image.csv and panels/. An earlier report there is
     /// an error unless --overwrite.
     #[arg(long)]
     out: PathBuf,
-    /// Replace an earlier report in --out (its old panels/ are removed).
+    /// Replace an earlier report in --out (its old panels/ are removed) and earlier predictions
+    /// in --save-predictions.
     #[arg(long)]
     overwrite: bool,
+    /// No progress bar and no device line (the table and errors are still printed).
+    #[arg(long)]
+    quiet: bool,
 }
 
 fn run(a: Args) -> Result<(), TrainError> {
     prepare_report_folder(&a.out, a.overwrite)?;
+    if let Some(dir) = &a.save_predictions {
+        let used = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
+        if used && !a.overwrite {
+            return Err(TrainError::Config(format!(
+                "--save-predictions {} is not empty: pass --overwrite to write over it, or choose another folder",
+                dir.display()
+            )));
+        }
+    }
+    if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
+        return Err(TrainError::Config("--depth-scale must be a positive number".into()));
+    }
     let given = a.config.as_ref().map(|p| RunConfig::load(p)).transpose().map_err(TrainError::Config)?;
-    let (predictions, cfg) = match (&a.checkpoint, &a.predictions, a.baseline) {
-        (Some(ck), _, _) => {
-            let device = a.device.parse::<DeviceSpec>()?.device()?;
+    let need_config = |c: Option<RunConfig>| {
+        c.ok_or_else(|| TrainError::Config("--config is needed to know what to evaluate".into()))
+    };
+    let (predictions, cfg) = match (&a.checkpoint, &a.predictions) {
+        (Some(ck), _) => {
+            let device = DeviceSpec::open(&a.device, a.quiet)?;
             let (p, own, dir) = Predictor::from_checkpoint(ck, device)?;
-            eprintln!("model: {}", dir.display());
+            if !a.quiet {
+                eprintln!("model: {}", dir.display());
+            }
             let mut cfg = given.unwrap_or(own.clone());
             // The model's input size is fixed by its training.
             cfg.data.preprocess = own.data.preprocess;
             (PredictionSource::Model(Box::new(p)), cfg)
         }
-        (None, Some(dir), _) => (PredictionSource::Folder(dir.clone()), need_config(given)?),
-        (None, None, Some(Baseline::Raw)) => (PredictionSource::Raw, need_config(given)?),
-        (None, None, None) => {
-            return Err(TrainError::Config(
-                "name what to evaluate: --checkpoint, --predictions or --baseline raw".into(),
-            ));
+        (None, Some(dir)) => {
+            (PredictionSource::Folder { dir: dir.clone(), depth_scale: a.depth_scale }, need_config(given)?)
         }
+        // The argument group requires one of the three.
+        (None, None) => (PredictionSource::Raw, need_config(given)?),
     };
     let mut tests = open_tests(&cfg.data.test)?;
     if let Some(want) = &a.split {
@@ -97,24 +123,20 @@ fn run(a: Args) -> Result<(), TrainError> {
             return Err(TrainError::Config(format!("--split `{want}` matches none of the test splits: {names:?}")));
         }
     }
-    let protocol = match a.protocol {
-        ProtocolArg::Transcg => Protocol::Transcg,
-        ProtocolArg::Cleargrasp => Protocol::Cleargrasp,
-        ProtocolArg::Std => Protocol::Std,
-    };
     let opts = EvalOptions {
         panels: a.panels,
+        progress: !a.quiet,
         batch_size: a.batch_size,
         max_images: a.max_images,
-        ..EvalOptions::new(protocol)
+        save_predictions: a.save_predictions.clone(),
+        ..EvalOptions::new(a.protocol.unwrap_or(cfg.train.protocol))
     };
     evaluate(&tests, &cfg.data.preprocess, &predictions, &opts, &a.out)?;
     eprintln!("wrote {}", a.out.join("metrics.json").display());
+    if let Some(dir) = &a.save_predictions {
+        eprintln!("predictions: {}", dir.display());
+    }
     Ok(())
-}
-
-fn need_config(c: Option<RunConfig>) -> Result<RunConfig, TrainError> {
-    c.ok_or_else(|| TrainError::Config("--config (or --dataset) is needed to know what to evaluate".into()))
 }
 
 fn main() -> ExitCode {

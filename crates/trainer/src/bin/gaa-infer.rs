@@ -3,13 +3,13 @@
 //! writes depth (PNG mm, EXR m, NPY m), confidence, a PLY point cloud and a picture per frame;
 //! `--overwrite` lets it replace an earlier run's files.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use trainer::infer::{IntrinsicsArg, complete_frame, frames, plan_outputs, read_frame};
-use trainer::predict::Predictor;
+use trainer::infer::{Completer, IntrinsicsArg, complete_frame, frames, plan_outputs, read_frame};
 use trainer::{DeviceSpec, TrainError};
 
 #[derive(Parser)]
@@ -32,8 +32,17 @@ struct Args {
     /// Metres per unit of a 16-bit depth PNG (0.001 = millimetres; L515 TransCG: 0.00025).
     #[arg(long, default_value_t = 0.001)]
     depth_scale: f32,
+    /// Device: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto (wgpu when built in and an adapter
+    /// is found, else flex).
     #[arg(long, default_value = "auto")]
     device: String,
+    /// Keep the sensor's depth wherever it is valid and within M metres of the completion (the
+    /// sensor's detail where the model agrees with it; the completion on glass, metal, holes).
+    #[arg(long, value_name = "M")]
+    keep_raw: Option<f32>,
+    /// No progress bar; only errors and the final line.
+    #[arg(long)]
+    quiet: bool,
     /// Output folder. Files of a frame that exist already are an error unless --overwrite;
     /// inputs are never overwritten.
     #[arg(long)]
@@ -57,16 +66,30 @@ fn run(a: Args) -> Result<(), TrainError> {
     }
     let plans = plan_outputs(&list.frames, &a.intrinsics, &a.out, a.overwrite)?;
     let list = list.frames;
-    let device = a.device.parse::<DeviceSpec>()?.device()?;
-    let (predictor, cfg, dir) = Predictor::from_checkpoint(&a.checkpoint, device)?;
-    eprintln!("model: {}", dir.display());
-    let bar = ProgressBar::new(list.len() as u64);
+    if let Some(m) = a.keep_raw
+        && !(m.is_finite() && m >= 0.0)
+    {
+        return Err(TrainError::Config("--keep-raw must be a distance in metres, ≥ 0".into()));
+    }
+    let device = DeviceSpec::open(&a.device, a.quiet)?;
+    let (mut completer, dir) = Completer::from_checkpoint(&a.checkpoint, device)?;
+    completer.options.keep_raw = a.keep_raw;
+    if !a.quiet {
+        eprintln!("model: {}", dir.display());
+    }
+    let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(list.len() as u64) };
     bar.set_style(ProgressStyle::with_template("[{bar:30}] {pos}/{len} frames, {per_sec} {msg}").expect("template"));
     for (f, paths) in list.iter().zip(&plans) {
         bar.set_message(f.name.clone());
         let frame = read_frame(f, a.depth_scale, &a.intrinsics)?;
-        let o = complete_frame(&predictor, &cfg.data.preprocess, frame, paths)?;
-        bar.println(format!("{}: {} points → {}", f.name, o.points, o.paths.ply.display()));
+        let o = complete_frame(&completer, &frame, paths)?;
+        let line = format!("{}: {} points → {}", f.name, o.points, o.paths.ply.display());
+        match (a.quiet, std::io::stderr().is_terminal()) {
+            (true, _) => {}
+            (false, true) => bar.println(line),
+            // Without a terminal the bar draws nothing, and prints nothing either.
+            (false, false) => eprintln!("{line}"),
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();

@@ -9,6 +9,7 @@ use std::sync::atomic::AtomicBool;
 
 use clap::Parser;
 use trainer::config::RunConfig;
+use trainer::progress::ProgressMode;
 use trainer::signals::{EXIT_INTERRUPTED, StopSignals};
 use trainer::train::{TrainOptions, resume_config, train};
 use trainer::{TrainError, parse_device_list};
@@ -19,7 +20,9 @@ struct Args {
     /// Run config (TOML). Optional with --resume (the run's saved config.toml is used).
     #[arg(long, required_unless_present = "resume")]
     config: Option<PathBuf>,
-    /// Device, or a comma-separated list for data-parallel training (e.g. `wgpu:0,wgpu:1`).
+    /// Device: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto (wgpu when built in and an adapter
+    /// is found, else flex); or a comma-separated list for data-parallel training
+    /// (e.g. `wgpu:0,wgpu:1`).
     #[arg(long, default_value = "auto")]
     device: String,
     /// Continue the run in --out from its last checkpoint.
@@ -29,30 +32,51 @@ struct Args {
     /// differs from the checkpoint's (the epoch order and the schedule then differ too).
     #[arg(long, requires = "resume")]
     allow_changed_data: bool,
+    /// Override a config value, in TOML syntax: `--set train.lr=5e-4 --set data.num_workers=4`
+    /// (repeatable; checked as the file is; recorded in the run's config.toml). With --resume
+    /// and no --config, applied to the run's saved config.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
     /// Run folder (default: runs/<config file stem>).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// No progress bars; one line per epoch instead.
+    /// No progress bars and no step lines: one line per epoch, on stdout.
     #[arg(long)]
     quiet: bool,
+    /// When stderr is not a terminal (nohup, Slurm, `2>log`), print a progress line every N
+    /// steps (0: only the epoch lines). On a terminal, live bars are drawn instead.
+    #[arg(long, value_name = "N", default_value_t = 100)]
+    log_every: u64,
     /// Stop as on Ctrl-C after this many steps (for testing the interrupted path).
     #[arg(long, hide = true)]
     stop_after_steps: Option<u64>,
 }
 
 fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
-    let given = a.config.as_ref().map(|p| RunConfig::load(p)).transpose().map_err(TrainError::Config)?;
     let out = match (&a.out, &a.config) {
         (Some(o), _) => o.clone(),
         (None, Some(c)) => PathBuf::from("runs").join(c.file_stem().unwrap_or_default()),
         (None, None) => return Err(TrainError::Config("--resume without --config needs --out RUN".into())),
     };
+    let source = match &a.config {
+        Some(c) => Some(c.clone()),
+        // --set on a resumed run changes its saved config (only what a resume may change).
+        None if !a.sets.is_empty() => Some(out.join(trainer::checkpoint::CONFIG_FILE)),
+        None => None,
+    };
+    let given = source.map(|p| RunConfig::load_with(&p, &a.sets)).transpose().map_err(TrainError::Config)?;
     let cfg = if a.resume { resume_config(&out, given)? } else { given.expect("required without --resume") };
     let devices = parse_device_list(&a.device)?;
+    if !a.quiet {
+        for d in &devices {
+            eprintln!("device: {}", d.describe());
+        }
+    }
     let mut opts = TrainOptions::new(out.clone(), devices);
     opts.resume = a.resume;
     opts.allow_changed_data = a.allow_changed_data;
-    opts.progress = !a.quiet;
+    opts.progress = ProgressMode::detect(a.quiet);
+    opts.log_every = a.log_every;
     opts.stop_after_steps = a.stop_after_steps;
     opts.interrupt = interrupt;
     let summary = train(&cfg, &opts)?;

@@ -1,5 +1,7 @@
 //! Helpers shared by the trainer's integration tests.
 
+pub mod cli;
+
 use std::sync::Arc;
 
 use burn::module::{Module, ModuleVisitor, Param};
