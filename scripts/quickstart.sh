@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${RUN:-runs/quickstart}
 DEVICE=${DEVICE:-flex}
-cargo build --release -p trainer -p data --bins
+cargo build --release -p trainer --bins
 BIN=target/release
 if [ -e "$RUN/checkpoints/last.json" ]; then
   "$BIN/gaa-train" --config configs/quickstart.toml --device "$DEVICE" --out "$RUN" --resume

@@ -37,8 +37,8 @@ fn transcg_layout(dir: &Path) {
         dir.join("camera_intrinsics/1-camIntrinsics-D435.npy"),
     )
     .unwrap();
-    let raw = data::decode::read_png_depth(&view.join("depth1.png"), 1.0).unwrap();
-    let gt = data::decode::read_png_depth(&view.join("depth1-gt.png"), 1.0).unwrap();
+    let raw = data::io::decode::read_png_depth(&view.join("depth1.png"), 1.0).unwrap();
+    let gt = data::io::decode::read_png_depth(&view.join("depth1-gt.png"), 1.0).unwrap();
     let mask: Vec<u8> = raw.data.iter().zip(&gt.data).map(|(r, g)| if r != g { 255 } else { 0 }).collect();
     image::GrayImage::from_raw(1280, 720, mask).unwrap().save(view.join("depth1-gt-mask.png")).unwrap();
     std::fs::write(dir.join("metadata.json"), r#"{"train": [], "test": [0]}"#).unwrap();
@@ -72,7 +72,7 @@ fn main() {
     transcg_layout(&tmp.path().join("transcg"));
     let synth_dir = tmp.path().join("synthetic");
     let cfg = SceneConfig { width: 640, height: 480, ..Default::default() };
-    write_transcg(&synth_dir, &cfg, &WriteOptions { scenes: 8, seed: 0, preview: false, progress: false }).unwrap();
+    write_transcg(&synth_dir, &cfg, &WriteOptions { scenes: 8, seed: 0, preview: false }).unwrap();
     let cg = shared().join("cleargrasp-sample");
     let sources: Vec<(&str, Arc<dyn SampleSource>)> = vec![
         ("ClearGrasp real 1280×720 (4)", Arc::new(ClearGraspReal::open(&cg, KnownNovel::Known).unwrap())),

@@ -3,7 +3,7 @@
 //! ground-truth points. Runs on the loader's worker threads.
 
 use burn::data::dataloader::batcher::Batcher;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -57,20 +57,19 @@ pub struct DepthBatch {
     pub gt_depth: Tensor<4>,
     /// `[B, 1, H, W]`, 1 on transparent/specular object pixels.
     pub mask: Tensor<4>,
-    /// `[B, 4]`: fx, fy, cx, cy at `H × W`.
-    pub intrinsics: Tensor<2>,
     /// `[B, N, 3]` raw-depth points (camera frame).
     pub points: Tensor<3>,
-    /// `[B, N]` pixel index of each raw point.
-    pub point_pixels: Tensor<2, Int>,
-    /// `[B]` 1 when the raw depth had a valid pixel, else 0 (its points are zeros).
-    pub points_valid: Tensor<1>,
+    /// Per image, whether the raw depth had a valid pixel (else its points are zeros). On the
+    /// host: nothing on the device reads it.
+    pub points_valid: Vec<bool>,
     /// `[B, N, 3]` ground-truth points for the point loss.
     pub gt_points: Tensor<3>,
-    /// `[B]` 1 when the GT had a valid pixel.
-    pub gt_points_valid: Tensor<1>,
+    /// Per image, whether the GT had a valid pixel: the point loss skips the others. On the
+    /// host, where the loss's neighbour search needs it.
+    pub gt_points_valid: Vec<bool>,
     pub ids: Vec<String>,
-    /// The intrinsics as numbers, for CPU-side geometry.
+    /// The intrinsics at `H × W`, for the host-side geometry (back-projection, the neighbour
+    /// search); no tensor of them is uploaded, as no device code reads one.
     pub cameras: Vec<geom::Intrinsics>,
 }
 
@@ -130,9 +129,7 @@ impl DepthBatcher {
         let mut raw = Vec::with_capacity(b * hw);
         let mut gt = Vec::with_capacity(b * hw);
         let mut mask = Vec::with_capacity(b * hw);
-        let mut k = Vec::with_capacity(b * 4);
         let mut pts: Vec<f32> = Vec::with_capacity(b * n * 3);
-        let mut pix = Vec::with_capacity(b * n);
         let mut valid = Vec::with_capacity(b);
         let mut gt_pts: Vec<f32> = Vec::with_capacity(b * n * 3);
         let mut gt_valid = Vec::with_capacity(b);
@@ -154,16 +151,13 @@ impl DepthBatcher {
             raw.extend_from_slice(&s.raw_depth);
             gt.extend_from_slice(&s.gt_depth);
             mask.extend(s.mask.iter().map(|&m| m as u8 as f32));
-            let c = s.intrinsics;
-            k.extend([c.fx, c.fy, c.cx, c.cy]);
             let mut rng = StdRng::seed_from_u64(self.draw_seed(&s.id));
             let cloud = sample_cloud(&s.raw_depth, s, n, &mut rng);
             pts.extend(cloud.points.iter().flatten());
-            pix.extend(cloud.pixels.iter().map(|&p| p as i64));
-            valid.push(cloud.valid as u8 as f32);
+            valid.push(cloud.valid);
             let gt_cloud = sample_cloud(&s.gt_depth, s, n, &mut rng);
             gt_pts.extend(gt_cloud.points.iter().flatten());
-            gt_valid.push(gt_cloud.valid as u8 as f32);
+            gt_valid.push(gt_cloud.valid);
         }
         let t4 = |v: Vec<f32>, c: usize| Tensor::<4>::from_data(TensorData::new(v, [b, c, h, w]), device);
         DepthBatch {
@@ -171,12 +165,10 @@ impl DepthBatcher {
             raw_depth: t4(raw, 1),
             gt_depth: t4(gt, 1),
             mask: t4(mask, 1),
-            intrinsics: Tensor::from_data(TensorData::new(k, [b, 4]), device),
             points: Tensor::from_data(TensorData::new(pts, [b, n, 3]), device),
-            point_pixels: Tensor::from_data(TensorData::new(pix, [b, n]), device),
-            points_valid: Tensor::from_data(TensorData::new(valid, [b]), device),
+            points_valid: valid,
             gt_points: Tensor::from_data(TensorData::new(gt_pts, [b, n, 3]), device),
-            gt_points_valid: Tensor::from_data(TensorData::new(gt_valid, [b]), device),
+            gt_points_valid: gt_valid,
             ids: items.iter().map(|s| s.id.clone()).collect(),
             cameras: items.iter().map(|s| s.intrinsics).collect(),
         }
@@ -222,18 +214,18 @@ mod tests {
         assert_eq!(rgb[1], a.rgb[3], "channel 0 of pixel 1");
         assert_eq!(rgb[6], a.rgb[1], "channel 1 of pixel 0");
         assert_eq!(batch.points.dims(), [2, 5, 3]);
-        assert_eq!(batch.points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![1.0, 0.0]);
-        let pix = batch.point_pixels.into_data().try_to_vec_as::<i64>().unwrap();
-        let mut first: Vec<i64> = pix[..5].to_vec();
+        assert_eq!(batch.points_valid, vec![true, false]);
+        let pts = batch.points.into_data().try_to_vec_as::<f32>().unwrap();
+        let mut first: Vec<[u32; 3]> = pts[..15].chunks(3).map(|p| std::array::from_fn(|c| p[c].to_bits())).collect();
         first.sort();
         first.dedup();
-        assert_eq!(first, vec![0, 2, 5], "3 valid pixels: all taken, then repeats");
-        assert!(pix[5..].iter().all(|&p| p == 0));
-        let pts = batch.points.into_data().try_to_vec_as::<f32>().unwrap();
+        assert_eq!(first.len(), 3, "3 valid pixels: all taken, then repeats");
+        let depths: Vec<f32> = pts[..15].chunks(3).map(|p| p[2]).collect();
+        assert!([0.5, 0.7, 0.9].iter().all(|z| depths.contains(z)), "{depths:?}");
         assert!(pts[15..].iter().all(|&v| v == 0.0), "an all-zero map gives zero points");
         assert!(pts[..15].chunks(3).all(|p| p[2] > 0.0));
         assert_eq!(batch.mask.into_data().try_to_vec_as::<f32>().unwrap()[..2], [1.0, 0.0]);
-        assert_eq!(batch.gt_points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![1.0, 1.0]);
+        assert_eq!(batch.gt_points_valid, vec![true, true]);
     }
 
     #[test]
@@ -249,8 +241,8 @@ mod tests {
         assert_ne!(c.pixels, draw(2).pixels);
         let device = Device::flex();
         let b = DepthBatcher::fixed(50, 9);
-        let p1 = b.build(std::slice::from_ref(&s), &device).point_pixels.into_data();
-        let p2 = b.build(&[s], &device).point_pixels.into_data();
+        let p1 = b.build(std::slice::from_ref(&s), &device).points.into_data();
+        let p2 = b.build(&[s], &device).points.into_data();
         assert_eq!(p1, p2, "same seed and id, same points, whatever the worker");
     }
 
@@ -258,7 +250,7 @@ mod tests {
     fn training_draws_are_fresh_every_epoch_and_repeat_for_the_same_epoch() {
         let s = sample("c", (0..400).map(|i| 0.5 + i as f32 * 0.001).collect());
         let device = Device::flex();
-        let pixels = |b: &DepthBatcher| b.build(std::slice::from_ref(&s), &device).point_pixels.into_data();
+        let pixels = |b: &DepthBatcher| b.build(std::slice::from_ref(&s), &device).points.into_data();
         let fixed = DepthBatcher::fixed(64, 5);
         let (e0, e1) = (fixed.for_epoch(0), fixed.for_epoch(1));
         assert_ne!(pixels(&e0), pixels(&e1), "a new draw each epoch");
@@ -267,7 +259,7 @@ mod tests {
         assert_ne!(pixels(&fixed), pixels(&e0), "evaluation draws are their own");
         assert_eq!(pixels(&fixed), pixels(&DepthBatcher::fixed(64, 5)), "evaluation is fixed");
         let other = sample("d", s.raw_depth.clone());
-        let both = e1.build(&[s.clone(), other], &device).point_pixels.into_data().try_to_vec_as::<i64>().unwrap();
-        assert_ne!(both[..64], both[64..], "the sample id matters");
+        let both = e1.build(&[s.clone(), other], &device).points.into_data().try_to_vec_as::<f32>().unwrap();
+        assert_ne!(both[..64 * 3], both[64 * 3..], "the sample id matters");
     }
 }

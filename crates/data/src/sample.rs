@@ -2,8 +2,8 @@
 
 use geom::{BackProjected, Intrinsics, Pose, back_project_depth};
 
-use crate::decode::Raster;
 use crate::error::DataError;
+use crate::io::decode::Raster;
 
 /// One RGB-D frame with its ground truth, at one resolution `width × height`, row-major.
 ///

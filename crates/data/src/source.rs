@@ -1,11 +1,11 @@
 //! What every dataset reader is: a list of samples made once when the dataset is opened, and a
 //! lazy per-sample decoder. Readers return samples at their native resolution; the
-//! [`crate::dataset::DepthDataset`] preprocesses them.
+//! [`crate::burn_dataset::DepthDataset`] preprocesses them.
 
 use std::path::{Path, PathBuf};
 
-use crate::decode::{Raster, file_error};
 use crate::error::DataError;
+use crate::io::decode::{Raster, file_error};
 use crate::sample::Sample;
 
 /// A listed dataset split. `load` may run on any loader thread.

@@ -3,7 +3,9 @@
 
 use std::path::PathBuf;
 
-use data::decode::{read_exr_depth, read_mask, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics};
+use data::io::decode::{
+    read_exr_depth, read_mask, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics,
+};
 
 mod common;
 use common::{cg_real, names_file, shared, transcg};

@@ -38,7 +38,7 @@ fn two_workers_deliver_every_sample_once_in_batches() {
         assert_eq!(batch.raw_depth.dims(), [b, 1, 24, 32]);
         assert_eq!(batch.points.dims(), [b, 128, 3]);
         assert_eq!(batch.gt_points.dims(), [b, 128, 3]);
-        assert_eq!(batch.intrinsics.dims(), [b, 4]);
+        assert_eq!(batch.cameras.len(), b);
         let k = batch.cameras[0];
         assert!(
             (k.fx - SceneConfig { width: 64, height: 48, ..Default::default() }.intrinsics().fx / 2.0).abs() < 1e-4
@@ -166,7 +166,7 @@ fn an_all_zero_depth_map_batches_to_zero_points_and_a_flag() {
     }
     let ds = DepthDataset::new(Arc::new(Empty(scenes(1))), preprocess()).unwrap();
     let batch = DepthBatcher::fixed(16, 0).build(&[ds.get(0).unwrap()], &Device::flex());
-    assert_eq!(batch.points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![0.0]);
+    assert_eq!(batch.points_valid, vec![false]);
     assert!(batch.points.into_data().try_to_vec_as::<f32>().unwrap().iter().all(|&v| v == 0.0));
-    assert_eq!(batch.gt_points_valid.into_data().try_to_vec_as::<f32>().unwrap(), vec![1.0]);
+    assert_eq!(batch.gt_points_valid, vec![true]);
 }

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use data::decode::{read_exr_depth, read_png_depth, read_rgb, set_max_pixels};
+use data::io::decode::{read_exr_depth, read_png_depth, read_rgb, set_max_pixels};
 
 fn exr(path: &Path, w: usize, h: usize) {
     use exr::prelude::*;

@@ -90,7 +90,7 @@ fn transcg_metadata_with_a_missing_key_names_file_and_key() {
 fn synthetic_scenes_round_trip_through_the_transcg_reader() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = SceneConfig { width: 64, height: 48, ..Default::default() };
-    let opts = WriteOptions { scenes: 5, seed: 3, preview: true, progress: false };
+    let opts = WriteOptions { scenes: 5, seed: 3, preview: true };
     write_transcg(dir.path(), &cfg, &opts).unwrap();
     assert!(dir.path().join("preview/scene1.png").exists());
     let train = TransCg::open(dir.path(), TrainTest::Train, &TransCgCamera::ALL).unwrap();
@@ -129,7 +129,7 @@ fn synthetic_scenes_round_trip_through_the_transcg_reader() {
 fn synthetic_scenes_never_replace_another_dataset() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = SceneConfig { width: 32, height: 24, ..Default::default() };
-    let opts = WriteOptions { scenes: 2, seed: 5, preview: false, progress: false };
+    let opts = WriteOptions { scenes: 2, seed: 5, preview: false };
     let root = dir.path().join("synth");
     write_transcg(&root, &cfg, &opts).unwrap();
     let before = std::fs::read(root.join("metadata.json")).unwrap();

@@ -8,39 +8,13 @@
 //! PointNet++, which takes the first `K` hits in index order and returns point 0 for an empty
 //! ball; the nearest-first choice is ACA's (docs/design.md, "ACA").
 
-use std::num::NonZeroUsize;
-
 use kiddo::SquaredEuclidean;
 
-use crate::cloud::{PointIndex, check_queries, sq_dist};
+use crate::checks::{check_k, check_queries, check_radius};
+use crate::cloud::{PointIndex, sq_dist};
 use crate::error::{GeomError, Result};
 use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
 use crate::tiled::{QueryLayout, tiled_query};
-
-/// The most neighbours one query may ask for. PointNet++ groups 16–64 and ACA 16; the bound
-/// only keeps a mistaken value from allocating `queries × k` slots.
-pub const MAX_K: usize = 4096;
-
-/// The most slots (`queries × k`) one search may return: 2³¹, 8 GiB of indices and as much of
-/// distances.
-pub const MAX_NEIGHBOUR_SLOTS: usize = 1 << 31;
-
-/// `k` of a search of `queries` queries: at least 1, at most [`MAX_K`], and `queries × k` at
-/// most [`MAX_NEIGHBOUR_SLOTS`].
-pub(crate) fn check_k(k: usize, queries: usize) -> Result<NonZeroUsize> {
-    let nz = NonZeroUsize::new(k).ok_or(GeomError::ZeroK)?;
-    if k > MAX_K {
-        return Err(GeomError::KTooLarge { k, max: MAX_K });
-    }
-    if queries.checked_mul(k).is_none_or(|slots| slots > MAX_NEIGHBOUR_SLOTS) {
-        return Err(GeomError::TooManySlots { queries, k, max: MAX_NEIGHBOUR_SLOTS });
-    }
-    Ok(nz)
-}
-
-pub(crate) fn check_radius(index: usize, radius: f32) -> Result<()> {
-    if radius.is_finite() && radius >= 0.0 { Ok(()) } else { Err(GeomError::BadRadius { index, radius }) }
-}
 
 /// Eq. (4), the neighbour set of ACA: for each query `q_i` with its own radius `r_i`, the `K`
 /// nearest points of `cloud` with `‖p − q_i‖ < r_i`.

@@ -21,12 +21,10 @@ use wide::{f32x8, i32x8};
 use crate::cloud::sq_dist;
 use crate::scan::{keep_best, pack, unpack};
 #[cfg(target_arch = "x86_64")]
-use crate::simd::{SimdLevel, simd_level};
-
-#[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+mod dispatch;
 
 /// Entries per block of the vectorised loops (one AVX register of f32, two of SSE2).
 const LANES: usize = 8;
@@ -91,12 +89,7 @@ impl Candidates {
     pub(crate) fn set(&mut self, indices: &[u32], points: &[[f32; 3]], centre: &[f32; 3], order: &mut Vec<u64>) {
         order.clear();
         order.extend(indices.iter().map(|&i| pack(i, sq_dist(centre, &points[i as usize]))));
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX-512F.
-        let sorted = simd_level() >= SimdLevel::Avx512 && unsafe { avx512::sort_keys(order) };
-        #[cfg(not(target_arch = "x86_64"))]
-        let sorted = false;
-        if !sorted {
+        if !dispatch::sort_keys(order) {
             order.sort_unstable();
         }
         let padded = indices.len().next_multiple_of(LANES);
@@ -142,12 +135,8 @@ impl Candidates {
         dist: &mut [MaybeUninit<f32>],
         fallback: impl FnOnce() -> (u32, f32),
     ) -> u32 {
-        #[cfg(target_arch = "x86_64")]
-        if simd_level() >= SimdLevel::Avx512 {
-            // SAFETY: the CPU has AVX-512F.
-            if let Some((m, first)) = unsafe { avx512::k_nearest(self, q, r2, reach * reach, idx, dist) } {
-                return pad(m, first, fallback, idx, dist);
-            }
+        if let Some((m, first)) = dispatch::k_nearest(self, q, r2, reach * reach, idx, dist) {
+            return pad(m, first, fallback, idx, dist);
         }
         let k = idx.len();
         let (mut row_i, mut row_d) = (std::mem::take(&mut self.row_i), std::mem::take(&mut self.row_d));
@@ -187,15 +176,7 @@ impl Candidates {
                 (&self.ball_d[..padded], &self.ball_p[..padded])
             }
         };
-        #[cfg(target_arch = "x86_64")]
-        if simd_level() >= SimdLevel::Avx2 {
-            // SAFETY: the CPU has AVX2.
-            unsafe { avx2::rank_by_distance_then_position(d, p, top, &mut self.slot) };
-        } else {
-            rank_by_distance_then_position(d, p, top, &mut self.slot);
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        rank_by_distance_then_position(d, p, top, &mut self.slot);
+        dispatch::rank_by_distance_then_position(d, p, top, &mut self.slot);
         if self.write_answer(m, n, idx, dist) {
             return m;
         }

@@ -13,14 +13,6 @@ pub fn sq_dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     dx * dx + dy * dy + dz * dz
 }
 
-/// Fails on the first non-finite query point, naming its index.
-pub(crate) fn check_queries(queries: &[[f32; 3]]) -> Result<()> {
-    match queries.iter().position(|q| q.iter().any(|c| !c.is_finite())) {
-        Some(index) => Err(GeomError::NonFiniteQuery { index, point: queries[index] }),
-        None => Ok(()),
-    }
-}
-
 /// The searched cloud: at least one point, every coordinate finite. Duplicate points are fine
 /// (a cloud of identical points is a valid, if degenerate, cloud).
 pub struct PointIndex {

@@ -1,7 +1,7 @@
 //! K nearest neighbours (paper "KNN"; also the 3-NN of PointNet++ feature propagation).
 
-use crate::ball_query::check_k;
-use crate::cloud::{PointIndex, check_queries};
+use crate::checks::{check_k, check_queries};
+use crate::cloud::PointIndex;
 use crate::error::Result;
 use crate::neighbourhood::Neighbourhoods;
 use crate::tiled::{QueryLayout, tiled_query};

@@ -12,6 +12,7 @@ pub mod ball_query;
 pub mod brute_force;
 mod candidates;
 pub mod chamfer;
+pub mod checks;
 pub mod cloud;
 pub mod error;
 pub mod fps;
@@ -25,8 +26,9 @@ pub mod three_nn;
 pub mod tiled;
 
 pub use backproject::{BackProjected, back_project_depth, back_project_depth_into, is_valid_depth};
-pub use ball_query::{MAX_K, MAX_NEIGHBOUR_SLOTS, adaptive_ball_query, ball_query, ball_query_first_k};
+pub use ball_query::{adaptive_ball_query, ball_query, ball_query_first_k};
 pub use chamfer::{Correspondences, correspondences, correspondences_indexed};
+pub use checks::{MAX_K, MAX_NEIGHBOUR_SLOTS};
 pub use cloud::{PointIndex, sq_dist};
 pub use error::{GeomError, Result};
 pub use fps::farthest_point_sample;

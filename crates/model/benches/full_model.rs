@@ -1,4 +1,4 @@
-//! Full-model benchmark at 320×240, batch 1 (`GAA_BENCH_BATCH` for another), on flex and ndarray: forward and forward +
+//! Full-model benchmark at 320×240, batch 1 (`--batch N` for another), on flex and ndarray: forward and forward +
 //! backward of GAA-TSO (ResNet-18, fusion at 1/4, 1/2, 1/1) beside the image-only Baseline,
 //! the forward broken down by component (encoder, hourglasses, PMP-Net, neighbour search,
 //! ACA aggregation, GCMF), and the peak heap growth of each run.
@@ -7,12 +7,12 @@
 //! checkpointing (`Device::autodiff().gradient_checkpointing()`, `train.gradient_checkpointing`
 //! in a config).
 //!
-//! `cargo bench -p model --bench full_model`. Environment: `GAA_BENCH_NDARRAY=0` skips ndarray;
-//! `GAA_BENCH_PARTS=forward,train,components,fusion` (the default) picks the sections
-//! (`GAA_BENCH_BATCH` applies to `forward`, `train` and `checkpointed`; the other two stay at
-//! batch 1), and
-//! `GAA_BENCH_PARTS=checkpointed` runs only the checkpointed GAA-TSO training step (to read the
-//! resident peak of that step alone, e.g. under `/usr/bin/time -v`).
+//! `cargo bench -p model --bench full_model [-- FLAGS]` (the shared flags of
+//! `benches/common/args.rs`): `--backends flex` skips ndarray; `--parts
+//! forward,train,components,fusion` (the default) picks the sections (`--batch` applies to
+//! `forward`, `train` and `checkpointed`; the other two stay at batch 1), and `--parts
+//! checkpointed` runs only the checkpointed GAA-TSO training step (to read the resident peak of
+//! that step alone, e.g. under `/usr/bin/time -v`); `--chunk N` sets GCMF's pixels per chunk.
 //!
 //! `fusion` times one full-resolution fusion stage (ACA + GCMF at 1/1) forward and forward +
 //! backward, with its multiply-add count from the layer shapes and the achieved GFLOP/s beside
@@ -48,17 +48,18 @@ fn sync<const D: usize>(t: Tensor<D>) {
     let _ = t.into_data();
 }
 
-#[allow(deprecated)]
 fn main() {
     let (h, w, n) = (240, 320, 2048);
-    let with_ndarray = std::env::var("GAA_BENCH_NDARRAY").map(|v| v != "0").unwrap_or(true);
-    let parts = std::env::var("GAA_BENCH_PARTS").unwrap_or_else(|_| "forward,train,components,fusion".into());
-    let part = |p: &str| parts.split(',').any(|x| x.trim() == p);
-    let mut devices = vec![("flex", Device::flex())];
-    if with_ndarray {
-        devices.push(("ndarray", Device::ndarray()));
+    let args = common::BenchArgs::get();
+    let part = |p: &str| args.part(p, p != "checkpointed");
+    let mut devices = Vec::new();
+    if args.backend("flex") {
+        devices.push(("flex", Device::flex()));
     }
-    let batch: usize = std::env::var("GAA_BENCH_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    if args.backend("ndarray") {
+        devices.push(("ndarray", common::ndarray_device()));
+    }
+    let batch = args.batch.unwrap_or(1);
     let cams = vec![Intrinsics { fx: 230.0, fy: 307.0, cx: 160.0, cy: 120.0 }; batch];
     println!("GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; one timed run after a warm-up; peak = heap growth");
     for (name, device) in devices {
@@ -192,7 +193,7 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
     let n = pts.dims()[1];
     let c = cfg.image.width;
     let mut cfg = cfg.clone();
-    if let Some(chunk) = std::env::var("GAA_BENCH_CHUNK").ok().and_then(|v| v.parse().ok()) {
+    if let Some(chunk) = common::BenchArgs::get().chunk {
         cfg.gcmf.chunk_pixels = chunk;
     }
     println!("(fusion: gcmf.chunk_pixels = {})", cfg.gcmf.chunk_pixels);

@@ -3,8 +3,9 @@
 //! backend's measured GEMM throughput (a 1024³ matmul), all in one run so the figures can be
 //! read against each other.
 //!
-//! `cargo bench -p model --bench image_branch` (`GAA_BENCH_QUICK=1`: batch 1 only, 1 repeat;
-//! `GAA_BENCH_BACKENDS=flex` or `ndarray`: that backend only).
+//! `cargo bench -p model --bench image_branch [-- FLAGS]` (the shared flags of
+//! `benches/common/args.rs`): `--quick`: batch 1 only, 1 repeat; `--backends flex` or
+//! `ndarray`: that backend only.
 
 use std::time::Instant;
 
@@ -43,9 +44,9 @@ fn gemm_gflops(device: &Device) -> f64 {
     2.0 * (n * n * n) as f64 / s / 1e9
 }
 
-#[allow(deprecated)]
 fn main() {
-    let quick = std::env::var_os("GAA_BENCH_QUICK").is_some();
+    let args = common::BenchArgs::get();
+    let quick = args.quick;
     let (h, w) = (240, 320);
     let reps = if quick { 1 } else { 3 };
     let batches: &[usize] = if quick { &[1] } else { &[1, 4] };
@@ -54,9 +55,8 @@ fn main() {
         "{:<8} {:<9} {:>2} {:>9} {:>12} {:>11} {:>12} {:>10}",
         "backend", "encoder", "B", "params", "forward s", "peak MiB", "fwd+bwd s", "peak MiB"
     );
-    let backends = std::env::var("GAA_BENCH_BACKENDS").unwrap_or_else(|_| "flex,ndarray".into());
-    let chosen = |name: &str| backends.split(',').any(|b| b.trim() == name);
-    let devices = [("flex", Device::flex()), ("ndarray", Device::ndarray())];
+    let chosen = |name: &str| args.backend(name);
+    let devices = [("flex", Device::flex()), ("ndarray", common::ndarray_device())];
     for (name, device) in devices.into_iter().filter(|(name, _)| chosen(name)) {
         let gflops = gemm_gflops(&device);
         for kind in [EncoderKind::Msgchn, EncoderKind::Resnet18] {

@@ -10,9 +10,10 @@ use burn::tensor::{Device, Tensor};
 use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
+use crate::ConfigError;
 use crate::aca::{Aca, AcaConfig, back_project};
 use crate::fusion::{Gcmf, GcmfConfig, PlainFusion, StageGeometry};
-use crate::image::branch::STAGE_FACTORS;
+use crate::image::branch::{STAGE_FACTORS, STAGES};
 use crate::image::{FusionInput, ImageBranch, ImageBranchConfig, ImageOutput, StageFusion};
 use crate::loss::{ImageLoss, ImageLossConfig, PointLoss, image_loss, point_loss};
 use crate::point::{PmpConfig, PmpNet, PmpStepOutput};
@@ -74,31 +75,37 @@ impl Default for GaaTsoConfig {
 }
 
 impl GaaTsoConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the model section; errors name their field under `model.`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if !self.point_branch && !self.fusion_scales.is_empty() {
-            return Err("model.fusion_scales needs model.point_branch = true".into());
+            return Err(ConfigError::new("model.fusion_scales", "needs model.point_branch = true"));
         }
         if self.point_branch && self.point.steps < 3 && self.fusion_scales.iter().any(|s| s.stage() >= self.point.steps)
         {
-            return Err("model.fusion_scales: stage k fuses P_k, so it needs at least k PMP-Net steps".into());
+            return Err(ConfigError::new(
+                "model.fusion_scales",
+                "stage k fuses P_k, so it needs at least k PMP-Net steps",
+            ));
         }
         if self.point_branch && self.fusion_scales.is_empty() && !self.plain_fusion {
-            return Err("model: point_branch = true with no fusion_scales and plain_fusion = false gives the point \
+            return Err(ConfigError::new(
+                "model",
+                "point_branch = true with no fusion_scales and plain_fusion = false gives the point \
                  branch no path into the depth (only L_P would reach it, so the output equals the Baseline's); \
-                 set plain_fusion = true (Table 5's +3D), add fusion_scales, or set point_branch = false"
-                .into());
+                 set plain_fusion = true (Table 5's +3D), add fusion_scales, or set point_branch = false",
+            ));
         }
-        self.point.validate()?;
-        self.aca.validate()?;
-        self.gcmf.validate(self.image.width)?;
+        self.point.validate().map_err(|e| e.under("model.point"))?;
+        self.aca.validate().map_err(|e| e.under("model.aca"))?;
+        self.gcmf.validate(self.image.width).map_err(|e| e.under("model.gcmf"))?;
         if self.image.width == 0 {
-            return Err("model.image.width must be at least 1".into());
+            return Err(ConfigError::new("model.image.width", "must be at least 1"));
         }
         Ok(())
     }
 
-    fn fused(&self) -> [bool; 3] {
-        let mut f = [false; 3];
+    fn fused(&self) -> [bool; STAGES] {
+        let mut f = [false; STAGES];
         for s in &self.fusion_scales {
             f[s.stage()] = true;
         }
@@ -106,22 +113,22 @@ impl GaaTsoConfig {
     }
 
     /// Stages with plain fusion: the point branch on, no GCMF there, `plain_fusion`.
-    fn plain(&self) -> [bool; 3] {
+    fn plain(&self) -> [bool; STAGES] {
         let fused = self.fused();
         std::array::from_fn(|k| self.point_branch && self.plain_fusion && !fused[k])
     }
 
     pub fn init(&self, device: &Device) -> GaaTso {
         let (fused, plain) = (self.fused(), self.plain());
-        let w = self.image.width;
+        let channels = self.image.width;
         // Both kinds of fusion place their pixels with the stage's pre-fusion depth.
         let pre_heads = std::array::from_fn(|k| fused[k] || plain[k]);
         GaaTso {
             image: self.image.init(pre_heads, device),
             point: self.point_branch.then(|| self.point.init(device)),
-            aca: fused.iter().map(|&f| f.then(|| self.aca.init(self.point.width, w, device))).collect(),
-            gcmf: fused.iter().map(|&f| f.then(|| self.gcmf.init(w, device))).collect(),
-            plain: plain.iter().map(|&p| p.then(|| PlainFusion::new(self.point.width, w, device))).collect(),
+            aca: fused.iter().map(|&f| f.then(|| self.aca.init(self.point.width, channels, device))).collect(),
+            gcmf: fused.iter().map(|&f| f.then(|| self.gcmf.init(channels, device))).collect(),
+            plain: plain.iter().map(|&p| p.then(|| PlainFusion::new(self.point.width, channels, device))).collect(),
         }
     }
 }
@@ -204,7 +211,7 @@ impl GaaTso {
             Some(pmp) => pmp.forward(points, training),
             None => Vec::new(),
         };
-        let mut hook = GeometryFusion { model: self, steps: &steps, cameras, counts: vec![None, None, None] };
+        let mut hook = GeometryFusion { model: self, steps: &steps, cameras, counts: vec![None; STAGES] };
         let image = self.image.forward_with(rgb, raw_depth, &mut hook);
         let neighbour_counts = hook.counts;
         GaaTsoOutput { image, points: steps, neighbour_counts }
@@ -230,7 +237,7 @@ pub fn full_loss(
     gt_points: Tensor<3>,
     gt_valid: &[bool],
     epoch: usize,
-) -> Result<FullLoss, geom::GeomError> {
+) -> Result<FullLoss, crate::ModelError> {
     let image = image_loss(cfg, &out.image, gt_depth, object_mask, epoch);
     if out.points.is_empty() {
         return Ok(FullLoss { total: image.total.clone(), image, point: None });
@@ -247,7 +254,8 @@ mod tests {
     fn a_point_branch_without_a_path_into_the_depth_is_rejected() {
         let cfg = GaaTsoConfig { fusion_scales: vec![], plain_fusion: false, ..Default::default() };
         let e = cfg.validate().unwrap_err();
-        assert!(e.contains("no path into the depth") && e.contains("plain_fusion"), "{e}");
+        assert_eq!(e.field, "model");
+        assert!(e.message.contains("no path into the depth") && e.message.contains("plain_fusion"), "{e}");
         // +3D (plain fusion everywhere) and the Baseline are fine.
         GaaTsoConfig { fusion_scales: vec![], ..Default::default() }.validate().unwrap();
         GaaTsoConfig { point_branch: false, fusion_scales: vec![], plain_fusion: false, ..Default::default() }

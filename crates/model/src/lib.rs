@@ -2,11 +2,20 @@
 //! are defined without a backend: tensors are `Tensor<D>`, the device is chosen at run time.
 
 pub mod aca;
+pub mod config_error;
+pub mod error;
 pub mod fusion;
 pub mod gaa_tso;
+pub mod host;
 pub mod image;
 pub mod loss;
 pub mod point;
 pub mod row_linear;
 
+#[cfg(test)]
+#[path = "../tests/common/ndarray.rs"]
+mod test_ndarray;
+
+pub use config_error::ConfigError;
+pub use error::ModelError;
 pub use gaa_tso::{FullLoss, GaaTso, GaaTsoConfig, GaaTsoOutput, Scale, full_loss};

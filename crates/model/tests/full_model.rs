@@ -109,10 +109,9 @@ fn every_ablation_config_runs_at_48x64() {
 }
 
 #[test]
-#[allow(deprecated)]
 fn the_baseline_and_the_full_model_run_on_ndarray() {
     // ndarray is several times slower than flex: two configs (Baseline, GCMF at every scale).
-    check_configs(&Device::ndarray(), |i| i <= 1); // sorted: table5_baseline, table5_gcmf_all
+    check_configs(&common::ndarray_device(), |i| i <= 1); // sorted: table5_baseline, table5_gcmf_all
 }
 
 /// Table 5's rows are increments: wherever the point branch is on, the completed depth depends
@@ -183,9 +182,8 @@ fn every_parameter_of_the_full_model_gets_a_gradient() {
 }
 
 #[test]
-#[allow(deprecated)]
 fn every_parameter_of_the_full_model_gets_a_gradient_on_ndarray() {
-    check_gradients(&Device::ndarray(), model::image::EncoderKind::Msgchn);
+    check_gradients(&common::ndarray_device(), model::image::EncoderKind::Msgchn);
 }
 
 #[test]

@@ -74,14 +74,13 @@ fn output_shapes_small_and_full_size_for_every_encoder() {
         check_shapes(kind, 240, 320, &device);
     }
     let cfg = ImageBranchConfig::default();
-    assert!(cfg.check_input_size(250, 320).unwrap_err().contains("multiples of 16"));
+    assert!(cfg.check_input_size(250, 320).unwrap_err().to_string().contains("multiples of 16"));
 }
 
 #[test]
-#[allow(deprecated)]
 fn output_shapes_on_ndarray() {
     for kind in ENCODERS {
-        check_shapes(kind, 48, 64, &Device::ndarray());
+        check_shapes(kind, 48, 64, &common::ndarray_device());
     }
 }
 
@@ -146,9 +145,8 @@ fn every_parameter_gets_a_gradient() {
 }
 
 #[test]
-#[allow(deprecated)]
 fn every_parameter_gets_a_gradient_on_ndarray() {
-    check_gradients(EncoderKind::Resnet18, &Device::ndarray());
+    check_gradients(EncoderKind::Resnet18, &common::ndarray_device());
 }
 
 fn adam() -> AdamConfig {
@@ -188,9 +186,8 @@ fn one_adam_step_changes_the_parameters() {
 }
 
 #[test]
-#[allow(deprecated)]
 fn one_adam_step_changes_the_parameters_on_ndarray() {
-    one_adam_step(&Device::ndarray());
+    one_adam_step(&common::ndarray_device());
 }
 
 #[test]

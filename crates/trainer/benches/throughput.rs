@@ -2,12 +2,12 @@
 //! (`step::gradients` + Adam) and predictor, on synthetic scenes: GAA-TSO (ResNet-18, fusion at
 //! 1/4, 1/2, 1/1, 2,048 points) beside the image-only Baseline measured in the same run.
 //!
-//! `cargo bench -p trainer --bench throughput`. Environment: `GAA_BENCH_BACKENDS=flex,ndarray`
-//! (the default; `GAA_BENCH_NDARRAY=0` also skips ndarray), `GAA_BENCH_STEPS=N` timed training
-//! steps (default 2), `GAA_BENCH_WARMUP=0` skips the untimed warm-up step and batch (for the slow
-//! ndarray runs; the CPU backends have no autotuning, so the first step differs only by its
-//! allocations), `GAA_BENCH_CHECKPOINTING=0` trains without gradient checkpointing (on by
-//! default, as `train.gradient_checkpointing` is in `gaa-train`).
+//! `cargo bench -p trainer --bench throughput [-- FLAGS]`, with the workspace's shared bench
+//! flags (`crates/model/benches/common/args.rs`): `--backends flex,ndarray` (the default),
+//! `--steps N` timed training steps (default 2), `--no-warmup` skips the untimed warm-up step
+//! and batch (for the slow ndarray runs; the CPU backends have no autotuning, so the first step
+//! differs only by its allocations), `--no-checkpointing` trains without gradient checkpointing
+//! (on by default, as `train.gradient_checkpointing` is in `gaa-train`).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -20,6 +20,9 @@ use model::GaaTsoConfig;
 use model::image::{EncoderKind, ImageBranchConfig};
 use model::loss::ImageLossConfig;
 use trainer::config::TrainConfig;
+
+#[path = "../../model/benches/common/args.rs"]
+mod bench_args;
 use trainer::predict::Predictor;
 use trainer::step::{StepContext, gradients};
 
@@ -33,7 +36,7 @@ fn batch() -> Vec<Sample> {
 
 /// Training samples/s over `steps` steps after a warm-up step.
 fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
-    let gradient_checkpointing = std::env::var("GAA_BENCH_CHECKPOINTING").map(|v| v != "0").unwrap_or(true);
+    let gradient_checkpointing = !bench_args::BenchArgs::get().no_checkpointing;
     let ad = TrainConfig { gradient_checkpointing, ..Default::default() }.autodiff(device);
     let mut model = cfg.init(&ad);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
@@ -68,19 +71,19 @@ fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], warm_up: b
     (2 * B) as f64 / t.elapsed().as_secs_f64()
 }
 
-#[allow(deprecated)]
 fn main() {
-    let with_ndarray = std::env::var("GAA_BENCH_NDARRAY").map(|v| v != "0").unwrap_or(true);
-    let steps: usize = std::env::var("GAA_BENCH_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
-    let warm_up = std::env::var("GAA_BENCH_WARMUP").map(|v| v != "0").unwrap_or(true);
-    let backends = std::env::var("GAA_BENCH_BACKENDS").unwrap_or_else(|_| "flex,ndarray".into());
+    let args = bench_args::BenchArgs::get();
+    let steps = args.steps.unwrap_or(2);
+    let warm_up = !args.no_warmup;
     let mut devices = Vec::new();
-    for name in backends.split(',').map(str::trim) {
+    for name in args.backends.iter().map(|b| b.trim()) {
         match name {
             "flex" => devices.push(("flex", Device::flex())),
-            "ndarray" if with_ndarray => devices.push(("ndarray", Device::ndarray())),
-            "ndarray" => {}
-            other => panic!("GAA_BENCH_BACKENDS: unknown backend {other:?} (flex, ndarray)"),
+            "ndarray" => devices.push(("ndarray", trainer::ndarray_device())),
+            other => {
+                eprintln!("--backends: unknown backend {other:?} (flex, ndarray)");
+                std::process::exit(2);
+            }
         }
     }
     let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32 };

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use data::SampleSource;
-use data::atomic::write_atomic;
+use data::io::atomic::write_atomic;
 use model::aca::Aggregation;
 use model::{GaaTsoConfig, Scale};
 use serde::{Deserialize, Serialize};
@@ -86,6 +86,8 @@ pub struct AblationOptions {
     pub device: DeviceSpec,
     /// Only the rows whose slug is listed (empty = all).
     pub only: Vec<String>,
+    /// No line per run (errors are still reported).
+    pub quiet: bool,
 }
 
 /// Trains (or reuses) one run and scores its last checkpoint on the first test split.
@@ -101,7 +103,9 @@ fn run_one(
     if let Ok(text) = std::fs::read_to_string(&done)
         && let Ok(r) = serde_json::from_str::<RunResult>(&text)
     {
-        eprintln!("{} seed {seed}: done before, reusing {}", row.slug, done.display());
+        if !opts.quiet {
+            eprintln!("{} seed {seed}: done before, reusing {}", row.slug, done.display());
+        }
         return Ok(r);
     }
     let mut cfg = base.clone();
@@ -171,16 +175,18 @@ pub fn run(base: &RunConfig, opts: &AblationOptions) -> Result<AblationResults, 
         let mut results = Vec::new();
         for (j, &seed) in opts.seeds.iter().enumerate() {
             let n = i * opts.seeds.len() + j + 1;
-            eprintln!(
-                "[{n}/{total}] {} seed {seed} ({:.0} min elapsed)",
-                row.slug,
-                started.elapsed().as_secs_f64() / 60.0
-            );
+            let minutes = started.elapsed().as_secs_f64() / 60.0;
+            if !opts.quiet {
+                eprintln!("[{n}/{total}] {} seed {seed} ({minutes:.0} min elapsed)", row.slug);
+            }
             let r = run_one(base, &row, seed, &test, opts)?;
-            eprintln!(
-                "[{n}/{total}] {} seed {seed}: object RMSE {:.4}, δ1.05 {:.2} ({:.0} s training)",
-                row.slug, r.masked.rmse, r.masked.delta_105, r.train_seconds
-            );
+            if !opts.quiet {
+                let m = &r.masked;
+                eprintln!(
+                    "[{n}/{total}] {} seed {seed}: object RMSE {:.4}, δ1.05 {:.2} ({:.0} s training)",
+                    row.slug, m.rmse, m.delta_105, r.train_seconds
+                );
+            }
             results.push(r);
         }
         out.push((row, results));

@@ -7,12 +7,12 @@ use std::io::Write;
 use std::path::Path;
 
 use data::DataError;
-use data::atomic::write_atomic;
+use data::io::atomic::write_atomic;
 use image::Rgb;
 
 use crate::ablation::{RowResults, RunResult, mean_sd, summarise};
 use crate::metrics::Metrics;
-use crate::plot::{BLACK, Canvas, GREY, label};
+use data::vis::canvas::{BLACK, Canvas, GREY, label};
 
 /// Everything the page states besides the results.
 pub struct ReportContext<'a> {

@@ -30,7 +30,7 @@ use burn::optim::ModuleOptimizer;
 use burn::optim::lr_scheduler::{LrScheduler, LrSchedulerRecord};
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
-use data::atomic::{staging_dir, sync_dir, write_bytes_atomic};
+use data::io::atomic::{staging_dir, sync_dir, write_bytes_atomic};
 use model::GaaTso;
 use serde::{Deserialize, Serialize};
 
@@ -331,7 +331,7 @@ fn decode<T>(path: &Path, f: impl FnOnce() -> Result<T, TrainError>) -> Result<T
 /// The config a checkpoint was trained with.
 pub fn load_config(dir: &Path) -> Result<crate::config::RunConfig, TrainError> {
     read_checked(dir, CONFIG_FILE)?;
-    crate::config::RunConfig::load(&dir.join(CONFIG_FILE)).map_err(TrainError::Config)
+    crate::config::RunConfig::load(&dir.join(CONFIG_FILE)).map_err(TrainError::from)
 }
 
 #[cfg(test)]

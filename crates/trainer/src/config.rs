@@ -1,10 +1,66 @@
 //! The run configuration (TOML). Every section rejects unknown keys, naming them; values are
 //! checked when the config is loaded.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use data::{AugmentConfig, OnUnreadable, PreprocessConfig, SourceConfig};
+use data::{AugmentConfig, DataError, OnUnreadable, PreprocessConfig, SourceConfig};
+pub use model::ConfigError;
 use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Why a run config cannot be used: the file (when there is one) and what is wrong in it.
+#[derive(Debug, Error)]
+pub enum ConfigFileError {
+    /// The file could not be read.
+    #[error("{}: {message}", path.display())]
+    Unreadable { path: PathBuf, message: String },
+    /// Not TOML, an unknown key, a value of the wrong type, or a `--set` that does not apply;
+    /// the message names the key.
+    #[error("{}{message}", located(path))]
+    Syntax { path: Option<PathBuf>, message: String },
+    /// A value out of range, or values that do not go together.
+    #[error("{}{error}", located(path))]
+    Invalid { path: Option<PathBuf>, error: ConfigError },
+}
+
+fn located(path: &Option<PathBuf>) -> String {
+    path.as_ref().map_or(String::new(), |p| format!("{}: ", p.display()))
+}
+
+impl ConfigFileError {
+    /// The same error, about the file `path`.
+    fn at(self, file: &Path) -> Self {
+        let path = Some(file.to_path_buf());
+        match self {
+            Self::Syntax { message, .. } => Self::Syntax { path, message },
+            Self::Invalid { error, .. } => Self::Invalid { path, error },
+            e @ Self::Unreadable { .. } => e,
+        }
+    }
+
+    /// The field an `Invalid` error is about.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            Self::Invalid { error, .. } => Some(&error.field),
+            _ => None,
+        }
+    }
+}
+
+impl From<ConfigError> for ConfigFileError {
+    fn from(error: ConfigError) -> Self {
+        Self::Invalid { path: None, error }
+    }
+}
+
+/// A data section's check as a [`ConfigError`] under `data.` (the data crate names its fields
+/// relative to `[data]`).
+fn data_field(e: DataError) -> ConfigError {
+    match e {
+        DataError::Config { field, message } => ConfigError::new(field, message).under("data"),
+        other => ConfigError::new("data", other.to_string()),
+    }
+}
 
 /// `[data]`: what is read and how.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -142,8 +198,9 @@ impl TrainConfig {
         }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        let field = |name: &str, msg: &str| Err(format!("config field `train.{name}`: {msg}"));
+    /// Checks the section; errors name their field under `train.`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let field = |name: &str, msg: &str| Err(ConfigError::new(format!("train.{name}"), msg));
         if self.epochs == 0 {
             return field("epochs", "must be at least 1");
         }
@@ -176,28 +233,31 @@ impl TrainConfig {
         if self.val_every == 0 {
             return field("val_every", "must be at least 1");
         }
-        self.loss.image.validate().map_err(|e| format!("train.{e}"))?;
+        self.loss.image.validate().map_err(|e| e.under("train"))?;
         Ok(())
     }
 }
 
 impl RunConfig {
     /// Reads and checks a TOML config; errors name the file and the key.
-    pub fn load(path: &Path) -> Result<Self, String> {
+    pub fn load(path: &Path) -> Result<Self, ConfigFileError> {
         Self::load_with(path, &[])
     }
 
     /// Reads and checks a config file with command-line overrides applied first
     /// ([`crate::overrides`]: `--set train.lr=5e-4`).
-    pub fn load_with(path: &Path, overrides: &[String]) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let text = crate::overrides::apply(&text, overrides).map_err(|e| format!("{}: {e}", path.display()))?;
-        Self::parse(&text).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn load_with(path: &Path, overrides: &[String]) -> Result<Self, ConfigFileError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigFileError::Unreadable { path: path.to_path_buf(), message: e.to_string() })?;
+        let text = crate::overrides::apply(&text, overrides)
+            .map_err(|message| ConfigFileError::Syntax { path: Some(path.to_path_buf()), message })?;
+        Self::parse(&text).map_err(|e| e.at(path))
     }
 
     /// Parses and checks TOML text.
-    pub fn parse(text: &str) -> Result<Self, String> {
-        let cfg: Self = toml::from_str(text).map_err(|e| e.to_string())?;
+    pub fn parse(text: &str) -> Result<Self, ConfigFileError> {
+        let cfg: Self =
+            toml::from_str(text).map_err(|e| ConfigFileError::Syntax { path: None, message: e.to_string() })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -207,17 +267,18 @@ impl RunConfig {
         toml::to_string(self).expect("a config is plain data")
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        self.data.preprocess.validate().map_err(|e| e.to_string())?;
-        self.data.augment.validate().map_err(|e| e.to_string())?;
+    /// Checks every section and how they fit together; errors name the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.data.preprocess.validate().map_err(data_field)?;
+        self.data.augment.validate().map_err(data_field)?;
         self.model.validate()?;
         self.train.validate()?;
         self.model
             .image
             .check_input_size(self.data.preprocess.height, self.data.preprocess.width)
-            .map_err(|e| format!("data.preprocess: {e}"))?;
+            .map_err(|e| ConfigError { field: "data.preprocess.width/height".into(), ..e })?;
         if self.data.num_workers > 64 {
-            return Err("config field `data.num_workers`: at most 64".into());
+            return Err(ConfigError::new("data.num_workers", "at most 64"));
         }
         Ok(())
     }
@@ -234,9 +295,15 @@ mod tests {
         let e = toml::from_str::<RunConfig>("[data.preprocess]\nwidth = 320\nheigth = 240\n").unwrap_err().to_string();
         assert!(e.contains("heigth"), "{e}");
         let cfg: RunConfig = toml::from_str("[data]\n[data.preprocess]\ndepth_min = 2.0\n").unwrap();
-        assert!(cfg.validate().unwrap_err().contains("depth_max"));
+        assert_eq!(cfg.validate().unwrap_err().field, "data.preprocess.depth_max");
         let cfg: RunConfig = toml::from_str("[data]\npreprocess = { width = 100, height = 48 }\n").unwrap();
-        assert!(cfg.validate().unwrap_err().contains("multiples of 16"));
+        let e = cfg.validate().unwrap_err();
+        assert!(e.field == "data.preprocess.width/height" && e.message.contains("multiples of 16"), "{e}");
+        let e = RunConfig::parse("[data]\n[train]\nlr = -1.0\n").unwrap_err();
+        assert_eq!(e.field(), Some("train.lr"), "{e}");
+        let e = RunConfig::parse("[data]\n[model.aca]\nk = 0\n").unwrap_err();
+        assert_eq!(e.field(), Some("model.aca.k"), "{e}");
+        assert!(matches!(RunConfig::parse("[data]\nx = 1\n"), Err(ConfigFileError::Syntax { .. })));
         let e = toml::from_str::<RunConfig>("[data]\n[model]\nfusion_scales = [\"1/3\"]\n").unwrap_err().to_string();
         assert!(e.contains("1/3"), "{e}");
     }

@@ -5,8 +5,12 @@
 //! backends are compiled in. `flex` and `ndarray` are always built; `wgpu` needs the `wgpu`
 //! feature of this crate.
 
+use std::ffi::OsStr;
 use std::fmt;
 use std::str::FromStr;
+
+use clap::builder::{PossibleValue, TypedValueParser};
+use clap::error::ErrorKind;
 
 use burn::tensor::Device;
 #[cfg(feature = "wgpu")]
@@ -80,6 +84,52 @@ pub fn parse_device_list(s: &str) -> Result<Vec<DeviceSpec>, DeviceError> {
     Ok(specs)
 }
 
+/// The accepted device names, with what each means (the `--device` help of every binary).
+pub const DEVICE_NAMES: [(&str, &str); 6] = [
+    ("auto", "wgpu when built in and an adapter is found, else flex"),
+    ("flex", "the pure-Rust CPU backend"),
+    ("ndarray", "the ndarray CPU backend"),
+    ("wgpu", "wgpu on its preferred adapter (needs --features trainer/wgpu)"),
+    ("wgpu:N", "wgpu on the N-th discrete GPU, e.g. wgpu:0"),
+    ("wgpu-cpu", "wgpu on a software adapter (Mesa lavapipe), for testing the GPU path"),
+];
+
+/// Clap's parser of `--device`: the help lists [`DEVICE_NAMES`], and an unknown name is a usage
+/// error (exit status 2) that names the accepted ones. With `value_delimiter = ','` on a
+/// `Vec<DeviceSpec>` it parses a device list.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct DeviceArg;
+
+impl TypedValueParser for DeviceArg {
+    type Value = DeviceSpec;
+
+    fn parse_ref(
+        &self,
+        cmd: &clap::Command,
+        arg: Option<&clap::Arg>,
+        value: &OsStr,
+    ) -> Result<DeviceSpec, clap::Error> {
+        let flag = arg.map_or("--device".to_string(), |a| format!("--{}", a.get_id()));
+        let text = value.to_string_lossy();
+        text.parse::<DeviceSpec>().map_err(|e| {
+            clap::Error::raw(ErrorKind::InvalidValue, format!("invalid value `{text}` for `{flag}`: {e}\n"))
+                .with_cmd(cmd)
+        })
+    }
+
+    fn possible_values(&self) -> Option<Box<dyn Iterator<Item = PossibleValue> + '_>> {
+        Some(Box::new(DEVICE_NAMES.iter().map(|(name, help)| PossibleValue::new(*name).help(*help))))
+    }
+}
+
+/// The ndarray CPU device. Burn 0.22 deprecates its ndarray backend in favour of flex; our users
+/// name it, so it stays built and tested, and this is the one place of the trainer (its binaries,
+/// tests and benchmarks) that acknowledges the deprecation.
+pub fn ndarray_device() -> Device {
+    #[allow(deprecated)]
+    Device::ndarray()
+}
+
 /// Whether this build contains the wgpu backend.
 pub const fn wgpu_compiled() -> bool {
     cfg!(feature = "wgpu")
@@ -99,8 +149,7 @@ impl DeviceSpec {
     pub fn device(&self) -> Result<Device, DeviceError> {
         match self.resolve() {
             Self::Flex => Ok(Device::flex()),
-            #[allow(deprecated)]
-            Self::NdArray => Ok(Device::ndarray()),
+            Self::NdArray => Ok(ndarray_device()),
             #[cfg(feature = "wgpu")]
             Self::Wgpu(None) => Ok(Device::wgpu(DeviceKind::DefaultDevice)),
             #[cfg(feature = "wgpu")]
@@ -113,13 +162,12 @@ impl DeviceSpec {
 }
 
 impl DeviceSpec {
-    /// Parses `name` (one device), opens it, and unless `quiet` prints on stderr what the run
-    /// uses, and for `auto` why: the binaries' first line, so a log says which backend ran.
-    pub fn open(name: &str, quiet: bool) -> Result<Device, DeviceError> {
-        let spec: DeviceSpec = name.parse()?;
-        let device = spec.device()?;
+    /// Opens the device, and unless `quiet` prints on stderr what the run uses, and for `auto`
+    /// why: the binaries' first line, so a log says which backend ran.
+    pub fn open(&self, quiet: bool) -> Result<Device, DeviceError> {
+        let device = self.device()?;
         if !quiet {
-            eprintln!("device: {}", spec.describe());
+            eprintln!("device: {}", self.describe());
         }
         Ok(device)
     }
@@ -188,8 +236,32 @@ mod tests {
     fn the_description_names_the_backend() {
         assert_eq!(DeviceSpec::Flex.describe(), "flex (CPU, pure Rust)");
         assert!(DeviceSpec::Auto.describe().contains("(auto: "), "{}", DeviceSpec::Auto.describe());
-        assert_eq!(DeviceSpec::open("flex", true).unwrap(), Device::flex());
-        assert!(DeviceSpec::open("cuda", true).is_err());
+        assert_eq!(DeviceSpec::Flex.open(true).unwrap(), Device::flex());
+    }
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[arg(long, default_value = "auto", value_parser = DeviceArg)]
+        device: DeviceSpec,
+        #[arg(long, default_value = "flex", value_parser = DeviceArg, value_delimiter = ',')]
+        devices: Vec<DeviceSpec>,
+    }
+
+    #[test]
+    fn clap_parses_device_names_and_lists_the_accepted_ones() {
+        use clap::{CommandFactory, Parser};
+        let cli = Cli::try_parse_from(["x", "--device", "wgpu:1", "--devices", "wgpu:0,ndarray"]).unwrap();
+        assert_eq!(cli.device, DeviceSpec::Wgpu(Some(1)));
+        assert_eq!(cli.devices, vec![DeviceSpec::Wgpu(Some(0)), DeviceSpec::NdArray]);
+        assert_eq!(Cli::try_parse_from(["x"]).unwrap().device, DeviceSpec::Auto);
+        let e = Cli::try_parse_from(["x", "--device", "cuda"]).err().unwrap();
+        assert_eq!(e.exit_code(), 2);
+        let text = e.to_string();
+        assert!(text.contains("`cuda`") && text.contains("wgpu-cpu"), "{text}");
+        let help = Cli::command().render_long_help().to_string();
+        for (name, _) in DEVICE_NAMES {
+            assert!(help.contains(name), "{name} missing from:\n{help}");
+        }
     }
 
     #[test]

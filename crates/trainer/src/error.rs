@@ -11,12 +11,28 @@ pub enum TrainError {
     Data(#[from] data::DataError),
     #[error(transparent)]
     Device(#[from] crate::DeviceError),
+    /// A config file that cannot be read, parsed or used; names the file and the field.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigFileError),
+    /// A command line, or a `--resume`, that cannot work; the message says what to change.
     #[error("{0}")]
-    Config(String),
+    Usage(String),
+    /// A run folder that another `gaa-train` holds.
+    #[error("{} is in use by another gaa-train ({holder}): wait for it to finish, or choose another --out", run.display())]
+    RunInUse { run: PathBuf, holder: String },
+    /// A tensor could not be read back from its device.
+    #[error("reading {what} back from the device: {message}")]
+    Readback { what: &'static str, message: String },
+    /// A device worker thread of a multi-device training step panicked.
+    #[error("a device worker panicked: {0}")]
+    WorkerPanicked(String),
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
     #[error("{0}")]
     Geometry(#[from] geom::GeomError),
+    /// The network or its loss met values it cannot use (a diverged step).
+    #[error("{0}")]
+    Model(#[from] model::ModelError),
     /// Training diverged: a NaN or infinite loss, or non-finite values met inside the network
     /// (PMP-Net's moved points, say) before the loss.
     #[error("{what} at epoch {epoch}, batch {batch}: training stopped; the last good checkpoint is {last}")]
@@ -41,6 +57,12 @@ pub fn exit_code(result: Result<(), TrainError>) -> std::process::ExitCode {
             eprintln!("error: {e}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+impl From<model::ConfigError> for TrainError {
+    fn from(e: model::ConfigError) -> Self {
+        Self::Config(e.into())
     }
 }
 

@@ -1,15 +1,15 @@
 //! Evaluation of saved predictions (any method's) or of the raw-depth baseline against a
 //! dataset's ground truth, with the metric protocols of [`crate::metrics`]; writes
-//! `metrics.json`, `per_image.csv` and picture panels.
+//! `metrics.json`, `per_image.csv`, `report.html` and picture panels.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use data::atomic::write_atomic;
-use data::decode::{read_exr_depth, read_npy_depth, read_png_depth};
-use data::panel::{Tile, depth_range, save_panel};
+use data::io::atomic::write_atomic;
+use data::io::decode::{read_exr_depth, read_npy_depth, read_png_depth};
+use data::vis::panels::evaluation_panel;
 use data::{DataError, DepthDataset, PreprocessConfig, Sample, SampleSource, SourceConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -66,8 +66,8 @@ fn load_saved(dir: &Path, s: &Sample, depth_scale: f32) -> Result<Vec<f32>, Data
 /// (float32, metres), the forms `--predictions` reads back.
 fn save_prediction(dir: &Path, s: &Sample, pred: &[f32]) -> Result<(), DataError> {
     let path = |ext: &str| dir.join(format!("{}.{ext}", s.id));
-    crate::infer::write_depth_png(&path("png"), pred, s.width, s.height)?;
-    crate::infer::write_depth_npy(&path("npy"), pred, s.width, s.height)
+    data::io::encode::write_depth_png(&path("png"), pred, s.width, s.height, 0.001)?;
+    data::io::encode::write_depth_npy(&path("npy"), pred, s.width, s.height)
 }
 
 /// One split's results.
@@ -107,24 +107,6 @@ impl EvalOptions {
     }
 }
 
-fn panel(s: &Sample, pred: &[f32], path: &Path) -> Result<(), DataError> {
-    let (w, h) = (s.width, s.height);
-    let (lo, hi) = depth_range(&s.gt_depth);
-    let err: Vec<f32> = pred
-        .iter()
-        .zip(&s.gt_depth)
-        .map(|(&p, &g)| if g > 0.0 { ((p - g).abs() / 0.1).min(1.0) } else { 0.0 })
-        .collect();
-    let tiles = [
-        Tile::rgb(&s.rgb, w, h),
-        Tile::depth(&s.raw_depth, w, h, lo, hi),
-        Tile::depth(&s.gt_depth, w, h, lo, hi),
-        Tile::depth(pred, w, h, lo, hi),
-        Tile::scalar(&err, w, h),
-    ];
-    save_panel(&tiles, path)
-}
-
 /// Evaluates one split; its panels go under `panels/<split>/`.
 pub fn evaluate_split(
     source: Arc<dyn SampleSource>,
@@ -157,7 +139,7 @@ pub fn evaluate_split(
             }
             if i < opts.panels {
                 let name = format!("{i:04}.png");
-                panel(s, pred, &panels.join(split.replace('/', "_")).join(name))?;
+                evaluation_panel(&panels.join(split.replace('/', "_")).join(name), s, pred)?;
             }
             let img = EvalImage { width: s.width, height: s.height, pred, gt: &s.gt_depth, mask: &s.mask };
             images.push(evaluate_image(opts.protocol, s.id.clone(), &img));
@@ -179,7 +161,7 @@ pub fn open_tests(tests: &[SourceConfig]) -> Result<Vec<Arc<dyn SampleSource>>, 
 }
 
 /// What [`evaluate`] writes under its output folder.
-pub const REPORT_ENTRIES: [&str; 3] = ["metrics.json", "per_image.csv", "panels"];
+pub const REPORT_ENTRIES: [&str; 4] = ["metrics.json", "per_image.csv", "report.html", "panels"];
 
 /// Checks `gaa-eval --out` before anything is computed: a folder holding an earlier report
 /// (any of [`REPORT_ENTRIES`]) is refused unless `overwrite`; with it, the old `panels/` is
@@ -189,7 +171,7 @@ pub fn prepare_report_folder(out: &Path, overwrite: bool) -> Result<(), TrainErr
     let existing: Vec<PathBuf> = REPORT_ENTRIES.iter().map(|e| out.join(e)).filter(|p| p.exists()).collect();
     let Some(first) = existing.first() else { return Ok(()) };
     if !overwrite {
-        return Err(data::decode::file_error(
+        return Err(data::io::decode::file_error(
             first,
             "is part of an earlier report: pass --overwrite to replace it, or choose another --out",
         )
@@ -197,12 +179,13 @@ pub fn prepare_report_folder(out: &Path, overwrite: bool) -> Result<(), TrainErr
     }
     let panels = out.join("panels");
     if panels.is_dir() {
-        std::fs::remove_dir_all(&panels).map_err(|e| data::decode::file_error(&panels, e))?;
+        std::fs::remove_dir_all(&panels).map_err(|e| data::io::decode::file_error(&panels, e))?;
     }
     Ok(())
 }
 
-/// Evaluates every split, prints the table, writes `metrics.json` and `per_image.csv`.
+/// Evaluates every split, prints the table, writes `metrics.json`, `per_image.csv` and
+/// `report.html` ([`crate::report_html`]).
 pub fn evaluate(
     sources: &[Arc<dyn SampleSource>],
     preprocess: &PreprocessConfig,
@@ -241,6 +224,7 @@ pub fn evaluate(
         }
         Ok(())
     })?;
+    crate::report_html::write_report(out, &reports, opts.panels)?;
     Ok(reports)
 }
 

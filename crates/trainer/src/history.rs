@@ -6,11 +6,11 @@ use std::io::Write;
 use std::path::Path;
 
 use data::DataError;
-use data::atomic::write_atomic;
+use data::io::atomic::write_atomic;
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::Metrics;
-use crate::plot::{BLACK, Canvas, GREY, WHITE, label};
+use data::vis::canvas::{BLACK, Canvas, GREY, WHITE, label};
 
 /// Validation of one split after an epoch.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -23,21 +23,20 @@
 //! depth, an RGB frame, the intrinsics file) or another frame's output is refused outright, and
 //! a folder's previous outputs are never read as frames ([`frames`]).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
-use data::atomic::write_atomic;
-use data::decode::{
+use data::io::atomic::write_atomic;
+use data::io::decode::{
     file_error as file, read_exr_depth, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics,
 };
-use data::panel::{Tile, depth_range, ramp};
+use data::io::encode::{write_depth_exr, write_depth_npy, write_depth_png, write_ply};
 use data::upsample::{DEFAULT_EDGE_JUMP, resize_bilinear, resize_depth_edge_aware};
+use data::vis::panels::completion_panel;
 use data::{DataError, PreprocessConfig, Sample};
 use geom::{BackProjected, Intrinsics, Pose};
 
 use crate::error::TrainError;
-use crate::plot::{BLACK, Canvas, label};
 use crate::predict::Predictor;
 
 /// Where the camera intrinsics come from.
@@ -395,109 +394,20 @@ pub struct FrameOutput {
 pub fn complete_frame(completer: &Completer, frame: &Sample, paths: &OutputPaths) -> Result<FrameOutput, TrainError> {
     let done = completer.complete_sample(frame)?;
     let (w, h) = (done.width, done.height);
-    write_depth_png(&paths.depth_png, &done.depth, w, h)?;
+    write_depth_png(&paths.depth_png, &done.depth, w, h, 0.001)?;
     write_depth_exr(&paths.depth_exr, &done.depth, w, h)?;
     write_depth_npy(&paths.depth_npy, &done.depth, w, h)?;
     let conf8: Vec<u8> = done.confidence.iter().map(|&c| (c.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
     let img = image::GrayImage::from_raw(w as u32, h as u32, conf8).expect("w·h values");
     write_atomic(&paths.confidence, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))?;
-    write_ply(&paths.ply, &done.cloud, frame)?;
-    write_panel(&paths.panel, frame, &done.depth, &done.confidence)?;
+    write_ply(&paths.ply, &done.cloud.points, &colours(&done.cloud, frame))?;
+    completion_panel(&paths.panel, frame, &done.depth, &done.confidence)?;
     Ok(FrameOutput { paths: paths.clone(), points: done.cloud.len() })
 }
 
-/// 16-bit PNG in millimetres; depth beyond 65.535 m is clamped, missing depth is 0.
-pub fn write_depth_png(path: &Path, depth: &[f32], w: usize, h: usize) -> Result<(), DataError> {
-    let mm: Vec<u16> = depth
-        .iter()
-        .map(|&z| if z.is_finite() && z > 0.0 { (z * 1000.0).round().min(65535.0) as u16 } else { 0 })
-        .collect();
-    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w as u32, h as u32, mm).expect("w·h values");
-    write_atomic(path, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))
-}
-
-/// `[H, W]` float32 NumPy array in metres, row-major (`numpy.load` gives the depth map as it
-/// is); missing depth is 0.
-pub fn write_depth_npy(path: &Path, depth: &[f32], w: usize, h: usize) -> Result<(), DataError> {
-    use npyz::WriterBuilder;
-    write_atomic(path, |wr| {
-        let mut npy = npyz::WriteOptions::new().default_dtype().shape(&[h as u64, w as u64]).writer(wr).begin_nd()?;
-        npy.extend(depth.iter().copied())?;
-        npy.finish()
-    })
-}
-
-/// One-channel 32-bit float EXR in metres. The channel is `R`: the ClearGrasp and TransCG
-/// loaders (`exr_loader(path, ['R'])`) read that one, so they open our files as their own.
-pub fn write_depth_exr(path: &Path, depth: &[f32], w: usize, h: usize) -> Result<(), DataError> {
-    use exr::prelude::*;
-    let pixels =
-        SpecificChannels::build().with_channel("R").with_pixel_fn(|p: Vec2<usize>| (depth[p.y() * w + p.x()],));
-    let image = Image::from_channels((w, h), pixels);
-    write_atomic(path, |wr| {
-        let mut buf = std::io::Cursor::new(Vec::new());
-        image.write().to_buffered(&mut buf).map_err(std::io::Error::other)?;
-        wr.write_all(buf.get_ref())
-    })
-}
-
-/// Binary little-endian PLY of a back-projected depth map: `x y z` (float, metres, camera
-/// frame) and `red green blue` (uchar, from `frame`'s RGB at each point's pixel).
-pub fn write_ply(path: &Path, cloud: &BackProjected, frame: &Sample) -> Result<(), DataError> {
-    write_atomic(path, |w| {
-        write!(
-            w,
-            "ply\nformat binary_little_endian 1.0\ncomment GAA-TSO completed depth, camera frame, metres\n\
-             element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
-             property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-            cloud.len()
-        )?;
-        for (p, &px) in cloud.points.iter().zip(&cloud.pixels) {
-            for c in p {
-                w.write_all(&c.to_le_bytes())?;
-            }
-            let i = px as usize * 3;
-            let rgb: [u8; 3] = std::array::from_fn(|c| (frame.rgb[i + c].clamp(0.0, 1.0) * 255.0).round() as u8);
-            w.write_all(&rgb)?;
-        }
-        Ok(())
-    })
-}
-
-const BAR_H: i64 = 14;
-const GAP: i64 = 4;
-
-/// RGB | raw | completed | confidence, with a depth colour bar (metres) under the two depth
-/// tiles and a 0..1 bar under the confidence.
-fn write_panel(path: &Path, frame: &Sample, depth: &[f32], conf: &[f32]) -> Result<(), DataError> {
-    let (w, h) = (frame.width, frame.height);
-    let (lo, hi) = depth_range(depth);
-    let tiles = [
-        Tile::rgb(&frame.rgb, w, h),
-        Tile::depth(&frame.raw_depth, w, h, lo, hi),
-        Tile::depth(depth, w, h, lo, hi),
-        Tile::scalar(conf, w, h),
-    ];
-    let (wi, hi_px) = (w as i64, h as i64);
-    let total_w = 4 * wi + 3 * GAP;
-    let mut c = Canvas::new(total_w as u32, (hi_px + GAP + BAR_H + 12 + 4) as u32, image::Rgb([255, 255, 255]));
-    for (t, tile) in tiles.iter().enumerate() {
-        let x0 = t as i64 * (wi + GAP);
-        for (i, p) in tile.pixels.iter().enumerate() {
-            c.put(x0 + (i % w) as i64, (i / w) as i64, image::Rgb(*p));
-        }
-    }
-    let y0 = hi_px + GAP;
-    let bar = |c: &mut Canvas, x0: i64, width: i64, lo_text: &str, hi_text: &str| {
-        for x in 0..width {
-            c.fill(x0 + x, y0, 1, BAR_H, image::Rgb(ramp(x as f32 / (width - 1).max(1) as f32)));
-        }
-        c.text(x0, y0 + BAR_H + 2, lo_text, BLACK);
-        c.text(x0 + width - Canvas::text_width(hi_text), y0 + BAR_H + 2, hi_text, BLACK);
-    };
-    bar(&mut c, wi + GAP, 2 * wi + GAP, &format!("{} m", label(lo as f64)), &format!("{} m", label(hi as f64)));
-    bar(&mut c, 3 * (wi + GAP), wi, "0", "1");
-    write_atomic(path, |wr| c.img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))
+/// Each point's colour: `frame`'s RGB at the pixel it was back-projected from.
+fn colours(cloud: &BackProjected, frame: &Sample) -> Vec<[f32; 3]> {
+    cloud.pixels.iter().map(|&px| std::array::from_fn(|c| frame.rgb[px as usize * 3 + c])).collect()
 }
 
 #[cfg(test)]
@@ -527,7 +437,7 @@ mod tests {
         let (w, h) = (5, 3);
         let depth: Vec<f32> = (0..w * h).map(|i| if i == 4 { 0.0 } else { 0.5 + i as f32 * 0.0101 }).collect();
         let png = dir.path().join("d.png");
-        write_depth_png(&png, &depth, w, h).unwrap();
+        write_depth_png(&png, &depth, w, h, 0.001).unwrap();
         let back = read_png_depth(&png, 1e-3).unwrap();
         for (a, b) in back.data.iter().zip(&depth) {
             assert!((a - b).abs() <= 0.0005 + 1e-6, "{a} vs {b}");
@@ -646,7 +556,7 @@ mod tests {
         let k = Intrinsics { fx: 2.0, fy: 2.0, cx: 1.5, cy: 0.5 };
         let s = Sample::from_rgb_raster(
             "f".into(),
-            data::decode::Raster { width: w, height: h, data: rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect() },
+            data::io::decode::Raster { width: w, height: h, data: rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect() },
             depth.clone(),
             vec![0.0; w * h],
             vec![false; w * h],
@@ -656,7 +566,7 @@ mod tests {
         let cloud = geom::back_project_depth(&depth, w, h, &k, None).unwrap();
         assert_eq!(cloud.len(), 6);
         let p = dir.path().join("c.ply");
-        write_ply(&p, &cloud, &s).unwrap();
+        write_ply(&p, &cloud.points, &colours(&cloud, &s)).unwrap();
         let bytes = std::fs::read(&p).unwrap();
         let end = bytes.windows(11).position(|x| x == b"end_header\n").unwrap() + 11;
         let header = String::from_utf8(bytes[..end].to_vec()).unwrap();

@@ -13,9 +13,9 @@ pub mod infer;
 pub mod loader;
 pub mod metrics;
 pub mod overrides;
-pub mod plot;
 pub mod predict;
 pub mod progress;
+pub mod report_html;
 pub mod run_lock;
 pub mod run_record;
 pub mod schedule;
@@ -23,5 +23,5 @@ pub mod signals;
 pub mod step;
 pub mod train;
 
-pub use device::{DeviceError, DeviceSpec, parse_device_list};
+pub use device::{DEVICE_NAMES, DeviceArg, DeviceError, DeviceSpec, ndarray_device, parse_device_list};
 pub use error::TrainError;

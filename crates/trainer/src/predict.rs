@@ -28,7 +28,7 @@ pub struct Predictor {
 }
 
 fn host(t: Tensor<4>) -> Result<Vec<f32>, TrainError> {
-    t.try_to_vec_as::<f32>().map_err(|e| TrainError::Config(format!("reading the prediction back: {e}")))
+    t.try_to_vec_as::<f32>().map_err(|e| TrainError::Readback { what: "the prediction", message: e.to_string() })
 }
 
 impl Predictor {

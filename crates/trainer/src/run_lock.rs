@@ -37,11 +37,7 @@ impl RunLock {
             Err(TryLockError::WouldBlock) => {
                 let holder = std::fs::read_to_string(&path).unwrap_or_default();
                 let holder = if holder.trim().is_empty() { "another process".to_string() } else { holder };
-                return Err(TrainError::Config(format!(
-                    "{} is in use by another gaa-train ({}): wait for it to finish, or choose another --out",
-                    run.display(),
-                    holder.trim()
-                )));
+                return Err(TrainError::RunInUse { run: run.to_path_buf(), holder: holder.trim().to_string() });
             }
             Err(TryLockError::Error(e)) => return Err(io(e)),
         }

@@ -13,8 +13,8 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
-use data::atomic::write_bytes_atomic;
-use data::decode::file_error;
+use data::io::atomic::write_bytes_atomic;
+use data::io::decode::file_error;
 use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;

@@ -46,8 +46,9 @@ pub struct StepContext<'a> {
     pub seed: u64,
 }
 
+/// A one-element tensor read back (one counted read, `model::host`).
 pub(crate) fn scalar(t: Tensor<1>) -> f64 {
-    t.into_scalar::<f32>() as f64
+    model::host::read_f32(&t)[0] as f64
 }
 
 /// Forward and backward of one share on `device`; gradients end up on `main`.
@@ -62,13 +63,6 @@ fn share_gradients(
 ) -> Result<(GradientsParams, StepLosses), TrainError> {
     device.seed(mix(&[ctx.seed, index]));
     let batch = ctx.batcher.build(&samples, device);
-    let gt_valid: Vec<bool> = batch
-        .gt_points_valid
-        .try_to_vec_as::<f32>()
-        .map_err(|e| TrainError::Config(e.to_string()))?
-        .iter()
-        .map(|&v| v > 0.5)
-        .collect();
     let out = model.forward(batch.rgb, batch.raw_depth, batch.points, &batch.cameras, true);
     let l = model::full_loss(
         ctx.loss,
@@ -77,13 +71,17 @@ fn share_gradients(
         batch.gt_depth,
         batch.mask,
         batch.gt_points,
-        &gt_valid,
+        &batch.gt_points_valid,
         ctx.epoch,
     )?;
+    // The three logged terms in one read (one synchronisation on a GPU).
+    let point = l.point.as_ref().map_or_else(|| Tensor::zeros([1], device), |p| p.total.clone().detach());
+    let terms =
+        model::host::read_f32(&Tensor::cat(vec![l.total.clone().detach(), l.image.total.clone().detach(), point], 0));
     let losses = StepLosses {
-        total: scalar(l.total.clone()) * weight,
-        image: scalar(l.image.total.clone()) * weight,
-        point: l.point.as_ref().map_or(0.0, |p| scalar(p.total.clone())) * weight,
+        total: terms[0] as f64 * weight,
+        image: terms[1] as f64 * weight,
+        point: terms[2] as f64 * weight,
     };
     let grads = GradientsParams::from_grads((l.total * weight as f32).backward(), &model);
     let grads = if device == main { grads } else { grads.to_device(main, &model) };
@@ -158,7 +156,9 @@ pub fn gradients(
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(TrainError::Config("a device worker panicked".into()))))
+            .map(|h| {
+                h.join().unwrap_or_else(|p| Err(TrainError::WorkerPanicked(data::error::panic_message(p.as_ref()))))
+            })
             .collect()
     });
     let mut grads = Vec::new();

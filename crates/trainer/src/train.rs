@@ -18,13 +18,15 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+use burn::data::dataset::Dataset;
 use burn::module::Module;
-use burn::optim::AdamConfig;
 use burn::optim::lr_scheduler::LrScheduler;
+use burn::optim::{AdamConfig, ModuleOptimizer};
 use burn::tensor::Device;
-use data::atomic::write_bytes_atomic;
+use data::io::atomic::write_bytes_atomic;
 use data::seed::mix;
 use data::{DepthBatcher, DepthDataset, SampleSource, open_all};
+use model::GaaTso;
 
 use crate::checkpoint::{self, BestChoice, Checkpoints, RunningLoss, Snapshot, TrainState, choose_best};
 use crate::config::RunConfig;
@@ -38,7 +40,7 @@ use crate::progress::{ProgressMode, StepReport, TrainProgress};
 use crate::run_lock::RunLock;
 use crate::run_record::{RunRecord, StepLog, StepRow};
 use crate::schedule::MultiStepLr;
-use crate::step::{StepContext, gradients, gradients_are_finite};
+use crate::step::{StepContext, StepLosses, gradients, gradients_are_finite};
 
 /// How `gaa-train` runs (everything that is not the config).
 pub struct TrainOptions {
@@ -84,8 +86,8 @@ pub struct TrainSummary {
     pub history: Vec<EpochRecord>,
 }
 
-fn config_error(msg: impl Into<String>) -> TrainError {
-    TrainError::Config(msg.into())
+fn usage(msg: impl Into<String>) -> TrainError {
+    TrainError::Usage(msg.into())
 }
 
 /// The config to use for `--resume`: the run's saved one; a config given on the command line
@@ -94,7 +96,7 @@ fn config_error(msg: impl Into<String>) -> TrainError {
 /// `train.checkpoint_every_steps` (which changes only how often a checkpoint is saved).
 pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, TrainError> {
     let saved_path = run.join(checkpoint::CONFIG_FILE);
-    let saved = RunConfig::load(&saved_path).map_err(TrainError::Config)?;
+    let saved = RunConfig::load(&saved_path)?;
     let Some(given) = given else { return Ok(saved) };
     let mut cmp = given.clone();
     cmp.train.epochs = saved.train.epochs;
@@ -108,7 +110,7 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
         } else {
             "train"
         };
-        return Err(config_error(format!(
+        return Err(usage(format!(
             "--resume: the config's [{section}] differs from the run's {} (only train.epochs, train.gradient_checkpointing and train.checkpoint_every_steps may change)",
             saved_path.display()
         )));
@@ -116,251 +118,389 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
     Ok(given)
 }
 
-/// Saves the checkpoint of an interrupted run (named after its step) and returns the error
-/// that reports it.
-fn interrupted(cks: &Checkpoints, snap: &Snapshot) -> Result<TrainError, TrainError> {
-    let dir = cks.save(&format!("step-{:07}", snap.state.step), snap, false)?;
-    Ok(TrainError::Interrupted(dir))
-}
-
 /// Trains `cfg` into `opts.out`.
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
-    cfg.validate().map_err(TrainError::Config)?;
+    cfg.validate()?;
     // Held until training returns: a second trainer on this folder stops here.
     let _lock = RunLock::acquire(&opts.out)?;
     let mut record = None;
-    let result = train_locked(cfg, opts, &mut record);
+    let result = Run::start_or_resume(cfg, opts, &mut record).and_then(Run::train);
     if let Some(r) = record {
         r.finish(&result)?;
     }
     result
 }
 
-/// [`train`] once the run folder is locked; starts `run.json`'s entry in `record`.
-fn train_locked(
-    cfg: &RunConfig,
-    opts: &TrainOptions,
-    record: &mut Option<RunRecord>,
-) -> Result<TrainSummary, TrainError> {
-    let tc = &cfg.train;
-    let cks = Checkpoints::new(&opts.out);
-    let resume_from = if opts.resume {
-        Some(cks.last()?.ok_or_else(|| {
-            config_error(format!("--resume: {} has no checkpoint to resume from", opts.out.display()))
-        })?)
-    } else {
+/// What one epoch's steps ended with.
+enum EpochEnd {
+    /// Every step ran; the learning rate of the last one.
+    Done(f64),
+    /// Ctrl-C, SIGTERM or `--stop-after-steps`: the checkpoint to report.
+    Stopped(TrainError),
+}
+
+/// A run in progress: its data, devices, model, optimiser, schedule and loop state, and what it
+/// writes beside them. [`Run::train`] goes through its phases: [`Run::run_epoch`] (the steps),
+/// [`Run::validate`], [`Run::finish_epoch`] (record and checkpoint).
+struct Run<'a> {
+    cfg: &'a RunConfig,
+    opts: &'a TrainOptions,
+    cks: Checkpoints,
+    config_toml: String,
+    /// The devices as named (validation and prediction) and with autodiff (training).
+    plain: Vec<Device>,
+    devices: Vec<Device>,
+    train_set: Arc<DepthDataset>,
+    val_sources: Vec<Arc<dyn SampleSource>>,
+    steps_per_epoch: usize,
+    /// Taken out only for the optimiser step, which consumes it (so its tensors are updated in
+    /// place where the backend can).
+    model: Option<GaaTso>,
+    optim: ModuleOptimizer,
+    scheduler: MultiStepLr,
+    state: TrainState,
+    last_saved: Option<PathBuf>,
+    best_saved: Option<PathBuf>,
+    progress: TrainProgress,
+    step_log: StepLog,
+    steps_this_run: u64,
+}
+
+impl<'a> Run<'a> {
+    /// Checks the run folder, writes the resolved config, opens devices and data, builds the
+    /// model, and with `--resume` loads the last checkpoint; starts `run.json`'s entry.
+    fn start_or_resume(
+        cfg: &'a RunConfig,
+        opts: &'a TrainOptions,
+        record: &mut Option<RunRecord>,
+    ) -> Result<Self, TrainError> {
+        let tc = &cfg.train;
+        let cks = Checkpoints::new(&opts.out);
+        let resume_from = Self::resume_point(&cks, opts)?;
+        let config_toml = cfg.to_toml();
+        write_bytes_atomic(&opts.out.join(checkpoint::CONFIG_FILE), config_toml.as_bytes())?;
+        let (plain, devices) = Self::open_devices(cfg, opts)?;
+        let (train_set, fingerprint) = Self::open_training_data(cfg)?;
+        let val_sources: Vec<Arc<dyn SampleSource>> =
+            cfg.data.validation().iter().map(|s| s.open().map(Arc::from)).collect::<Result<_, data::DataError>>()?;
+        let steps_per_epoch = batches_per_epoch(train_set.len(), tc.batch_size);
+        let mut model = cfg.model.init(&devices[0]);
+        let mut optim = Self::optimiser(cfg);
+        let mut scheduler = MultiStepLr::new(tc.lr, tc.lr_gamma, &tc.lr_milestones, steps_per_epoch);
+        let mut state = TrainState::new(tc.seed);
+        if let Some(dir) = &resume_from {
+            state = Self::checked_state(cfg, opts, dir, &fingerprint)?;
+            model = checkpoint::load_model(dir, model)?;
+            optim = checkpoint::load_optim(dir, optim)?;
+            checkpoint::load_scheduler(dir, &mut scheduler)?;
+        }
+        state.data_fingerprint = Some(fingerprint);
+        let descriptions = opts.devices.iter().map(DeviceSpec::describe).collect();
+        *record = Some(RunRecord::start(&opts.out, &config_toml, descriptions, state.step)?);
+        let run = Self {
+            cfg,
+            opts,
+            model: Some(model),
+            optim,
+            scheduler,
+            step_log: StepLog::open(&opts.out, state.step)?,
+            state,
+            last_saved: resume_from.clone(),
+            best_saved: cks.best()?,
+            progress: TrainProgress::new(opts.progress, tc.epochs, steps_per_epoch, opts.log_every),
+            cks,
+            config_toml,
+            plain,
+            devices,
+            train_set,
+            val_sources,
+            steps_per_epoch,
+            steps_this_run: 0,
+        };
+        run.train_set.skip_log().set_sink(run.progress.sink());
+        if resume_from.is_some() {
+            let s = &run.state;
+            let at = format!("epoch {}, batch {} (step {})", s.epoch + 1, s.batch, s.step);
+            run.progress.line(&format!("resuming {} at {at}", opts.out.display()));
+        }
+        Ok(run)
+    }
+
+    /// Adam with the config's β and ε (PyTorch's defaults unless changed).
+    fn optimiser(cfg: &RunConfig) -> ModuleOptimizer {
+        let tc = &cfg.train;
+        AdamConfig::new().with_beta_1(tc.adam_beta1).with_beta_2(tc.adam_beta2).with_epsilon(tc.adam_epsilon).init()
+    }
+
+    /// The checkpoint `--resume` continues from; without `--resume`, a folder holding a run is
+    /// refused.
+    fn resume_point(cks: &Checkpoints, opts: &TrainOptions) -> Result<Option<PathBuf>, TrainError> {
+        if opts.resume {
+            let last = cks
+                .last()?
+                .ok_or_else(|| usage(format!("--resume: {} has no checkpoint to resume from", opts.out.display())))?;
+            return Ok(Some(last));
+        }
         if cks.last()?.is_some() {
-            return Err(config_error(format!(
+            return Err(usage(format!(
                 "{} already holds a run: pass --resume to continue it, or choose another --out",
                 opts.out.display()
             )));
         }
-        None
-    };
-    let config_toml = cfg.to_toml();
-    write_bytes_atomic(&opts.out.join(checkpoint::CONFIG_FILE), config_toml.as_bytes())?;
-
-    // Devices: the first is the main one (model, optimiser, validation).
-    if opts.devices.is_empty() {
-        return Err(crate::DeviceError::Empty.into());
+        Ok(None)
     }
-    let plain: Vec<Device> = opts.devices.iter().map(DeviceSpec::device).collect::<Result<_, _>>()?;
-    let devices: Vec<Device> = plain.iter().map(|d| cfg.train.autodiff(d)).collect();
 
-    // Data.
-    if cfg.data.train.is_empty() {
-        return Err(data::DataError::config("data.train", "no training dataset in the config").into());
-    }
-    let train_source: Arc<dyn SampleSource> = Arc::from(open_all(&cfg.data.train)?);
-    let train_set = Arc::new(
-        DepthDataset::new(train_source.clone(), cfg.data.preprocess.clone())?
-            .with_augmentation(cfg.data.augment.clone(), tc.seed)?
-            .with_on_unreadable(cfg.data.on_unreadable),
-    );
-    let val_sources: Vec<Arc<dyn SampleSource>> =
-        cfg.data.validation().iter().map(|s| s.open().map(Arc::from)).collect::<Result<_, data::DataError>>()?;
-    let n = train_source.len();
-    let steps_per_epoch = batches_per_epoch(n, tc.batch_size);
-    let fingerprint = data::source::fingerprint(train_source.as_ref());
-
-    // Model, optimiser, schedule, state.
-    let mut model = cfg.model.init(&devices[0]);
-    let mut optim =
-        AdamConfig::new().with_beta_1(tc.adam_beta1).with_beta_2(tc.adam_beta2).with_epsilon(tc.adam_epsilon).init();
-    let mut scheduler = MultiStepLr::new(tc.lr, tc.lr_gamma, &tc.lr_milestones, steps_per_epoch);
-    let mut state = TrainState::new(tc.seed);
-    if let Some(dir) = &resume_from {
-        state = checkpoint::load_state(dir)?;
-        if state.seed != tc.seed {
-            return Err(config_error("--resume: train.seed differs from the checkpoint's"));
+    /// The training set (augmented, with the unreadable-sample policy) and its fingerprint.
+    fn open_training_data(cfg: &RunConfig) -> Result<(Arc<DepthDataset>, String), TrainError> {
+        if cfg.data.train.is_empty() {
+            return Err(data::DataError::config("data.train", "no training dataset in the config").into());
         }
-        if let Some(saved) = state.data_fingerprint.as_ref().filter(|f| **f != fingerprint)
+        let source: Arc<dyn SampleSource> = Arc::from(open_all(&cfg.data.train)?);
+        let fingerprint = data::source::fingerprint(source.as_ref());
+        let set = DepthDataset::new(source, cfg.data.preprocess.clone())?
+            .with_augmentation(cfg.data.augment.clone(), cfg.train.seed)?
+            .with_on_unreadable(cfg.data.on_unreadable);
+        Ok((Arc::new(set), fingerprint))
+    }
+
+    /// The loop state of checkpoint `dir`, once it is known to belong to this config and data.
+    fn checked_state(
+        cfg: &RunConfig,
+        opts: &TrainOptions,
+        dir: &Path,
+        fingerprint: &str,
+    ) -> Result<TrainState, TrainError> {
+        let state = checkpoint::load_state(dir)?;
+        if state.seed != cfg.train.seed {
+            return Err(usage("--resume: train.seed differs from the checkpoint's"));
+        }
+        if let Some(saved) = state.data_fingerprint.as_ref().filter(|f| *f != fingerprint)
             && !opts.allow_changed_data
         {
-            return Err(config_error(format!(
+            return Err(usage(format!(
                 "--resume: the training data are not those of the checkpoint ({saved} then, {fingerprint} now); \
                  the epoch order and the learning-rate milestones depend on them. Pass --allow-changed-data \
                  to resume anyway"
             )));
         }
-        model = checkpoint::load_model(dir, model)?;
-        optim = checkpoint::load_optim(dir, optim)?;
-        checkpoint::load_scheduler(dir, &mut scheduler)?;
+        Ok(state)
     }
-    state.data_fingerprint = Some(fingerprint);
-    let descriptions = opts.devices.iter().map(DeviceSpec::describe).collect();
-    *record = Some(RunRecord::start(&opts.out, &config_toml, descriptions, state.step)?);
-    let mut step_log = StepLog::open(&opts.out, state.step)?;
-    let last_name = |dir: &Option<PathBuf>| {
-        dir.as_ref().map_or("none (no epoch finished)".to_string(), |d| d.display().to_string())
-    };
-    let mut last_saved = resume_from.clone();
-    let mut best_saved = cks.best()?;
 
-    let mut progress = TrainProgress::new(opts.progress, tc.epochs, steps_per_epoch, opts.log_every);
-    train_set.skip_log().set_sink(progress.sink());
-    if resume_from.is_some() {
-        progress.line(&format!(
-            "resuming {} at epoch {}, batch {} (step {})",
-            opts.out.display(),
-            state.epoch + 1,
-            state.batch,
-            state.step
-        ));
+    /// The devices as named and with autodiff; the first is the main one (model, optimiser,
+    /// validation).
+    fn open_devices(cfg: &RunConfig, opts: &TrainOptions) -> Result<(Vec<Device>, Vec<Device>), TrainError> {
+        if opts.devices.is_empty() {
+            return Err(crate::DeviceError::Empty.into());
+        }
+        let plain: Vec<Device> = opts.devices.iter().map(DeviceSpec::device).collect::<Result<_, _>>()?;
+        let devices = plain.iter().map(|d| cfg.train.autodiff(d)).collect();
+        Ok((plain, devices))
     }
-    let batcher = DepthBatcher::fixed(tc.num_points, tc.seed);
-    let loader = LoaderOptions {
-        batch_size: tc.batch_size,
-        workers: cfg.data.num_workers,
-        prefetch: tc.prefetch_batches,
-        seed: tc.seed,
-    };
-    let mut steps_this_run = 0u64;
-    // What a checkpoint saves, borrowed at the moment it is written.
-    macro_rules! snapshot {
-        () => {
-            Snapshot { model: &model, optim: &optim, scheduler: &scheduler, state: &state, config_toml: &config_toml }
+
+    fn model(&self) -> &GaaTso {
+        self.model.as_ref().expect("the model is back after each step")
+    }
+
+    /// What a checkpoint saves, borrowed at the moment it is written.
+    fn snapshot(&self) -> Snapshot<'_> {
+        Snapshot {
+            model: self.model(),
+            optim: &self.optim,
+            scheduler: &self.scheduler,
+            state: &self.state,
+            config_toml: &self.config_toml,
+        }
+    }
+
+    /// Saves the checkpoint of an interrupted run (named after its step) and returns the error
+    /// that reports it.
+    fn interrupted(&self) -> Result<TrainError, TrainError> {
+        self.progress.clear();
+        let dir = self.cks.save(&format!("step-{:07}", self.state.step), &self.snapshot(), false)?;
+        Ok(TrainError::Interrupted(dir))
+    }
+
+    /// The epochs left, each trained, validated and checkpointed.
+    fn train(mut self) -> Result<TrainSummary, TrainError> {
+        while self.state.epoch < self.cfg.train.epochs {
+            let epoch = self.state.epoch;
+            let last_lr = match self.run_epoch(epoch)? {
+                EpochEnd::Done(lr) => lr,
+                EpochEnd::Stopped(e) => return Err(e),
+            };
+            let val = match self.validate(epoch) {
+                // Stopped during validation: the epoch's steps are all done and saved as a step
+                // checkpoint; `--resume` validates the epoch again from there.
+                Err(TrainError::Stopped) => return Err(self.interrupted()?),
+                other => other?,
+            };
+            self.finish_epoch(epoch, val, last_lr)?;
+        }
+        self.progress.clear();
+        if let Some(s) = self.train_set.skip_log().summary() {
+            self.progress.line(&format!("warning: {s}"));
+        }
+        let last = self.last_saved.ok_or_else(|| usage("no epoch was trained"))?;
+        Ok(TrainSummary { last, best: self.best_saved, history: self.state.history })
+    }
+
+    /// The steps of epoch `epoch` (from 0) from batch `state.batch` on, with the periodic step
+    /// checkpoints.
+    fn run_epoch(&mut self, epoch: usize) -> Result<EpochEnd, TrainError> {
+        let tc = &self.cfg.train;
+        let loader = LoaderOptions {
+            batch_size: tc.batch_size,
+            workers: self.cfg.data.num_workers,
+            prefetch: tc.prefetch_batches,
+            seed: tc.seed,
         };
-    }
-
-    while state.epoch < tc.epochs {
-        let epoch = state.epoch;
-        let epoch_batcher = batcher.for_epoch(epoch); // fresh points every epoch
-        progress.start_epoch(epoch, state.batch);
-        let mut last_lr = scheduler.current();
+        // Fresh points every epoch.
+        let batcher = DepthBatcher::fixed(tc.num_points, tc.seed).for_epoch(epoch);
+        self.progress.start_epoch(epoch, self.state.batch);
+        let mut last_lr = self.scheduler.current();
         let mut tick = Instant::now();
-        for (b, samples) in EpochBatches::start(train_set.clone(), epoch, state.batch, loader) {
+        for (b, samples) in EpochBatches::start(self.train_set.clone(), epoch, self.state.batch, loader) {
             let samples = samples?;
             let count = samples.len();
             let ctx = StepContext {
                 loss: &tc.loss.image,
                 lambda: tc.lambda,
                 epoch: epoch + 1,
-                batcher: &epoch_batcher,
+                batcher: &batcher,
                 seed: mix(&[tc.seed, 0x9015E, epoch as u64, b as u64]),
             };
-            let diverged = |what: String| TrainError::NonFinite {
-                what,
-                epoch: epoch + 1,
-                batch: b + 1,
-                last: last_name(&last_saved),
-            };
-            let (grads, losses) = match gradients(&model, samples, &devices, &ctx) {
-                Ok(r) => r,
-                // The neighbour searches refuse NaN coordinates: the network has diverged.
-                Err(TrainError::Geometry(e)) => {
-                    return Err(diverged(format!("non-finite values inside the network ({e})")));
-                }
-                Err(e) => return Err(e),
-            };
-            if !losses.is_finite() {
-                return Err(diverged(format!("non-finite loss ({})", losses.total)));
-            }
-            if !gradients_are_finite(&model, &grads) {
-                return Err(diverged(format!("non-finite gradients (with a finite loss, {})", losses.total)));
-            }
-            last_lr = scheduler.step();
-            model = optim.step_multi(last_lr, model, grads);
+            let (losses, lr) = self.step(samples, &ctx, b)?;
+            last_lr = lr;
             let seconds = tick.elapsed().as_secs_f64();
             tick = Instant::now();
-            let r = &mut state.running;
-            r.total += losses.total * count as f64;
-            r.image += losses.image * count as f64;
-            r.point += losses.point * count as f64;
-            r.samples += count;
-            r.batches += 1;
-            r.seconds += seconds;
-            state.batch = b + 1;
-            state.step += 1;
-            steps_this_run += 1;
-            step_log.append(&StepRow {
-                step: state.step,
-                epoch: epoch + 1,
-                batch: state.batch,
-                loss: losses.total,
-                image_loss: losses.image,
-                point_loss: losses.point,
-                lr: last_lr,
-                samples_per_second: count as f64 / seconds.max(1e-9),
-            })?;
-            progress.step(&StepReport {
-                epoch: epoch + 1,
-                batch: state.batch,
-                step: state.step,
-                loss: losses.total,
-                lr: last_lr,
-                samples_per_second: count as f64 / seconds.max(1e-9),
-            });
-            let stop = opts.interrupt.load(Ordering::SeqCst) || opts.stop_after_steps == Some(steps_this_run);
-            let periodic = tc.checkpoint_every_steps > 0
-                && state.step.is_multiple_of(tc.checkpoint_every_steps)
-                && state.batch < steps_per_epoch; // an epoch's end saves its own checkpoint
-            if periodic && !stop {
-                let snap = snapshot!();
-                last_saved = Some(cks.save(&format!("step-{:07}", state.step), &snap, false)?);
-            }
+            self.record_step(epoch, b, count, seconds, &losses, last_lr)?;
+            let stop =
+                self.opts.interrupt.load(Ordering::SeqCst) || self.opts.stop_after_steps == Some(self.steps_this_run);
             if stop {
-                let snap = snapshot!();
-                progress.clear();
-                return Err(interrupted(&cks, &snap)?);
+                return Ok(EpochEnd::Stopped(self.interrupted()?));
+            }
+            let every = tc.checkpoint_every_steps;
+            // An epoch's end saves its own checkpoint.
+            if every > 0 && self.state.step.is_multiple_of(every) && self.state.batch < self.steps_per_epoch {
+                let name = format!("step-{:07}", self.state.step);
+                self.last_saved = Some(self.cks.save(&name, &self.snapshot(), false)?);
             }
         }
+        Ok(EpochEnd::Done(last_lr))
+    }
 
-        // The epoch is done: validate, record, checkpoint.
-        let validate = (epoch + 1).is_multiple_of(tc.val_every) || epoch + 1 == tc.epochs;
-        let mut val = Vec::new();
-        if validate && !val_sources.is_empty() {
-            let predictor = Predictor::new(model.valid(), plain[0].clone(), tc.num_points, tc.seed);
-            let source = PredictionSource::Model(Box::new(predictor));
-            let eval = EvalOptions {
-                protocol: tc.protocol,
-                panels: tc.val_panels,
-                progress: false,
-                batch_size: tc.batch_size,
-                max_images: tc.val_max_images,
-                stop: Some(opts.interrupt.clone()),
-                save_predictions: None,
-            };
-            let started = Instant::now();
-            for vs in &val_sources {
-                progress.validating(epoch + 1, &vs.name());
-                let panels = opts.out.join("val_panels").join(format!("epoch-{:04}", epoch + 1));
-                let r = match evaluate_split(vs.clone(), &cfg.data.preprocess, &source, &eval, &panels) {
-                    Ok(r) => r,
-                    // Stopped during validation: the epoch's steps are all done and saved as a
-                    // step checkpoint; `--resume` validates the epoch again from there.
-                    Err(TrainError::Stopped) => {
-                        let snap = snapshot!();
-                        progress.clear();
-                        return Err(interrupted(&cks, &snap)?);
-                    }
-                    Err(e) => return Err(e),
-                };
-                val.push(ValRecord { split: r.split, masked: r.masked, masked_images: r.masked_images, all: r.all });
+    /// One optimiser step on batch `b`, with the learning rate it used; a diverged network stops
+    /// training with the batch named.
+    fn step(
+        &mut self,
+        samples: Vec<data::Sample>,
+        ctx: &StepContext,
+        b: usize,
+    ) -> Result<(StepLosses, f64), TrainError> {
+        let last = self.last_saved.as_ref().map_or("none (no epoch finished)".to_string(), |d| d.display().to_string());
+        let diverged =
+            |what: String| TrainError::NonFinite { what, epoch: ctx.epoch, batch: b + 1, last: last.clone() };
+        let (grads, losses) = match gradients(self.model(), samples, &self.devices, ctx) {
+            Ok(r) => r,
+            // The loss's neighbour search refuses NaN coordinates: the network has diverged.
+            Err(TrainError::Model(e @ model::ModelError::NonFinite { .. })) => {
+                return Err(diverged(format!("non-finite values inside the network ({e})")));
             }
-            progress.validated_for(started.elapsed());
+            Err(TrainError::Geometry(e)) => {
+                return Err(diverged(format!("non-finite values inside the network ({e})")));
+            }
+            Err(e) => return Err(e),
+        };
+        if !losses.is_finite() {
+            return Err(diverged(format!("non-finite loss ({})", losses.total)));
         }
-        let r = std::mem::take(&mut state.running);
+        if !gradients_are_finite(self.model(), &grads) {
+            return Err(diverged(format!("non-finite gradients (with a finite loss, {})", losses.total)));
+        }
+        let lr = self.scheduler.step();
+        let model = self.model.take().expect("a model");
+        self.model = Some(self.optim.step_multi(lr, model, grads));
+        Ok((losses, lr))
+    }
+
+    /// Adds a step to the running sums, `steps.csv` and the progress display.
+    fn record_step(
+        &mut self,
+        epoch: usize,
+        b: usize,
+        count: usize,
+        seconds: f64,
+        losses: &StepLosses,
+        lr: f64,
+    ) -> Result<(), TrainError> {
+        let r = &mut self.state.running;
+        r.total += losses.total * count as f64;
+        r.image += losses.image * count as f64;
+        r.point += losses.point * count as f64;
+        r.samples += count;
+        r.batches += 1;
+        r.seconds += seconds;
+        self.state.batch = b + 1;
+        self.state.step += 1;
+        self.steps_this_run += 1;
+        let samples_per_second = count as f64 / seconds.max(1e-9);
+        self.step_log.append(&StepRow {
+            step: self.state.step,
+            epoch: epoch + 1,
+            batch: self.state.batch,
+            loss: losses.total,
+            image_loss: losses.image,
+            point_loss: losses.point,
+            lr,
+            samples_per_second,
+        })?;
+        self.progress.step(&StepReport {
+            epoch: epoch + 1,
+            batch: self.state.batch,
+            step: self.state.step,
+            loss: losses.total,
+            lr,
+            samples_per_second,
+        });
+        Ok(())
+    }
+
+    /// Validation after epoch `epoch` (from 0) when due: every split, with the training's
+    /// predictor and `train.val_panels` pictures under `RUN/val_panels/epoch-NNNN/`.
+    fn validate(&mut self, epoch: usize) -> Result<Vec<ValRecord>, TrainError> {
+        let tc = &self.cfg.train;
+        let due = (epoch + 1).is_multiple_of(tc.val_every) || epoch + 1 == tc.epochs;
+        if !due || self.val_sources.is_empty() {
+            return Ok(Vec::new());
+        }
+        let predictor = Predictor::new(self.model().valid(), self.plain[0].clone(), tc.num_points, tc.seed);
+        let source = PredictionSource::Model(Box::new(predictor));
+        let eval = EvalOptions {
+            protocol: tc.protocol,
+            panels: tc.val_panels,
+            progress: false,
+            batch_size: tc.batch_size,
+            max_images: tc.val_max_images,
+            stop: Some(self.opts.interrupt.clone()),
+            save_predictions: None,
+        };
+        let panels = self.opts.out.join("val_panels").join(format!("epoch-{:04}", epoch + 1));
+        let started = Instant::now();
+        let mut val = Vec::new();
+        for vs in &self.val_sources {
+            self.progress.validating(epoch + 1, &vs.name());
+            let r = evaluate_split(vs.clone(), &self.cfg.data.preprocess, &source, &eval, &panels)?;
+            val.push(ValRecord { split: r.split, masked: r.masked, masked_images: r.masked_images, all: r.all });
+        }
+        self.progress.validated_for(started.elapsed());
+        Ok(val)
+    }
+
+    /// Records epoch `epoch` (from 0), chooses the best checkpoint, saves the epoch's
+    /// checkpoint, rewrites `metrics.csv` and `loss_curve.png`, and prints the epoch line.
+    fn finish_epoch(&mut self, epoch: usize, val: Vec<ValRecord>, last_lr: f64) -> Result<(), TrainError> {
+        let tc = &self.cfg.train;
+        let r = std::mem::take(&mut self.state.running);
         let mean = |x: f64| if r.samples > 0 { x / r.samples as f64 } else { 0.0 };
         let record = EpochRecord {
             epoch: epoch + 1,
@@ -372,33 +512,32 @@ fn train_locked(
             seconds: r.seconds,
             val: val.clone(),
         };
-        let (choice, warning) = choose_best(epoch + 1, val.first(), state.best.as_ref());
+        let (choice, warning) = choose_best(epoch + 1, val.first(), self.state.best.as_ref());
         if let Some(w) = warning {
-            progress.line(&format!("warning: {w}"));
+            self.progress.line(&format!("warning: {w}"));
         }
         let is_best = matches!(choice, BestChoice::New(_));
         if let BestChoice::New(b) = choice {
-            state.best = Some(b);
+            self.state.best = Some(b);
         }
-        state.history.push(record.clone());
-        state.epoch = epoch + 1;
-        state.batch = 0;
-        state.running = RunningLoss::default();
-        let snap = snapshot!();
-        let dir = cks.save(&format!("epoch-{:04}", epoch + 1), &snap, is_best)?;
+        self.state.history.push(record.clone());
+        self.state.epoch = epoch + 1;
+        self.state.batch = 0;
+        self.state.running = RunningLoss::default();
+        let dir = self.cks.save(&format!("epoch-{:04}", epoch + 1), &self.snapshot(), is_best)?;
         if is_best {
-            best_saved = Some(dir.clone());
+            self.best_saved = Some(dir.clone());
         }
-        last_saved = Some(dir);
-        write_csv(&opts.out.join("metrics.csv"), &state.history)?;
-        write_curve(&opts.out.join("loss_curve.png"), &state.history, tc.epochs)?;
+        self.last_saved = Some(dir);
+        write_csv(&self.opts.out.join("metrics.csv"), &self.state.history)?;
+        write_curve(&self.opts.out.join("loss_curve.png"), &self.state.history, tc.epochs)?;
         let val_text = val.first().map_or(String::new(), |v| {
             format!(
                 "  val {} RMSE {:.4} MAE {:.4} δ1.05 {:.1}%",
                 v.split, v.masked.rmse, v.masked.mae, v.masked.delta_105
             )
         });
-        progress.line(&format!(
+        self.progress.line(&format!(
             "epoch {}/{}  loss {:.5}  lr {:.1e}  {:.2} samples/s{val_text}{}",
             epoch + 1,
             tc.epochs,
@@ -407,12 +546,7 @@ fn train_locked(
             record.samples as f64 / record.seconds.max(1e-9),
             if is_best { "  (best)" } else { "" }
         ));
-        progress.end_epoch(state.epoch);
+        self.progress.end_epoch(self.state.epoch);
+        Ok(())
     }
-    progress.clear();
-    if let Some(s) = train_set.skip_log().summary() {
-        progress.line(&format!("warning: {s}"));
-    }
-    let last = last_saved.ok_or_else(|| config_error("no epoch was trained"))?;
-    Ok(TrainSummary { last, best: best_saved, history: state.history })
 }

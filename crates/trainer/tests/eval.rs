@@ -11,7 +11,7 @@ mod common;
 
 fn dataset(dir: &Path) {
     let cfg = SceneConfig { width: 64, height: 48, ..Default::default() };
-    write_transcg(dir, &cfg, &WriteOptions { scenes: 5, seed: 2, preview: false, progress: false }).unwrap();
+    write_transcg(dir, &cfg, &WriteOptions { scenes: 5, seed: 2, preview: false }).unwrap();
 }
 
 fn config(dir: &Path, data: &Path) -> std::path::PathBuf {
@@ -85,7 +85,8 @@ fn a_bad_config_key_is_named() {
     assert!(!ok && stderr.contains("widht") && stderr.contains("bad.toml"), "{stderr}");
 }
 
-/// Naming nothing to evaluate is a usage error (exit 2, the three options listed); the protocol
+/// Naming nothing to evaluate, or an unknown device, is a usage error (exit 2, the accepted options
+/// listed); every binary has --quiet; the protocol
 /// defaults to the config's `train.protocol`; `--depth-scale` reads PNG predictions in other units.
 #[test]
 fn usage_protocol_from_the_config_and_depth_scale() {
@@ -100,6 +101,24 @@ fn usage_protocol_from_the_config_and_depth_scale() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("--checkpoint") && err.contains("--predictions") && err.contains("--baseline"), "{err}");
+    // Every binary's help lists the device names; an unknown one is a usage error naming them.
+    let bins = [env!("CARGO_BIN_EXE_gaa-eval"), env!("CARGO_BIN_EXE_gaa-train"), env!("CARGO_BIN_EXE_gaa-infer")];
+    for bin in bins.into_iter().chain([env!("CARGO_BIN_EXE_gaa-ablation")]) {
+        let help = Command::new(bin).arg("--help").output().unwrap();
+        let help = String::from_utf8_lossy(&help.stdout);
+        assert!(help.contains("wgpu-cpu") && help.contains("ndarray"), "{bin}: {help}");
+    }
+    for bin in bins.into_iter().chain([env!("CARGO_BIN_EXE_gaa-ablation"), env!("CARGO_BIN_EXE_gaa-synth")]) {
+        let help = Command::new(bin).arg("--help").output().unwrap();
+        assert!(String::from_utf8_lossy(&help.stdout).contains("--quiet"), "{bin} has no --quiet");
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_gaa-eval"))
+        .args(["--config", cfg.to_str().unwrap(), "--checkpoint", "c", "--device", "cuda", "--out", "x"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("`cuda`") && err.contains("wgpu-cpu"), "{err}");
 
     let text = std::fs::read_to_string(&cfg).unwrap() + "\n[train]\nprotocol = \"cleargrasp\"\n";
     let cg = tmp.path().join("cg.toml");
@@ -115,7 +134,7 @@ fn usage_protocol_from_the_config_and_depth_scale() {
     // The GT in units of 0.5 mm (a 16-bit PNG of twice the millimetres): right only with the scale.
     let preds = tmp.path().join("preds");
     for scene in 1..=4 {
-        let gt = data::decode::read_png_depth(&data.join(format!("scene{scene}/0/depth1-gt.png")), 1e-3).unwrap();
+        let gt = data::io::decode::read_png_depth(&data.join(format!("scene{scene}/0/depth1-gt.png")), 1e-3).unwrap();
         let half_mm: Vec<u16> = gt.data.iter().map(|z| (z * 2000.0).round() as u16).collect();
         let dst = preds.join(format!("transcg/scene{scene}/0/d435.png"));
         std::fs::create_dir_all(dst.parent().unwrap()).unwrap();
@@ -141,4 +160,84 @@ fn usage_protocol_from_the_config_and_depth_scale() {
     };
     assert!(score("0.0005", "right") < 1e-6);
     assert!(score("0.001", "wrong") > 0.1);
+}
+
+/// The Chromium (or Chrome) binary of this machine: `GAA_CHROMIUM`, else the usual names on PATH.
+fn chromium() -> Option<String> {
+    if let Ok(path) = std::env::var("GAA_CHROMIUM") {
+        return Some(path);
+    }
+    ["chromium", "chromium-browser", "google-chrome"]
+        .into_iter()
+        .map(String::from)
+        .find(|name| Command::new(name).arg("--version").output().is_ok_and(|o| o.status.success()))
+}
+
+/// Opens a page in headless Chromium and returns the DOM after its scripts ran.
+fn dump_dom(browser: &str, page: &Path) -> String {
+    let out = Command::new(browser)
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files"])
+        .args(["--virtual-time-budget=10000", "--dump-dom"])
+        .arg(format!("file://{}", page.display()))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{browser}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into()
+}
+
+/// What the probe page reads out of `report.html` once the browser has loaded it and its images.
+const PROBE: &str = r#"<!DOCTYPE html><html><body><pre id="out">not loaded</pre>
+<iframe id="f" src="report.html" width="1400" height="900"></iframe>
+<script>
+document.getElementById('f').onload = () => {
+  const d = document.getElementById('f').contentDocument;
+  const t = d.querySelector('table.images');
+  const rmse = () => [...t.tBodies[0].rows].map(r => r.cells[2].textContent);
+  const imgs = [...d.querySelectorAll('table.images img')];
+  const r = {
+    summary_rows: d.querySelectorAll('table.summary tbody tr').length,
+    table_height: t.getBoundingClientRect().height,
+    rows: t.tBodies[0].rows.length,
+    images: imgs.length,
+    decoded: imgs.filter(i => i.complete && i.naturalWidth > 0 && i.getBoundingClientRect().width > 0).length,
+    before: rmse(),
+  };
+  t.tHead.rows[0].cells[2].click();
+  r.after_click = rmse();
+  document.getElementById('out').textContent = JSON.stringify(r);
+};
+</script></body></html>"#;
+
+/// `report.html` in a real browser: the tables render, every panel image decodes and is laid
+/// out, the rows come worst first and a click on a column header sorts them the other way.
+/// Skipped, with a message, where no Chromium is installed (`.ci/run` installs Debian's).
+#[test]
+fn the_html_report_renders_in_a_headless_browser() {
+    let Some(browser) = chromium() else {
+        eprintln!("skipped: no Chromium (install Debian's `chromium`, or set GAA_CHROMIUM)");
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let cfg = config(tmp.path(), &data);
+    let out = tmp.path().join("raw");
+    let (ok, _, stderr) =
+        run(&["--config", cfg.to_str().unwrap(), "--baseline", "raw", "--out", out.to_str().unwrap(), "--panels", "3"]);
+    assert!(ok, "{stderr}");
+    std::fs::write(out.join("probe.html"), PROBE).unwrap();
+    let dom = dump_dom(&browser, &out.join("probe.html"));
+    let json = dom.split("<pre id=\"out\">").nth(1).and_then(|t| t.split("</pre>").next()).unwrap_or("");
+    let r: serde_json::Value =
+        serde_json::from_str(&json.replace("&amp;", "&")).unwrap_or_else(|e| panic!("{e}: the probe said {json:?}"));
+    assert_eq!(r["summary_rows"], 2, "object and all-valid rows: {r}");
+    assert_eq!(r["rows"], 4, "one row per image: {r}");
+    assert!(r["table_height"].as_f64().unwrap() > 100.0, "the table is laid out: {r}");
+    assert_eq!((r["images"].as_u64(), r["decoded"].as_u64()), (Some(3), Some(3)), "panels decode: {r}");
+    let values = |k: &str| -> Vec<f64> {
+        r[k].as_array().unwrap().iter().filter_map(|v| v.as_str().unwrap().parse::<f64>().ok()).collect()
+    };
+    let (before, after) = (values("before"), values("after_click"));
+    assert!(before.windows(2).all(|w| w[0] >= w[1]), "worst first: {before:?}");
+    assert!(after.windows(2).all(|w| w[0] <= w[1]) && after != before, "click sorts ascending: {after:?}");
 }

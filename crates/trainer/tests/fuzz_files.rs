@@ -33,7 +33,7 @@ fn mutated_configs_give_ok_or_a_named_error_never_a_panic() {
     let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
     let dir = tempfile::tempdir().unwrap();
     let target = dir.path().join("config.toml");
-    let read = || -> Result<(), String> { RunConfig::load(&target)?.validate() };
+    let read = || -> Result<(), TrainError> { Ok(RunConfig::load(&target)?.validate()?) };
     let (mut ok, mut refused, mut files) = (0, 0, 0);
     let mut entries: Vec<_> = std::fs::read_dir(&configs).unwrap().map(|e| e.unwrap().path()).collect();
     entries.sort();

@@ -31,7 +31,6 @@ fn small_model() -> GaaTsoConfig {
     cfg
 }
 
-#[allow(deprecated)]
 fn one_step(devices: &[Device], start: &ModuleRecord) -> (Vec<f32>, f64) {
     let main = &devices[0];
     let model = small_model().init(main).load_record(start.clone());
@@ -49,12 +48,11 @@ fn one_step(devices: &[Device], start: &ModuleRecord) -> (Vec<f32>, f64) {
 }
 
 #[test]
-#[allow(deprecated)]
 fn a_batch_split_over_flex_and_ndarray_gives_the_one_device_gradient() {
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let one = [Device::flex().autodiff()];
     let two_flex = [Device::flex().autodiff(), Device::flex().autodiff()];
-    let mixed = [Device::flex().autodiff(), Device::ndarray().autodiff()];
+    let mixed = [Device::flex().autodiff(), trainer::ndarray_device().autodiff()];
     let start = small_model().init(&Device::flex()).into_record(); // the same weights for all
     let before = trained_params(&small_model().init(&one[0]).load_record(start.clone()));
     let (g1, l1) = one_step(&one, &start);

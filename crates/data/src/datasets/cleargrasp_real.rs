@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
-use crate::decode::{read_exr_depth, read_mask, read_rgb, read_yaml_intrinsics};
 use crate::error::DataError;
+use crate::io::decode::{read_exr_depth, read_mask, read_rgb, read_yaml_intrinsics};
 use crate::sample::Sample;
 use crate::source::{SampleSource, no_samples, read_sized, require, sorted_subdirs, stems_with_suffix};
 
@@ -39,7 +39,7 @@ pub(crate) fn test_val_dir(root: &Path, sub: &str) -> Result<PathBuf, DataError>
             return Ok(dir.join(sub));
         }
     }
-    Err(crate::decode::file_error(root, format!("no `{sub}` folder here or in `cleargrasp-dataset-test-val/`")))
+    Err(crate::io::decode::file_error(root, format!("no `{sub}` folder here or in `cleargrasp-dataset-test-val/`")))
 }
 
 struct Camera {

@@ -11,8 +11,8 @@ use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
 use super::cleargrasp_real::{KnownNovel, test_val_dir};
-use crate::decode::{file_error, read_exr_depth, read_mask, read_rgb};
 use crate::error::DataError;
+use crate::io::decode::{file_error, read_exr_depth, read_mask, read_rgb};
 use crate::sample::Sample;
 use crate::source::{
     SampleSource, mask_out, no_samples, read_json, read_sized, require, sorted_subdirs, stems_with_suffix,

@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use geom::{Intrinsics, Pose};
 
 use super::transcg::TrainTest;
-use crate::decode::{check_pixels, file_error};
 use crate::error::DataError;
+use crate::io::decode::{check_pixels, file_error};
 use crate::sample::Sample;
 use crate::source::{SampleSource, mask_out, no_samples, sorted_entries, sorted_subdirs};
 

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use geom::Intrinsics;
 
 use super::cleargrasp_real::KnownNovel;
-use crate::decode::{file_error, read_exr_depth, read_labels, read_rgb};
 use crate::error::DataError;
+use crate::io::decode::{file_error, read_exr_depth, read_labels, read_rgb};
 use crate::sample::Sample;
 use crate::source::{SampleSource, no_samples, read_sized, require, sorted_subdirs, stems_with_suffix};
 

@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use geom::Intrinsics;
 use serde::{Deserialize, Serialize};
 
-use crate::decode::{read_mask, read_npy_intrinsics, read_png_depth, read_rgb};
 use crate::error::DataError;
+use crate::io::decode::{read_mask, read_npy_intrinsics, read_png_depth, read_rgb};
 use crate::sample::Sample;
 use crate::source::{SampleSource, no_samples, read_json, read_sized, require};
 

@@ -9,7 +9,7 @@ mod writer;
 
 pub use render::{Pinhole, SensorFailure};
 pub use scene::{LayoutConfig, Material, Scene, Shape};
-pub use writer::{WriteOptions, write_transcg};
+pub use writer::{WriteOptions, write_transcg, write_transcg_reporting};
 
 use geom::{Intrinsics, Pose};
 use rand::rngs::StdRng;

@@ -6,20 +6,18 @@
 use std::io::Write;
 use std::path::Path;
 
-use geom::Intrinsics;
-use image::{GrayImage, ImageBuffer, ImageFormat, Luma, RgbImage};
-use indicatif::{ProgressBar, ProgressStyle};
-use npyz::WriterBuilder;
+use image::{GrayImage, ImageFormat, RgbImage};
 use rayon::prelude::*;
 use serde_json::{Value, json};
 
 use super::{SceneConfig, generate};
-use crate::atomic::{write_atomic, write_bytes_atomic};
 use crate::datasets::transcg::TransCgCamera;
-use crate::decode::file_error;
 use crate::error::DataError;
-use crate::panel::{Tile, depth_range, save_panel};
+use crate::io::atomic::{write_atomic, write_bytes_atomic};
+use crate::io::decode::file_error;
+use crate::io::encode::{write_depth_png, write_intrinsics_npy};
 use crate::sample::Sample;
+use crate::vis::colour::{Tile, depth_range, save_panel};
 
 #[derive(Clone, Debug)]
 pub struct WriteOptions {
@@ -27,8 +25,6 @@ pub struct WriteOptions {
     pub seed: u64,
     /// Also write `preview/scene{N}.png`: RGB | raw | GT | mask.
     pub preview: bool,
-    /// Show a progress bar on stderr.
-    pub progress: bool,
 }
 
 /// The scene ids (1-based, as TransCG) of the train and test lists: the last fifth (at least
@@ -52,19 +48,7 @@ fn write_png(
 }
 
 fn depth_png(path: &Path, s: &Sample, depth: &[f32], metres_per_unit: f32) -> Result<(), DataError> {
-    let units: Vec<u16> = depth.iter().map(|&z| (z / metres_per_unit).round().clamp(0.0, 65535.0) as u16).collect();
-    let img: ImageBuffer<Luma<u16>, Vec<u16>> =
-        ImageBuffer::from_raw(s.width as u32, s.height as u32, units).expect("sample buffers have W×H values");
-    write_png(path, |w| img.write_to(w, ImageFormat::Png))
-}
-
-fn intrinsics_npy(path: &Path, k: &Intrinsics) -> Result<(), DataError> {
-    let m = [k.fx as f64, 0.0, k.cx as f64, 0.0, k.fy as f64, k.cy as f64, 0.0, 0.0, 1.0];
-    write_atomic(path, |w| {
-        let mut npy = npyz::WriteOptions::new().default_dtype().shape(&[3, 3]).writer(w).begin_nd()?;
-        npy.extend(m)?;
-        npy.finish()
-    })
+    write_depth_png(path, depth, s.width, s.height, metres_per_unit)
 }
 
 fn write_scene(root: &Path, scene_id: u32, s: &Sample, split: &str, preview: bool) -> Result<(), DataError> {
@@ -147,6 +131,17 @@ fn check_target(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Result<(
 /// Renders and writes `opts.scenes` scenes under `root` (created if needed; see
 /// [`check_target`] for what an existing folder may hold).
 pub fn write_transcg(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Result<(), DataError> {
+    write_transcg_reporting(root, cfg, opts, &|| {})
+}
+
+/// As [`write_transcg`], calling `scene_done` (from the rendering threads) after each scene is
+/// written: how `gaa-synth` moves its progress bar.
+pub fn write_transcg_reporting(
+    root: &Path,
+    cfg: &SceneConfig,
+    opts: &WriteOptions,
+    scene_done: &(dyn Fn() + Send + Sync),
+) -> Result<(), DataError> {
     cfg.validate()?;
     if opts.scenes == 0 {
         return Err(DataError::config("scenes", "must be at least 1"));
@@ -155,24 +150,16 @@ pub fn write_transcg(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Res
     let (train, test) = split_scenes(opts.scenes);
     let k = cfg.intrinsics();
     for cam in TransCgCamera::ALL {
-        intrinsics_npy(&root.join("camera_intrinsics").join(cam.intrinsics_file()), &k)?;
+        write_intrinsics_npy(&root.join("camera_intrinsics").join(cam.intrinsics_file()), &k)?;
     }
-    let bar = if opts.progress { ProgressBar::new(opts.scenes as u64) } else { ProgressBar::hidden() };
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} scenes, {per_sec}, eta {eta}")
-            .expect("a valid template")
-            .progress_chars("=> "),
-    );
-    bar.set_message("rendering");
     (0..opts.scenes).into_par_iter().try_for_each(|i| {
         let id = i as u32 + 1;
         let split = if test.contains(&id) && !train.contains(&id) { "test" } else { "train" };
         let s = generate(cfg, opts.seed, i);
         write_scene(root, id, &s, split, opts.preview)?;
-        bar.inc(1);
+        scene_done();
         Ok::<(), DataError>(())
     })?;
-    bar.finish_and_clear();
     let meta = json!({
         "total_scenes": opts.scenes,
         "perspective_num": 1,

@@ -48,8 +48,8 @@ pub fn transcg_layout(dir: &Path) {
     for f in ["1-camIntrinsics-D435.npy", "2-camIntrinsics-L515.npy"] {
         link(&transcg(&format!("camera_intrinsics/{f}")), &dir.join("camera_intrinsics").join(f));
     }
-    let raw = data::decode::read_png_depth(&view.join("depth1.png"), 1.0).unwrap();
-    let gt = data::decode::read_png_depth(&view.join("depth1-gt.png"), 1.0).unwrap();
+    let raw = data::io::decode::read_png_depth(&view.join("depth1.png"), 1.0).unwrap();
+    let gt = data::io::decode::read_png_depth(&view.join("depth1-gt.png"), 1.0).unwrap();
     let mask: Vec<u8> = raw.data.iter().zip(&gt.data).map(|(r, g)| if r != g { 255 } else { 0 }).collect();
     image::GrayImage::from_raw(1280, 720, mask).unwrap().save(view.join("depth1-gt-mask.png")).unwrap();
     std::fs::write(dir.join("metadata.json"), r#"{"total_scenes": 1, "train": [], "test": [0]}"#).unwrap();

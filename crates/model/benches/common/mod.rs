@@ -2,6 +2,13 @@
 //! peak, so each case can report its peak memory.
 #![allow(dead_code)]
 
+#[path = "../../tests/common/ndarray.rs"]
+mod ndarray;
+pub use ndarray::ndarray_device;
+
+mod args;
+pub use args::BenchArgs;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 

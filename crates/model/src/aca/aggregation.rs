@@ -18,6 +18,7 @@ use geom::{Intrinsics, PointIndex, QueryLayout};
 use serde::{Deserialize, Serialize};
 
 use super::position_encoding::first_layer;
+use crate::host;
 use crate::row_linear::{forward_rows, linear_rows};
 
 /// Paper Table 6: how a pixel gathers 3D features.
@@ -58,15 +59,17 @@ impl Default for AcaConfig {
 }
 
 impl AcaConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the section; fields are named relative to it (`k`, `r_min`, …).
+    pub fn validate(&self) -> Result<(), crate::ConfigError> {
+        use crate::ConfigError;
         if self.k == 0 || self.k > 256 {
-            return Err("model.aca.k must be in 1..=256".into());
+            return Err(ConfigError::new("k", "must be in 1..=256"));
         }
         if !(self.r_min > 0.0 && self.r_max >= self.r_min && self.r_max.is_finite()) {
-            return Err("model.aca: need 0 < r_min ≤ r_max".into());
+            return Err(ConfigError::new("r_min", "need 0 < r_min ≤ r_max (both finite)"));
         }
         if self.aggregation == Aggregation::None && self.gated == Some(true) {
-            return Err("model.aca.gated = true needs K neighbours: aggregation \"none\" has a single one".into());
+            return Err(ConfigError::new("gated", "true needs K neighbours: aggregation \"none\" has a single one"));
         }
         Ok(())
     }
@@ -166,23 +169,26 @@ pub fn search(
     let [b, m, _] = pixels.dims();
     let n = points.dims()[1];
     let slots = cfg.slots();
-    let to_vec = |t: Tensor<3>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
-    let px = to_vec(pixels.clone());
-    let pts = to_vec(points.clone());
-    let conf = match (cfg.aggregation, confidence) {
-        (Aggregation::Aca, Some(c)) => {
-            c.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert")
-        }
+    // One read for the stage: pixels, points and (for ACA) the confidence, joined.
+    let mut parts = vec![host::flat(pixels.clone()), host::flat(points.clone())];
+    if let (Aggregation::Aca, Some(c)) = (cfg.aggregation, confidence) {
+        parts.push(host::flat(c.clone()));
+    }
+    let mut read = host::read_f32_joined(&parts).into_iter();
+    let (px, pts) = (read.next().unwrap_or_default(), read.next().unwrap_or_default());
+    let conf = match (cfg.aggregation, read.next()) {
+        (Aggregation::Aca, Some(c)) => c,
         (Aggregation::Aca, None) => vec![0.0; b * m], // confidence 0: radius r_max
         _ => Vec::new(),
     };
-    let finite = |c: &[f32]| -> [f32; 3] { std::array::from_fn(|i| if c[i].is_finite() { c[i] } else { 0.0 }) };
     let mut indices = Vec::with_capacity(b * m * slots);
     let mut counts = Vec::with_capacity(b * m);
     for i in 0..b {
-        let cloud: Vec<[f32; 3]> = pts[i * n * 3..(i + 1) * n * 3].chunks_exact(3).map(finite).collect();
-        let queries: Vec<[f32; 3]> = px[i * m * 3..(i + 1) * m * 3].chunks_exact(3).map(finite).collect();
-        let index = PointIndex::new(&cloud).expect("a non-empty cloud of finite points");
+        let cloud = host::finite_points(&pts[i * n * 3..(i + 1) * n * 3]);
+        let queries = host::finite_points(&px[i * m * 3..(i + 1) * m * 3]);
+        // Invariants, not data checks: `finite_points` leaves no non-finite coordinate, N ≥ 1,
+        // and K and the radii come from a validated config (`AcaConfig::validate`).
+        let index = PointIndex::new(&cloud).expect("invariant: a non-empty cloud of finite points");
         let layout = QueryLayout::image(width);
         let found = match cfg.aggregation {
             Aggregation::None => geom::knn_with_layout(&index, &queries, 1, layout),
@@ -194,8 +200,8 @@ pub fn search(
                 geom::adaptive_ball_query(&index, &queries, &radii, cfg.k, layout)
             }
         }
-        .expect("finite queries and a valid K");
-        indices.extend(found.indices.iter().map(|&j| (i * n) as i64 + j as i64));
+        .expect("invariant: finite queries and a validated K and radius");
+        indices.extend(host::offset(i, n, &found.indices));
         counts.extend(found.counts);
     }
     PixelNeighbours { indices, counts, slots }
@@ -213,15 +219,15 @@ impl Aca {
         search(&self.config, pixels, Some(confidence), points, width)
     }
 
-    /// `F_k [B, C, N]` → projected per point `[B·N, w]` (do this once per stage).
+    /// `F_k [B, C, N]` → projected per point `[B·N, C]` (do this once per stage).
     pub fn project_points(&self, features: Tensor<3>) -> Tensor<2> {
         let [b, c, n] = features.dims();
         self.proj.forward(features.swap_dims(1, 2).reshape([b * n, c]))
     }
 
     /// The aggregated 3D features of pixels `range` (indices into the batch-flattened pixels):
-    /// `pixels_flat: [B·h·w, 3]`, `points_flat: [B·N, 3]`, `projected: [B·N, w]` →
-    /// `[len, K, w]` (`[len, 1, w]` for `none`).
+    /// `pixels_flat: [B·h·w, 3]`, `points_flat: [B·N, 3]`, `projected: [B·N, C]` →
+    /// `[len, K, C]` (`[len, 1, C]` for `none`).
     pub fn aggregate(
         &self,
         pixels_flat: &Tensor<2>,
@@ -233,24 +239,21 @@ impl Aca {
         let (len, k) = (range.len(), nbrs.slots);
         let device = projected.device();
         let w = projected.dims()[1];
-        let idx = Tensor::<1, Int>::from_data(
-            TensorData::new(nbrs.indices[range.start * k..range.end * k].to_vec(), [len * k]),
-            &device,
-        );
+        let idx = host::index_tensor(nbrs.indices[range.start * k..range.end * k].to_vec(), &device);
         let feats = projected.clone().select(0, idx.clone()).reshape([len, k, w]); // F_pk
         let Some(g) = &self.gate else { return feats };
         let xp = pixels_flat.clone().slice([range.start..range.end, 0..3]); // X_p
-        let pe_hidden = relu(first_layer(&g.pe1, xp, points_flat, idx.clone())); // relu(pe1(PI_k)): [len, K, w]
+        let pe_hidden = relu(first_layer(&g.pe1, xp, points_flat, idx.clone())); // relu(pe1(PI_k)): [len, K, C]
         let gate = sigmoid(forward_rows(&g.gate2, relu(g.hidden(projected, idx, pe_hidden))));
-        gate * feats // [len, K, w]
+        gate * feats // [len, K, C]
     }
 }
 
 impl AcaGate {
     /// The gate's first layer, `gate1([F_pk, MLP(PI_k)])`, from the projected point features
-    /// `F = projected: [B·N, w]`, the neighbour indices `idx: [len·K]` (so `F_pk = F[idx]`) and
-    /// the hidden layer `ρ = relu(pe1(PI_k)): [len, K, w]` of the position-encoding MLP
-    /// (`MLP(PI_k) = ρ·W_pe2 + b_pe2`) → `[len, K, w]`.
+    /// `F = projected: [B·N, C]`, the neighbour indices `idx: [len·K]` (so `F_pk = F[idx]`) and
+    /// the hidden layer `ρ = relu(pe1(PI_k)): [len, K, C]` of the position-encoding MLP
+    /// (`MLP(PI_k) = ρ·W_pe2 + b_pe2`) → `[len, K, C]`.
     ///
     /// With `gate1`'s weight split as `[W_a; W_b]` over its two inputs, the layer is
     /// `F_pk·W_a + (ρ·W_pe2 + b_pe2)·W_b + b = (F·W_a + b + b_pe2·W_b)[idx] + ρ·(W_pe2·W_b)`:

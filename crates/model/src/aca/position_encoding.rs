@@ -35,8 +35,8 @@ pub fn first_layer(pe1: &Linear, pixel: Tensor<2>, points: &Tensor<2>, idx: Tens
     let w = weight.dims()[1];
     let block = |r: std::ops::Range<usize>| weight.clone().slice([r, 0..w]);
     let (a1, a2, a3, a4) = (block(0..3), block(3..6), block(6..9), block(9..10));
-    let per_pixel = linear(pixel.clone(), a1 + a3.clone(), pe1.bias.as_ref().map(|b| b.val())); // [M, w]
-    let per_point = linear(points.clone(), a2 - a3, None); // [B·N, w]
+    let per_pixel = linear(pixel.clone(), a1 + a3.clone(), pe1.bias.as_ref().map(|b| b.val())); // [M, C]
+    let per_point = linear(points.clone(), a2 - a3, None); // [B·N, C]
     let neighbours = points.clone().select(0, idx.clone()).reshape([m, k, 3]); // X_pk
     let rel = pixel.reshape([m, 1, 3]) - neighbours; // [M, K, 3]
     let dist = (rel.powi_scalar(2).sum_dim(2) + 1e-12).sqrt(); // [M, K, 1], as in position_encoding

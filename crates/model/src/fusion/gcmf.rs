@@ -19,7 +19,7 @@ use crate::aca::{Aca, PixelNeighbours};
 pub struct GcmfConfig {
     /// Attention heads (4 at w = 32, as LoFTR's 8 at 256 channels scaled down).
     pub heads: usize,
-    /// Pixels per cross-attention chunk. Small chunks keep each grouped `[pixels, K, w]`
+    /// Pixels per cross-attention chunk. Small chunks keep each grouped `[pixels, K, C]`
     /// tensor a few MB, so the allocator reuses memory instead of mapping fresh pages for every
     /// tensor: 2,048 ran the full-resolution stage about 1.8× faster than 16,384
     /// (docs/design.md, "Fusion cost").
@@ -37,12 +37,13 @@ impl Default for GcmfConfig {
 }
 
 impl GcmfConfig {
-    pub fn validate(&self, width: usize) -> Result<(), String> {
+    /// Checks the section for channel width `width`; fields are named relative to it.
+    pub fn validate(&self, width: usize) -> Result<(), crate::ConfigError> {
         if self.heads == 0 || !width.is_multiple_of(self.heads) {
-            return Err(format!("model.gcmf.heads must divide the width {width}"));
+            return Err(crate::ConfigError::new("heads", format!("must divide the width {width}")));
         }
         if self.chunk_pixels == 0 {
-            return Err("model.gcmf.chunk_pixels must be at least 1".into());
+            return Err(crate::ConfigError::new("chunk_pixels", "must be at least 1"));
         }
         Ok(())
     }
@@ -75,23 +76,23 @@ pub struct StageGeometry<'a> {
     pub pixels: Tensor<2>,
     /// `[B·N, 3]` the point cloud `P_k`.
     pub points: Tensor<2>,
-    /// `[B·N, w]` the projected point features.
+    /// `[B·N, C]` the projected point features.
     pub projected: Tensor<2>,
     pub neighbours: PixelNeighbours,
 }
 
 impl Gcmf {
-    /// `feature: [B, w, h, w]` → the fused feature `[B, w, h, w]`.
+    /// `feature: [B, C, h, w]` → the fused feature `[B, C, h, w]`.
     pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry) -> Tensor<4> {
         let [b, c, h, w] = feature.dims();
         let m = b * h * w;
-        let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, w]
-        let t1 = self.self_attn.forward(tokens.clone(), tokens).reshape([m, c]); // [B·h·w, w]
+        let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
+        let t1 = self.self_attn.forward(tokens.clone(), tokens).reshape([m, c]); // [B·h·w, C]
         let chunks: Vec<_> = (0..m).step_by(self.chunk_pixels).map(|s| s..(s + self.chunk_pixels).min(m)).collect();
         let chunk = |range: std::ops::Range<usize>| {
             let len = range.len();
-            let query = t1.clone().slice([range.clone(), 0..c]).reshape([len, 1, c]); // [len, 1, w]
-            let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, range); // [len, K, w]
+            let query = t1.clone().slice([range.clone(), 0..c]).reshape([len, 1, c]); // [len, 1, C]
+            let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, range); // [len, K, C]
             self.cross_attn.forward(query, kv).reshape([len, c])
         };
         // Without gradients the chunks run side by side: Burn's CPU backends take exp and
@@ -102,7 +103,7 @@ impl Gcmf {
         let tracked = [&t1, &geo.projected, &geo.pixels, &geo.points].iter().any(|t| t.is_autodiff());
         let parts: Vec<Tensor<2>> =
             if tracked { chunks.into_iter().map(chunk).collect() } else { chunks.into_par_iter().map(chunk).collect() };
-        let t2 = Tensor::cat(parts, 0).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, w, h, w]
+        let t2 = Tensor::cat(parts, 0).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
         self.gru.forward(feature, t2)
     }
 }

@@ -12,7 +12,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::aca::{AcaConfig, Aggregation, search};
-use crate::image::layers::conv;
+use crate::image::msgchn_layers::conv;
 
 #[derive(Module, Debug)]
 pub struct PlainFusion {
@@ -27,9 +27,9 @@ impl PlainFusion {
         Self { proj: LinearConfig::new(point_channels, width).init(device), conv: conv(width, width, 1, 1, device) }
     }
 
-    /// `feature: [B, w, h, w]`, `pixels: [B, h·w, 3]` (the back-projected pre-fusion depth),
+    /// `feature: [B, C, h, w]`, `pixels: [B, h·w, 3]` (the back-projected pre-fusion depth),
     /// `points: [B, N, 3]` and `features: [B, C, N]` (PMP-Net's `P_k`, `F_k`) →
-    /// `feature + conv1×1(F_{nearest(p)})`, `[B, w, h, w]`.
+    /// `feature + conv1×1(F_{nearest(p)})`, `[B, C, h, w]`.
     pub fn forward(
         &self,
         feature: Tensor<4>,
@@ -42,7 +42,7 @@ impl PlainFusion {
         let nearest = AcaConfig { aggregation: Aggregation::None, ..Default::default() };
         let found = search(&nearest, pixels, None, points, w);
         let idx = Tensor::<1, Int>::from_data(TensorData::new(found.indices, [b * h * w]), &feature.device());
-        let projected = self.proj.forward(features.swap_dims(1, 2).reshape([b * n, cp])); // [B·N, w]
+        let projected = self.proj.forward(features.swap_dims(1, 2).reshape([b * n, cp])); // [B·N, C]
         let gathered = projected.select(0, idx).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]);
         feature + self.conv.forward(gathered)
     }

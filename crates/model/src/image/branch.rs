@@ -16,7 +16,7 @@ use super::resample::{masked_avg_pool, upsample};
 #[serde(deny_unknown_fields, default)]
 pub struct ImageBranchConfig {
     pub encoder: EncoderKind,
-    /// Hourglass width `w` (MSG-CHN's repository: 32).
+    /// Hourglass channel width, `C` in the shape comments (MSG-CHN's repository: 32).
     pub width: usize,
 }
 
@@ -26,34 +26,41 @@ impl Default for ImageBranchConfig {
     }
 }
 
+/// The number of cascaded hourglass stages (the paper's 1/4, 1/2 and 1/1).
+pub const STAGES: usize = 3;
+
+/// The last (full-resolution) stage, whose outputs are the network's.
+pub const LAST_STAGE: usize = STAGES - 1;
+
 /// Down-sampling factor of each stage relative to the input (stage 1 = 1/4, 2 = 1/2, 3 = 1/1).
-pub const STAGE_FACTORS: [usize; 3] = [4, 2, 1];
+pub const STAGE_FACTORS: [usize; STAGES] = [4, 2, 1];
 
 impl ImageBranchConfig {
     /// `pre_heads[k]`: whether stage k gets a pre-fusion head (where the full model inserts
     /// GCMF or plain fusion).
-    pub fn init(&self, pre_heads: [bool; 3], device: &Device) -> ImageBranch {
-        let w = self.width;
+    pub fn init(&self, pre_heads: [bool; STAGES], device: &Device) -> ImageBranch {
+        let channels = self.width;
         ImageBranch {
-            encoder: Encoder::new(self.encoder, w, device),
+            encoder: Encoder::new(self.encoder, channels, device),
             stages: vec![
-                Hourglass::new(1, w, pre_heads[0], device),
-                Hourglass::new(2, w, pre_heads[1], device),
-                Hourglass::new(2, w, pre_heads[2], device),
+                Hourglass::new(1, channels, pre_heads[0], device),
+                Hourglass::new(2, channels, pre_heads[1], device),
+                Hourglass::new(2, channels, pre_heads[2], device),
             ],
         }
     }
 
     /// The input sizes the branch accepts: both sides positive multiples of 16 (the encoder
-    /// goes down to 1/16 and every stride-2 step must round-trip exactly).
-    pub fn check_input_size(&self, height: usize, width: usize) -> Result<(), String> {
+    /// goes down to 1/16 and every stride-2 step must round-trip exactly). A wrong size is
+    /// named `input size`: the caller knows which config field sets it.
+    pub fn check_input_size(&self, height: usize, width: usize) -> Result<(), crate::ConfigError> {
         if height == 0 || width == 0 || !height.is_multiple_of(16) || !width.is_multiple_of(16) {
-            return Err(format!(
-                "the image branch needs height and width that are multiples of 16, got {width}×{height}"
-            ));
+            let message =
+                format!("the image branch needs height and width that are multiples of 16, got {width}×{height}");
+            return Err(crate::ConfigError::new("input size", message));
         }
         if self.width == 0 {
-            return Err("model.image.width must be at least 1".into());
+            return Err(crate::ConfigError::new("model.image.width", "must be at least 1"));
         }
         Ok(())
     }
@@ -69,7 +76,7 @@ pub struct ImageBranch {
 pub struct FusionInput {
     /// 0, 1, 2 for the 1/4, 1/2, 1/1 stages.
     pub stage: usize,
-    /// The decoder feature `[B, w, h, w]`.
+    /// The decoder feature `[B, C, h, w]`.
     pub feature: Tensor<4>,
     /// `D'_k [B, 1, h, w]` (metres) and `C'_k [B, 1, h, w]`.
     pub pre_depth: Tensor<4>,
@@ -78,7 +85,7 @@ pub struct FusionInput {
 
 /// Inserts a fused feature between the heads of the stages built with a pre-fusion head.
 pub trait StageFusion {
-    /// Returns the feature the post-fusion head sees, `[B, w, h, w]`.
+    /// Returns the feature the post-fusion head sees, `[B, C, h, w]`.
     fn fuse(&mut self, input: FusionInput) -> Tensor<4>;
 
     /// Whether the fused feature of `stage` also replaces the decoder output `x4` that the next
@@ -125,12 +132,12 @@ pub struct ImageOutput {
 impl ImageOutput {
     /// The completed depth `D_3`, `[B, 1, H, W]`.
     pub fn depth(&self) -> Tensor<4> {
-        self.stages[2].post.depth.clone()
+        self.stages[LAST_STAGE].post.depth.clone()
     }
 
     /// Its confidence `C_3`, `[B, 1, H, W]`.
     pub fn confidence(&self) -> Tensor<4> {
-        self.stages[2].post.confidence.clone()
+        self.stages[LAST_STAGE].post.confidence.clone()
     }
 }
 
@@ -154,7 +161,7 @@ impl ImageBranch {
     pub fn forward_with(&self, rgb: Tensor<4>, raw_depth: Tensor<4>, fusion: &mut dyn StageFusion) -> ImageOutput {
         let [_, _, h, w] = raw_depth.dims();
         assert!(h % 16 == 0 && w % 16 == 0, "image size {w}×{h}: check_input_size should have rejected it");
-        let enc = self.encoder.forward(rgb, raw_depth.clone()); // [B, w, H/2^i, W/2^i], i = 0..4
+        let enc = self.encoder.forward(rgb, raw_depth.clone()); // [B, C, H/2^i, W/2^i], i = 0..4
         let mut stages = Vec::with_capacity(3);
         let mut prev_depth: Option<Tensor<4>> = None; // D_{k−1} at the previous stage's resolution
         let mut prev_feats: Option<[Tensor<4>; 3]> = None; // its decoder's (x2, x3, x4)
@@ -171,7 +178,7 @@ impl ImageBranch {
                 }
             };
             let decoded = stage.decode(input, guidance, prev_feats.take());
-            let mut feature = decoded.feature; // [B, w, H/f, W/f]
+            let mut feature = decoded.feature; // [B, C, H/f, W/f]
             let mut x4 = decoded.x4;
             let pre = match &stage.pre_head {
                 Some(head) => {

@@ -5,7 +5,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::UpPair;
+use super::msgchn_layers::UpPair;
 
 #[derive(Module, Debug)]
 pub struct DepthDecoder {
@@ -16,28 +16,28 @@ pub struct DepthDecoder {
 /// The decoder's outputs: `x2, x3, x4` feed the next stage's encoder; `feature = x4 + d0 + c0`
 /// is what the head (and, with fusion, GCMF) sees.
 pub struct Decoded {
-    /// `[B, w, h/4, w/4]`
+    /// `[B, C, h/4, w/4]`
     pub x2: Tensor<4>,
-    /// `[B, w, h/2, w/2]`
+    /// `[B, C, h/2, w/2]`
     pub x3: Tensor<4>,
-    /// `[B, w, h, w]`
+    /// `[B, C, h, w]`
     pub x4: Tensor<4>,
-    /// `[B, w, h, w]`
+    /// `[B, C, h, w]`
     pub feature: Tensor<4>,
 }
 
 impl DepthDecoder {
-    pub fn new(w: usize, device: &Device) -> Self {
-        Self { dec2: UpPair::new(w, device), dec1: UpPair::new(w, device) }
+    pub fn new(channels: usize, device: &Device) -> Self {
+        Self { dec2: UpPair::new(channels, device), dec1: UpPair::new(channels, device) }
     }
 
     /// `d`: depth encoder maps at (h, h/2, h/4); `c`: guidance at the same three scales.
     pub fn forward(&self, d: [Tensor<4>; 3], c: [Tensor<4>; 3]) -> Decoded {
         let [d0, d1, d2] = d;
         let [c0, c1, c2] = c;
-        let x2 = d2 + c2; // [B, w, h/4, w/4]
-        let x3 = self.dec2.forward(x2.clone()); // [B, w, h/2, w/2]
-        let x4 = self.dec1.forward(d1 + c1 + x3.clone()); // [B, w, h, w]
+        let x2 = d2 + c2; // [B, C, h/4, w/4]
+        let x3 = self.dec2.forward(x2.clone()); // [B, C, h/2, w/2]
+        let x4 = self.dec1.forward(d1 + c1 + x3.clone()); // [B, C, h, w]
         let feature = x4.clone() + d0 + c0;
         Decoded { x2, x3, x4, feature }
     }

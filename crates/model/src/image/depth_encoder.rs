@@ -5,7 +5,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::ConvPair;
+use super::msgchn_layers::ConvPair;
 use super::resample::upsample;
 
 #[derive(Module, Debug)]
@@ -16,16 +16,16 @@ pub struct DepthEncoder {
 }
 
 impl DepthEncoder {
-    pub fn new(c_in: usize, w: usize, device: &Device) -> Self {
+    pub fn new(c_in: usize, channels: usize, device: &Device) -> Self {
         Self {
-            init: ConvPair::new(c_in, w, w, 1, false, device),
-            enc1: ConvPair::new(w, w, w, 2, true, device),
-            enc2: ConvPair::new(w, w, w, 2, true, device),
+            init: ConvPair::new(c_in, channels, channels, 1, false, device),
+            enc1: ConvPair::new(channels, channels, channels, 2, true, device),
+            enc2: ConvPair::new(channels, channels, channels, 2, true, device),
         }
     }
 
     /// `x: [B, c_in, h, w]`; `prev = (x2, x3, x4)` of the previous stage's decoder at
-    /// (h/8, h/4, h/2) → `[d0 [B,w,h,w], d1 [B,w,h/2,w/2], d2 [B,w,h/4,w/4]]`.
+    /// (h/8, h/4, h/2) → `[d0 [B,C,h,w], d1 [B,C,h/2,w/2], d2 [B,C,h/4,w/4]]`.
     pub fn forward(&self, x: Tensor<4>, prev: Option<[Tensor<4>; 3]>) -> [Tensor<4>; 3] {
         let (p2, p3, p4) = match prev {
             Some([a, b, c]) => (Some(a), Some(b), Some(c)),

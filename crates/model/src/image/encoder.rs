@@ -33,16 +33,16 @@ const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 impl Encoder {
-    pub fn new(kind: EncoderKind, w: usize, device: &Device) -> Self {
+    pub fn new(kind: EncoderKind, channels: usize, device: &Device) -> Self {
         match kind {
-            EncoderKind::Resnet18 => Self::ResNet(ResNetEncoder::new(4, w, RESNET18_BLOCKS, device)),
-            EncoderKind::Resnet34 => Self::ResNet(ResNetEncoder::new(4, w, RESNET34_BLOCKS, device)),
-            EncoderKind::Msgchn => Self::MsgChn(MsgChnEncoder::new(3, w, device)),
+            EncoderKind::Resnet18 => Self::ResNet(ResNetEncoder::new(4, channels, RESNET18_BLOCKS, device)),
+            EncoderKind::Resnet34 => Self::ResNet(ResNetEncoder::new(4, channels, RESNET34_BLOCKS, device)),
+            EncoderKind::Msgchn => Self::MsgChn(MsgChnEncoder::new(3, channels, device)),
         }
     }
 
     /// `rgb: [B, 3, H, W]` (0..1), `raw_depth: [B, 1, H, W]` (metres) → guidance at 1, 1/2,
-    /// 1/4, 1/8, 1/16, each `[B, w, ·, ·]`.
+    /// 1/4, 1/8, 1/16, each `[B, C, ·, ·]`.
     pub fn forward(&self, rgb: Tensor<4>, raw_depth: Tensor<4>) -> [Tensor<4>; 5] {
         match self {
             Self::MsgChn(e) => e.forward(rgb),

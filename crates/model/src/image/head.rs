@@ -1,12 +1,12 @@
 //! A stage head (MSG-CHN's `prdct` with a second output channel; docs/design.md, "The network"):
-//! ReLU → conv3×3 → ReLU → conv3×3(w → 2); channel 0 is depth (a residual on the up-sampled
+//! ReLU → conv3×3 → ReLU → conv3×3(C → 2); channel 0 is depth (a residual on the up-sampled
 //! previous depth in stages 2 and 3), channel 1 the confidence logit (`C = sigmoid`).
 
 use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::ConvPair;
+use super::msgchn_layers::ConvPair;
 
 #[derive(Module, Debug)]
 pub struct DepthHead {
@@ -14,11 +14,11 @@ pub struct DepthHead {
 }
 
 impl DepthHead {
-    pub fn new(w: usize, device: &Device) -> Self {
-        Self { convs: ConvPair::new(w, w, 2, 1, true, device) }
+    pub fn new(channels: usize, device: &Device) -> Self {
+        Self { convs: ConvPair::new(channels, channels, 2, 1, true, device) }
     }
 
-    /// `feature: [B, w, h, w]`, `base`: the up-sampled previous depth `[B, 1, h, w]` (stages 2
+    /// `feature: [B, C, h, w]`, `base`: the up-sampled previous depth `[B, 1, h, w]` (stages 2
     /// and 3) → `(depth [B, 1, h, w], confidence [B, 1, h, w] in (0, 1))`.
     pub fn forward(&self, feature: Tensor<4>, base: Option<Tensor<4>>) -> (Tensor<4>, Tensor<4>) {
         let out = self.convs.forward(feature); // [B, 2, h, w]

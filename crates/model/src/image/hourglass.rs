@@ -19,12 +19,12 @@ pub struct Hourglass {
 }
 
 impl Hourglass {
-    pub fn new(c_in: usize, w: usize, fused: bool, device: &Device) -> Self {
+    pub fn new(c_in: usize, channels: usize, fused: bool, device: &Device) -> Self {
         Self {
-            encoder: DepthEncoder::new(c_in, w, device),
-            decoder: DepthDecoder::new(w, device),
-            pre_head: fused.then(|| DepthHead::new(w, device)),
-            post_head: DepthHead::new(w, device),
+            encoder: DepthEncoder::new(c_in, channels, device),
+            decoder: DepthDecoder::new(channels, device),
+            pre_head: fused.then(|| DepthHead::new(channels, device)),
+            post_head: DepthHead::new(channels, device),
         }
     }
 

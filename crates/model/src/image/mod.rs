@@ -8,8 +8,8 @@ pub mod depth_encoder;
 pub mod encoder;
 pub mod head;
 pub mod hourglass;
-pub mod layers;
 pub mod msgchn_encoder;
+pub mod msgchn_layers;
 pub mod resample;
 pub mod resnet_encoder;
 

@@ -1,10 +1,10 @@
 //! MSG-CHN's RGB encoder (`RGBEncoder` in `network_exp_msg_chn.py`): five 3×3 two-conv blocks
-//! giving guidance at 1, 1/2, 1/4, 1/8 and 1/16 of the input, `w` channels each.
+//! giving guidance at 1, 1/2, 1/4, 1/8 and 1/16 of the input, `C` = `channels` channels each.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::ConvPair;
+use super::msgchn_layers::ConvPair;
 
 #[derive(Module, Debug)]
 pub struct MsgChnEncoder {
@@ -13,14 +13,14 @@ pub struct MsgChnEncoder {
 }
 
 impl MsgChnEncoder {
-    pub fn new(c_in: usize, w: usize, device: &Device) -> Self {
+    pub fn new(c_in: usize, channels: usize, device: &Device) -> Self {
         Self {
-            init: ConvPair::new(c_in, w, w, 1, false, device),
-            enc: (0..4).map(|_| ConvPair::new(w, w, w, 2, true, device)).collect(),
+            init: ConvPair::new(c_in, channels, channels, 1, false, device),
+            enc: (0..4).map(|_| ConvPair::new(channels, channels, channels, 2, true, device)).collect(),
         }
     }
 
-    /// `[B, c_in, H, W]` → five maps `[B, w, H/2^i, W/2^i]`, i = 0..4.
+    /// `[B, c_in, H, W]` → five maps `[B, C, H/2^i, W/2^i]`, i = 0..4.
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 5] {
         let x0 = self.init.forward(x);
         let x1 = self.enc[0].forward(x0.clone());

@@ -2,7 +2,7 @@
 //! (18 or 34, BasicBlocks) on the 4-channel `cat(normalised RGB, raw depth)`, stem 7×7 s2 + BN +
 //! ReLU + max-pool, taps at 1/2 (stem), 1/4 (layer1), 1/8 (layer2) and 1/16 (layer3), a
 //! full-resolution MSG-CHN-style block for the 1/1 guidance, and 1×1 projections of every tap
-//! to the hourglass width `w` (MSG-CHN fuses guidance by addition). layer4 is not used.
+//! to the hourglass channel width `C` (MSG-CHN fuses guidance by addition). layer4 is not used.
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
@@ -12,7 +12,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use super::basic_block::{BasicBlock, conv_no_bias};
-use super::layers::{ConvPair, conv};
+use super::msgchn_layers::{ConvPair, conv};
 
 /// Blocks per layer (layer1..layer3) of torchvision's ResNet-18 and ResNet-34.
 pub const RESNET18_BLOCKS: [usize; 3] = [2, 2, 2];
@@ -26,14 +26,14 @@ pub struct ResNetEncoder {
     pub stem_bn: BatchNorm,
     pub pool: MaxPool2d,
     pub layers: Vec<Vec<BasicBlock>>,
-    /// Full-resolution guidance: conv3×3(c_in → w) → ReLU → conv3×3(w → w).
+    /// Full-resolution guidance: conv3×3(c_in → C) → ReLU → conv3×3(C → C).
     pub full_res: ConvPair,
-    /// 1×1 projections of the stem, layer1, layer2, layer3 to `w` channels.
+    /// 1×1 projections of the stem, layer1, layer2, layer3 to `C` channels.
     pub proj: Vec<Conv2d>,
 }
 
 impl ResNetEncoder {
-    pub fn new(c_in: usize, w: usize, blocks: [usize; 3], device: &Device) -> Self {
+    pub fn new(c_in: usize, channels: usize, blocks: [usize; 3], device: &Device) -> Self {
         let [c0, ..] = RESNET_CHANNELS;
         let mut layers = Vec::new();
         let mut c = c0;
@@ -57,14 +57,14 @@ impl ResNetEncoder {
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
                 .init(),
             layers,
-            full_res: ConvPair::new(c_in, w, w, 1, false, device),
-            proj: RESNET_CHANNELS.iter().map(|&ch| conv(ch, w, 1, 1, device)).collect(),
+            full_res: ConvPair::new(c_in, channels, channels, 1, false, device),
+            proj: RESNET_CHANNELS.iter().map(|&ch| conv(ch, channels, 1, 1, device)).collect(),
         }
     }
 
-    /// `[B, c_in, H, W]` → five maps `[B, w, H/2^i, W/2^i]`, i = 0..4 (H, W multiples of 16).
+    /// `[B, c_in, H, W]` → five maps `[B, C, H/2^i, W/2^i]`, i = 0..4 (H, W multiples of 16).
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 5] {
-        let x0 = self.full_res.forward(x.clone()); // [B, w, H, W]
+        let x0 = self.full_res.forward(x.clone()); // [B, C, H, W]
         let stem = relu(self.stem_bn.forward(self.stem_conv.forward(x))); // [B, 64, H/2, W/2]
         let mut taps = vec![stem.clone()];
         let mut y = self.pool.forward(stem); // [B, 64, H/4, W/4]

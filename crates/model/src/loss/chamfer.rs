@@ -4,37 +4,44 @@
 //! The nearest indices come from `geom` (k-d tree, CPU, no gradient); the distances are
 //! recomputed with Burn ops from the gathered points, so gradients reach both clouds.
 
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
+
+use crate::{ModelError, host};
 
 /// `p: [B, N, 3]`, `q: [B, M, 3]` → `[1]`. Errors only if a cloud holds non-finite values.
-pub fn chamfer_sq(p: Tensor<3>, q: Tensor<3>) -> Result<Tensor<1>, geom::GeomError> {
+pub fn chamfer_sq(p: Tensor<3>, q: Tensor<3>) -> Result<Tensor<1>, ModelError> {
     let b = p.dims()[0];
     chamfer_sq_masked(p, q, &vec![true; b])
 }
 
 /// As [`chamfer_sq`], averaged over the samples with `valid[b]` only (0 when none is).
-pub fn chamfer_sq_masked(p: Tensor<3>, q: Tensor<3>, valid: &[bool]) -> Result<Tensor<1>, geom::GeomError> {
+pub fn chamfer_sq_masked(p: Tensor<3>, q: Tensor<3>, valid: &[bool]) -> Result<Tensor<1>, ModelError> {
+    let qv = host::read_f32(&q);
+    chamfer_sq_against(p, q, &qv, valid)
+}
+
+/// As [`chamfer_sq_masked`], with `q` already read back (`q_host`, row-major `[B, M, 3]`): the
+/// point loss compares every PMP-Net step with the same GT cloud and reads it once.
+pub fn chamfer_sq_against(p: Tensor<3>, q: Tensor<3>, q_host: &[f32], valid: &[bool]) -> Result<Tensor<1>, ModelError> {
     let [b, n, _] = p.dims();
     let m = q.dims()[1];
     let device = p.device();
-    let pv = p.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
-    let qv = q.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 after convert");
-    let as_points = |v: &[f32]| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
+    let (pv, qv) = (host::read_f32(&p), q_host);
     let (mut p_to_q, mut q_to_p) = (Vec::with_capacity(b * n), Vec::with_capacity(b * m));
     for i in 0..b {
         let c = geom::correspondences(
-            &as_points(&pv[i * n * 3..(i + 1) * n * 3]),
-            &as_points(&qv[i * m * 3..(i + 1) * m * 3]),
-        )?;
-        p_to_q.extend(c.a_to_b.iter().map(|&j| (i * m) as i64 + j as i64));
-        q_to_p.extend(c.b_to_a.iter().map(|&j| (i * n) as i64 + j as i64));
+            &host::points(&pv[i * n * 3..(i + 1) * n * 3]),
+            &host::points(&qv[i * m * 3..(i + 1) * m * 3]),
+        )
+        .map_err(|e| ModelError::NonFinite { at: "the Chamfer loss's clouds", detail: e.to_string() })?;
+        p_to_q.extend(host::offset(i, m, &c.a_to_b));
+        q_to_p.extend(host::offset(i, n, &c.b_to_a));
     }
     let pf = p.reshape([b * n, 3]);
     let qf = q.reshape([b * m, 3]);
-    let idx = |v: Vec<i64>, len: usize| Tensor::<1, Int>::from_data(TensorData::new(v, [len]), &device);
-    let d_pq =
-        (pf.clone() - qf.clone().select(0, idx(p_to_q, b * n))).powi_scalar(2).sum_dim(1).reshape([b, n]).mean_dim(1); // [B, 1]
-    let d_qp = (qf - pf.select(0, idx(q_to_p, b * m))).powi_scalar(2).sum_dim(1).reshape([b, m]).mean_dim(1);
+    let idx = |v: Vec<i64>| host::index_tensor(v, &device);
+    let d_pq = (pf.clone() - qf.clone().select(0, idx(p_to_q))).powi_scalar(2).sum_dim(1).reshape([b, n]).mean_dim(1); // [B, 1]
+    let d_qp = (qf - pf.select(0, idx(q_to_p))).powi_scalar(2).sum_dim(1).reshape([b, m]).mean_dim(1);
     let weights: Vec<f32> = valid.iter().map(|&v| v as u8 as f32).collect();
     let count = weights.iter().sum::<f32>().max(1.0);
     let w = Tensor::<2>::from_data(TensorData::new(weights, [b, 1]), &device);

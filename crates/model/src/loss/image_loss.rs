@@ -62,34 +62,43 @@ impl Default for ImageLossConfig {
 }
 
 impl ImageLossConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the section; fields are named as in `train.loss`'s table (`loss.image.…`).
+    pub fn validate(&self) -> Result<(), crate::ConfigError> {
+        use crate::ConfigError;
         if self.scale_schedule.is_empty() {
-            return Err("loss.image.scale_schedule: give at least one entry".into());
+            return Err(ConfigError::new("loss.image.scale_schedule", "give at least one entry"));
         }
         let mut last = 0;
         for (i, s) in self.scale_schedule.iter().enumerate() {
             match s.until_epoch {
                 Some(e) if e <= last => {
-                    return Err(format!("loss.image.scale_schedule[{i}].until_epoch must increase"));
+                    return Err(ConfigError::new(
+                        format!("loss.image.scale_schedule[{i}].until_epoch"),
+                        "must increase",
+                    ));
                 }
                 Some(e) => last = e,
                 None if i + 1 != self.scale_schedule.len() => {
-                    return Err(format!("loss.image.scale_schedule[{i}]: only the last entry may omit until_epoch"));
+                    let field = format!("loss.image.scale_schedule[{i}]");
+                    return Err(ConfigError::new(field, "only the last entry may omit until_epoch"));
                 }
                 None => {}
             }
             if s.weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
-                return Err(format!("loss.image.scale_schedule[{i}].weights must be finite and ≥ 0"));
+                return Err(ConfigError::new(
+                    format!("loss.image.scale_schedule[{i}].weights"),
+                    "must be finite and ≥ 0",
+                ));
             }
         }
         if !(self.confidence_beta.is_finite() && self.confidence_beta >= 0.0) {
-            return Err("loss.image.confidence_beta must be finite and ≥ 0".into());
+            return Err(ConfigError::new("loss.image.confidence_beta", "must be finite and ≥ 0"));
         }
         if !(self.pre_head_min_weight.is_finite() && self.pre_head_min_weight >= 0.0) {
-            return Err("loss.image.pre_head_min_weight must be finite and ≥ 0".into());
+            return Err(ConfigError::new("loss.image.pre_head_min_weight", "must be finite and ≥ 0"));
         }
         if !(self.confidence_tau.is_finite() && self.confidence_tau > 0.0) {
-            return Err("loss.image.confidence_tau must be finite and > 0".into());
+            return Err(ConfigError::new("loss.image.confidence_tau", "must be finite and > 0"));
         }
         Ok(())
     }

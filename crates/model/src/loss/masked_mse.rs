@@ -55,8 +55,7 @@ mod tests {
     }
 
     #[test]
-    #[allow(deprecated)]
     fn ignores_invalid_ground_truth_on_ndarray() {
-        run(Device::ndarray());
+        run(crate::test_ndarray::ndarray_device());
     }
 }

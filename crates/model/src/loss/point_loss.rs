@@ -3,7 +3,7 @@
 
 use burn::tensor::Tensor;
 
-use super::chamfer::chamfer_sq_masked;
+use super::chamfer::chamfer_sq_against;
 use crate::point::PmpStepOutput;
 
 /// The two terms and their weighted sum, each `[1]`.
@@ -20,12 +20,13 @@ pub fn point_loss(
     steps: &[PmpStepOutput],
     gt_points: Tensor<3>,
     gt_valid: &[bool],
-) -> Result<PointLoss, geom::GeomError> {
+) -> Result<PointLoss, crate::ModelError> {
     let device = gt_points.device();
     let mut chamfer = Tensor::<1>::zeros([1], &device);
     let mut displacement = Tensor::<1>::zeros([1], &device);
+    let gt_host = crate::host::read_f32(&gt_points); // one read for the three steps
     for s in steps {
-        chamfer = chamfer + chamfer_sq_masked(s.points.clone(), gt_points.clone(), gt_valid)?;
+        chamfer = chamfer + chamfer_sq_against(s.points.clone(), gt_points.clone(), &gt_host, gt_valid)?;
         displacement = displacement + s.delta.clone().powi_scalar(2).sum();
     }
     let displacement = displacement / 3.0;

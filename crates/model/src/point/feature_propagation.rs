@@ -7,8 +7,8 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use geom::PointIndex;
 
-use super::gather::{gather_rows, global_index};
 use super::shared_mlp::PointMlp;
+use crate::host::{gather_rows, global_index};
 
 #[derive(Module, Debug)]
 pub struct FeaturePropagation {
@@ -35,7 +35,10 @@ impl FeaturePropagation {
         let device = dense.device();
         let (mut idx, mut weights) = (Vec::with_capacity(b), Vec::with_capacity(b * n * 3));
         for (d, sp) in dense_xyz.iter().zip(sparse_xyz) {
-            let nn = geom::three_nn(&PointIndex::new(sp).expect("finite points"), d).expect("finite queries");
+            // Invariants, not data checks: both clouds come from `host::clouds` (finite,
+            // non-empty), so neither the index nor the search can fail.
+            let index = PointIndex::new(sp).expect("invariant: a non-empty cloud of finite points");
+            let nn = geom::three_nn(&index, d).expect("invariant: finite queries");
             idx.push(nn.indices);
             weights.extend(nn.weights);
         }

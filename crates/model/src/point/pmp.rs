@@ -11,10 +11,10 @@ use burn::tensor::{Device, Distribution, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::feature_propagation::FeaturePropagation;
-use super::gather::clouds;
 use super::set_abstraction::{SaGrouping, SetAbstraction};
 use super::shared_mlp::PointMlp;
 use super::unit::Unit;
+use crate::host::clouds;
 
 /// `[model.point]` of a config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -44,15 +44,14 @@ pub const REFERENCE_WIDTH: usize = 128;
 const HEAD_NOISE: usize = 32;
 
 impl PmpConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the section; fields are named relative to it (`steps`, `width`).
+    pub fn validate(&self) -> Result<(), crate::ConfigError> {
         if !(1..=3).contains(&self.steps) {
-            return Err("model.point.steps must be 1, 2 or 3".into());
+            return Err(crate::ConfigError::new("steps", "must be 1, 2 or 3"));
         }
         if self.width == 0 || !self.width.is_multiple_of(16) {
-            return Err(format!(
-                "model.point.width must be a positive multiple of 16 (the reference is 128), got {}",
-                self.width
-            ));
+            let message = format!("must be a positive multiple of 16 (the reference is 128), got {}", self.width);
+            return Err(crate::ConfigError::new("width", message));
         }
         Ok(())
     }
@@ -107,8 +106,8 @@ impl PmpStep {
     }
 }
 
-/// The recurrent states of the three levels (reference width `w` = 128): `[B, w, N]`,
-/// `[B, w, 512]`, `[B, 2w, 128]`.
+/// The recurrent states of the three levels (reference width `C` = 128): `[B, C, N]`,
+/// `[B, C, 512]`, `[B, 2C, 128]`.
 pub struct PmpState {
     pub l0: Tensor<3>,
     pub l1: Tensor<3>,
@@ -231,8 +230,10 @@ mod tests {
         let n = net.num_params();
         assert!((5_300_000 / 20..5_600_000 / 12).contains(&n), "{n}");
         for width in [0, 24, 100] {
-            let err = PmpConfig { width, ..PmpConfig::default() }.validate().unwrap_err();
-            assert!(err.contains("model.point.width"), "{err}");
+            let err = crate::GaaTsoConfig { point: PmpConfig { width, ..PmpConfig::default() }, ..Default::default() }
+                .validate()
+                .unwrap_err();
+            assert_eq!(err.field, "model.point.width", "{err}");
         }
     }
 }

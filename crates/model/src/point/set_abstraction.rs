@@ -11,8 +11,8 @@ use burn::tensor::{Device, Tensor};
 use geom::{PointIndex, QueryLayout};
 use serde::{Deserialize, Serialize};
 
-use super::gather::{gather_rows, global_index};
 use super::shared_mlp::GroupMlp;
+use crate::host::{gather_rows, global_index};
 
 /// Which points of the ball a set-abstraction group takes (`model.point.sa_grouping`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -57,7 +57,7 @@ impl SetAbstraction {
     }
 
     /// `xyz: [B, N, 3]` with its host copy `xyz_host` (one list per batch element, as
-    /// [`super::gather::clouds`] reads it), `features: [B, C, N]` → `(new_xyz [B, S, 3]`, its host copy,
+    /// [`crate::host::clouds`] reads it), `features: [B, C, N]` → `(new_xyz [B, S, 3]`, its host copy,
     /// `new_features [B, C', S])`. Passing the host copies along reads each cloud from the
     /// device once per step.
     pub fn forward(
@@ -80,15 +80,18 @@ impl SetAbstraction {
         let mut centres = Vec::with_capacity(b);
         let mut centres_host = Vec::with_capacity(b);
         let mut groups = Vec::with_capacity(b);
+        // The searches below cannot fail on any input: the host clouds are non-empty (N ≥ 1)
+        // and finite (`host::clouds` replaces non-finite coordinates), s ≤ N, and the radius
+        // and K are the layer's own constants. So these are invariants, not data checks.
         for cloud in xyz_host {
-            let fps = geom::farthest_point_sample(cloud, s).expect("s ≤ N");
+            let fps = geom::farthest_point_sample(cloud, s).expect("invariant: 1 ≤ s ≤ N");
             let queries: Vec<[f32; 3]> = fps.iter().map(|&i| cloud[i as usize]).collect();
-            let index = PointIndex::new(cloud).expect("finite points");
+            let index = PointIndex::new(cloud).expect("invariant: a non-empty cloud of finite points");
             let nb = match self.grouping {
                 SaGrouping::FirstK => geom::ball_query_first_k(&index, &queries, self.radius, k),
                 SaGrouping::Nearest => geom::ball_query(&index, &queries, self.radius, k, QueryLayout::list()),
             }
-            .expect("valid radius and K");
+            .expect("invariant: finite queries, the layer's radius and K");
             centres.push(fps);
             centres_host.push(queries);
             groups.push(nb.indices);

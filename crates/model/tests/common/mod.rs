@@ -1,6 +1,9 @@
 //! Helpers shared by the model's integration tests.
 #![allow(dead_code)]
 
+mod ndarray;
+pub use ndarray::ndarray_device;
+
 use burn::module::{ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;

@@ -11,7 +11,7 @@ use clap::Parser;
 use trainer::ablation::{AblationOptions, AblationResults, load_saved, run, score_raw, test_split};
 use trainer::ablation_report::{ReportContext, write};
 use trainer::config::RunConfig;
-use trainer::{DeviceSpec, TrainError};
+use trainer::{DeviceArg, DeviceSpec, TrainError};
 
 #[derive(Parser)]
 #[command(version, about = "Train and score the ablations of the paper's Tables 5 and 6 on synthetic scenes")]
@@ -29,9 +29,9 @@ struct Args {
     /// `ablation.png`).
     #[arg(long, default_value = "docs/results/ablation.md")]
     report: PathBuf,
-    /// Device of every run: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto.
-    #[arg(long, default_value = "flex")]
-    device: String,
+    /// Device of every run.
+    #[arg(long, default_value = "flex", value_parser = DeviceArg)]
+    device: DeviceSpec,
     /// Only these rows (by folder name: baseline, plus_3d, gcmf_q, gcmf_qh, ours, agg_none,
     /// agg_knn, agg_ball).
     #[arg(long, value_delimiter = ',')]
@@ -39,6 +39,9 @@ struct Args {
     /// Rewrite the report from the saved results without training.
     #[arg(long)]
     report_only: bool,
+    /// No device line and no line per run (errors and the final `wrote` line are still printed).
+    #[arg(long)]
+    quiet: bool,
     /// Text for the report's "Setup" line.
     #[arg(long, default_value = "see the config")]
     setup: String,
@@ -58,8 +61,7 @@ fn machine() -> String {
 }
 
 fn main_inner(a: Args) -> Result<(), TrainError> {
-    let cfg = RunConfig::load(&a.config).map_err(TrainError::Config)?;
-    let device: DeviceSpec = a.device.parse()?;
+    let cfg = RunConfig::load(&a.config).map_err(TrainError::from)?;
     let started = Instant::now();
     let AblationResults { rows, raw_masked, raw_all } = if a.report_only {
         let (raw_masked, raw_all) = score_raw(&cfg, test_split(&cfg)?, &a.out)?;
@@ -67,7 +69,16 @@ fn main_inner(a: Args) -> Result<(), TrainError> {
         rows.retain(|(r, runs)| !runs.is_empty() && (a.only.is_empty() || a.only.iter().any(|o| o == r.slug)));
         AblationResults { rows, raw_masked, raw_all }
     } else {
-        let opts = AblationOptions { out: a.out.clone(), seeds: a.seeds.clone(), device, only: a.only.clone() };
+        if !a.quiet {
+            eprintln!("device: {}", a.device.describe());
+        }
+        let opts = AblationOptions {
+            out: a.out.clone(),
+            seeds: a.seeds.clone(),
+            device: a.device.clone(),
+            only: a.only.clone(),
+            quiet: a.quiet,
+        };
         run(&cfg, &opts)?
     };
     let train_minutes: f64 =

@@ -10,7 +10,7 @@ use trainer::config::RunConfig;
 use trainer::eval::{EvalOptions, PredictionSource, evaluate, open_tests, prepare_report_folder};
 use trainer::metrics::Protocol;
 use trainer::predict::Predictor;
-use trainer::{DeviceSpec, TrainError};
+use trainer::{DeviceArg, DeviceSpec, TrainError};
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Baseline {
@@ -52,9 +52,9 @@ struct Args {
     /// Picture panels (RGB | raw | GT | prediction | error) for the first N images of each split.
     #[arg(long, default_value_t = 8)]
     panels: usize,
-    /// Device for --checkpoint: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto.
-    #[arg(long, default_value = "auto")]
-    device: String,
+    /// Device for --checkpoint (auto: wgpu when built in and an adapter is found, else flex).
+    #[arg(long, default_value = "auto", value_parser = DeviceArg)]
+    device: DeviceSpec,
     /// Images per model batch (--checkpoint).
     #[arg(long, default_value_t = 4)]
     batch_size: usize,
@@ -84,22 +84,21 @@ fn run(a: Args) -> Result<(), TrainError> {
     if let Some(dir) = &a.save_predictions {
         let used = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
         if used && !a.overwrite {
-            return Err(TrainError::Config(format!(
+            return Err(TrainError::Usage(format!(
                 "--save-predictions {} is not empty: pass --overwrite to write over it, or choose another folder",
                 dir.display()
             )));
         }
     }
     if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
-        return Err(TrainError::Config("--depth-scale must be a positive number".into()));
+        return Err(TrainError::Usage("--depth-scale must be a positive number".into()));
     }
-    let given = a.config.as_ref().map(|p| RunConfig::load(p)).transpose().map_err(TrainError::Config)?;
-    let need_config = |c: Option<RunConfig>| {
-        c.ok_or_else(|| TrainError::Config("--config is needed to know what to evaluate".into()))
-    };
+    let given = a.config.as_ref().map(|p| RunConfig::load(p)).transpose().map_err(TrainError::from)?;
+    let need_config =
+        |c: Option<RunConfig>| c.ok_or_else(|| TrainError::Usage("--config is needed to know what to evaluate".into()));
     let (predictions, cfg) = match (&a.checkpoint, &a.predictions) {
         (Some(ck), _) => {
-            let device = DeviceSpec::open(&a.device, a.quiet)?;
+            let device = a.device.open(a.quiet)?;
             let (p, own, dir) = Predictor::from_checkpoint(ck, device)?;
             if !a.quiet {
                 eprintln!("model: {}", dir.display());
@@ -120,7 +119,7 @@ fn run(a: Args) -> Result<(), TrainError> {
         let names: Vec<String> = tests.iter().map(|t| t.name()).collect();
         tests.retain(|t| t.name().contains(want.as_str()));
         if tests.is_empty() {
-            return Err(TrainError::Config(format!("--split `{want}` matches none of the test splits: {names:?}")));
+            return Err(TrainError::Usage(format!("--split `{want}` matches none of the test splits: {names:?}")));
         }
     }
     let opts = EvalOptions {

@@ -10,7 +10,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use trainer::infer::{Completer, IntrinsicsArg, complete_frame, frames, plan_outputs, read_frame};
-use trainer::{DeviceSpec, TrainError};
+use trainer::{DeviceArg, DeviceSpec, TrainError};
 
 #[derive(Parser)]
 #[command(version, about = "Complete the depth of RGB-D frames with a trained GAA-TSO model")]
@@ -32,10 +32,9 @@ struct Args {
     /// Metres per unit of a 16-bit depth PNG (0.001 = millimetres; L515 TransCG: 0.00025).
     #[arg(long, default_value_t = 0.001)]
     depth_scale: f32,
-    /// Device: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto (wgpu when built in and an adapter
-    /// is found, else flex).
-    #[arg(long, default_value = "auto")]
-    device: String,
+    /// Device (auto: wgpu when built in and an adapter is found, else flex).
+    #[arg(long, default_value = "auto", value_parser = DeviceArg)]
+    device: DeviceSpec,
     /// Keep the sensor's depth wherever it is valid and within M metres of the completion (the
     /// sensor's detail where the model agrees with it; the completion on glass, metal, holes).
     #[arg(long, value_name = "M")]
@@ -54,7 +53,7 @@ struct Args {
 
 fn run(a: Args) -> Result<(), TrainError> {
     if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
-        return Err(TrainError::Config("--depth-scale must be a positive number".into()));
+        return Err(TrainError::Usage("--depth-scale must be a positive number".into()));
     }
     let list = frames(&a.rgb, &a.depth)?;
     if let Some(first) = list.skipped.first() {
@@ -69,9 +68,9 @@ fn run(a: Args) -> Result<(), TrainError> {
     if let Some(m) = a.keep_raw
         && !(m.is_finite() && m >= 0.0)
     {
-        return Err(TrainError::Config("--keep-raw must be a distance in metres, ≥ 0".into()));
+        return Err(TrainError::Usage("--keep-raw must be a distance in metres, ≥ 0".into()));
     }
-    let device = DeviceSpec::open(&a.device, a.quiet)?;
+    let device = a.device.open(a.quiet)?;
     let (mut completer, dir) = Completer::from_checkpoint(&a.checkpoint, device)?;
     completer.options.keep_raw = a.keep_raw;
     if !a.quiet {

@@ -12,7 +12,7 @@ use trainer::config::RunConfig;
 use trainer::progress::ProgressMode;
 use trainer::signals::{EXIT_INTERRUPTED, StopSignals};
 use trainer::train::{TrainOptions, resume_config, train};
-use trainer::{TrainError, parse_device_list};
+use trainer::{DeviceArg, DeviceSpec, TrainError};
 
 #[derive(Parser)]
 #[command(version, about = "Train GAA-TSO (depth completion for transparent and specular objects)")]
@@ -20,11 +20,10 @@ struct Args {
     /// Run config (TOML). Optional with --resume (the run's saved config.toml is used).
     #[arg(long, required_unless_present = "resume")]
     config: Option<PathBuf>,
-    /// Device: flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto (wgpu when built in and an adapter
-    /// is found, else flex); or a comma-separated list for data-parallel training
-    /// (e.g. `wgpu:0,wgpu:1`).
-    #[arg(long, default_value = "auto")]
-    device: String,
+    /// Device (auto: wgpu when built in and an adapter is found, else flex), or a
+    /// comma-separated list for data-parallel training (e.g. `wgpu:0,wgpu:1`).
+    #[arg(long, default_value = "auto", value_parser = DeviceArg, value_delimiter = ',')]
+    device: Vec<DeviceSpec>,
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
@@ -56,7 +55,7 @@ fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
     let out = match (&a.out, &a.config) {
         (Some(o), _) => o.clone(),
         (None, Some(c)) => PathBuf::from("runs").join(c.file_stem().unwrap_or_default()),
-        (None, None) => return Err(TrainError::Config("--resume without --config needs --out RUN".into())),
+        (None, None) => return Err(TrainError::Usage("--resume without --config needs --out RUN".into())),
     };
     let source = match &a.config {
         Some(c) => Some(c.clone()),
@@ -64,9 +63,9 @@ fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
         None if !a.sets.is_empty() => Some(out.join(trainer::checkpoint::CONFIG_FILE)),
         None => None,
     };
-    let given = source.map(|p| RunConfig::load_with(&p, &a.sets)).transpose().map_err(TrainError::Config)?;
+    let given = source.map(|p| RunConfig::load_with(&p, &a.sets)).transpose().map_err(TrainError::from)?;
     let cfg = if a.resume { resume_config(&out, given)? } else { given.expect("required without --resume") };
-    let devices = parse_device_list(&a.device)?;
+    let devices = a.device.clone();
     if !a.quiet {
         for d in &devices {
             eprintln!("device: {}", d.describe());

@@ -7,6 +7,7 @@ use std::process::Command;
 
 use data::synthetic::{SceneConfig, generate};
 
+#[path = "../crates/trainer/tests/common/mod.rs"]
 mod common;
 use common::cli::{EVAL, INFER, TRAIN, ok, run, s, tiny_config, write};
 use common::params;
@@ -60,9 +61,11 @@ fn train_eval_infer_through_the_binaries() {
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("RMSE"));
     assert!(String::from_utf8_lossy(&out.stderr).contains("device: flex (CPU, pure Rust)"));
-    for f in ["metrics.json", "per_image.csv", "panels/synthetic_s2/0000.png"] {
+    for f in ["metrics.json", "per_image.csv", "report.html", "panels/synthetic_s2/0000.png"] {
         assert!(ev.join(f).is_file(), "{f} missing");
     }
+    let html = std::fs::read_to_string(ev.join("report.html")).unwrap();
+    assert!(html.contains("synthetic/s2") && html.contains("src=\"panels/synthetic_s2/0000.png\""), "{html}");
     // The saved predictions, scored as any method's, give the model's own table.
     for f in ["synthetic/s2/000000.png", "synthetic/s2/000000.npy", "synthetic/s2/000003.npy"] {
         assert!(preds.join(f).is_file(), "{f} missing");
@@ -95,7 +98,8 @@ fn train_eval_infer_through_the_binaries() {
         let f = generate(&scene, 7, i);
         let rgb: Vec<u8> = f.rgb.iter().map(|v| (v * 255.0).round() as u8).collect();
         image::RgbImage::from_raw(80, 60, rgb).unwrap().save(rgb_dir.join(format!("frame{i}.png"))).unwrap();
-        trainer::infer::write_depth_png(&depth_dir.join(format!("frame{i}.png")), &f.raw_depth, 80, 60).unwrap();
+        data::io::encode::write_depth_png(&depth_dir.join(format!("frame{i}.png")), &f.raw_depth, 80, 60, 0.001)
+            .unwrap();
     }
     let k = scene.intrinsics();
     let kstr = format!("{},{},{},{}", k.fx, k.fy, k.cx, k.cy);
@@ -120,7 +124,7 @@ fn train_eval_infer_through_the_binaries() {
             assert!(inf.join(format!("frame{i}{suffix}")).is_file(), "frame{i}{suffix} missing");
         }
     }
-    let depth = data::decode::read_png_depth(&inf.join("frame0_depth.png"), 1e-3).unwrap();
+    let depth = data::io::decode::read_png_depth(&inf.join("frame0_depth.png"), 1e-3).unwrap();
     assert_eq!(depth.size(), (80, 60), "outputs are at the frame's resolution");
     assert!(depth.data.iter().filter(|&&z| z > 0.0).count() > 80 * 60 / 2);
     let ply = std::fs::read(inf.join("frame0.ply")).unwrap();
@@ -278,7 +282,7 @@ fn resuming_on_changed_data_needs_a_flag() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("transcg");
     let scene = SceneConfig { width: 64, height: 48, ..Default::default() };
-    let scenes = |n| WriteOptions { scenes: n, seed: 1, preview: false, progress: false };
+    let scenes = |n| WriteOptions { scenes: n, seed: 1, preview: false };
     write_transcg(&root, &scene, &scenes(5)).unwrap();
     let config = |epochs: usize| {
         format!(

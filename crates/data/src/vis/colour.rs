@@ -5,8 +5,8 @@ use std::path::Path;
 
 use image::{ImageBuffer, Rgb, RgbImage};
 
-use crate::atomic::write_atomic;
 use crate::error::DataError;
+use crate::io::atomic::write_atomic;
 
 /// The colour of `t ∈ [0, 1]` on viridis, a perceptually uniform map that stays readable in
 /// grey and to colour-blind eyes (dark purple → blue → green → yellow); missing depth is drawn

@@ -16,6 +16,7 @@ use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use trainer::checkpoint;
 
+#[path = "../crates/trainer/tests/common/mod.rs"]
 mod common;
 use common::cli::{TRAIN, ok, run, s, tiny_config, write};
 use common::params;

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use data::synthetic::{SceneConfig, WriteOptions, write_transcg};
+use data::synthetic::{SceneConfig, WriteOptions, write_transcg_reporting};
+use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Parser)]
 #[command(version, about = "Write synthetic RGB-D scenes with transparent and specular objects (TransCG layout)")]
@@ -39,8 +40,16 @@ struct Args {
 fn main() -> ExitCode {
     let a = Args::parse();
     let cfg = SceneConfig { width: a.width, height: a.height, fov_x_deg: a.fov, ..Default::default() };
-    let opts = WriteOptions { scenes: a.scenes, seed: a.seed, preview: a.preview, progress: !a.quiet };
-    match write_transcg(&a.out, &cfg, &opts) {
+    let opts = WriteOptions { scenes: a.scenes, seed: a.seed, preview: a.preview };
+    let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.scenes as u64) };
+    bar.set_style(
+        ProgressStyle::with_template("rendering [{bar:30}] {pos}/{len} scenes, {per_sec}, eta {eta}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    let result = write_transcg_reporting(&a.out, &cfg, &opts, &|| bar.inc(1));
+    bar.finish_and_clear();
+    match result {
         Ok(()) => {
             if !a.quiet {
                 eprintln!("wrote {} scenes to {}", a.scenes, a.out.display());

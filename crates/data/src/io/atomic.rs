@@ -9,8 +9,8 @@
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use crate::decode::file_error;
 use crate::error::DataError;
+use crate::io::decode::file_error;
 
 /// Writes `path` through `fill`, atomically; creates the parent folders.
 pub fn write_atomic<F>(path: &Path, fill: F) -> Result<(), DataError>
