@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The quickstart: train GAA-TSO on synthetic scenes (no dataset needed), score it and the raw
-# depth on the synthetic test scenes, and complete one frame. About 6 minutes on a 2-core CPU
-# after the build. Outputs go to runs/quickstart/.
+# depth on the synthetic test scenes, and complete one frame (alone, and with the sensor's depth
+# kept where it agrees with the completion: --keep-raw 0.2). About 5 minutes on a 2-core CPU after
+# the build (the first release build takes about 12). Outputs go to runs/quickstart/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${RUN:-runs/quickstart}
@@ -22,5 +23,9 @@ echo; echo "== GAA-TSO =="
 F="$RUN/frames/scene1/0"
 "$BIN/gaa-infer" --checkpoint "$RUN" --device "$DEVICE" --rgb "$F/rgb1.png" --depth "$F/depth1.png" \
   --intrinsics "$RUN/frames/camera_intrinsics/1-camIntrinsics-D435.npy" --overwrite --out "$RUN/infer"
+"$BIN/gaa-infer" --checkpoint "$RUN" --device "$DEVICE" --rgb "$F/rgb1.png" --depth "$F/depth1.png" \
+  --intrinsics "$RUN/frames/camera_intrinsics/1-camIntrinsics-D435.npy" --keep-raw 0.2 --quiet --overwrite \
+  --out "$RUN/infer_keep_raw"
 echo
-echo "pictures: $RUN/eval/panels/  $RUN/infer/rgb1_panel.png  $RUN/loss_curve.png"
+echo "pictures: $RUN/eval/panels/  $RUN/eval/report.html  $RUN/infer/rgb1_panel.png"
+echo "          $RUN/infer_keep_raw/rgb1_panel.png  $RUN/loss_curve.png"
