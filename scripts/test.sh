@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The project's test command (README, "Tests"). CI runs exactly this through .ci/run.
 #
-#   1. formatting and clippy (warnings are errors);
+#   1. formatting and clippy (warnings are errors; clippy runs inside the test build);
 #   2. every test of the workspace on the CPU backends (flex, ndarray);
 #   3. within step 2, the GPU code path (`trainer/wgpu`) on a software Vulkan adapter (Mesa
 #      lavapipe, Debian package `mesa-vulkan-drivers`).
@@ -16,8 +16,8 @@ step() { printf '\n==> %s\n' "$*"; }
 step "cargo fmt --check"
 cargo fmt --all -- --check
 
-# One feature set for clippy and every test build, so Burn is compiled once for the tests (a
-# second feature set would rebuild the whole Burn stack, ~20 min cold on 2 cores):
+# One feature set for every build, so Burn is compiled once (a second feature set would rebuild
+# the whole Burn stack, ~20 min cold on 2 cores):
 #   data/ood     the OOD reader; needs the HDF5 C library (libhdf5-dev). GAA_SKIP_OOD=1 drops it.
 #   trainer/wgpu the GPU backend; its tests run on Mesa lavapipe. GAA_SKIP_WGPU=1 drops it.
 features=()
@@ -41,8 +41,25 @@ if [ "${GAA_SKIP_WGPU:-0}" != 1 ]; then
   export CUBECL_AUTOTUNE_LEVEL=${CUBECL_AUTOTUNE_LEVEL:-minimal}
 fi
 
-step "cargo clippy (workspace, all targets, -D warnings; features: ${features[*]:-none})"
-cargo clippy --workspace --all-targets "${feature_args[@]}" -- -D warnings
+# Clippy lints our crates while they are compiled for the tests: clippy-driver as the workspace
+# wrapper, with the arguments `cargo clippy -- -D warnings` would give it (what `cargo clippy`
+# itself does, but in a build instead of a check). The dependencies are then compiled once, for
+# the tests, instead of a second time in check mode for clippy (~8 min of a cold run on 2 cores).
+clippy_driver=$(rustup which clippy-driver 2>/dev/null || command -v clippy-driver)
+export RUSTC_WORKSPACE_WRAPPER="$clippy_driver"
+export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
 
-step "cargo test --workspace (flex, ndarray, and wgpu on lavapipe unless GAA_SKIP_WGPU=1)"
-cargo test --workspace "${feature_args[@]}"
+step "build every target with clippy's lints (workspace, all targets, -D warnings; features: ${features[*]:-none})"
+cargo test --workspace --all-targets --no-run "${feature_args[@]}"
+
+step "every test of the workspace (flex, ndarray, and wgpu on lavapipe unless GAA_SKIP_WGPU=1)"
+# cargo-nextest runs each test in its own process, two at a time across all the test binaries:
+# the wgpu tests, which lavapipe runs mostly on one core (and slower still when two of them
+# share one device inside one process), overlap with the CPU tests instead of running after
+# them. Without nextest, plain `cargo test` runs the same tests one binary after another.
+if cargo nextest --version >/dev/null 2>&1 && [ "${GAA_NO_NEXTEST:-0}" != 1 ]; then
+  cargo nextest run --workspace "${feature_args[@]}" --no-fail-fast
+  cargo test --workspace --doc "${feature_args[@]}"
+else
+  cargo test --workspace "${feature_args[@]}"
+fi

@@ -1,5 +1,5 @@
 //! End to end through the real binaries, on the quickstart's synthetic scenes at a tiny size:
-//! `gaa-train` then `gaa-eval` then `gaa-infer`; an interrupted run resumed to the same
+//! `gaa-train` then `gaa-eval` (the run and its `gaa-export`ed weights) then `gaa-infer`; an interrupted run resumed to the same
 //! result as an uninterrupted one; bad configs rejected with the key named.
 
 use std::path::Path;
@@ -9,7 +9,7 @@ use data::synthetic::{SceneConfig, generate};
 
 #[path = "../crates/trainer/tests/common/mod.rs"]
 mod common;
-use common::cli::{EVAL, INFER, TRAIN, ok, run, s, tiny_config, write};
+use common::cli::{EVAL, EXPORT, INFER, TRAIN, ok, run, s, tiny_config, write};
 use common::params;
 
 #[test]
@@ -77,6 +77,16 @@ fn train_eval_infer_through_the_binaries() {
         (v[0]["masked"].clone(), v[0]["all"].clone())
     };
     assert_eq!(table(&ev), table(&rescored), "the saved predictions score differently");
+    // gaa-export: the same network from the .safetensors file and its config, the same table.
+    let weights = dir.path().join("export/model.safetensors");
+    std::fs::create_dir_all(weights.parent().unwrap()).unwrap();
+    ok(EXPORT, &["--checkpoint", s(&run_dir), "--out", s(&weights), "--quiet"]);
+    assert!(weights.with_extension("toml").is_file());
+    let refused = run(EXPORT, &["--checkpoint", s(&run_dir), "--out", s(&weights)]);
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("--overwrite"));
+    let exported = dir.path().join("exported");
+    ok(EVAL, &["--checkpoint", s(&weights), "--device", "flex", "--panels", "0", "--quiet", "--out", s(&exported)]);
+    assert_eq!(table(&ev), table(&exported), "the exported weights score differently");
     // An earlier report is replaced only with --overwrite (and its old panels go with it).
     let raw_args = ["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&ev)];
     let again = run(EVAL, &raw_args);

@@ -60,7 +60,7 @@ fn main() {
     for (name, device) in devices.into_iter().filter(|(name, _)| chosen(name)) {
         let gflops = gemm_gflops(&device);
         for kind in [EncoderKind::Msgchn, EncoderKind::Resnet18] {
-            let cfg = ImageBranchConfig { encoder: kind, width: 32 };
+            let cfg = ImageBranchConfig { encoder: kind, width: 32, pretrained: None };
             for &b in batches {
                 let net = cfg.init([false; 3], &device);
                 let rgb = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);

@@ -151,7 +151,10 @@ fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
 
 fn check_gradients(device: &Device, encoder: model::image::EncoderKind) {
     let device = device.clone().autodiff();
-    let cfg = GaaTsoConfig { image: model::image::ImageBranchConfig { encoder, width: 32 }, ..Default::default() };
+    let cfg = GaaTsoConfig {
+        image: model::image::ImageBranchConfig { encoder, width: 32, pretrained: None },
+        ..Default::default()
+    };
     let net = cfg.init(&device);
     let x = inputs(2, &device);
     let l = loss(&net, &x, &ImageLossConfig::default());
@@ -193,7 +196,11 @@ fn gradient_checkpointing_gives_the_same_gradients() {
     let plain = Device::flex();
     let (ad, ck) = (plain.clone().autodiff(), plain.clone().autodiff().gradient_checkpointing());
     let cfg = GaaTsoConfig {
-        image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 16 },
+        image: model::image::ImageBranchConfig {
+            encoder: model::image::EncoderKind::Msgchn,
+            width: 16,
+            pretrained: None,
+        },
         ..Default::default()
     };
     let net = cfg.init(&ad);
@@ -243,7 +250,11 @@ fn gradient_checkpointing_gives_the_same_gradients() {
 fn a_frame_without_valid_raw_depth_runs() {
     let device = Device::flex();
     let net = GaaTsoConfig {
-        image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 32 },
+        image: model::image::ImageBranchConfig {
+            encoder: model::image::EncoderKind::Msgchn,
+            width: 32,
+            pretrained: None,
+        },
         ..Default::default()
     }
     .init(&device);
@@ -261,7 +272,11 @@ fn a_frame_without_valid_raw_depth_runs() {
 fn fifty_adam_steps_halve_the_full_loss() {
     let device = Device::flex().autodiff();
     let cfg = GaaTsoConfig {
-        image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 32 },
+        image: model::image::ImageBranchConfig {
+            encoder: model::image::EncoderKind::Msgchn,
+            width: 32,
+            pretrained: None,
+        },
         ..Default::default()
     };
     let mut net = cfg.init(&device);

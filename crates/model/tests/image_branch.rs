@@ -14,7 +14,7 @@ use common::GradCheck;
 const ENCODERS: [EncoderKind; 3] = [EncoderKind::Msgchn, EncoderKind::Resnet18, EncoderKind::Resnet34];
 
 fn branch(kind: EncoderKind, fused: [bool; 3], device: &Device) -> ImageBranch {
-    ImageBranchConfig { encoder: kind, width: 32 }.init(fused, device)
+    ImageBranchConfig { encoder: kind, width: 32, pretrained: None }.init(fused, device)
 }
 
 /// A smooth synthetic scene: a tilted plane with a bump, raw depth with a hole.
@@ -49,7 +49,7 @@ fn batch(b: usize, h: usize, w: usize, device: &Device) -> (Tensor<4>, Tensor<4>
 
 fn check_shapes(kind: EncoderKind, h: usize, w: usize, device: &Device) {
     let net = branch(kind, [true, false, true], device);
-    ImageBranchConfig { encoder: kind, width: 32 }.check_input_size(h, w).unwrap();
+    ImageBranchConfig { encoder: kind, width: 32, pretrained: None }.check_input_size(h, w).unwrap();
     let (rgb, raw, _) = batch(2, h, w, device);
     let out = net.forward(rgb, raw);
     assert_eq!(out.stages.len(), 3);

@@ -86,7 +86,7 @@ fn main() {
             }
         }
     }
-    let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32 };
+    let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32, pretrained: None };
     let full = GaaTsoConfig { image: image.clone(), ..Default::default() };
     let base = GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
     let samples = batch();

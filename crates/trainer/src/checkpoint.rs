@@ -388,7 +388,11 @@ mod tests {
         use burn::tensor::{Device, Distribution, Tensor};
         let device = Device::flex();
         let cfg = model::GaaTsoConfig {
-            image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 8 },
+            image: model::image::ImageBranchConfig {
+                encoder: model::image::EncoderKind::Msgchn,
+                width: 8,
+                pretrained: None,
+            },
             point_branch: false,
             fusion_scales: vec![],
             ..Default::default()

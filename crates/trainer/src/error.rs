@@ -28,6 +28,9 @@ pub enum TrainError {
     WorkerPanicked(String),
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
+    /// The ImageNet weights of `model.image.pretrained` cannot be read or do not fit.
+    #[error("model.image.pretrained = {0}")]
+    Pretrained(#[from] model::image::pretrained::PretrainedError),
     #[error("{0}")]
     Geometry(#[from] geom::GeomError),
     /// The network or its loss met values it cannot use (a diverged step).

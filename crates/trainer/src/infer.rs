@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use burn::tensor::Device;
 use data::io::atomic::write_atomic;
 use data::io::decode::{
-    file_error as file, read_exr_depth, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics,
+    file_error as file, read_exr_depth, read_mask, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics,
 };
 use data::io::encode::{write_depth_exr, write_depth_npy, write_depth_png, write_ply};
 use data::upsample::{DEFAULT_EDGE_JUMP, resize_bilinear, resize_depth_edge_aware};
@@ -103,6 +103,9 @@ pub struct Frame {
     pub name: String,
     pub rgb: PathBuf,
     pub depth: PathBuf,
+    /// The frame's object mask (`--keep-raw-outside`): non-zero = an object whose depth the
+    /// completion gives; elsewhere the sensor's valid depth is kept.
+    pub mask: Option<PathBuf>,
 }
 
 fn stem(p: &Path) -> String {
@@ -125,7 +128,7 @@ pub struct FrameList {
 /// named like this tool's outputs of another image there are skipped ([`FrameList::skipped`]).
 pub fn frames(rgb: &Path, depth: &Path) -> Result<FrameList, DataError> {
     if !rgb.is_dir() {
-        let frames = vec![Frame { name: stem(rgb), rgb: rgb.to_path_buf(), depth: depth.to_path_buf() }];
+        let frames = vec![Frame { name: stem(rgb), rgb: rgb.to_path_buf(), depth: depth.to_path_buf(), mask: None }];
         return Ok(FrameList { frames, skipped: Vec::new() });
     }
     if !depth.is_dir() {
@@ -155,12 +158,30 @@ pub fn frames(rgb: &Path, depth: &Path) -> Result<FrameList, DataError> {
         let d = d.ok_or_else(|| {
             file(&depth.join(format!("{name}.png")), "no depth frame (.png or .exr) for this RGB frame")
         })?;
-        out.push(Frame { name, rgb: p, depth: d });
+        out.push(Frame { name, rgb: p, depth: d, mask: None });
     }
     if out.is_empty() {
         return Err(file(rgb, "no .png or .jpg frames in this folder"));
     }
     Ok(FrameList { frames: out, skipped })
+}
+
+/// Gives each frame its object mask from `masks`: a file for a single frame, or a folder whose
+/// images are paired with the frames by file stem (`masks/0001.png` for `rgb/0001.jpg`).
+pub fn attach_masks(frames: &mut [Frame], masks: &Path) -> Result<(), DataError> {
+    if !masks.is_dir() {
+        if frames.len() != 1 {
+            return Err(file(masks, "the frames are a folder, so the masks must be one too"));
+        }
+        frames[0].mask = Some(masks.to_path_buf());
+        return Ok(());
+    }
+    for f in frames {
+        let found = ["png", "jpg", "jpeg"].iter().map(|e| masks.join(format!("{}.{e}", f.name))).find(|m| m.is_file());
+        let m = found.ok_or_else(|| file(&masks.join(format!("{}.png", f.name)), "no mask for this frame"))?;
+        f.mask = Some(m);
+    }
+    Ok(())
 }
 
 /// The stem suffixes of the image files a frame writes (`<name>_depth.png`, …).
@@ -227,7 +248,12 @@ pub fn plan_outputs(
         IntrinsicsArg::File(p) => Some(p.as_path()),
         IntrinsicsArg::Values(_) => None,
     };
-    for p in frames.iter().flat_map(|f| [f.rgb.as_path(), f.depth.as_path()]).chain(intrinsics_file) {
+    for p in frames
+        .iter()
+        .flat_map(|f| [Some(f.rgb.as_path()), Some(f.depth.as_path()), f.mask.as_deref()])
+        .flatten()
+        .chain(intrinsics_file)
+    {
         if let Ok(c) = std::fs::canonicalize(p) {
             inputs.insert(c);
         }
@@ -267,7 +293,18 @@ pub fn read_frame(frame: &Frame, depth_scale: f32, intrinsics: &IntrinsicsArg) -
     let (w, h) = rgb.size();
     let k = intrinsics.resolve(w, h)?;
     let n = w * h;
-    Sample::from_rgb_raster(frame.name.clone(), rgb, depth.data, vec![0.0; n], vec![false; n], k)
+    let mask = match &frame.mask {
+        Some(path) => {
+            let m = read_mask(path)?;
+            if m.size() != (w, h) {
+                let sizes = format!("the mask is {}×{} but the RGB frame is {w}×{h}", m.width, m.height);
+                return Err(file(path, sizes));
+            }
+            m.data
+        }
+        None => vec![false; n],
+    };
+    Sample::from_rgb_raster(frame.name.clone(), rgb, depth.data, vec![0.0; n], mask, k)
 }
 
 /// How a completion is brought to the frame's resolution.
@@ -278,13 +315,17 @@ pub struct CompleteOptions {
     /// the completion where they disagree (glass, metal, holes). `None`: the completion
     /// everywhere.
     pub keep_raw: Option<f32>,
+    /// Keep the sensor's valid depth everywhere outside the frame's object mask
+    /// (`--keep-raw-outside MASK`; [`Sample::mask`], from a segmentation of the transparent and
+    /// specular objects): the completion only on the objects and in the sensor's holes.
+    pub keep_raw_outside_mask: bool,
     /// The edge test of the depth upsampling ([`data::upsample::resize_depth_edge_aware`]).
     pub edge_jump: f32,
 }
 
 impl Default for CompleteOptions {
     fn default() -> Self {
-        Self { keep_raw: None, edge_jump: DEFAULT_EDGE_JUMP }
+        Self { keep_raw: None, keep_raw_outside_mask: false, edge_jump: DEFAULT_EDGE_JUMP }
     }
 }
 
@@ -373,6 +414,13 @@ impl Completer {
         if let Some(tol) = self.options.keep_raw {
             for (z, &raw) in depth.iter_mut().zip(&frame.raw_depth) {
                 if raw > 0.0 && (*z - raw).abs() <= tol {
+                    *z = raw;
+                }
+            }
+        }
+        if self.options.keep_raw_outside_mask {
+            for ((z, &raw), &object) in depth.iter_mut().zip(&frame.raw_depth).zip(&frame.mask) {
+                if raw > 0.0 && !object {
                     *z = raw;
                 }
             }
@@ -541,6 +589,76 @@ mod tests {
         let names: Vec<&str> = list.frames.iter().map(|f| f.name.as_str()).collect();
         assert_eq!(names, ["a", "lone_panel"]);
         assert_eq!(list.skipped.len(), 3, "{:?}", list.skipped);
+    }
+
+    /// `--keep-raw M` keeps the sensor's valid depth within M of the completion, and
+    /// `--keep-raw-outside MASK` everywhere outside the objects; holes get the completion.
+    #[test]
+    fn keep_raw_rules_keep_the_sensors_depth_where_asked() {
+        use model::image::{EncoderKind, ImageBranchConfig};
+        let device = Device::flex();
+        let image = ImageBranchConfig { encoder: EncoderKind::Msgchn, width: 8, pretrained: None };
+        let cfg = model::GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
+        let predictor = Predictor::new(cfg.init(&device), device, 64, 0);
+        let (w, h) = (32, 16);
+        let mut c = Completer::new(predictor, PreprocessConfig { width: w, height: h, ..Default::default() });
+        let rgb = vec![0.5f32; w * h * 3];
+        let raw: Vec<f32> = (0..w * h).map(|i| if i % 7 == 0 { 0.0 } else { 1.0 + (i % 5) as f32 * 0.01 }).collect();
+        let k = Intrinsics { fx: 30.0, fy: 30.0, cx: 16.0, cy: 8.0 };
+        let plain = c.complete(&rgb, &raw, w, h, k).unwrap().depth;
+        c.options.keep_raw = Some(1e6);
+        let kept = c.complete(&rgb, &raw, w, h, k).unwrap().depth;
+        for i in 0..w * h {
+            assert_eq!(kept[i], if raw[i] > 0.0 { raw[i] } else { plain[i] }, "pixel {i}");
+        }
+        c.options.keep_raw = None;
+        c.options.keep_raw_outside_mask = true;
+        let mask: Vec<bool> = (0..w * h).map(|i| i % w < w / 2).collect(); // the left half is an object
+        let frame = Sample {
+            id: "f".into(),
+            width: w,
+            height: h,
+            rgb: rgb.clone(),
+            raw_depth: raw.clone(),
+            gt_depth: vec![0.0; w * h],
+            mask: mask.clone(),
+            intrinsics: k,
+            pose: Pose::identity(),
+        };
+        let outside = c.complete_sample(&frame).unwrap().depth;
+        for i in 0..w * h {
+            let want = if !mask[i] && raw[i] > 0.0 { raw[i] } else { plain[i] };
+            assert_eq!(outside[i], want, "pixel {i}");
+        }
+    }
+
+    /// Masks pair with frames by stem; a missing one or one of another size is named.
+    #[test]
+    fn masks_pair_by_stem_and_must_fit_the_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let (rgb, depth, masks) = (dir.path().join("rgb"), dir.path().join("depth"), dir.path().join("masks"));
+        for d in [&rgb, &depth, &masks] {
+            std::fs::create_dir(d).unwrap();
+        }
+        for n in ["a", "b"] {
+            image::RgbImage::new(4, 2).save(rgb.join(format!("{n}.png"))).unwrap();
+            write_depth_png(&depth.join(format!("{n}.png")), &[1.0; 8], 4, 2, 0.001).unwrap();
+        }
+        image::GrayImage::from_raw(4, 2, vec![0, 255, 0, 0, 0, 0, 9, 0]).unwrap().save(masks.join("a.png")).unwrap();
+        let mut list = frames(&rgb, &depth).unwrap().frames;
+        let e = attach_masks(&mut list, &masks).unwrap_err().to_string();
+        assert!(e.contains("b.png") && e.contains("no mask"), "{e}");
+        image::GrayImage::new(3, 2).save(masks.join("b.png")).unwrap();
+        attach_masks(&mut list, &masks).unwrap();
+        let k = IntrinsicsArg::Values(Intrinsics { fx: 2.0, fy: 2.0, cx: 2.0, cy: 1.0 });
+        let a = read_frame(&list[0], 0.001, &k).unwrap();
+        assert_eq!(a.mask, [false, true, false, false, false, false, true, false]);
+        let e = read_frame(&list[1], 0.001, &k).unwrap_err().to_string();
+        assert!(e.contains("b.png") && e.contains("3×2"), "{e}");
+        // A mask is an input: no output may replace it, even with --overwrite.
+        let f = Frame { name: "m".into(), mask: Some(touch(&dir.path().join("m_panel.png"))), ..list[0].clone() };
+        let e = plan_outputs(&[f], &k, dir.path(), true).unwrap_err().to_string();
+        assert!(e.contains("m_panel.png") && e.contains("inputs"), "{e}");
     }
 
     /// The PLY as open3d and PCL read it: parsed back by its own header (binary little-endian,

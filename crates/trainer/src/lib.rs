@@ -22,6 +22,7 @@ pub mod schedule;
 pub mod signals;
 pub mod step;
 pub mod train;
+pub mod weights;
 
 pub use device::{DEVICE_NAMES, DeviceArg, DeviceError, DeviceSpec, ndarray_device, parse_device_list};
 pub use error::TrainError;

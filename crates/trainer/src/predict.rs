@@ -39,8 +39,14 @@ impl Predictor {
     }
 
     /// The model of a checkpoint (a checkpoint folder or a run folder, see
-    /// [`checkpoint::resolve`]), with the config it was trained with.
+    /// [`checkpoint::resolve`], or a `.safetensors` file written by `gaa-export`, see
+    /// [`crate::weights`]), with the config it was trained with.
     pub fn from_checkpoint(path: &Path, device: Device) -> Result<(Self, RunConfig, PathBuf), TrainError> {
+        if crate::weights::is_exported(path) {
+            let (cfg, model) = crate::weights::load_exported(path, &device)?;
+            let p = Self::new(model, device, cfg.train.num_points, cfg.train.seed);
+            return Ok((p, cfg, path.to_path_buf()));
+        }
         let dir = checkpoint::resolve(path)?;
         let cfg = checkpoint::load_config(&dir)?;
         let model = checkpoint::load_model(&dir, cfg.model.init(&device))?;

@@ -189,7 +189,11 @@ mod tests {
         }
         let device = Device::flex();
         let cfg = model::GaaTsoConfig {
-            image: model::image::ImageBranchConfig { encoder: model::image::EncoderKind::Msgchn, width: 8 },
+            image: model::image::ImageBranchConfig {
+                encoder: model::image::EncoderKind::Msgchn,
+                width: 8,
+                pretrained: None,
+            },
             ..Default::default()
         };
         let model = cfg.init(&device);

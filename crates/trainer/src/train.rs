@@ -188,11 +188,15 @@ impl<'a> Run<'a> {
         let mut optim = Self::optimiser(cfg);
         let mut scheduler = MultiStepLr::new(tc.lr, tc.lr_gamma, &tc.lr_milestones, steps_per_epoch);
         let mut state = TrainState::new(tc.seed);
+        let pretrained;
         if let Some(dir) = &resume_from {
+            pretrained = None; // the checkpoint holds the weights
             state = Self::checked_state(cfg, opts, dir, &fingerprint)?;
             model = checkpoint::load_model(dir, model)?;
             optim = checkpoint::load_optim(dir, optim)?;
             checkpoint::load_scheduler(dir, &mut scheduler)?;
+        } else {
+            (model, pretrained) = Self::pretrained(cfg, model)?;
         }
         state.data_fingerprint = Some(fingerprint);
         let descriptions = opts.devices.iter().map(DeviceSpec::describe).collect();
@@ -223,7 +227,19 @@ impl<'a> Run<'a> {
             let at = format!("epoch {}, batch {} (step {})", s.epoch + 1, s.batch, s.step);
             run.progress.line(&format!("resuming {} at {at}", opts.out.display()));
         }
+        if let Some(line) = pretrained {
+            run.progress.line(&line);
+        }
         Ok(run)
+    }
+
+    /// A fresh run's image branch from `model.image.pretrained` when set, and the line that says so.
+    fn pretrained(cfg: &RunConfig, model: GaaTso) -> Result<(GaaTso, Option<String>), TrainError> {
+        let Some(path) = &cfg.model.image.pretrained else { return Ok((model, None)) };
+        let (model, s) = model::image::pretrained::load_into_model(model, path)?;
+        let notes: String = s.notes.iter().map(|n| format!("; {n}")).collect();
+        let line = format!("pretrained: {} tensors from {} ({} skipped{notes})", s.loaded, path.display(), s.skipped);
+        Ok((model, Some(line)))
     }
 
     /// Adam with the config's β and ε (PyTorch's defaults unless changed).

@@ -108,7 +108,11 @@ fn usage_protocol_from_the_config_and_depth_scale() {
         let help = String::from_utf8_lossy(&help.stdout);
         assert!(help.contains("wgpu-cpu") && help.contains("ndarray"), "{bin}: {help}");
     }
-    for bin in bins.into_iter().chain([env!("CARGO_BIN_EXE_gaa-ablation"), env!("CARGO_BIN_EXE_gaa-synth")]) {
+    for bin in bins.into_iter().chain([
+        env!("CARGO_BIN_EXE_gaa-ablation"),
+        env!("CARGO_BIN_EXE_gaa-synth"),
+        env!("CARGO_BIN_EXE_gaa-export"),
+    ]) {
         let help = Command::new(bin).arg("--help").output().unwrap();
         assert!(String::from_utf8_lossy(&help.stdout).contains("--quiet"), "{bin} has no --quiet");
     }

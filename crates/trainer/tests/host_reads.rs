@@ -18,7 +18,10 @@ use common::synthetic_samples;
 
 /// The full network (PMP-Net's three steps, ACA + GCMF at 1/4, 1/2 and 1/1), narrow.
 fn full() -> GaaTsoConfig {
-    GaaTsoConfig { image: ImageBranchConfig { encoder: EncoderKind::Msgchn, width: 8 }, ..Default::default() }
+    GaaTsoConfig {
+        image: ImageBranchConfig { encoder: EncoderKind::Msgchn, width: 8, pretrained: None },
+        ..Default::default()
+    }
 }
 
 #[test]

@@ -18,11 +18,17 @@ pub struct ImageBranchConfig {
     pub encoder: EncoderKind,
     /// Hourglass channel width, `C` in the shape comments (MSG-CHN's repository: 32).
     pub width: usize,
+    /// Published weights (`.safetensors`, `.pth` or `.pt`, supplied by the user), loaded when a
+    /// training run starts (not on `--resume`): torchvision ImageNet weights for a ResNet
+    /// encoder, an MSG-CHN checkpoint for `msgchn`; see [`super::pretrained`]. Unset: the
+    /// branch starts from its random initialisation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pretrained: Option<std::path::PathBuf>,
 }
 
 impl Default for ImageBranchConfig {
     fn default() -> Self {
-        Self { encoder: EncoderKind::Resnet18, width: 32 }
+        Self { encoder: EncoderKind::Resnet18, width: 32, pretrained: None }
     }
 }
 

@@ -10,6 +10,7 @@ pub mod head;
 pub mod hourglass;
 pub mod msgchn_encoder;
 pub mod msgchn_layers;
+pub mod pretrained;
 pub mod resample;
 pub mod resnet_encoder;
 

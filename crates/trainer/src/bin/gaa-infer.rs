@@ -9,7 +9,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use trainer::infer::{Completer, IntrinsicsArg, complete_frame, frames, plan_outputs, read_frame};
+use trainer::infer::{Completer, IntrinsicsArg, attach_masks, complete_frame, frames, plan_outputs, read_frame};
 use trainer::{DeviceArg, DeviceSpec, TrainError};
 
 #[derive(Parser)]
@@ -39,6 +39,11 @@ struct Args {
     /// sensor's detail where the model agrees with it; the completion on glass, metal, holes).
     #[arg(long, value_name = "M")]
     keep_raw: Option<f32>,
+    /// Keep the sensor's valid depth everywhere outside an object mask (non-zero = transparent or
+    /// specular object, e.g. from a segmentation network): the completion only on the objects and
+    /// in the sensor's holes. A mask image for one frame, or a folder of them paired by file stem.
+    #[arg(long, value_name = "MASK")]
+    keep_raw_outside: Option<PathBuf>,
     /// No progress bar; only errors and the final line.
     #[arg(long)]
     quiet: bool,
@@ -55,7 +60,10 @@ fn run(a: Args) -> Result<(), TrainError> {
     if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
         return Err(TrainError::Usage("--depth-scale must be a positive number".into()));
     }
-    let list = frames(&a.rgb, &a.depth)?;
+    let mut list = frames(&a.rgb, &a.depth)?;
+    if let Some(masks) = &a.keep_raw_outside {
+        attach_masks(&mut list.frames, masks)?;
+    }
     if let Some(first) = list.skipped.first() {
         eprintln!(
             "skipped {} image(s) named like this tool's outputs of another frame there (e.g. {})",
@@ -73,6 +81,7 @@ fn run(a: Args) -> Result<(), TrainError> {
     let device = a.device.open(a.quiet)?;
     let (mut completer, dir) = Completer::from_checkpoint(&a.checkpoint, device)?;
     completer.options.keep_raw = a.keep_raw;
+    completer.options.keep_raw_outside_mask = a.keep_raw_outside.is_some();
     if !a.quiet {
         eprintln!("model: {}", dir.display());
     }
