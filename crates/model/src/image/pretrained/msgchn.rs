@@ -188,9 +188,8 @@ mod tests {
         let b = branch(true, &device);
         let conf_before = values(b.stages[2].post_head.convs.second.weight.val())[288..].to_vec();
         let pre_before = values(b.stages[0].pre_head.as_ref().unwrap().convs.first.weight.val());
-        let mut cfg = crate::GaaTsoConfig::default();
-        cfg.image = ImageBranchConfig { encoder: EncoderKind::Msgchn, width: 32, pretrained: None };
-        cfg.gcmf.heads = 4;
+        let image = ImageBranchConfig { encoder: EncoderKind::Msgchn, width: 32, pretrained: None };
+        let cfg = crate::GaaTsoConfig { image, ..Default::default() };
         let mut model = cfg.init(&device);
         model.image = b;
         let (model, summary) = super::super::load_into_model(model, &path).unwrap();
