@@ -5,7 +5,9 @@
 //!
 //! `cargo bench -p model --bench image_branch [-- FLAGS]` (the shared flags of
 //! `benches/common/args.rs`): `--quick`: batch 1 only, 1 repeat; `--backends flex` or
-//! `ndarray`: that backend only.
+//! `ndarray`: that backend only; `--parts branch,conv` (both by default): `conv` times single
+//! 3×3 convolutions at 320×240 beside the matrix product of the same shape that an im2col
+//! convolution reduces to, the minimal reproduction of docs/performance.md, "Convolutions".
 
 use std::time::Instant;
 
@@ -59,6 +61,13 @@ fn main() {
     let devices = [("flex", Device::flex()), ("ndarray", common::ndarray_device())];
     for (name, device) in devices.into_iter().filter(|(name, _)| chosen(name)) {
         let gflops = gemm_gflops(&device);
+        if args.part("conv", true) {
+            convolutions(name, &device, reps, h, w);
+        }
+        if !args.part("branch", true) {
+            println!("{name:<8} GEMM 1024³: {gflops:.1} GFLOP/s");
+            continue;
+        }
         for kind in [EncoderKind::Msgchn, EncoderKind::Resnet18] {
             let cfg = ImageBranchConfig { encoder: kind, width: 32, pretrained: None };
             for &b in batches {
@@ -85,5 +94,44 @@ fn main() {
             }
         }
         println!("{name:<8} GEMM 1024³: {gflops:.1} GFLOP/s");
+    }
+}
+
+/// One 3×3 convolution (padding 1, batch 1, `h × w`) per channel pair, forward and forward +
+/// backward, beside the product `[h·w, 9·c_in] × [9·c_in, c_out]` it amounts to; the
+/// convolution's FLOP count is the product's.
+fn convolutions(name: &str, device: &Device, reps: usize, h: usize, w: usize) {
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::Conv2dConfig;
+    println!(
+        "{:<8} {:<16} {:>10} {:>9} {:>10} {:>9} {:>12}",
+        "backend", "3×3 conv", "forward s", "GFLOP/s", "same GEMM", "GFLOP/s", "fwd+bwd s"
+    );
+    for (c_in, c_out) in [(32, 32), (64, 32), (64, 64)] {
+        let flop = 2.0 * (h * w * 9 * c_in * c_out) as f64;
+        let conv = Conv2dConfig::new([c_in, c_out], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1));
+        let layer = conv.init(device);
+        let x = Tensor::<4>::random([1, c_in, h, w], Distribution::Default, device);
+        let (fwd, _) = time(reps, || {
+            let _ = layer.forward(x.clone()).into_data();
+        });
+        let a = Tensor::<2>::random([h * w, 9 * c_in], Distribution::Default, device);
+        let b = Tensor::<2>::random([9 * c_in, c_out], Distribution::Default, device);
+        let (gemm, _) = time(reps, || {
+            let _ = a.clone().matmul(b.clone()).into_data();
+        });
+        let ad = device.clone().autodiff();
+        let layer_ad = conv.init(&ad);
+        let x_ad = Tensor::<4>::random([1, c_in, h, w], Distribution::Default, &ad).require_grad();
+        let (bwd, _) = time(reps, || {
+            let g = layer_ad.forward(x_ad.clone()).sum().backward();
+            let _ = x_ad.grad(&g).map(|t| t.into_data());
+        });
+        println!(
+            "{name:<8} {:<16} {fwd:>10.4} {:>9.1} {gemm:>10.4} {:>9.1} {bwd:>12.4}",
+            format!("{c_in} → {c_out}"),
+            flop / fwd / 1e9,
+            flop / gemm / 1e9
+        );
     }
 }

@@ -11,7 +11,10 @@ pub mod image;
 pub mod loss;
 pub mod point;
 pub mod row_linear;
+pub mod weight_check;
 
+#[cfg(test)]
+mod parity_fixtures;
 #[cfg(test)]
 #[path = "../tests/common/ndarray.rs"]
 mod test_ndarray;

@@ -1,9 +1,11 @@
-//! Device selection for every binary: `--device flex|ndarray|wgpu[:N]|wgpu-cpu|auto`, or a
-//! comma-separated list of them for multi-device training.
+//! Device selection for every binary: `--device flex|ndarray|wgpu[:N]|wgpu-cpu|cuda[:N]|auto`,
+//! or a comma-separated list of them for multi-device training.
 //!
 //! Burn 0.22 picks the backend at run time from a [`Device`]; cargo features decide which
 //! backends are compiled in. `flex` and `ndarray` are always built; `wgpu` needs the `wgpu`
-//! feature of this crate.
+//! feature of this crate and `cuda` its `cuda` feature (Burn's CUDA backend, which loads the
+//! NVIDIA driver's `libcuda` when a CUDA device is first asked for; not built by CI, because
+//! Burn 0.22.1's CUDA stack downloads LLVM at build time: README, "Install").
 
 use std::ffi::OsStr;
 use std::fmt;
@@ -30,15 +32,19 @@ pub enum DeviceSpec {
     Wgpu(Option<usize>),
     /// wgpu on a software (CPU) adapter, e.g. Mesa lavapipe. Slow; for testing the GPU path.
     WgpuCpu,
+    /// Burn's CUDA backend on its default GPU (`cuda`) or on GPU N (`cuda:N`).
+    Cuda(Option<usize>),
 }
 
 /// Why a device name could not be used.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
 pub enum DeviceError {
-    #[error("unknown device `{0}`: expected flex, ndarray, wgpu, wgpu:N, wgpu-cpu or auto")]
+    #[error("unknown device `{0}`: expected flex, ndarray, wgpu, wgpu:N, wgpu-cpu, cuda, cuda:N or auto")]
     Unknown(String),
-    #[error("device `{0}` needs the GPU backend, which this build lacks: rebuild with `--features trainer/wgpu`")]
-    NotCompiled(String),
+    #[error("device `{0}` needs a backend this build lacks: rebuild with `--features trainer/{1}`")]
+    NotCompiled(String, &'static str),
+    #[error("device `{0}`: {1}")]
+    Unavailable(String, String),
     #[error("empty device list: name at least one device")]
     Empty,
 }
@@ -54,10 +60,15 @@ impl FromStr for DeviceSpec {
             "ndarray" => Self::NdArray,
             "wgpu" => Self::Wgpu(None),
             "wgpu-cpu" => Self::WgpuCpu,
-            other => match other.strip_prefix("wgpu:").map(str::parse::<usize>) {
-                Some(Ok(n)) => Self::Wgpu(Some(n)),
-                _ => return Err(DeviceError::Unknown(s.trim().to_string())),
-            },
+            "cuda" => Self::Cuda(None),
+            other => {
+                let index = |prefix: &str| other.strip_prefix(prefix).and_then(|n| n.parse::<usize>().ok());
+                match (index("wgpu:"), index("cuda:")) {
+                    (Some(n), _) => Self::Wgpu(Some(n)),
+                    (_, Some(n)) => Self::Cuda(Some(n)),
+                    _ => return Err(DeviceError::Unknown(s.trim().to_string())),
+                }
+            }
         })
     }
 }
@@ -71,6 +82,8 @@ impl fmt::Display for DeviceSpec {
             Self::Wgpu(None) => write!(f, "wgpu"),
             Self::Wgpu(Some(n)) => write!(f, "wgpu:{n}"),
             Self::WgpuCpu => write!(f, "wgpu-cpu"),
+            Self::Cuda(None) => write!(f, "cuda"),
+            Self::Cuda(Some(n)) => write!(f, "cuda:{n}"),
         }
     }
 }
@@ -85,13 +98,15 @@ pub fn parse_device_list(s: &str) -> Result<Vec<DeviceSpec>, DeviceError> {
 }
 
 /// The accepted device names, with what each means (the `--device` help of every binary).
-pub const DEVICE_NAMES: [(&str, &str); 6] = [
-    ("auto", "wgpu when built in and an adapter is found, else flex"),
+pub const DEVICE_NAMES: [(&str, &str); 8] = [
+    ("auto", "cuda, then wgpu, where built in and a device is found; else flex"),
     ("flex", "the pure-Rust CPU backend"),
     ("ndarray", "the ndarray CPU backend"),
     ("wgpu", "wgpu on its preferred adapter (needs --features trainer/wgpu)"),
     ("wgpu:N", "wgpu on the N-th discrete GPU, e.g. wgpu:0"),
     ("wgpu-cpu", "wgpu on a software adapter (Mesa lavapipe), for testing the GPU path"),
+    ("cuda", "Burn's CUDA backend on the default GPU (needs --features trainer/cuda)"),
+    ("cuda:N", "CUDA GPU N, e.g. cuda:1"),
 ];
 
 /// Clap's parser of `--device`: the help lists [`DEVICE_NAMES`], and an unknown name is a usage
@@ -135,10 +150,16 @@ pub const fn wgpu_compiled() -> bool {
     cfg!(feature = "wgpu")
 }
 
+/// Whether this build contains the CUDA backend.
+pub const fn cuda_compiled() -> bool {
+    cfg!(feature = "cuda")
+}
+
 impl DeviceSpec {
     /// The concrete spec `Auto` stands for on this machine (others are returned unchanged).
     pub fn resolve(&self) -> DeviceSpec {
         match self {
+            Self::Auto if cuda_device_count() > 0 => Self::Cuda(None),
             Self::Auto if wgpu_adapter_present() => Self::Wgpu(None),
             Self::Auto => Self::Flex,
             other => other.clone(),
@@ -156,7 +177,26 @@ impl DeviceSpec {
             Self::Wgpu(Some(n)) => Ok(Device::wgpu(DeviceKind::DiscreteGpu(n))),
             #[cfg(feature = "wgpu")]
             Self::WgpuCpu => Ok(Device::wgpu(DeviceKind::Cpu)),
-            other => Err(DeviceError::NotCompiled(other.to_string())),
+            #[cfg(feature = "cuda")]
+            spec @ Self::Cuda(index) => {
+                // Asked first: Burn's CUDA backend panics on first use where there is no driver.
+                let count = cuda_device_count();
+                match index {
+                    _ if count == 0 => Err(DeviceError::Unavailable(
+                        spec.to_string(),
+                        "no CUDA device found (no NVIDIA driver, or its libcuda cannot be loaded)".to_string(),
+                    )),
+                    Some(n) if n >= count => Err(DeviceError::Unavailable(
+                        spec.to_string(),
+                        format!("this machine has {count} CUDA device(s), numbered from 0"),
+                    )),
+                    Some(n) => Ok(Device::cuda(n)),
+                    None => Ok(Device::cuda(burn::tensor::DeviceIndex::Default)),
+                }
+            }
+            #[cfg(not(feature = "cuda"))]
+            Self::Cuda(_) => Err(DeviceError::NotCompiled(self.to_string(), "cuda")),
+            other => Err(DeviceError::NotCompiled(other.to_string(), "wgpu")),
         }
     }
 }
@@ -180,13 +220,19 @@ impl DeviceSpec {
             Self::Wgpu(None) => "wgpu, its preferred adapter".to_string(),
             Self::Wgpu(Some(n)) => format!("wgpu, discrete GPU {n}"),
             Self::WgpuCpu => "wgpu on a software (CPU) adapter".to_string(),
+            Self::Cuda(None) => "CUDA, the default GPU".to_string(),
+            Self::Cuda(Some(n)) => format!("CUDA, GPU {n}"),
             Self::Auto => "auto".to_string(),
         };
         match (self, self.resolve()) {
+            (Self::Auto, r @ Self::Cuda(_)) => format!("{} (auto: a CUDA device was found)", what(&r)),
             (Self::Auto, r @ Self::Wgpu(_)) => format!("{} (auto: a wgpu adapter was found)", what(&r)),
-            (Self::Auto, r) if wgpu_compiled() => format!("{} (auto: wgpu found no adapter)", what(&r)),
+            (Self::Auto, r) if wgpu_compiled() || cuda_compiled() => {
+                format!("{} (auto: no CUDA device and no wgpu adapter found)", what(&r))
+            }
             (Self::Auto, r) => format!(
-                "{} (auto: this build has no GPU backend; rebuild with `--features trainer/wgpu` for one)",
+                "{} (auto: this build has no GPU backend; rebuild with `--features trainer/wgpu` or \
+                 `--features trainer/cuda` for one)",
                 what(&r)
             ),
             (s, _) => what(s),
@@ -205,13 +251,25 @@ fn wgpu_adapter_present() -> bool {
     false
 }
 
+/// The CUDA devices on this machine: 0 without an NVIDIA driver (Burn asks whether `libcuda`
+/// loads before counting) or in a build without the `cuda` feature.
+pub fn cuda_device_count() -> usize {
+    #[cfg(feature = "cuda")]
+    {
+        use burn::tensor::DeviceType;
+        Device::enumerate(DeviceType::Cuda).len()
+    }
+    #[cfg(not(feature = "cuda"))]
+    0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn names_parse_and_print_back() {
-        for name in ["flex", "ndarray", "wgpu", "wgpu:1", "wgpu-cpu", "auto"] {
+        for name in ["flex", "ndarray", "wgpu", "wgpu:1", "wgpu-cpu", "cuda", "cuda:2", "auto"] {
             let spec: DeviceSpec = name.parse().unwrap();
             assert_eq!(spec.to_string(), name);
         }
@@ -226,10 +284,15 @@ mod tests {
         );
         assert_eq!(parse_device_list("flex, ndarray").unwrap(), vec![DeviceSpec::Flex, DeviceSpec::NdArray]);
         assert_eq!(parse_device_list(" , ").unwrap_err(), DeviceError::Empty);
-        let e = parse_device_list("flex,cuda").unwrap_err();
-        assert_eq!(e, DeviceError::Unknown("cuda".into()));
-        assert!(e.to_string().contains("`cuda`"));
+        assert_eq!(
+            parse_device_list("cuda:0,cuda:1").unwrap(),
+            vec![DeviceSpec::Cuda(Some(0)), DeviceSpec::Cuda(Some(1))]
+        );
+        let e = parse_device_list("flex,tpu").unwrap_err();
+        assert_eq!(e, DeviceError::Unknown("tpu".into()));
+        assert!(e.to_string().contains("`tpu`"));
         assert!("wgpu:x".parse::<DeviceSpec>().is_err());
+        assert!("cuda:-1".parse::<DeviceSpec>().is_err());
     }
 
     #[test]
@@ -254,10 +317,10 @@ mod tests {
         assert_eq!(cli.device, DeviceSpec::Wgpu(Some(1)));
         assert_eq!(cli.devices, vec![DeviceSpec::Wgpu(Some(0)), DeviceSpec::NdArray]);
         assert_eq!(Cli::try_parse_from(["x"]).unwrap().device, DeviceSpec::Auto);
-        let e = Cli::try_parse_from(["x", "--device", "cuda"]).err().unwrap();
+        let e = Cli::try_parse_from(["x", "--device", "tpu"]).err().unwrap();
         assert_eq!(e.exit_code(), 2);
         let text = e.to_string();
-        assert!(text.contains("`cuda`") && text.contains("wgpu-cpu"), "{text}");
+        assert!(text.contains("`tpu`") && text.contains("wgpu-cpu") && text.contains("cuda:N"), "{text}");
         let help = Cli::command().render_long_help().to_string();
         for (name, _) in DEVICE_NAMES {
             assert!(help.contains(name), "{name} missing from:\n{help}");
@@ -273,6 +336,29 @@ mod tests {
             let e = DeviceSpec::WgpuCpu.device().unwrap_err();
             assert!(e.to_string().contains("--features trainer/wgpu"), "{e}");
             assert!(DeviceSpec::Auto.describe().contains("rebuild with `--features trainer/wgpu`"));
+        }
+    }
+
+    /// Without the `cuda` feature the error names it; with it, on a machine without an NVIDIA
+    /// driver (CI's), every CUDA name is an error saying so instead of Burn's panic on first use;
+    /// on a machine with GPUs an index past the last one says how many there are.
+    #[test]
+    fn cuda_names_a_missing_backend_or_device() {
+        let error = |spec: DeviceSpec| spec.device().map(|_| ()).unwrap_err().to_string();
+        if !cuda_compiled() {
+            assert!(error(DeviceSpec::Cuda(None)).contains("--features trainer/cuda"));
+            return;
+        }
+        let count = cuda_device_count();
+        if count == 0 {
+            for spec in [DeviceSpec::Cuda(None), DeviceSpec::Cuda(Some(0))] {
+                let e = error(spec.clone());
+                assert!(e.contains(&format!("`{spec}`")) && e.contains("no CUDA device found"), "{e}");
+            }
+            assert_ne!(DeviceSpec::Auto.resolve(), DeviceSpec::Cuda(None));
+        } else {
+            assert!(error(DeviceSpec::Cuda(Some(count))).contains(&format!("has {count} CUDA device(s)")));
+            assert_eq!(DeviceSpec::Auto.resolve(), DeviceSpec::Cuda(None));
         }
     }
 }

@@ -16,6 +16,7 @@ use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, Sa
 use burn::tensor::Device;
 use data::io::atomic::write_bytes_atomic;
 use model::GaaTso;
+use model::weight_check::check_applied;
 
 use crate::checkpoint;
 use crate::config::RunConfig;
@@ -86,8 +87,8 @@ pub fn load_exported(weights: &Path, device: &Device) -> Result<(RunConfig, GaaT
     }
     let cfg = RunConfig::load(&config)?;
     let bytes = std::fs::read(weights).map_err(|e| TrainError::checkpoint(weights, e))?;
-    // Burn's own validation would fail with every mismatch spelled out; the checks below
-    // report them (the first few, named) from the apply result instead.
+    // Burn's own validation would fail with every mismatch spelled out; `check_applied`
+    // reports them (the first few, named) from the apply result instead.
     let mut store = SafetensorsStore::from_bytes(Some(bytes))
         .with_from_adapter(PyTorchToBurnAdapter)
         .skip_enum_variants(true)
@@ -96,22 +97,7 @@ pub fn load_exported(weights: &Path, device: &Device) -> Result<(RunConfig, GaaT
     let mut model = cfg.model.init(device);
     let fail = |m: String| TrainError::checkpoint(weights, m);
     let result = model.load_from(&mut store).map_err(|e| fail(format!("does not fit the configured model: {e}")))?;
-    let names = |v: &[String]| v.iter().take(8).map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ");
-    if !result.errors.is_empty() {
-        let errors: Vec<String> = result.errors.iter().map(|e| e.to_string()).collect();
-        return Err(fail(format!("tensors that do not fit the configured model: {}", names(&errors))));
-    }
-    if !result.missing.is_empty() {
-        let missing: Vec<String> = result.missing.iter().map(|(p, _)| p.clone()).collect();
-        return Err(fail(format!("{} model tensor(s) not in the file: {}", missing.len(), names(&missing))));
-    }
-    if !result.unused.is_empty() {
-        return Err(fail(format!(
-            "{} tensor(s) the model has no place for: {}",
-            result.unused.len(),
-            names(&result.unused)
-        )));
-    }
+    check_applied(&result, |_| false).map_err(fail)?;
     Ok((cfg, model))
 }
 

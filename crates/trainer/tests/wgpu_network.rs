@@ -5,7 +5,8 @@
 //!   48×64 gives the same depth and confidence on both backends (measured: within 5e-7 m);
 //! - the image network: one training step (forward, backward, Adam) gives the same loss and the
 //!   same updated weights (measured: loss equal, weights within 7e-6);
-//! - the full model's training step, which does **not** yet agree (ignored; see its comment).
+//! - the full model's training step, which does not agree and is not expected to (ignored; its
+//!   comment says why).
 //!
 //! Sized for lavapipe, which runs every kernel on the CPU: MSG-CHN at width 8, PMP-Net at
 //! width 16, 128 points, one scene. Built only with `--features wgpu`; without an adapter wgpu
@@ -151,18 +152,84 @@ fn one_training_step_of_the_image_network_on_wgpu_equals_flex() {
     check_training_step(cfg);
 }
 
-/// Not yet equal, so not run by default (`cargo test --features wgpu -- --ignored` runs it;
-/// about 5 minutes on lavapipe). With the point branch, training-mode forward passes differ
-/// although evaluation passes agree to 5e-7: measured on 48×64 with 128 points, the full model's
-/// loss was 21.7128 on flex and 21.7022 on wgpu-cpu (`L_I` 3.6491 vs 3.6550, `L_P` 1806.4 vs
-/// 1804.7), and "+3D" (plain fusion only) 12.7750 vs 12.7905, so GCMF is not the cause. What
-/// training mode changes in PMP-Net is batch normalisation (batch statistics instead of the
-/// running ones), and a lead: one `BatchNorm` in training mode on `[1, 16, 128]` agrees between
-/// the backends to 4.8e-7 on uniform inputs in [0, 1), but only to 2.8e-5 on inputs of mean 1 and
-/// spread 0.01 (coordinate-like: metres with centimetre detail), so the cancellation in
-/// `x − mean` amplifies rounding differences, and PMP-Net stacks such layers.
+/// Not equal, and not expected to be (`cargo test --features wgpu -- --ignored` runs it; about
+/// 5 minutes on lavapipe). The evaluation forward of every configuration agrees to 5e-7
+/// (above), but in training PMP-Net's batch normalisation uses batch statistics, and at random
+/// initialisation on a 128-point cloud those amplify rounding: its first step's displacements
+/// differ by 1.1e-4 between flex and ndarray, two CPU backends, and by 2–4e-4 between flex and
+/// wgpu, against 1.5e-7 in evaluation (`pmp_net_in_training_mode_differs_by_rounding_only`).
+/// From step 2 on, each backend's farthest-point sampling and ball queries run on its own moved
+/// points and pick different points, so the function itself differs (step 2's displacements:
+/// 2e-2 apart on ndarray, 3e-2 on wgpu, for a largest entry of 0.09): the full model's loss was
+/// 21.7128 on flex and 21.7022 on wgpu-cpu. With one PMP-Net step the loss agrees to 1e-5
+/// (`one_training_step_with_one_pmp_step_gives_the_same_loss`), but the Adam steps do not: a
+/// first Adam step moves every weight by about `lr · sign(g)`, and 19% of the weights (12,667 of
+/// 65,711, measured) have gradients whose sign is rounding, so their steps differ by `2 · lr`.
 #[test]
-#[ignore = "the point branch's training step differs between flex and wgpu (see the comment)"]
+#[ignore = "the point branch's training step is ill-conditioned at initialisation (see the comment)"]
 fn one_training_step_of_the_full_model_on_wgpu_equals_flex() {
     check_training_step(small(GaaTsoConfig::default()));
+}
+
+/// The full model with one PMP-Net step (so no sampling runs on moved points): one training
+/// step gives the same loss terms on wgpu-cpu as on flex to 2e-5 relative (measured in two runs:
+/// 6.6e-6 and 1.8e-6 on the total). Ignored for time (about 5 minutes on lavapipe).
+#[test]
+#[ignore = "about 5 minutes on lavapipe"]
+fn one_training_step_with_one_pmp_step_gives_the_same_loss() {
+    let mut cfg = small(GaaTsoConfig::default());
+    cfg.point.steps = 1;
+    cfg.point.noise = false;
+    let record = cfg.init(&Device::flex()).into_record();
+    let (flex, _, _) = train_step(&Device::flex().autodiff(), &record, &cfg);
+    let (gpu, _, _) = train_step(&wgpu().autodiff(), &record, &cfg);
+    eprintln!("loss: flex {flex:?}, wgpu {gpu:?}");
+    for (name, a, b) in
+        [("total", flex.total, gpu.total), ("image", flex.image, gpu.image), ("point", flex.point, gpu.point)]
+    {
+        assert!(b.is_finite() && (a - b).abs() <= 2e-5 * a.abs(), "{name} loss: flex {a}, wgpu {b}");
+    }
+}
+
+/// PMP-Net alone, from one cloud, on flex, ndarray and wgpu-cpu, in evaluation (running
+/// statistics) and in training (batch statistics, on autodiff devices): evaluation agrees to
+/// rounding on all three (measured: 1.5e-7 at most), training differs between the two CPU
+/// backends about as much as between flex and wgpu (first step: 1.1e-4 and 3.9e-4 in Δ, whose
+/// largest entry is 0.95; second step: 2.1e-2 and 3.1e-2), so the difference is the network's
+/// conditioning, not the GPU backend. Ignored for
+/// time (about a minute on lavapipe); it prints the per-step differences.
+#[test]
+#[ignore = "about a minute on lavapipe"]
+fn pmp_net_in_training_mode_differs_by_rounding_only() {
+    use burn::tensor::{Distribution, Tensor};
+    let mut cfg = small(GaaTsoConfig::default());
+    cfg.point.noise = false;
+    let record = cfg.init(&Device::flex()).into_record();
+    let cloud = Tensor::<3>::random([1, POINTS, 3], Distribution::Uniform(-0.3, 0.3), &Device::flex())
+        + Tensor::<1>::from_floats([0.0, 0.0, 0.9], &Device::flex()).reshape([1, 1, 3]);
+    let cloud = cloud.into_data();
+    let run = |device: &Device| {
+        let net = cfg.init(device).load_record(record.clone());
+        let pts = Tensor::<3>::from_data(cloud.clone(), device);
+        let steps = net.point.expect("the full model has a point branch").forward(pts, true);
+        steps.into_iter().map(|s| s.delta.try_to_vec_as::<f32>().unwrap()).collect::<Vec<_>>()
+    };
+    let mut first_step = Vec::new();
+    for training in [false, true] {
+        let on = |d: Device| if training { d.autodiff() } else { d };
+        let flex = run(&on(Device::flex()));
+        for (name, other) in [("ndarray", run(&on(trainer::ndarray_device()))), ("wgpu", run(&on(wgpu())))] {
+            for (k, (a, b)) in flex.iter().zip(&other).enumerate() {
+                let diff = compare(a, b, 0.0).0;
+                eprintln!("training {training}, flex vs {name}, step {}: Δ max |diff| {diff:.2e}", k + 1);
+                if k == 0 {
+                    first_step.push((training, diff));
+                }
+            }
+        }
+    }
+    for (training, diff) in first_step {
+        let bound = if training { 1e-3 } else { 1e-5 };
+        assert!(diff <= bound, "training {training}: the first step differs by {diff} (bound {bound})");
+    }
 }

@@ -62,3 +62,31 @@ impl AttentionLayer {
         x + self.norm2.forward(m)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::parity_fixtures::{assert_matches, load_pytorch, tensor, tensors};
+
+    /// Parity with LoFTR's encoder layer built in PyTorch (`scripts/make_parity_fixtures.py`),
+    /// its weights loaded under LoFTR's names: self-attention, cross-attention with L ≠ S, and
+    /// one query against 16 keys (GCMF's cross-attention, which takes the single-query order).
+    #[test]
+    fn equals_loftrs_encoder_layer_in_pytorch() {
+        let device = Device::flex();
+        let mut layer = AttentionLayer::new(32, 4, &device);
+        let renames = [
+            (r"^q_proj\.", "q."),
+            (r"^k_proj\.", "k."),
+            (r"^v_proj\.", "v."),
+            (r"^mlp\.0\.", "mlp1."),
+            (r"^mlp\.2\.", "mlp2."),
+        ];
+        load_pytorch(&mut layer, "loftr_layer.safetensors", &renames);
+        let io = tensors("loftr_layer_io.safetensors");
+        let t = |key: &str| tensor::<3>(&io, key, &device);
+        assert_matches(layer.forward(t("x"), t("x")), &io["self_out"], "self-attention");
+        assert_matches(layer.forward(t("x"), t("source")), &io["cross_out"], "cross-attention");
+        assert_matches(layer.forward(t("x1"), t("source1")), &io["single_out"], "one query against K = 16");
+    }
+}

@@ -9,6 +9,8 @@ use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::activation::{sigmoid, tanh};
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
 
 #[derive(Module, Debug)]
@@ -29,7 +31,30 @@ impl ConvGru {
     }
 
     /// `h: [B, hidden, H, W]`, `x: [B, input, H, W]` → the new hidden state `[B, hidden, H, W]`.
+    ///
+    /// `z` and `r` read the same `[h, x]`, so they are one convolution with the two kernels
+    /// stacked (`[2·hidden, hidden + input, 3, 3]`): the input is unfolded once, and the product
+    /// has twice the rows. `(1 − z) ⊙ h + z ⊙ q` is taken as `h + z ⊙ (q − h)`. Both are the same
+    /// function as the three separate convolutions (`forward_reference`, kept for the
+    /// tests), to rounding.
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        let hidden = h.dims()[1];
+        let hx = Tensor::cat(vec![h.clone(), x.clone()], 1); // [B, hidden + input, H, W]
+        let weight = Tensor::cat(vec![self.conv_z.weight.val(), self.conv_r.weight.val()], 0);
+        let bias = match (&self.conv_z.bias, &self.conv_r.bias) {
+            (Some(bz), Some(br)) => Some(Tensor::cat(vec![bz.val(), br.val()], 0)),
+            _ => None,
+        };
+        let zr = sigmoid(conv2d(hx, weight, bias, ConvOptions::new([1, 1], [1, 1], [1, 1], 1))); // [B, 2·hidden, H, W]
+        let z = zr.clone().narrow(1, 0, hidden);
+        let r = zr.narrow(1, hidden, hidden);
+        let q = tanh(self.conv_q.forward(Tensor::cat(vec![r * h.clone(), x], 1))); // [B, hidden, H, W]
+        h.clone() + z * (q - h)
+    }
+
+    /// RAFT's formulation as written, three convolutions: the reference of the tests.
+    #[cfg(test)]
+    pub fn forward_reference(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
         let z = sigmoid(self.conv_z.forward(hx.clone()));
         let r = sigmoid(self.conv_r.forward(hx));
@@ -57,6 +82,51 @@ mod tests {
         w[4] = wh;
         w[9 + 4] = wx;
         w
+    }
+
+    /// Parity with RAFT's ConvGRU built in PyTorch (`scripts/make_parity_fixtures.py`), its
+    /// weights loaded under RAFT's names (`convz`, `convr`, `convq`).
+    #[test]
+    fn equals_rafts_conv_gru_in_pytorch() {
+        use crate::parity_fixtures::{assert_matches, load_pytorch, tensor, tensors};
+        let device = Device::flex();
+        let mut gru = ConvGru::new(16, 24, &device);
+        load_pytorch(&mut gru, "conv_gru.safetensors", &[(r"^conv([zrq])\.", "conv_$1.")]);
+        let io = tensors("conv_gru_io.safetensors");
+        let out = gru.forward(tensor(&io, "h", &device), tensor(&io, "x", &device));
+        assert_matches(out, &io["out"], "the new hidden state");
+    }
+
+    /// The stacked `z`/`r` convolution equals RAFT's three convolutions, values and the gradients
+    /// of the inputs and of every weight.
+    #[test]
+    fn the_stacked_convolution_equals_the_three_convolutions() {
+        use burn::tensor::Distribution;
+        let device = Device::flex().autodiff();
+        let gru = ConvGru::new(6, 5, &device);
+        let h = Tensor::<4>::random([2, 6, 7, 9], Distribution::Default, &device).require_grad();
+        let x = Tensor::<4>::random([2, 5, 7, 9], Distribution::Default, &device).require_grad();
+        let weights = Tensor::<4>::random([2, 6, 7, 9], Distribution::Default, &device);
+        let fast = gru.forward(h.clone(), x.clone());
+        let slow = gru.forward_reference(h.clone(), x.clone());
+        let close = |a: Vec<f32>, b: Vec<f32>, what: &str| {
+            assert_eq!(a.len(), b.len());
+            for (p, q) in a.iter().zip(&b) {
+                assert!((p - q).abs() <= 1e-5 * (1.0 + q.abs()), "{what}: {p} vs {q}");
+            }
+        };
+        let v = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+        close(v(fast.clone()), v(slow.clone()), "values");
+        let gf = (fast * weights.clone()).sum().backward();
+        let gs = (slow * weights).sum().backward();
+        close(v(h.grad(&gf).unwrap()), v(h.grad(&gs).unwrap()), "dh");
+        close(v(x.grad(&gf).unwrap()), v(x.grad(&gs).unwrap()), "dx");
+        for conv in [&gru.conv_z, &gru.conv_r, &gru.conv_q] {
+            close(v(conv.weight.grad(&gf).unwrap()), v(conv.weight.grad(&gs).unwrap()), "dW");
+            let b = conv.bias.as_ref().unwrap();
+            let g = |grads| b.grad(grads).unwrap().into_data().try_to_vec::<f32>().unwrap();
+            close(g(&gf), g(&gs), "db");
+        }
     }
 
     #[test]

@@ -52,7 +52,7 @@ struct Args {
     /// Picture panels (RGB | raw | GT | prediction | error) for the first N images of each split.
     #[arg(long, default_value_t = 8)]
     panels: usize,
-    /// Device for --checkpoint (auto: wgpu when built in and an adapter is found, else flex).
+    /// Device for --checkpoint (auto: CUDA, then wgpu, where built in and found; else flex).
     #[arg(long, default_value = "auto", value_parser = DeviceArg)]
     device: DeviceSpec,
     /// Images per model batch (--checkpoint).

@@ -32,7 +32,7 @@ struct Args {
     /// Metres per unit of a 16-bit depth PNG (0.001 = millimetres; L515 TransCG: 0.00025).
     #[arg(long, default_value_t = 0.001)]
     depth_scale: f32,
-    /// Device (auto: wgpu when built in and an adapter is found, else flex).
+    /// Device (auto: CUDA, then wgpu, where built in and found; else flex).
     #[arg(long, default_value = "auto", value_parser = DeviceArg)]
     device: DeviceSpec,
     /// Keep the sensor's depth wherever it is valid and within M metres of the completion (the

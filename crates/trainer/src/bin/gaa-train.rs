@@ -20,7 +20,7 @@ struct Args {
     /// Run config (TOML). Optional with --resume (the run's saved config.toml is used).
     #[arg(long, required_unless_present = "resume")]
     config: Option<PathBuf>,
-    /// Device (auto: wgpu when built in and an adapter is found, else flex), or a
+    /// Device (auto: CUDA, then wgpu, where built in and found; else flex), or a
     /// comma-separated list for data-parallel training (e.g. `wgpu:0,wgpu:1`).
     #[arg(long, default_value = "auto", value_parser = DeviceArg, value_delimiter = ',')]
     device: Vec<DeviceSpec>,

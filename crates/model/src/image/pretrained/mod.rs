@@ -25,6 +25,7 @@ use burn::tensor::TensorData;
 use super::branch::ImageBranch;
 use super::encoder::Encoder;
 use crate::GaaTso;
+use crate::weight_check::{check_applied, list};
 
 /// A file that could not be read as, or does not fit, the branch's weights.
 #[derive(Clone, Debug, PartialEq)]
@@ -113,18 +114,7 @@ pub(crate) fn apply_checked<M: ModuleSnapshot>(
     let loaded = tensors.len();
     let tensors = tensors.into_iter().map(|(path, data)| bridge::from_data(data, path, None)).collect();
     let result = module.apply(tensors, None, None, skip_enum_variants);
-    if !result.errors.is_empty() {
-        let errors: Vec<String> = result.errors.iter().map(|e| e.to_string()).collect();
-        return Err(format!("tensors that do not fit: {}", list(&errors)));
-    }
-    let missing: Vec<String> =
-        result.missing.iter().map(|(path, _)| path.clone()).filter(|p| !may_keep_init(p)).collect();
-    if !missing.is_empty() {
-        return Err(format!("{} tensor(s) of the network not in the file: {}", missing.len(), list(&missing)));
-    }
-    if !result.unused.is_empty() {
-        return Err(format!("keys mapped to no tensor of the network: {}", list(&result.unused)));
-    }
+    check_applied(&result, may_keep_init)?;
     Ok(loaded)
 }
 
@@ -186,16 +176,6 @@ pub fn load_into_model(model: GaaTso, path: &Path) -> Result<(GaaTso, Pretrained
         branch @ ImageBranch { encoder: Encoder::MsgChn(_), .. } => msgchn::load(branch, state).map_err(err)?,
     };
     Ok((GaaTso { image, point, aca, gcmf, plain }, summary))
-}
-
-/// The first few names of a list, and how many more.
-pub(crate) fn list(names: &[String]) -> String {
-    const SHOWN: usize = 8;
-    let mut s = names.iter().take(SHOWN).map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ");
-    if names.len() > SHOWN {
-        s.push_str(&format!(" and {} more", names.len() - SHOWN));
-    }
-    s
 }
 
 #[cfg(test)]

@@ -209,6 +209,23 @@ mod tests {
         assert_eq!(pre_after, pre_before, "GAA-TSO's pre-fusion heads keep their init");
     }
 
+    /// Parity with MSG-CHN built in PyTorch (`scripts/make_parity_fixtures.py`): its checkpoint,
+    /// `torch.save`d the way MSG-CHN's trainer saves one, goes through the importer, and the
+    /// cascade's three depth outputs at 64×96 (`output_d14`, `output_d12`, `output_d11`) match.
+    #[test]
+    fn the_cascade_equals_msgchn_in_pytorch() {
+        use crate::parity_fixtures::{assert_matches, fixture, tensor, tensors};
+        let device = Device::flex();
+        let state = super::super::read_state_dict(&fixture("msgchn.pth")).unwrap();
+        let (b, summary) = load(branch(false, &device), state).unwrap();
+        assert_eq!((summary.loaded, summary.skipped), (92, 0));
+        let io = tensors("msgchn_io.safetensors");
+        let out = b.forward(tensor(&io, "rgb", &device), tensor(&io, "depth", &device));
+        assert_matches(out.stages[0].post.depth_full.clone(), &io["out_d14"], "the 1/4 stage, up-sampled");
+        assert_matches(out.stages[1].post.depth_full.clone(), &io["out_d12"], "the 1/2 stage, up-sampled");
+        assert_matches(out.depth(), &io["out_d11"], "the 1/1 stage");
+    }
+
     #[test]
     fn a_checkpoint_of_another_shape_is_named() {
         let device = Device::flex();
