@@ -117,12 +117,19 @@ fn usage_protocol_from_the_config_and_depth_scale() {
         assert!(String::from_utf8_lossy(&help.stdout).contains("--quiet"), "{bin} has no --quiet");
     }
     let out = Command::new(env!("CARGO_BIN_EXE_gaa-eval"))
-        .args(["--config", cfg.to_str().unwrap(), "--checkpoint", "c", "--device", "cuda", "--out", "x"])
+        .args(["--config", cfg.to_str().unwrap(), "--checkpoint", "c", "--device", "tpu", "--out", "x"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("`cuda`") && err.contains("wgpu-cpu"), "{err}");
+    assert!(err.contains("`tpu`") && err.contains("wgpu-cpu"), "{err}");
+    // A known device whose backend this build lacks names the feature that adds it.
+    let out = Command::new(env!("CARGO_BIN_EXE_gaa-eval"))
+        .args(["--config", cfg.to_str().unwrap(), "--checkpoint", "c", "--device", "cuda", "--out", "x"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--features trainer/cuda"), "{err}");
 
     let text = std::fs::read_to_string(&cfg).unwrap() + "\n[train]\nprotocol = \"cleargrasp\"\n";
     let cg = tmp.path().join("cg.toml");
