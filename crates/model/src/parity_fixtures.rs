@@ -7,11 +7,11 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::image::pretrained::read_state_dict;
-use crate::weight_check::check_applied;
+use crate::weight_check::load_pytorch_named;
 
 /// The tolerance of every comparison: `|got − want| ≤ 1e-4 · max(1, |want|)`.
 pub const TOLERANCE: f32 = 1e-4;
@@ -31,19 +31,14 @@ pub fn tensor<const D: usize>(io: &BTreeMap<String, TensorData>, key: &str, devi
 }
 
 /// Sets every tensor of `module` from the PyTorch state dict in the fixture `name`, its keys
-/// renamed by the `(regex, replacement)` pairs of `renames` and PyTorch's conventions (linear
-/// weights `[out, in]`, norms' `weight`/`bias`) translated by Burn's adapter. Every tensor of
-/// the module must be set and every key of the file used.
+/// renamed by the `(regex, replacement)` pairs of `renames`, read as any PyTorch-named file is
+/// ([`load_pytorch_named`]): every tensor of the module set and every key of the file used.
 pub fn load_pytorch<M: ModuleSnapshot>(module: &mut M, name: &str, renames: &[(&str, &str)]) {
-    let mut store = SafetensorsStore::from_file(fixture(name))
-        .with_from_adapter(PyTorchToBurnAdapter)
-        .validate(false)
-        .allow_partial(true);
+    let mut store = SafetensorsStore::from_file(fixture(name));
     for (from, to) in renames {
         store = store.with_key_remapping(*from, *to);
     }
-    let result = module.load_from(&mut store).unwrap();
-    check_applied(&result, |_| false).unwrap_or_else(|e| panic!("{name}: {e}"));
+    load_pytorch_named(module, store).unwrap_or_else(|e| panic!("{name}: {e}"));
 }
 
 /// Panics, naming `what` and the worst element, unless `got` equals `want` within

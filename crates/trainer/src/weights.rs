@@ -12,11 +12,11 @@
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
-use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use data::io::atomic::write_bytes_atomic;
 use model::GaaTso;
-use model::weight_check::check_applied;
+use model::weight_check::load_pytorch_named;
 
 use crate::checkpoint;
 use crate::config::RunConfig;
@@ -87,17 +87,9 @@ pub fn load_exported(weights: &Path, device: &Device) -> Result<(RunConfig, GaaT
     }
     let cfg = RunConfig::load(&config)?;
     let bytes = std::fs::read(weights).map_err(|e| TrainError::checkpoint(weights, e))?;
-    // Burn's own validation would fail with every mismatch spelled out; `check_applied`
-    // reports them (the first few, named) from the apply result instead.
-    let mut store = SafetensorsStore::from_bytes(Some(bytes))
-        .with_from_adapter(PyTorchToBurnAdapter)
-        .skip_enum_variants(true)
-        .validate(false)
-        .allow_partial(true);
     let mut model = cfg.model.init(device);
-    let fail = |m: String| TrainError::checkpoint(weights, m);
-    let result = model.load_from(&mut store).map_err(|e| fail(format!("does not fit the configured model: {e}")))?;
-    check_applied(&result, |_| false).map_err(fail)?;
+    let store = SafetensorsStore::from_bytes(Some(bytes)).skip_enum_variants(true);
+    load_pytorch_named(&mut model, store).map_err(|m| TrainError::checkpoint(weights, m))?;
     Ok((cfg, model))
 }
 

@@ -196,8 +196,8 @@ fn one_training_step_with_one_pmp_step_gives_the_same_loss() {
 /// rounding on all three (measured: 1.5e-7 at most), training differs between the two CPU
 /// backends about as much as between flex and wgpu (first step: 1.1e-4 and 3.9e-4 in Δ, whose
 /// largest entry is 0.95; second step: 2.1e-2 and 3.1e-2), so the difference is the network's
-/// conditioning, not the GPU backend. Ignored for
-/// time (about a minute on lavapipe); it prints the per-step differences.
+/// conditioning, not the GPU backend. Ignored for time (about a minute on lavapipe); it prints
+/// the per-step differences.
 #[test]
 #[ignore = "about a minute on lavapipe"]
 fn pmp_net_in_training_mode_differs_by_rounding_only() {
