@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Reference fixtures for the parity tests of the Rust port (README, "Parity with PyTorch").
 
-Builds three blocks of the networks GAA-TSO is made of in PyTorch, written for this project
+Builds four blocks of the networks GAA-TSO is made of in PyTorch, written for this project
 from their papers' descriptions (not copied from the published repositories), runs each on
 fixed, seeded weights and inputs, and writes the weights with the reference's own parameter
 names and the inputs and outputs beside them:
@@ -18,9 +18,13 @@ names and the inputs and outputs beside them:
   conv_gru.safetensors, conv_gru_io.safetensors
       RAFT's convolutional GRU (Teed and Deng, ECCV 2020), hidden 16, input 24 channels.
 
-PMP-Net is not covered: its reference uses CUDA ball-query and farthest-point-sampling
-kernels, and PMP-Net's noise and the GPU kernels' tie order cannot be reproduced exactly on
-the CPU, so a fixture would test the sampling, not the layers.
+  pmp_net.safetensors, pmp_net_io.safetensors
+      PMP-Net (Wen et al., CVPR 2021) at width 32: three point-moving steps on two clouds of
+      640 points, noise off, BatchNorm in evaluation mode, under PMP-Net's checkpoint names. The
+      samplers (farthest point sampling, the first-K ball query, three nearest neighbours) are
+      written here in float32 with the semantics of PointNet++'s CUDA kernels; step 1's sampled
+      indices are saved, and each step's input (points and recurrent states) beside its
+      outputs, so that the Rust test can run every step from PyTorch's input.
 
 Needs `torch` and `safetensors` from pip (the CPU is enough); the Rust tests never run it.
 Run from the repository root:  python3 scripts/make_parity_fixtures.py
@@ -207,6 +211,168 @@ class ConvGru(nn.Module):
         return (1 - z) * h + z * q
 
 
+# ---------------------------------------------------------------- PMP-Net ----------------------
+# PMP-Net (Wen et al., CVPR 2021) as GAA-TSO's point branch runs it: three point-moving steps,
+# each a PointNet++ encoder-decoder (two set abstractions with farthest point sampling and a
+# ball query, one over all points, three feature propagations by inverse-distance interpolation
+# of the three nearest), a recurrent unit per level carrying features to the next step, and a
+# displacement head, tanh(...) / 10^(step - 1). The noise is off (zero initial states, zero head
+# noise), as at evaluation. Every channel count is the paper's scaled by `width / 128`.
+#
+# The samplers are written here with the semantics of PointNet++'s CUDA kernels, in float32 with
+# the kernels' arithmetic order (dx*dx + dy*dy + dz*dz): farthest point sampling from index 0,
+# skipping points within 1e-3 (squared norm) of the origin; a ball query taking the first K
+# points in index order strictly inside the radius, the first repeated; three nearest
+# neighbours with weights 1 / max(d, 1e-10), normalised, a missing neighbour at infinity. The
+# module and parameter names are those of PMP-Net's checkpoints (`step_1.sa_module_1.mlp_conv.0
+# .conv.weight`, `unit_2.conv_z.bn.running_var`, ...); the head's last layer has no norm here, so
+# nothing unused is saved.
+
+
+def sq_dists(a, b):
+    """[M, 3], [N, 3] -> [M, N] squared distances, summed as the kernels sum them."""
+    d = [a[:, None, i] - b[None, :, i] for i in range(3)]
+    return d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+
+
+def farthest_point_sample(xyz, m):
+    """xyz [N, 3] -> [m] indices."""
+    skip = sq_dists(xyz, torch.zeros(1, 3))[:, 0] <= 1e-3
+    running = torch.full((xyz.shape[0],), 1e10)
+    chosen = [0]
+    for _ in range(1, m):
+        running = torch.minimum(running, sq_dists(xyz, xyz[chosen[-1]][None])[:, 0])
+        chosen.append(int(torch.argmax(torch.where(skip, torch.tensor(-1.0), running))))  # first max
+    return torch.tensor(chosen)
+
+
+def ball_query(xyz, centres, radius, k):
+    """The first k points of xyz within radius of each centre, in index order, the first repeated
+    -> [S, k] indices (every centre is a point of xyz here, so no ball is empty)."""
+    r2 = torch.tensor(radius, dtype=torch.float32) ** 2
+    inside = sq_dists(centres, xyz) < r2
+    rows = []
+    for row in inside:
+        hits = torch.nonzero(row)[:k, 0].tolist()
+        rows.append(hits + [hits[0]] * (k - len(hits)))
+    return torch.tensor(rows)
+
+
+def three_nn_weights(dense, sparse):
+    """dense [N, 3], sparse [M, 3] -> indices [N, 3], weights [N, 3]."""
+    d2 = sq_dists(dense, sparse)
+    if d2.shape[1] < 3:
+        d2 = torch.cat([d2, torch.full((d2.shape[0], 3 - d2.shape[1]), float("inf"))], 1)
+    d2, idx = torch.topk(d2, 3, dim=1, largest=False, sorted=True)
+    idx[torch.isinf(d2)] = 0
+    recip = 1.0 / torch.clamp_min(torch.sqrt(d2), 1e-10)
+    return idx, recip / recip.sum(1, keepdim=True)
+
+
+class ConvNorm(nn.Module):
+    """A 1x1 convolution, BatchNorm, then the activation (PMP-Net's `Conv1d`/`Conv2d` blocks)."""
+
+    def __init__(self, c_in, c_out, dims, act=torch.relu):
+        super().__init__()
+        self.conv = (nn.Conv1d if dims == 1 else nn.Conv2d)(c_in, c_out, 1)
+        self.bn = (nn.BatchNorm1d if dims == 1 else nn.BatchNorm2d)(c_out)
+        self.act = act
+
+    def forward(self, x):
+        return self.act(self.bn(self.conv(x)))
+
+
+def conv_stack(c_in, channels, dims):
+    layers = []
+    for c in channels:
+        layers.append(ConvNorm(c_in, c, dims))
+        c_in = c
+    return nn.Sequential(*layers)
+
+
+class SetAbstraction(nn.Module):
+    def __init__(self, npoint, radius, nsample, c_in, channels):
+        super().__init__()
+        self.npoint, self.radius, self.nsample = npoint, radius, nsample
+        self.mlp_conv = conv_stack(c_in + 3, channels, 2)
+
+    def forward(self, xyz, feat, record=None):  # [B, 3, N], [B, C, N]
+        if self.npoint is None:  # one group of every point, its centre at the origin
+            x = torch.cat([xyz, feat], 1).unsqueeze(2)  # [B, 3 + C, 1, N]
+            return torch.zeros(xyz.shape[0], 3, 1), self.mlp_conv(x).max(3)[0]
+        centres, groups = [], []
+        for b in range(xyz.shape[0]):
+            pts = xyz[b].T.contiguous()
+            fps = farthest_point_sample(pts, min(self.npoint, pts.shape[0]))
+            idx = ball_query(pts, pts[fps], self.radius, self.nsample)
+            if record is not None:
+                record.append((fps, idx))
+            centres.append(xyz[b][:, fps])  # [3, S]
+            groups.append(torch.cat([xyz[b][:, idx] - xyz[b][:, fps][:, :, None], feat[b][:, idx]], 0))
+        new_xyz, grouped = torch.stack(centres), torch.stack(groups)  # [B, 3, S], [B, 3 + C, S, K]
+        return new_xyz, self.mlp_conv(grouped).max(3)[0]
+
+
+class FeaturePropagation(nn.Module):
+    def __init__(self, c_sparse, c_dense, channels):
+        super().__init__()
+        self.mlp_conv = conv_stack(c_sparse + c_dense, channels, 1)
+
+    def forward(self, dense_xyz, sparse_xyz, dense, sparse):
+        rows = []
+        for b in range(dense.shape[0]):
+            idx, w = three_nn_weights(dense_xyz[b].T, sparse_xyz[b].T)
+            rows.append(sum(sparse[b][:, idx[:, j]] * w[None, :, j] for j in range(3)))  # [C2, N]
+        return self.mlp_conv(torch.cat([torch.stack(rows), dense], 1))
+
+
+class Unit(nn.Module):
+    """Identity at step 1; then z, r = sigma(BN(conv([x, s]))), h^ = relu(BN(conv([x, r s]))),
+    h = (1 - z) x + z h^, which is also the new state."""
+
+    def __init__(self, step, c):
+        super().__init__()
+        self.step = step
+        if step > 1:
+            self.conv_z = ConvNorm(2 * c, c, 1, torch.sigmoid)
+            self.conv_r = ConvNorm(2 * c, c, 1, torch.sigmoid)
+            self.conv_h = ConvNorm(2 * c, c, 1, torch.relu)
+
+    def forward(self, x, s):
+        if self.step == 1:
+            return x
+        z, r = self.conv_z(torch.cat([x, s], 1)), self.conv_r(torch.cat([x, s], 1))
+        return (1 - z) * x + z * self.conv_h(torch.cat([x, r * s], 1))
+
+
+class PmpStep(nn.Module):
+    def __init__(self, step, width):
+        super().__init__()
+        c = lambda n: n * width // 128  # noqa: E731
+        self.step, self.noise = step, c(32)
+        self.sa_module_1 = SetAbstraction(512, 0.2, 32, 3, [c(64), c(64), c(128)])
+        self.sa_module_2 = SetAbstraction(128, 0.4, 32, c(128), [c(128), c(128), c(256)])
+        self.sa_module_3 = SetAbstraction(None, None, None, c(256), [c(256), c(512), c(1024)])
+        self.fp_module_3 = FeaturePropagation(c(1024), c(256), [c(256), c(256)])
+        self.fp_module_2 = FeaturePropagation(c(256), c(128), [c(256), c(128)])
+        self.fp_module_1 = FeaturePropagation(c(128), 6, [c(128), c(128), c(128)])
+        self.unit_3, self.unit_2, self.unit_1 = Unit(step, c(256)), Unit(step, c(128)), Unit(step, c(128))
+        self.mlp_conv = nn.Sequential(
+            ConvNorm(width + self.noise, c(128), 1), ConvNorm(c(128), c(64), 1), nn.Conv1d(c(64), 3, 1)
+        )
+
+    def forward(self, xyz, state, record=None):  # [B, 3, N]; state: the three levels
+        l1_xyz, l1 = self.sa_module_1(xyz, xyz, record)
+        l2_xyz, l2 = self.sa_module_2(l1_xyz, l1)
+        l3_xyz, l3 = self.sa_module_3(l2_xyz, l2)
+        l2 = self.unit_3(self.fp_module_3(l2_xyz, l3_xyz, l2, l3), state[2])
+        l1 = self.unit_2(self.fp_module_2(l1_xyz, l2_xyz, l1, l2), state[1])
+        l0 = self.unit_1(self.fp_module_1(xyz, l1_xyz, torch.cat([xyz, xyz], 1), l1), state[0])
+        zero_noise = torch.zeros(xyz.shape[0], self.noise, xyz.shape[2])
+        delta = torch.tanh(self.mlp_conv(torch.cat([l0, zero_noise], 1))) / 10 ** (self.step - 1)
+        return xyz + delta, delta, l0, (l0, l1, l2)
+
+
 # ---------------------------------------------------------------- fixtures ---------------------
 
 
@@ -214,7 +380,7 @@ def randomise(module, gen):
     """PyTorch's default initialisation, then every bias and norm parameter moved off its default
     so that each one matters to the outputs."""
     for name, p in module.named_parameters():
-        if name.endswith("bias") or "norm" in name:
+        if name.endswith("bias") or "norm" in name or ".bn." in name:
             with torch.no_grad():
                 p.add_(0.1 * torch.randn(p.shape, generator=gen))
 
@@ -274,11 +440,53 @@ def gru(gen):
     save_file(contiguous({"h": h, "x": x, "out": out}), os.path.join(OUT, "conv_gru_io.safetensors"))
 
 
+def pmp_net(gen):
+    width, n = 32, 640
+    steps = nn.ModuleDict({f"step_{k}": PmpStep(k, width) for k in (1, 2, 3)})
+    # He-normal weights for the ReLU layers keep the features at about unit scale through the
+    # twenty layers of a step (PyTorch's default shrinks them tenfold), so an error shows in
+    # every output; the heads keep the default, so that tanh is not saturated.
+    for m in steps.modules():
+        if isinstance(m, ConvNorm):
+            nn.init.kaiming_normal_(m.conv.weight, nonlinearity="relu", generator=gen)
+    randomise(steps, gen)
+    # Running statistics off their defaults too (the norms run in evaluation mode).
+    for m in steps.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.running_mean.copy_(0.1 * torch.randn(m.running_mean.shape, generator=gen))
+            m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=gen))
+    steps.eval()
+    # Two clouds at a depth camera's scale (metres, in front of it); batch element 1 has a point at
+    # the origin (a zero-depth pixel), which farthest point sampling must skip.
+    xyz = torch.stack([torch.rand(n, generator=gen) * 0.8 - 0.4 for _ in range(2 * 2)]).reshape(2, 2, n)
+    z = 0.6 + 0.6 * torch.rand(2, 1, n, generator=gen)
+    points = torch.cat([xyz, z], 1)  # [B, 3, N]
+    points[1, :, 7] = 0.0
+    io = {"points": points.transpose(1, 2)}
+    record = []
+    with torch.no_grad():
+        c = lambda k: k * width // 128  # noqa: E731
+        state = (torch.zeros(2, width, n), torch.zeros(2, c(128), 512), torch.zeros(2, c(256), 128))
+        p = points
+        for k in (1, 2, 3):
+            p, delta, feat, state = steps[f"step_{k}"](p, state, record if k == 1 else None)
+            io[f"step{k}_points"] = p.transpose(1, 2)
+            io[f"step{k}_head"] = delta.transpose(1, 2) * 10 ** (k - 1)  # tanh(...), before the scale
+            io[f"step{k}_features"] = feat  # also the next step's state at level 0
+            if k < 3:
+                io[f"step{k}_state_l1"], io[f"step{k}_state_l2"] = state[1], state[2]
+    io["step1_fps"] = torch.stack([f for f, _ in record])
+    io["step1_ball"] = torch.stack([i for _, i in record])
+    weights = {k: v for k, v in steps.state_dict().items() if not k.endswith("num_batches_tracked")}
+    save_file(contiguous(weights), os.path.join(OUT, "pmp_net.safetensors"))
+    save_file(contiguous(io), os.path.join(OUT, "pmp_net_io.safetensors"))
+
+
 def main():
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(1)
     os.makedirs(OUT, exist_ok=True)
-    for i, make in enumerate((msgchn, loftr, gru)):
+    for i, make in enumerate((msgchn, loftr, gru, pmp_net)):
         torch.manual_seed(1000 + i)
         make(torch.Generator().manual_seed(2000 + i))
     for name in sorted(os.listdir(OUT)):

@@ -216,6 +216,76 @@ mod tests {
         assert!((5_300_000..5_600_000).contains(&n), "{n}");
     }
 
+    /// PMP-Net's checkpoint names (`step_1.sa_module_1.mlp_conv.0.conv.weight`, …) → this
+    /// port's module paths, applied in order.
+    const PMP_NET_NAMES: &[(&str, &str)] = &[
+        (r"^step_1\.", "steps.0."),
+        (r"^step_2\.", "steps.1."),
+        (r"^step_3\.", "steps.2."),
+        (r"\.(sa|fp)_module_(\d)\.mlp_conv\.(\d)\.conv\.", ".${1}${2}.mlp.convs.${3}."),
+        (r"\.(sa|fp)_module_(\d)\.mlp_conv\.(\d)\.bn\.", ".${1}${2}.mlp.norms.${3}."),
+        (r"\.unit_(\d)\.conv_z\.", ".unit${1}.gates.0."),
+        (r"\.unit_(\d)\.conv_r\.", ".unit${1}.gates.1."),
+        (r"\.unit_(\d)\.conv_h\.", ".unit${1}.gates.2."),
+        (r"^(steps\.\d)\.mlp_conv\.([01])\.conv\.", "${1}.head.convs.${2}."),
+        (r"^(steps\.\d)\.mlp_conv\.([01])\.bn\.", "${1}.head.norms.${2}."),
+        (r"^(steps\.\d)\.mlp_conv\.2\.", "${1}.head_out."),
+    ];
+
+    /// Parity with PMP-Net built in PyTorch (`scripts/make_parity_fixtures.py`, width 32, two
+    /// clouds of 640 points, noise off, norms in evaluation mode), loaded under PMP-Net's own
+    /// names. First the samplers: farthest point sampling and the first-K ball query of step 1's
+    /// first set abstraction, index for index, as PointNet++'s kernels pick them. Then each step
+    /// from PyTorch's input to it (the previous step's points and states): its moved points, its
+    /// head's `tanh(·)` before the `10^{−(k−1)}` scale, and its features `F_k`.
+    ///
+    /// Each step starts from PyTorch's values, not from ours: a step moves the cloud, a moved
+    /// point differs by up to ~1e-6 (relative) between the two, and that is enough to flip a
+    /// ball-query boundary in the next step (the clouds the steps start from have 0 to 2 of the
+    /// 327,680 centre–point pairs of the first set abstraction within 1e-6 of the radius).
+    /// Chained, step 3's points differed by 1.3e-4 for that reason. From the same input both sides
+    /// compute the same distances in the same order and pick the same points, so the comparison
+    /// is of the layers.
+    #[test]
+    fn each_step_equals_pmp_net_in_pytorch() {
+        use crate::parity_fixtures::{assert_matches, load_pytorch, tensor, tensors};
+        let device = Device::flex();
+        let mut net = PmpConfig { width: 32, ..PmpConfig::default() }.init(&device);
+        load_pytorch(&mut net, "pmp_net.safetensors", PMP_NET_NAMES);
+        let io = tensors("pmp_net_io.safetensors");
+        let points: Tensor<3> = tensor(&io, "points", &device);
+        let ints = |key: &str| io[key].clone().convert::<i64>().try_into_vec::<i64>().unwrap();
+        let (fps, ball) = (ints("step1_fps"), ints("step1_ball"));
+        for (b, cloud) in crate::host::clouds(&points).iter().enumerate() {
+            let got = geom::farthest_point_sample(cloud, 512).unwrap();
+            let got: Vec<i64> = got.iter().map(|&i| i as i64).collect();
+            assert_eq!(got, fps[b * 512..(b + 1) * 512], "farthest point sampling, cloud {b}");
+            let centres: Vec<[f32; 3]> = got.iter().map(|&i| cloud[i as usize]).collect();
+            let index = geom::PointIndex::new(cloud).unwrap();
+            let groups = geom::ball_query_first_k(&index, &centres, 0.2, 32).unwrap();
+            let groups: Vec<i64> = groups.indices.iter().map(|&i| i as i64).collect();
+            assert_eq!(groups, ball[b * 512 * 32..(b + 1) * 512 * 32], "first-K ball query, cloud {b}");
+        }
+        // Step s starts from PyTorch's step s − 1: its points, and its features and level states.
+        let input = |s: usize| {
+            if s == 1 {
+                let zeros = |c: usize, m: usize| Tensor::<3>::zeros([2, c, m], &device);
+                return (points.clone(), PmpState { l0: zeros(32, 640), l1: zeros(32, 512), l2: zeros(64, 128) });
+            }
+            let prev = |what: &str| tensor::<3>(&io, &format!("step{}_{what}", s - 1), &device);
+            (prev("points"), PmpState { l0: prev("features"), l1: prev("state_l1"), l2: prev("state_l2") })
+        };
+        for (k, step) in net.steps.iter().enumerate() {
+            let s = k + 1;
+            let (points, state) = input(s);
+            let (out, _) = step.forward(points, state, false);
+            let want = |what: &str| &io[&format!("step{s}_{what}")];
+            assert_matches(out.points, want("points"), &format!("step {s}: P_k"));
+            assert_matches(out.delta * 10f32.powi(k as i32), want("head"), &format!("step {s}: the head's tanh"));
+            assert_matches(out.features, want("features"), &format!("step {s}: F_k"));
+        }
+    }
+
     #[test]
     fn a_narrower_width_scales_every_layer() {
         let device = Device::flex();
