@@ -149,14 +149,17 @@ fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
     assert_eq!(checked, 8, "every shipped config but the Baseline has the point branch");
 }
 
-fn check_gradients(device: &Device, encoder: model::image::EncoderKind) {
+/// Every parameter of the full model with `encoder` and PMP-Net at `point_width` gets a
+/// gradient from a batch of `batch`.
+fn check_gradients(device: &Device, encoder: model::image::EncoderKind, point_width: usize, batch: usize) {
     let device = device.clone().autodiff();
     let cfg = GaaTsoConfig {
         image: model::image::ImageBranchConfig { encoder, width: 32, pretrained: None },
+        point: model::point::PmpConfig { width: point_width, ..Default::default() },
         ..Default::default()
     };
     let net = cfg.init(&device);
-    let x = inputs(2, &device);
+    let x = inputs(batch, &device);
     let l = loss(&net, &x, &ImageLossConfig::default());
     assert!(l.point.is_some());
     let seen = every_parameter_has_a_gradient("the full model", &net, l);
@@ -181,12 +184,14 @@ fn every_parameter_has_a_gradient(name: &str, net: &GaaTso, l: model::FullLoss) 
 
 #[test]
 fn every_parameter_of_the_full_model_gets_a_gradient() {
-    check_gradients(&Device::flex(), model::image::EncoderKind::Resnet18);
+    check_gradients(&Device::flex(), model::image::EncoderKind::Resnet18, model::point::REFERENCE_WIDTH, 2);
 }
 
+/// The same on ndarray, sized for its slower convolutions: one image, PMP-Net at width 32 (the
+/// same layers, narrower).
 #[test]
 fn every_parameter_of_the_full_model_gets_a_gradient_on_ndarray() {
-    check_gradients(&common::ndarray_device(), model::image::EncoderKind::Msgchn);
+    check_gradients(&common::ndarray_device(), model::image::EncoderKind::Msgchn, 32, 1);
 }
 
 #[test]
@@ -268,6 +273,8 @@ fn a_frame_without_valid_raw_depth_runs() {
     assert!(out.points[2].points.clone().into_data().try_to_vec::<f32>().unwrap().iter().all(|v| v.is_finite()));
 }
 
+/// The full model trains: fifty Adam steps on one batch halve its loss (MSG-CHN, PMP-Net at
+/// width 32, as in the synthetic ablation benchmark).
 #[test]
 fn fifty_adam_steps_halve_the_full_loss() {
     let device = Device::flex().autodiff();
@@ -277,6 +284,7 @@ fn fifty_adam_steps_halve_the_full_loss() {
             width: 32,
             pretrained: None,
         },
+        point: model::point::PmpConfig { width: 32, ..Default::default() },
         ..Default::default()
     };
     let mut net = cfg.init(&device);
@@ -290,6 +298,7 @@ fn fifty_adam_steps_halve_the_full_loss() {
         let grads = GradientsParams::from_grads(l.backward(), &net);
         net = optim.step(1e-3, net, grads);
     }
+    eprintln!("loss: {:.4} at step 1, {:.4} at step 50", losses[0], losses[49]);
     assert!(losses[49] < losses[0] / 2.0, "{losses:?}");
     let _ = net.num_params();
 }

@@ -32,6 +32,7 @@ scene = {{ width = 64, height = 48 }}
 
 [model]
 image = {{ encoder = "msgchn", width = 8 }}
+point = {{ width = 32 }}
 
 [train]
 epochs = {epochs}
