@@ -122,6 +122,24 @@ pub fn shares(n: usize, parts: usize) -> Vec<usize> {
     (0..parts).map(|i| n / parts + usize::from(i < n % parts)).collect()
 }
 
+/// The warning for a run whose batch gives some device a single image while the point branch
+/// is on: PMP-Net's batch norms (training mode) then remove whatever is constant over that
+/// device's one cloud, and its global level (`sa3`, one feature vector per cloud) is exactly
+/// that, so the level gets no gradient (docs/design.md, "Point-branch batch statistics").
+pub fn single_cloud_warning(model: &model::GaaTsoConfig, batch_size: usize, devices: usize) -> Option<String> {
+    if !model.point_branch {
+        return None;
+    }
+    let fewest = shares(batch_size, devices).into_iter().filter(|&n| n > 0).min()?;
+    (fewest == 1).then(|| {
+        format!(
+            "train.batch_size = {batch_size} over {devices} device(s) gives a device one image: PMP-Net's \
+             batch norms then remove its global feature (one vector per cloud), so that level learns \
+             nothing; give every device at least 2 images (docs/design.md, \"Point-branch batch statistics\")"
+        )
+    })
+}
+
 /// The gradients of the batch's mean loss over `devices` (autodiff devices; the first is the
 /// main one, where `model` lives and the gradients are gathered).
 pub fn gradients(
@@ -209,6 +227,17 @@ mod tests {
         assert!(!gradients_are_finite(&model, &with(f32::NAN)));
         assert!(!gradients_are_finite(&model, &with(f32::INFINITY)));
         assert!(gradients_are_finite(&model, &MultiGradientsParams { grads: vec![] }));
+    }
+
+    #[test]
+    fn a_device_with_one_cloud_is_warned_about() {
+        let full = model::GaaTsoConfig::default();
+        let image_only = model::GaaTsoConfig { point_branch: false, ..Default::default() };
+        assert!(single_cloud_warning(&full, 1, 1).unwrap().contains("train.batch_size = 1"));
+        assert!(single_cloud_warning(&full, 3, 2).is_some(), "shares 2 and 1");
+        assert!(single_cloud_warning(&full, 4, 2).is_none());
+        assert!(single_cloud_warning(&full, 2, 1).is_none());
+        assert!(single_cloud_warning(&image_only, 1, 1).is_none(), "no point branch, no norm over clouds");
     }
 
     #[test]

@@ -40,7 +40,7 @@ use crate::progress::{ProgressMode, StepReport, TrainProgress};
 use crate::run_lock::RunLock;
 use crate::run_record::{RunRecord, StepLog, StepRow};
 use crate::schedule::MultiStepLr;
-use crate::step::{StepContext, StepLosses, gradients, gradients_are_finite};
+use crate::step::{StepContext, StepLosses, gradients, gradients_are_finite, single_cloud_warning};
 
 /// How `gaa-train` runs (everything that is not the config).
 pub struct TrainOptions {
@@ -229,6 +229,9 @@ impl<'a> Run<'a> {
         }
         if let Some(line) = pretrained {
             run.progress.line(&line);
+        }
+        if let Some(w) = single_cloud_warning(&cfg.model, tc.batch_size, run.devices.len()) {
+            run.progress.line(&format!("warning: {w}"));
         }
         Ok(run)
     }

@@ -14,12 +14,12 @@
 #![cfg(feature = "wgpu")]
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, MultiGradientsParams};
+use burn::optim::{AdamConfig, MultiGradientsParams, SgdConfig};
 use burn::store::ModuleRecord;
 use burn::tensor::Device;
 use data::DepthBatcher;
-use model::GaaTsoConfig;
 use model::loss::ImageLossConfig;
+use model::{GaaTso, GaaTsoConfig};
 use trainer::DeviceSpec;
 use trainer::predict::Predictor;
 use trainer::step::{StepContext, StepLosses, gradients};
@@ -95,20 +95,31 @@ fn every_table5_row_on_wgpu_equals_flex() {
     }
 }
 
-/// One training step of `cfg`, PMP-Net's noise off so both backends see the same function.
-fn train_step(device: &Device, record: &ModuleRecord, cfg: &GaaTsoConfig) -> (StepLosses, Vec<f32>, Vec<f32>) {
+/// One training step of `cfg` on `device` (PMP-Net's noise off, so both backends see the same
+/// function), the update made by `update`: the losses, the trained weights after it and the
+/// step taken (`w_after − w_before`).
+fn step_with(
+    device: &Device,
+    record: &ModuleRecord,
+    cfg: &GaaTsoConfig,
+    update: impl FnOnce(GaaTso, MultiGradientsParams) -> GaaTso,
+) -> (StepLosses, Vec<f32>, Vec<f32>) {
     let model = cfg.init(device).load_record(record.clone());
     let loss = ImageLossConfig::default();
     let batcher = DepthBatcher::fixed(POINTS, 0);
     let ctx = StepContext { loss: &loss, lambda: 0.01, epoch: 1, batcher: &batcher, seed: 1 };
     let before = trained_params(&model);
-    let (grads, l): (MultiGradientsParams, _) =
-        gradients(&model, synthetic_samples(1), std::slice::from_ref(device), &ctx).unwrap();
-    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
-    let model = optim.step_multi(LR, model, grads);
-    let after = trained_params(&model);
+    let (grads, l) = gradients(&model, synthetic_samples(1), std::slice::from_ref(device), &ctx).unwrap();
+    let after = trained_params(&update(model, grads));
     let step: Vec<f32> = after.iter().zip(&before).map(|(a, b)| a - b).collect();
     (l, after, step)
+}
+
+/// One training step of `cfg` with Adam (the trainer's optimiser) at [`LR`].
+fn train_step(device: &Device, record: &ModuleRecord, cfg: &GaaTsoConfig) -> (StepLosses, Vec<f32>, Vec<f32>) {
+    step_with(device, record, cfg, |model, grads| {
+        AdamConfig::new().with_epsilon(1e-8).init().step_multi(LR, model, grads)
+    })
 }
 
 const LR: f64 = 1e-3;
@@ -161,34 +172,73 @@ fn one_training_step_of_the_image_network_on_wgpu_equals_flex() {
 /// From step 2 on, each backend's farthest-point sampling and ball queries run on its own moved
 /// points and pick different points, so the function itself differs (step 2's displacements:
 /// 2e-2 apart on ndarray, 3e-2 on wgpu, for a largest entry of 0.09): the full model's loss was
-/// 21.7128 on flex and 21.7022 on wgpu-cpu. With one PMP-Net step the loss agrees to 1e-5
-/// (`one_training_step_with_one_pmp_step_gives_the_same_loss`), but the Adam steps do not: a
-/// first Adam step moves every weight by about `lr · sign(g)`, and 19% of the weights (12,667 of
-/// 65,711, measured) have gradients whose sign is rounding, so their steps differ by `2 · lr`.
+/// 21.7128 on flex and 21.7022 on wgpu-cpu. With one PMP-Net step the step agrees
+/// (`one_training_step_with_one_pmp_step_equals_flex`), except for the weights whose gradient is
+/// zero by construction (19% of them here, 12,667 of 65,711 between flex and ndarray): a first
+/// Adam step moves every weight by about `lr · sign(g)`, and their sign is rounding.
 #[test]
 #[ignore = "the point branch's training step is ill-conditioned at initialisation (see the comment)"]
 fn one_training_step_of_the_full_model_on_wgpu_equals_flex() {
     check_training_step(small(GaaTsoConfig::default()));
 }
 
+/// The gradient of every trained parameter of `cfg` on `device`, flattened in the order of
+/// [`trained_params`]: the step of plain SGD at learning rate 1 is `−g`.
+fn gradient(device: &Device, record: &ModuleRecord, cfg: &GaaTsoConfig) -> Vec<f32> {
+    let (_, _, step) =
+        step_with(device, record, cfg, |model, grads| SgdConfig::new().init().step_multi(1.0, model, grads));
+    step.into_iter().map(|s| -s).collect()
+}
+
 /// The full model with one PMP-Net step (so no sampling runs on moved points): one training
-/// step gives the same loss terms on wgpu-cpu as on flex to 2e-5 relative (measured in two runs:
-/// 6.6e-6 and 1.8e-6 on the total). Ignored for time (about 5 minutes on lavapipe).
+/// step on wgpu-cpu gives the same loss terms as on flex to 2e-5 relative (measured in four
+/// runs: 6.6e-6, 1.8e-6, 1.1e-6 and 4.3e-6 on the total), and the same weights after the Adam
+/// step to 2e-5 for every weight whose gradient is at least 1e-5 of the largest (measured from
+/// two random initialisations: 30,671 and 27,794 of the 65,711 weights, none off). The others may differ by up to `2 · lr`: a first Adam step moves
+/// each weight by about `lr · sign(g)`, and below that threshold the sign is increasingly
+/// rounding. Many of them have gradients that are zero by construction in this configuration
+/// (batch 1, 128 points; docs/design.md, "Point-branch batch statistics"): the convolution
+/// biases before PMP-Net's batch norms, PMP-Net's global level (`sa3`, and `fp3`'s weights for
+/// it), and the cross-attention's query and key weights where each pixel's K neighbours are one
+/// point repeated (attention over identical keys returns that key's value whatever the
+/// weights). Between flex and ndarray no gradient above 1e-5 of the largest changed sign, 1 of
+/// 8,218 between 1e-6 and 1e-5, 398 of 3,778 between 1e-7 and 1e-6. Ignored for time (about 4
+/// minutes on lavapipe).
 #[test]
-#[ignore = "about 5 minutes on lavapipe"]
-fn one_training_step_with_one_pmp_step_gives_the_same_loss() {
+#[ignore = "about 4 minutes on lavapipe"]
+fn one_training_step_with_one_pmp_step_equals_flex() {
     let mut cfg = small(GaaTsoConfig::default());
     cfg.point.steps = 1;
     cfg.point.noise = false;
     let record = cfg.init(&Device::flex()).into_record();
-    let (flex, _, _) = train_step(&Device::flex().autodiff(), &record, &cfg);
-    let (gpu, _, _) = train_step(&wgpu().autodiff(), &record, &cfg);
+    let g = gradient(&Device::flex().autodiff(), &record, &cfg);
+    let (flex, w_flex, _) = train_step(&Device::flex().autodiff(), &record, &cfg);
+    let (gpu, w_gpu, _) = train_step(&wgpu().autodiff(), &record, &cfg);
     eprintln!("loss: flex {flex:?}, wgpu {gpu:?}");
     for (name, a, b) in
         [("total", flex.total, gpu.total), ("image", flex.image, gpu.image), ("point", flex.point, gpu.point)]
     {
         assert!(b.is_finite() && (a - b).abs() <= 2e-5 * a.abs(), "{name} loss: flex {a}, wgpu {b}");
     }
+    let largest = g.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let (mut tested, mut off, mut worst_rest) = (0, 0, 0f32);
+    for ((g, a), b) in g.iter().zip(&w_flex).zip(&w_gpu) {
+        let d = (a - b).abs();
+        if g.abs() >= 1e-5 * largest {
+            tested += 1;
+            off += usize::from(d.is_nan() || d > 2e-5);
+        } else {
+            worst_rest = worst_rest.max(d);
+        }
+    }
+    eprintln!(
+        "weights: {tested} of {} with |g| ≥ 1e-5 · {largest:.2e}, {off} of them off by more than 2e-5; \
+         the rest differ by up to {worst_rest:.2e}",
+        g.len()
+    );
+    assert_eq!(off, 0, "weights with a gradient above rounding took different Adam steps");
+    assert!(worst_rest <= 2.0 * LR as f32 + 1e-6, "an Adam step is at most lr: {worst_rest}");
+    assert!(tested * 4 >= g.len(), "at least a quarter of the weights are tested: {tested} of {}", g.len());
 }
 
 /// PMP-Net alone, from one cloud, on flex, ndarray and wgpu-cpu, in evaluation (running
