@@ -237,7 +237,8 @@ mod tests {
     /// names. First the samplers: farthest point sampling and the first-K ball query of step 1's
     /// first set abstraction, index for index, as PointNet++'s kernels pick them. Then each step
     /// from PyTorch's input to it (the previous step's points and states): its moved points, its
-    /// head's `tanh(·)` before the `10^{−(k−1)}` scale, and its features `F_k`.
+    /// head's `tanh(·)` before the `10^{−(k−1)}` scale, its features `F_k` and the recurrent
+    /// states it hands on.
     ///
     /// Each step starts from PyTorch's values, not from ours: a step moves the cloud, a moved
     /// point differs by up to ~1e-6 (relative) between the two, and that is enough to flip a
@@ -278,11 +279,15 @@ mod tests {
         for (k, step) in net.steps.iter().enumerate() {
             let s = k + 1;
             let (points, state) = input(s);
-            let (out, _) = step.forward(points, state, false);
+            let (out, next) = step.forward(points, state, false);
             let want = |what: &str| &io[&format!("step{s}_{what}")];
             assert_matches(out.points, want("points"), &format!("step {s}: P_k"));
             assert_matches(out.delta * 10f32.powi(k as i32), want("head"), &format!("step {s}: the head's tanh"));
             assert_matches(out.features, want("features"), &format!("step {s}: F_k"));
+            if s < 3 {
+                assert_matches(next.l1, want("state_l1"), &format!("step {s}: the state of level 1"));
+                assert_matches(next.l2, want("state_l2"), &format!("step {s}: the state of level 2"));
+            }
         }
     }
 
