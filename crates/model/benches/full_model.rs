@@ -15,9 +15,9 @@
 //! that step alone, e.g. under `/usr/bin/time -v`); `--chunk N` sets GCMF's pixels per chunk.
 //!
 //! `fusion` times one full-resolution fusion stage (ACA + GCMF at 1/1) forward and forward +
-//! backward, with its multiply-add count from the layer shapes and the achieved GFLOP/s beside
-//! the GEMM rate of the same backend measured in the same run, so the distance to the compute
-//! floor is visible.
+//! backward, and each of its parts forward, with their multiply-add counts from the layer shapes
+//! and the achieved GFLOP/s beside the GEMM rate of the same backend measured in the same run, so
+//! the distance to the compute floor is visible.
 
 use std::time::Instant;
 
@@ -165,18 +165,42 @@ fn main() {
 }
 
 /// FLOP (2 per multiply-add) of the linear layers and attention products of one fused stage of
-/// `m` pixels, `k` neighbours, width `c`, `heads` heads, gated ACA: the ACA gate MLPs per
-/// (pixel, neighbour), GCMF's self-attention over the stage's tokens, its cross-attention of each
-/// pixel against its `k` features, and the ConvGRU's three 3×3 convolutions. The point
-/// projection (`N` points) and element-wise passes are left out.
-fn fusion_flop(m: usize, k: usize, c: usize, heads: usize) -> f64 {
-    let (m, k, c, d) = (m as f64, k as f64, c as f64, (c / heads) as f64);
-    let aca = m * k * (10.0 * c + c * c + 2.0 * c * c + c * c); // pe1, pe2, gate1, gate2
-    let layer_tail = 7.0 * c * c; // merge (c²), mlp1 (2c→2c: 4c²), mlp2 (2c→c: 2c²) per query
-    let self_attn = m * (3.0 * c * c + 2.0 * c * d + layer_tail); // q, k, v; k⊗v and q·(kv)
-    let cross = m * (c * c + 2.0 * k * c * c + 2.0 * k * c + layer_tail); // q; k, v per neighbour; a_s and Σ a_s v_s
-    let gru = m * 3.0 * 9.0 * 2.0 * c * c;
-    2.0 * (aca + self_attn + cross + gru)
+/// `m` pixels, `k` neighbours, width `c`, `heads` heads, gated ACA, part by part as the paper
+/// writes them (the code's reformulation, docs/design.md "Fusion cost", does fewer per
+/// (pixel, neighbour)). The point projection (`N` points) and element-wise passes are left out.
+struct StageFlop {
+    /// GCMF's self-attention over the stage's tokens.
+    self_attn: f64,
+    /// The ACA gate MLPs per (pixel, neighbour): pe1, pe2, gate1, gate2.
+    aca: f64,
+    /// GCMF's cross-attention of each pixel against its `k` features.
+    cross: f64,
+    /// The ConvGRU's 3×3 convolutions (`z` and `r` stacked, then `q`).
+    gru: f64,
+}
+
+impl StageFlop {
+    fn new(m: usize, k: usize, c: usize, heads: usize) -> Self {
+        let (m, k, c, d) = (m as f64, k as f64, c as f64, (c / heads) as f64);
+        let layer_tail = 7.0 * c * c; // merge (c²), mlp1 (2c→2c: 4c²), mlp2 (2c→c: 2c²) per query
+        Self {
+            self_attn: 2.0 * m * (3.0 * c * c + 2.0 * c * d + layer_tail), // q, k, v; k⊗v and q·(kv)
+            aca: 2.0 * m * k * (10.0 * c + c * c + 2.0 * c * c + c * c),
+            // q; k, v per neighbour; a_s and Σ a_s v_s
+            cross: 2.0 * m * (c * c + 2.0 * k * c * c + 2.0 * k * c + layer_tail),
+            gru: 2.0 * m * 3.0 * 9.0 * 2.0 * c * c,
+        }
+    }
+
+    fn total(&self) -> f64 {
+        self.self_attn + self.aca + self.cross + self.gru
+    }
+}
+
+/// One row of the stage table: time, peak (if measured), GFLOP and achieved GFLOP/s.
+fn stage_row(label: &str, t: f64, peak: Option<f64>, flop: f64) {
+    let peak = peak.map(|m| format!("{m:.1}")).unwrap_or_default();
+    println!("{label:<34} {t:>10.3} {peak:>10} {:>8.1} {:>8.1}", flop / 1e9, flop / 1e9 / t);
 }
 
 /// GFLOP/s of a square `size³` matrix product on `device` (one timed run after a warm-up).
@@ -188,7 +212,7 @@ fn gemm_rate(device: &Device, size: usize) -> f64 {
 }
 
 /// The full-resolution stage (ACA + GCMF at 1/1) on its own: forward, and forward + backward of
-/// the sum of its output, with the FLOP model of [`fusion_flop`].
+/// the sum of its output, with the FLOP model of [`StageFlop`].
 fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[Intrinsics], h: usize, w: usize) {
     let n = pts.dims()[1];
     let c = cfg.image.width;
@@ -198,7 +222,7 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
     }
     println!("(fusion: gcmf.chunk_pixels = {})", cfg.gcmf.chunk_pixels);
     let gemm = gemm_rate(device, 1024);
-    let flop = fusion_flop(h * w, cfg.aca.k, c, cfg.gcmf.heads);
+    let flop = StageFlop::new(h * w, cfg.aca.k, c, cfg.gcmf.heads);
     println!(
         "{:<34} {:>10} {:>10} {:>8} {:>8}",
         "fusion stage 1/1 (ACA + GCMF)", "seconds", "peak MiB", "GFLOP", "GFLOP/s"
@@ -233,18 +257,19 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
             }
         };
         if !backward {
-            fusion_parts(aca, gcmf, &pixels, &points, &features, &feature, &nbrs, cfg.gcmf.chunk_pixels);
+            fusion_parts(aca, gcmf, &pixels, &points, &features, &feature, &nbrs, cfg.gcmf.chunk_pixels, &flop);
         }
         let (t, m) = measure(run);
         // A backward pass costs about twice the forward's multiply-adds.
-        let f = if backward { 3.0 * flop } else { flop } / 1e9;
-        println!("{:<34} {t:>10.3} {m:>10.1} {f:>8.1} {:>8.1}", format!("  {label}"), f / t);
+        let f = if backward { 3.0 * flop.total() } else { flop.total() };
+        stage_row(&format!("  {label}"), t, Some(m), f);
     }
     println!("{:<34} {:>10} {:>10} {:>8} {:>8.1}", "  GEMM 1024³ (same backend)", "", "", "", gemm);
 }
 
-/// The forward of the stage part by part: self-attention, the chunked ACA aggregation alone,
-/// the cross-attention on the aggregated features, the ConvGRU.
+/// The forward of the stage part by part, each with its FLOP count and rate: self-attention, the
+/// chunked ACA aggregation alone, the cross-attention on the aggregated features, the ConvGRU.
+/// The parts run one after another here; in the stage's own forward the chunks run side by side.
 #[allow(clippy::too_many_arguments)]
 fn fusion_parts(
     aca: &model::aca::Aca,
@@ -255,6 +280,7 @@ fn fusion_parts(
     feature: &Tensor<4>,
     nbrs: &model::aca::PixelNeighbours,
     chunk: usize,
+    flop: &StageFlop,
 ) {
     let [b, c, h, w] = feature.dims();
     let (m, n) = (b * h * w, points.dims()[1]);
@@ -263,14 +289,14 @@ fn fusion_parts(
     let projected = aca.project_points(features.clone());
     let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2);
     let (t, _) = measure(|| sync(gcmf.self_attn.forward(tokens.clone(), tokens.clone())));
-    println!("{:<34} {t:>10.3}", "    self-attention");
+    stage_row("    self-attention", t, None, flop.self_attn);
     let chunks: Vec<_> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
     let (t, _) = measure(|| {
         for r in &chunks {
             sync(aca.aggregate(&px, &cloud, &projected, nbrs, r.clone()));
         }
     });
-    println!("{:<34} {t:>10.3}", "    ACA aggregation (chunked)");
+    stage_row("    ACA aggregation (chunked)", t, None, flop.aca);
     let kvs: Vec<_> = chunks.iter().map(|r| aca.aggregate(&px, &cloud, &projected, nbrs, r.clone())).collect();
     let query = Tensor::<3>::random([chunk, 1, c], Distribution::Default, &feature.device());
     let (t, _) = measure(|| {
@@ -278,7 +304,7 @@ fn fusion_parts(
             sync(gcmf.cross_attn.forward(query.clone().slice([0..r.len(), 0..1, 0..c]), kv.clone()));
         }
     });
-    println!("{:<34} {t:>10.3}", "    cross-attention (chunked)");
+    stage_row("    cross-attention (chunked)", t, None, flop.cross);
     let (t, _) = measure(|| sync(gcmf.gru.forward(feature.clone(), feature.clone())));
-    println!("{:<34} {t:>10.3}", "    ConvGRU");
+    stage_row("    ConvGRU", t, None, flop.gru);
 }
