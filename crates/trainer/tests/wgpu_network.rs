@@ -5,8 +5,10 @@
 //!   48×64 gives the same depth and confidence on both backends (measured: within 5e-7 m);
 //! - the image network: one training step (forward, backward, Adam) gives the same loss and the
 //!   same updated weights (measured: loss equal, weights within 7e-6);
-//! - the full model's training step, which does not agree and is not expected to (ignored; its
-//!   comment says why).
+//! - the full model's training step with one PMP-Net step: the same loss, and the same updated
+//!   weights wherever the gradient is above rounding (ignored for time);
+//! - the full model's training step with three, which does not agree and is not expected to
+//!   (ignored; its comment says why).
 //!
 //! Sized for lavapipe, which runs every kernel on the CPU: MSG-CHN at width 8, PMP-Net at
 //! width 16, 128 points, one scene. Built only with `--features wgpu`; without an adapter wgpu
