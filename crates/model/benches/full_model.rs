@@ -155,7 +155,7 @@ fn main() {
                 pixels: px.clone(),
                 points: cloud.clone(),
                 projected: projected.clone(),
-                neighbours: nbrs,
+                neighbours: std::sync::Arc::new(nbrs),
             };
             let feature = Tensor::<4>::random([1, 32, hk, wk], Distribution::Default, &device);
             let (t, m) = measure(|| sync(gcmf.forward(feature.clone(), &geo)));
@@ -241,13 +241,14 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
         let (feature, features) =
             if backward { (feature.require_grad(), features.require_grad()) } else { (feature, features) };
         let nbrs = aca.search(&pixels, &conf, &points, w);
+        let shared = std::sync::Arc::new(nbrs.clone());
         let run = || {
             let geo = StageGeometry {
                 aca,
                 pixels: pixels.clone().reshape([h * w, 3]),
                 points: points.clone().reshape([n, 3]),
                 projected: aca.project_points(features.clone()),
-                neighbours: nbrs.clone(),
+                neighbours: shared.clone(),
             };
             let out = gcmf.forward(feature.clone(), &geo);
             if backward {

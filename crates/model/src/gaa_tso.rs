@@ -185,7 +185,7 @@ impl StageFusion for GeometryFusion<'_> {
             pixels: pixels.reshape([b * h * w, 3]),
             points: step.points.clone().reshape([b * n, 3]),
             projected: aca.project_points(step.features.clone()),
-            neighbours,
+            neighbours: std::sync::Arc::new(neighbours),
         };
         gcmf.forward(input.feature, &geo)
     }

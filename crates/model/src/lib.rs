@@ -10,6 +10,7 @@ pub mod host;
 pub mod image;
 pub mod loss;
 pub mod point;
+pub mod recompute;
 pub mod row_linear;
 pub mod weight_check;
 

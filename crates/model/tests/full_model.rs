@@ -302,3 +302,20 @@ fn fifty_adam_steps_halve_the_full_loss() {
     assert!(losses[49] < losses[0] / 2.0, "{losses:?}");
     let _ = net.num_params();
 }
+
+/// GCMF's chunks in training are one recomputed step (`model::recompute`): the same output and
+/// gradients as Burn's autodiff through every chunk, gated and ungated, under plain autodiff
+/// and the balanced checkpointing the trainer uses, on flex and ndarray (the trainer's wgpu
+/// tests check wgpu).
+#[test]
+fn recomputed_fusion_chunks_equal_the_tape() {
+    use model::aca::Aggregation;
+    let flex = Device::flex();
+    let devices =
+        [flex.clone().autodiff(), flex.autodiff().gradient_checkpointing(), common::ndarray_device().autodiff()];
+    for device in &devices {
+        for aggregation in [Aggregation::Aca, Aggregation::Knn, Aggregation::None] {
+            common::recompute_check::recomputed_gcmf_equals_taped(device, aggregation, 1e-5);
+        }
+    }
+}

@@ -5,6 +5,8 @@
 //!   48×64 gives the same depth and confidence on both backends (measured: within 5e-7 m);
 //! - the image network: one training step (forward, backward, Adam) gives the same loss and the
 //!   same updated weights (measured: loss equal, weights within 7e-6);
+//! - GCMF's chunks as one recomputed autodiff step (`model::recompute`, the training default):
+//!   the same output and gradients as Burn's autodiff through every chunk, on wgpu;
 //! - the full model's training step with one PMP-Net step: the same loss, and the same updated
 //!   weights wherever the gradient is above rounding (ignored for time);
 //! - the full model's training step with three, which does not agree and is not expected to
@@ -28,11 +30,19 @@ use trainer::step::{StepContext, StepLosses, gradients};
 
 mod common;
 use common::{synthetic_samples, trained_params};
+#[path = "../../model/tests/common/recompute_check.rs"]
+mod recompute_check;
 
 const POINTS: usize = 128;
 
 fn wgpu() -> Device {
     DeviceSpec::WgpuCpu.device().expect("wgpu is compiled in")
+}
+
+/// The gated ACA (its ops include the ungated one's; flex and ndarray check both).
+#[test]
+fn recomputed_fusion_chunks_equal_the_tape_on_wgpu() {
+    recompute_check::recomputed_gcmf_equals_taped(&wgpu().autodiff(), model::aca::Aggregation::Aca, 1e-5);
 }
 
 /// The benchmark's model, shrunk for lavapipe.

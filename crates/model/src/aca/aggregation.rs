@@ -236,17 +236,30 @@ impl Aca {
         nbrs: &PixelNeighbours,
         range: std::ops::Range<usize>,
     ) -> Tensor<3> {
-        let (len, k) = (range.len(), nbrs.slots);
-        let device = projected.device();
-        let w = projected.dims()[1];
-        let idx = host::index_tensor(nbrs.indices[range.start * k..range.end * k].to_vec(), &device);
-        let feats = projected.clone().select(0, idx.clone()).reshape([len, k, w]); // F_pk
-        let Some(g) = &self.gate else { return feats };
         let xp = pixels_flat.clone().slice([range.start..range.end, 0..3]); // X_p
-        let pe_hidden = relu(first_layer(&g.pe1, xp, points_flat, idx.clone())); // relu(pe1(PI_k)): [len, K, C]
-        let gate = sigmoid(forward_rows(&g.gate2, relu(g.hidden(projected, idx, pe_hidden))));
-        gate * feats // [len, K, C]
+        aggregate_rows(self.gate.as_ref(), xp, points_flat, projected, nbrs, range)
     }
+}
+
+/// [`Aca::aggregate`] with the pixels `range` already cut out, `xp: [len, 3]`, and the gate
+/// (`None`: ungated) passed in: the form GCMF's recomputed chunks call (`crate::recompute`).
+pub fn aggregate_rows(
+    gate: Option<&AcaGate>,
+    xp: Tensor<2>,
+    points_flat: &Tensor<2>,
+    projected: &Tensor<2>,
+    nbrs: &PixelNeighbours,
+    range: std::ops::Range<usize>,
+) -> Tensor<3> {
+    let (len, k) = (range.len(), nbrs.slots);
+    let device = projected.device();
+    let w = projected.dims()[1];
+    let idx = host::index_tensor(nbrs.indices[range.start * k..range.end * k].to_vec(), &device);
+    let feats = projected.clone().select(0, idx.clone()).reshape([len, k, w]); // F_pk
+    let Some(g) = gate else { return feats };
+    let pe_hidden = relu(first_layer(&g.pe1, xp, points_flat, idx.clone())); // relu(pe1(PI_k)): [len, K, C]
+    let gate = sigmoid(forward_rows(&g.gate2, relu(g.hidden(projected, idx, pe_hidden))));
+    gate * feats // [len, K, C]
 }
 
 impl AcaGate {

@@ -1,17 +1,21 @@
 //! GCMF at one stage (paper §III-E; `docs/design.md`, "GCMF"): linear
 //! self-attention over the stage's 2D tokens, then cross-attention from each pixel's token to
 //! its K aggregated 3D features (ACA), then a ConvGRU with the 2D feature as hidden state and
-//! the attended feature as input. The cross-attention runs over pixel chunks, so a
-//! full-resolution stage never materialises all B·H·W·K grouped features at once in inference.
+//! the attended feature as input. The aggregation and cross-attention run over pixel chunks, so
+//! a full-resolution stage never materialises all B·H·W·K grouped features at once; in training
+//! the chunks are one custom autodiff step, recomputed chunk by chunk in the backward pass
+//! (`crate::recompute`), so they are not kept either.
+
+use std::sync::Arc;
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::attention_layer::AttentionLayer;
 use super::conv_gru::ConvGru;
-use crate::aca::{Aca, PixelNeighbours};
+use crate::aca::{Aca, AcaGate, PixelNeighbours, aggregate_rows};
+use crate::recompute::{Backprop, ChunkFn, chunked_rows};
 
 /// `[model.gcmf]` of a config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -78,32 +82,47 @@ pub struct StageGeometry<'a> {
     pub points: Tensor<2>,
     /// `[B·N, C]` the projected point features.
     pub projected: Tensor<2>,
-    pub neighbours: PixelNeighbours,
+    /// Shared with the chunks' backward pass, which reads them again.
+    pub neighbours: Arc<PixelNeighbours>,
+}
+
+/// The layers a chunk uses: ACA's gate and GCMF's cross-attention (the parameters of the
+/// recomputed step).
+#[derive(Module, Debug)]
+struct ChunkLayers {
+    gate: Option<AcaGate>,
+    cross_attn: AttentionLayer,
 }
 
 impl Gcmf {
     /// `feature: [B, C, h, w]` → the fused feature `[B, C, h, w]`.
     pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry) -> Tensor<4> {
+        self.forward_with(feature, geo, Backprop::Recompute)
+    }
+
+    /// [`Gcmf::forward`], with the chunks differentiated as `backprop` says
+    /// ([`Backprop::Tape`] is the reference the tests compare with).
+    pub fn forward_with(&self, feature: Tensor<4>, geo: &StageGeometry, backprop: Backprop) -> Tensor<4> {
         let [b, c, h, w] = feature.dims();
         let m = b * h * w;
         let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
         let t1 = self.self_attn.forward(tokens.clone(), tokens).reshape([m, c]); // [B·h·w, C]
-        let chunks: Vec<_> = (0..m).step_by(self.chunk_pixels).map(|s| s..(s + self.chunk_pixels).min(m)).collect();
-        let chunk = |range: std::ops::Range<usize>| {
+        let layers = ChunkLayers { gate: geo.aca.gate.clone(), cross_attn: self.cross_attn.clone() };
+        let nbrs = geo.neighbours.clone();
+        // rows = [t1, X_p] cut to the chunk, whole = [P_k, projected F_k]: → [len, C].
+        let chunk: Arc<ChunkFn<ChunkLayers>> = Arc::new(move |l: &ChunkLayers, rows, whole, range| {
             let len = range.len();
-            let query = t1.clone().slice([range.clone(), 0..c]).reshape([len, 1, c]); // [len, 1, C]
-            let kv = geo.aca.aggregate(&geo.pixels, &geo.points, &geo.projected, &geo.neighbours, range); // [len, K, C]
-            self.cross_attn.forward(query, kv).reshape([len, c])
-        };
-        // Without gradients the chunks run side by side: Burn's CPU backends take exp and
-        // sigmoid on one core, and those are much of a chunk's time (docs/design.md, "Fusion
-        // cost"); the result does not depend on the order they finish in. Burn's autodiff graph
-        // must be built from one thread (built from several, a backward pass found its tape
-        // consumed), so with gradients they run in order.
-        let tracked = [&t1, &geo.projected, &geo.pixels, &geo.points].iter().any(|t| t.is_autodiff());
-        let parts: Vec<Tensor<2>> =
-            if tracked { chunks.into_iter().map(chunk).collect() } else { chunks.into_par_iter().map(chunk).collect() };
-        let t2 = Tensor::cat(parts, 0).reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
+            let query = rows[0].clone().reshape([len, 1, c]); // [len, 1, C]
+            let kv = aggregate_rows(l.gate.as_ref(), rows[1].clone(), &whole[0], &whole[1], &nbrs, range); // [len, K, C]
+            l.cross_attn.forward(query, kv).reshape([len, c])
+        });
+        // Without gradients the chunks run side by side on the CPU: Burn's CPU backends take
+        // exp and sigmoid on one core, and those are much of a chunk's time (docs/design.md,
+        // "Fusion cost"). With gradients they are one recomputed step, side by side again.
+        let rows = vec![t1, geo.pixels.clone()];
+        let whole = vec![geo.points.clone(), geo.projected.clone()];
+        let t2 = chunked_rows(&layers, rows, whole, self.chunk_pixels, chunk, backprop); // [B·h·w, C]
+        let t2 = t2.reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
         self.gru.forward(feature, t2)
     }
 }
@@ -133,7 +152,7 @@ mod tests {
             pixels: pixels.reshape([b * h * w, 3]),
             points: points.reshape([b * n, 3]),
             projected,
-            neighbours,
+            neighbours: Arc::new(neighbours),
         };
         let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
         let whole = GcmfConfig { heads: 2, chunk_pixels: 1000, ..Default::default() }.init(c, &device);

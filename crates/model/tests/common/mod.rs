@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 mod ndarray;
+pub mod recompute_check;
 pub use ndarray::ndarray_device;
 
 use burn::module::{ModuleVisitor, Param};

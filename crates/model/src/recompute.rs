@@ -1,0 +1,467 @@
+//! A function of row chunks differentiated by recomputation: the custom autodiff step behind
+//! GCMF's chunked ACA + cross-attention (docs/design.md, "Fusion cost"; docs/performance.md,
+//! section 8).
+//!
+//! Taped, a chunked function costs what Burn's autodiff costs per chunk: the chunks are built
+//! into one graph from one thread (Burn's graph must not be built from several), so the CPU
+//! backends' single-threaded element-wise ops (exp, sigmoid: docs/performance.md, sections 1
+//! and 5) run one chunk at a time, and every chunk's `[len, K, w]` activations are kept for the
+//! backward pass. [`chunked_rows`] records the whole function as one step instead:
+//! - forward: the chunks run without autodiff (side by side on the CPU backends) and only the
+//!   inputs are kept;
+//! - backward: each chunk is evaluated again on a graph of its own, from fresh leaves (its rows
+//!   of the row inputs, the whole inputs, a copy of the layers), and taken backward against its
+//!   rows of the output gradient; the chunks again run side by side on the CPU, each on its own
+//!   graph. Row inputs' gradients are the chunks' rows; whole inputs' and parameters' are the
+//!   chunks' sum.
+//!
+//! The result is the taped function's, values and gradients (`tests` below, and
+//! `fusion::gcmf`'s tests against the taped GCMF): Burn computes each chunk's gradient with its
+//! own autodiff, only in pieces. What changes is memory (the activations live one chunk at a
+//! time per thread) and, on the CPU, how many cores the element-wise ops get.
+//!
+//! The step is written once for every backend `B` (`Autodiff<B, C>`, any checkpointing
+//! strategy `C`); [`chunked_rows`] recognises tensors of flex, ndarray and, with the `wgpu` or
+//! `cuda` feature, Burn's cubecl backend. Chunks run side by side only on the two CPU
+//! backends; on a GPU one at a time (the device is the parallel part). Tensors of any other
+//! backend take the taped path.
+
+use std::ops::Range;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+// Burn 0.22 deprecates ndarray for flex; our users name it, so it stays recognised here.
+#[allow(deprecated)]
+use burn::backend::NdArray;
+use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+/// The chunk function: `(layers, rows, whole, range) → [range.len(), C]`, where `rows` are the
+/// row inputs cut to `range` and `whole` the inputs every chunk reads in full. It must be a
+/// function of its arguments only (it is evaluated again in the backward pass).
+pub type ChunkFn<M> = dyn Fn(&M, &[Tensor<2>], &[Tensor<2>], Range<usize>) -> Tensor<2> + Send + Sync;
+
+/// How [`chunked_rows`] is differentiated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backprop {
+    /// One custom step, recomputed chunk by chunk in the backward pass (the default).
+    Recompute,
+    /// Burn's autodiff through every chunk, one chunk after another: the reference the tests
+    /// compare [`Backprop::Recompute`] with.
+    Tape,
+}
+
+/// Parents of the custom step: row inputs, whole inputs and parameters together, padded.
+const MAX_PARENTS: usize = 32;
+
+/// Custom steps recorded so far by this process (every backend), for tests and benches that
+/// check the recomputed path was taken rather than the taped fallback.
+static RECORDED: AtomicUsize = AtomicUsize::new(0);
+
+/// How many recomputed steps [`chunked_rows`] has recorded in this process.
+pub fn recorded_steps() -> usize {
+    RECORDED.load(Ordering::Relaxed)
+}
+
+/// `f` over the row chunks `[s, s + chunk)` of `rows` (each `[M, ·]`), concatenated: `[M, C]`.
+/// Without autodiff the chunks run side by side on the CPU backends.
+pub fn chunked_rows<M>(
+    layers: &M,
+    rows: Vec<Tensor<2>>,
+    whole: Vec<Tensor<2>>,
+    chunk: usize,
+    f: Arc<ChunkFn<M>>,
+    backprop: Backprop,
+) -> Tensor<2>
+where
+    M: Module + Sync + 'static,
+{
+    assert!(!rows.is_empty() && chunk > 0, "chunked_rows needs a row input and a chunk of at least one row");
+    let m = rows[0].dims()[0];
+    let ranges: Vec<Range<usize>> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
+    let tracked = rows.iter().chain(&whole).any(|t| t.is_autodiff());
+    let cpu = is_cpu(&rows[0]);
+    if !tracked {
+        return evaluate(layers, &rows, &whole, &ranges, &*f, cpu);
+    }
+    if backprop == Backprop::Recompute {
+        let s = Step { layers, rows: &rows, whole: &whole, ranges: &ranges, f: &f, parallel: cpu };
+        #[allow(deprecated)]
+        let done = s
+            .run::<Flex, NoCheckpointing>()
+            .or_else(|| s.run::<Flex, BalancedCheckpointing>())
+            .or_else(|| s.run::<NdArray, NoCheckpointing>())
+            .or_else(|| s.run::<NdArray, BalancedCheckpointing>());
+        #[cfg(any(feature = "wgpu", feature = "cuda"))]
+        let done = done
+            .or_else(|| s.run::<burn::backend::Cube, NoCheckpointing>())
+            .or_else(|| s.run::<burn::backend::Cube, BalancedCheckpointing>());
+        if let Some(out) = done {
+            return out;
+        }
+    }
+    // Taped: one graph, built from this thread.
+    evaluate(layers, &rows, &whole, &ranges, &*f, false)
+}
+
+/// Whether the tensor lives on one of Burn's CPU backends (chunks may run side by side).
+#[allow(deprecated)]
+fn is_cpu(t: &Tensor<2>) -> bool {
+    let inner = t.clone().inner();
+    inner.clone().try_into_primitive::<Flex>().is_ok() || inner.try_into_primitive::<NdArray>().is_ok()
+}
+
+/// The chunks of `f`, in order or side by side, concatenated.
+fn evaluate<M: Module + Sync>(
+    layers: &M,
+    rows: &[Tensor<2>],
+    whole: &[Tensor<2>],
+    ranges: &[Range<usize>],
+    f: &ChunkFn<M>,
+    parallel: bool,
+) -> Tensor<2> {
+    let one = |r: &Range<usize>| f(layers, &cut(rows, r), whole, r.clone());
+    let parts: Vec<Tensor<2>> =
+        if parallel { ranges.par_iter().map(one).collect() } else { ranges.iter().map(one).collect() };
+    Tensor::cat(parts, 0)
+}
+
+/// The rows `r` of each row input.
+fn cut(rows: &[Tensor<2>], r: &Range<usize>) -> Vec<Tensor<2>> {
+    rows.iter()
+        .map(|t| {
+            let c = t.dims()[1];
+            t.clone().slice([r.clone(), 0..c])
+        })
+        .collect()
+}
+
+/// One call of [`chunked_rows`], tried against each backend in turn.
+struct Step<'a, M> {
+    layers: &'a M,
+    rows: &'a [Tensor<2>],
+    whole: &'a [Tensor<2>],
+    ranges: &'a [Range<usize>],
+    f: &'a Arc<ChunkFn<M>>,
+    parallel: bool,
+}
+
+impl<M: Module + Sync + 'static> Step<'_, M> {
+    /// The custom step on `Autodiff<B, C>`, or `None` when the tensors are not of that backend
+    /// and strategy (or there are more than [`MAX_PARENTS`] of them).
+    fn run<B, C>(&self) -> Option<Tensor<2>>
+    where
+        B: Backend,
+        C: CheckpointStrategy,
+        DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
+    {
+        // Parents: the inputs and parameters on autodiff (the others are constants), with the
+        // input each stands for (row inputs, then whole inputs, then parameters).
+        let (mut parents, mut slots) = (Vec::new(), Vec::new());
+        for (j, t) in self.rows.iter().chain(self.whole).enumerate() {
+            if t.is_autodiff() {
+                parents.push(t.clone().try_into_primitive::<Autodiff<B, C>>().ok()?);
+                slots.push(j);
+            }
+        }
+        let mut params = ParentParams::<B, C> { found: Vec::new(), shapes: Vec::new(), foreign: false };
+        self.layers.visit(&mut params);
+        if params.foreign {
+            return None;
+        }
+        let n_data = self.rows.len() + self.whole.len();
+        for (i, p) in params.found.into_iter().enumerate() {
+            if let Some(p) = p {
+                parents.push(p);
+                slots.push(n_data + i);
+            }
+        }
+        if parents.is_empty() || parents.len() > MAX_PARENTS {
+            return None;
+        }
+        let mut guards: Vec<_> = parents.iter().map(|t| t.node()).collect();
+        while guards.len() < MAX_PARENTS {
+            guards.push(parents[0].node()); // padding: never given a gradient
+        }
+        let guards: [_; MAX_PARENTS] = guards.try_into().ok()?;
+
+        let saved = Saved {
+            layers: self.layers.valid(),
+            rows: self.rows.iter().map(|t| t.clone().inner()).collect(),
+            whole: self.whole.iter().map(|t| t.clone().inner()).collect(),
+            ranges: self.ranges.to_vec(),
+            f: self.f.clone(),
+            param_shapes: params.shapes,
+            slots,
+            parallel: self.parallel,
+        };
+        let out = evaluate(&saved.layers, &saved.rows, &saved.whole, &saved.ranges, &*saved.f, saved.parallel);
+        let out = out.try_into_primitive::<B>().ok()?;
+        let out = match RecomputeChunks::<M>(std::marker::PhantomData).prepare::<C>(guards).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                RECORDED.fetch_add(1, Ordering::Relaxed);
+                prep.finish(Arc::new(saved), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        };
+        Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+    }
+}
+
+/// The parameters of the layers as parents of the step, in [`Module::visit`] order.
+struct ParentParams<B: Backend, C: CheckpointStrategy> {
+    /// `None` for a parameter without autodiff (a constant).
+    found: Vec<Option<FloatTensor<Autodiff<B, C>>>>,
+    shapes: Vec<Vec<usize>>,
+    /// A parameter on autodiff but not on `Autodiff<B, C>` (the step then does not apply).
+    foreign: bool,
+}
+
+impl<B, C> ModuleVisitor for ParentParams<B, C>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<B, C>>,
+{
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let value = param.val();
+        self.shapes.push(value.dims().to_vec());
+        if !value.is_autodiff() {
+            self.found.push(None);
+            return;
+        }
+        match value.try_into_primitive::<Autodiff<B, C>>() {
+            Ok(t) => self.found.push(Some(t)),
+            Err(_) => self.foreign = true,
+        }
+    }
+}
+
+/// The gradients of a chunk's local graph's parameters, flattened, in [`Module::visit`] order.
+struct LocalParamGrads<'a> {
+    grads: &'a burn::tensor::Gradients,
+    found: Vec<Option<Tensor<1>>>,
+}
+
+impl ModuleVisitor for LocalParamGrads<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let g = param.val().grad(self.grads).map(|g| {
+            let n = g.shape().num_elements();
+            g.reshape([n])
+        });
+        self.found.push(g);
+    }
+}
+
+/// What the backward pass needs: the inputs without autodiff, the layers, the chunks.
+struct Saved<M> {
+    layers: M,
+    rows: Vec<Tensor<2>>,
+    whole: Vec<Tensor<2>>,
+    ranges: Vec<Range<usize>>,
+    f: Arc<ChunkFn<M>>,
+    param_shapes: Vec<Vec<usize>>,
+    /// The input (row inputs, whole inputs, parameters) each parent slot stands for.
+    slots: Vec<usize>,
+    parallel: bool,
+}
+
+impl<M> std::fmt::Debug for Saved<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Saved").field("chunks", &self.ranges.len()).field("parallel", &self.parallel).finish()
+    }
+}
+
+/// One chunk's gradients: its rows of each row input, and its share of each whole input and
+/// parameter (`None` where that input needs none or the chunk does not reach it).
+struct ChunkGrads {
+    rows: Vec<Option<Tensor<2>>>,
+    whole: Vec<Option<Tensor<2>>>,
+    params: Vec<Option<Tensor<1>>>,
+}
+
+impl<M: Module> Saved<M> {
+    /// Chunk `r` evaluated again on a graph of its own and taken backward against
+    /// `grad_out: [r.len(), C]`.
+    fn chunk_grads(&self, r: &Range<usize>, grad_out: Tensor<2>, wanted: &[bool]) -> ChunkGrads {
+        let leaf = |t: Tensor<2>, want: bool| if want { t.autodiff().require_grad() } else { t.autodiff() };
+        let rows: Vec<Tensor<2>> = cut(&self.rows, r).into_iter().zip(wanted).map(|(t, &w)| leaf(t, w)).collect();
+        let whole: Vec<Tensor<2>> =
+            self.whole.iter().zip(&wanted[self.rows.len()..]).map(|(t, &w)| leaf(t.clone(), w)).collect();
+        let layers = self.layers.clone().train();
+        let out = (self.f)(&layers, &rows, &whole, r.clone());
+        let grads = (out * grad_out).sum().backward();
+        let mut params = LocalParamGrads { grads: &grads, found: Vec::new() };
+        layers.visit(&mut params);
+        ChunkGrads {
+            rows: rows.iter().map(|t| t.grad(&grads)).collect(),
+            whole: whole.iter().map(|t| t.grad(&grads)).collect(),
+            params: params.found,
+        }
+    }
+}
+
+/// The custom step (its state is [`Saved`]).
+struct RecomputeChunks<M>(std::marker::PhantomData<fn() -> M>);
+
+impl<M> std::fmt::Debug for RecomputeChunks<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("RecomputeChunks")
+    }
+}
+
+/// Sums the chunks' shares of one input, `None` when no chunk has one.
+fn sum_shares<const D: usize>(shares: impl Iterator<Item = Option<Tensor<D>>>) -> Option<Tensor<D>> {
+    shares.flatten().reduce(|a, b| a + b)
+}
+
+impl<B, M> Backward<B, MAX_PARENTS> for RecomputeChunks<M>
+where
+    B: Backend,
+    M: Module + Sync + 'static,
+    DispatchTensor: DispatchKindConversion<B>,
+{
+    type State = Arc<Saved<M>>;
+
+    fn backward(self, ops: Ops<Self::State, MAX_PARENTS>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let s = ops.state;
+        let grad = Tensor::<2>::from_primitive::<B>(grads.consume::<B>(&ops.node)); // [M, C]
+        let (n_rows, n_whole) = (s.rows.len(), s.whole.len());
+        let n = n_rows + n_whole + s.param_shapes.len();
+        // The parent node of each input that needs a gradient.
+        let mut node = vec![None; n];
+        for (slot, &j) in s.slots.iter().enumerate() {
+            if let Some(parent) = &ops.parents[slot] {
+                node[j] = Some(parent.id);
+            }
+        }
+        let wanted: Vec<bool> = node.iter().map(Option::is_some).collect();
+        let c = grad.dims()[1];
+        let one = |r: &Range<usize>| s.chunk_grads(r, grad.clone().slice([r.clone(), 0..c]), &wanted);
+        let chunks: Vec<ChunkGrads> =
+            if s.parallel { s.ranges.par_iter().map(one).collect() } else { s.ranges.iter().map(one).collect() };
+
+        let mut register = |j: usize, g: FloatTensor<B>| {
+            if let Some(id) = node[j] {
+                grads.register::<B>(id, g);
+            }
+        };
+        let primitive =
+            |t: Tensor<2>| t.try_into_primitive::<B>().expect("invariant: the gradient is on the step's backend");
+        for (i, input) in s.rows.iter().enumerate() {
+            if !wanted[i] {
+                continue;
+            }
+            let (cols, device) = (input.dims()[1], input.device());
+            let parts: Vec<Tensor<2>> = chunks
+                .iter()
+                .zip(&s.ranges)
+                .map(|(g, r)| g.rows[i].clone().unwrap_or_else(|| Tensor::zeros([r.len(), cols], &device)))
+                .collect();
+            register(i, primitive(Tensor::cat(parts, 0)));
+        }
+        // An input no chunk reaches (the ungated ACA never reads the pixels' coordinates) still
+        // gets its gradient, zero: its parent node waits for one.
+        let device = grad.device();
+        for i in 0..n_whole {
+            if wanted[n_rows + i] {
+                let g = sum_shares(chunks.iter().map(|g| g.whole[i].clone()))
+                    .unwrap_or_else(|| Tensor::zeros(s.whole[i].dims(), &device));
+                register(n_rows + i, primitive(g));
+            }
+        }
+        for (i, shape) in s.param_shapes.iter().enumerate() {
+            if wanted[n_rows + n_whole + i] {
+                let numel = shape.iter().product::<usize>();
+                let g = sum_shares(chunks.iter().map(|g| g.params[i].clone()))
+                    .unwrap_or_else(|| Tensor::zeros([numel], &device));
+                let g = g.try_into_primitive::<B>().expect("invariant: the gradient is on the step's backend");
+                register(n_rows + n_whole + i, B::float_reshape(g, shape.clone().into()));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::nn::{Linear, LinearConfig};
+    use burn::tensor::activation::sigmoid;
+    use burn::tensor::{Device, Distribution, Int, TensorData};
+
+    use super::*;
+
+    #[derive(Module, Debug)]
+    struct Two {
+        a: Linear,
+        b: Linear,
+    }
+
+    /// A chunk function with what GCMF's has: a gather of the whole inputs by chunk-dependent
+    /// indices, exp and sigmoid, a product of two rows inputs, parameters used twice.
+    fn chunk_fn() -> Arc<ChunkFn<Two>> {
+        Arc::new(|l: &Two, rows: &[Tensor<2>], whole: &[Tensor<2>], r: Range<usize>| {
+            let len = r.len();
+            let n = whole[0].dims()[0];
+            let idx: Vec<i64> = r.clone().flat_map(|i| [(i * 7 % n) as i64, (i * 3 % n) as i64]).collect();
+            let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [2 * len]), &rows[0].device());
+            let g = whole[0].clone().select(0, idx).reshape([len, 2, 4]).sum_dim(1).reshape([len, 4]);
+            let h = sigmoid(l.a.forward(rows[0].clone() + g)) * rows[1].clone().exp();
+            l.b.forward(h.clone() * whole[1].clone().slice([0..1, 0..4])) + l.a.forward(h)
+        })
+    }
+
+    fn gradients_agree(device: Device) {
+        let dense = |shape: [usize; 2]| {
+            Tensor::<2>::random(shape, Distribution::Normal(0.0, 1.0), &device.clone().inner()).into_data()
+        };
+        let data = [dense([23, 4]), dense([23, 4]), dense([9, 4]), dense([2, 4])];
+        let layers = Two { a: LinearConfig::new(4, 4).init(&device), b: LinearConfig::new(4, 4).init(&device) };
+        let weights = Tensor::<2>::from_data(dense([23, 4]), &device);
+        let run = |backprop: Backprop| {
+            let t: Vec<Tensor<2>> =
+                data.iter().map(|d| Tensor::<2>::from_data(d.clone(), &device).require_grad()).collect();
+            let out = chunked_rows(&layers, t[..2].to_vec(), t[2..].to_vec(), 5, chunk_fn(), backprop);
+            let g = (out.clone() * weights.clone()).sum().backward();
+            let mut all = vec![out.inner().into_data()];
+            all.extend(t.iter().map(|x| x.grad(&g).expect("every input reaches the output").into_data()));
+            for p in [&layers.a.weight, &layers.b.weight] {
+                all.push(p.val().grad(&g).expect("parameter gradient").into_data());
+            }
+            all.push(layers.a.bias.as_ref().unwrap().val().grad(&g).unwrap().into_data());
+            all
+        };
+        let before = recorded_steps();
+        let fast = run(Backprop::Recompute);
+        assert!(recorded_steps() > before, "the recomputed step was not taken");
+        let taped = run(Backprop::Tape);
+        for (i, (a, b)) in fast.iter().zip(&taped).enumerate() {
+            let (a, b) = (a.try_to_vec::<f32>().unwrap(), b.try_to_vec::<f32>().unwrap());
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "tensor {i}: {x} vs {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn recomputed_chunks_equal_the_tape_on_flex() {
+        gradients_agree(Device::flex().autodiff());
+    }
+
+    #[test]
+    fn recomputed_chunks_equal_the_tape_under_balanced_checkpointing() {
+        gradients_agree(Device::flex().autodiff().gradient_checkpointing());
+    }
+
+    #[test]
+    fn recomputed_chunks_equal_the_tape_on_ndarray() {
+        gradients_agree(crate::test_ndarray::ndarray_device().autodiff());
+    }
+}
