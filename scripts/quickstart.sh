@@ -2,8 +2,8 @@
 # The quickstart: train GAA-TSO on synthetic scenes (no dataset needed), score it and the raw
 # depth on the synthetic test scenes, and complete one frame (alone; with the sensor's depth kept
 # where it agrees with the completion, --keep-raw 0.2; and kept outside the objects' mask,
-# --keep-raw-outside), scoring each against the frame's ground truth. About 6 minutes on a 2-core
-# CPU after the build (the first release build takes about 12). Outputs go to runs/quickstart/.
+# --keep-raw-outside), scoring each against the frame's ground truth. About 5 minutes on a 2-core
+# CPU after the build (the first release build takes about 11). Outputs go to runs/quickstart/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${RUN:-runs/quickstart}

@@ -15,9 +15,10 @@
 //!   graph. Row inputs' gradients are the chunks' rows; whole inputs' and parameters' are the
 //!   chunks' sum.
 //!
-//! The result is the taped function's, values and gradients (`tests` below, and
-//! `fusion::gcmf`'s tests against the taped GCMF): Burn computes each chunk's gradient with its
-//! own autodiff, only in pieces. What changes is memory (the activations live one chunk at a
+//! The result is the taped function's, values and gradients (`tests` below; a whole ACA + GCMF
+//! stage against [`Backprop::Tape`] in `tests/full_model.rs` on flex and ndarray, and in the
+//! trainer's `tests/wgpu_network.rs` on wgpu): Burn computes each chunk's gradient with its own
+//! autodiff, only in pieces. What changes is memory (the activations live one chunk at a
 //! time per thread) and, on the CPU, how many cores the element-wise ops get.
 //!
 //! The step is written once for every backend `B` (`Autodiff<B, C>`, any checkpointing
