@@ -51,7 +51,13 @@ pub(crate) fn scalar(t: Tensor<1>) -> f64 {
     model::host::read_f32(&t)[0] as f64
 }
 
-/// Forward and backward of one share on `device`; gradients end up on `main`.
+/// Forward and backward of one share on `device`; gradients end up on `main`. With several
+/// devices, every share's forward pass ends before any backward pass begins (`backward_gate`,
+/// one wait per share): a backward pass holds its graph's lock while it runs, and the fusion's
+/// recomputed step (`model::recompute`) builds graphs inside it, which needs Burn's graph
+/// registry; a forward pass on another device holds that registry while it merges graphs, the
+/// two devices' graphs among them, so the two would wait on each other.
+#[allow(clippy::too_many_arguments)]
 fn share_gradients(
     model: GaaTso,
     samples: Vec<Sample>,
@@ -60,7 +66,32 @@ fn share_gradients(
     weight: f64,
     ctx: &StepContext,
     index: u64,
+    backward_gate: Option<&std::sync::Barrier>,
 ) -> Result<(GradientsParams, StepLosses), TrainError> {
+    let forward = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        share_forward(&model, samples, device, weight, ctx, index)
+    }));
+    if let Some(gate) = backward_gate {
+        gate.wait(); // reached on every path, a failed or panicked forward included
+    }
+    let (loss, losses) = match forward {
+        Ok(result) => result?,
+        Err(panic) => std::panic::resume_unwind(panic),
+    };
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    let grads = if device == main { grads } else { grads.to_device(main, &model) };
+    Ok((grads, losses))
+}
+
+/// The forward pass of one share: the weighted loss to take backward, and its logged terms.
+fn share_forward(
+    model: &GaaTso,
+    samples: Vec<Sample>,
+    device: &Device,
+    weight: f64,
+    ctx: &StepContext,
+    index: u64,
+) -> Result<(Tensor<1>, StepLosses), TrainError> {
     device.seed(mix(&[ctx.seed, index]));
     let batch = ctx.batcher.build(&samples, device);
     let out = model.forward(batch.rgb, batch.raw_depth, batch.points, &batch.cameras, true);
@@ -83,9 +114,7 @@ fn share_gradients(
         image: terms[1] as f64 * weight,
         point: terms[2] as f64 * weight,
     };
-    let grads = GradientsParams::from_grads((l.total * weight as f32).backward(), &model);
-    let grads = if device == main { grads } else { grads.to_device(main, &model) };
-    Ok((grads, losses))
+    Ok((l.total * weight as f32, losses))
 }
 
 /// Whether every gradient of `model`'s parameters in `grads` is finite. A finite loss can
@@ -151,7 +180,7 @@ pub fn gradients(
     let main = &devices[0];
     let n = samples.len();
     if devices.len() == 1 {
-        let (g, l) = share_gradients(model.clone(), samples, main, main, 1.0, ctx, 0)?;
+        let (g, l) = share_gradients(model.clone(), samples, main, main, 1.0, ctx, 0, None)?;
         return Ok((MultiGradientsParams { grads: vec![(g, main.clone())] }, l));
     }
     let mut rest = samples;
@@ -164,12 +193,14 @@ pub fn gradients(
             work.push((i as u64, device, share, m));
         }
     }
+    let gate = std::sync::Barrier::new(work.len());
+    let gate = &gate;
     let results: Vec<Result<(GradientsParams, StepLosses), TrainError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = work
             .into_iter()
             .map(|(i, device, share, m)| {
                 let weight = share.len() as f64 / n as f64;
-                scope.spawn(move || share_gradients(m, share, device, main, weight, ctx, i))
+                scope.spawn(move || share_gradients(m, share, device, main, weight, ctx, i, Some(gate)))
             })
             .collect();
         handles
