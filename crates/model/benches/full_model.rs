@@ -19,14 +19,16 @@
 //! and the achieved GFLOP/s beside the GEMM rate of the same backend measured in the same run, so
 //! the distance to the compute floor is visible.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use burn::tensor::{Device, Distribution, Tensor};
 use geom::Intrinsics;
 use model::aca::back_project;
-use model::fusion::StageGeometry;
+use model::fusion::{FusionKernel, StageGeometry};
 use model::image::{EncoderKind, ImageBranchConfig};
 use model::loss::ImageLossConfig;
+use model::recompute::Backprop;
 use model::{GaaTsoConfig, full_loss};
 
 mod common;
@@ -149,7 +151,7 @@ fn main() {
             let px = pixels.clone().reshape([hk * wk, 3]);
             let cloud = steps[k].points.clone().reshape([n, 3]);
             let (t, m) = measure(|| sync(aca.aggregate(&px, &cloud, &projected, &nbrs, 0..hk * wk)));
-            println!("{:<34} {t:>10.3} {m:>10.1}", format!("stage 1/{f}: ACA aggregation"));
+            println!("{:<34} {t:>10.3} {m:>10.1}", format!("stage 1/{f}: ACA alone (Burn ops)"));
             let geo = StageGeometry {
                 aca,
                 pixels: px.clone(),
@@ -258,7 +260,7 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
             }
         };
         if !backward {
-            fusion_parts(aca, gcmf, &pixels, &points, &features, &feature, &nbrs, cfg.gcmf.chunk_pixels, &flop);
+            fusion_parts(aca, gcmf, &pixels, &points, &features, &feature, &nbrs, &flop);
         }
         let (t, m) = measure(run);
         // A backward pass costs about twice the forward's multiply-adds.
@@ -268,9 +270,10 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
     println!("{:<34} {:>10} {:>10} {:>8} {:>8.1}", "  GEMM 1024³ (same backend)", "", "", "", gemm);
 }
 
-/// The forward of the stage part by part, each with its FLOP count and rate: self-attention, the
-/// chunked ACA aggregation alone, the cross-attention on the aggregated features, the ConvGRU.
-/// The parts run one after another here; in the stage's own forward the chunks run side by side.
+/// The forward of the stage part by part, each with its FLOP count and rate: self-attention,
+/// the chunks (ACA aggregation and cross-attention) on the path the forward takes (on flex and
+/// ndarray the host kernels) and in Burn ops (the reference, and the path under autodiff), the
+/// ConvGRU.
 #[allow(clippy::too_many_arguments)]
 fn fusion_parts(
     aca: &model::aca::Aca,
@@ -280,7 +283,6 @@ fn fusion_parts(
     features: &Tensor<3>,
     feature: &Tensor<4>,
     nbrs: &model::aca::PixelNeighbours,
-    chunk: usize,
     flop: &StageFlop,
 ) {
     let [b, c, h, w] = feature.dims();
@@ -288,24 +290,18 @@ fn fusion_parts(
     let px = pixels.clone().reshape([m, 3]);
     let cloud = points.clone().reshape([b * n, 3]);
     let projected = aca.project_points(features.clone());
-    let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2);
-    let (t, _) = measure(|| sync(gcmf.self_attn.forward(tokens.clone(), tokens.clone())));
+    let (t, _) = measure(|| sync(gcmf.self_attend(feature.clone(), FusionKernel::Host)));
     stage_row("    self-attention", t, None, flop.self_attn);
-    let chunks: Vec<_> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
-    let (t, _) = measure(|| {
-        for r in &chunks {
-            sync(aca.aggregate(&px, &cloud, &projected, nbrs, r.clone()));
-        }
-    });
-    stage_row("    ACA aggregation (chunked)", t, None, flop.aca);
-    let kvs: Vec<_> = chunks.iter().map(|r| aca.aggregate(&px, &cloud, &projected, nbrs, r.clone())).collect();
-    let query = Tensor::<3>::random([chunk, 1, c], Distribution::Default, &feature.device());
-    let (t, _) = measure(|| {
-        for (r, kv) in chunks.iter().zip(&kvs) {
-            sync(gcmf.cross_attn.forward(query.clone().slice([0..r.len(), 0..1, 0..c]), kv.clone()));
-        }
-    });
-    stage_row("    cross-attention (chunked)", t, None, flop.cross);
+    let (t, _) = measure(|| sync(gcmf.self_attend(feature.clone(), FusionKernel::Ops)));
+    stage_row("      (Burn ops)", t, None, flop.self_attn);
+    let geo = StageGeometry { aca, pixels: px, points: cloud, projected, neighbours: Arc::new(nbrs.clone()) };
+    let t1 = Tensor::<2>::random([m, c], Distribution::Default, &feature.device());
+    for (label, kernel) in
+        [("    ACA + cross-attention chunks", FusionKernel::Host), ("      (Burn ops)", FusionKernel::Ops)]
+    {
+        let (t, _) = measure(|| sync(gcmf.cross_attend(t1.clone(), &geo, Backprop::Recompute, kernel)));
+        stage_row(label, t, None, flop.aca + flop.cross);
+    }
     let (t, _) = measure(|| sync(gcmf.gru.forward(feature.clone(), feature.clone())));
     stage_row("    ConvGRU", t, None, flop.gru);
 }

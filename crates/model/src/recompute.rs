@@ -13,7 +13,9 @@
 //!   of the row inputs, the whole inputs, a copy of the layers), and taken backward against its
 //!   rows of the output gradient; the chunks again run side by side on the CPU, each on its own
 //!   graph. Row inputs' gradients are the chunks' rows; whole inputs' and parameters' are the
-//!   chunks' sum.
+//!   chunks' sum. A caller that can compute a chunk's gradients by its own means hands
+//!   [`chunked_rows_with`] a [`ChunkBackward`], which the backward pass asks first (GCMF's host
+//!   chunk on the CPU backends, `fusion::host_chunk`).
 //!
 //! The result is the taped function's, values and gradients (`tests` below; a whole ACA + GCMF
 //! stage against [`Backprop::Tape`] in `tests/full_model.rs` on flex and ndarray, and in the
@@ -48,6 +50,25 @@ use rayon::prelude::*;
 /// row inputs cut to `range` and `whole` the inputs every chunk reads in full. It must be a
 /// function of its arguments only (it is evaluated again in the backward pass).
 pub type ChunkFn<M> = dyn Fn(&M, &[Tensor<2>], &[Tensor<2>], Range<usize>) -> Tensor<2> + Send + Sync;
+
+/// A chunk's gradients by the caller's own means, in place of Burn's autodiff through the
+/// chunk function: `(layers, rows, whole, range, grad_out, backward) → done`, with the layers,
+/// the chunk's rows of the row inputs and the whole inputs as the leaves of the chunk's local
+/// graph (autodiff), and `grad_out: [range.len(), C]` the gradient of the chunk's output.
+/// `backward(loss)` takes a scalar of that graph backward, adds what it gives the leaves and
+/// layers to the chunk's gradients, and returns Burn's gradients (to read other leaves' from).
+/// Returns `false`, having called nothing, where it does not apply (the chunk function is
+/// then taken backward).
+pub type ChunkBackward<M> = dyn Fn(
+        &M,
+        &[Tensor<2>],
+        &[Tensor<2>],
+        Range<usize>,
+        Tensor<2>,
+        &mut dyn FnMut(Tensor<1>) -> burn::tensor::Gradients,
+    ) -> bool
+    + Send
+    + Sync;
 
 /// How [`chunked_rows`] is differentiated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -84,6 +105,23 @@ pub fn chunked_rows<M>(
 where
     M: Module + Sync + 'static,
 {
+    chunked_rows_with(layers, rows, whole, chunk, f, None, backprop)
+}
+
+/// [`chunked_rows`], where the recomputed step's backward pass takes each chunk's gradients
+/// from `grad` when it gives them ([`ChunkBackward`]).
+pub fn chunked_rows_with<M>(
+    layers: &M,
+    rows: Vec<Tensor<2>>,
+    whole: Vec<Tensor<2>>,
+    chunk: usize,
+    f: Arc<ChunkFn<M>>,
+    grad: Option<Arc<ChunkBackward<M>>>,
+    backprop: Backprop,
+) -> Tensor<2>
+where
+    M: Module + Sync + 'static,
+{
     assert!(!rows.is_empty() && chunk > 0, "chunked_rows needs a row input and a chunk of at least one row");
     let m = rows[0].dims()[0];
     let ranges: Vec<Range<usize>> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
@@ -93,7 +131,7 @@ where
         return evaluate(layers, &rows, &whole, &ranges, &*f, cpu);
     }
     if backprop == Backprop::Recompute {
-        let s = Step { layers, rows: &rows, whole: &whole, ranges: &ranges, f: &f, parallel: cpu };
+        let s = Step { layers, rows: &rows, whole: &whole, ranges: &ranges, f: &f, grad: &grad, parallel: cpu };
         #[allow(deprecated)]
         let done = s
             .run::<Flex, NoCheckpointing>()
@@ -114,7 +152,7 @@ where
 
 /// Whether the tensor lives on one of Burn's CPU backends (chunks may run side by side).
 #[allow(deprecated)]
-fn is_cpu(t: &Tensor<2>) -> bool {
+pub(crate) fn is_cpu<const D: usize>(t: &Tensor<D>) -> bool {
     let inner = t.clone().inner();
     inner.clone().try_into_primitive::<Flex>().is_ok() || inner.try_into_primitive::<NdArray>().is_ok()
 }
@@ -151,6 +189,7 @@ struct Step<'a, M> {
     whole: &'a [Tensor<2>],
     ranges: &'a [Range<usize>],
     f: &'a Arc<ChunkFn<M>>,
+    grad: &'a Option<Arc<ChunkBackward<M>>>,
     parallel: bool,
 }
 
@@ -199,6 +238,7 @@ impl<M: Module + Sync + 'static> Step<'_, M> {
             whole: self.whole.iter().map(|t| t.clone().inner()).collect(),
             ranges: self.ranges.to_vec(),
             f: self.f.clone(),
+            grad: self.grad.clone(),
             param_shapes: params.shapes,
             slots,
             parallel: self.parallel,
@@ -268,6 +308,7 @@ struct Saved<M> {
     whole: Vec<Tensor<2>>,
     ranges: Vec<Range<usize>>,
     f: Arc<ChunkFn<M>>,
+    grad: Option<Arc<ChunkBackward<M>>>,
     param_shapes: Vec<Vec<usize>>,
     /// The input (row inputs, whole inputs, parameters) each parent slot stands for.
     slots: Vec<usize>,
@@ -290,21 +331,50 @@ struct ChunkGrads {
 
 impl<M: Module> Saved<M> {
     /// Chunk `r` evaluated again on a graph of its own and taken backward against
-    /// `grad_out: [r.len(), C]`.
+    /// `grad_out: [r.len(), C]` (by [`Saved::grad`] where it applies).
     fn chunk_grads(&self, r: &Range<usize>, grad_out: Tensor<2>, wanted: &[bool]) -> ChunkGrads {
         let leaf = |t: Tensor<2>, want: bool| if want { t.autodiff().require_grad() } else { t.autodiff() };
         let rows: Vec<Tensor<2>> = cut(&self.rows, r).into_iter().zip(wanted).map(|(t, &w)| leaf(t, w)).collect();
         let whole: Vec<Tensor<2>> =
             self.whole.iter().zip(&wanted[self.rows.len()..]).map(|(t, &w)| leaf(t.clone(), w)).collect();
         let layers = self.layers.clone().train();
-        let out = (self.f)(&layers, &rows, &whole, r.clone());
-        let grads = (out * grad_out).sum().backward();
-        let mut params = LocalParamGrads { grads: &grads, found: Vec::new() };
-        layers.visit(&mut params);
-        ChunkGrads {
-            rows: rows.iter().map(|t| t.grad(&grads)).collect(),
-            whole: whole.iter().map(|t| t.grad(&grads)).collect(),
-            params: params.found,
+        let mut acc = ChunkGrads { rows: vec![None; rows.len()], whole: vec![None; whole.len()], params: Vec::new() };
+        let mut backward = |loss: Tensor<1>| {
+            let grads = loss.backward();
+            let mut params = LocalParamGrads { grads: &grads, found: Vec::new() };
+            layers.visit(&mut params);
+            acc.add(rows.iter().map(|t| t.grad(&grads)), whole.iter().map(|t| t.grad(&grads)), params.found);
+            grads
+        };
+        let done =
+            self.grad.as_ref().is_some_and(|g| g(&layers, &rows, &whole, r.clone(), grad_out.clone(), &mut backward));
+        if !done {
+            drop(backward(((self.f)(&layers, &rows, &whole, r.clone()) * grad_out).sum()));
+        }
+        acc
+    }
+}
+
+impl ChunkGrads {
+    /// Adds one backward pass's gradients.
+    fn add(
+        &mut self,
+        rows: impl Iterator<Item = Option<Tensor<2>>>,
+        whole: impl Iterator<Item = Option<Tensor<2>>>,
+        params: Vec<Option<Tensor<1>>>,
+    ) {
+        fn plus<const D: usize>(a: &mut Option<Tensor<D>>, b: Option<Tensor<D>>) {
+            *a = match (a.take(), b) {
+                (Some(x), Some(y)) => Some(x + y),
+                (x, y) => x.or(y),
+            };
+        }
+        self.rows.iter_mut().zip(rows).for_each(|(a, b)| plus(a, b));
+        self.whole.iter_mut().zip(whole).for_each(|(a, b)| plus(a, b));
+        if self.params.is_empty() {
+            self.params = params;
+        } else {
+            self.params.iter_mut().zip(params).for_each(|(a, b)| plus(a, b));
         }
     }
 }

@@ -305,17 +305,24 @@ fn fifty_adam_steps_halve_the_full_loss() {
 
 /// GCMF's chunks in training are one recomputed step (`model::recompute`): the same output and
 /// gradients as Burn's autodiff through every chunk, gated and ungated, under plain autodiff
-/// and the balanced checkpointing the trainer uses, on flex and ndarray (the trainer's wgpu
-/// tests check wgpu).
+/// and the balanced checkpointing the trainer uses, on flex and ndarray, whose forward and
+/// backward take the host chunk (the trainer's wgpu tests check wgpu, which takes Burn ops).
 #[test]
 fn recomputed_fusion_chunks_equal_the_tape() {
     use model::aca::Aggregation;
     let flex = Device::flex();
     let devices =
         [flex.clone().autodiff(), flex.autodiff().gradient_checkpointing(), common::ndarray_device().autodiff()];
-    for device in &devices {
-        for aggregation in [Aggregation::Aca, Aggregation::Knn, Aggregation::None] {
-            common::recompute_check::recomputed_gcmf_equals_taped(device, aggregation, 1e-5);
+    // Widths a multiple of eight and not, on every vector path of this CPU (the host chunk's).
+    for level in geom::SimdLevel::available() {
+        geom::set_simd_level(level);
+        for device in &devices {
+            for aggregation in [Aggregation::Aca, Aggregation::Knn, Aggregation::None] {
+                for width in [(8, 2), (12, 3)] {
+                    common::recompute_check::recomputed_gcmf_equals_taped(device, aggregation, width, 1e-5);
+                }
+            }
         }
     }
+    geom::set_simd_level(geom::detected_simd_level());
 }

@@ -42,7 +42,7 @@ fn wgpu() -> Device {
 /// The gated ACA (its ops include the ungated one's; flex and ndarray check both).
 #[test]
 fn recomputed_fusion_chunks_equal_the_tape_on_wgpu() {
-    recompute_check::recomputed_gcmf_equals_taped(&wgpu().autodiff(), model::aca::Aggregation::Aca, 1e-5);
+    recompute_check::recomputed_gcmf_equals_taped(&wgpu().autodiff(), model::aca::Aggregation::Aca, (8, 2), 1e-5);
 }
 
 /// The benchmark's model, shrunk for lavapipe.

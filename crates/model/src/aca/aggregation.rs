@@ -280,8 +280,16 @@ impl AcaGate {
     /// parameters are the paper's layers unchanged.
     fn hidden(&self, projected: &Tensor<2>, idx: Tensor<1, Int>, pe_hidden: Tensor<3>) -> Tensor<3> {
         let [len, k, w] = pe_hidden.dims();
+        let (per_point, folded) = self.hidden_terms(projected);
+        per_point.select(0, idx).reshape([len, k, w]) + linear_rows(pe_hidden, folded, None)
+    }
+
+    /// The two terms of [`AcaGate::hidden`]: per point `F·W_a + b + b_pe2·W_b` (`[B·N, w]`) and
+    /// the folded weight `W_pe2·W_b` (`[w, w]`).
+    pub(crate) fn hidden_terms(&self, projected: &Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         let weight = self.gate1.weight.val(); // [2w, w] (the default row layout: input × output)
-        let out = weight.dims()[1];
+        let [w2, out] = weight.dims();
+        let w = w2 / 2;
         let (wa, wb) = (weight.clone().slice([0..w, 0..out]), weight.slice([w..2 * w, 0..out]));
         let folded = self.pe2.weight.val().matmul(wb.clone()); // [w, out]
         let mut bias = self.gate1.bias.as_ref().map(|b| b.val());
@@ -292,8 +300,7 @@ impl AcaGate {
                 None => shifted,
             });
         }
-        let per_point = linear(projected.clone(), wa, bias); // [B·N, out]
-        per_point.select(0, idx).reshape([len, k, out]) + linear_rows(pe_hidden, folded, None)
+        (linear(projected.clone(), wa, bias), folded)
     }
 }
 

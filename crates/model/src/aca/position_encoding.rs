@@ -31,16 +31,39 @@ pub fn position_encoding(pixel: Tensor<2>, neighbours: Tensor<3>) -> Tensor<3> {
 pub fn first_layer(pe1: &Linear, pixel: Tensor<2>, points: &Tensor<2>, idx: Tensor<1, Int>) -> Tensor<3> {
     let m = pixel.dims()[0];
     let k = idx.dims()[0] / m;
-    let weight = pe1.weight.val(); // [10, w]
-    let w = weight.dims()[1];
-    let block = |r: std::ops::Range<usize>| weight.clone().slice([r, 0..w]);
-    let (a1, a2, a3, a4) = (block(0..3), block(3..6), block(6..9), block(9..10));
-    let per_pixel = linear(pixel.clone(), a1 + a3.clone(), pe1.bias.as_ref().map(|b| b.val())); // [M, C]
-    let per_point = linear(points.clone(), a2 - a3, None); // [B·N, C]
+    let terms = FirstLayerTerms::new(pe1, pixel.clone(), points);
+    let w = terms.dist.dims()[0];
     let neighbours = points.clone().select(0, idx.clone()).reshape([m, k, 3]); // X_pk
     let rel = pixel.reshape([m, 1, 3]) - neighbours; // [M, K, 3]
     let dist = (rel.powi_scalar(2).sum_dim(2) + 1e-12).sqrt(); // [M, K, 1], as in position_encoding
-    per_point.select(0, idx).reshape([m, k, w]) + per_pixel.reshape([m, 1, w]) + dist * a4.reshape([1, 1, w])
+    terms.per_point.select(0, idx).reshape([m, k, w])
+        + terms.per_pixel.reshape([m, 1, w])
+        + dist * terms.dist.reshape([1, 1, w])
+}
+
+/// The three terms of [`first_layer`]: `pe1(PI_k) = per_pixel[p] + per_point[idx] + ‖X_p − X_pk‖·dist`.
+pub struct FirstLayerTerms {
+    /// `X_p·(A_1 + A_3) + b`: `[M, w]`.
+    pub per_pixel: Tensor<2>,
+    /// `X·(A_2 − A_3)`: `[B·N, w]`.
+    pub per_point: Tensor<2>,
+    /// `a_4`, the weight of the distance: `[w]`.
+    pub dist: Tensor<1>,
+}
+
+impl FirstLayerTerms {
+    /// `pixel: [M, 3]`, `points: [B·N, 3]` (see [`first_layer`]).
+    pub fn new(pe1: &Linear, pixel: Tensor<2>, points: &Tensor<2>) -> Self {
+        let weight = pe1.weight.val(); // [10, w]
+        let w = weight.dims()[1];
+        let block = |r: std::ops::Range<usize>| weight.clone().slice([r, 0..w]);
+        let (a1, a2, a3, a4) = (block(0..3), block(3..6), block(6..9), block(9..10));
+        Self {
+            per_pixel: linear(pixel, a1 + a3.clone(), pe1.bias.as_ref().map(|b| b.val())),
+            per_point: linear(points.clone(), a2 - a3, None),
+            dist: a4.reshape([w]),
+        }
+    }
 }
 
 #[cfg(test)]

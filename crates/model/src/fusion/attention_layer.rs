@@ -50,14 +50,36 @@ impl AttentionLayer {
 
     /// `x: [N, L, C]` queries, `source: [N, S, C]` keys and values → `[N, L, C]`.
     pub fn forward(&self, x: Tensor<3>, source: Tensor<3>) -> Tensor<3> {
+        let message = self.attend(x.clone(), source);
+        self.finish(x, message)
+    }
+
+    /// The attention itself, `attn(Wq x, Wk s, Wv s)` with the heads joined again:
+    /// `x: [N, L, C]`, `source: [N, S, C]` → the message `[N, L, C]`.
+    /// Without autodiff on the CPU backends, `L > 1` is computed on the host
+    /// (`super::host_attention`; the same sum).
+    pub fn attend(&self, x: Tensor<3>, source: Tensor<3>) -> Tensor<3> {
+        if let Some(message) = super::host_attention::attend(self, &x, &source) {
+            return message;
+        }
+        self.attend_ops(x, source)
+    }
+
+    /// [`AttentionLayer::attend`] in Burn ops on every backend: the reference.
+    pub fn attend_ops(&self, x: Tensor<3>, source: Tensor<3>) -> Tensor<3> {
         let [n, l, c] = x.dims();
         let s = source.dims()[1];
         let (h, d) = (self.heads, c / self.heads);
-        let q = forward_rows(&self.q, x.clone()).reshape([n, l, h, d]);
+        let q = forward_rows(&self.q, x).reshape([n, l, h, d]);
         let k = forward_rows(&self.k, source.clone()).reshape([n, s, h, d]);
         let v = forward_rows(&self.v, source).reshape([n, s, h, d]);
-        let m = linear_attention(q, k, v).reshape([n, l, c]); // [N, L, C]
-        let m = self.norm1.forward(forward_rows(&self.merge, m));
+        linear_attention(q, k, v).reshape([n, l, c]) // [N, L, C]
+    }
+
+    /// The rest of the layer, `x + LN(MLP([x, LN(merge(message))]))`: `x, message: [N, L, C]` →
+    /// `[N, L, C]`.
+    pub fn finish(&self, x: Tensor<3>, message: Tensor<3>) -> Tensor<3> {
+        let m = self.norm1.forward(forward_rows(&self.merge, message));
         let m = forward_rows(&self.mlp2, relu(forward_rows(&self.mlp1, Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
         x + self.norm2.forward(m)
     }

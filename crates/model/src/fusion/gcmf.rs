@@ -4,18 +4,21 @@
 //! the attended feature as input. The aggregation and cross-attention run over pixel chunks, so
 //! a full-resolution stage never materialises all B·H·W·K grouped features at once; in training
 //! the chunks are one custom autodiff step, recomputed chunk by chunk in the backward pass
-//! (`crate::recompute`), so they are not kept either.
+//! (`crate::recompute`), so they are not kept either. On flex and ndarray the attention runs on
+//! the host (`super::host_chunk`, `super::host_attention`; [`FusionKernel`]).
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use burn::module::Module;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Gradients, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::attention_layer::AttentionLayer;
 use super::conv_gru::ConvGru;
+use super::host_chunk;
 use crate::aca::{Aca, AcaGate, PixelNeighbours, aggregate_rows};
-use crate::recompute::{Backprop, ChunkFn, chunked_rows};
+use crate::recompute::{Backprop, ChunkBackward, ChunkFn, chunked_rows_with};
 
 /// `[model.gcmf]` of a config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -86,6 +89,18 @@ pub struct StageGeometry<'a> {
     pub neighbours: Arc<PixelNeighbours>,
 }
 
+/// How GCMF's attention is evaluated where no gradient is taken (evaluation, and the forward of
+/// the recomputed step in training).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FusionKernel {
+    /// On flex and ndarray, the self-attention (`fusion::host_attention`) and each chunk's ACA
+    /// aggregation and attention kernel (`fusion::host_chunk`) on the host, in a few passes
+    /// over blocks of rows; on other backends Burn ops. The default.
+    Host,
+    /// Burn ops everywhere: the reference.
+    Ops,
+}
+
 /// The layers a chunk uses: ACA's gate and GCMF's cross-attention (the parameters of the
 /// recomputed step).
 #[derive(Module, Debug)]
@@ -97,33 +112,87 @@ struct ChunkLayers {
 impl Gcmf {
     /// `feature: [B, C, h, w]` → the fused feature `[B, C, h, w]`.
     pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry) -> Tensor<4> {
-        self.forward_with(feature, geo, Backprop::Recompute)
+        self.forward_with(feature, geo, Backprop::Recompute, FusionKernel::Host)
     }
 
-    /// [`Gcmf::forward`], with the chunks differentiated as `backprop` says
-    /// ([`Backprop::Tape`] is the reference the tests compare with).
-    pub fn forward_with(&self, feature: Tensor<4>, geo: &StageGeometry, backprop: Backprop) -> Tensor<4> {
+    /// [`Gcmf::forward`], with the chunks differentiated as `backprop` says and the attention
+    /// evaluated without autodiff as `kernel` says ([`Backprop::Tape`] and
+    /// [`FusionKernel::Ops`] are the references the tests compare with).
+    pub fn forward_with(
+        &self,
+        feature: Tensor<4>,
+        geo: &StageGeometry,
+        backprop: Backprop,
+        kernel: FusionKernel,
+    ) -> Tensor<4> {
         let [b, c, h, w] = feature.dims();
-        let m = b * h * w;
-        let tokens = feature.clone().reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
-        let t1 = self.self_attn.forward(tokens.clone(), tokens).reshape([m, c]); // [B·h·w, C]
+        let t1 = self.self_attend(feature.clone(), kernel); // [B·h·w, C]
+        let t2 = self.cross_attend(t1, geo, backprop, kernel); // [B·h·w, C]
+        let t2 = t2.reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
+        self.gru.forward(feature, t2)
+    }
+
+    /// The linear self-attention over the stage's tokens: `feature: [B, C, h, w]` →
+    /// `[B·h·w, C]`.
+    pub fn self_attend(&self, feature: Tensor<4>, kernel: FusionKernel) -> Tensor<2> {
+        let [b, c, h, w] = feature.dims();
+        let tokens = feature.reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
+        let message = match kernel {
+            FusionKernel::Host => self.self_attn.attend(tokens.clone(), tokens.clone()),
+            FusionKernel::Ops => self.self_attn.attend_ops(tokens.clone(), tokens.clone()),
+        };
+        self.self_attn.finish(tokens, message).reshape([b * h * w, c])
+    }
+
+    /// Each pixel's self-attended token `t1: [B·h·w, C]` against its K aggregated 3D features
+    /// (ACA), in chunks of `chunk_pixels` → `[B·h·w, C]`.
+    pub fn cross_attend(
+        &self,
+        t1: Tensor<2>,
+        geo: &StageGeometry,
+        backprop: Backprop,
+        kernel: FusionKernel,
+    ) -> Tensor<2> {
+        let c = t1.dims()[1];
         let layers = ChunkLayers { gate: geo.aca.gate.clone(), cross_attn: self.cross_attn.clone() };
         let nbrs = geo.neighbours.clone();
         // rows = [t1, X_p] cut to the chunk, whole = [P_k, projected F_k]: → [len, C].
         let chunk: Arc<ChunkFn<ChunkLayers>> = Arc::new(move |l: &ChunkLayers, rows, whole, range| {
             let len = range.len();
             let query = rows[0].clone().reshape([len, 1, c]); // [len, 1, C]
-            let kv = aggregate_rows(l.gate.as_ref(), rows[1].clone(), &whole[0], &whole[1], &nbrs, range); // [len, K, C]
-            l.cross_attn.forward(query, kv).reshape([len, c])
+            let host = match kernel {
+                FusionKernel::Host => {
+                    let (q, xp, pts, proj) = (&rows[0], &rows[1], &whole[0], &whole[1]);
+                    host_chunk::message(l.gate.as_ref(), &l.cross_attn, q, xp, pts, proj, &nbrs, range.clone())
+                }
+                FusionKernel::Ops => None,
+            };
+            let message = host.map(|m| m.reshape([len, 1, c])).unwrap_or_else(|| {
+                let kv = aggregate_rows(l.gate.as_ref(), rows[1].clone(), &whole[0], &whole[1], &nbrs, range); // [len, K, C]
+                l.cross_attn.attend_ops(query.clone(), kv)
+            }); // [len, 1, C]
+            l.cross_attn.finish(query, message).reshape([len, c])
+        });
+        // The chunk's gradients in the recomputed step's backward pass: on the host where the
+        // forward was (`Host` on flex or ndarray), else Burn's autodiff through `chunk`.
+        let nbrs = geo.neighbours.clone();
+        let grad: Option<Arc<ChunkBackward<ChunkLayers>>> = (kernel == FusionKernel::Host).then(|| {
+            let f = move |l: &ChunkLayers,
+                          rows: &[Tensor<2>],
+                          whole: &[Tensor<2>],
+                          range: Range<usize>,
+                          grad_out: Tensor<2>,
+                          backward: &mut dyn FnMut(Tensor<1>) -> Gradients| {
+                host_chunk::backward(l.gate.as_ref(), &l.cross_attn, rows, whole, &nbrs, range, grad_out, backward)
+            };
+            Arc::new(f) as Arc<ChunkBackward<ChunkLayers>>
         });
         // Without gradients the chunks run side by side on the CPU: Burn's CPU backends take
         // exp and sigmoid on one core, and those are much of a chunk's time (docs/design.md,
         // "Fusion cost"). With gradients they are one recomputed step, side by side again.
         let rows = vec![t1, geo.pixels.clone()];
         let whole = vec![geo.points.clone(), geo.projected.clone()];
-        let t2 = chunked_rows(&layers, rows, whole, self.chunk_pixels, chunk, backprop); // [B·h·w, C]
-        let t2 = t2.reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
-        self.gru.forward(feature, t2)
+        chunked_rows_with(&layers, rows, whole, self.chunk_pixels, chunk, grad, backprop)
     }
 }
 
@@ -133,27 +202,61 @@ mod tests {
     use geom::Intrinsics;
 
     use super::*;
-    use crate::aca::{AcaConfig, back_project};
+    use crate::aca::{Aca, AcaConfig, Aggregation, back_project};
+
+    /// A stage of `b` images `h × w` against `n` random points for `aca` (16 point channels):
+    /// depth in 0.8–1.0 m, confidence 0.3.
+    fn stage<'a>(aca: &'a Aca, (b, h, w, n): (usize, usize, usize, usize), device: &Device) -> StageGeometry<'a> {
+        let depth = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.8, 1.0), device);
+        let cams = vec![Intrinsics { fx: 5.0, fy: 5.0, cx: 2.5, cy: 1.5 }; b];
+        let pixels = back_project(depth, &cams);
+        let points = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-0.3, 1.0), device);
+        let conf = Tensor::<4>::full([b, 1, h, w], 0.3, device);
+        let neighbours = aca.search(&pixels, &conf, &points, w);
+        let projected = aca.project_points(Tensor::random([b, 16, n], Distribution::Default, device));
+        StageGeometry {
+            aca,
+            pixels: pixels.reshape([b * h * w, 3]),
+            points: points.reshape([b * n, 3]),
+            projected,
+            neighbours: Arc::new(neighbours),
+        }
+    }
+
+    /// The whole stage without autodiff, host paths (self-attention, chunks) against Burn ops,
+    /// for the gated, plain-K and single-neighbour aggregations.
+    fn host_kernel_equals_ops(device: Device) {
+        let (b, c, h, w, n) = (2, 8, 5, 6, 40);
+        for aggregation in [Aggregation::Aca, Aggregation::Knn, Aggregation::None] {
+            let aca = AcaConfig { aggregation, ..Default::default() }.init(16, c, &device);
+            let geo = stage(&aca, (b, h, w, n), &device);
+            let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
+            let gcmf = GcmfConfig { heads: 2, chunk_pixels: 13, ..Default::default() }.init(c, &device);
+            let run = |kernel| gcmf.forward_with(feature.clone(), &geo, Backprop::Recompute, kernel);
+            let host = run(FusionKernel::Host).into_data().try_to_vec::<f32>().unwrap();
+            let ops = run(FusionKernel::Ops).into_data().try_to_vec::<f32>().unwrap();
+            for (x, y) in host.iter().zip(&ops) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{aggregation:?}: {x} vs {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn host_kernel_equals_ops_on_flex() {
+        host_kernel_equals_ops(Device::flex());
+    }
+
+    #[test]
+    fn host_kernel_equals_ops_on_ndarray() {
+        host_kernel_equals_ops(crate::test_ndarray::ndarray_device());
+    }
 
     #[test]
     fn chunking_does_not_change_the_result_and_shapes_hold() {
         let device = Device::flex();
         let (b, c, h, w, n) = (2, 8, 4, 6, 40);
         let aca = AcaConfig::default().init(16, c, &device);
-        let depth = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.8, 1.0), &device);
-        let cams = vec![Intrinsics { fx: 5.0, fy: 5.0, cx: 2.5, cy: 1.5 }; b];
-        let pixels = back_project(depth, &cams);
-        let points = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-0.3, 1.0), &device);
-        let conf = Tensor::<4>::full([b, 1, h, w], 0.3, &device);
-        let neighbours = aca.search(&pixels, &conf, &points, w);
-        let projected = aca.project_points(Tensor::random([b, 16, n], Distribution::Default, &device));
-        let geo = StageGeometry {
-            aca: &aca,
-            pixels: pixels.reshape([b * h * w, 3]),
-            points: points.reshape([b * n, 3]),
-            projected,
-            neighbours: Arc::new(neighbours),
-        };
+        let geo = stage(&aca, (b, h, w, n), &device);
         let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
         let whole = GcmfConfig { heads: 2, chunk_pixels: 1000, ..Default::default() }.init(c, &device);
         let a = whole.forward(feature.clone(), &geo);

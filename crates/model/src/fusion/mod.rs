@@ -5,11 +5,14 @@
 pub mod attention_layer;
 pub mod conv_gru;
 pub mod gcmf;
+mod host_attention;
+mod host_chunk;
+mod host_math;
 pub mod linear_attention;
 pub mod plain;
 
 pub use attention_layer::AttentionLayer;
 pub use conv_gru::ConvGru;
-pub use gcmf::{Gcmf, GcmfConfig, StageGeometry};
+pub use gcmf::{FusionKernel, Gcmf, GcmfConfig, StageGeometry};
 pub use linear_attention::linear_attention;
 pub use plain::PlainFusion;

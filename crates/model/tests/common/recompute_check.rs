@@ -1,5 +1,6 @@
 //! GCMF's recomputed chunks (`model::recompute`, the default) against Burn's autodiff through
-//! every chunk (`Backprop::Tape`, the reference), on any device: shared by the model's tests
+//! every chunk (`Backprop::Tape`, the reference), on any device (the recomputed step's forward
+//! takes the host chunk on the CPU backends, so its output is checked against the Burn-op chunk too): shared by the model's tests
 //! (flex, ndarray, both checkpointing strategies) and the trainer's wgpu tests.
 
 use std::sync::Arc;
@@ -8,7 +9,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Distribution, Gradients, Tensor};
 use geom::Intrinsics;
 use model::aca::{AcaConfig, Aggregation, back_project};
-use model::fusion::{GcmfConfig, StageGeometry};
+use model::fusion::{FusionKernel, GcmfConfig, StageGeometry};
 use model::recompute::{Backprop, recorded_steps};
 
 /// Every parameter's gradient (flattened; `None` where it has none), in visiting order.
@@ -24,16 +25,18 @@ impl ModuleVisitor for ParamGrads<'_> {
     }
 }
 
-/// One stage of ACA + GCMF at `aggregation`, with `device` an autodiff device: the output, the
+/// One stage of ACA + GCMF at `aggregation` and width `c` with `heads` heads, with `device` an
+/// autodiff device: the output, the
 /// gradients of every input (depth, points, point features, the 2D feature) and of every
 /// parameter of ACA and GCMF agree to `tol` (relative, floor 1) between the recomputed step and
 /// the tape; chunks of 7 pixels do not divide the 48. Where the tape has no gradient (the
 /// ungated ACA never reads `X_p` or `P_k`) the recomputed step gives zero. The recomputed step
-/// must have been taken.
-pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, tol: f32) {
-    let (b, c, h, w, n) = (2, 8, 4, 6, 40);
+/// must have been taken. On flex and ndarray its forward and backward run the host chunk
+/// (`model::fusion`'s `FusionKernel::Host`), so this checks those against the tape too.
+pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, (c, heads): (usize, usize), tol: f32) {
+    let (b, h, w, n) = (2, 4, 6, 40);
     let aca = AcaConfig { aggregation, ..Default::default() }.init(16, c, device);
-    let gcmf = GcmfConfig { heads: 2, chunk_pixels: 7, ..Default::default() }.init(c, device);
+    let gcmf = GcmfConfig { heads, chunk_pixels: 7, ..Default::default() }.init(c, device);
     let depth = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.8, 1.0), device).require_grad();
     let points = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-0.3, 1.0), device).require_grad();
     let point_features = Tensor::<3>::random([b, 16, n], Distribution::Default, device).require_grad();
@@ -51,7 +54,7 @@ pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, t
             projected: aca.project_points(point_features.clone()),
             neighbours: Arc::new(neighbours),
         };
-        let out = gcmf.forward_with(feature.clone(), &geo, backprop);
+        let out = gcmf.forward_with(feature.clone(), &geo, backprop, FusionKernel::Host);
         let grads = (out.clone() * weights.clone()).sum().backward();
         let v4 = |t: Option<Tensor<4>>| t.map(|g| g.into_data().try_to_vec::<f32>().unwrap());
         let v3 = |t: Option<Tensor<3>>| t.map(|g| g.into_data().try_to_vec::<f32>().unwrap());
@@ -83,7 +86,7 @@ pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, t
         };
         assert_eq!(a.len(), b.len());
         for (x, y) in a.iter().zip(b) {
-            assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{aggregation:?}, tensor {i}: {x} vs {y}");
+            assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{aggregation:?}, c = {c}, tensor {i}: {x} vs {y}");
         }
     }
 }

@@ -1,0 +1,168 @@
+//! What the fusion's host paths (`super::host_chunk`, `super::host_attention`) share: host copies
+//! of tensors, a row-major matrix product (`gemm`), and `e^x`, the logistic function and the
+//! attention's feature map `φ` as branch-free `f32` code that the compiler turns into vector
+//! instructions: inlined into the AVX2 paths they run eight lanes at a time.
+//!
+//! Why not `f32::exp` or `wide`: the first is a libm call per element (3–4 ns here), the second
+//! picks its instructions when it is compiled, which for the baseline `x86_64` target is SSE2
+//! (2.3 ns per element); this one, in the AVX2 path, took 0.85 ns (docs/performance.md,
+//! section 9). Exp is two of the chunk's per-(pixel, neighbour) passes.
+
+use burn::tensor::Tensor;
+
+/// `e^x` to about 1.2e-7 relative for `x` in `[-87.3, 88]`; outside, the argument is clamped
+/// (below: about 1.2e-38 instead of a smaller value or 0; above: `e^88` instead of more). NaN
+/// stays NaN. σ and φ below absorb the clamp: it moves them by less than 1.3e-38.
+///
+/// Cody–Waite reduction `x = n·ln 2 + r`, `|r| ≤ ln 2 / 2` (`ln 2` in two parts), `e^r` by its
+/// Taylor polynomial to degree 7 (remainder below 6e-9), and `2^n` built in the exponent bits.
+#[inline(always)]
+pub(crate) fn exp(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding it rounds to an integer in the low bits
+    let c = x.clamp(-87.3, 88.0);
+    let t = c * std::f32::consts::LOG2_E + ROUND;
+    let n = t - ROUND;
+    let r = c - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
+    let scale = f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23); // 2^n
+    if x.is_nan() { x } else { p * scale }
+}
+
+/// The logistic function `1 / (1 + e^−x)` in place.
+#[inline(always)]
+pub(crate) fn sigmoid(x: &mut [f32]) {
+    for v in x {
+        *v = 1.0 / (1.0 + exp(-*v));
+    }
+}
+
+/// `φ(x) = elu(x) + 1 = e^min(x, 0) + max(x, 0)` in place (as `super::linear_attention::phi`;
+/// NaN stays NaN).
+#[inline(always)]
+pub(crate) fn phi(x: &mut [f32]) {
+    for v in x {
+        let y = exp(v.min(0.0)) + v.max(0.0);
+        *v = if v.is_nan() { *v } else { y };
+    }
+}
+
+/// A tensor's values, row-major (on the CPU backends a copy, not a device transfer).
+pub(crate) fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
+}
+
+/// A layer's bias, or zeros without one.
+pub(crate) fn bias(b: Option<Tensor<1>>, c: usize) -> Vec<f32> {
+    b.map(values).unwrap_or_else(|| vec![0.0; c])
+}
+
+/// `out[m×n] = a[m×k] · b[k×n]`, row-major, single-threaded (the callers run side by side).
+pub(crate) fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
+    matmul_t(out, a, false, b, false, m, k, n, false)
+}
+
+/// `out[m×n] = op(a)·op(b)`, or `+=` with `acc`, row-major: `op(a)` is `a` stored `[m×k]`, or
+/// with `a_t` its transpose, `a` stored `[k×m]`; `op(b)` is `b` stored `[k×n]`, or with `b_t`
+/// stored `[n×k]`. Single-threaded.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_t(
+    out: &mut [f32],
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+    acc: bool,
+) {
+    assert!(out.len() >= m * n && a.len() >= m * k && b.len() >= k * n, "matmul: buffers too short");
+    // (row stride, column stride) of op(a) [m×k] and op(b) [k×n] in their buffers.
+    let (a_rs, a_cs) = if a_t { (1, m as isize) } else { (k as isize, 1) };
+    let (b_rs, b_cs) = if b_t { (1, k as isize) } else { (n as isize, 1) };
+    // SAFETY: the buffers hold the matrices the strides describe (lengths checked above), and
+    // `out` is exclusively borrowed, so it aliases neither input.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            acc,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_within_its_error_over_its_range_and_clamps_outside() {
+        let mut worst = 0.0f64;
+        for i in 0..=1_000_000 {
+            let x = -87.3 + 175.3 * i as f32 / 1e6;
+            let x = x.min(88.0);
+            let want = (x as f64).exp();
+            worst = worst.max(((exp(x) as f64 - want) / want).abs());
+        }
+        assert!(worst < 2e-7, "worst relative error {worst:e}");
+        assert!(exp(-1000.0) <= 1.3e-38 && exp(-1000.0) >= 0.0);
+        assert_eq!(exp(1000.0), exp(88.0));
+        assert!(exp(f32::NAN).is_nan() && exp(f32::NEG_INFINITY) >= 0.0);
+        assert_eq!(exp(0.0), 1.0);
+    }
+
+    #[test]
+    fn matmul_t_takes_each_transpose_and_accumulates() {
+        let (m, k, n) = (3, 4, 5);
+        let a: Vec<f32> = (0..m * k).map(|i| i as f32 * 0.5 - 2.0).collect(); // [m×k]
+        let b: Vec<f32> = (0..k * n).map(|i| 1.0 - i as f32 * 0.25).collect(); // [k×n]
+        let want: Vec<f32> = (0..m * n).map(|x| (0..k).map(|l| a[(x / n) * k + l] * b[l * n + x % n]).sum()).collect();
+        let t = |v: &[f32], r: usize, c: usize| -> Vec<f32> { (0..r * c).map(|x| v[(x % r) * c + x / r]).collect() };
+        let (at, bt) = (t(&a, m, k), t(&b, k, n)); // stored [k×m], [n×k]
+        for (aa, a_t, bb, b_t) in
+            [(&a, false, &b, false), (&at, true, &b, false), (&a, false, &bt, true), (&at, true, &bt, true)]
+        {
+            let mut out = vec![1.0; m * n];
+            matmul_t(&mut out, aa, a_t, bb, b_t, m, k, n, false);
+            assert!(out.iter().zip(&want).all(|(o, w)| (o - w).abs() < 1e-5), "a_t = {a_t}, b_t = {b_t}");
+            matmul_t(&mut out, aa, a_t, bb, b_t, m, k, n, true);
+            assert!(out.iter().zip(&want).all(|(o, w)| (o - 2.0 * w).abs() < 1e-5), "accumulated");
+        }
+    }
+
+    #[test]
+    fn sigmoid_and_phi_equal_their_definitions() {
+        let xs: Vec<f32> = (0..4001).map(|i| (i as f32 - 2000.0) * 0.06).collect();
+        let (mut s, mut p) = (xs.clone(), xs.clone());
+        sigmoid(&mut s);
+        phi(&mut p);
+        for ((&x, s), p) in xs.iter().zip(s).zip(p) {
+            let ws = 1.0 / (1.0 + (-(x as f64)).exp());
+            let wp = if x > 0.0 { x as f64 + 1.0 } else { (x as f64).exp() };
+            assert!((s as f64 - ws).abs() <= 3e-7 * ws + 1.3e-38, "σ({x}) = {s}, want {ws}");
+            assert!((p as f64 - wp).abs() <= 3e-7 * wp + 1.3e-38, "φ({x}) = {p}, want {wp}");
+        }
+        let (mut s, mut p) = (vec![f32::NAN], vec![f32::NAN]);
+        sigmoid(&mut s);
+        phi(&mut p);
+        assert!(s[0].is_nan() && p[0].is_nan(), "NaN is not hidden");
+    }
+}
