@@ -15,7 +15,7 @@ use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::attention_layer::AttentionLayer;
-use super::host_math::{bias, matmul, phi, values};
+use super::host_math::{bias, matmul, phi, values, with_avx2};
 use crate::recompute::is_cpu;
 
 /// Rows per block (64 KB of rows at C = 32, 192 KB of projections).
@@ -85,21 +85,8 @@ impl Sums {
 }
 
 impl Weights {
-    /// One block of source rows `[rows, C]` → its [`Sums`].
-    fn key_sums(&self, rows: &[f32]) -> Sums {
-        #[cfg(target_arch = "x86_64")]
-        if geom::simd_level() >= geom::SimdLevel::Avx2 {
-            // SAFETY: the CPU has AVX2.
-            return unsafe { self.key_sums_avx2(rows) };
-        }
-        self.key_sums_body(rows)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn key_sums_avx2(&self, rows: &[f32]) -> Sums {
-        self.key_sums_body(rows)
-    }
+    // One block of source rows `[rows, C]` → its [`Sums`].
+    with_avx2!(key_sums, key_sums_avx2, (rows: &[f32]) -> Sums, key_sums_body);
 
     #[inline(always)]
     fn key_sums_body(&self, rows: &[f32]) -> Sums {
@@ -124,21 +111,8 @@ impl Weights {
         sums
     }
 
-    /// One block of query rows `[rows, C]` → their rows of the message, `out: [rows, C]`.
-    fn queries(&self, rows: &[f32], sums: &Sums, out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if geom::simd_level() >= geom::SimdLevel::Avx2 {
-            // SAFETY: the CPU has AVX2.
-            return unsafe { self.queries_avx2(rows, sums, out) };
-        }
-        self.queries_body(rows, sums, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn queries_avx2(&self, rows: &[f32], sums: &Sums, out: &mut [f32]) {
-        self.queries_body(rows, sums, out)
-    }
+    // One block of query rows `[rows, C]` → their rows of the message, `out: [rows, C]`.
+    with_avx2!(queries, queries_avx2, (rows: &[f32], sums: &Sums, out: &mut [f32]) -> (), queries_body);
 
     #[inline(always)]
     fn queries_body(&self, rows: &[f32], sums: &Sums, out: &mut [f32]) {

@@ -30,7 +30,7 @@ use std::ops::Range;
 use burn::tensor::{Tensor, TensorData};
 
 use super::attention_layer::AttentionLayer;
-use super::host_math::{matmul, matmul_t, phi, sigmoid, values};
+use super::host_math::{bias, matmul, matmul_t, phi, sigmoid, values, with_avx2};
 use crate::aca::position_encoding::FirstLayerTerms;
 use crate::aca::{AcaGate, PixelNeighbours};
 use crate::recompute::is_cpu;
@@ -81,7 +81,10 @@ pub(crate) fn backward(
     backward: &mut dyn FnMut(Tensor<1>) -> burn::tensor::Gradients,
 ) -> bool {
     let (query, xp, points, projected) = (&rows[0], &rows[1], &whole[0], &whole[1]);
-    let Some(idx) = (is_cpu(query)).then(|| checked_indices(nbrs, &range, projected.dims()[0])).flatten() else {
+    if !is_cpu(query) {
+        return false;
+    }
+    let Some(idx) = checked_indices(nbrs, &range, projected.dims()[0]) else {
         return false;
     };
     let (len, device) = (range.len(), query.device());
@@ -187,7 +190,6 @@ impl Terms {
     /// Host copies of the terms.
     fn host<'a>(&self, idx: &'a [usize], k: usize, heads: usize) -> Chunk<'a> {
         let [_, c] = self.features.dims();
-        let opt = |b: &Option<Tensor<1>>, n: usize| b.clone().map(values).unwrap_or_else(|| vec![0.0; n]);
         Chunk {
             idx,
             k,
@@ -203,11 +205,11 @@ impl Terms {
                 folded: values(g.folded.clone()),
                 gate_point: values(g.gate_point.clone()),
                 gate2_w: values(g.gate2_w.clone()),
-                gate2_b: opt(&g.gate2_b, c),
+                gate2_b: bias(g.gate2_b.clone(), c),
             }),
             query: values(self.query.clone()),
             kv_w: values(self.kv_w.clone()),
-            kv_b: opt(&self.kv_b, 2 * c),
+            kv_b: bias(self.kv_b.clone(), 2 * c),
         }
     }
 
@@ -249,7 +251,6 @@ impl Terms {
 
 /// ACA's gate terms on the host (row-major, the layouts of [`GateTerms`]; the bias zero where
 /// the layer has none). Its gradients have the same layout.
-#[derive(Clone)]
 struct Gate {
     per_pixel: Vec<f32>,
     pe_point: Vec<f32>,
@@ -339,27 +340,6 @@ impl Block {
 #[inline(always)]
 fn phi_grad(y: f32) -> f32 {
     if y < 1.0 { y } else { 1.0 }
-}
-
-/// `$body` (a block of code using `$self`), compiled once for AVX2 (taken where the CPU has
-/// it) and once portable: the same code, eight lanes or four.
-macro_rules! with_avx2 {
-    ($name:ident, $avx:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty, $body:ident) => {
-        fn $name(&self, $($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            if geom::simd_level() >= geom::SimdLevel::Avx2 {
-                // SAFETY: the CPU has AVX2.
-                return unsafe { self.$avx($($arg),*) };
-            }
-            self.$body($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2")]
-        unsafe fn $avx(&self, $($arg: $ty),*) -> $ret {
-            self.$body($($arg),*)
-        }
-    };
 }
 
 impl Chunk<'_> {

@@ -48,6 +48,30 @@ pub(crate) fn phi(x: &mut [f32]) {
     }
 }
 
+/// A method `$name(&self, args) -> ret` that runs `self.$body(args)` compiled for AVX2 (as the
+/// method `$avx`) where the CPU has it (`geom::simd_level`), and as compiled for the portable
+/// target elsewhere: the same code, eight lanes or four. `$body` must be `#[inline(always)]`,
+/// so that it is compiled into each.
+macro_rules! with_avx2 {
+    ($name:ident, $avx:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty, $body:ident) => {
+        fn $name(&self, $($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if geom::simd_level() >= geom::SimdLevel::Avx2 {
+                // SAFETY: the CPU has AVX2.
+                return unsafe { self.$avx($($arg),*) };
+            }
+            self.$body($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        unsafe fn $avx(&self, $($arg: $ty),*) -> $ret {
+            self.$body($($arg),*)
+        }
+    };
+}
+pub(crate) use with_avx2;
+
 /// A tensor's values, row-major (on the CPU backends a copy, not a device transfer).
 pub(crate) fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
