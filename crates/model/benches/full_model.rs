@@ -1,7 +1,8 @@
 //! Full-model benchmark at 320×240, batch 1 (`--batch N` for another), on flex and ndarray: forward and forward +
 //! backward of GAA-TSO (ResNet-18, fusion at 1/4, 1/2, 1/1) beside the image-only Baseline,
 //! the forward broken down by component (encoder, hourglasses, PMP-Net, neighbour search,
-//! ACA aggregation, GCMF), and the peak heap growth of each run.
+//! ACA aggregation, GCMF) with each component's FLOP count (`common::flop`, [`StageFlop`]) and
+//! achieved GFLOP/s beside the GEMM rate of the same run, and the peak heap growth of each run.
 //!
 //! The training runs are measured with Burn's plain autodiff and with its balanced gradient
 //! checkpointing (`Device::autodiff().gradient_checkpointing()`, `train.gradient_checkpointing`
@@ -125,16 +126,23 @@ fn main() {
         if !part("components") {
             continue;
         }
-        // Forward by component.
+        // Forward by component, each with its FLOP count (`common::flop`, `StageFlop`) and rate.
         let net = full_cfg.init(&device);
-        println!("{:<34} {:>10} {:>10}", "component (forward)", "seconds", "peak MiB");
+        let gemm = gemm_rate(&device, 1024);
+        println!("{:<34} {:>10} {:>10} {:>8} {:>8}", "component (forward)", "seconds", "peak MiB", "GFLOP", "GFLOP/s");
+        let row = |label: &str, t: f64, m: f64, flop: Option<f64>| match flop {
+            Some(f) => println!("{label:<34} {t:>10.3} {m:>10.1} {:>8.2} {:>8.1}", f / 1e9, f / 1e9 / t),
+            None => println!("{label:<34} {t:>10.3} {m:>10.1} {:>8} {:>8}", "-", "-"),
+        };
+        let pixels = h * w;
         let (t, m) = measure(|| net.image.encoder.forward(rgb.clone(), raw.clone()).map(sync));
-        println!("{:<34} {t:>10.3} {m:>10.1}", "encoder (ResNet-18 + taps)");
+        row("encoder (ResNet-18 + taps)", t, m, common::flop::encoder(&net.image.encoder, pixels));
         let (t_img, m_img) = measure(|| sync(net.image.forward(rgb.clone(), raw.clone()).depth()));
-        println!("{:<34} {:>10.3} {m_img:>10.1}", "hourglasses (branch − encoder)", t_img - t);
+        let hourglasses = common::flop::hourglasses(&net.image, pixels);
+        row("hourglasses (branch − encoder)", t_img - t, m_img, Some(hourglasses));
         let pmp = net.point.as_ref().expect("point branch");
         let (t, m) = measure(|| pmp.forward(pts.clone(), false).into_iter().for_each(|s| sync(s.points)));
-        println!("{:<34} {t:>10.3} {m:>10.1}", "PMP-Net (3 steps)");
+        row("PMP-Net (3 steps)", t, m, Some(common::flop::pmp(pmp, n)));
         let steps = pmp.forward(pts.clone(), false);
         for (k, f) in [4usize, 2, 1].into_iter().enumerate() {
             let (hk, wk) = (h / f, w / f);
@@ -144,14 +152,15 @@ fn main() {
             let pixels = back_project(depth, &cams_k);
             let aca = net.aca[k].as_ref().expect("fused");
             let gcmf = net.gcmf[k].as_ref().expect("fused");
+            let flop = StageFlop::new(hk * wk, full_cfg.aca.k, full_cfg.image.width, full_cfg.gcmf.heads);
             let (t, m) = measure(|| aca.search(&pixels, &conf, &steps[k].points, wk));
-            println!("{:<34} {t:>10.3} {m:>10.1}", format!("stage 1/{f}: neighbour search"));
+            row(&format!("stage 1/{f}: neighbour search"), t, m, None);
             let nbrs = aca.search(&pixels, &conf, &steps[k].points, wk);
             let projected = aca.project_points(steps[k].features.clone());
             let px = pixels.clone().reshape([hk * wk, 3]);
             let cloud = steps[k].points.clone().reshape([n, 3]);
             let (t, m) = measure(|| sync(aca.aggregate(&px, &cloud, &projected, &nbrs, 0..hk * wk)));
-            println!("{:<34} {t:>10.3} {m:>10.1}", format!("stage 1/{f}: ACA alone (Burn ops)"));
+            row(&format!("stage 1/{f}: ACA alone (Burn ops)"), t, m, Some(flop.aca));
             let geo = StageGeometry {
                 aca,
                 pixels: px.clone(),
@@ -161,8 +170,9 @@ fn main() {
             };
             let feature = Tensor::<4>::random([1, 32, hk, wk], Distribution::Default, &device);
             let (t, m) = measure(|| sync(gcmf.forward(feature.clone(), &geo)));
-            println!("{:<34} {t:>10.3} {m:>10.1}", format!("stage 1/{f}: GCMF (incl. ACA)"));
+            row(&format!("stage 1/{f}: GCMF (incl. ACA)"), t, m, Some(flop.total()));
         }
+        println!("{:<34} {:>10} {:>10} {:>8} {:>8.1}", "GEMM 1024³ (same backend)", "", "", "", gemm);
     }
 }
 
@@ -273,7 +283,7 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
 /// The forward of the stage part by part, each with its FLOP count and rate: self-attention,
 /// the chunks (ACA aggregation and cross-attention) on the path the forward takes (on flex and
 /// ndarray the host kernels) and in Burn ops (the reference, and the path under autodiff), the
-/// ConvGRU.
+/// ConvGRU (host and Burn ops likewise).
 #[allow(clippy::too_many_arguments)]
 fn fusion_parts(
     aca: &model::aca::Aca,
@@ -304,4 +314,6 @@ fn fusion_parts(
     }
     let (t, _) = measure(|| sync(gcmf.gru.forward(feature.clone(), feature.clone())));
     stage_row("    ConvGRU", t, None, flop.gru);
+    let (t, _) = measure(|| sync(gcmf.gru.forward_ops(feature.clone(), feature.clone())));
+    stage_row("      (Burn ops)", t, None, flop.gru);
 }

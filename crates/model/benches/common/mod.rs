@@ -9,6 +9,8 @@ pub use ndarray::ndarray_device;
 mod args;
 pub use args::BenchArgs;
 
+pub mod flop;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 

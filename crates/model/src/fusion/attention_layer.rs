@@ -23,6 +23,10 @@ pub struct AttentionLayer {
     pub heads: usize,
 }
 
+/// ε of the layer's two LayerNorms (PyTorch's and Burn's default; the host tail,
+/// `super::host_tail`, uses it too).
+pub const LAYER_NORM_EPSILON: f64 = 1e-5;
+
 fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
     // LoFTR: Xavier-uniform on every weight, no biases.
     LinearConfig::new(d_in, d_out)
@@ -42,8 +46,8 @@ impl AttentionLayer {
             merge: linear(channels, channels, device),
             mlp1: linear(2 * channels, 2 * channels, device),
             mlp2: linear(2 * channels, channels, device),
-            norm1: LayerNormConfig::new(channels).init(device),
-            norm2: LayerNormConfig::new(channels).init(device),
+            norm1: LayerNormConfig::new(channels).with_epsilon(LAYER_NORM_EPSILON).init(device),
+            norm2: LayerNormConfig::new(channels).with_epsilon(LAYER_NORM_EPSILON).init(device),
             heads,
         }
     }
@@ -77,8 +81,17 @@ impl AttentionLayer {
     }
 
     /// The rest of the layer, `x + LN(MLP([x, LN(merge(message))]))`: `x, message: [N, L, C]` →
-    /// `[N, L, C]`.
+    /// `[N, L, C]`. Without autodiff on the CPU backends it is computed on the host
+    /// (`super::host_tail`; the same function).
     pub fn finish(&self, x: Tensor<3>, message: Tensor<3>) -> Tensor<3> {
+        if let Some(out) = super::host_tail::finish(self, &x, &message) {
+            return out;
+        }
+        self.finish_ops(x, message)
+    }
+
+    /// [`AttentionLayer::finish`] in Burn ops on every backend: the reference.
+    pub fn finish_ops(&self, x: Tensor<3>, message: Tensor<3>) -> Tensor<3> {
         let m = self.norm1.forward(forward_rows(&self.merge, message));
         let m = forward_rows(&self.mlp2, relu(forward_rows(&self.mlp1, Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
         x + self.norm2.forward(m)

@@ -37,7 +37,17 @@ impl ConvGru {
     /// has twice the rows. `(1 − z) ⊙ h + z ⊙ q` is taken as `h + z ⊙ (q − h)`. Both are the same
     /// function as the three separate convolutions (`forward_reference`, kept for the
     /// tests), to rounding.
+    ///
+    /// Without autodiff on flex and ndarray this runs on the host (`fusion::host_gru`, the same
+    /// function in two passes over blocks of rows); [`ConvGru::forward_ops`] is the Burn-op
+    /// evaluation it is tested against, and what every other case runs.
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        super::host_gru::forward(self, &h, &x).unwrap_or_else(|| self.forward_ops(h, x))
+    }
+
+    /// [`ConvGru::forward`] in Burn ops on every backend: `h: [B, hidden, H, W]`,
+    /// `x: [B, input, H, W]` → `[B, hidden, H, W]`.
+    pub fn forward_ops(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
         let hidden = h.dims()[1];
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1); // [B, hidden + input, H, W]
         let weight = Tensor::cat(vec![self.conv_z.weight.val(), self.conv_r.weight.val()], 0);

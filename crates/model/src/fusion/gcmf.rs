@@ -93,8 +93,9 @@ pub struct StageGeometry<'a> {
 /// the recomputed step in training).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FusionKernel {
-    /// On flex and ndarray, the self-attention (`fusion::host_attention`) and each chunk's ACA
-    /// aggregation and attention kernel (`fusion::host_chunk`) on the host, in a few passes
+    /// On flex and ndarray, the self-attention (`fusion::host_attention`), each chunk's ACA
+    /// aggregation and attention kernel (`fusion::host_chunk`), both attention layers' tails
+    /// (`fusion::host_tail`) and the ConvGRU (`fusion::host_gru`) on the host, in a few passes
     /// over blocks of rows; on other backends Burn ops. The default.
     Host,
     /// Burn ops everywhere: the reference.
@@ -129,7 +130,10 @@ impl Gcmf {
         let t1 = self.self_attend(feature.clone(), kernel); // [B·h·w, C]
         let t2 = self.cross_attend(t1, geo, backprop, kernel); // [B·h·w, C]
         let t2 = t2.reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
-        self.gru.forward(feature, t2)
+        match kernel {
+            FusionKernel::Host => self.gru.forward(feature, t2),
+            FusionKernel::Ops => self.gru.forward_ops(feature, t2),
+        }
     }
 
     /// The linear self-attention over the stage's tokens: `feature: [B, C, h, w]` →
@@ -137,11 +141,17 @@ impl Gcmf {
     pub fn self_attend(&self, feature: Tensor<4>, kernel: FusionKernel) -> Tensor<2> {
         let [b, c, h, w] = feature.dims();
         let tokens = feature.reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
-        let message = match kernel {
-            FusionKernel::Host => self.self_attn.attend(tokens.clone(), tokens.clone()),
-            FusionKernel::Ops => self.self_attn.attend_ops(tokens.clone(), tokens.clone()),
+        let out = match kernel {
+            FusionKernel::Host => {
+                let message = self.self_attn.attend(tokens.clone(), tokens.clone());
+                self.self_attn.finish(tokens, message)
+            }
+            FusionKernel::Ops => {
+                let message = self.self_attn.attend_ops(tokens.clone(), tokens.clone());
+                self.self_attn.finish_ops(tokens, message)
+            }
         };
-        self.self_attn.finish(tokens, message).reshape([b * h * w, c])
+        out.reshape([b * h * w, c])
     }
 
     /// Each pixel's self-attended token `t1: [B·h·w, C]` against its K aggregated 3D features
@@ -171,7 +181,11 @@ impl Gcmf {
                 let kv = aggregate_rows(l.gate.as_ref(), rows[1].clone(), &whole[0], &whole[1], &nbrs, range); // [len, K, C]
                 l.cross_attn.attend_ops(query.clone(), kv)
             }); // [len, 1, C]
-            l.cross_attn.finish(query, message).reshape([len, c])
+            match kernel {
+                FusionKernel::Host => l.cross_attn.finish(query, message),
+                FusionKernel::Ops => l.cross_attn.finish_ops(query, message),
+            }
+            .reshape([len, c])
         });
         // The chunk's gradients in the recomputed step's backward pass: on the host where the
         // forward was (`Host` on flex or ndarray), else Burn's autodiff through `chunk`.

@@ -145,6 +145,7 @@ mod tests {
     use burn::tensor::{Device, Distribution};
 
     use super::*;
+    use crate::fusion::host_math::{assert_close, at_every_simd_level};
 
     /// Against the Burn-op layer (`AttentionLayer::attend_ops`), self- and cross-attention, on every vector path of this CPU; `L`
     /// and `S` not multiples of the block, a width not a multiple of eight.
@@ -154,14 +155,10 @@ mod tests {
             let x = Tensor::<3>::random([n, l, c], Distribution::Default, &device);
             let src = Tensor::<3>::random([n, s, c], Distribution::Default, &device);
             let want = values(layer.attend_ops(x.clone(), src.clone()));
-            for level in geom::SimdLevel::available() {
-                geom::set_simd_level(level);
+            at_every_simd_level(|level| {
                 let got = values(attend(&layer, &x, &src).expect("the host path applies"));
-                for (a, b) in got.iter().zip(&want) {
-                    assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{level:?}, L = {l}: {a} vs {b}");
-                }
-            }
-            geom::set_simd_level(geom::detected_simd_level());
+                assert_close(&got, &want, &format!("{level:?}, L = {l}"));
+            });
         }
     }
 

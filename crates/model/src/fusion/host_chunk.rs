@@ -609,6 +609,7 @@ mod tests {
 
     use super::*;
     use crate::aca::{AcaConfig, Aggregation, aggregate_rows, back_project};
+    use crate::fusion::host_math::{assert_close, at_every_simd_level};
 
     /// Against the Burn-op chunk, `attn.attend(query, aggregate_rows(..))`, on a stage with
     /// empty balls, repeated neighbours and a width that is not a multiple of eight, on the
@@ -640,19 +641,11 @@ mod tests {
                 let xp = flat_px.clone().slice([range.clone(), 0..3]);
                 let kv = aggregate_rows(aca.gate.as_ref(), xp.clone(), &flat_pts, &projected, &nbrs, range.clone());
                 let want = values(attn.attend(q.clone().reshape([len, 1, c]), kv).reshape([len, c]));
-                // Every vector path this CPU has (process-wide; nextest runs each test alone).
-                for level in geom::SimdLevel::available() {
-                    geom::set_simd_level(level);
+                at_every_simd_level(|level| {
                     let got = message(aca.gate.as_ref(), &attn, &q, &xp, &flat_pts, &projected, &nbrs, range.clone())
                         .expect("a CPU backend without autodiff takes the host path");
-                    for (x, y) in values(got).iter().zip(&want) {
-                        assert!(
-                            (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
-                            "{aggregation:?} c = {c}, {level:?}: {x} vs {y}"
-                        );
-                    }
-                }
-                geom::set_simd_level(geom::detected_simd_level());
+                    assert_close(&values(got), &want, &format!("{aggregation:?} c = {c}, {level:?}"));
+                });
             }
         }
     }

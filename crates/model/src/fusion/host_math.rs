@@ -1,6 +1,6 @@
-//! What the fusion's host paths (`super::host_chunk`, `super::host_attention`) share: host copies
+//! What the fusion's host paths (`super::host_chunk`, `super::host_attention`, `super::host_gru`) share: host copies
 //! of tensors, a row-major matrix product (`gemm`), and `e^x`, the logistic function and the
-//! attention's feature map `φ` as branch-free `f32` code that the compiler turns into vector
+//! attention's feature map `φ` and `tanh` as branch-free `f32` code that the compiler turns into vector
 //! instructions: inlined into the AVX2 paths they run eight lanes at a time.
 //!
 //! Why not `f32::exp` or `wide`: the first is a libm call per element (3–4 ns here), the second
@@ -30,12 +30,32 @@ pub(crate) fn exp(x: f32) -> f32 {
     if x.is_nan() { x } else { p * scale }
 }
 
-/// The logistic function `1 / (1 + e^−x)` in place.
+/// The logistic function `σ(x) = 1 / (1 + e^−x)`.
+#[inline(always)]
+pub(crate) fn logistic(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// The logistic function in place.
 #[inline(always)]
 pub(crate) fn sigmoid(x: &mut [f32]) {
     for v in x {
-        *v = 1.0 / (1.0 + exp(-*v));
+        *v = logistic(*v);
     }
+}
+
+/// `tanh x` to about 3e-7 relative: `1 − 2 / (e^{2x} + 1)` for `|x| ≥ 0.25`, and below, where
+/// that difference would cancel, its odd Taylor polynomial to `x^11` (remainder below 1e-9
+/// relative). Saturates to ±1 (exactly, past `|x| ≈ 9`); NaN stays NaN.
+#[inline(always)]
+pub(crate) fn tanh(x: f32) -> f32 {
+    let x2 = x * x;
+    let series = x
+        * (1.0
+            + x2 * (-1.0 / 3.0
+                + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0 + x2 * (62.0 / 2835.0 + x2 * (-1382.0 / 155_925.0))))));
+    let far = 1.0 - 2.0 / (exp(2.0 * x) + 1.0);
+    if x.abs() < 0.25 { series } else { far }
 }
 
 /// `φ(x) = elu(x) + 1 = e^min(x, 0) + max(x, 0)` in place (as `super::linear_attention::phi`;
@@ -133,6 +153,26 @@ pub(crate) fn matmul_t(
     }
 }
 
+/// Test support: `f` at every vector path this CPU has (the level is process-wide; nextest runs
+/// each test in a process of its own), the detected level restored after.
+#[cfg(test)]
+pub(crate) fn at_every_simd_level(mut f: impl FnMut(geom::SimdLevel)) {
+    for level in geom::SimdLevel::available() {
+        geom::set_simd_level(level);
+        f(level);
+    }
+    geom::set_simd_level(geom::detected_simd_level());
+}
+
+/// Test support: `got` equals `want` to `1e-5·(1 + |want|)` value by value, and has its length.
+#[cfg(test)]
+pub(crate) fn assert_close(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    for (a, b) in got.iter().zip(want) {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{what}: {a} vs {b}");
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -188,5 +228,20 @@ mod tests {
         sigmoid(&mut s);
         phi(&mut p);
         assert!(s[0].is_nan() && p[0].is_nan(), "NaN is not hidden");
+    }
+
+    #[test]
+    fn tanh_is_within_its_error_and_saturates() {
+        let mut worst = 0.0f64;
+        for i in 0..=400_000 {
+            let x = (i as f32 - 200_000.0) * 1e-4; // [-20, 20], both sides of the switch at 0.25
+            let want = (x as f64).tanh();
+            let err = (tanh(x) as f64 - want).abs() / want.abs().max(1e-30);
+            worst = worst.max(if x == 0.0 { tanh(x).abs() as f64 } else { err });
+        }
+        assert!(worst < 5e-7, "worst relative error {worst:e}");
+        assert_eq!((tanh(1e3), tanh(-1e3), tanh(0.0)), (1.0, -1.0, 0.0));
+        assert!((tanh(1e-20) - 1e-20).abs() < 1e-27, "no underflow to 0 near 0");
+        assert!(tanh(f32::NAN).is_nan(), "NaN is not hidden");
     }
 }

@@ -7,7 +7,9 @@ pub mod conv_gru;
 pub mod gcmf;
 mod host_attention;
 mod host_chunk;
+mod host_gru;
 mod host_math;
+mod host_tail;
 pub mod linear_attention;
 pub mod plain;
 
