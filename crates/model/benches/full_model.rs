@@ -130,10 +130,7 @@ fn main() {
         let net = full_cfg.init(&device);
         let gemm = gemm_rate(&device, 1024);
         println!("{:<34} {:>10} {:>10} {:>8} {:>8}", "component (forward)", "seconds", "peak MiB", "GFLOP", "GFLOP/s");
-        let row = |label: &str, t: f64, m: f64, flop: Option<f64>| match flop {
-            Some(f) => println!("{label:<34} {t:>10.3} {m:>10.1} {:>8.2} {:>8.1}", f / 1e9, f / 1e9 / t),
-            None => println!("{label:<34} {t:>10.3} {m:>10.1} {:>8} {:>8}", "-", "-"),
-        };
+        let row = |label: &str, t: f64, m: f64, flop: Option<f64>| flop_row(label, t, Some(m), flop);
         let pixels = h * w;
         let (t, m) = measure(|| net.image.encoder.forward(rgb.clone(), raw.clone()).map(sync));
         row("encoder (ResNet-18 + taps)", t, m, common::flop::encoder(&net.image.encoder, pixels));
@@ -209,10 +206,19 @@ impl StageFlop {
     }
 }
 
-/// One row of the stage table: time, peak (if measured), GFLOP and achieved GFLOP/s.
-fn stage_row(label: &str, t: f64, peak: Option<f64>, flop: f64) {
+/// One row of the stage and component tables: time, peak (if measured), GFLOP and achieved
+/// GFLOP/s (`-` where no FLOP model applies).
+fn flop_row(label: &str, t: f64, peak: Option<f64>, flop: Option<f64>) {
     let peak = peak.map(|m| format!("{m:.1}")).unwrap_or_default();
-    println!("{label:<34} {t:>10.3} {peak:>10} {:>8.1} {:>8.1}", flop / 1e9, flop / 1e9 / t);
+    match flop {
+        Some(f) => println!("{label:<34} {t:>10.3} {peak:>10} {:>8.2} {:>8.1}", f / 1e9, f / 1e9 / t),
+        None => println!("{label:<34} {t:>10.3} {peak:>10} {:>8} {:>8}", "-", "-"),
+    }
+}
+
+/// A row of the stage table, which has a FLOP model for every part.
+fn stage_row(label: &str, t: f64, peak: Option<f64>, flop: f64) {
+    flop_row(label, t, peak, Some(flop));
 }
 
 /// GFLOP/s of a square `size³` matrix product on `device` (one timed run after a warm-up).

@@ -1,7 +1,8 @@
-//! What the fusion's host paths (`super::host_chunk`, `super::host_attention`, `super::host_gru`) share: host copies
-//! of tensors, a row-major matrix product (`gemm`), and `e^x`, the logistic function and the
-//! attention's feature map `φ` and `tanh` as branch-free `f32` code that the compiler turns into vector
-//! instructions: inlined into the AVX2 paths they run eight lanes at a time.
+//! What the host paths share (the fusion's `super::host_chunk`, `host_attention`, `host_tail`
+//! and `host_gru`; `image::resample`'s up-sampling): host copies of tensors, a row-major matrix
+//! product (`gemm`), and `e^x`, the logistic function, the attention's feature map `φ` and
+//! `tanh` as branch-free `f32` code that the compiler turns into vector instructions: inlined
+//! into the AVX2 paths they run eight lanes at a time.
 //!
 //! Why not `f32::exp` or `wide`: the first is a libm call per element (3–4 ns here), the second
 //! picks its instructions when it is compiled, which for the baseline `x86_64` target is SSE2

@@ -8,7 +8,7 @@ pub mod gcmf;
 mod host_attention;
 mod host_chunk;
 mod host_gru;
-mod host_math;
+pub(crate) mod host_math;
 mod host_tail;
 pub mod linear_attention;
 pub mod plain;

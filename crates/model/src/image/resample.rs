@@ -6,6 +6,8 @@ use burn::tensor::ops::AvgPoolOptions;
 use burn::tensor::{Int, Tensor, TensorData};
 use rayon::prelude::*;
 
+use crate::fusion::host_math::values;
+
 /// Bilinear (`align_corners = true`, as MSG-CHN) up-sampling by an integer factor:
 /// `[B, C, h, w] → [B, C, f·h, f·w]`.
 ///
@@ -64,7 +66,7 @@ fn upsample_host(x: &Tensor<4>, factor: usize) -> Option<Tensor<4>> {
     let [b, c, h, w] = x.dims();
     let (ho, wo) = (h * factor, w * factor);
     let (rows, cols) = (taps(h, ho), taps(w, wo));
-    let src = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().ok()?;
+    let src = values(x.clone());
     let mut out = vec![0.0f32; b * c * ho * wo];
     out.par_chunks_mut(ho * wo).zip(src.par_chunks(h * w)).for_each(|(o, plane)| {
         let mut wide = vec![0.0f32; h * wo]; // [h, wo]
