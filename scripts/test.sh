@@ -4,9 +4,13 @@
 #   1. formatting and clippy (warnings are errors; clippy runs inside the test build);
 #   2. every test of the workspace on the CPU backends (flex, ndarray);
 #   3. within step 2, the GPU code path (`trainer/wgpu`) on a software Vulkan adapter (Mesa
-#      lavapipe, Debian package `mesa-vulkan-drivers`).
+#      lavapipe, Debian package `mesa-vulkan-drivers`);
+#   4. a type check, with clippy's lints, of the CUDA backend (`trainer/cuda`), which cannot be
+#      built here (README, "Install").
 #
 # GAA_SKIP_WGPU=1 leaves the GPU backend out of the build (and its tests out of the run).
+# GAA_SKIP_CUDA_CHECK=1 leaves out step 4 (~6 min on 2 cores, because Burn's crates are checked
+# again with the CUDA feature set).
 # The build includes the OOD reader (`data/ood`), which needs `libhdf5-dev` and `pkg-config`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -62,4 +66,15 @@ if cargo nextest --version >/dev/null 2>&1 && [ "${GAA_NO_NEXTEST:-0}" != 1 ]; t
   cargo test --workspace --doc "${feature_args[@]}"
 else
   cargo test --workspace "${feature_args[@]}"
+fi
+
+if [ "${GAA_SKIP_CUDA_CHECK:-0}" != 1 ]; then
+  step "cargo check of the CUDA backend (features: trainer/cuda; type check and clippy only, no build)"
+  # Burn 0.22.1's CUDA stack needs a prebuilt LLVM, which two build scripts (tracel-llvm-bundler's
+  # and cubecl-llvm's) download and compile against; that download fails on a machine that reaches
+  # the package registries only. Both skip their native setup when DOCS_RS is set (as they do on
+  # docs.rs). A check generates no code and links nothing, so it needs no LLVM: with DOCS_RS set it
+  # type-checks our CUDA code (trainer::device, model::recompute) against Burn's CUDA backend.
+  # DOCS_RS is read by no other build script of this build; it is set for this command only.
+  DOCS_RS=1 cargo check --workspace --all-targets --features trainer/cuda
 fi

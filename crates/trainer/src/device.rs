@@ -4,8 +4,10 @@
 //! Burn 0.22 picks the backend at run time from a [`Device`]; cargo features decide which
 //! backends are compiled in. `flex` and `ndarray` are always built; `wgpu` needs the `wgpu`
 //! feature of this crate and `cuda` its `cuda` feature (Burn's CUDA backend, which loads the
-//! NVIDIA driver's `libcuda` when a CUDA device is first asked for; not built by CI, because
-//! Burn 0.22.1's CUDA stack downloads LLVM at build time: README, "Install").
+//! NVIDIA driver's `libcuda` when a CUDA device is first asked for). CI type-checks the CUDA code
+//! (`DOCS_RS=1 cargo check --features trainer/cuda`, the last step of `scripts/test.sh`) but
+//! cannot build it, because Burn 0.22.1's CUDA stack downloads LLVM at build time (README,
+//! "Install").
 
 use std::ffi::OsStr;
 use std::fmt;
