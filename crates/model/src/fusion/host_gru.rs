@@ -1,11 +1,8 @@
 //! GCMF's ConvGRU without autodiff on the CPU backends: [`ConvGru::forward`] evaluated on the
 //! host in two passes over blocks of image rows, side by side (docs/performance.md, section 10).
 //!
-//! Each 3×3 convolution is nine accumulated matrix products: with the input stored
-//! channel-last and zero-padded to `(h + 2) × (w + 2)` positions, the output at padded-grid
-//! position `i = y·(w + 2) + x` is `Σ_{dy, dx} P[i + dy·(w + 2) + dx] · W_{dy, dx}`, so for a
-//! block of output rows each tap's operand is one contiguous `[rows·(w + 2), C_in]` matrix
-//! (the two columns past each row's end are computed and dropped). Pass one takes `z` and `r`
+//! Each 3×3 convolution is nine accumulated matrix products over a zero-padded channel-last
+//! copy of its input, as `image::host_conv` says. Pass one takes `z` and `r`
 //! (the stacked `[h, x]` convolution), `σ`, and writes `r ⊙ h` into a second padded input;
 //! pass two, once every row of that input exists, takes `q`, `tanh` and
 //! `h' = h + z ⊙ (q − h)`. Burn's CPU backends take the same work as two convolutions at a
@@ -13,17 +10,14 @@
 //! Burn-op GRU on flex and ndarray (`tests` below); autodiff tensors and other backends take
 //! Burn ops.
 
-use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::conv_gru::ConvGru;
-use super::host_math::{bias, logistic, matmul_t, tanh, values, with_avx2};
+use super::host_math::{bias, logistic, tanh, values, with_avx2};
+use crate::image::host_conv::{POSITIONS, Padded3x3, same_3x3, tap_kernels};
 use crate::recompute::is_cpu;
-
-/// Padded-grid positions per block of output rows (about; whole rows are taken).
-const POSITIONS: usize = 640;
 
 /// `h: [B, hidden, H, W]`, `x: [B, input, H, W]` → the new hidden state `[B, hidden, H, W]`,
 /// or `None` where this path does not apply.
@@ -38,19 +32,10 @@ pub(crate) fn forward(gru: &ConvGru, h: &Tensor<4>, x: &Tensor<4>) -> Option<Ten
     let [b, ch, rows, cols] = h.dims();
     let cx = x.dims()[1];
     let cin = ch + cx;
-    let kernels = |convs: &[&Conv2d]| -> Vec<f32> {
-        // [O, C_in, 3, 3] → per tap [C_in, O], taps in row-major order.
-        let w = values(Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0));
-        let o = w.len() / (cin * 9);
-        let mut taps = vec![0.0; 9 * cin * o];
-        for (oi, per_out) in w.chunks_exact(cin * 9).enumerate() {
-            for (ci, per_in) in per_out.chunks_exact(9).enumerate() {
-                for (t, &v) in per_in.iter().enumerate() {
-                    taps[(t * cin + ci) * o + oi] = v;
-                }
-            }
-        }
-        taps
+    let kernels = |convs: &[&Conv2d]| Padded3x3 {
+        kernels: tap_kernels(&values(Tensor::cat(convs.iter().map(|c| c.weight.val()).collect(), 0)), cin),
+        cin,
+        cols,
     };
     let conv_bias = |c: &Conv2d| bias(c.bias.as_ref().map(|p| p.val()), ch);
     let host = HostGru {
@@ -76,20 +61,13 @@ pub(crate) fn forward(gru: &ConvGru, h: &Tensor<4>, x: &Tensor<4>) -> Option<Ten
     Some(out.permute([0, 3, 1, 2]))
 }
 
-/// A 3×3 convolution, stride 1, no dilation or groups, one pixel of zero padding: the layout
-/// [`ConvGru::new`] builds.
-fn same_3x3(conv: &Conv2d) -> bool {
-    let pad = matches!(conv.padding, PaddingConfig2d::Explicit(1, 1, 1, 1) | PaddingConfig2d::Same);
-    conv.kernel_size == [3, 3] && conv.stride == [1, 1] && conv.dilation == [1, 1] && conv.groups == 1 && pad
-}
-
 /// The GRU's kernels per tap, row-major, and the image's layout.
 struct HostGru {
-    /// `[9, C_in, 2·hidden]`: `conv_z` and `conv_r` stacked; `[2·hidden]`.
-    zr: Vec<f32>,
+    /// `conv_z` and `conv_r` stacked (`2·hidden` outputs); their biases.
+    zr: Padded3x3,
     zr_b: Vec<f32>,
-    /// `[9, C_in, hidden]`; `[hidden]`.
-    q: Vec<f32>,
+    /// `conv_q` (`hidden` outputs); its bias.
+    q: Padded3x3,
     q_b: Vec<f32>,
     ch: usize,
     cin: usize,
@@ -129,19 +107,6 @@ impl HostGru {
             .for_each(|(i, (o, hb))| self.update(&rhx, i * step, hb, o));
     }
 
-    /// `Σ_taps P[i + offset(tap)] · W_tap` for the block's `[n_rows·(W + 2)]` grid positions
-    /// starting at image row `y0` → `acc: [n_rows·(W + 2), O]`.
-    fn convolve(&self, padded: &[f32], kernels: &[f32], y0: usize, n_rows: usize, acc: &mut [f32]) {
-        let (cin, pw) = (self.cin, self.cols + 2);
-        let (m, o) = (n_rows * pw, kernels.len() / (9 * cin));
-        for t in 0..9 {
-            let start = (y0 + t / 3) * pw + t % 3;
-            let a = &padded[start * cin..(start + m) * cin];
-            let w = &kernels[t * cin * o..(t + 1) * cin * o];
-            matmul_t(acc, a, false, w, false, m, cin, o, t > 0);
-        }
-    }
-
     with_avx2!(gates, gates_avx2, (hx: &[f32], y0: usize, padded: &mut [f32], z: &mut [f32]) -> (), gates_body);
 
     /// Pass one for the rows from `y0`: `padded` holds their padded rows of `[r ⊙ h, x]`,
@@ -151,7 +116,7 @@ impl HostGru {
         let (ch, cin, cols, pw) = (self.ch, self.cin, self.cols, self.cols + 2);
         let n_rows = z.len() / (cols * ch);
         let mut zr = vec![0.0; n_rows * pw * 2 * ch];
-        self.convolve(hx, &self.zr, y0, n_rows, &mut zr);
+        self.zr.convolve(hx, y0, n_rows, &mut zr);
         for y in 0..n_rows {
             for c in 0..cols {
                 let g = &mut zr[(y * pw + c) * 2 * ch..(y * pw + c + 1) * 2 * ch];
@@ -179,7 +144,7 @@ impl HostGru {
         let (ch, cols, pw) = (self.ch, self.cols, self.cols + 2);
         let n_rows = out.len() / (cols * ch);
         let mut q = vec![0.0; n_rows * pw * ch];
-        self.convolve(rhx, &self.q, y0, n_rows, &mut q);
+        self.q.convolve(rhx, y0, n_rows, &mut q);
         for y in 0..n_rows {
             for c in 0..cols {
                 let qs = &q[(y * pw + c) * ch..(y * pw + c + 1) * ch];

@@ -8,6 +8,8 @@ use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use super::msgchn_layers::conv_forward;
+
 /// torchvision's init: Kaiming-normal, fan-out, ReLU gain.
 pub(crate) const KAIMING: Initializer =
     Initializer::KaimingNormal { gain: std::f64::consts::SQRT_2, fan_out_only: true };
@@ -58,8 +60,8 @@ impl BasicBlock {
             Some(d) => d.bn.forward(d.conv.forward(x.clone())),
             None => x.clone(),
         };
-        let y = relu(self.bn1.forward(self.conv1.forward(x)));
-        let y = self.bn2.forward(self.conv2.forward(y));
+        let y = relu(self.bn1.forward(conv_forward(&self.conv1, x)));
+        let y = self.bn2.forward(conv_forward(&self.conv2, y));
         relu(y + identity)
     }
 }

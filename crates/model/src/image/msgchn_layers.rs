@@ -15,6 +15,12 @@ fn bias(c_out: usize, device: &Device) -> Option<Param<Tensor<1>>> {
     Some(Param::from_tensor(Tensor::full([c_out], BIAS, device)))
 }
 
+/// `conv(x)`: on the host for a 3×3 stride-1 layer without autodiff on flex and ndarray
+/// ([`host_conv`](super::host_conv)), else Burn's convolution. `[B, C_in, H, W] → [B, C_out, H', W']`.
+pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    super::host_conv::conv3x3(conv, &x).unwrap_or_else(|| conv.forward(x))
+}
+
 /// A `k×k` conv (padding `k/2`) with MSG-CHN's initialisation.
 pub fn conv(c_in: usize, c_out: usize, kernel: usize, stride: usize, device: &Device) -> Conv2d {
     let p = kernel / 2;
@@ -62,7 +68,7 @@ impl ConvPair {
     /// `[B, c_in, H, W] → [B, c_out, H/stride, W/stride]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let x = if self.pre_relu { relu(x) } else { x };
-        self.second.forward(relu(self.first.forward(x)))
+        conv_forward(&self.second, relu(conv_forward(&self.first, x)))
     }
 }
 
@@ -80,6 +86,6 @@ impl UpPair {
 
     /// `[B, c, h, w] → [B, c, 2h, 2w]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.conv.forward(relu(self.up.forward(relu(x))))
+        conv_forward(&self.conv, relu(self.up.forward(relu(x))))
     }
 }
