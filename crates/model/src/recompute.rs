@@ -125,7 +125,9 @@ where
     assert!(!rows.is_empty() && chunk > 0, "chunked_rows needs a row input and a chunk of at least one row");
     let m = rows[0].dims()[0];
     let ranges: Vec<Range<usize>> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
-    let tracked = rows.iter().chain(&whole).any(|t| t.is_autodiff());
+    // The layers count too: inputs moved onto an autodiff device with `to_device` keep their
+    // backend's primitive and read as untracked, while the layers' parameters want gradients.
+    let tracked = rows.iter().chain(&whole).any(|t| t.is_autodiff()) || has_tracked_params(layers);
     let cpu = is_cpu(&rows[0]);
     if !tracked {
         return evaluate(layers, &rows, &whole, &ranges, &*f, cpu);
@@ -254,6 +256,19 @@ impl<M: Module + Sync + 'static> Step<'_, M> {
         };
         Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
     }
+}
+
+/// Whether any parameter of `layers` is on autodiff.
+fn has_tracked_params<M: Module>(layers: &M) -> bool {
+    struct AnyTracked(bool);
+    impl ModuleVisitor for AnyTracked {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0 |= param.val().is_autodiff();
+        }
+    }
+    let mut v = AnyTracked(false);
+    layers.visit(&mut v);
+    v.0
 }
 
 /// The parameters of the layers as parents of the step, in [`Module::visit`] order.
@@ -534,5 +549,25 @@ mod tests {
     #[test]
     fn recomputed_chunks_equal_the_tape_on_ndarray() {
         gradients_agree(crate::test_ndarray::ndarray_device().autodiff());
+    }
+
+    /// Inputs moved onto the autodiff device (`to_device` keeps flex's primitive, so they read
+    /// as untracked) with tracked layers: the recomputed step is still taken, and the layers get
+    /// their gradients both ways.
+    #[test]
+    fn untracked_inputs_with_tracked_layers_give_parameter_gradients() {
+        let (flex, ad) = (Device::flex(), Device::flex().autodiff());
+        let layers = Two { a: LinearConfig::new(4, 4).init(&ad), b: LinearConfig::new(4, 4).init(&ad) };
+        let t = |n: usize| Tensor::<2>::random([n, 4], Distribution::Default, &flex).to_device(&ad);
+        let (rows, whole) = (vec![t(11), t(11)], vec![t(9), t(2)]);
+        for backprop in [Backprop::Recompute, Backprop::Tape] {
+            let before = recorded_steps();
+            let out = chunked_rows(&layers, rows.clone(), whole.clone(), 4, chunk_fn(), backprop);
+            if backprop == Backprop::Recompute {
+                assert!(recorded_steps() > before, "the recomputed step was not taken");
+            }
+            let g = out.sum().backward();
+            assert!(layers.a.weight.val().grad(&g).is_some(), "{backprop:?}: no gradient for the layers");
+        }
     }
 }

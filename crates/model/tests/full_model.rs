@@ -150,8 +150,11 @@ fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
 }
 
 /// Every parameter of the full model with `encoder` and PMP-Net at `point_width` gets a
-/// gradient from a batch of `batch`.
+/// gradient from a batch of `batch`, built on `device` and moved onto its autodiff device with
+/// `to_device` (which keeps the backend's primitive: the inputs read as untracked, and the
+/// network's host paths must still leave the tracked layers to Burn's ops).
 fn check_gradients(device: &Device, encoder: model::image::EncoderKind, point_width: usize, batch: usize) {
+    let plain = device.clone();
     let device = device.clone().autodiff();
     let cfg = GaaTsoConfig {
         image: model::image::ImageBranchConfig { encoder, width: 32, pretrained: None },
@@ -159,11 +162,25 @@ fn check_gradients(device: &Device, encoder: model::image::EncoderKind, point_wi
         ..Default::default()
     };
     let net = cfg.init(&device);
-    let x = inputs(batch, &device);
+    let x = moved(&inputs(batch, &plain), &device);
+    assert!(!x.rgb.is_autodiff(), "the case this checks: inputs that read as untracked");
     let l = loss(&net, &x, &ImageLossConfig::default());
     assert!(l.point.is_some());
     let seen = every_parameter_has_a_gradient("the full model", &net, l);
     assert!(seen > 100, "{seen}");
+}
+
+/// `x` with every tensor moved onto `device`.
+fn moved(x: &Inputs, device: &Device) -> Inputs {
+    Inputs {
+        rgb: x.rgb.clone().to_device(device),
+        raw: x.raw.clone().to_device(device),
+        gt: x.gt.clone().to_device(device),
+        mask: x.mask.clone().to_device(device),
+        points: x.points.clone().to_device(device),
+        gt_points: x.gt_points.clone().to_device(device),
+        cameras: x.cameras.clone(),
+    }
 }
 
 /// Backpropagates `l` and checks every parameter of `net` got a gradient; returns how many
@@ -212,15 +229,7 @@ fn gradient_checkpointing_gives_the_same_gradients() {
     let x = inputs(1, &plain);
     let grads_on = |device: Device| {
         let net = net.clone().fork(&device);
-        let x = Inputs {
-            rgb: x.rgb.clone().to_device(&device),
-            raw: x.raw.clone().to_device(&device),
-            gt: x.gt.clone().to_device(&device),
-            mask: x.mask.clone().to_device(&device),
-            points: x.points.clone().to_device(&device),
-            gt_points: x.gt_points.clone().to_device(&device),
-            cameras: x.cameras.clone(),
-        };
+        let x = moved(&x, &device);
         // Without PMP-Net's training noise: the backend's generator is shared with the tests
         // running beside this one, so reseeding would not give both passes the same noise.
         let out = forward(&net, &x, false);

@@ -54,7 +54,8 @@ pub(crate) fn message(
     nbrs: &PixelNeighbours,
     range: Range<usize>,
 ) -> Option<Tensor<2>> {
-    if [query, xp, points, projected].iter().any(|t| t.is_autodiff()) || !is_cpu(query) {
+    let tracked = [query, xp, points, projected].iter().any(|t| t.is_autodiff()) || attn.q.weight.val().is_autodiff();
+    if tracked || !is_cpu(query) {
         return None;
     }
     let idx = checked_indices(nbrs, &range, projected.dims()[0])?;

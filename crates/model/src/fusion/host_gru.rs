@@ -24,6 +24,7 @@ use crate::recompute::is_cpu;
 pub(crate) fn forward(gru: &ConvGru, h: &Tensor<4>, x: &Tensor<4>) -> Option<Tensor<4>> {
     if h.is_autodiff()
         || x.is_autodiff()
+        || gru.conv_z.weight.val().is_autodiff()
         || !is_cpu(h)
         || ![&gru.conv_z, &gru.conv_r, &gru.conv_q].iter().all(|c| same_3x3(c))
     {

@@ -23,7 +23,7 @@ const ROWS: usize = 512;
 /// `x, message: [N, L, C]` → `x + LN₂(MLP([x, LN₁(merge(message))]))` `[N, L, C]`, or `None`
 /// where this path does not apply.
 pub(crate) fn finish(layer: &AttentionLayer, x: &Tensor<3>, message: &Tensor<3>) -> Option<Tensor<3>> {
-    if x.is_autodiff() || message.is_autodiff() || !is_cpu(x) {
+    if x.is_autodiff() || message.is_autodiff() || layer.merge.weight.val().is_autodiff() || !is_cpu(x) {
         return None;
     }
     let [n, l, c] = x.dims();

@@ -12,8 +12,8 @@
 //! on flex and ndarray (`fusion::host_gru`, with [`Padded3x3`]). The image layers on ndarray
 //! keep Burn's convolution: reading a tensor out of ndarray costs about as much as ndarray's
 //! own convolution of it (a `[1, 32, 240, 320]` input: 70 ms against 98 ms, and 6 ms for the
-//! heads' 32 → 2 layer). Autodiff tensors, other layouts and other backends take Burn's
-//! convolution too. Tested against it on flex.
+//! heads' 32 → 2 layer). Autodiff inputs or weights (a layer being trained), other layouts and
+//! other backends take Burn's convolution too. Tested against it on flex.
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
@@ -28,9 +28,16 @@ use crate::fusion::host_math::{bias, matmul_t, values};
 pub(crate) const POSITIONS: usize = 640;
 
 /// `x: [B, C_in, H, W]` → `conv(x): [B, C_out, H, W]`, or `None` where this path does not apply
-/// (autodiff, a backend other than flex, or a layer that is not [`same_3x3`]).
+/// (an autodiff input or layer, a backend other than flex, or a layer that is not [`same_3x3`]).
 pub(crate) fn conv3x3(conv: &Conv2d, x: &Tensor<4>) -> Option<Tensor<4>> {
-    if x.is_autodiff() || !same_3x3(conv) || x.clone().inner().try_into_primitive::<Flex>().is_err() {
+    // Weights are checked too: `is_autodiff` follows the primitive, and data moved onto an
+    // autodiff device with `to_device` keeps flex's, so an untracked input can meet the tracked
+    // weights of a layer being trained, which need Burn's convolution for their gradient.
+    if x.is_autodiff()
+        || conv.weight.val().is_autodiff()
+        || !same_3x3(conv)
+        || x.clone().inner().try_into_primitive::<Flex>().is_err()
+    {
         return None;
     }
     let [b, cin, rows, cols] = x.dims();
@@ -183,9 +190,21 @@ mod tests {
         ] {
             assert!(conv3x3(&conv(other), &x).is_none());
         }
-        for device in [device.autodiff(), crate::test_ndarray::ndarray_device()] {
+        for device in [device.clone().autodiff(), crate::test_ndarray::ndarray_device()] {
             let t = Tensor::<4>::random([1, 4, 6, 6], Distribution::Default, &device);
             assert!(conv3x3(&same.clone().init(&device), &t).is_none());
         }
+    }
+
+    /// An input that is not tracked (data moved onto the autodiff device keeps flex's
+    /// primitive) with tracked weights: Burn's convolution, so the weights get their gradient.
+    #[test]
+    fn tracked_weights_take_burn_ops_and_get_gradients() {
+        let ad = Device::flex().autodiff();
+        let conv = Conv2dConfig::new([3, 4], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(&ad);
+        let x = Tensor::<4>::random([1, 3, 5, 6], Distribution::Default, &Device::flex()).to_device(&ad);
+        assert!(conv3x3(&conv, &x).is_none());
+        let grads = crate::image::msgchn_layers::conv_forward(&conv, x).sum().backward();
+        assert!(conv.weight.grad(&grads).is_some(), "the weights of a trained layer get a gradient");
     }
 }

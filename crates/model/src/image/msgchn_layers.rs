@@ -15,7 +15,7 @@ fn bias(c_out: usize, device: &Device) -> Option<Param<Tensor<1>>> {
     Some(Param::from_tensor(Tensor::full([c_out], BIAS, device)))
 }
 
-/// `conv(x)`: on the host for a 3×3 stride-1 layer without autodiff on flex and ndarray
+/// `conv(x)`: on the host for a 3×3 stride-1 layer without autodiff on flex
 /// ([`host_conv`](super::host_conv)), else Burn's convolution. `[B, C_in, H, W] → [B, C_out, H', W']`.
 pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     super::host_conv::conv3x3(conv, &x).unwrap_or_else(|| conv.forward(x))
