@@ -125,8 +125,7 @@ where
     assert!(!rows.is_empty() && chunk > 0, "chunked_rows needs a row input and a chunk of at least one row");
     let m = rows[0].dims()[0];
     let ranges: Vec<Range<usize>> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
-    // The layers count too: inputs moved onto an autodiff device with `to_device` keep their
-    // backend's primitive and read as untracked, while the layers' parameters want gradients.
+    // The layers count too (see `has_tracked_params`).
     let tracked = rows.iter().chain(&whole).any(|t| t.is_autodiff()) || has_tracked_params(layers);
     let cpu = is_cpu(&rows[0]);
     if !tracked {
@@ -258,8 +257,11 @@ impl<M: Module + Sync + 'static> Step<'_, M> {
     }
 }
 
-/// Whether any parameter of `layers` is on autodiff.
-fn has_tracked_params<M: Module>(layers: &M) -> bool {
+/// Whether any parameter of `layers` is on autodiff (a layer being trained). The host paths ask
+/// this of their layer besides asking their inputs: `is_autodiff` follows the primitive, and an
+/// input moved onto an autodiff device with `to_device` keeps its backend's, so it can read as
+/// untracked while it meets tracked weights, which need Burn's ops for their gradient.
+pub(crate) fn has_tracked_params<M: Module>(layers: &M) -> bool {
     struct AnyTracked(bool);
     impl ModuleVisitor for AnyTracked {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use super::attention_layer::AttentionLayer;
 use super::host_math::{bias, matmul, phi, values, with_avx2};
-use crate::recompute::is_cpu;
+use crate::recompute::{has_tracked_params, is_cpu};
 
 /// Rows per block (64 KB of rows at C = 32, 192 KB of projections).
 const ROWS: usize = 512;
@@ -25,7 +25,7 @@ const ROWS: usize = 512;
 /// `source: [N, S, C]` → `[N, L, C]`, or `None` where this path does not apply.
 pub(crate) fn attend(layer: &AttentionLayer, x: &Tensor<3>, source: &Tensor<3>) -> Option<Tensor<3>> {
     let [n, l, c] = x.dims();
-    if l < 2 || x.is_autodiff() || source.is_autodiff() || layer.q.weight.val().is_autodiff() || !is_cpu(x) {
+    if l < 2 || x.is_autodiff() || source.is_autodiff() || has_tracked_params(layer) || !is_cpu(x) {
         return None;
     }
     let s = source.dims()[1];

@@ -33,7 +33,7 @@ use super::attention_layer::AttentionLayer;
 use super::host_math::{bias, matmul, matmul_t, phi, sigmoid, values, with_avx2};
 use crate::aca::position_encoding::FirstLayerTerms;
 use crate::aca::{AcaGate, PixelNeighbours};
-use crate::recompute::is_cpu;
+use crate::recompute::{has_tracked_params, is_cpu};
 use crate::row_linear::forward_rows;
 
 /// Pixels per pass: with K = 16 and w = 32 each of the block's buffers is 64 KB.
@@ -54,7 +54,9 @@ pub(crate) fn message(
     nbrs: &PixelNeighbours,
     range: Range<usize>,
 ) -> Option<Tensor<2>> {
-    let tracked = [query, xp, points, projected].iter().any(|t| t.is_autodiff()) || attn.q.weight.val().is_autodiff();
+    let tracked = [query, xp, points, projected].iter().any(|t| t.is_autodiff())
+        || has_tracked_params(attn)
+        || gate.is_some_and(has_tracked_params);
     if tracked || !is_cpu(query) {
         return None;
     }

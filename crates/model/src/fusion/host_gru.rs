@@ -17,14 +17,14 @@ use rayon::prelude::*;
 use super::conv_gru::ConvGru;
 use super::host_math::{bias, logistic, tanh, values, with_avx2};
 use crate::image::host_conv::{POSITIONS, Padded3x3, same_3x3, tap_kernels};
-use crate::recompute::is_cpu;
+use crate::recompute::{has_tracked_params, is_cpu};
 
 /// `h: [B, hidden, H, W]`, `x: [B, input, H, W]` → the new hidden state `[B, hidden, H, W]`,
 /// or `None` where this path does not apply.
 pub(crate) fn forward(gru: &ConvGru, h: &Tensor<4>, x: &Tensor<4>) -> Option<Tensor<4>> {
     if h.is_autodiff()
         || x.is_autodiff()
-        || gru.conv_z.weight.val().is_autodiff()
+        || has_tracked_params(gru)
         || !is_cpu(h)
         || ![&gru.conv_z, &gru.conv_r, &gru.conv_q].iter().all(|c| same_3x3(c))
     {

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use super::attention_layer::{AttentionLayer, LAYER_NORM_EPSILON};
 use super::host_math::{bias, matmul, values, with_avx2};
-use crate::recompute::is_cpu;
+use crate::recompute::{has_tracked_params, is_cpu};
 
 /// Rows per block (64 KB of rows at C = 32, 256 KB for the MLP's hidden layer).
 const ROWS: usize = 512;
@@ -23,7 +23,7 @@ const ROWS: usize = 512;
 /// `x, message: [N, L, C]` → `x + LN₂(MLP([x, LN₁(merge(message))]))` `[N, L, C]`, or `None`
 /// where this path does not apply.
 pub(crate) fn finish(layer: &AttentionLayer, x: &Tensor<3>, message: &Tensor<3>) -> Option<Tensor<3>> {
-    if x.is_autodiff() || message.is_autodiff() || layer.merge.weight.val().is_autodiff() || !is_cpu(x) {
+    if x.is_autodiff() || message.is_autodiff() || has_tracked_params(layer) || !is_cpu(x) {
         return None;
     }
     let [n, l, c] = x.dims();

@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use burn::backend::Flex;
 
 use crate::fusion::host_math::{bias, matmul_t, values};
+use crate::recompute::has_tracked_params;
 
 /// Padded-grid positions per block of output rows (about; whole rows are taken).
 pub(crate) const POSITIONS: usize = 640;
@@ -30,11 +31,8 @@ pub(crate) const POSITIONS: usize = 640;
 /// `x: [B, C_in, H, W]` → `conv(x): [B, C_out, H, W]`, or `None` where this path does not apply
 /// (an autodiff input or layer, a backend other than flex, or a layer that is not [`same_3x3`]).
 pub(crate) fn conv3x3(conv: &Conv2d, x: &Tensor<4>) -> Option<Tensor<4>> {
-    // Weights are checked too: `is_autodiff` follows the primitive, and data moved onto an
-    // autodiff device with `to_device` keeps flex's, so an untracked input can meet the tracked
-    // weights of a layer being trained, which need Burn's convolution for their gradient.
     if x.is_autodiff()
-        || conv.weight.val().is_autodiff()
+        || has_tracked_params(conv)
         || !same_3x3(conv)
         || x.clone().inner().try_into_primitive::<Flex>().is_err()
     {
