@@ -5,17 +5,25 @@
 #   2. every test of the workspace on the CPU backends (flex, ndarray);
 #   3. within step 2, the GPU code path (`trainer/wgpu`) on a software Vulkan adapter (Mesa
 #      lavapipe, Debian package `mesa-vulkan-drivers`);
-#   4. a type check, with clippy's lints, of the CUDA backend (`trainer/cuda`), which cannot be
-#      built here (README, "Install").
+#   4. with GAA_CUDA_CHECK=1 (or GAA_FULL=1), a type check, with clippy's lints, of the CUDA
+#      backend (`trainer/cuda`), which cannot be built here (README, "Install").
 #
 # GAA_SKIP_WGPU=1 leaves the GPU backend out of the build (and its tests out of the run).
-# GAA_SKIP_CUDA_CHECK=1 leaves out step 4 (~6 min on 2 cores, because Burn's crates are checked
-# again with the CUDA feature set).
+# The long suites are opt-in, so that a cold run on a new 2-core machine stays under an hour:
+#   GAA_CUDA_CHECK=1      step 4: 6-12 min cold on 2 cores, because Burn's crates are checked
+#                         again with the CUDA feature set;
+#   GAA_WGPU_ALL_ROWS=1   every Table 5 row on wgpu instead of Ours and one drawn row (about
+#                         5 min more with lavapipe's shader cache cold);
+#   GAA_FULL=1            both.
 # The build includes the OOD reader (`data/ood`), which needs `libhdf5-dev` and `pkg-config`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 step() { printf '\n==> %s\n' "$*"; }
+
+if [ "${GAA_FULL:-0}" = 1 ]; then
+  export GAA_CUDA_CHECK=1 GAA_WGPU_ALL_ROWS=1
+fi
 
 step "cargo fmt --check"
 cargo fmt --all -- --check
@@ -68,7 +76,7 @@ else
   cargo test --workspace "${feature_args[@]}"
 fi
 
-if [ "${GAA_SKIP_CUDA_CHECK:-0}" != 1 ]; then
+if [ "${GAA_CUDA_CHECK:-0}" = 1 ] && [ "${GAA_SKIP_CUDA_CHECK:-0}" != 1 ]; then
   step "cargo check of the CUDA backend (features: trainer/cuda; type check and clippy only, no build)"
   # Burn 0.22.1's CUDA stack needs a prebuilt LLVM, which two build scripts (tracel-llvm-bundler's
   # and cubecl-llvm's) download and compile against; that download fails on a machine that reaches

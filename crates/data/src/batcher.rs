@@ -59,6 +59,10 @@ pub struct DepthBatch {
     pub mask: Tensor<4>,
     /// `[B, N, 3]` raw-depth points (camera frame).
     pub points: Tensor<3>,
+    /// `points` and `gt_points` as drawn, on the host (row-major): the zero-move floor of the
+    /// point loss reads them without a device round trip.
+    pub points_host: Vec<f32>,
+    pub gt_points_host: Vec<f32>,
     /// Per image, whether the raw depth had a valid pixel (else its points are zeros). On the
     /// host: nothing on the device reads it.
     pub points_valid: Vec<bool>,
@@ -86,23 +90,30 @@ pub struct DepthBatcher {
     /// way a draw never depends on the worker or the batch a sample lands in, so `--resume`
     /// repeats it exactly.
     pub epoch: Option<u64>,
+    /// `points` sampled from the ground-truth depth instead of the raw depth (the ablation's
+    /// oracle row), as a draw of its own, independent of `gt_points`'.
+    pub ground_truth_input: bool,
 }
 
 impl Default for DepthBatcher {
     fn default() -> Self {
-        Self { num_points: 2048, seed: 0, epoch: None }
+        Self { num_points: 2048, seed: 0, epoch: None, ground_truth_input: false }
     }
 }
 
 fn id_hash(id: &str) -> u64 {
-    // FNV-1a: a stable hash (std's is randomised per process).
-    id.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    crate::seed::hash_str(id)
 }
 
 impl DepthBatcher {
     /// The evaluation batcher: points fixed by (seed, id).
     pub fn fixed(num_points: usize, seed: u64) -> Self {
-        Self { num_points, seed, epoch: None }
+        Self { num_points, seed, epoch: None, ground_truth_input: false }
+    }
+
+    /// The same batcher feeding the point branch a ground-truth cloud when `on`.
+    pub fn with_ground_truth_input(self, on: bool) -> Self {
+        Self { ground_truth_input: on, ..self }
     }
 
     /// The same batcher drawing the points of training epoch `epoch` (0-based).
@@ -152,7 +163,8 @@ impl DepthBatcher {
             gt.extend_from_slice(&s.gt_depth);
             mask.extend(s.mask.iter().map(|&m| m as u8 as f32));
             let mut rng = StdRng::seed_from_u64(self.draw_seed(&s.id));
-            let cloud = sample_cloud(&s.raw_depth, s, n, &mut rng);
+            let input = if self.ground_truth_input { &s.gt_depth } else { &s.raw_depth };
+            let cloud = sample_cloud(input, s, n, &mut rng);
             pts.extend(cloud.points.iter().flatten());
             valid.push(cloud.valid);
             let gt_cloud = sample_cloud(&s.gt_depth, s, n, &mut rng);
@@ -165,9 +177,11 @@ impl DepthBatcher {
             raw_depth: t4(raw, 1),
             gt_depth: t4(gt, 1),
             mask: t4(mask, 1),
-            points: Tensor::from_data(TensorData::new(pts, [b, n, 3]), device),
+            points: Tensor::from_data(TensorData::new(pts.clone(), [b, n, 3]), device),
+            points_host: pts,
             points_valid: valid,
-            gt_points: Tensor::from_data(TensorData::new(gt_pts, [b, n, 3]), device),
+            gt_points: Tensor::from_data(TensorData::new(gt_pts.clone(), [b, n, 3]), device),
+            gt_points_host: gt_pts,
             gt_points_valid: gt_valid,
             ids: items.iter().map(|s| s.id.clone()).collect(),
             cameras: items.iter().map(|s| s.intrinsics).collect(),
@@ -261,5 +275,22 @@ mod tests {
         let other = sample("d", s.raw_depth.clone());
         let both = e1.build(&[s.clone(), other], &device).points.into_data().try_to_vec_as::<f32>().unwrap();
         assert_ne!(both[..64 * 3], both[64 * 3..], "the sample id matters");
+    }
+
+    /// The oracle's batches: the input cloud lies on the ground truth (here 1 m everywhere,
+    /// where the raw depth is 0.5–0.7 m), drawn apart from the point loss's cloud.
+    #[test]
+    fn a_ground_truth_input_cloud_is_sampled_from_the_ground_truth() {
+        let device = Device::flex();
+        let mut s = sample("e", (0..400).map(|i| 0.5 + i as f32 * 0.0005).collect());
+        s.gt_depth = (0..400).map(|i| 1.0 + i as f32 * 0.001).collect();
+        let raw = DepthBatcher::fixed(64, 5).build(std::slice::from_ref(&s), &device);
+        let oracle = DepthBatcher::fixed(64, 5).with_ground_truth_input(true).build(std::slice::from_ref(&s), &device);
+        let z =
+            |t: Tensor<3>| t.into_data().try_to_vec_as::<f32>().unwrap().chunks(3).map(|p| p[2]).collect::<Vec<_>>();
+        assert!(z(raw.points).iter().all(|&d| d < 0.71));
+        let input = z(oracle.points);
+        assert!(input.iter().all(|&d| d >= 1.0), "{input:?}");
+        assert_ne!(input, z(oracle.gt_points), "an independent draw of the ground truth");
     }
 }

@@ -1,15 +1,4 @@
-//! Seed mixing shared by everything that must be reproducible whatever the thread or worker
-//! order: augmentation (seed, epoch, index), point sampling (seed, id) and the synthetic
-//! renderer (scene seed, pixel, purpose).
+//! The project's seed mixer and string hash ([`geom::seed`]), re-exported where the data crate's
+//! users have always found them.
 
-/// SplitMix64 finaliser over several words: independent, well-spread seeds per (seed, epoch, index).
-pub fn mix(words: &[u64]) -> u64 {
-    let mut h = 0x9E37_79B9_7F4A_7C15u64;
-    for &w in words {
-        h ^= w.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_add(h << 6).wrapping_add(h >> 2);
-        h = (h ^ (h >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        h = (h ^ (h >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        h ^= h >> 31;
-    }
-    h
-}
+pub use geom::seed::{hash_str, mix};

@@ -75,6 +75,17 @@ impl Intrinsics {
         Self { fx: self.fx * sx, fy: self.fy * sy, cx: self.cx * sx, cy: self.cy * sy }
     }
 
+    /// The intrinsics of the image average-pooled over `factor × factor` blocks, as the image
+    /// branch makes its 1/4 and 1/2 stages (`masked_avg_pool`; docs/design.md, "Stage
+    /// intrinsics"). Stage pixel `u'` covers full-resolution pixels `f·u' … f·u' + f − 1`, whose
+    /// centre is `f·u' + (f − 1)/2`, so `u' = (u + ½)/f − ½`: `cx' = (cx + ½)/f − ½`, `fx' = fx/f`.
+    /// ([`Intrinsics::scaled_by`] with `1/f`, which maps `u` to `u/f`, would put the last
+    /// full-resolution column of a block on the next stage pixel.)
+    pub fn pooled(&self, factor: usize) -> Self {
+        let s = 1.0 / factor as f32;
+        Self { fx: self.fx * s, fy: self.fy * s, cx: (self.cx + 0.5) * s - 0.5, cy: (self.cy + 0.5) * s - 0.5 }
+    }
+
     /// The intrinsics of the image mirrored left–right: `cx → W − 1 − cx`.
     pub fn flipped_horizontally(&self, width: usize) -> Self {
         Self { cx: width as f32 - 1.0 - self.cx, ..*self }
@@ -143,6 +154,30 @@ mod tests {
         let p = k.back_project(40.0, 30.0, 1.0);
         let q = f.back_project(319.0 - 40.0, 30.0, 1.0);
         assert!(close(p[0], -q[0], 1e-6) && p[1] == q[1] && p[2] == q[2]);
+    }
+
+    /// Every full-resolution pixel centre, back-projected at full resolution and projected with
+    /// a stage's intrinsics, lands on the stage pixel whose pooling block holds it (`u / f`).
+    /// `scaled_by(1/f)` fails this for the blocks' last columns and rows.
+    #[test]
+    fn pooled_stage_intrinsics_put_each_pixel_in_its_block() {
+        let k = Intrinsics::new(83.0, 91.0, 47.3, 31.8).unwrap();
+        for f in [1usize, 2, 4] {
+            let stage = k.pooled(f);
+            let (mut scaled_misses, cam_scaled) = (0, k.scaled_by(1.0 / f as f32, 1.0 / f as f32));
+            for v in 0..64usize {
+                for u in 0..96usize {
+                    let p = k.back_project(u as f32, v as f32, 0.5 + (u + v) as f32 * 0.01);
+                    let [su, sv, _] = stage.project(p).unwrap();
+                    assert_eq!((su.round() as usize, sv.round() as usize), (u / f, v / f), "f {f}, pixel ({u}, {v})");
+                    let [ru, _, _] = cam_scaled.project(p).unwrap();
+                    scaled_misses += usize::from(ru.round() as usize != u / f);
+                }
+            }
+            assert_eq!(scaled_misses > 0, f > 1, "f {f}: scaled_by misplaces some columns only when pooling");
+        }
+        let same = k.pooled(1);
+        assert!(close(same.cx, k.cx, 1e-5) && close(same.cy, k.cy, 1e-5) && same.fx == k.fx, "{same:?}");
     }
 
     #[test]

@@ -21,6 +21,7 @@ pub mod knn;
 pub mod neighbourhood;
 pub mod pose;
 mod scan;
+pub mod seed;
 pub mod simd;
 pub mod three_nn;
 pub mod tiled;

@@ -145,7 +145,7 @@ fn main() {
             let (hk, wk) = (h / f, w / f);
             let depth = Tensor::<4>::random([1, 1, hk, wk], Distribution::Uniform(0.6, 1.0), &device);
             let conf = Tensor::<4>::random([1, 1, hk, wk], Distribution::Uniform(0.0, 1.0), &device);
-            let cams_k: Vec<Intrinsics> = cams.iter().map(|c| c.scaled_by(1.0 / f as f32, 1.0 / f as f32)).collect();
+            let cams_k: Vec<Intrinsics> = cams.iter().map(|c| c.pooled(f)).collect();
             let pixels = back_project(depth, &cams_k);
             let aca = net.aca[k].as_ref().expect("fused");
             let gcmf = net.gcmf[k].as_ref().expect("fused");

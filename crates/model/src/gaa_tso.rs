@@ -8,11 +8,12 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use geom::Intrinsics;
+use geom::seed::mix;
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
 use crate::aca::{Aca, AcaConfig, back_project};
-use crate::fusion::{Gcmf, GcmfConfig, PlainFusion, StageGeometry};
+use crate::fusion::{FusionStart, Gcmf, GcmfConfig, PlainFusion, StageGeometry};
 use crate::image::branch::{STAGE_FACTORS, STAGES};
 use crate::image::{FusionInput, ImageBranch, ImageBranchConfig, ImageOutput, StageFusion};
 use crate::loss::{ImageLoss, ImageLossConfig, PointLoss, image_loss, point_loss};
@@ -58,6 +59,29 @@ pub struct GaaTsoConfig {
     pub point: PmpConfig,
     pub aca: AcaConfig,
     pub gcmf: GcmfConfig,
+    /// How plain fusion and GCMF start ([`FusionStart`]): `"random"` (Burn's initialisation, the
+    /// default), or an identity start, `"rezero"` or `"gate_bias"`, under which every fusion path
+    /// returns the decoder feature unchanged at initialisation.
+    pub fusion_start: FusionStart,
+    /// Give every stage a pre-fusion head, supervised as in the fused rows, whether or not it
+    /// fuses. With `point_branch = false` this is the paired control of the fused rows
+    /// (`baseline_preheads`): the same heads and loss terms, no point branch.
+    pub pre_heads_everywhere: bool,
+    /// The cloud PMP-Net is fed ([`InputCloud`]): the raw depth's (default) or, for the oracle
+    /// row, the ground truth's.
+    pub input_cloud: InputCloud,
+}
+
+/// The cloud the point branch reads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputCloud {
+    /// Sampled from the raw sensor depth, as the paper.
+    #[default]
+    Raw,
+    /// Sampled from the ground-truth depth (a draw independent of the point loss's): an oracle
+    /// that bounds what the 3D path can bring (`oracle_cloud` in the ablation).
+    GroundTruth,
 }
 
 impl Default for GaaTsoConfig {
@@ -70,6 +94,9 @@ impl Default for GaaTsoConfig {
             point: PmpConfig::default(),
             aca: AcaConfig::default(),
             gcmf: GcmfConfig::default(),
+            fusion_start: FusionStart::Random,
+            pre_heads_everywhere: false,
+            input_cloud: InputCloud::Raw,
         }
     }
 }
@@ -85,6 +112,12 @@ impl GaaTsoConfig {
             return Err(ConfigError::new(
                 "model.fusion_scales",
                 "stage k fuses P_k, so it needs at least k PMP-Net steps",
+            ));
+        }
+        if !self.point_branch && self.input_cloud != InputCloud::Raw {
+            return Err(ConfigError::new(
+                "model.input_cloud",
+                "needs model.point_branch = true (nothing reads the cloud)",
             ));
         }
         if self.point_branch && self.fusion_scales.is_empty() && !self.plain_fusion {
@@ -118,19 +151,94 @@ impl GaaTsoConfig {
         std::array::from_fn(|k| self.point_branch && self.plain_fusion && !fused[k])
     }
 
+    /// The network with lazily initialised parameters: their values are drawn from the
+    /// device's generator when first read, so two calls give different weights. For weights
+    /// that a seed fixes use [`GaaTsoConfig::init_seeded`]; a record loaded into this one
+    /// replaces every value before any is drawn.
     pub fn init(&self, device: &Device) -> GaaTso {
         let (fused, plain) = (self.fused(), self.plain());
         let channels = self.image.width;
         // Both kinds of fusion place their pixels with the stage's pre-fusion depth.
-        let pre_heads = std::array::from_fn(|k| fused[k] || plain[k]);
+        let pre_heads = std::array::from_fn(|k| fused[k] || plain[k] || self.pre_heads_everywhere);
+        let start = self.fusion_start;
         GaaTso {
             image: self.image.init(pre_heads, device),
             point: self.point_branch.then(|| self.point.init(device)),
             aca: fused.iter().map(|&f| f.then(|| self.aca.init(self.point.width, channels, device))).collect(),
-            gcmf: fused.iter().map(|&f| f.then(|| self.gcmf.init(channels, device))).collect(),
-            plain: plain.iter().map(|&p| p.then(|| PlainFusion::new(self.point.width, channels, device))).collect(),
+            gcmf: fused
+                .iter()
+                .map(|&f| f.then(|| self.gcmf.init(channels, device).with_start(start, device)))
+                .collect(),
+            plain: plain
+                .iter()
+                .map(|&p| p.then(|| PlainFusion::new(self.point.width, channels, device).with_start(start, device)))
+                .collect(),
+            input_cloud: self.input_cloud,
         }
     }
+
+    /// The network with every initial weight fixed by `seed`, each part from a sub-seed of its
+    /// own (`mix(seed, part, stage)`, [`seeded`]): the image branch's trunk (encoder,
+    /// hourglasses, post-fusion heads), each pre-fusion head, PMP-Net, and each stage's ACA,
+    /// GCMF and plain fusion. So rows of the ablation that share a seed start from identical
+    /// image weights whatever else they add, and a fused row with an identity start computes
+    /// its control's depth at initialisation (docs/design.md, "Paired rows").
+    pub fn init_seeded(&self, seed: u64, device: &Device) -> GaaTso {
+        let net = self.init(device);
+        let draw = |part: u64, stage: usize, module: &dyn Fn()| {
+            device.seed(mix(&[seed, part, stage as u64]));
+            module();
+        };
+        draw(seeded::IMAGE_TRUNK, 0, &|| {
+            materialise(&net.image.encoder);
+            for s in &net.image.stages {
+                materialise(&s.encoder);
+                materialise(&s.decoder);
+                materialise(&s.post_head);
+            }
+        });
+        for (k, s) in net.image.stages.iter().enumerate() {
+            if let Some(head) = &s.pre_head {
+                draw(seeded::PRE_HEAD, k, &|| materialise(head));
+            }
+        }
+        if let Some(point) = &net.point {
+            draw(seeded::POINT, 0, &|| materialise(point));
+        }
+        for k in 0..STAGES {
+            if let Some(m) = &net.aca[k] {
+                draw(seeded::ACA, k, &|| materialise(m));
+            }
+            if let Some(m) = &net.gcmf[k] {
+                draw(seeded::GCMF, k, &|| materialise(m));
+            }
+            if let Some(m) = &net.plain[k] {
+                draw(seeded::PLAIN, k, &|| materialise(m));
+            }
+        }
+        net
+    }
+}
+
+/// The parts of [`GaaTsoConfig::init_seeded`], each drawn from its own sub-seed.
+pub mod seeded {
+    pub const IMAGE_TRUNK: u64 = 0x1A6E;
+    pub const PRE_HEAD: u64 = 0x97E;
+    pub const POINT: u64 = 0x9017;
+    pub const ACA: u64 = 0xACA;
+    pub const GCMF: u64 = 0x6C3F;
+    pub const PLAIN: u64 = 0x91A1;
+}
+
+/// Draws every lazily initialised parameter of `module` now, in the module's visiting order.
+fn materialise<M: Module>(module: &M) {
+    struct Touch;
+    impl burn::module::ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
+    module.visit(&mut Touch);
 }
 
 #[derive(Module, Debug)]
@@ -142,6 +250,9 @@ pub struct GaaTso {
     pub gcmf: Vec<Option<Gcmf>>,
     /// Per stage, present where plain fusion runs.
     pub plain: Vec<Option<PlainFusion>>,
+    /// The cloud the batches must give PMP-Net (the config's `input_cloud`).
+    #[module(skip)]
+    pub input_cloud: InputCloud,
 }
 
 /// Everything the losses and the outputs need.
@@ -168,8 +279,7 @@ impl StageFusion for GeometryFusion<'_> {
         let k = input.stage;
         let Some(step) = self.steps.get(k).or(self.steps.last()) else { return input.feature };
         let [b, _, h, w] = input.pre_depth.dims();
-        let f = 1.0 / STAGE_FACTORS[k] as f32;
-        let cams: Vec<Intrinsics> = self.cameras.iter().map(|c| c.scaled_by(f, f)).collect();
+        let cams: Vec<Intrinsics> = self.cameras.iter().map(|c| c.pooled(STAGE_FACTORS[k])).collect();
         let pixels = back_project(input.pre_depth, &cams); // [B, h·w, 3]
         let (Some(aca), Some(gcmf)) = (&self.model.aca[k], &self.model.gcmf[k]) else {
             return match &self.model.plain[k] {

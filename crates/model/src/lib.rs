@@ -22,4 +22,4 @@ mod test_ndarray;
 
 pub use config_error::ConfigError;
 pub use error::ModelError;
-pub use gaa_tso::{FullLoss, GaaTso, GaaTsoConfig, GaaTsoOutput, Scale, full_loss};
+pub use gaa_tso::{FullLoss, GaaTso, GaaTsoConfig, GaaTsoOutput, InputCloud, Scale, full_loss};

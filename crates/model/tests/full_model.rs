@@ -335,3 +335,94 @@ fn recomputed_fusion_chunks_equal_the_tape() {
     }
     geom::set_simd_level(geom::detected_simd_level());
 }
+
+/// A small model whose fusion paths start as the identity (docs/design.md, "Starts that are the
+/// Baseline") and the paired control: the Baseline's image branch with the fused rows'
+/// pre-fusion heads, no point branch.
+fn paired_configs(start: model::fusion::FusionStart) -> (GaaTsoConfig, GaaTsoConfig) {
+    let mut fused = GaaTsoConfig::default();
+    fused.image.encoder = model::image::EncoderKind::Msgchn;
+    fused.image.width = 8;
+    fused.gcmf.heads = 2;
+    fused.point.width = 16;
+    fused.point.zero_init_displacement = true;
+    fused.fusion_start = start;
+    let control =
+        GaaTsoConfig { point_branch: false, fusion_scales: vec![], pre_heads_everywhere: true, ..fused.clone() };
+    (fused, control)
+}
+
+fn depth_of(cfg: &GaaTsoConfig, seed: u64, x: &Inputs, device: &Device) -> Vec<f32> {
+    let net = cfg.init_seeded(seed, device);
+    forward(&net, x, false).image.depth().into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+/// Rows that share a seed start from the same image weights: the Baseline and the control
+/// (whose pre-fusion heads feed nothing without a point branch) give the same depth, and
+/// another seed gives another.
+#[test]
+fn seeded_rows_share_their_image_weights() {
+    let device = Device::flex();
+    let x = inputs(1, &device);
+    let (_, control) = paired_configs(model::fusion::FusionStart::Rezero);
+    let baseline = GaaTsoConfig { pre_heads_everywhere: false, ..control.clone() };
+    let a = depth_of(&baseline, 7, &x, &device);
+    assert_eq!(a, depth_of(&control, 7, &x, &device), "same seed, same trunk");
+    assert_eq!(a, depth_of(&baseline, 7, &x, &device), "reproducible");
+    assert!(max_diff(&a, &depth_of(&baseline, 8, &x, &device)) > 1e-4, "another seed, other weights");
+}
+
+/// With the zero-init displacement and an identity fusion start, every fused row computes the
+/// control's depth before its first step (+3D, GCMF at 1/4 with plain fusion elsewhere, GCMF
+/// everywhere); Burn's default start does not.
+#[test]
+fn identity_starts_make_every_fused_row_start_as_its_control() {
+    use model::Scale::{Full, Half, Quarter};
+    use model::fusion::FusionStart;
+    let device = Device::flex();
+    let x = inputs(1, &device);
+    let (_, control) = paired_configs(FusionStart::Rezero);
+    let want = depth_of(&control, 3, &x, &device);
+    for scales in [vec![], vec![Quarter], vec![Quarter, Half, Full]] {
+        let (mut fused, _) = paired_configs(FusionStart::Rezero);
+        fused.fusion_scales = scales.clone();
+        let got = depth_of(&fused, 3, &x, &device);
+        assert!(max_diff(&got, &want) <= 1e-6, "{scales:?}: {}", max_diff(&got, &want));
+        // The gate-bias start is near the identity, not at it; the random start is far from it.
+        let (mut gate, _) = paired_configs(FusionStart::GateBias);
+        gate.fusion_scales = scales.clone();
+        let (mut random, _) = paired_configs(FusionStart::Random);
+        random.fusion_scales = scales.clone();
+        let off = max_diff(&depth_of(&random, 3, &x, &device), &want);
+        assert!(off > 1e-4, "{scales:?}: the random start moved the depth by only {off}");
+        if !scales.is_empty() {
+            let near = max_diff(&depth_of(&gate, 3, &x, &device), &want);
+            assert!(near < off, "{scales:?}: gate bias {near} vs random {off}");
+        }
+    }
+}
+
+/// `point.zero_init_displacement`: `P_k = P_0` exactly at initialisation, noise on or off; the
+/// default head moves the cloud.
+#[test]
+fn zero_init_displacement_keeps_the_raw_cloud() {
+    let device = Device::flex();
+    let x = inputs(1, &device);
+    let p0 = x.points.clone().into_data().try_to_vec::<f32>().unwrap();
+    for (zero, training) in [(true, true), (true, false), (false, false)] {
+        let cfg = model::point::PmpConfig { width: 16, zero_init_displacement: zero, ..Default::default() };
+        let steps = cfg.init(&device).forward(x.points.clone(), training);
+        for (k, s) in steps.iter().enumerate() {
+            let pk = s.points.clone().into_data().try_to_vec::<f32>().unwrap();
+            if zero {
+                assert_eq!(pk, p0, "step {k}, training {training}");
+            } else if k == 0 {
+                assert!(max_diff(&pk, &p0) > 0.01, "the default head moves the cloud");
+            }
+        }
+    }
+}

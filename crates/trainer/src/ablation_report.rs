@@ -10,7 +10,7 @@ use data::DataError;
 use data::io::atomic::write_atomic;
 use image::Rgb;
 
-use crate::ablation::{RowResults, RunResult, mean_sd, summarise};
+use crate::ablation::{CONTROL, RowResults, RunResult, mean_sd, summarise};
 use crate::metrics::Metrics;
 use data::vis::canvas::{BLACK, Canvas, GREY, label};
 
@@ -61,6 +61,103 @@ fn table(rows: &RowResults, which: &str, raw: &Metrics, pick: fn(&RunResult) -> 
     s
 }
 
+/// The decision rule of the paired comparison, fixed before any run (docs/results/ablation_v2.md).
+pub const DECISION_RULE: &str = "*3D helps* for a row only if its paired object-RMSE difference \
+    (row − control, same seed) is negative on every seed and its mean lies more than 2 sd below \
+    zero (sd of the per-seed differences).";
+
+/// Paired differences against the control row ([`CONTROL`]), per seed and as mean ± sd, for
+/// object RMSE and δ1.05, with the decision rule's verdict per row. Empty without the control.
+pub fn paired(rows: &RowResults) -> String {
+    let Some((_, control)) = rows.iter().find(|(r, runs)| r.slug == CONTROL && !runs.is_empty()) else {
+        return String::new();
+    };
+    let mut s = format!(
+        "## Paired differences against the control ({CONTROL})\n\nEach row's run minus the control's \
+         run of the same seed, on object pixels (negative RMSE and positive δ1.05 favour the row). \
+         Decision rule: {DECISION_RULE}\n\n| row | seeds | ΔRMSE per seed (m) | test-set SE per seed (m) | ΔRMSE mean ± sd (m) | \
+         Δδ1.05 mean ± sd (points) | 3D helps? |\n|---|---|---|---|---|---|---|\n"
+    );
+    for (row, runs) in rows {
+        if row.slug == CONTROL || runs.is_empty() {
+            continue;
+        }
+        let pairs: Vec<(&RunResult, &RunResult)> =
+            runs.iter().filter_map(|r| control.iter().find(|c| c.seed == r.seed).map(|c| (r, c))).collect();
+        if pairs.is_empty() {
+            continue;
+        }
+        let d_rmse: Vec<f64> = pairs.iter().map(|(r, c)| r.masked.rmse - c.masked.rmse).collect();
+        let se: Vec<String> =
+            pairs.iter().map(|(r, c)| paired_bootstrap_se(r, c).map_or("–".into(), |x| format!("{x:.4}"))).collect();
+        let d_delta: Vec<f64> = pairs.iter().map(|(r, c)| r.masked.delta_105 - c.masked.delta_105).collect();
+        let (m, sd) = mean_sd(&d_rmse);
+        let helps = pairs.len() > 1 && d_rmse.iter().all(|&d| d < 0.0) && m < -2.0 * sd;
+        let verdict = if pairs.len() < 2 {
+            "undecided (one seed)"
+        } else if helps {
+            "yes"
+        } else {
+            "no"
+        };
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} | {verdict} |\n",
+            row.slug,
+            pairs.iter().map(|(r, _)| r.seed.to_string()).collect::<Vec<_>>().join(", "),
+            d_rmse.iter().map(|d| format!("{d:+.4}")).collect::<Vec<_>>().join(", "),
+            se.join(", "),
+            cell((m, sd), 4),
+            cell(mean_sd(&d_delta), 2),
+        );
+    }
+    s += "\nThe test set's own standard error of each ΔRMSE (bootstrap over test scenes, 2,000 \
+          resamples of the paired per-image differences) should lie well below the differences.\n\n";
+    s + &noise_table(rows)
+}
+
+/// The bootstrap standard error over test images of a run's mean object RMSE minus its
+/// control's (images both scored, paired by id; `None` with fewer than 2).
+pub fn paired_bootstrap_se(run: &RunResult, control: &RunResult) -> Option<f64> {
+    use rand::{RngExt, SeedableRng};
+    let diffs: Vec<f64> = run
+        .image_rmse
+        .iter()
+        .filter_map(|(id, r)| control.image_rmse.iter().find(|(c, _)| c == id).map(|(_, c)| r - c))
+        .collect();
+    if diffs.len() < 2 {
+        return None;
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0xB007);
+    let means: Vec<f64> = (0..2000)
+        .map(|_| (0..diffs.len()).map(|_| diffs[rng.random_range(0..diffs.len())]).sum::<f64>() / diffs.len() as f64)
+        .collect();
+    Some(mean_sd(&means).1)
+}
+
+/// Object RMSE with PMP-Net's noise off (the default) and on at evaluation, per row with a
+/// noisy point branch.
+fn noise_table(rows: &RowResults) -> String {
+    let mut s = String::new();
+    for (row, runs) in rows {
+        let pairs: Vec<(f64, f64)> =
+            runs.iter().filter_map(|r| r.pmp_noise_at_eval.as_ref().map(|n| (r.masked.rmse, n.masked.rmse))).collect();
+        if pairs.is_empty() {
+            continue;
+        }
+        if s.is_empty() {
+            s += "PMP-Net's noise at evaluation (object RMSE, mean ± sd over seeds; training always draws it):\n\n\
+                  | row | noise off (reported) | noise on, as in training |\n|---|---|---|\n";
+        }
+        let off: Vec<f64> = pairs.iter().map(|p| p.0).collect();
+        let on: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+        s += &format!("| {} | {} | {} |\n", row.slug, cell(mean_sd(&off), 4), cell(mean_sd(&on), 4));
+    }
+    if !s.is_empty() {
+        s += "\n";
+    }
+    s
+}
+
 /// The page: the tables, per-seed figures and learning curves, with the context.
 pub fn markdown(rows: &RowResults, raw: (&Metrics, &Metrics), ctx: &ReportContext) -> String {
     let mut s = String::new();
@@ -80,6 +177,7 @@ pub fn markdown(rows: &RowResults, raw: (&Metrics, &Metrics), ctx: &ReportContex
         s += &format!("## {title}\n\nObject pixels:\n\n{}\n", table(rows, which, raw.0, |r| r.masked));
         s += &format!("All valid pixels:\n\n{}\n", table(rows, which, raw.1, |r| r.all));
     }
+    s += &paired(rows);
     s += "## Per seed (object pixels)\n\n| row | seed | RMSE | REL | MAE | δ1.05 | δ1.10 | δ1.25 | params | training (s) |\n|---|---|---|---|---|---|---|---|---|---|\n";
     for (row, results) in rows {
         for r in results {
@@ -214,6 +312,9 @@ mod tests {
             eval_seconds: 1.0,
             params: 10,
             history: vec![],
+            config_hash: None,
+            pmp_noise_at_eval: None,
+            image_rmse: (0..8).map(|i| (format!("s{i}"), rmse + 0.001 * i as f64)).collect(),
         }
     }
 
@@ -237,10 +338,33 @@ mod tests {
         };
         let page = markdown(&rs, (&raw, &raw), &ctx);
         assert!(page.contains("| Baseline | 0.1100 ± 0.0141 |"), "{page}");
-        assert!(page.contains("| ACA | 0.1500 ± 0.0141 |"), "Table 6's ACA row is Table 5's Ours");
+        assert!(page.contains("| ACA | 0.1600 ± 0.0141 |"), "Table 6's ACA row is Table 5's Ours");
+        // Every row is 0.01 m per index above the control (index 1) on both seeds: sd 0, so the
+        // baseline (index 0, 0.01 below) is judged to help and Ours (4 above) not.
+        // Per-image differences are constant, so the bootstrap's SE is 0.
+        assert!(page.contains("| baseline | 0, 1 | -0.0100, -0.0100 | 0.0000, 0.0000 | -0.0100 ± 0.0000 |"), "{page}");
+        assert!(
+            page.contains("| ours | 0, 1 | +0.0400, +0.0400 | 0.0000, 0.0000 | 0.0400 ± 0.0000 | -4.00 ± 0.00 | no |"),
+            "{page}"
+        );
+        assert!(page.lines().any(|l| l.starts_with("| baseline |") && l.ends_with("| yes |")), "{page}");
         assert!(page.contains("| raw sensor depth | 0.5000 |"));
         let dir = tempfile::tempdir().unwrap();
         write(&dir.path().join("a.md"), "c.png", &rs, (&raw, &raw), &ctx).unwrap();
         assert!(image::open(dir.path().join("c.png")).unwrap().width() > 800);
+    }
+
+    /// Per-image differences of 0 and 0.2 m in equal numbers: sd 0.1 m, so over 400 images the
+    /// mean's standard error is 0.005 m; images without a partner are left out.
+    #[test]
+    fn the_bootstrap_se_is_sd_over_root_n() {
+        let mut run = result("ours", 0, 0.1);
+        let mut control = result(CONTROL, 0, 0.1);
+        run.image_rmse = (0..401).map(|i| (format!("s{i}"), if i % 2 == 0 { 0.2 } else { 0.0 })).collect();
+        control.image_rmse = (1..401).map(|i| (format!("s{i}"), 0.0)).collect();
+        let se = paired_bootstrap_se(&run, &control).unwrap();
+        assert!((se - 0.005).abs() < 0.0006, "{se}");
+        control.image_rmse.truncate(1);
+        assert!(paired_bootstrap_se(&run, &control).is_none());
     }
 }

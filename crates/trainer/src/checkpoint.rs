@@ -57,6 +57,11 @@ pub struct RunningLoss {
     pub total: f64,
     pub image: f64,
     pub point: f64,
+    /// Sums of [`crate::step::StepLosses`]' diagnostics (absent in older checkpoints).
+    #[serde(default)]
+    pub point_floor: f64,
+    #[serde(default)]
+    pub neighbours: [f64; 3],
     pub samples: usize,
     pub batches: usize,
     pub seconds: f64,
@@ -353,6 +358,8 @@ mod tests {
                 total: 3.8759599924087524,
                 image: 2.0f64.sqrt(),
                 point: 1e-300,
+                point_floor: 3.25,
+                neighbours: [1.5, 0.0, 7.25],
                 samples: 8,
                 batches: 2,
                 seconds: 0.7,
@@ -367,6 +374,15 @@ mod tests {
                 samples: 8,
                 seconds: 1.25,
                 val: vec![ValRecord { split: "synthetic/s2".into(), masked: m, masked_images: 3, all: m }],
+                point_loss_floor: 2.5,
+                neighbours: [3.0, 0.0, 0.0],
+                fusion: crate::history::FusionState {
+                    stages: vec![crate::history::StageFusionState {
+                        stage: 2,
+                        gcmf_alpha: Some(0.015625),
+                        ..Default::default()
+                    }],
+                },
             }],
             data_fingerprint: Some("8 samples, ids 0123abcd".into()),
         };

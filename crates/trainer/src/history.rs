@@ -41,6 +41,81 @@ pub struct EpochRecord {
     pub seconds: f64,
     /// Empty on epochs without validation.
     pub val: Vec<ValRecord>,
+    /// The epoch's mean `L_P` had PMP-Net left the cloud where it was (every step at the input
+    /// cloud): `point_loss` should fall below it if the point branch learns anything. 0 without
+    /// a point branch, or in runs of older releases.
+    #[serde(default)]
+    pub point_loss_floor: f64,
+    /// ACA's mean true in-ball neighbours per pixel at 1/4, 1/2, 1/1 (0 where not fused).
+    #[serde(default)]
+    pub neighbours: [f64; 3],
+    /// The fusion paths' state at the epoch's end.
+    #[serde(default)]
+    pub fusion: FusionState,
+}
+
+/// How far the fusion paths have moved from the identity, one entry per stage that has a
+/// fusion layer.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FusionState {
+    pub stages: Vec<StageFusionState>,
+}
+
+/// One stage's entry of [`FusionState`]; a field is absent where the stage has no such layer.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageFusionState {
+    /// 0, 1, 2 for 1/4, 1/2, 1/1.
+    pub stage: usize,
+    /// Frobenius norm of plain fusion's 1×1 conv weight (0 at an identity start).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plain_conv_norm: Option<f64>,
+    /// GCMF's ReZero `α` (`fusion_start = "rezero"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gcmf_alpha: Option<f64>,
+    /// The mean of GCMF's update-gate bias (−5 at the gate-bias start, near 0 otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gcmf_gate_bias: Option<f64>,
+}
+
+impl FusionState {
+    /// Read off `model`'s weights (a few small reads).
+    pub fn of(model: &model::GaaTso) -> Self {
+        let read = |t: burn::tensor::Tensor<1>| model::host::read_f32(&t)[0] as f64;
+        let stages = (0..model.plain.len().min(model.gcmf.len()))
+            .filter(|&k| model.plain[k].is_some() || model.gcmf[k].is_some())
+            .map(|k| {
+                let gcmf = model.gcmf[k].as_ref();
+                StageFusionState {
+                    stage: k,
+                    plain_conv_norm: model.plain[k]
+                        .as_ref()
+                        .map(|p| read(p.conv.weight.val().powi_scalar(2).sum()).sqrt()),
+                    gcmf_alpha: gcmf.and_then(|g| g.rezero.as_ref()).map(|a| read(a.val())),
+                    gcmf_gate_bias: gcmf.and_then(|g| g.gru.conv_z.bias.as_ref()).map(|b| read(b.val().mean())),
+                }
+            })
+            .collect();
+        Self { stages }
+    }
+
+    /// `1/4 plain ‖W‖ 0.120  1/1 GCMF α 0.010`-style text for the epoch line (empty without
+    /// fusion).
+    pub fn summary(&self) -> String {
+        const NAMES: [&str; 3] = ["1/4", "1/2", "1/1"];
+        let mut parts = Vec::new();
+        for s in &self.stages {
+            let name = NAMES.get(s.stage).copied().unwrap_or("?");
+            if let Some(n) = s.plain_conv_norm {
+                parts.push(format!("{name} plain ‖W‖ {n:.3}"));
+            }
+            if let Some(a) = s.gcmf_alpha {
+                parts.push(format!("{name} GCMF α {a:.3}"));
+            } else if let Some(b) = s.gcmf_gate_bias {
+                parts.push(format!("{name} GCMF gate bias {b:.2}"));
+            }
+        }
+        parts.join("  ")
+    }
 }
 
 fn csv_name(split: &str) -> String {
@@ -195,6 +270,9 @@ mod tests {
             } else {
                 vec![]
             },
+            point_loss_floor: 0.0,
+            neighbours: [0.0; 3],
+            fusion: FusionState::default(),
         }
     }
 

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Device, Tensor};
 use data::{DepthBatcher, Sample};
-use model::GaaTso;
+use model::{GaaTso, InputCloud};
 
 use crate::checkpoint;
 use crate::config::RunConfig;
@@ -25,6 +25,9 @@ pub struct Predictor {
     model: GaaTso,
     device: Device,
     batcher: DepthBatcher,
+    /// Draw PMP-Net's training noise at evaluation too, as PMP-Net's reference does
+    /// ([`Predictor::with_pmp_noise`]); off by default.
+    pmp_noise: bool,
 }
 
 fn host(t: Tensor<4>) -> Result<Vec<f32>, TrainError> {
@@ -34,8 +37,20 @@ fn host(t: Tensor<4>) -> Result<Vec<f32>, TrainError> {
 impl Predictor {
     /// `model` on `device` (a device without autodiff; [`Module::valid`] of a training model
     /// gives one). `seed` fixes the point sampling.
+    /// The point branch is fed the cloud the model was trained on (`model.input_cloud`).
     pub fn new(model: GaaTso, device: Device, num_points: usize, seed: u64) -> Self {
-        Self { model, device, batcher: DepthBatcher::fixed(num_points, seed) }
+        let oracle = model.input_cloud == InputCloud::GroundTruth;
+        let batcher = DepthBatcher::fixed(num_points, seed).with_ground_truth_input(oracle);
+        Self { model, device, batcher, pmp_noise: false }
+    }
+
+    /// With `on`, PMP-Net draws its reference noise (initial states, head noise) at
+    /// evaluation as in training, from a generator seeded by (seed, first sample id) before each
+    /// batch, so the predictions are still reproducible. A model whose `point.noise` is off, or
+    /// without a point branch, is unaffected. This measures the train/test gap that the noise
+    /// being off at evaluation opens (docs/results/ablation_v2.md).
+    pub fn with_pmp_noise(self, on: bool) -> Self {
+        Self { pmp_noise: on, ..self }
     }
 
     /// The model of a checkpoint (a checkpoint folder or a run folder, see
@@ -66,7 +81,11 @@ impl Predictor {
         }
         let b = samples.len();
         let batch = self.batcher.build(samples, &self.device);
-        let out = self.model.forward(batch.rgb, batch.raw_depth, batch.points, &batch.cameras, false);
+        if self.pmp_noise {
+            let id = data::seed::hash_str(&samples[0].id);
+            self.device.seed(data::seed::mix(&[self.batcher.seed, 0x0015E, id]));
+        }
+        let out = self.model.forward(batch.rgb, batch.raw_depth, batch.points, &batch.cameras, self.pmp_noise);
         let [_, _, h, w] = out.image.depth().dims();
         let depth = host(out.image.depth())?;
         let conf = host(out.image.confidence())?;

@@ -27,6 +27,12 @@ pub struct StepLosses {
     pub total: f64,
     pub image: f64,
     pub point: f64,
+    /// `L_P` had PMP-Net not moved the cloud (every `P_k = P_0`, `Δ_k = 0`): the floor a point
+    /// branch that learnt nothing would sit at (0 without a point branch).
+    pub point_floor: f64,
+    /// Per stage (1/4, 1/2, 1/1), ACA's mean count of true in-ball neighbours per pixel, weighted
+    /// as the losses; 0 at a stage without GCMF.
+    pub neighbours: [f64; 3],
 }
 
 impl StepLosses {
@@ -95,6 +101,20 @@ fn share_forward(
     device.seed(mix(&[ctx.seed, index]));
     let batch = ctx.batcher.build(&samples, device);
     let out = model.forward(batch.rgb, batch.raw_depth, batch.points, &batch.cameras, true);
+    // The zero-move floor of `L_P`, on the host from the batch's own clouds (no device read).
+    let floor = match out.points.len() {
+        0 => 0.0,
+        steps => {
+            let (host_in, host_gt) = (&batch.points_host, &batch.gt_points_host);
+            model::loss::zero_move_floor(host_in, host_gt, samples.len(), &batch.gt_points_valid, steps)?
+        }
+    };
+    let neighbours = std::array::from_fn(|k| {
+        out.neighbour_counts[k]
+            .as_ref()
+            .filter(|c| !c.is_empty())
+            .map_or(0.0, |c| c.iter().map(|&n| n as f64).sum::<f64>() / c.len() as f64 * weight)
+    });
     let l = model::full_loss(
         ctx.loss,
         ctx.lambda,
@@ -113,6 +133,8 @@ fn share_forward(
         total: terms[0] as f64 * weight,
         image: terms[1] as f64 * weight,
         point: terms[2] as f64 * weight,
+        point_floor: floor * weight,
+        neighbours,
     };
     Ok((l.total * weight as f32, losses))
 }
@@ -218,6 +240,10 @@ pub fn gradients(
         total.total += l.total;
         total.image += l.image;
         total.point += l.point;
+        total.point_floor += l.point_floor;
+        for (t, n) in total.neighbours.iter_mut().zip(l.neighbours) {
+            *t += n;
+        }
     }
     Ok((MultiGradientsParams { grads }, total))
 }

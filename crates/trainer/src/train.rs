@@ -26,7 +26,7 @@ use burn::tensor::Device;
 use data::io::atomic::write_bytes_atomic;
 use data::seed::mix;
 use data::{DepthBatcher, DepthDataset, SampleSource, open_all};
-use model::GaaTso;
+use model::{GaaTso, InputCloud};
 
 use crate::checkpoint::{self, BestChoice, Checkpoints, RunningLoss, Snapshot, TrainState, choose_best};
 use crate::config::RunConfig;
@@ -184,7 +184,9 @@ impl<'a> Run<'a> {
         let val_sources: Vec<Arc<dyn SampleSource>> =
             cfg.data.validation().iter().map(|s| s.open().map(Arc::from)).collect::<Result<_, data::DataError>>()?;
         let steps_per_epoch = batches_per_epoch(train_set.len(), tc.batch_size);
-        let mut model = cfg.model.init(&devices[0]);
+        // Seeded, each part from its own sub-seed, so rows of an ablation that share a seed start
+        // from the same image weights (a resumed run loads its checkpoint over these).
+        let mut model = cfg.model.init_seeded(tc.seed, &devices[0]);
         let mut optim = Self::optimiser(cfg);
         let mut scheduler = MultiStepLr::new(tc.lr, tc.lr_gamma, &tc.lr_milestones, steps_per_epoch);
         let mut state = TrainState::new(tc.seed);
@@ -374,7 +376,9 @@ impl<'a> Run<'a> {
             seed: tc.seed,
         };
         // Fresh points every epoch.
-        let batcher = DepthBatcher::fixed(tc.num_points, tc.seed).for_epoch(epoch);
+        let batcher = DepthBatcher::fixed(tc.num_points, tc.seed)
+            .with_ground_truth_input(self.cfg.model.input_cloud == InputCloud::GroundTruth)
+            .for_epoch(epoch);
         self.progress.start_epoch(epoch, self.state.batch);
         let mut last_lr = self.scheduler.current();
         let mut tick = Instant::now();
@@ -456,6 +460,10 @@ impl<'a> Run<'a> {
         r.total += losses.total * count as f64;
         r.image += losses.image * count as f64;
         r.point += losses.point * count as f64;
+        r.point_floor += losses.point_floor * count as f64;
+        for (sum, n) in r.neighbours.iter_mut().zip(losses.neighbours) {
+            *sum += n * count as f64;
+        }
         r.samples += count;
         r.batches += 1;
         r.seconds += seconds;
@@ -530,6 +538,9 @@ impl<'a> Run<'a> {
             samples: r.samples,
             seconds: r.seconds,
             val: val.clone(),
+            point_loss_floor: mean(r.point_floor),
+            neighbours: r.neighbours.map(mean),
+            fusion: crate::history::FusionState::of(self.model()),
         };
         let (choice, warning) = choose_best(epoch + 1, val.first(), self.state.best.as_ref());
         if let Some(w) = warning {
@@ -565,7 +576,27 @@ impl<'a> Run<'a> {
             record.samples as f64 / record.seconds.max(1e-9),
             if is_best { "  (best)" } else { "" }
         ));
+        if self.model().point.is_some() {
+            self.progress.line(&diagnostics_line(&record));
+        }
         self.progress.end_epoch(self.state.epoch);
         Ok(())
     }
+}
+
+/// The epoch's point-branch diagnostics: `L_P` beside its zero-move floor, ACA's in-ball
+/// neighbours per fused stage, and how far the fusion paths have left the identity.
+fn diagnostics_line(r: &EpochRecord) -> String {
+    let mut s = format!("  L_P {:.3} (zero-move floor {:.3})", r.point_loss, r.point_loss_floor);
+    let names = ["1/4", "1/2", "1/1"];
+    let fused: Vec<String> =
+        r.neighbours.iter().zip(names).filter(|(n, _)| **n > 0.0).map(|(n, name)| format!("{name} {n:.1}")).collect();
+    if !fused.is_empty() {
+        s += &format!("  ACA in-ball neighbours {}", fused.join(", "));
+    }
+    let fusion = r.fusion.summary();
+    if !fusion.is_empty() {
+        s += &format!("  {fusion}");
+    }
+    s
 }

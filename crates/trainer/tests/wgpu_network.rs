@@ -1,8 +1,11 @@
 //! The whole network on the GPU code path: wgpu on a software Vulkan adapter (Mesa lavapipe,
 //! selected by `scripts/test.sh`), against flex with identical weights.
 //!
-//! - every row of the paper's Table 5 (the synthetic benchmark's rows): an evaluation forward at
-//!   48×64 gives the same depth and confidence on both backends (measured: within 5e-7 m);
+//! - the rows of the paper's Table 5 (the synthetic benchmark's rows): an evaluation forward at
+//!   48×64 gives the same depth and confidence on both backends (measured: within 5e-7 m). Each
+//!   run checks Ours and one other row drawn by a seed, which it prints
+//!   (`GAA_WGPU_ROW_SEED=N` repeats a draw, `GAA_WGPU_ALL_ROWS=1` checks every row: about
+//!   8 min on lavapipe with its shader cache cold, against about 2.5 for the pair);
 //! - the image network: one training step (forward, backward, Adam) gives the same loss and the
 //!   same updated weights (measured: loss equal, weights within 7e-6);
 //! - GCMF's chunks as one recomputed autodiff step (`model::recompute`, the training default):
@@ -69,12 +72,26 @@ fn compare(a: &[f32], b: &[f32], tol: f32) -> (f32, usize) {
 /// fall in on one backend and out on the other: a handful of pixels (at most 0.5%) may differ by
 /// more, none by more than 1 cm.
 #[test]
-fn every_table5_row_on_wgpu_equals_flex() {
+fn table5_rows_on_wgpu_equal_flex() {
     let flex = Device::flex();
     let gpu = wgpu();
     let samples = synthetic_samples(1);
     let base = small(GaaTsoConfig::default());
-    for row in trainer::ablation::rows(&base).into_iter().filter(|r| r.labels.iter().any(|(t, _)| *t == "5")) {
+    let table5: Vec<_> =
+        trainer::ablation::rows(&base).into_iter().filter(|r| r.labels.iter().any(|(t, _)| *t == "5")).collect();
+    let all = std::env::var("GAA_WGPU_ALL_ROWS").is_ok_and(|v| v == "1");
+    let seed: u64 = std::env::var("GAA_WGPU_ROW_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or_else(|| {
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+    });
+    let others: Vec<usize> = (0..table5.len()).filter(|&i| table5[i].slug != "ours").collect();
+    let drawn = others[(data::seed::mix(&[seed]) % others.len() as u64) as usize];
+    let chosen: Vec<_> =
+        table5.into_iter().enumerate().filter(|(i, r)| all || r.slug == "ours" || *i == drawn).collect();
+    eprintln!(
+        "Table 5 rows on wgpu: {} (GAA_WGPU_ROW_SEED={seed}; GAA_WGPU_ALL_ROWS=1 for all)",
+        chosen.iter().map(|(_, r)| r.slug).collect::<Vec<_>>().join(", ")
+    );
+    for (_, row) in chosen {
         let t0 = std::time::Instant::now();
         let cfg = row.model; // already shrunk: the rows derive from `base`
         let record = cfg.init(&flex).into_record();

@@ -8,7 +8,7 @@ mod scene;
 mod writer;
 
 pub use render::{Pinhole, SensorFailure};
-pub use scene::{LayoutConfig, Material, Scene, Shape};
+pub use scene::{LayoutConfig, Material, Scene, SceneStyle, Shape, ShapeKind};
 pub use writer::{WriteOptions, write_transcg, write_transcg_reporting};
 
 use geom::{Intrinsics, Pose};
@@ -33,6 +33,12 @@ pub struct SceneConfig {
     pub max_objects: usize,
     pub transparent_prob: f32,
     pub specular_prob: f32,
+    /// The generator: `"v1"` (the default, which the first reports used) or `"v2"`, scenes a
+    /// depth camera would give ([`SceneStyle`]; docs/datasets.md, "Synthetic scenes").
+    pub style: SceneStyle,
+    /// The shapes drawn (all four by default); a split with shapes the training split lacks is
+    /// a held-out-shape test.
+    pub shapes: Vec<ShapeKind>,
 }
 
 impl Default for SceneConfig {
@@ -45,6 +51,8 @@ impl Default for SceneConfig {
             max_objects: 5,
             transparent_prob: 0.45,
             specular_prob: 0.25,
+            style: SceneStyle::V1,
+            shapes: ShapeKind::ALL.to_vec(),
         }
     }
 }
@@ -64,6 +72,12 @@ impl SceneConfig {
         if !(0.0..=1.0).contains(&t) || !(0.0..=1.0).contains(&s) || t + s > 1.0 {
             return Err(DataError::config("synthetic.transparent_prob", "probabilities in 0..=1 summing to ≤ 1"));
         }
+        if self.shapes.is_empty() {
+            return Err(DataError::config(
+                "synthetic.shapes",
+                "needs at least one of \"sphere\", \"box\", \"cylinder\", \"capsule\"",
+            ));
+        }
         Ok(())
     }
 
@@ -75,32 +89,7 @@ impl SceneConfig {
 
 /// Renders scene `index` of the stream `seed`.
 pub fn generate(cfg: &SceneConfig, seed: u64, index: usize) -> Sample {
-    let scene_seed = mix(&[seed, index as u64, 0x5CE7E]);
-    let mut rng = StdRng::seed_from_u64(scene_seed);
-    let layout = LayoutConfig {
-        min_objects: cfg.min_objects,
-        max_objects: cfg.max_objects,
-        transparent_prob: cfg.transparent_prob,
-        specular_prob: cfg.specular_prob,
-    };
-    let scene = Scene::random(&mut rng, &layout);
-    let failures: Vec<SensorFailure> = scene
-        .objects
-        .iter()
-        .map(|o| match o.material {
-            Material::Transparent { .. } => {
-                SensorFailure { hole: rng.random_range(0.25..0.6), wrong: rng.random_range(0.2..0.4), bias: 0.0 }
-            }
-            _ => SensorFailure {
-                hole: rng.random_range(0.3..0.6),
-                wrong: rng.random_range(0.15..0.35),
-                bias: rng.random_range(0.02..0.08),
-            },
-        })
-        .collect();
-    let k = cfg.intrinsics();
-    let cam = Pinhole { width: cfg.width, height: cfg.height, fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy };
-    let frame = scene.render(&cam, &failures, scene_seed);
+    let (_, frame, k) = render_scene(cfg, seed, index);
     Sample {
         id: format!("synthetic/s{seed}/{index:06}"),
         width: cfg.width,
@@ -112,6 +101,50 @@ pub fn generate(cfg: &SceneConfig, seed: u64, index: usize) -> Sample {
         intrinsics: k,
         pose: Pose::identity(),
     }
+}
+
+/// The scene, its rendered frame and the camera of [`generate`].
+fn render_scene(cfg: &SceneConfig, seed: u64, index: usize) -> (Scene, render::Frame, Intrinsics) {
+    let scene_seed = mix(&[seed, index as u64, 0x5CE7E]);
+    let mut rng = StdRng::seed_from_u64(scene_seed);
+    let layout = LayoutConfig {
+        min_objects: cfg.min_objects,
+        max_objects: cfg.max_objects,
+        transparent_prob: cfg.transparent_prob,
+        specular_prob: cfg.specular_prob,
+        style: cfg.style,
+        shapes: cfg.shapes.clone(),
+    };
+    let scene = Scene::random(&mut rng, &layout);
+    let v2 = cfg.style == SceneStyle::V2;
+    let failures: Vec<SensorFailure> = scene
+        .objects
+        .iter()
+        .map(|o| match (o.material, v2) {
+            (Material::Transparent { .. }, false) => {
+                SensorFailure { hole: rng.random_range(0.25..0.6), wrong: rng.random_range(0.2..0.4), bias: 0.0 }
+            }
+            (_, false) => SensorFailure {
+                hole: rng.random_range(0.3..0.6),
+                wrong: rng.random_range(0.15..0.35),
+                bias: rng.random_range(0.02..0.08),
+            },
+            // v2: see-through depth is the common failure of glass; metal's depth is pushed
+            // farther along the ray, often beyond the table.
+            (Material::Transparent { .. }, true) => {
+                SensorFailure { hole: rng.random_range(0.2..0.45), wrong: rng.random_range(0.3..0.5), bias: 0.0 }
+            }
+            (_, true) => SensorFailure {
+                hole: rng.random_range(0.2..0.45),
+                wrong: rng.random_range(0.2..0.4),
+                bias: rng.random_range(0.03..0.15),
+            },
+        })
+        .collect();
+    let k = cfg.intrinsics();
+    let cam = Pinhole { width: cfg.width, height: cfg.height, fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy };
+    let frame = scene.render(&cam, &failures, scene_seed);
+    (scene, frame, k)
 }
 
 /// `scenes` synthetic samples streamed from memory (nothing touches the disk).
@@ -192,6 +225,113 @@ mod tests {
         assert_eq!(wrong_outside, 0, "outside the mask the raw depth is GT plus noise (or a hole)");
         let share = wrong_in_mask as f64 / in_mask as f64;
         assert!(share > 0.4, "most mask pixels are holes or wrong depth ({share:.2})");
+    }
+
+    /// Per scene of `cfg`: each object's width in pixels (objects wholly inside the frame) and
+    /// its pixels' counts: all, with valid raw depth (within the sensor noise of the GT).
+    fn object_stats(cfg: &SceneConfig, scenes: usize) -> (Vec<usize>, Vec<(usize, usize)>) {
+        let (mut widths, mut valid) = (Vec::new(), Vec::new());
+        for i in 0..scenes {
+            let (scene, f, _) = render_scene(cfg, 21, i);
+            for (o, obj) in scene.objects.iter().enumerate() {
+                let px: Vec<usize> = (0..f.object.len()).filter(|&p| f.object[p] == o as i32).collect();
+                if px.is_empty() {
+                    continue;
+                }
+                let (us, vs): (Vec<usize>, Vec<usize>) = px.iter().map(|&p| (p % cfg.width, p / cfg.width)).unzip();
+                let inside =
+                    us.iter().all(|&u| u > 0 && u + 1 < cfg.width) && vs.iter().all(|&v| v > 0 && v + 1 < cfg.height);
+                if inside {
+                    widths.push(us.iter().max().unwrap() - us.iter().min().unwrap() + 1);
+                }
+                if obj.material.is_difficult() {
+                    let ok = |p: usize| {
+                        let (raw, gt) = (f.raw[p], f.gt[p]);
+                        raw > 0.0 && (raw - gt).abs() <= 6.0 * (0.0005 + 0.0015 * gt * gt) + 0.001
+                    };
+                    valid.push((px.len(), px.iter().filter(|&&p| ok(p)).count()));
+                }
+            }
+        }
+        (widths, valid)
+    }
+
+    fn v2(width: usize, height: usize) -> SceneConfig {
+        SceneConfig { width, height, style: SceneStyle::V2, ..Default::default() }
+    }
+
+    fn median(mut v: Vec<usize>) -> usize {
+        v.sort();
+        v[v.len() / 2]
+    }
+
+    /// docs/datasets.md's claims about v2 at 96×64: objects 15–30 px across (v1: under 12), and
+    /// transparent and specular objects keep some valid depth (rims, labels, caps, the parts the
+    /// sensor sees) without being all valid: a quarter-object hole cell seldom covers a whole one.
+    #[test]
+    fn v2_objects_are_larger_and_partly_seen() {
+        let (w2, valid2) = object_stats(&v2(96, 64), 40);
+        let (w1, valid1) = object_stats(&SceneConfig { width: 96, height: 64, ..Default::default() }, 40);
+        let m2 = median(w2.clone());
+        assert!((15..=30).contains(&m2), "v2 median object width {m2} px ({} objects)", w2.len());
+        let in_range = w2.iter().filter(|&&x| (12..=36).contains(&x)).count() as f64 / w2.len() as f64;
+        assert!(in_range > 0.6, "v2: {in_range:.2} of objects 12–36 px across");
+        assert!(median(w1) < 12, "v1 objects are small");
+        let share = |v: &[(usize, usize)]| {
+            v.iter().map(|x| x.1).sum::<usize>() as f64 / v.iter().map(|x| x.0).sum::<usize>() as f64
+        };
+        let mixed = |v: &[(usize, usize)]| v.iter().filter(|x| x.1 > 0 && x.1 < x.0).count() as f64 / v.len() as f64;
+        let (s2, m2) = (share(&valid2), mixed(&valid2));
+        assert!((0.15..0.6).contains(&s2), "v2: {s2:.2} of object pixels have valid depth");
+        assert!(m2 > 0.8, "v2: {m2:.2} of objects are partly valid");
+        assert!(m2 > mixed(&valid1), "v1 objects are more often all hole or all valid");
+    }
+
+    /// v2's sensor: flying pixels at silhouettes (a depth between the two sides, away from
+    /// both), specular depth pushed well behind the surface, and see-through depth off the
+    /// surface behind.
+    #[test]
+    fn v2_has_flying_pixels_and_off_surface_returns() {
+        let cfg = v2(96, 64);
+        let (mut flying, mut pushed, mut through) = (0, 0, 0);
+        for i in 0..12 {
+            let (scene, f, _) = render_scene(&cfg, 5, i);
+            let (w, h) = (cfg.width, cfg.height);
+            for v in 1..h - 1 {
+                for u in 1..w - 1 {
+                    let p = v * w + u;
+                    let (raw, gt) = (f.raw[p], f.gt[p]);
+                    if raw <= 0.0 {
+                        continue;
+                    }
+                    flying += [p - 1, p + 1, p - w, p + w].iter().any(|&q| {
+                        let (lo, hi) = (gt.min(f.gt[q]), gt.max(f.gt[q]));
+                        hi - lo > 0.06 && raw > lo + 0.02 && raw < hi - 0.02
+                    }) as usize;
+                    if f.object[p] >= 0 {
+                        match scene.objects[f.object[p] as usize].material {
+                            Material::Specular { .. } => pushed += (raw - gt > 0.05) as usize,
+                            Material::Transparent { .. } => through += (raw - gt > 0.02) as usize,
+                            Material::Diffuse(_) => {}
+                        }
+                    }
+                }
+            }
+        }
+        assert!(flying > 20, "{flying} flying pixels");
+        assert!(pushed > 20 && through > 20, "pushed {pushed}, through {through}");
+    }
+
+    /// A held-out-shape split draws only the shapes it names; an empty list is refused.
+    #[test]
+    fn a_shape_list_restricts_the_shapes() {
+        let cfg = SceneConfig { shapes: vec![ShapeKind::Capsule], ..v2(48, 32) };
+        for i in 0..8 {
+            let (scene, _, _) = render_scene(&cfg, 3, i);
+            assert!(scene.objects.iter().all(|o| matches!(o.shape, Shape::Capsule { .. })));
+        }
+        let e = SceneConfig { shapes: vec![], ..Default::default() }.validate().unwrap_err().to_string();
+        assert!(e.contains("synthetic.shapes"), "{e}");
     }
 
     #[test]

@@ -7,7 +7,7 @@
 
 use rayon::prelude::*;
 
-use super::scene::{Hit, Material, Scene, V3};
+use super::scene::{Hit, Material, Scene, SceneStyle, V3};
 use crate::seed::mix;
 
 /// A uniform number in [0, 1) from a hash of `words`.
@@ -53,6 +53,8 @@ pub struct Frame {
     pub gt: Vec<f32>,
     pub raw: Vec<f32>,
     pub mask: Vec<bool>,
+    /// The object each pixel shows (−1: table, floor or nothing), for statistics.
+    pub object: Vec<i32>,
 }
 
 /// Camera description for rendering: pixel `(u, v)` looks along `((u − cx)/fx, (v − cy)/fy, 1)`.
@@ -67,6 +69,13 @@ pub struct Pinhole {
 }
 
 const SENSOR_MAX: f32 = 3.0;
+
+/// The colour of v2's labels and caps.
+const LABEL: V3 = V3::new(0.86, 0.84, 0.78);
+
+/// v2: the index of refraction of the glass, and how far a ray through it is bent sideways.
+const GLASS_INDEX: f32 = 1.5;
+const GLASS_BEND: f32 = 0.2;
 
 fn environment(dir: &V3) -> V3 {
     let t = 0.5 * (dir.normalize().y + 1.0);
@@ -102,6 +111,9 @@ impl Scene {
     /// Colour seen along `dir` at `hit`; transparent objects recurse up to `bounces` times.
     fn shade(&self, dir: &V3, hit: &Hit, bounces: u32) -> V3 {
         let Some(i) = hit.object else { return self.diffuse_colour(hit) };
+        if self.objects[i].on_opaque_band(&hit.point) {
+            return LABEL * self.lit(hit); // paper: the camera sees it, as the sensor does
+        }
         let view = -dir.normalize();
         let n = hit.normal;
         let reflect = (-view) - n * 2.0 * (-view).dot(&n);
@@ -140,7 +152,17 @@ impl Scene {
     /// diffuse objects); `seed` drives every per-pixel random choice.
     pub fn render(&self, cam: &Pinhole, failures: &[SensorFailure], seed: u64) -> Frame {
         let (w, h) = (cam.width, cam.height);
+        let v2 = self.style == SceneStyle::V2;
         let cell = (w.max(h) as f32 / 20.0).max(3.0);
+        // v2: each object's failure patches are a quarter of its size in pixels.
+        let cells: Vec<f32> = self
+            .objects
+            .iter()
+            .map(|o| {
+                let z = self.depth_of(&(o.base + V3::y() * (0.5 * o.top()))).max(0.05);
+                if v2 { (o.width() * cam.fx / z / 4.0).max(1.5) } else { cell }
+            })
+            .collect();
         let rows: Vec<Frame> = (0..h)
             .into_par_iter()
             .map(|v| {
@@ -148,6 +170,7 @@ impl Scene {
                 let mut gt = Vec::with_capacity(w);
                 let mut raw = Vec::with_capacity(w);
                 let mut mask = Vec::with_capacity(w);
+                let mut object = Vec::with_capacity(w);
                 for u in 0..w {
                     let dir = self.ray((u as f32 - cam.cx) / cam.fx, (v as f32 - cam.cy) / cam.fy);
                     let pixel = (v * w + u) as u64;
@@ -156,8 +179,10 @@ impl Scene {
                         gt.push(0.0);
                         raw.push(0.0);
                         mask.push(false);
+                        object.push(-1);
                         continue;
                     };
+                    object.push(hit.object.map_or(-1, |i| i as i32));
                     let c = self.shade(&dir, &hit, 2);
                     rgb.extend(c.iter().map(|x| x.clamp(0.0, 1.0)));
                     gt.push(hit.t);
@@ -165,16 +190,25 @@ impl Scene {
                     mask.push(difficult);
                     let noise = |z: f32, scale: f32| z + normal(&[seed, pixel], 1) * (0.0005 + 0.0015 * z * z) * scale;
                     let z = match hit.object.filter(|_| difficult) {
+                        Some(i) if v2 && self.objects[i].on_opaque_band(&hit.point) => noise(hit.t, 1.5),
                         Some(i) => {
-                            let f = value_noise(mix(&[seed, i as u64, 77]), u as f32, v as f32, cell);
+                            let f = value_noise(mix(&[seed, i as u64, 77]), u as f32, v as f32, cells[i]);
                             let fail = failures[i];
-                            if f < fail.hole {
+                            let cos = dir.normalize().dot(&hit.normal).abs();
+                            if v2 && cos < 0.3 && unit(&[seed, pixel, 11]) < 0.75 {
+                                noise(hit.t, 2.0) // a rim seen at a grazing angle returns
+                            } else if f < fail.hole {
                                 0.0
                             } else if f < fail.hole + fail.wrong {
                                 match self.objects[i].material {
+                                    Material::Transparent { .. } if v2 => {
+                                        self.through_glass(&dir, &hit, i, cos).map_or(0.0, |z| noise(z, 1.0))
+                                    }
                                     Material::Transparent { .. } => {
                                         self.cast(&dir, hit.t, Some(i)).map_or(0.0, |b| noise(b.t, 1.0))
                                     }
+                                    // Along the ray (rays have unit camera z): behind the
+                                    // surface, in v2 often below the table.
                                     _ => noise(hit.t + fail.bias, 2.0),
                                 }
                             } else {
@@ -190,7 +224,7 @@ impl Scene {
                         (z * 1000.0).round() / 1000.0
                     });
                 }
-                Frame { rgb, gt, raw, mask }
+                Frame { rgb, gt, raw, mask, object }
             })
             .collect();
         let mut frame = Frame {
@@ -198,31 +232,58 @@ impl Scene {
             gt: Vec::with_capacity(w * h),
             raw: Vec::with_capacity(w * h),
             mask: Vec::with_capacity(w * h),
+            object: Vec::with_capacity(w * h),
         };
         for row in rows {
             frame.rgb.extend(row.rgb);
             frame.gt.extend(row.gt);
             frame.raw.extend(row.raw);
             frame.mask.extend(row.mask);
+            frame.object.extend(row.object);
         }
-        drop_depth_edges(&mut frame.raw, &frame.gt, w, h, seed);
+        drop_depth_edges(&mut frame.raw, &frame.gt, w, h, seed, v2);
         frame
+    }
+
+    /// v2's see-through depth: the ray bent sideways by the glass (more at grazing angles) finds
+    /// the surface behind, whose depth reads a quarter of the glass's thickness farther, as the
+    /// slower light in glass makes a time-of-flight sensor see it. `cos`: |view · normal|.
+    fn through_glass(&self, dir: &V3, hit: &Hit, i: usize, cos: f32) -> Option<f32> {
+        let bent = *dir - hit.normal * (GLASS_BEND * (1.0 - cos) * dir.norm());
+        let unit_depth = self.depth_of(&(self.eye + bent));
+        if unit_depth <= 1e-3 {
+            return None;
+        }
+        let bent = bent / unit_depth; // unit camera z again, so `t` is a depth
+        let behind = self.cast(&bent, hit.t, Some(i))?;
+        let thickness = self.objects[i].width() * cos;
+        Some(behind.t + 0.5 * (GLASS_INDEX - 1.0) * thickness)
     }
 }
 
 /// Stereo and ToF sensors lose depth at discontinuities: raw pixels next to a GT jump of more
-/// than 3% of the depth are dropped with probability 0.6.
-fn drop_depth_edges(raw: &mut [f32], gt: &[f32], w: usize, h: usize, seed: u64) {
+/// than 3% of the depth are dropped with probability 0.6. In v2 (`flying`) only 0.35 are
+/// dropped, and another 0.35 become flying pixels: a depth between the two sides of the jump,
+/// as a sensor mixes a foreground and a background return.
+fn drop_depth_edges(raw: &mut [f32], gt: &[f32], w: usize, h: usize, seed: u64, flying: bool) {
     let at = |u: usize, v: usize| gt[v * w + u];
+    let drop = if flying { 0.35 } else { 0.6 };
     for v in 0..h {
         for u in 0..w {
             let z = at(u, v);
-            let jump = [(u.wrapping_sub(1), v), (u + 1, v), (u, v.wrapping_sub(1)), (u, v + 1)]
+            let across = [(u.wrapping_sub(1), v), (u + 1, v), (u, v.wrapping_sub(1)), (u, v + 1)]
                 .into_iter()
                 .filter(|&(x, y)| x < w && y < h)
-                .any(|(x, y)| (at(x, y) - z).abs() > 0.03 * z.max(at(x, y)));
-            if jump && unit(&[seed, (v * w + u) as u64, 5]) < 0.6 {
-                raw[v * w + u] = 0.0;
+                .map(|(x, y)| at(x, y))
+                .find(|&other| (other - z).abs() > 0.03 * z.max(other));
+            let Some(other) = across else { continue };
+            let p = unit(&[seed, (v * w + u) as u64, 5]);
+            let i = v * w + u;
+            if p < drop {
+                raw[i] = 0.0;
+            } else if flying && p < 2.0 * drop && raw[i] > 0.0 && other > 0.0 {
+                let a = 0.3 + 0.4 * unit(&[seed, i as u64, 6]);
+                raw[i] = ((z + (other - z) * a) * 1000.0).round() / 1000.0;
             }
         }
     }

@@ -50,6 +50,36 @@ pub enum Shape {
     },
 }
 
+/// The kinds of [`Shape`], for choosing which a scene stream draws (a held-out-shape split).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShapeKind {
+    Sphere,
+    Box,
+    Cylinder,
+    Capsule,
+}
+
+impl ShapeKind {
+    /// Every kind, in the order the generator has always drawn them.
+    pub const ALL: [ShapeKind; 4] = [Self::Sphere, Self::Box, Self::Cylinder, Self::Capsule];
+}
+
+/// Which generator a scene stream uses (docs/datasets.md, "Synthetic scenes").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SceneStyle {
+    /// The first generator: camera 0.55–0.8 m above the table, objects 4–12 px across at 96×64,
+    /// sensor failures in object-sized patches, see-through depth exactly on the surface behind.
+    #[default]
+    V1,
+    /// Scenes a depth camera would give: camera 0.24–0.34 m above the table, objects about 15–30
+    /// px across at 96×64; valid depth on rims at grazing angles, on caps and on labels; holes in
+    /// cells about a quarter of an object; flying pixels at silhouettes; specular depth pushed
+    /// along the ray (some below the table); see-through depth offset as by refraction.
+    V2,
+}
+
 /// One object standing on the table at `(x, z)`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Object {
@@ -57,6 +87,31 @@ pub struct Object {
     /// Position of the object's base centre on the table (y = 0).
     pub base: V3,
     pub material: Material,
+    /// v2 only: a height band `(y0, y1)` (table frame) of opaque label or cap, which shades
+    /// as diffuse paper and which the sensor sees.
+    pub opaque_band: Option<(f32, f32)>,
+}
+
+impl Object {
+    /// Whether a table-frame `point` on this object lies on its opaque band.
+    pub fn on_opaque_band(&self, point: &V3) -> bool {
+        self.opaque_band.is_some_and(|(y0, y1)| point.y >= y0 && point.y <= y1)
+    }
+
+    /// The object's largest horizontal extent (metres): what its size in pixels scales with.
+    pub fn width(&self) -> f32 {
+        2.0 * footprint(&self.shape)
+    }
+
+    /// The height of its top above the table.
+    pub fn top(&self) -> f32 {
+        match self.shape {
+            Shape::Sphere { radius } => 2.0 * radius,
+            Shape::Box { half, .. } => 2.0 * half.y,
+            Shape::Cylinder { height, .. } => height,
+            Shape::Capsule { radius, length } => 2.0 * radius + length,
+        }
+    }
 }
 
 /// A surface hit: ray parameter (= camera z-depth, rays have unit z), normal in the table
@@ -87,6 +142,7 @@ pub struct Scene {
     /// Table texture: two colours and a checker period (metres).
     pub table_colours: (V3, V3),
     pub checker: f32,
+    pub style: SceneStyle,
 }
 
 /// Parameters of the random layout.
@@ -97,6 +153,9 @@ pub struct LayoutConfig {
     /// Probability that an object is transparent; `specular_prob` likewise; the rest are diffuse.
     pub transparent_prob: f32,
     pub specular_prob: f32,
+    pub style: SceneStyle,
+    /// The kinds drawn (non-empty; all four by default).
+    pub shapes: Vec<ShapeKind>,
 }
 
 fn colour(rng: &mut StdRng, lo: f32, hi: f32) -> V3 {
@@ -105,8 +164,12 @@ fn colour(rng: &mut StdRng, lo: f32, hi: f32) -> V3 {
 
 impl Scene {
     pub fn random(rng: &mut StdRng, layout: &LayoutConfig) -> Self {
+        let v2 = layout.style == SceneStyle::V2;
+        // v2: a closer camera and larger objects in a smaller region, so objects are 15–30 px
+        // across at 96×64 (v1's draws are unchanged: the same calls with factors of 1).
+        let (size, region) = if v2 { (1.3, 0.42) } else { (1.0, 1.0) };
         let elevation: f32 = rng.random_range(45f32..75.0).to_radians();
-        let height: f32 = rng.random_range(0.55..0.8);
+        let height: f32 = if v2 { rng.random_range(0.24..0.34) } else { rng.random_range(0.55..0.8) };
         // Table frame axes in camera coordinates: up points towards the camera and image-up.
         let up = V3::new(0.0, -elevation.cos(), -elevation.sin());
         let ex = V3::new(1.0, 0.0, 0.0);
@@ -122,20 +185,25 @@ impl Scene {
         let mut attempts = 0;
         while objects.len() < n && attempts < 200 {
             attempts += 1;
-            let shape = match rng.random_range(0..4) {
-                0 => Shape::Sphere { radius: rng.random_range(0.03..0.06) },
-                1 => Shape::Box {
-                    half: V3::new(
-                        rng.random_range(0.02..0.05),
-                        rng.random_range(0.02..0.06),
-                        rng.random_range(0.02..0.05),
-                    ),
+            // An i32 range, as v1 always drew it (the same stream of numbers).
+            let kind = layout.shapes[rng.random_range(0..layout.shapes.len() as i32) as usize];
+            let range = |rng: &mut StdRng, lo: f32, hi: f32| rng.random_range(lo * size..hi * size);
+            let shape = match kind {
+                ShapeKind::Sphere => Shape::Sphere { radius: range(rng, 0.03, 0.06) },
+                ShapeKind::Box => Shape::Box {
+                    half: V3::new(range(rng, 0.02, 0.05), range(rng, 0.02, 0.06), range(rng, 0.02, 0.05)),
                     yaw: rng.random_range(0.0..std::f32::consts::PI),
                 },
-                2 => Shape::Cylinder { radius: rng.random_range(0.025..0.045), height: rng.random_range(0.06..0.18) },
-                _ => Shape::Capsule { radius: rng.random_range(0.02..0.04), length: rng.random_range(0.03..0.1) },
+                ShapeKind::Cylinder => {
+                    Shape::Cylinder { radius: range(rng, 0.025, 0.045), height: range(rng, 0.06, 0.18) }
+                }
+                ShapeKind::Capsule => Shape::Capsule { radius: range(rng, 0.02, 0.04), length: range(rng, 0.03, 0.1) },
             };
-            let base = V3::new(rng.random_range(-0.22..0.22), 0.0, rng.random_range(-0.18..0.18));
+            let base = V3::new(
+                rng.random_range(-0.22 * region..0.22 * region),
+                0.0,
+                rng.random_range(-0.18 * region..0.18 * region),
+            );
             let r = footprint(&shape);
             if objects.iter().any(|o| (o.base - base).norm() < r + footprint(&o.shape) + 0.01) {
                 continue;
@@ -148,7 +216,21 @@ impl Scene {
             } else {
                 Material::Diffuse(colour(rng, 0.1, 0.9))
             };
-            objects.push(Object { shape, base, material });
+            let mut object = Object { shape, base, material, opaque_band: None };
+            // v2: half the cylinders and capsules carry a paper label around their middle, and
+            // half the cylinders a cap on top (bottles).
+            if v2 && material.is_difficult() && matches!(kind, ShapeKind::Cylinder | ShapeKind::Capsule) {
+                let top = object.top();
+                let r: f32 = rng.random();
+                object.opaque_band = if r < 0.3 {
+                    Some((0.35 * top, 0.6 * top))
+                } else if r < 0.55 && kind == ShapeKind::Cylinder {
+                    Some((0.88 * top, top + 1e-4))
+                } else {
+                    None
+                };
+            }
+            objects.push(object);
         }
         let light = V3::new(rng.random_range(-0.5..0.5), 1.0, rng.random_range(-0.5..0.5)).normalize();
         let wood = colour(rng, 0.35, 0.75);
@@ -161,7 +243,13 @@ impl Scene {
             light,
             table_colours: (wood, wood * rng.random_range(0.6..0.85)),
             checker: rng.random_range(0.03..0.08),
+            style: layout.style,
         }
+    }
+
+    /// The camera-frame z of a table-frame point.
+    pub fn depth_of(&self, p: &V3) -> f32 {
+        (self.cam_to_table.transpose() * (p - self.eye)).z
     }
 
     /// The table-frame direction of the camera ray with camera direction `(x, y, 1)`.
@@ -340,7 +428,14 @@ mod tests {
 
     fn straight_down() -> Scene {
         let mut rng = StdRng::seed_from_u64(0);
-        let layout = LayoutConfig { min_objects: 0, max_objects: 0, transparent_prob: 0.0, specular_prob: 0.0 };
+        let layout = LayoutConfig {
+            min_objects: 0,
+            max_objects: 0,
+            transparent_prob: 0.0,
+            specular_prob: 0.0,
+            style: SceneStyle::V1,
+            shapes: ShapeKind::ALL.to_vec(),
+        };
         let mut s = Scene::random(&mut rng, &layout);
         // Camera 1 m above the table looking straight down: camera x = table x, camera y
         // (image down) = table z, camera z (forward) = table −y.
@@ -362,7 +457,7 @@ mod tests {
             (Shape::Capsule { radius: 0.02, length: 0.05 }, 0.09),
             (Shape::Box { half: V3::new(0.03, 0.04, 0.02), yaw: 0.7 }, 0.08),
         ] {
-            s.objects = vec![Object { shape, base: V3::zeros(), material: white }];
+            s.objects = vec![Object { shape, base: V3::zeros(), material: white, opaque_band: None }];
             let hit = s.cast(&d, 0.0, None).unwrap();
             assert_eq!(hit.object, Some(0), "{shape:?}");
             assert!((hit.t - (1.0 - top)).abs() < 1e-5, "{shape:?}: {}", hit.t);

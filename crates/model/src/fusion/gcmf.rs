@@ -10,13 +10,14 @@
 use std::ops::Range;
 use std::sync::Arc;
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::tensor::{Device, Gradients, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::attention_layer::AttentionLayer;
 use super::conv_gru::ConvGru;
 use super::host_chunk;
+use super::start::{FusionStart, GATE_CLOSED_BIAS};
 use crate::aca::{Aca, AcaGate, PixelNeighbours, aggregate_rows};
 use crate::recompute::{Backprop, ChunkBackward, ChunkFn, chunked_rows_with};
 
@@ -60,6 +61,7 @@ impl GcmfConfig {
             self_attn: AttentionLayer::new(width, self.heads, device),
             cross_attn: AttentionLayer::new(width, self.heads, device),
             gru: ConvGru::new(width, width, device),
+            rezero: None,
             chunk_pixels: self.chunk_pixels,
             feeds_next_stage: self.feeds_next_stage,
         }
@@ -71,6 +73,9 @@ pub struct Gcmf {
     pub self_attn: AttentionLayer,
     pub cross_attn: AttentionLayer,
     pub gru: ConvGru,
+    /// `α` of [`FusionStart::Rezero`], `[1]`: the output is `h + α·(GRU(h, x) − h)`. Absent
+    /// otherwise (the output is `GRU(h, x)`).
+    pub rezero: Option<Param<Tensor<1>>>,
     pub chunk_pixels: usize,
     #[module(skip)]
     pub feeds_next_stage: bool,
@@ -111,6 +116,20 @@ struct ChunkLayers {
 }
 
 impl Gcmf {
+    /// The stage started as `start` says ([`FusionStart`]): ReZero's `α = 0`, or the update
+    /// gate's bias at [`GATE_CLOSED_BIAS`].
+    pub fn with_start(mut self, start: FusionStart, device: &Device) -> Self {
+        match start {
+            FusionStart::Random => {}
+            FusionStart::Rezero => self.rezero = Some(Param::from_tensor(Tensor::zeros([1], device))),
+            FusionStart::GateBias => {
+                let hidden = self.gru.conv_z.weight.lazy_shape()[0];
+                self.gru.conv_z.bias = Some(Param::from_tensor(Tensor::full([hidden], GATE_CLOSED_BIAS, device)));
+            }
+        }
+        self
+    }
+
     /// `feature: [B, C, h, w]` → the fused feature `[B, C, h, w]`.
     pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry) -> Tensor<4> {
         self.forward_with(feature, geo, Backprop::Recompute, FusionKernel::Host)
@@ -130,9 +149,13 @@ impl Gcmf {
         let t1 = self.self_attend(feature.clone(), kernel); // [B·h·w, C]
         let t2 = self.cross_attend(t1, geo, backprop, kernel); // [B·h·w, C]
         let t2 = t2.reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
-        match kernel {
-            FusionKernel::Host => self.gru.forward(feature, t2),
-            FusionKernel::Ops => self.gru.forward_ops(feature, t2),
+        let gated = match kernel {
+            FusionKernel::Host => self.gru.forward(feature.clone(), t2),
+            FusionKernel::Ops => self.gru.forward_ops(feature.clone(), t2),
+        }; // [B, C, h, w]
+        match &self.rezero {
+            Some(alpha) => feature.clone() + (gated - feature) * alpha.val().reshape([1, 1, 1, 1]),
+            None => gated,
         }
     }
 

@@ -12,9 +12,11 @@ pub(crate) mod host_math;
 mod host_tail;
 pub mod linear_attention;
 pub mod plain;
+pub mod start;
 
 pub use attention_layer::AttentionLayer;
 pub use conv_gru::ConvGru;
 pub use gcmf::{FusionKernel, Gcmf, GcmfConfig, StageGeometry};
 pub use linear_attention::linear_attention;
 pub use plain::PlainFusion;
+pub use start::{FusionStart, GATE_CLOSED_BIAS};

@@ -6,11 +6,12 @@
 //! Without it a point branch beside the image branch could only be reached by `L_P`, and the
 //! depth output could not depend on the point cloud at all.
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::conv::Conv2d;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
+use super::start::FusionStart;
 use crate::aca::{AcaConfig, Aggregation, search};
 use crate::image::msgchn_layers::conv;
 
@@ -25,6 +26,17 @@ pub struct PlainFusion {
 impl PlainFusion {
     pub fn new(point_channels: usize, width: usize, device: &Device) -> Self {
         Self { proj: LinearConfig::new(point_channels, width).init(device), conv: conv(width, width, 1, 1, device) }
+    }
+
+    /// Started as `start` says ([`FusionStart`]): under either identity start the 1×1 conv's
+    /// weight and bias are zero, so the output is the decoder feature until the conv learns.
+    pub fn with_start(mut self, start: FusionStart, device: &Device) -> Self {
+        if start != FusionStart::Random {
+            // `lazy_shape`: the random values are never drawn.
+            self.conv.weight = Param::from_tensor(Tensor::zeros(self.conv.weight.lazy_shape(), device));
+            self.conv.bias = self.conv.bias.as_ref().map(|b| Param::from_tensor(Tensor::zeros(b.lazy_shape(), device)));
+        }
+        self
     }
 
     /// `feature: [B, C, h, w]`, `pixels: [B, h·w, 3]` (the back-projected pre-fusion depth),

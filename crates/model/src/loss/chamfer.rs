@@ -48,6 +48,25 @@ pub fn chamfer_sq_against(p: Tensor<3>, q: Tensor<3>, q_host: &[f32], valid: &[b
     Ok(((d_pq + d_qp) * w).sum() / count)
 }
 
+/// [`chamfer_sq_masked`] on the host, for clouds already there (row-major `[B, N, 3]` and
+/// `[B, M, 3]`), without gradients: the point loss's zero-move floor. `f64` sums.
+pub fn chamfer_sq_host(p: &[f32], q: &[f32], b: usize, valid: &[bool]) -> Result<f64, ModelError> {
+    let (n, m) = (p.len() / (3 * b.max(1)), q.len() / (3 * b.max(1)));
+    let (mut total, mut count) = (0.0f64, 0usize);
+    for i in (0..b).filter(|&i| valid[i]) {
+        let (pi, qi) = (host::points(&p[i * n * 3..(i + 1) * n * 3]), host::points(&q[i * m * 3..(i + 1) * m * 3]));
+        let c = geom::correspondences(&pi, &qi)
+            .map_err(|e| ModelError::NonFinite { at: "the Chamfer loss's clouds", detail: e.to_string() })?;
+        let mean = |from: &[[f32; 3]], to: &[[f32; 3]], idx: &[u32]| {
+            from.iter().zip(idx).map(|(a, &j)| geom::sq_dist(a, &to[j as usize]) as f64).sum::<f64>()
+                / from.len() as f64
+        };
+        total += mean(&pi, &qi, &c.a_to_b) + mean(&qi, &pi, &c.b_to_a);
+        count += 1;
+    }
+    Ok(total / count.max(1) as f64)
+}
+
 #[cfg(test)]
 mod tests {
     use burn::tensor::Device;
@@ -77,5 +96,16 @@ mod tests {
         }
         let end = chamfer_sq(p, target).unwrap().into_data().try_to_vec::<f32>().unwrap()[0];
         assert!(end < start * 0.1, "{start} → {end}");
+    }
+
+    #[test]
+    fn the_host_chamfer_equals_the_tensor_one() {
+        let device = Device::flex();
+        let (p, q) = (cloud(&device, 0.01), cloud(&device, -0.02));
+        let valid = [true, false];
+        let want = chamfer_sq_masked(p.clone(), q.clone(), &valid).unwrap().into_data().try_to_vec::<f32>().unwrap()[0];
+        let (pv, qv) = (host::read_f32(&p), host::read_f32(&q));
+        let got = chamfer_sq_host(&pv, &qv, 2, &valid).unwrap();
+        assert!((got - want as f64).abs() <= 1e-6 * want as f64, "{got} vs {want}");
     }
 }

@@ -3,7 +3,7 @@
 
 use burn::tensor::Tensor;
 
-use super::chamfer::chamfer_sq_against;
+use super::chamfer::{chamfer_sq_against, chamfer_sq_host};
 use crate::point::PmpStepOutput;
 
 /// The two terms and their weighted sum, each `[1]`.
@@ -30,5 +30,24 @@ pub fn point_loss(
         displacement = displacement + s.delta.clone().powi_scalar(2).sum();
     }
     let displacement = displacement / 3.0;
-    Ok(PointLoss { total: chamfer.clone() * 1000.0 + displacement.clone() * 0.01, chamfer, displacement })
+    let total = chamfer.clone() * CHAMFER_WEIGHT + displacement.clone() * DISPLACEMENT_WEIGHT;
+    Ok(PointLoss { total, chamfer, displacement })
+}
+
+/// The weights of `L_P`'s two terms (PMP-Net's).
+const CHAMFER_WEIGHT: f32 = 1000.0;
+const DISPLACEMENT_WEIGHT: f32 = 0.01;
+
+/// `L_P` had PMP-Net not moved the cloud (`P_k = P_0`, `Δ_k = 0` for each of `steps` steps):
+/// `1000·steps·CD²(P_0, P*)`, on the host from clouds already there (row-major `[B, N, 3]`
+/// and `[B, N*, 3]`). A point branch that learns anything gets its `L_P` below it; with
+/// `point.zero_init_displacement` it is where `L_P` starts.
+pub fn zero_move_floor(
+    input: &[f32],
+    gt_points: &[f32],
+    batch: usize,
+    gt_valid: &[bool],
+    steps: usize,
+) -> Result<f64, crate::ModelError> {
+    Ok(CHAMFER_WEIGHT as f64 * steps as f64 * chamfer_sq_host(input, gt_points, batch, gt_valid)?)
 }

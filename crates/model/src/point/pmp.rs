@@ -5,6 +5,7 @@
 //! `P_k = P_{k−1} + Δ_k`.
 
 use burn::module::Module;
+use burn::nn::Initializer;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::tensor::activation::tanh;
 use burn::tensor::{Device, Distribution, Tensor};
@@ -30,11 +31,24 @@ pub struct PmpConfig {
     /// reference is 128 (5.4 M parameters); a multiple of 16. Smaller widths are a departure
     /// for toy-scale runs (docs/design.md, "Point-branch width").
     pub width: usize,
+    /// Start every step's displacement head at zero (`head_out`'s weight and bias), so that
+    /// `Δ_k = 0` and `P_k = P_0` at initialisation: the point branch starts from the raw cloud
+    /// instead of moving it by `tanh(·)·1 m` of random output (≈ 0.37 m rms per coordinate at the
+    /// 1/4 step). The gradient of `head_out` is not zero, so it learns from the first step. Our
+    /// choice where the paper is silent (docs/design.md, "Starts that are the Baseline"); off by
+    /// default, as PMP-Net's reference.
+    pub zero_init_displacement: bool,
 }
 
 impl Default for PmpConfig {
     fn default() -> Self {
-        Self { steps: 3, noise: true, sa_grouping: SaGrouping::FirstK, width: REFERENCE_WIDTH }
+        Self {
+            steps: 3,
+            noise: true,
+            sa_grouping: SaGrouping::FirstK,
+            width: REFERENCE_WIDTH,
+            zero_init_displacement: false,
+        }
     }
 }
 
@@ -58,7 +72,17 @@ impl PmpConfig {
 
     pub fn init(&self, device: &Device) -> PmpNet {
         PmpNet {
-            steps: (1..=self.steps).map(|k| PmpStep::new(k, self.sa_grouping, self.width, device)).collect(),
+            steps: (1..=self.steps)
+                .map(|k| {
+                    let mut step = PmpStep::new(k, self.sa_grouping, self.width, device);
+                    if self.zero_init_displacement {
+                        step.head_out = Conv1dConfig::new(step.head_out.weight.lazy_shape()[1], 3, 1)
+                            .with_initializer(Initializer::Zeros)
+                            .init(device);
+                    }
+                    step
+                })
+                .collect(),
             noise: self.noise,
             width: self.width,
         }

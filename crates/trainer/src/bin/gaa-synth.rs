@@ -1,11 +1,11 @@
-//! `gaa-synth --out DIR --scenes N --seed S [--width W --height H] [--preview]`: writes
-//! synthetic tabletop scenes with transparent and specular objects in the TransCG layout.
+//! `gaa-synth --out DIR --scenes N --seed S [--width W --height H] [--style v1|v2] [--preview]`:
+//! writes synthetic tabletop scenes with transparent and specular objects in the TransCG layout.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use data::synthetic::{SceneConfig, WriteOptions, write_transcg_reporting};
+use data::synthetic::{SceneConfig, SceneStyle, WriteOptions, write_transcg_reporting};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Parser)]
@@ -29,6 +29,10 @@ struct Args {
     /// Horizontal field of view in degrees.
     #[arg(long, default_value_t = 69.0)]
     fov: f32,
+    /// The generator: v1 (the first reports') or v2 (closer camera, larger objects, a sensor
+    /// that keeps rims and labels, flying pixels, refraction; docs/datasets.md).
+    #[arg(long, value_enum, default_value = "v1")]
+    style: Style,
     /// Also write preview/scene{N}.png panels (RGB | raw | GT | mask).
     #[arg(long)]
     preview: bool,
@@ -37,9 +41,19 @@ struct Args {
     quiet: bool,
 }
 
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Style {
+    V1,
+    V2,
+}
+
 fn main() -> ExitCode {
     let a = Args::parse();
-    let cfg = SceneConfig { width: a.width, height: a.height, fov_x_deg: a.fov, ..Default::default() };
+    let style = match a.style {
+        Style::V1 => SceneStyle::V1,
+        Style::V2 => SceneStyle::V2,
+    };
+    let cfg = SceneConfig { width: a.width, height: a.height, fov_x_deg: a.fov, style, ..Default::default() };
     let opts = WriteOptions { scenes: a.scenes, seed: a.seed, preview: a.preview };
     let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.scenes as u64) };
     bar.set_style(

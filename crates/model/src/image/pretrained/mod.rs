@@ -167,7 +167,7 @@ pub fn read_state_dict(path: &Path) -> Result<BTreeMap<String, TensorData>, Pret
 pub fn load_into_model(model: GaaTso, path: &Path) -> Result<(GaaTso, PretrainedSummary), PretrainedError> {
     let state = read_state_dict(path)?;
     let err = |message: String| PretrainedError { path: path.to_path_buf(), message };
-    let GaaTso { image, point, aca, gcmf, plain } = model;
+    let GaaTso { image, point, aca, gcmf, plain, input_cloud } = model;
     let (image, summary) = match image {
         ImageBranch { encoder: Encoder::ResNet(e), stages } => {
             let (e, s) = torchvision::load(e, state).map_err(err)?;
@@ -175,7 +175,7 @@ pub fn load_into_model(model: GaaTso, path: &Path) -> Result<(GaaTso, Pretrained
         }
         branch @ ImageBranch { encoder: Encoder::MsgChn(_), .. } => msgchn::load(branch, state).map_err(err)?,
     };
-    Ok((GaaTso { image, point, aca, gcmf, plain }, summary))
+    Ok((GaaTso { image, point, aca, gcmf, plain, input_cloud }, summary))
 }
 
 #[cfg(test)]
