@@ -9,7 +9,7 @@ use data::synthetic::{SceneConfig, generate};
 
 #[path = "../crates/trainer/tests/common/mod.rs"]
 mod common;
-use common::cli::{EVAL, EXPORT, INFER, TRAIN, ok, run, s, tiny_config, write};
+use common::cli::{ABLATION, EVAL, EXPORT, INFER, TRAIN, ok, run, s, tiny_config, write};
 use common::params;
 
 #[test]
@@ -17,10 +17,14 @@ fn train_eval_infer_through_the_binaries() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = write(dir.path(), "tiny.toml", &tiny_config(3));
     let run_dir = dir.path().join("run");
-    // A folder of the user's among the checkpoints is not the trainer's to prune.
+    // Folders of the user's among the checkpoints are not the trainer's to prune, even one named
+    // like a checkpoint.
     std::fs::create_dir_all(run_dir.join("checkpoints/my-notes")).unwrap();
+    std::fs::create_dir_all(run_dir.join("checkpoints/epoch-0099-keep")).unwrap();
+    std::fs::write(run_dir.join("checkpoints/epoch-0099-keep/notes.txt"), "mine").unwrap();
     ok(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&run_dir)]);
     assert!(run_dir.join("checkpoints/my-notes").is_dir());
+    assert!(run_dir.join("checkpoints/epoch-0099-keep/notes.txt").is_file());
     for f in ["config.toml", "metrics.csv", "loss_curve.png", "checkpoints/last.json", "checkpoints/best.json"] {
         assert!(run_dir.join(f).is_file(), "{f} missing");
     }
@@ -28,9 +32,10 @@ fn train_eval_infer_through_the_binaries() {
     let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count(), 4, "header + 3 epochs:\n{csv}");
     // Only the last and the best checkpoints are kept.
-    let kept = std::fs::read_dir(run_dir.join("checkpoints"))
-        .unwrap()
-        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("epoch-"));
+    let kept = std::fs::read_dir(run_dir.join("checkpoints")).unwrap().filter(|e| {
+        let name = e.as_ref().unwrap().file_name().to_string_lossy().into_owned();
+        name.starts_with("epoch-") && name != "epoch-0099-keep"
+    });
     assert!(kept.count() <= 2);
     // The saved config is the resolved one: every default written out, and it loads.
     let saved = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
@@ -77,6 +82,16 @@ fn train_eval_infer_through_the_binaries() {
         (v[0]["masked"].clone(), v[0]["all"].clone())
     };
     assert_eq!(table(&ev), table(&rescored), "the saved predictions score differently");
+    // --save-predictions into a folder that is not empty is refused (its files untouched)
+    // unless --overwrite.
+    let before: Vec<_> = std::fs::read_dir(&preds).unwrap().flatten().map(|e| e.file_name()).collect();
+    let ev2 = dir.path().join("ev2");
+    let model_args = ["--checkpoint", s(&run_dir), "--device", "flex", "--quiet", "--out"];
+    let refused = run(EVAL, &[&model_args[..], &[s(&ev2), "--panels", "0", "--save-predictions", s(&preds)]].concat());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && stderr.contains("not empty") && stderr.contains("--overwrite"), "{stderr}");
+    let after: Vec<_> = std::fs::read_dir(&preds).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert_eq!(before, after);
     // gaa-export: the same network from the .safetensors file and its config, the same table.
     let weights = dir.path().join("export/model.safetensors");
     std::fs::create_dir_all(weights.parent().unwrap()).unwrap();
@@ -87,6 +102,22 @@ fn train_eval_infer_through_the_binaries() {
     let exported = dir.path().join("exported");
     ok(EVAL, &["--checkpoint", s(&weights), "--device", "flex", "--panels", "0", "--quiet", "--out", s(&exported)]);
     assert_eq!(table(&ev), table(&exported), "the exported weights score differently");
+    // A checkpoint whose checksums.json is gone is refused, naming the flag that loads it anyway.
+    let unverified = dir.path().join("unverified");
+    std::fs::create_dir(&unverified).unwrap();
+    for e in std::fs::read_dir(run_dir.join("checkpoints/epoch-0003")).unwrap() {
+        let e = e.unwrap();
+        if e.file_name() != "checksums.json" {
+            std::fs::copy(e.path(), unverified.join(e.file_name())).unwrap();
+        }
+    }
+    let u_weights = dir.path().join("unverified.safetensors");
+    let export_u = ["--checkpoint", s(&unverified), "--out", s(&u_weights), "--quiet"];
+    let refused = run(EXPORT, &export_u);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && stderr.contains("--trust-unverified"), "{stderr}");
+    ok(EXPORT, &[&export_u[..], &["--trust-unverified"]].concat());
+    assert!(u_weights.is_file());
     // An earlier report is replaced only with --overwrite (and its old panels go with it).
     let raw_args = ["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&ev)];
     let again = run(EVAL, &raw_args);
@@ -151,6 +182,15 @@ fn train_eval_infer_through_the_binaries() {
     ok(INFER, &overwrite);
     assert_eq!(std::fs::read(inf.join("frame0_depth.png")).unwrap(), before, "the same model, the same depth");
 
+    // A wrong --depth-scale (the millimetre PNGs read as decimetres) puts the sensor's depth out
+    // of the model's range: a warning says so, even with --quiet.
+    let mut scaled = overwrite.clone();
+    scaled.extend(["--depth-scale", "0.1", "--quiet"]);
+    let out = ok(INFER, &scaled);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("warning: frame0") && stderr.contains("100.0% of the valid raw depth"), "{stderr}");
+    assert!(stderr.contains("depth scale"), "{stderr}");
+
     // A missing depth frame is named.
     std::fs::remove_file(depth_dir.join("frame1.png")).unwrap();
     let bad = run(INFER, &infer_args);
@@ -172,6 +212,19 @@ fn an_interrupted_run_resumes_to_the_uninterrupted_result() {
     let last = std::fs::read_to_string(b.join("checkpoints/last.json")).unwrap();
     assert!(last.contains("step-0000003"), "{last}");
     ok(TRAIN, &["--resume", "--device", "flex", "--quiet", "--out", s(&b)]);
+    // The resumed run started at the saved step (not over from the epoch's start, nor from 0),
+    // and steps.csv holds each step once.
+    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(b.join("run.json")).unwrap()).unwrap();
+    let from: Vec<u64> =
+        record["invocations"].as_array().unwrap().iter().map(|i| i["from_step"].as_u64().unwrap()).collect();
+    assert_eq!(from, [0, 3], "{record}");
+    let steps: Vec<String> = std::fs::read_to_string(b.join("steps.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().to_string())
+        .collect();
+    assert_eq!(steps, ["1", "2", "3", "4"]);
     let weights = |run: &Path| {
         let dir = run.join("checkpoints/epoch-0002");
         let cfg = trainer::checkpoint::load_config(&dir).unwrap();
@@ -342,6 +395,28 @@ fn bad_configs_are_rejected_with_the_key_named() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/x.toml"));
 }
 
+/// `gaa-ablation` replaces a report named with `--report` (a committed one under docs/, say) only
+/// with `--overwrite`; without `--report` the report goes under `--out`.
+#[test]
+fn an_ablation_report_is_replaced_only_with_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write(dir.path(), "tiny.toml", &tiny_config(1));
+    let (out, report) = (dir.path().join("runs"), dir.path().join("committed.md"));
+    std::fs::write(&report, "keep").unwrap();
+    let args = ["--config", s(&cfg), "--out", s(&out), "--report-only", "--seeds", "0", "--quiet"];
+    let named = [&args[..], &["--report", s(&report)]].concat();
+    let refused = run(ABLATION, &named);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && stderr.contains("--overwrite") && stderr.contains("committed.md"), "{stderr}");
+    assert_eq!(std::fs::read_to_string(&report).unwrap(), "keep");
+    ok(ABLATION, &args);
+    assert!(out.join("ablation.md").is_file(), "the default report goes under --out");
+    assert_eq!(std::fs::read_to_string(&report).unwrap(), "keep");
+    ok(ABLATION, &[&named[..], &["--overwrite"]].concat());
+    let replaced = std::fs::read_to_string(&report).unwrap();
+    assert!(replaced != "keep" && replaced.contains("gaa-ablation"), "the named report was replaced: {replaced}");
+}
+
 #[test]
 fn a_non_finite_loss_stops_training_naming_the_epoch_and_batch() {
     let dir = tempfile::tempdir().unwrap();
@@ -352,6 +427,29 @@ fn a_non_finite_loss_stops_training_naming_the_epoch_and_batch() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("non-finite") && err.contains("epoch 1, batch 2"), "{err}");
     assert!(err.contains("no epoch finished"), "no checkpoint was written yet: {err}");
+}
+
+/// Gradients that go non-finite under a finite loss (injected at step 3, the first of epoch 2)
+/// stop training before the optimiser writes them into the weights, naming the step and the
+/// last checkpoint, which still holds finite weights.
+#[test]
+fn non_finite_gradients_under_a_finite_loss_stop_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write(dir.path(), "tiny.toml", &tiny_config(2));
+    let run_dir = dir.path().join("r");
+    let out = Command::new(TRAIN)
+        .args(["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&run_dir)])
+        .env(trainer::step::FAULT_NAN_GRADIENT_ENV, "3")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("non-finite gradients (with a finite loss") && err.contains("epoch 2, batch 1"), "{err}");
+    assert!(err.contains("epoch-0001"), "the last checkpoint is named: {err}");
+    let dir1 = run_dir.join("checkpoints/epoch-0001");
+    let cfg1 = trainer::checkpoint::load_config(&dir1).unwrap();
+    let w = params(&trainer::checkpoint::load_model(&dir1, cfg1.model.init(&burn::tensor::Device::flex())).unwrap());
+    assert!(w.iter().all(|v| v.is_finite()));
 }
 
 /// The GPU path end to end: `gaa-train --device wgpu-cpu` trains an epoch and writes a

@@ -53,6 +53,17 @@ fn spawn_train(args: &[&str]) -> Child {
     Command::new(TRAIN).args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
 }
 
+/// `gaa-train --config cfg --out out` on flex with its stderr piped and not `--quiet`, so that
+/// its plain log lines say where the run is.
+fn spawn_train_logged(cfg: &Path, out: &Path) -> Child {
+    Command::new(TRAIN)
+        .args(["--config", s(cfg), "--device", "flex", "--out", s(out)])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
 /// Whether a checkpoint of `run` is being written (its staging folder exists).
 fn writing(run: &Path) -> bool {
     std::fs::read_dir(run.join("checkpoints"))
@@ -167,13 +178,8 @@ fn sigterm_and_ctrl_c_during_validation_save_and_resume() {
     };
     for (signal, code) in [("INT", 130), ("TERM", 143)] {
         let out = dir.path().join(signal);
-        // Not --quiet, stderr a pipe: the plain log lines say when validation starts.
-        let mut child = Command::new(TRAIN)
-            .args(["--config", s(&cfg), "--device", "flex", "--out", s(&out)])
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+        // The plain log lines say when validation starts.
+        let mut child = spawn_train_logged(&cfg, &out);
         let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
         let mut log = String::new();
         for line in lines.by_ref() {
@@ -202,6 +208,39 @@ fn sigterm_and_ctrl_c_during_validation_save_and_resume() {
         assert_eq!(metrics(&a), metrics(&out), "SIG{signal}: the resumed run's metrics differ");
         assert!(weights(&a, "epoch-0002") == weights(&out, "epoch-0002"), "SIG{signal}: the weights differ");
     }
+}
+
+/// A second Ctrl-C exits at once, without a checkpoint. The first is sent as soon as `gaa-train`
+/// prints its device line (before the model is built), so it asks for a checkpoint after the
+/// first step; the second is sent as soon as the first is acknowledged, long before that step
+/// ends.
+#[test]
+fn a_second_ctrl_c_exits_at_once_without_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write(dir.path(), "tiny.toml", &tiny_config(2));
+    let out = dir.path().join("r");
+    let mut child = spawn_train_logged(&cfg, &out);
+    let pid = child.id().to_string();
+    let interrupt = || assert!(Command::new("kill").args(["-INT", &pid]).status().unwrap().success());
+    let mut log = String::new();
+    let mut sent = 0;
+    for line in BufReader::new(child.stderr.take().unwrap()).lines() {
+        let line = line.unwrap();
+        log += &line;
+        log += "\n";
+        if sent == 0 && line.starts_with("device:") {
+            interrupt();
+            sent = 1;
+        } else if sent == 1 && line.contains("again to quit now") {
+            interrupt();
+            sent = 2;
+        }
+    }
+    let status = child.wait().unwrap();
+    assert_eq!(sent, 2, "{log}");
+    assert_eq!(status.code(), Some(130), "{log}");
+    assert!(log.contains("second interrupt: exiting without a checkpoint"), "{log}");
+    assert!(!out.join("checkpoints/last.json").exists(), "a checkpoint was written:\n{log}");
 }
 
 /// `gaa-train` under a file-size limit (`ulimit -f`, what a full disk looks like to a writer:

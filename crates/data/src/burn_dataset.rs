@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::augment::AugmentConfig;
 use crate::error::DataError;
-use crate::preprocess::PreprocessConfig;
+use crate::preprocess::{PreprocessConfig, RangeDrop};
 use crate::sample::Sample;
 use crate::seed::mix;
 use crate::source::SampleSource;
@@ -90,6 +90,8 @@ pub struct DepthDataset {
     epoch: Arc<AtomicU64>,
     on_unreadable: OnUnreadable,
     skips: Arc<SkipLog>,
+    /// [`RangeDrop`] summed over the samples loaded so far: valid, near, far.
+    range: Arc<[AtomicU64; 3]>,
 }
 
 impl DepthDataset {
@@ -104,6 +106,7 @@ impl DepthDataset {
             epoch: Arc::new(AtomicU64::new(0)),
             on_unreadable: OnUnreadable::Fail,
             skips: Arc::new(SkipLog::default()),
+            range: Arc::new([AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0)]),
         })
     }
 
@@ -133,6 +136,12 @@ impl DepthDataset {
         &self.source
     }
 
+    /// The raw depth outside the model's range, summed over every sample loaded so far.
+    pub fn range_drop(&self) -> RangeDrop {
+        let [valid, near, far] = [0, 1, 2].map(|i| self.range[i].load(Ordering::Relaxed));
+        RangeDrop { valid, near, far }
+    }
+
     /// [`Self::load_unguarded`], with a panic of the reader turned into
     /// [`DataError::Panicked`] naming the sample, so the unreadable-sample policy applies to it
     /// as to a decode error.
@@ -143,7 +152,12 @@ impl DepthDataset {
     }
 
     fn load_unguarded(&self, index: usize) -> Result<Sample, DataError> {
-        let s = self.preprocess.apply(self.source.load(index)?)?;
+        let frame = self.source.load(index)?;
+        let drop = self.preprocess.range_drop(&frame.raw_depth);
+        for (sum, n) in self.range.iter().zip([drop.valid, drop.near, drop.far]) {
+            sum.fetch_add(n, Ordering::Relaxed);
+        }
+        let s = self.preprocess.apply(frame)?;
         Ok(match &self.augment {
             Some(aug) => {
                 let epoch = self.epoch.load(Ordering::Relaxed);

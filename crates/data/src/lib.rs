@@ -23,6 +23,6 @@ pub use batcher::{DepthBatch, DepthBatcher};
 pub use burn_dataset::{DepthDataset, OnUnreadable, SkipLog};
 pub use datasets::{SourceConfig, open_all};
 pub use error::DataError;
-pub use preprocess::{PreprocessConfig, RgbResize};
+pub use preprocess::{PreprocessConfig, RangeDrop, RgbResize};
 pub use sample::Sample;
 pub use source::SampleSource;

@@ -64,7 +64,87 @@ impl Default for PreprocessConfig {
     }
 }
 
+/// How much of a raw depth map's valid depth lies outside the model's range (and is zeroed by
+/// [`PreprocessConfig::apply`]), on each side: counted on the frame before any resize.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RangeDrop {
+    /// Pixels with valid (> 0) raw depth.
+    pub valid: u64,
+    /// Of those, the ones nearer than `depth_min`.
+    pub near: u64,
+    /// Of those, the ones farther than `depth_max`.
+    pub far: u64,
+}
+
+/// A warning when more than this share of the valid depth is nearer than `depth_min`: the
+/// nearest surfaces are the objects on the table, and their depth (and GT) is being zeroed.
+pub const RANGE_NEAR_WARN: f64 = 0.10;
+/// A warning when more than this share of the valid depth is out of range on either side: what a
+/// wrong depth scale does. Depth beyond `depth_max` alone is usually background, and only
+/// reported.
+pub const RANGE_ALL_WARN: f64 = 0.90;
+
+impl RangeDrop {
+    fn share(&self, n: u64) -> f64 {
+        if self.valid == 0 { 0.0 } else { n as f64 / self.valid as f64 }
+    }
+
+    /// The share of the valid depth out of range, on either side.
+    pub fn fraction(&self) -> f64 {
+        self.share(self.near + self.far)
+    }
+
+    /// Whether the drop looks like a mistake (see [`RANGE_NEAR_WARN`], [`RANGE_ALL_WARN`]).
+    pub fn is_warning(&self) -> bool {
+        self.share(self.near) > RANGE_NEAR_WARN || self.fraction() > RANGE_ALL_WARN
+    }
+
+    /// `what: N% of the valid raw depth lies outside …`, each side's share, and a hint when
+    /// [`Self::is_warning`].
+    pub fn describe(&self, what: &str, cfg: &PreprocessConfig) -> String {
+        let mut line = format!(
+            "{what}: {:.1}% of the valid raw depth ({} of {} pixels) lies outside the model's range {:.2}–{:.2} m \
+             and is ignored ({:.1}% nearer, {:.1}% farther)",
+            100.0 * self.fraction(),
+            self.near + self.far,
+            self.valid,
+            cfg.depth_min,
+            cfg.depth_max,
+            100.0 * self.share(self.near),
+            100.0 * self.share(self.far),
+        );
+        if self.fraction() > RANGE_ALL_WARN {
+            line.push_str(": nearly all of it; is the depth scale right? (0.001 = millimetres)");
+        } else if self.share(self.near) > RANGE_NEAR_WARN {
+            line.push_str(
+                ": the nearest surfaces are the objects, and their depth and GT are dropped; lower \
+                 data.preprocess.depth_min, or check the depth scale",
+            );
+        }
+        line
+    }
+}
+
+impl std::ops::AddAssign for RangeDrop {
+    fn add_assign(&mut self, other: Self) {
+        self.valid += other.valid;
+        self.near += other.near;
+        self.far += other.far;
+    }
+}
+
 impl PreprocessConfig {
+    /// What [`Self::apply`] will drop of `raw` (metres, 0 = missing) for being out of range.
+    pub fn range_drop(&self, raw: &[f32]) -> RangeDrop {
+        let mut d = RangeDrop::default();
+        for &z in raw.iter().filter(|z| **z > 0.0) {
+            d.valid += 1;
+            d.near += u64::from(z < self.depth_min);
+            d.far += u64::from(z > self.depth_max);
+        }
+        d
+    }
+
     /// Rejects sizes and ranges that cannot work, naming the field.
     pub fn validate(&self) -> Result<(), DataError> {
         if self.width == 0 || self.height == 0 || self.width > 8192 || self.height > 8192 {
@@ -169,6 +249,26 @@ mod tests {
     use geom::{Intrinsics, Pose};
 
     use super::*;
+
+    /// The share of valid raw depth outside the range is counted per side (holes are not valid
+    /// depth). Depth nearer than the range (the objects) or nearly all of it out of range (a
+    /// wrong scale) is a warning; background beyond the range alone is only reported.
+    #[test]
+    fn raw_depth_out_of_range_is_counted() {
+        let cfg = PreprocessConfig::default();
+        let d = cfg.range_drop(&[0.0, 0.2, 0.5, 1.0, 2.0, f32::MAX]);
+        assert_eq!(d, RangeDrop { valid: 5, near: 1, far: 2 });
+        assert!(d.is_warning(), "20% nearer than depth_min");
+        let line = d.describe("frame", &cfg);
+        assert!(line.contains("60.0%") && line.contains("0.30–1.50 m") && line.contains("20.0% nearer"), "{line}");
+        assert!(line.contains("depth_min"), "{line}");
+        let background = cfg.range_drop(&[0.5, 0.5, 2.0, 2.0]);
+        assert!(!background.is_warning(), "depth beyond the range is usually background");
+        assert!(background.describe("frame", &cfg).contains("50.0% farther"));
+        let scaled = cfg.range_drop(&[30.0, 50.0, 80.0, 0.5, 40.0, 60.0, 70.0, 90.0, 99.0, 45.0, 55.0]);
+        assert!(scaled.is_warning() && scaled.describe("frame", &cfg).contains("depth scale"));
+        assert_eq!(cfg.range_drop(&[0.0; 4]).fraction(), 0.0);
+    }
 
     fn sample(w: usize, h: usize) -> Sample {
         let n = w * h;

@@ -157,6 +157,36 @@ fn synthetic_scenes_never_replace_another_dataset() {
     assert_eq!(std::fs::read_dir(&stray).unwrap().count(), 1);
 }
 
+/// A gaa-synth run cut short (its top-level `metadata.json` is written last) is finished by a
+/// rerun with the same arguments, byte for byte as an uninterrupted run; a rerun with other
+/// settings is refused as for a complete output; the scene count is bounded.
+#[test]
+fn an_interrupted_synthetic_output_is_finished_by_its_rerun() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SceneConfig { width: 32, height: 24, ..Default::default() };
+    let opts = WriteOptions { scenes: 3, seed: 5, preview: false };
+    let whole = dir.path().join("whole");
+    write_transcg(&whole, &cfg, &opts).unwrap();
+    // The state a kill leaves: the marker and some scenes, no metadata.json.
+    let cut = dir.path().join("cut");
+    write_transcg(&cut, &cfg, &opts).unwrap();
+    std::fs::remove_file(cut.join("metadata.json")).unwrap();
+    std::fs::remove_dir_all(cut.join("scene3")).unwrap();
+    assert!(cut.join(data::synthetic::PARTIAL_MARKER).is_file());
+    let e = write_transcg(&cut, &cfg, &WriteOptions { seed: 6, ..opts.clone() }).unwrap_err().to_string();
+    assert!(e.contains("cut short") && e.contains("other settings"), "{e}");
+    write_transcg(&cut, &cfg, &opts).unwrap();
+    for rel in ["metadata.json", "scene3/metadata.json", "scene3/0/depth1.png", "scene1/0/rgb1.png"] {
+        let a = std::fs::read(whole.join(rel)).unwrap();
+        assert_eq!(a, std::fs::read(cut.join(rel)).unwrap(), "{rel} differs from the uninterrupted run's");
+    }
+    // More scenes than 32-bit ids (or a sane dataset) allow is an error naming the argument.
+    let many = WriteOptions { scenes: data::synthetic::MAX_SCENES + 1, ..opts.clone() };
+    let e = write_transcg(&dir.path().join("many"), &cfg, &many).unwrap_err().to_string();
+    assert!(e.contains("--scenes") && e.contains("1000000"), "{e}");
+    assert!(!dir.path().join("many").exists());
+}
+
 /// Writes a 3-channel float EXR with the same depth in R, G, B (as DREDS and ClearGrasp do).
 fn write_depth_exr(path: &Path, w: usize, h: usize, depth: &[f32]) {
     use exr::prelude::*;

@@ -38,6 +38,9 @@ pub enum GeomError {
     /// A camera parameter is unusable (non-finite, or a focal length of 0 or below).
     #[error("camera parameter `{name}` is {value}: {why}")]
     BadCamera { name: &'static str, value: f64, why: &'static str },
+    /// Intrinsics that cannot belong to a frame of this size (those of another resolution, say).
+    #[error("the intrinsics (fx {fx}, fy {fy}, cx {cx}, cy {cy}) do not fit the {width}×{height} frame: {why}")]
+    FrameMismatch { fx: f32, fy: f32, cx: f32, cy: f32, width: usize, height: usize, why: String },
     /// A camera-to-world matrix is not a finite rigid transform.
     #[error("camera-to-world matrix is not usable: {0}")]
     BadExtrinsic(&'static str),

@@ -64,6 +64,62 @@ impl Intrinsics {
         Ok(())
     }
 
+    /// The plausible fields of view, in degrees, of the cameras [`Self::check_frame`] accepts:
+    /// from a long lens to a wide one short of a fisheye (a D435 sees 87° × 58°).
+    pub const PLAUSIBLE_FOV_DEG: (f32, f32) = (5.0, 170.0);
+
+    /// How far the principal point may lie from the frame's centre, as a fraction of the
+    /// frame's side: real cameras keep it within a few percent, and intrinsics of another
+    /// resolution (a 1280×720 matrix on a 640×480 stream) put it 25% or more away. Two pixels
+    /// more are allowed on every frame, so that tiny ones do not fail on half a pixel.
+    pub const MAX_CENTRE_OFFSET: f32 = 0.2;
+
+    /// Checks that these intrinsics can belong to a `width × height` frame: the principal point
+    /// inside the frame and within [`Self::MAX_CENTRE_OFFSET`] of its centre, and both fields of
+    /// view within [`Self::PLAUSIBLE_FOV_DEG`]. The error says what the intrinsics imply (the
+    /// frame size their principal point suggests, their fields of view).
+    pub fn check_frame(&self, width: usize, height: usize) -> Result<()> {
+        self.validate()?;
+        let (w, h) = (width as f32, height as f32);
+        let fail = |why: String| {
+            Err(GeomError::FrameMismatch { fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy, width, height, why })
+        };
+        // Pixel centres at integers: the frame spans [-0.5, W - 0.5], its centre is (W - 1)/2.
+        let implied = format!(
+            "their principal point suggests a frame of about {:.0}×{:.0}",
+            (2.0 * self.cx + 1.0).max(0.0),
+            (2.0 * self.cy + 1.0).max(0.0)
+        );
+        let outside = !(-0.5..=w - 0.5).contains(&self.cx) || !(-0.5..=h - 0.5).contains(&self.cy);
+        // The tolerance is at least 2 pixels, so that tiny frames do not fail on half a pixel.
+        let off_axis = |c: f32, side: f32| ((c - (side - 1.0) / 2.0).abs() - 2.0).max(0.0) / side;
+        let off = off_axis(self.cx, w).max(off_axis(self.cy, h));
+        if outside {
+            return fail(format!(
+                "the principal point lies outside the frame ({implied}; intrinsics of another resolution?)"
+            ));
+        }
+        if off > Self::MAX_CENTRE_OFFSET {
+            let centre = ((self.cx - (w - 1.0) / 2.0).abs() / w).max((self.cy - (h - 1.0) / 2.0).abs() / h);
+            return fail(format!(
+                "the principal point lies {:.0}% of the frame from its centre, more than {:.0}% ({implied}; \
+                 intrinsics of another resolution?)",
+                centre * 100.0,
+                Self::MAX_CENTRE_OFFSET * 100.0
+            ));
+        }
+        let fov = |side: f32, f: f32| 2.0 * (side / (2.0 * f)).atan().to_degrees();
+        let (fov_x, fov_y) = (fov(w, self.fx), fov(h, self.fy));
+        let (lo, hi) = Self::PLAUSIBLE_FOV_DEG;
+        if [fov_x, fov_y].iter().any(|f| !(lo..=hi).contains(f)) {
+            return fail(format!(
+                "they give a field of view of {fov_x:.1}° × {fov_y:.1}°, outside the plausible {lo:.0}°–{hi:.0}° \
+                 (focal lengths of another resolution, or in other units?)"
+            ));
+        }
+        Ok(())
+    }
+
     /// The intrinsics after resizing the image from `from = (W, H)` to `to = (W', H')`, per axis:
     /// `fx·W'/W, cx·W'/W, fy·H'/H, cy·H'/H` (docs/datasets.md, "Preprocessing").
     pub fn scaled(&self, from: (usize, usize), to: (usize, usize)) -> Self {
@@ -112,6 +168,25 @@ impl Intrinsics {
 
 #[cfg(test)]
 mod tests {
+
+    /// Intrinsics of the frame pass; a 1280×720 matrix on a 640×480 stream, one of 640×480 on
+    /// 1280×720 frames, and focal lengths in millimetres are refused with what they imply.
+    #[test]
+    fn intrinsics_of_another_resolution_do_not_fit_the_frame() {
+        let d435 = Intrinsics { fx: 615.0, fy: 615.0, cx: 319.5, cy: 239.5 };
+        d435.check_frame(640, 480).unwrap();
+        let hd = Intrinsics { fx: 910.0, fy: 910.0, cx: 640.0, cy: 360.0 };
+        hd.check_frame(1280, 720).unwrap();
+        let e = hd.check_frame(640, 480).unwrap_err().to_string();
+        assert!(e.contains("640×480") && e.contains("outside the frame") && e.contains("1281×721"), "{e}");
+        let e = d435.check_frame(1280, 720).unwrap_err().to_string();
+        assert!(e.contains("from its centre") && e.contains("640×480"), "{e}");
+        // Half a pixel off on a tiny frame is no mismatch (the tolerance is at least 2 pixels).
+        Intrinsics { fx: 2.0, fy: 2.0, cx: 2.0, cy: 1.0 }.check_frame(4, 2).unwrap();
+        let mm = Intrinsics { fx: 1.93, fy: 1.93, cx: 319.5, cy: 239.5 };
+        let e = mm.check_frame(640, 480).unwrap_err().to_string();
+        assert!(e.contains("field of view"), "{e}");
+    }
     use super::*;
 
     fn close(a: f32, b: f32, tol: f32) -> bool {

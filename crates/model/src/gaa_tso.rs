@@ -101,9 +101,20 @@ impl Default for GaaTsoConfig {
     }
 }
 
+/// The upper bound of `model.image.width`: a first stage of 1,024 channels is 32 times the
+/// paper's, and its weights alone several GB.
+pub const MAX_IMAGE_WIDTH: usize = 1024;
+
 impl GaaTsoConfig {
     /// Checks the model section; errors name their field under `model.`.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        // First: the fusion layers' checks divide by it.
+        if self.image.width == 0 || self.image.width > MAX_IMAGE_WIDTH {
+            return Err(ConfigError::new(
+                "model.image.width",
+                format!("must be in 1..={MAX_IMAGE_WIDTH} (channels of the first stage; the paper's is 32)"),
+            ));
+        }
         if !self.point_branch && !self.fusion_scales.is_empty() {
             return Err(ConfigError::new("model.fusion_scales", "needs model.point_branch = true"));
         }
@@ -131,9 +142,6 @@ impl GaaTsoConfig {
         self.point.validate().map_err(|e| e.under("model.point"))?;
         self.aca.validate().map_err(|e| e.under("model.aca"))?;
         self.gcmf.validate(self.image.width).map_err(|e| e.under("model.gcmf"))?;
-        if self.image.width == 0 {
-            return Err(ConfigError::new("model.image.width", "must be at least 1"));
-        }
         Ok(())
     }
 

@@ -24,6 +24,7 @@ use std::time::Instant;
 use data::SampleSource;
 use data::io::atomic::write_atomic;
 use model::aca::Aggregation;
+use model::fusion::start::FusionStart;
 use model::{GaaTsoConfig, InputCloud, Scale};
 use serde::{Deserialize, Serialize};
 
@@ -64,17 +65,29 @@ pub fn rows(base: &GaaTsoConfig) -> Vec<Row> {
     let all = || vec![Quarter, Half, Full];
     let control = GaaTsoConfig { pre_heads_everywhere: true, ..with(false, vec![], Aggregation::Aca) };
     let oracle = GaaTsoConfig { input_cloud: InputCloud::GroundTruth, ..with(true, all(), Aggregation::Aca) };
+    let gate_bias = |m: &GaaTsoConfig| GaaTsoConfig { fusion_start: FusionStart::GateBias, ..m.clone() };
+    let (ours_gate, oracle_gate) = (gate_bias(&with(true, all(), Aggregation::Aca)), gate_bias(&oracle));
     vec![
         Row { slug: "baseline", labels: &[("5", "Baseline")], model: with(false, vec![], Aggregation::Aca) },
         Row { slug: CONTROL, labels: &[("5", "Control: Baseline + pre-fusion heads")], model: control },
         Row { slug: "plus_3d", labels: &[("5", "+3D")], model: with(true, vec![], Aggregation::Aca) },
         Row { slug: "gcmf_q", labels: &[("5", "GCMF_1/4")], model: with(true, vec![Quarter], Aggregation::Aca) },
         Row { slug: "gcmf_qh", labels: &[("5", "GCMF_1/2")], model: with(true, vec![Quarter, Half], Aggregation::Aca) },
-        Row { slug: "ours", labels: &[("5", "Ours"), ("6", "ACA")], model: with(true, all(), Aggregation::Aca) },
+        Row {
+            slug: "ours",
+            labels: &[("5", "Ours"), ("6", "ACA"), ("start", "Ours, the config's start")],
+            model: with(true, all(), Aggregation::Aca),
+        },
         Row { slug: "agg_none", labels: &[("6", "none")], model: with(true, all(), Aggregation::None) },
         Row { slug: "agg_knn", labels: &[("6", "KNN")], model: with(true, all(), Aggregation::Knn) },
         Row { slug: "agg_ball", labels: &[("6", "ball query")], model: with(true, all(), Aggregation::Ball) },
-        Row { slug: "oracle_cloud", labels: &[("5", "Oracle: Ours on the ground-truth cloud")], model: oracle },
+        Row {
+            slug: "oracle_cloud",
+            labels: &[("5", "Oracle: Ours on the ground-truth cloud"), ("start", "Oracle, the config's start")],
+            model: oracle,
+        },
+        Row { slug: "ours_gate_bias", labels: &[("start", "Ours, update-gate bias start")], model: ours_gate },
+        Row { slug: "oracle_gate_bias", labels: &[("start", "Oracle, update-gate bias start")], model: oracle_gate },
     ]
 }
 
@@ -341,7 +354,7 @@ mod tests {
     #[test]
     fn rows_are_the_papers_increments() {
         let rows = rows(&GaaTsoConfig::default());
-        assert_eq!(rows.len(), 10);
+        assert_eq!(rows.len(), 12);
         for r in &rows {
             r.model.validate().unwrap_or_else(|e| panic!("{}: {e}", r.slug));
         }
@@ -357,6 +370,11 @@ mod tests {
         let oracle = by("oracle_cloud");
         assert_eq!(oracle.input_cloud, InputCloud::GroundTruth);
         assert_eq!(GaaTsoConfig { input_cloud: InputCloud::Raw, ..oracle.clone() }, *by("ours"), "Ours but the cloud");
+        // The start rows: Ours and the oracle with the update-gate bias start, nothing else changed.
+        for (gate, plain) in [("ours_gate_bias", "ours"), ("oracle_gate_bias", "oracle_cloud")] {
+            assert_eq!(by(gate).fusion_start, FusionStart::GateBias);
+            assert_eq!(GaaTsoConfig { fusion_start: by(plain).fusion_start, ..by(gate).clone() }, *by(plain));
+        }
     }
 
     /// The control's image branch holds exactly the fused rows' modules (pre-fusion heads at

@@ -171,9 +171,14 @@ pub fn markdown(rows: &RowResults, raw: (&Metrics, &Metrics), ctx: &ReportContex
     );
     s +=
         &format!("![RMSE and δ1.05 per row, each seed a dot, the bar the mean, the whisker ± 1 sd]({})\n\n", ctx.chart);
-    for (which, title) in
-        [("5", "Table 5: where the point branch enters"), ("6", "Table 6: how a pixel gathers 3D features")]
-    {
+    for (which, title) in [
+        ("5", "Table 5: where the point branch enters"),
+        ("6", "Table 6: how a pixel gathers 3D features"),
+        ("start", "Fusion starts: the config's (`fusion_start`) against the update-gate bias"),
+    ] {
+        if !rows.iter().any(|(r, runs)| !runs.is_empty() && r.labels.iter().any(|(t, _)| *t == which)) {
+            continue;
+        }
         s += &format!("## {title}\n\nObject pixels:\n\n{}\n", table(rows, which, raw.0, |r| r.masked));
         s += &format!("All valid pixels:\n\n{}\n", table(rows, which, raw.1, |r| r.all));
     }

@@ -8,12 +8,15 @@
 //! RUN/checkpoints/step-000123/…      (written on Ctrl-C, mid-epoch)
 //! RUN/checkpoints/last.json          {"dir": "epoch-0003"}
 //! RUN/checkpoints/best.json          {"dir": "epoch-0002"}  (best validation RMSE)
+//! RUN/checkpoints/written.json       {"dirs": ["epoch-0002", "epoch-0003"]}  (what pruning may remove)
 //! ```
 //!
 //! A checkpoint is written into a hidden temporary folder which is then renamed into place, and
 //! only then do the pointers (each written atomically) name it: a crash at any point leaves
-//! the previous `last.json` naming a complete checkpoint. Folders neither pointer names are
-//! removed afterwards. `checksums.json` ([`manifest`]) holds every file's size and CRC-32, and
+//! the previous `last.json` naming a complete checkpoint. Checkpoints neither pointer names are
+//! removed afterwards, but only those the run itself wrote: `written.json` lists every
+//! checkpoint folder this run created (a name enters it before its folder does), and pruning
+//! never touches a folder it does not list, whatever its name. `checksums.json` ([`manifest`]) holds every file's size and CRC-32, and
 //! each load checks them, so a damaged file is refused rather than loaded as other weights.
 //!
 //! The RNG state is the seed plus the position (epoch, batch): the epoch order, augmentation,
@@ -37,6 +40,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::TrainError;
 use crate::history::{EpochRecord, ValRecord};
 use crate::schedule::MultiStepLr;
+pub use manifest::set_trust_unverified;
 use manifest::{MANIFEST_FILE, Manifest, read_checked};
 
 pub const MODEL_FILE: &str = "model.bpk";
@@ -153,6 +157,14 @@ struct Pointer {
     dir: String,
 }
 
+/// `written.json`: the checkpoint folders this run wrote and has not pruned yet.
+#[derive(Default, Serialize, Deserialize)]
+struct Written {
+    dirs: Vec<String>,
+}
+
+const WRITTEN_FILE: &str = "written.json";
+
 /// The checkpoints of one run.
 pub struct Checkpoints {
     root: PathBuf,
@@ -198,10 +210,25 @@ impl Checkpoints {
         }
         write_bytes_atomic(&tmp.path().join(MANIFEST_FILE), &sums.to_json())?;
         let dir = self.root.join(name);
+        let mut written = self.written()?;
         if dir.exists() {
-            // Only a checkpoint no pointer names can share the name (an epoch redone after a
-            // crash between its save and its pointer update).
+            // Only a checkpoint of this run that no pointer names can share the name (an epoch
+            // redone after a crash between its save and its pointer update); anything else there
+            // is the user's.
+            if !written.dirs.iter().any(|d| d == name) {
+                return Err(io(
+                    &dir,
+                    "exists but this run did not write it (it is not in checkpoints/written.json): \
+                     move it out of checkpoints/ and resume",
+                ));
+            }
             std::fs::remove_dir_all(&dir).map_err(|e| io(&dir, e))?;
+        }
+        if !written.dirs.iter().any(|d| d == name) {
+            // Listed before the folder exists: a crash in between leaves a name without a
+            // folder, which pruning forgets, never a folder of ours that is not listed.
+            written.dirs.push(name.to_string());
+            self.write_written(&written)?;
         }
         let kept = tmp.keep();
         std::fs::rename(&kept, &dir).map_err(|e| io(&dir, e))?;
@@ -244,17 +271,56 @@ impl Checkpoints {
         self.pointed("best")
     }
 
-    /// Removes checkpoint folders (and leftovers of interrupted writes) that no pointer names.
+    fn written(&self) -> Result<Written, TrainError> {
+        let path = self.root.join(WRITTEN_FILE);
+        match std::fs::read(&path) {
+            Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| io(&path, format!("unreadable list: {e}"))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Written::default()),
+            Err(e) => Err(io(&path, e)),
+        }
+    }
+
+    fn write_written(&self, written: &Written) -> Result<(), TrainError> {
+        let json = serde_json::to_vec_pretty(written).expect("plain data");
+        write_bytes_atomic(&self.root.join(WRITTEN_FILE), &json)?;
+        Ok(())
+    }
+
+    /// Removes the checkpoints this run wrote (`written.json`) that no pointer names, and the
+    /// staging folders of interrupted writes. A folder the list does not name stays, whatever
+    /// its name (`epoch-0099-keep/`, a copy of a checkpoint a user made), and so does every
+    /// folder of a run written before the list existed.
     fn prune(&self) -> Result<(), TrainError> {
         let keep: Vec<PathBuf> = [self.last()?, self.best()?].into_iter().flatten().collect();
+        let mut written = self.written()?;
+        let before = written.dirs.len();
+        let mut result = Ok(());
+        written.dirs.retain(|name| {
+            let path = self.root.join(name);
+            if keep.contains(&path) {
+                return true;
+            }
+            if path.is_dir()
+                && let Err(e) = std::fs::remove_dir_all(&path)
+            {
+                result = Err(io(&path, e));
+                return true;
+            }
+            false
+        });
+        if written.dirs.len() != before {
+            self.write_written(&written)?;
+        }
+        result?;
+        // Staging folders: `staging_dir` names them `.writing-` and six random characters.
         let entries = std::fs::read_dir(&self.root).map_err(|e| io(&self.root, e))?;
-        // Only what this module writes: epoch and step checkpoints, and leftovers of
-        // interrupted writes; anything else a user put here stays.
-        let ours = |name: &str| ["epoch-", "step-", ".writing-"].iter().any(|p| name.starts_with(p));
         for entry in entries.flatten() {
             let path = entry.path();
             let name = entry.file_name().to_string_lossy().into_owned();
-            if path.is_dir() && ours(&name) && !keep.contains(&path) {
+            let staging = name
+                .strip_prefix(".writing-")
+                .is_some_and(|r| r.len() == 6 && r.chars().all(|c| c.is_ascii_alphanumeric()));
+            if path.is_dir() && staging {
                 std::fs::remove_dir_all(&path).map_err(|e| io(&path, e))?;
             }
         }
@@ -281,7 +347,7 @@ pub fn resolve(path: &Path) -> Result<PathBuf, TrainError> {
 pub fn load_state(dir: &Path) -> Result<TrainState, TrainError> {
     let old = dir.join(OLD_STATE_FILE);
     if !dir.join(STATE_FILE).exists() && old.exists() {
-        let bytes = std::fs::read(&old).map_err(|e| io(&old, e))?;
+        let bytes = read_checked(dir, OLD_STATE_FILE)?;
         return serde_json::from_slice(&bytes).map_err(|e| io(&old, format!("unreadable state: {e}")));
     }
     let path = dir.join(STATE_FILE);
@@ -331,6 +397,17 @@ fn decode<T>(path: &Path, f: impl FnOnce() -> Result<T, TrainError>) -> Result<T
             .unwrap_or_else(|| "the decoder panicked".into());
         Err(io(path, format!("malformed record: {what}")))
     })
+}
+
+/// Writes `dir/checksums.json` for the files `names` of `dir`, as [`Checkpoints::save`] does:
+/// for the tests that build a checkpoint folder by hand.
+#[cfg(test)]
+pub(crate) fn write_manifest(dir: &Path, names: &[&str]) {
+    let mut sums = Manifest::default();
+    for name in names {
+        sums.add(name, &std::fs::read(dir.join(name)).expect("a file of the checkpoint"));
+    }
+    std::fs::write(dir.join(MANIFEST_FILE), sums.to_json()).expect("a writable folder");
 }
 
 /// The config a checkpoint was trained with.
@@ -386,24 +463,27 @@ mod tests {
             }],
             data_fingerprint: Some("8 samples, ids 0123abcd".into()),
         };
+        // The state file and a manifest listing it, as `Checkpoints::save` writes them.
+        let write = |dir: &Path, name: &str, bytes: &[u8]| {
+            std::fs::write(dir.join(name), bytes).unwrap();
+            write_manifest(dir, &[name]);
+        };
         let dir = tempfile::tempdir().unwrap();
-        std::fs::write(dir.path().join(STATE_FILE), toml::to_string(&state).unwrap()).unwrap();
+        write(dir.path(), STATE_FILE, toml::to_string(&state).unwrap().as_bytes());
         let back = load_state(dir.path()).unwrap();
         assert_eq!(back, state);
         assert_eq!(back.running.total.to_bits(), 3.8759599924087524f64.to_bits());
         // A checkpoint of an older release (state.json) still loads.
         let old = tempfile::tempdir().unwrap();
-        std::fs::write(old.path().join(OLD_STATE_FILE), serde_json::to_vec(&state).unwrap()).unwrap();
+        write(old.path(), OLD_STATE_FILE, &serde_json::to_vec(&state).unwrap());
         assert_eq!(load_state(old.path()).unwrap().step, 5);
     }
 
     /// A loaded model holds its weights in memory: the checkpoint can be pruned (by a trainer
     /// running beside an evaluation) and the model still runs, with the same weights.
-    #[test]
-    fn a_loaded_model_outlives_its_checkpoint_files() {
-        use burn::tensor::{Device, Distribution, Tensor};
-        let device = Device::flex();
-        let cfg = model::GaaTsoConfig {
+    /// A narrow image-only network: checkpoints of it are a few hundred kB.
+    fn tiny_model_config() -> model::GaaTsoConfig {
+        model::GaaTsoConfig {
             image: model::image::ImageBranchConfig {
                 encoder: model::image::EncoderKind::Msgchn,
                 width: 8,
@@ -412,12 +492,63 @@ mod tests {
             point_branch: false,
             fusion_scales: vec![],
             ..Default::default()
-        };
+        }
+    }
+
+    /// Pruning removes the run's own unpointed checkpoints and nothing else: a user's folder
+    /// named like one (`epoch-0099-keep/`, even `step-0000001/`) stays with its files, and a
+    /// folder of the user's that has exactly the name of the next checkpoint is refused, not
+    /// replaced.
+    #[test]
+    fn pruning_removes_only_the_checkpoints_this_run_wrote() {
+        let device = burn::tensor::Device::flex();
+        let model = tiny_model_config().init(&device);
+        let optim = burn::optim::AdamConfig::new().init();
+        let scheduler = MultiStepLr::new(1e-3, 0.1, &[2], 2);
+        let state = TrainState::new(0);
+        let snap = Snapshot { model: &model, optim: &optim, scheduler: &scheduler, state: &state, config_toml: "" };
+        let run = tempfile::tempdir().unwrap();
+        let root = run.path().join("checkpoints");
+        for user in ["epoch-0099-keep", "step-0000001", ".writing-mine"] {
+            std::fs::create_dir_all(root.join(user)).unwrap();
+            std::fs::write(root.join(user).join("notes.txt"), "mine").unwrap();
+        }
+        let cks = Checkpoints::new(run.path());
+        cks.save("epoch-0001", &snap, true).unwrap();
+        cks.save("epoch-0002", &snap, false).unwrap();
+        cks.save("epoch-0003", &snap, false).unwrap();
+        assert!(root.join("epoch-0001").is_dir(), "the best stays");
+        assert!(root.join("epoch-0003").is_dir(), "the last stays");
+        assert!(!root.join("epoch-0002").exists(), "an unpointed checkpoint of the run goes");
+        for user in ["epoch-0099-keep", "step-0000001", ".writing-mine"] {
+            assert!(root.join(user).join("notes.txt").is_file(), "{user} was pruned");
+        }
+        // A leftover staging folder of an interrupted write goes with the next save.
+        let leftover = staging_dir(&root).unwrap().keep();
+        std::fs::create_dir(root.join("epoch-0004")).unwrap();
+        std::fs::write(root.join("epoch-0004/notes.txt"), "mine").unwrap();
+        let e = cks.save("epoch-0004", &snap, false).unwrap_err().to_string();
+        assert!(e.contains("epoch-0004") && e.contains("did not write it"), "{e}");
+        assert!(root.join("epoch-0004/notes.txt").is_file());
+        std::fs::remove_dir_all(root.join("epoch-0004")).unwrap();
+        cks.save("epoch-0004", &snap, false).unwrap();
+        assert!(!leftover.exists(), "the staging leftover stays");
+        assert!(!root.join("epoch-0003").exists());
+        let listed: Written = serde_json::from_slice(&std::fs::read(root.join(WRITTEN_FILE)).unwrap()).unwrap();
+        assert_eq!(listed.dirs, ["epoch-0001", "epoch-0004"]);
+    }
+
+    #[test]
+    fn a_loaded_model_outlives_its_checkpoint_files() {
+        use burn::tensor::{Device, Distribution, Tensor};
+        let device = Device::flex();
+        let cfg = tiny_model_config();
         let trained = cfg.init(&device);
         let dir = tempfile::tempdir().unwrap();
         let ck = dir.path().join("epoch-0001");
         std::fs::create_dir(&ck).unwrap();
         std::fs::write(ck.join(MODEL_FILE), &*trained.clone().into_record().into_bytes().unwrap()).unwrap();
+        write_manifest(&ck, &[MODEL_FILE]);
         let loaded = load_model(&ck, cfg.init(&device)).unwrap();
         std::fs::remove_dir_all(&ck).unwrap();
         let rgb = Tensor::<4>::random([1, 3, 16, 16], Distribution::Default, &device);

@@ -227,8 +227,12 @@ impl TrainConfig {
         if !(self.lambda.is_finite() && self.lambda >= 0.0) {
             return field("lambda", "must be a number ≥ 0");
         }
-        if self.num_points == 0 {
-            return field("num_points", "must be at least 1");
+        if self.num_points == 0 || self.num_points > MAX_POINTS {
+            return field("num_points", &format!("must be in 1..={MAX_POINTS} (a 640×400 frame has 256,000 pixels)"));
+        }
+        if self.prefetch_batches > MAX_PREFETCH_BATCHES {
+            // The channel allocates its whole capacity up front.
+            return field("prefetch_batches", &format!("at most {MAX_PREFETCH_BATCHES}"));
         }
         if self.val_every == 0 {
             return field("val_every", "must be at least 1");
@@ -237,6 +241,11 @@ impl TrainConfig {
         Ok(())
     }
 }
+
+/// The upper bound of `train.num_points`.
+pub const MAX_POINTS: usize = 1 << 18;
+/// The upper bound of `train.prefetch_batches`.
+pub const MAX_PREFETCH_BATCHES: usize = 64;
 
 impl RunConfig {
     /// Reads and checks a TOML config; errors name the file and the key.
@@ -306,6 +315,28 @@ mod tests {
         assert!(matches!(RunConfig::parse("[data]\nx = 1\n"), Err(ConfigFileError::Syntax { .. })));
         let e = toml::from_str::<RunConfig>("[data]\n[model]\nfusion_scales = [\"1/3\"]\n").unwrap_err().to_string();
         assert!(e.contains("1/3"), "{e}");
+    }
+
+    /// Sizes that would allocate without bound are limited, the error naming the field and
+    /// the limit; the limits themselves are accepted.
+    #[test]
+    fn unbounded_sizes_are_refused_naming_the_field_and_the_limit() {
+        let parse = |section: &str| RunConfig::parse(&format!("[data]\n{section}\n"));
+        for (section, field, limit) in [
+            ("[train]\nnum_points = 262145", "train.num_points", "262144"),
+            ("[train]\nprefetch_batches = 65", "train.prefetch_batches", "64"),
+            ("[model.image]\nwidth = 1025", "model.image.width", "1024"),
+        ] {
+            let e = parse(section).unwrap_err();
+            assert_eq!(e.field(), Some(field), "{e}");
+            assert!(e.to_string().contains(limit), "{e}");
+        }
+        for ok in ["[train]\nnum_points = 262144", "[train]\nprefetch_batches = 64"] {
+            parse(ok).unwrap_or_else(|e| panic!("{ok}: {e}"));
+        }
+        let cfg = parse("[[data.train]]\nkind = \"synthetic\"\nscenes = 4294967297\nseed = 1").unwrap();
+        let e = cfg.data.train[0].open().err().expect("refused").to_string();
+        assert!(e.contains("scenes") && e.contains("1000000"), "{e}");
     }
 
     #[test]

@@ -26,27 +26,43 @@ pub enum PredictionSource {
     Raw,
     /// Files named after the sample ids under a folder, the first found of `<id>.npy` (`[H, W]`
     /// float, metres), `<id>.exr` (metres, channel R or the only channel) and `<id>.png` (16-bit,
-    /// `depth_scale` metres a unit: 0.001 for millimetres).
-    Folder { dir: PathBuf, depth_scale: f32 },
+    /// `depth_scale` metres a unit: 0.001 for millimetres). A prediction must have the
+    /// evaluated size or the frame's own; another size is refused unless `resize`
+    /// (`--resize-predictions`), which resizes it (nearest) to the evaluated size.
+    Folder { dir: PathBuf, depth_scale: f32, resize: bool },
     /// A trained GAA-TSO model, run on batches of samples.
     Model(Box<Predictor>),
 }
 
 impl PredictionSource {
-    /// Predictions for a chunk of samples.
-    fn predict(&self, samples: &[Sample]) -> Result<Vec<Vec<f32>>, TrainError> {
+    /// Predictions for a chunk of samples; `frame_size(j)` is the native size of the frame of
+    /// `samples[j]` (asked only of a saved prediction whose size is not the evaluated one).
+    fn predict(
+        &self,
+        samples: &[Sample],
+        frame_size: &dyn Fn(usize) -> Result<(usize, usize), DataError>,
+    ) -> Result<Vec<Vec<f32>>, TrainError> {
         match self {
             Self::Raw => Ok(samples.iter().map(|s| s.raw_depth.clone()).collect()),
-            Self::Folder { dir, depth_scale } => {
-                samples.iter().map(|s| Ok(load_saved(dir, s, *depth_scale)?)).collect()
-            }
+            Self::Folder { dir, depth_scale, resize } => samples
+                .iter()
+                .enumerate()
+                .map(|(j, s)| Ok(load_saved(dir, s, *depth_scale, *resize, || frame_size(j))?))
+                .collect(),
             Self::Model(p) => Ok(p.predict(samples)?.into_iter().map(|p| p.depth).collect()),
         }
     }
 }
 
-/// A saved prediction of `s`, resized (nearest) to the sample's size.
-fn load_saved(dir: &Path, s: &Sample, depth_scale: f32) -> Result<Vec<f32>, DataError> {
+/// A saved prediction of `s`, resized (nearest) to the sample's size. Its size must be the
+/// sample's (the evaluated size) or `frame_size()` (the frame's own), unless `resize`.
+fn load_saved(
+    dir: &Path,
+    s: &Sample,
+    depth_scale: f32,
+    resize: bool,
+    frame_size: impl FnOnce() -> Result<(usize, usize), DataError>,
+) -> Result<Vec<f32>, DataError> {
     let path = |ext: &str| dir.join(format!("{}.{ext}", s.id));
     let (npy, exr, png) = (path("npy"), path("exr"), path("png"));
     let raster = if npy.exists() {
@@ -59,7 +75,22 @@ fn load_saved(dir: &Path, s: &Sample, depth_scale: f32) -> Result<Vec<f32>, Data
         let message = "missing: no prediction there, nor beside it as .npy or .exr".into();
         return Err(DataError::File { path: png, message });
     };
-    Ok(resize_nearest(&raster.data, raster.size(), (s.width, s.height)))
+    let (got, eval) = (raster.size(), (s.width, s.height));
+    if got != eval && !resize {
+        let frame = frame_size()?;
+        if got != frame {
+            let path = [npy, exr, png].into_iter().find(|p| p.exists()).expect("one of them was read");
+            return Err(data::io::decode::file_error(
+                &path,
+                format!(
+                    "is {}×{}, but the frame is {}×{} and the evaluation runs at {}×{}: pass \
+                     --resize-predictions to resize it (nearest) to {}×{}",
+                    got.0, got.1, frame.0, frame.1, eval.0, eval.1, eval.0, eval.1
+                ),
+            ));
+        }
+    }
+    Ok(resize_nearest(&raster.data, got, eval))
 }
 
 /// Writes the prediction of `s` under `dir` as `<id>.png` (16-bit, millimetres) and `<id>.npy`
@@ -132,7 +163,8 @@ pub fn evaluate_split(
             return Err(TrainError::Stopped);
         }
         let samples = chunk.iter().map(|&i| dataset.sample(i)).collect::<Result<Vec<_>, _>>()?;
-        let preds = predictions.predict(&samples)?;
+        let frame_size = |j: usize| source.load(chunk[j]).map(|f| (f.width, f.height));
+        let preds = predictions.predict(&samples, &frame_size)?;
         for ((&i, s), pred) in chunk.iter().zip(&samples).zip(&preds) {
             if let Some(dir) = &opts.save_predictions {
                 save_prediction(dir, s, pred)?;
@@ -147,6 +179,13 @@ pub fn evaluate_split(
         }
     }
     bar.finish_and_clear();
+    // Raw depth outside the model's range is zeroed; say how much, and warn when it is most.
+    let drop = dataset.range_drop();
+    match (drop.is_warning(), opts.progress) {
+        (true, _) => eprintln!("warning: {}", drop.describe(&split, preprocess)),
+        (false, true) => eprintln!("{}", drop.describe(&split, preprocess)),
+        (false, false) => {}
+    }
     let (masked, masked_images) = average(opts.protocol, images.iter().map(|r| r.masked));
     let (all, all_images) = average(opts.protocol, images.iter().map(|r| r.all));
     Ok(SplitReport { split, protocol: opts.protocol, masked, masked_images, all, all_images, images })
@@ -164,9 +203,9 @@ pub fn open_tests(tests: &[SourceConfig]) -> Result<Vec<Arc<dyn SampleSource>>, 
 pub const REPORT_ENTRIES: [&str; 4] = ["metrics.json", "per_image.csv", "report.html", "panels"];
 
 /// Checks `gaa-eval --out` before anything is computed: a folder holding an earlier report
-/// (any of [`REPORT_ENTRIES`]) is refused unless `overwrite`; with it, the old `panels/` is
-/// removed, so the new report does not mix with pictures of the old one (the two files are
-/// replaced as they are written).
+/// (any of [`REPORT_ENTRIES`]) is refused unless `overwrite`. Nothing is removed here: with
+/// `overwrite`, [`evaluate`] replaces the old report only once the new one is complete, so an
+/// evaluation that fails (a typo in the config, a missing prediction) leaves the old one whole.
 pub fn prepare_report_folder(out: &Path, overwrite: bool) -> Result<(), TrainError> {
     let existing: Vec<PathBuf> = REPORT_ENTRIES.iter().map(|e| out.join(e)).filter(|p| p.exists()).collect();
     let Some(first) = existing.first() else { return Ok(()) };
@@ -177,10 +216,28 @@ pub fn prepare_report_folder(out: &Path, overwrite: bool) -> Result<(), TrainErr
         )
         .into());
     }
+    Ok(())
+}
+
+/// Puts the finished `staged` panels folder in place of `out/panels`: the old folder is renamed
+/// aside, the new one renamed in, the old one removed. Each rename is atomic, so `panels/` is
+/// at every moment either the old report's or the new one's.
+fn replace_panels(staged: tempfile::TempDir, out: &Path) -> Result<(), TrainError> {
     let panels = out.join("panels");
-    if panels.is_dir() {
-        std::fs::remove_dir_all(&panels).map_err(|e| data::io::decode::file_error(&panels, e))?;
-    }
+    let fail = |p: &Path, e: std::io::Error| TrainError::from(data::io::decode::file_error(p, e));
+    let aside = if panels.exists() {
+        let aside = data::io::atomic::staging_dir(out)?;
+        let target = aside.path().join("old");
+        std::fs::rename(&panels, &target).map_err(|e| fail(&panels, e))?;
+        Some(aside)
+    } else {
+        None
+    };
+    let staged = staged.keep();
+    std::fs::rename(&staged, &panels).map_err(|e| fail(&panels, e))?;
+    data::io::atomic::sync_dir(out)?;
+    // Dropping the folder aside removes the old pictures.
+    drop(aside);
     Ok(())
 }
 
@@ -193,10 +250,14 @@ pub fn evaluate(
     opts: &EvalOptions,
     out: &Path,
 ) -> Result<Vec<SplitReport>, TrainError> {
+    // Panels are drawn into a staging folder beside the report and put in place at the end, so
+    // a failed evaluation never leaves an earlier report's pictures removed or mixed with new ones.
+    let staged = data::io::atomic::staging_dir(out)?;
     let mut reports = Vec::new();
     for source in sources {
-        reports.push(evaluate_split(source.clone(), preprocess, predictions, opts, &out.join("panels"))?);
+        reports.push(evaluate_split(source.clone(), preprocess, predictions, opts, staged.path())?);
     }
+    replace_panels(staged, out)?;
     let rows: Vec<(String, Metrics)> = reports.iter().map(|r| (r.split.clone(), r.masked)).collect();
     println!("object pixels ({:?} protocol):\n{}", opts.protocol, format_table(&rows));
     let rows: Vec<(String, Metrics)> = reports.iter().map(|r| (r.split.clone(), r.all)).collect();
@@ -262,7 +323,35 @@ mod tests {
         assert!(e.contains("metrics.json") && e.contains("--overwrite"), "{e}");
         assert!(out.join("panels/split/0000.png").is_file());
         prepare_report_folder(out, true).unwrap();
-        assert!(!out.join("panels").exists(), "the old pictures go");
+        assert!(out.join("panels/split/0000.png").is_file(), "nothing is removed before the new report is done");
         assert!(out.join("notes.txt").is_file() && out.join("metrics.json").is_file());
+    }
+
+    /// With --overwrite the old report is replaced only by a finished new one: an evaluation that
+    /// fails part-way leaves the old pictures and files as they were, one that ends replaces
+    /// the old panels whole (no old picture left among the new).
+    #[test]
+    fn an_overwritten_report_is_replaced_only_when_the_new_one_is_done() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("report");
+        std::fs::create_dir_all(out.join("panels/old_split")).unwrap();
+        std::fs::write(out.join("panels/old_split/0000.png"), "old").unwrap();
+        std::fs::write(out.join("metrics.json"), "old").unwrap();
+        let cfg = data::synthetic::SceneConfig { width: 16, height: 12, ..Default::default() };
+        let source: Arc<dyn SampleSource> = Arc::new(data::synthetic::SyntheticScenes::new(cfg, 2, 1));
+        let pre = PreprocessConfig { width: 16, height: 12, ..Default::default() };
+        let opts = EvalOptions { panels: 1, progress: false, ..EvalOptions::new(Protocol::Transcg) };
+        // Predictions from a folder that holds none: the evaluation fails on the first image.
+        let missing = PredictionSource::Folder { dir: dir.path().join("none"), depth_scale: 0.001, resize: false };
+        prepare_report_folder(&out, true).unwrap();
+        assert!(evaluate(std::slice::from_ref(&source), &pre, &missing, &opts, &out).is_err());
+        assert_eq!(std::fs::read_to_string(out.join("panels/old_split/0000.png")).unwrap(), "old");
+        assert_eq!(std::fs::read_to_string(out.join("metrics.json")).unwrap(), "old");
+        evaluate(&[source], &pre, &PredictionSource::Raw, &opts, &out).unwrap();
+        assert!(!out.join("panels/old_split").exists(), "an old picture is left among the new");
+        assert!(out.join("panels").read_dir().unwrap().count() == 1);
+        assert_ne!(std::fs::read_to_string(out.join("metrics.json")).unwrap(), "old");
+        let left: Vec<_> = std::fs::read_dir(&out).unwrap().flatten().map(|e| e.file_name()).collect();
+        assert!(left.iter().all(|n| !n.to_string_lossy().starts_with(".writing-")), "{left:?}");
     }
 }

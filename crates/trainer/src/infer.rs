@@ -65,8 +65,19 @@ impl std::str::FromStr for IntrinsicsArg {
 }
 
 impl IntrinsicsArg {
-    /// The intrinsics at a `width × height` frame.
+    /// The intrinsics at a `width × height` frame, checked against it
+    /// ([`Intrinsics::check_frame`]): a matrix of another resolution is an error, not a
+    /// point cloud at the wrong scale.
     pub fn resolve(&self, width: usize, height: usize) -> Result<Intrinsics, DataError> {
+        let k = self.read(width, height)?;
+        k.check_frame(width, height).map_err(|e| match self {
+            Self::File(p) => file(p, e),
+            Self::Values(_) => DataError::config("--intrinsics", e),
+        })?;
+        Ok(k)
+    }
+
+    fn read(&self, width: usize, height: usize) -> Result<Intrinsics, DataError> {
         let path = match self {
             Self::Values(k) => return Ok(*k),
             Self::File(p) => p,
@@ -370,6 +381,11 @@ impl Completer {
         Self { predictor, preprocess, options: CompleteOptions::default() }
     }
 
+    /// The preprocessing of the model's training (its input size and depth range).
+    pub fn preprocess(&self) -> &PreprocessConfig {
+        &self.preprocess
+    }
+
     /// The model of a checkpoint (or of a run folder's best checkpoint) with its training's
     /// preprocessing; also returns the checkpoint folder used.
     pub fn from_checkpoint(path: &Path, device: Device) -> Result<(Self, PathBuf), TrainError> {
@@ -477,6 +493,12 @@ mod tests {
         assert!(e.contains("k.json") && e.contains("cy"), "{e}");
         let e = IntrinsicsArg::File(dir.path().join("k.txt")).resolve(64, 48).unwrap_err().to_string();
         assert!(e.contains(".yaml"), "{e}");
+        // Intrinsics of another resolution are refused, naming where they came from.
+        std::fs::write(&j, r#"{"fx": 200, "fy": 200, "cx": 63.5, "cy": 47.5}"#).unwrap();
+        let e = IntrinsicsArg::File(j.clone()).resolve(64, 48).unwrap_err().to_string();
+        assert!(e.contains("k.json") && e.contains("64×48") && e.contains("128×96"), "{e}");
+        let e = "200,200,63.5,47.5".parse::<IntrinsicsArg>().unwrap().resolve(64, 48).unwrap_err().to_string();
+        assert!(e.contains("--intrinsics") && e.contains("64×48"), "{e}");
     }
 
     #[test]

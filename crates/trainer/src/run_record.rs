@@ -92,6 +92,12 @@ impl RunRecord {
         Ok(r)
     }
 
+    /// The devices of the invocation before this one (the run being resumed), if any.
+    pub fn previous_devices(&self) -> Option<&[String]> {
+        let n = self.file.invocations.len();
+        (n >= 2).then(|| self.file.invocations[n - 2].devices.as_slice())
+    }
+
     fn write(&self) -> Result<(), TrainError> {
         let json = serde_json::to_vec_pretty(&self.file).expect("plain data");
         Ok(write_bytes_atomic(&self.path, &json)?)

@@ -167,6 +167,41 @@ pub fn gradients_are_finite(model: &GaaTso, grads: &MultiGradientsParams) -> boo
     sum.total.is_none_or(|t| scalar(t).is_finite())
 }
 
+/// The fault-injection switch of the end-to-end tests: `GAA_FAULT_NAN_GRADIENT_AT_STEP=N` makes
+/// the gradients of optimiser step N (from 1) non-finite while its loss stays finite, the case
+/// [`gradients_are_finite`] exists for and which no real config produces on demand. Unset in
+/// normal use.
+pub const FAULT_NAN_GRADIENT_ENV: &str = "GAA_FAULT_NAN_GRADIENT_AT_STEP";
+
+/// The step [`FAULT_NAN_GRADIENT_ENV`] names, if set.
+pub fn fault_nan_gradient_step() -> Option<u64> {
+    std::env::var(FAULT_NAN_GRADIENT_ENV).ok().and_then(|v| v.trim().parse().ok())
+}
+
+/// Makes the gradient of `model`'s first parameter that has one NaN (the injected fault of
+/// [`FAULT_NAN_GRADIENT_ENV`]).
+pub fn poison_gradients(model: &GaaTso, grads: &mut MultiGradientsParams) {
+    struct Poison<'a> {
+        grads: &'a mut MultiGradientsParams,
+        done: bool,
+    }
+    impl ModuleVisitor for Poison<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if self.done {
+                return;
+            }
+            for (g, _) in &mut self.grads.grads {
+                if let Some(t) = g.remove::<D>(param.id) {
+                    g.register::<D>(param.id, t.mul_scalar(f32::NAN));
+                    self.done = true;
+                    return;
+                }
+            }
+        }
+    }
+    model.visit(&mut Poison { grads, done: false });
+}
+
 /// Splits `n` items into `parts` near-equal consecutive shares (the first ones one larger).
 pub fn shares(n: usize, parts: usize) -> Vec<usize> {
     let parts = parts.max(1);

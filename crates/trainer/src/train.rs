@@ -164,6 +164,22 @@ struct Run<'a> {
     progress: TrainProgress,
     step_log: StepLog,
     steps_this_run: u64,
+    /// [`crate::step::FAULT_NAN_GRADIENT_ENV`], read once.
+    fault_nan_gradient_at: Option<u64>,
+}
+
+/// What a resume on another number of devices than the run's last invocation means, if it
+/// is one: the batch is split over the devices and their gradients summed, so the step is the
+/// same one up to rounding (and, for a network with batch norm, statistics per device share
+/// instead of per batch); the run goes on, but does not repeat an uninterrupted run bit for bit.
+pub fn device_count_note(before: usize, now: usize) -> Option<String> {
+    (before != now && before > 0).then(|| {
+        format!(
+            "note: resuming on {now} device(s) where the run last trained on {before}: each batch is now split \
+             {now} ways, the same step up to rounding (batch-norm statistics per share), so the run goes on but \
+             will not repeat an uninterrupted {before}-device run bit for bit"
+        )
+    })
 }
 
 impl<'a> Run<'a> {
@@ -203,6 +219,10 @@ impl<'a> Run<'a> {
         state.data_fingerprint = Some(fingerprint);
         let descriptions = opts.devices.iter().map(DeviceSpec::describe).collect();
         *record = Some(RunRecord::start(&opts.out, &config_toml, descriptions, state.step)?);
+        let device_note = resume_from.as_ref().and_then(|_| {
+            let before = record.as_ref()?.previous_devices()?.len();
+            device_count_note(before, opts.devices.len())
+        });
         let run = Self {
             cfg,
             opts,
@@ -222,12 +242,16 @@ impl<'a> Run<'a> {
             val_sources,
             steps_per_epoch,
             steps_this_run: 0,
+            fault_nan_gradient_at: crate::step::fault_nan_gradient_step(),
         };
         run.train_set.skip_log().set_sink(run.progress.sink());
         if resume_from.is_some() {
             let s = &run.state;
             let at = format!("epoch {}, batch {} (step {})", s.epoch + 1, s.batch, s.step);
             run.progress.line(&format!("resuming {} at {at}", opts.out.display()));
+        }
+        if let Some(line) = device_note {
+            run.progress.line(&line);
         }
         if let Some(line) = pretrained {
             run.progress.line(&line);
@@ -423,7 +447,7 @@ impl<'a> Run<'a> {
         let last = self.last_saved.as_ref().map_or("none (no epoch finished)".to_string(), |d| d.display().to_string());
         let diverged =
             |what: String| TrainError::NonFinite { what, epoch: ctx.epoch, batch: b + 1, last: last.clone() };
-        let (grads, losses) = match gradients(self.model(), samples, &self.devices, ctx) {
+        let (mut grads, losses) = match gradients(self.model(), samples, &self.devices, ctx) {
             Ok(r) => r,
             // The loss's neighbour search refuses NaN coordinates: the network has diverged.
             Err(TrainError::Model(e @ model::ModelError::NonFinite { .. })) => {
@@ -434,6 +458,9 @@ impl<'a> Run<'a> {
             }
             Err(e) => return Err(e),
         };
+        if self.fault_nan_gradient_at == Some(self.state.step + 1) {
+            crate::step::poison_gradients(self.model(), &mut grads);
+        }
         if !losses.is_finite() {
             return Err(diverged(format!("non-finite loss ({})", losses.total)));
         }

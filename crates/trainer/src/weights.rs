@@ -111,6 +111,7 @@ mod tests {
         std::fs::create_dir_all(&ck).unwrap();
         std::fs::write(ck.join(checkpoint::MODEL_FILE), &*model.clone().into_record().into_bytes().unwrap()).unwrap();
         std::fs::write(ck.join(checkpoint::CONFIG_FILE), cfg.to_toml()).unwrap();
+        checkpoint::write_manifest(&ck, &[checkpoint::MODEL_FILE, checkpoint::CONFIG_FILE]);
         (cfg, model)
     }
 

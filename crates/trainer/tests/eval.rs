@@ -75,6 +75,52 @@ fn raw_baseline_and_a_prediction_folder() {
     assert!(!ok && stderr.contains("scene3/0/d435.png"), "{stderr}");
 }
 
+/// A prediction of another size than the frame's and the evaluated one is refused, naming both
+/// sizes, unless `--resize-predictions`; an empty `.npy` prediction is an error naming the file
+/// (it was a panic, exit 101); an overwrite whose config does not load leaves the old report.
+#[test]
+fn predictions_of_the_wrong_size_or_empty_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let cfg = config(tmp.path(), &data);
+    let cfg = cfg.to_str().unwrap();
+    let preds = tmp.path().join("preds");
+    for scene in 1..=4 {
+        let dst = preds.join(format!("transcg/scene{scene}/0/d435.png"));
+        std::fs::create_dir_all(dst.parent().unwrap()).unwrap();
+        data::io::encode::write_depth_png(&dst, &vec![0.5; 32 * 24], 32, 24, 0.001).unwrap();
+    }
+    let out = tmp.path().join("out");
+    let args = ["--config", cfg, "--predictions", preds.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let (ok, _, stderr) = run(&args);
+    assert!(!ok && stderr.contains("scene1/0/d435.png") && stderr.contains("32×24"), "{stderr}");
+    assert!(stderr.contains("64×48") && stderr.contains("--resize-predictions"), "{stderr}");
+    assert!(!out.join("metrics.json").exists());
+    let (ok, _, stderr) = run(&[&args[..], &["--resize-predictions", "--panels", "1"]].concat());
+    assert!(ok, "{stderr}");
+    assert!(out.join("panels/transcg_train/0000.png").is_file());
+
+    // An empty NumPy prediction beside the PNG (.npy is read first).
+    let npy = preds.join("transcg/scene2/0/d435.npy");
+    data::io::encode::write_depth_npy(&npy, &[], 64, 0).unwrap();
+    let over = [&args[..], &["--resize-predictions", "--overwrite"]].concat();
+    let out_run = Command::new(env!("CARGO_BIN_EXE_gaa-eval")).args(&over).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out_run.stderr);
+    assert_eq!(out_run.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("scene2/0/d435.npy") && stderr.contains("empty"), "{stderr}");
+    // The failed overwrite left the earlier report whole.
+    assert!(out.join("panels/transcg_train/0000.png").is_file() && out.join("metrics.json").is_file());
+
+    // An overwrite with a config that does not load leaves it too.
+    let bad = tmp.path().join("typo.toml");
+    std::fs::write(&bad, "[data]\npreprocess = { widht = 64 }\n").unwrap();
+    let (ok, _, stderr) =
+        run(&["--config", bad.to_str().unwrap(), "--baseline", "raw", "--overwrite", "--out", out.to_str().unwrap()]);
+    assert!(!ok && stderr.contains("widht"), "{stderr}");
+    assert!(out.join("panels/transcg_train/0000.png").is_file() && out.join("metrics.json").is_file());
+}
+
 #[test]
 fn a_bad_config_key_is_named() {
     let tmp = tempfile::tempdir().unwrap();

@@ -39,8 +39,8 @@ fn mutated_configs_give_ok_or_a_named_error_never_a_panic() {
     entries.sort();
     for (k, path) in entries.iter().filter(|p| p.extension().is_some_and(|e| e == "toml")).enumerate() {
         let original = std::fs::read(path).unwrap();
-        // Validation errors name the field; reading errors name the file. Both are clean.
-        let (a, b) = fuzz(&original, &target, Path::new(""), 0xC0F1 + k as u64, mutations_per_file(), &read);
+        // Every error names the file (validation errors the field too, after the file's name).
+        let (a, b) = fuzz(&original, &target, &target, 0xC0F1 + k as u64, mutations_per_file(), &read);
         ok += a;
         refused += b;
         files += 1;
@@ -74,12 +74,30 @@ fn mutated_checkpoint_files_give_ok_or_a_named_error_never_a_panic() {
         ("epoch-0001/config.toml", &load_config),
         ("last.json", &last),
     ];
-    for (k, (file, read)) in readers.iter().enumerate() {
-        let target = run.join("checkpoints").join(file);
-        let original = std::fs::read(&target).unwrap();
-        let (a, b) = fuzz(&original, &target, &target, 0xC4EC + k as u64, per_file, *read);
-        eprintln!("{file}: {per_file} mutations, {a} read, {b} refused with the file named");
+    // With checksums.json the CRC refuses nearly every mutation before Burn's decoders see it;
+    // without it (and --trust-unverified) the decoders themselves get the mutated bytes, so their
+    // panics (caught and named) are exercised too.
+    let manifest = ck.join("checksums.json");
+    let manifest_bytes = std::fs::read(&manifest).unwrap();
+    for checked in [true, false] {
+        if !checked {
+            std::fs::remove_file(&manifest).unwrap();
+            checkpoint::set_trust_unverified(true);
+        }
+        for (k, (file, read)) in readers.iter().enumerate() {
+            let target = run.join("checkpoints").join(file);
+            let original = std::fs::read(&target).unwrap();
+            let seed = 0xC4EC + k as u64 + if checked { 0 } else { 0x100 };
+            let (a, b) = fuzz(&original, &target, &target, seed, per_file, *read);
+            let with = if checked { "with" } else { "without" };
+            eprintln!("{file} ({with} checksums): {per_file} mutations, {a} read, {b} refused with the file named");
+            if !checked && file.ends_with(".bpk") && !file.contains("scheduler") {
+                assert!(a > 0, "{file}: no mutation got past the decoder, so its refusals test nothing");
+            }
+        }
     }
-    // The originals are back in place and load.
+    // The originals are back in place and load, checked again.
+    std::fs::write(&manifest, manifest_bytes).unwrap();
+    checkpoint::set_trust_unverified(false);
     checkpoint::load_model(&ck, model).unwrap();
 }

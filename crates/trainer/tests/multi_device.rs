@@ -102,4 +102,23 @@ num_points = 128
     assert_eq!(summary.history.len(), 1);
     assert!(summary.history[0].loss.is_finite());
     assert_eq!(summary.history[0].val.len(), 1);
+
+    // Resumed on one device (a second epoch): accepted, with a note that the batch is no longer
+    // split the same way; the run goes on from its checkpoint.
+    let two = trainer::config::RunConfig::parse(&text.replace("epochs = 1", "epochs = 2")).unwrap();
+    let mut opts = trainer::train::TrainOptions::new(dir.path().join("run"), vec![DeviceSpec::Flex]);
+    opts.progress = trainer::progress::ProgressMode::Quiet;
+    opts.resume = true;
+    let resumed = trainer::train::train(&two, &opts).unwrap();
+    assert_eq!(resumed.history.len(), 2);
+    assert_eq!(resumed.history[0], summary.history[0], "the first epoch is the checkpoint's");
+    assert!(resumed.history[1].loss.is_finite());
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("run/run.json")).unwrap()).unwrap();
+    let counts: Vec<usize> =
+        record["invocations"].as_array().unwrap().iter().map(|i| i["devices"].as_array().unwrap().len()).collect();
+    assert_eq!(counts, [2, 1]);
+    let note = trainer::train::device_count_note(2, 1).unwrap();
+    assert!(note.contains("1 device(s)") && note.contains("last trained on 2"), "{note}");
+    assert_eq!(trainer::train::device_count_note(1, 1), None);
 }

@@ -87,9 +87,7 @@ impl SourceConfig {
             Self::Std { root, split } => Box::new(StdDataset::open(root, *split)?),
             Self::Synthetic { scenes, seed, scene } => {
                 scene.validate()?;
-                if *scenes == 0 {
-                    return Err(DataError::config("scenes", "must be at least 1"));
-                }
+                crate::synthetic::check_scene_count("scenes", *scenes)?;
                 Box::new(SyntheticScenes::new(scene.clone(), *scenes, *seed))
             }
         })

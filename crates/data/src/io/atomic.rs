@@ -71,9 +71,18 @@ mod tests {
     }
 
     /// Written files and staged folders get the modes `File::create` and `create_dir` give
-    /// under the same umask (not a temporary file's owner-only mode).
+    /// under the same umask (not a temporary file's owner-only mode). The test sets the umask
+    /// to 022 itself: under a umask of 077 the owner-only modes would pass unnoticed.
     #[test]
     fn modes_follow_the_umask_like_plain_creation() {
+        use nix::sys::stat::{Mode, umask};
+        struct Restore(Mode);
+        impl Drop for Restore {
+            fn drop(&mut self) {
+                umask(self.0);
+            }
+        }
+        let _restore = Restore(umask(Mode::from_bits_truncate(0o022)));
         let dir = tempfile::tempdir().unwrap();
         let plain = dir.path().join("plain");
         std::fs::File::create(&plain).unwrap();
@@ -85,6 +94,7 @@ mod tests {
         std::fs::create_dir(&plain_dir).unwrap();
         let staged = staging_dir(dir.path()).unwrap();
         assert_eq!(mode(staged.path()), mode(&plain_dir), "folder mode");
+        assert_eq!((mode(&written), mode(staged.path())), (0o644, 0o755), "the umask 022 modes");
         assert!(staged.path().file_name().unwrap().to_string_lossy().starts_with(".writing-"));
     }
 

@@ -9,7 +9,7 @@ mod writer;
 
 pub use render::{Pinhole, SensorFailure};
 pub use scene::{LayoutConfig, Material, Scene, SceneStyle, Shape, ShapeKind};
-pub use writer::{WriteOptions, write_transcg, write_transcg_reporting};
+pub use writer::{PARTIAL_MARKER, WriteOptions, write_transcg, write_transcg_reporting};
 
 use geom::{Intrinsics, Pose};
 use rand::rngs::StdRng;
@@ -145,6 +145,19 @@ fn render_scene(cfg: &SceneConfig, seed: u64, index: usize) -> (Scene, render::F
     let cam = Pinhole { width: cfg.width, height: cfg.height, fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy };
     let frame = scene.render(&cam, &failures, scene_seed);
     (scene, frame, k)
+}
+
+/// The most scenes one synthetic dataset (a config's `scenes`, `gaa-synth --scenes`) may hold:
+/// scene ids are 32-bit in the TransCG layout, and a million scenes is already ~1 TB of files
+/// at 640×480.
+pub const MAX_SCENES: usize = 1_000_000;
+
+/// Refuses a scene count of 0 or above [`MAX_SCENES`], naming `field`.
+pub fn check_scene_count(field: &str, scenes: usize) -> Result<(), DataError> {
+    if scenes == 0 || scenes > MAX_SCENES {
+        return Err(DataError::config(field, format!("must be in 1..={MAX_SCENES}, not {scenes}")));
+    }
+    Ok(())
 }
 
 /// `scenes` synthetic samples streamed from memory (nothing touches the disk).

@@ -88,10 +88,21 @@ fn write_scene(root: &Path, scene_id: u32, s: &Sample, split: &str, preview: boo
     Ok(())
 }
 
-/// `root` must be missing, empty, or an earlier output of the same settings: its
-/// `metadata.json` names `gaa-synth` with the same seed, scene settings and scene count, so
-/// writing again gives the same bytes. A folder holding anything else — another dataset,
-/// scenes of other settings, a stray file — is refused, never merged into or replaced.
+/// Written first into the output folder, before any scene: it marks the folder as gaa-synth's
+/// (with the settings), so that a run cut short is recognised by its rerun, which finishes it.
+/// The top-level `metadata.json`, written last, says the output is complete.
+pub const PARTIAL_MARKER: &str = ".gaa-synth.json";
+
+/// The generator settings an output folder records, in `metadata.json` and [`PARTIAL_MARKER`].
+fn generator(cfg: &SceneConfig, opts: &WriteOptions) -> Value {
+    json!({ "name": "gaa-synth", "seed": opts.seed, "config": cfg })
+}
+
+/// `root` must be missing, empty, or an output of gaa-synth with the same settings, complete
+/// (its `metadata.json` names `gaa-synth` with the same seed, scene settings and scene count)
+/// or cut short (its [`PARTIAL_MARKER`] says so): writing again gives the same bytes, and
+/// finishes a partial output. A folder holding anything else — another dataset, scenes of
+/// other settings, a stray file — is refused, never merged into or replaced.
 fn check_target(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Result<(), DataError> {
     let mut entries = match std::fs::read_dir(root) {
         Ok(entries) => entries,
@@ -110,19 +121,21 @@ fn check_target(root: &Path, cfg: &SceneConfig, opts: &WriteOptions) -> Result<(
             ),
         ))
     };
-    let meta_path = root.join("metadata.json");
-    let meta = std::fs::read_to_string(&meta_path).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok());
-    let Some(meta) = meta.filter(|m| m["generator"]["name"] == "gaa-synth") else {
-        return refuse("is not empty and is not a gaa-synth output (no gaa-synth metadata.json)".into());
+    let read =
+        |name: &str| std::fs::read_to_string(root.join(name)).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok());
+    let ours = |m: &Value| m["generator"]["name"] == "gaa-synth";
+    let (meta, state) = match (read("metadata.json").filter(ours), read(PARTIAL_MARKER).filter(ours)) {
+        (Some(meta), _) => (meta, "complete"),
+        (None, Some(marker)) => (marker, "cut short"),
+        (None, None) => {
+            return refuse("is not empty and is not a gaa-synth output (no gaa-synth metadata.json)".into());
+        }
     };
-    let generator = &meta["generator"];
-    let same = generator["seed"] == json!(opts.seed)
-        && generator["config"] == json!(cfg)
-        && meta["total_scenes"] == json!(opts.scenes);
+    let same = meta["generator"] == generator(cfg, opts) && meta["total_scenes"] == json!(opts.scenes);
     if !same {
         return refuse(format!(
-            "holds gaa-synth scenes of other settings ({} scenes, seed {})",
-            meta["total_scenes"], generator["seed"]
+            "holds a gaa-synth output ({state}) of other settings ({} scenes, seed {})",
+            meta["total_scenes"], meta["generator"]["seed"]
         ));
     }
     Ok(())
@@ -143,10 +156,12 @@ pub fn write_transcg_reporting(
     scene_done: &(dyn Fn() + Send + Sync),
 ) -> Result<(), DataError> {
     cfg.validate()?;
-    if opts.scenes == 0 {
-        return Err(DataError::config("scenes", "must be at least 1"));
-    }
+    super::check_scene_count("--scenes", opts.scenes)?;
     check_target(root, cfg, opts)?;
+    let marker = json!({ "total_scenes": opts.scenes, "generator": generator(cfg, opts) });
+    let marker = serde_json::to_string_pretty(&marker).expect("JSON of plain values");
+    std::fs::create_dir_all(root).map_err(|e| file_error(root, format!("cannot create the folder: {e}")))?;
+    write_atomic(&root.join(PARTIAL_MARKER), |w| w.write_all(marker.as_bytes()))?;
     let (train, test) = split_scenes(opts.scenes);
     let k = cfg.intrinsics();
     for cam in TransCgCamera::ALL {
@@ -168,7 +183,7 @@ pub fn write_transcg_reporting(
         "L515_samples": 0,
         "train": train,
         "test": test,
-        "generator": { "name": "gaa-synth", "seed": opts.seed, "config": cfg },
+        "generator": generator(cfg, opts),
     });
     let text = serde_json::to_string_pretty(&meta).expect("JSON of plain values");
     write_atomic(&root.join("metadata.json"), |w| w.write_all(text.as_bytes()))

@@ -38,6 +38,10 @@ struct Args {
     /// Metres per unit of a 16-bit PNG prediction (0.001 = millimetres).
     #[arg(long, default_value_t = 0.001, requires = "predictions")]
     depth_scale: f32,
+    /// Resize (nearest) predictions whose size is neither the frame's nor the evaluated one;
+    /// without it they are refused, naming both sizes.
+    #[arg(long, requires = "predictions")]
+    resize_predictions: bool,
     /// Config (TOML) whose `[[data.test]]` entries are evaluated; with --checkpoint, defaults to
     /// the checkpoint's own config.
     #[arg(long)]
@@ -77,9 +81,14 @@ struct Args {
     /// No progress bar and no device line (the table and errors are still printed).
     #[arg(long)]
     quiet: bool,
+    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
+    /// with the file deleted) without verifying their files.
+    #[arg(long)]
+    trust_unverified: bool,
 }
 
 fn run(a: Args) -> Result<(), TrainError> {
+    trainer::checkpoint::set_trust_unverified(a.trust_unverified);
     prepare_report_folder(&a.out, a.overwrite)?;
     if let Some(dir) = &a.save_predictions {
         let used = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
@@ -108,9 +117,10 @@ fn run(a: Args) -> Result<(), TrainError> {
             cfg.data.preprocess = own.data.preprocess;
             (PredictionSource::Model(Box::new(p)), cfg)
         }
-        (None, Some(dir)) => {
-            (PredictionSource::Folder { dir: dir.clone(), depth_scale: a.depth_scale }, need_config(given)?)
-        }
+        (None, Some(dir)) => (
+            PredictionSource::Folder { dir: dir.clone(), depth_scale: a.depth_scale, resize: a.resize_predictions },
+            need_config(given)?,
+        ),
         // The argument group requires one of the three.
         (None, None) => (PredictionSource::Raw, need_config(given)?),
     };

@@ -3,10 +3,13 @@
 //! that returned garbage) is refused with an error naming the file, where Burn would otherwise
 //! load whatever weights the bytes now spell.
 //!
-//! Checkpoints written before the manifest existed have none; their files are read unchecked.
+//! A checkpoint without a manifest (one written before the manifest existed, or one whose
+//! `checksums.json` was deleted) is refused: deleting one file must not turn every check off.
+//! `--trust-unverified` ([`set_trust_unverified`]) reads such a checkpoint unchecked.
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::{Deserialize, Serialize};
 
@@ -76,11 +79,35 @@ impl Manifest {
     }
 }
 
-/// Reads `dir/name` whole, checked against the checkpoint's manifest when it has one.
+static TRUST_UNVERIFIED: AtomicBool = AtomicBool::new(false);
+
+/// Whether checkpoints without a manifest are read, unchecked, for the rest of the process:
+/// what the binaries' `--trust-unverified` sets. Off by default.
+pub fn set_trust_unverified(trust: bool) {
+    TRUST_UNVERIFIED.store(trust, Ordering::Relaxed);
+}
+
+/// Reads `dir/name` whole, checked against the checkpoint's manifest; a checkpoint without one
+/// is refused unless [`set_trust_unverified`] allowed it.
 pub fn read_checked(dir: &Path, name: &str) -> Result<Vec<u8>, TrainError> {
+    read_verified(dir, name, TRUST_UNVERIFIED.load(Ordering::Relaxed))
+}
+
+/// [`read_checked`] with the trust decision given.
+fn read_verified(dir: &Path, name: &str, trust_unverified: bool) -> Result<Vec<u8>, TrainError> {
     let path = dir.join(name);
+    let manifest = Manifest::read(dir)?;
+    if manifest.is_none() && !trust_unverified {
+        return Err(TrainError::checkpoint(
+            &path,
+            format!(
+                "cannot be verified: the checkpoint has no {MANIFEST_FILE} (deleted, or written by a release \
+                 before checksums); pass --trust-unverified to load it unchecked"
+            ),
+        ));
+    }
     let bytes = std::fs::read(&path).map_err(|e| TrainError::checkpoint(&path, e))?;
-    if let Some(m) = Manifest::read(dir)? {
+    if let Some(m) = manifest {
         m.check(dir, name, &bytes)?;
     }
     Ok(bytes)
@@ -97,17 +124,28 @@ mod tests {
         m.add("model.bpk", b"weights");
         std::fs::write(dir.path().join(MANIFEST_FILE), m.to_json()).unwrap();
         std::fs::write(dir.path().join("model.bpk"), b"weights").unwrap();
-        assert_eq!(read_checked(dir.path(), "model.bpk").unwrap(), b"weights");
+        assert_eq!(read_verified(dir.path(), "model.bpk", false).unwrap(), b"weights");
         for bad in [&b"weightr"[..], b"weight"] {
             std::fs::write(dir.path().join("model.bpk"), bad).unwrap();
-            let e = read_checked(dir.path(), "model.bpk").unwrap_err().to_string();
-            assert!(e.contains("model.bpk") && e.contains("corrupt"), "{e}");
+            for trust in [false, true] {
+                let e = read_verified(dir.path(), "model.bpk", trust).unwrap_err().to_string();
+                assert!(e.contains("model.bpk") && e.contains("corrupt"), "{e}");
+            }
         }
-        // Files the manifest does not list, and checkpoints without a manifest, read unchecked.
+        // Files the manifest does not list read unchecked.
         std::fs::write(dir.path().join("other"), b"x").unwrap();
-        assert!(read_checked(dir.path(), "other").is_ok());
-        std::fs::remove_file(dir.path().join(MANIFEST_FILE)).unwrap();
-        assert!(read_checked(dir.path(), "model.bpk").is_ok());
+        assert!(read_verified(dir.path(), "other", false).is_ok());
+    }
+
+    /// Deleting `checksums.json` does not turn the checks off: the checkpoint is refused, with
+    /// the flag that loads it anyway named, unless the user trusts it.
+    #[test]
+    fn a_checkpoint_without_its_manifest_is_refused_unless_trusted() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("model.bpk"), b"weightr").unwrap();
+        let e = read_verified(dir.path(), "model.bpk", false).unwrap_err().to_string();
+        assert!(e.contains("model.bpk") && e.contains(MANIFEST_FILE) && e.contains("--trust-unverified"), "{e}");
+        assert_eq!(read_verified(dir.path(), "model.bpk", true).unwrap(), b"weightr");
     }
 
     #[test]

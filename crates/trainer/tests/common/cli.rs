@@ -9,6 +9,7 @@ pub const TRAIN: &str = env!("CARGO_BIN_EXE_gaa-train");
 pub const EVAL: &str = env!("CARGO_BIN_EXE_gaa-eval");
 pub const INFER: &str = env!("CARGO_BIN_EXE_gaa-infer");
 pub const EXPORT: &str = env!("CARGO_BIN_EXE_gaa-export");
+pub const ABLATION: &str = env!("CARGO_BIN_EXE_gaa-ablation");
 
 /// The quickstart recipe shrunk to seconds: 64×48 scenes, a narrow MSG-CHN, 8 training scenes.
 pub fn tiny_config(epochs: usize) -> String {

@@ -70,4 +70,17 @@ mod tests {
         std::fs::write(&p, b"\x93NUMPY garbage").unwrap();
         assert!(read_npy_depth(&p).unwrap_err().to_string().contains("d.npy"));
     }
+
+    /// An empty array (shape `(0, 320)`, or `(240, 0)`) is an error naming the file, not a
+    /// raster that a resize later divides by.
+    #[test]
+    fn an_empty_map_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("empty.npy");
+        for shape in [[0u64, 320], [240, 0]] {
+            write::<f32>(&p, &shape, &[], npyz::Order::C);
+            let e = read_npy_depth(&p).unwrap_err().to_string();
+            assert!(e.contains("empty.npy") && e.contains("empty"), "{e}");
+        }
+    }
 }

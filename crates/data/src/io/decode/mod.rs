@@ -57,8 +57,13 @@ pub fn set_max_pixels(limit: u64) {
     MAX_PIXELS.store(limit.max(1), Ordering::Relaxed);
 }
 
-/// Refuses a `width × height` image above [`max_pixels`], naming the file and both sizes.
+/// Refuses an empty image (a side of 0 pixels, as a NumPy array of shape `(0, 320)` has) and a
+/// `width × height` image above [`max_pixels`], naming the file and both sizes. Every decoder
+/// calls it before reading the values.
 pub(crate) fn check_pixels(path: &Path, width: u64, height: u64) -> Result<(), DataError> {
+    if width == 0 || height == 0 {
+        return Err(file_error(path, format!("the image is empty: {width}×{height} pixels")));
+    }
     let (pixels, limit) = (width.saturating_mul(height), max_pixels());
     if pixels > limit {
         return Err(file_error(
