@@ -394,7 +394,8 @@ impl Completer {
     }
 
     /// Completes one frame: `rgb` `[H, W, 3]` in 0..1, `depth` `[H, W]` in metres (0, NaN or
-    /// negative = none), `intrinsics` at this resolution.
+    /// negative = none), `intrinsics` at this resolution (checked against it:
+    /// [`Intrinsics::check_frame`]).
     pub fn complete(
         &self,
         rgb: &[f32],
@@ -403,6 +404,8 @@ impl Completer {
         height: usize,
         intrinsics: Intrinsics,
     ) -> Result<Completion, TrainError> {
+        // Intrinsics of another resolution would give a cloud at the wrong scale.
+        intrinsics.check_frame(width, height).map_err(|e| DataError::config("intrinsics", e))?;
         let n = width * height;
         let frame = Sample {
             id: "frame".into(),
@@ -627,6 +630,11 @@ mod tests {
         let rgb = vec![0.5f32; w * h * 3];
         let raw: Vec<f32> = (0..w * h).map(|i| if i % 7 == 0 { 0.0 } else { 1.0 + (i % 5) as f32 * 0.01 }).collect();
         let k = Intrinsics { fx: 30.0, fy: 30.0, cx: 16.0, cy: 8.0 };
+        // Intrinsics of another resolution (principal point outside the 32×16 frame) are refused.
+        let wrong = Intrinsics { cx: 40.0, ..k };
+        let Err(e) = c.complete(&rgb, &raw, w, h, wrong) else { panic!("intrinsics of another frame accepted") };
+        let e = e.to_string();
+        assert!(e.contains("intrinsics") && e.contains("32×16"), "{e}");
         let plain = c.complete(&rgb, &raw, w, h, k).unwrap().depth;
         c.options.keep_raw = Some(1e6);
         let kept = c.complete(&rgb, &raw, w, h, k).unwrap().depth;
