@@ -127,6 +127,10 @@ pub struct RunResult {
     /// report's bootstrap over test scenes resamples.
     #[serde(default)]
     pub image_rmse: Vec<(String, f64)>,
+    /// The images `masked`'s mean was taken over: under the TransCG protocol those without
+    /// object pixels too, as RMSE 0 (0: not recorded, in results of an older release).
+    #[serde(default)]
+    pub masked_images: usize,
 }
 
 /// A run's scores with PMP-Net's noise on at evaluation.
@@ -217,6 +221,7 @@ fn run_one(
         config_hash: Some(hash),
         pmp_noise_at_eval: with_noise,
         image_rmse: report.images.iter().filter_map(|i| i.masked.map(|m| (i.id.clone(), m.rmse))).collect(),
+        masked_images: report.masked_images,
     };
     let json = serde_json::to_string_pretty(&result).expect("plain values");
     write_atomic(&done, |w| w.write_all(json.as_bytes()))?;
@@ -413,6 +418,7 @@ mod tests {
             config_hash: Some("abc".into()),
             pmp_noise_at_eval: None,
             image_rmse: vec![],
+            masked_images: 0,
         };
         std::fs::write(&path, serde_json::to_string(&r).unwrap()).unwrap();
         assert_eq!(saved_result(&path, "abc").unwrap().unwrap().params, 3);

@@ -116,16 +116,22 @@ pub fn paired(rows: &RowResults) -> String {
 }
 
 /// The bootstrap standard error over test images of a run's mean object RMSE minus its
-/// control's (images both scored, paired by id; `None` with fewer than 2).
+/// control's (images both scored, paired by id; `None` with fewer than 2). Where the mean was
+/// taken over more images than have object pixels (the TransCG protocol counts those as 0 in
+/// both runs, [`RunResult::masked_images`]), they enter as differences of 0, so that the SE is
+/// of the very difference the report prints.
 pub fn paired_bootstrap_se(run: &RunResult, control: &RunResult) -> Option<f64> {
     use rand::{RngExt, SeedableRng};
-    let diffs: Vec<f64> = run
+    let mut diffs: Vec<f64> = run
         .image_rmse
         .iter()
         .filter_map(|(id, r)| control.image_rmse.iter().find(|(c, _)| c == id).map(|(_, c)| r - c))
         .collect();
     if diffs.len() < 2 {
         return None;
+    }
+    if run.masked_images == control.masked_images && run.masked_images > diffs.len() {
+        diffs.resize(run.masked_images, 0.0);
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(0xB007);
     let means: Vec<f64> = (0..2000)
@@ -320,6 +326,7 @@ mod tests {
             config_hash: None,
             pmp_noise_at_eval: None,
             image_rmse: (0..8).map(|i| (format!("s{i}"), rmse + 0.001 * i as f64)).collect(),
+            masked_images: 8,
         }
     }
 
@@ -369,6 +376,11 @@ mod tests {
         control.image_rmse = (1..401).map(|i| (format!("s{i}"), 0.0)).collect();
         let se = paired_bootstrap_se(&run, &control).unwrap();
         assert!((se - 0.005).abs() < 0.0006, "{se}");
+        // 400 scored images in a mean over 800 (the other 400 without object pixels count 0 in
+        // both runs): 200 differences of 0.2 m among 800, sd 0.2·√(¼·¾) ≈ 0.0866, SE ≈ 0.0031.
+        (run.masked_images, control.masked_images) = (800, 800);
+        let padded = paired_bootstrap_se(&run, &control).unwrap();
+        assert!((padded - 0.00306).abs() < 0.0004, "{padded}");
         control.image_rmse.truncate(1);
         assert!(paired_bootstrap_se(&run, &control).is_none());
     }
