@@ -125,14 +125,6 @@ impl RangeDrop {
     }
 }
 
-impl std::ops::AddAssign for RangeDrop {
-    fn add_assign(&mut self, other: Self) {
-        self.valid += other.valid;
-        self.near += other.near;
-        self.far += other.far;
-    }
-}
-
 impl PreprocessConfig {
     /// What [`Self::apply`] will drop of `raw` (metres, 0 = missing) for being out of range.
     pub fn range_drop(&self, raw: &[f32]) -> RangeDrop {

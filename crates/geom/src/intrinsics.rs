@@ -91,16 +91,17 @@ impl Intrinsics {
             (2.0 * self.cy + 1.0).max(0.0)
         );
         let outside = !(-0.5..=w - 0.5).contains(&self.cx) || !(-0.5..=h - 0.5).contains(&self.cy);
+        // Distances of the principal point from the centre, in pixels per axis.
+        let (dx, dy) = ((self.cx - (w - 1.0) / 2.0).abs(), (self.cy - (h - 1.0) / 2.0).abs());
         // The tolerance is at least 2 pixels, so that tiny frames do not fail on half a pixel.
-        let off_axis = |c: f32, side: f32| ((c - (side - 1.0) / 2.0).abs() - 2.0).max(0.0) / side;
-        let off = off_axis(self.cx, w).max(off_axis(self.cy, h));
+        let off = ((dx - 2.0).max(0.0) / w).max((dy - 2.0).max(0.0) / h);
         if outside {
             return fail(format!(
                 "the principal point lies outside the frame ({implied}; intrinsics of another resolution?)"
             ));
         }
         if off > Self::MAX_CENTRE_OFFSET {
-            let centre = ((self.cx - (w - 1.0) / 2.0).abs() / w).max((self.cy - (h - 1.0) / 2.0).abs() / h);
+            let centre = (dx / w).max(dy / h);
             return fail(format!(
                 "the principal point lies {:.0}% of the frame from its centre, more than {:.0}% ({implied}; \
                  intrinsics of another resolution?)",
@@ -168,6 +169,7 @@ impl Intrinsics {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
 
     /// Intrinsics of the frame pass; a 1280×720 matrix on a 640×480 stream, one of 640×480 on
     /// 1280×720 frames, and focal lengths in millimetres are refused with what they imply.
@@ -187,7 +189,6 @@ mod tests {
         let e = mm.check_frame(640, 480).unwrap_err().to_string();
         assert!(e.contains("field of view"), "{e}");
     }
-    use super::*;
 
     fn close(a: f32, b: f32, tol: f32) -> bool {
         (a - b).abs() <= tol

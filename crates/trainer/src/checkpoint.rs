@@ -40,8 +40,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::TrainError;
 use crate::history::{EpochRecord, ValRecord};
 use crate::schedule::MultiStepLr;
-pub use manifest::set_trust_unverified;
 use manifest::{MANIFEST_FILE, Manifest, read_checked};
+pub use manifest::{TrustArg, set_trust_unverified};
 
 pub const MODEL_FILE: &str = "model.bpk";
 const OPTIM_FILE: &str = "optim.bpk";
@@ -211,11 +211,12 @@ impl Checkpoints {
         write_bytes_atomic(&tmp.path().join(MANIFEST_FILE), &sums.to_json())?;
         let dir = self.root.join(name);
         let mut written = self.written()?;
+        let listed = written.dirs.iter().any(|d| d == name);
         if dir.exists() {
             // Only a checkpoint of this run that no pointer names can share the name (an epoch
             // redone after a crash between its save and its pointer update); anything else there
             // is the user's.
-            if !written.dirs.iter().any(|d| d == name) {
+            if !listed {
                 return Err(io(
                     &dir,
                     "exists but this run did not write it (it is not in checkpoints/written.json): \
@@ -224,7 +225,7 @@ impl Checkpoints {
             }
             std::fs::remove_dir_all(&dir).map_err(|e| io(&dir, e))?;
         }
-        if !written.dirs.iter().any(|d| d == name) {
+        if !listed {
             // Listed before the folder exists: a crash in between leaves a name without a
             // folder, which pruning forgets, never a folder of ours that is not listed.
             written.dirs.push(name.to_string());

@@ -65,12 +65,12 @@ fn load_saved(
 ) -> Result<Vec<f32>, DataError> {
     let path = |ext: &str| dir.join(format!("{}.{ext}", s.id));
     let (npy, exr, png) = (path("npy"), path("exr"), path("png"));
-    let raster = if npy.exists() {
-        read_npy_depth(&npy)?
+    let (raster, read) = if npy.exists() {
+        (read_npy_depth(&npy)?, npy)
     } else if exr.exists() {
-        read_exr_depth(&exr)?
+        (read_exr_depth(&exr)?, exr)
     } else if png.exists() {
-        read_png_depth(&png, depth_scale)?
+        (read_png_depth(&png, depth_scale)?, png)
     } else {
         let message = "missing: no prediction there, nor beside it as .npy or .exr".into();
         return Err(DataError::File { path: png, message });
@@ -79,9 +79,8 @@ fn load_saved(
     if got != eval && !resize {
         let frame = frame_size()?;
         if got != frame {
-            let path = [npy, exr, png].into_iter().find(|p| p.exists()).expect("one of them was read");
             return Err(data::io::decode::file_error(
-                &path,
+                &read,
                 format!(
                     "is {}×{}, but the frame is {}×{} and the evaluation runs at {}×{}: pass \
                      --resize-predictions to resize it (nearest) to {}×{}",

@@ -48,10 +48,8 @@ struct Args {
     /// No device line and no line per run (errors and the final `wrote` line are still printed).
     #[arg(long)]
     quiet: bool,
-    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
-    /// with the file deleted) without verifying their files.
-    #[arg(long)]
-    trust_unverified: bool,
+    #[command(flatten)]
+    trust: trainer::checkpoint::TrustArg,
     /// Text for the report's "Setup" line.
     #[arg(long, default_value = "see the config")]
     setup: String,
@@ -71,7 +69,7 @@ fn machine(device: &DeviceSpec) -> String {
 }
 
 fn main_inner(a: Args) -> Result<(), TrainError> {
-    trainer::checkpoint::set_trust_unverified(a.trust_unverified);
+    a.trust.apply();
     let cfg = RunConfig::load(&a.config).map_err(TrainError::from)?;
     let report = match &a.report {
         Some(path) if path.exists() && !a.overwrite => {

@@ -81,14 +81,12 @@ struct Args {
     /// No progress bar and no device line (the table and errors are still printed).
     #[arg(long)]
     quiet: bool,
-    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
-    /// with the file deleted) without verifying their files.
-    #[arg(long)]
-    trust_unverified: bool,
+    #[command(flatten)]
+    trust: trainer::checkpoint::TrustArg,
 }
 
 fn run(a: Args) -> Result<(), TrainError> {
-    trainer::checkpoint::set_trust_unverified(a.trust_unverified);
+    a.trust.apply();
     prepare_report_folder(&a.out, a.overwrite)?;
     if let Some(dir) = &a.save_predictions {
         let used = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);

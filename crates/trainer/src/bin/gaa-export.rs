@@ -27,14 +27,12 @@ struct Args {
     /// Print nothing but errors.
     #[arg(long)]
     quiet: bool,
-    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
-    /// with the file deleted) without verifying their files.
-    #[arg(long)]
-    trust_unverified: bool,
+    #[command(flatten)]
+    trust: trainer::checkpoint::TrustArg,
 }
 
 fn run(a: Args) -> Result<(), TrainError> {
-    trainer::checkpoint::set_trust_unverified(a.trust_unverified);
+    a.trust.apply();
     let s = export(&a.checkpoint, &a.out, a.overwrite)?;
     if !a.quiet {
         eprintln!("model: {}", s.checkpoint.display());

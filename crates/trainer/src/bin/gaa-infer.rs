@@ -47,10 +47,8 @@ struct Args {
     /// No progress bar; only errors and the final line.
     #[arg(long)]
     quiet: bool,
-    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
-    /// with the file deleted) without verifying their files.
-    #[arg(long)]
-    trust_unverified: bool,
+    #[command(flatten)]
+    trust: trainer::checkpoint::TrustArg,
     /// Output folder. Files of a frame that exist already are an error unless --overwrite;
     /// inputs are never overwritten.
     #[arg(long)]
@@ -61,7 +59,7 @@ struct Args {
 }
 
 fn run(a: Args) -> Result<(), TrainError> {
-    trainer::checkpoint::set_trust_unverified(a.trust_unverified);
+    a.trust.apply();
     if !(a.depth_scale.is_finite() && a.depth_scale > 0.0) {
         return Err(TrainError::Usage("--depth-scale must be a positive number".into()));
     }
@@ -100,12 +98,13 @@ fn run(a: Args) -> Result<(), TrainError> {
         let mut line = format!("{}: {} points → {}", f.name, o.points, o.paths.ply.display());
         if drop.near + drop.far > 0 {
             let warning = if drop.is_warning() { "warning: " } else { "" };
-            line = format!("{line}\n  {warning}{}", drop.describe(&f.name, completer.preprocess()));
-        }
-        // A drop that looks like a mistake (the objects' side, or nearly all) is a warning,
-        // even with --quiet.
-        if a.quiet && drop.is_warning() {
-            eprintln!("warning: {}", drop.describe(&f.name, completer.preprocess()));
+            let range = format!("{warning}{}", drop.describe(&f.name, completer.preprocess()));
+            // A drop that looks like a mistake (the objects' side, or nearly all) is a warning,
+            // even with --quiet.
+            if a.quiet && drop.is_warning() {
+                eprintln!("{range}");
+            }
+            line = format!("{line}\n  {range}");
         }
         match (a.quiet, std::io::stderr().is_terminal()) {
             (true, _) => {}

@@ -42,10 +42,8 @@ struct Args {
     /// No progress bars and no step lines: one line per epoch, on stdout.
     #[arg(long)]
     quiet: bool,
-    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
-    /// with the file deleted) without verifying their files.
-    #[arg(long)]
-    trust_unverified: bool,
+    #[command(flatten)]
+    trust: trainer::checkpoint::TrustArg,
     /// When stderr is not a terminal (nohup, Slurm, `2>log`), print a progress line every N
     /// steps (0: only the epoch lines). On a terminal, live bars are drawn instead.
     #[arg(long, value_name = "N", default_value_t = 100)]
@@ -56,7 +54,7 @@ struct Args {
 }
 
 fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
-    trainer::checkpoint::set_trust_unverified(a.trust_unverified);
+    a.trust.apply();
     let out = match (&a.out, &a.config) {
         (Some(o), _) => o.clone(),
         (None, Some(c)) => PathBuf::from("runs").join(c.file_stem().unwrap_or_default()),

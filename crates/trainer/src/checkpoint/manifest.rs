@@ -87,6 +87,22 @@ pub fn set_trust_unverified(trust: bool) {
     TRUST_UNVERIFIED.store(trust, Ordering::Relaxed);
 }
 
+/// `--trust-unverified`, flattened into the arguments of every binary that loads checkpoints.
+#[derive(Clone, Copy, Debug, Default, clap::Args)]
+pub struct TrustArg {
+    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
+    /// with the file deleted) without verifying their files.
+    #[arg(long)]
+    pub trust_unverified: bool,
+}
+
+impl TrustArg {
+    /// Sets the process-wide switch ([`set_trust_unverified`]) as the user asked.
+    pub fn apply(self) {
+        set_trust_unverified(self.trust_unverified);
+    }
+}
+
 /// Reads `dir/name` whole, checked against the checkpoint's manifest; a checkpoint without one
 /// is refused unless [`set_trust_unverified`] allowed it.
 pub fn read_checked(dir: &Path, name: &str) -> Result<Vec<u8>, TrainError> {
