@@ -271,6 +271,9 @@ pub struct GaaTsoOutput {
     pub points: Vec<PmpStepOutput>,
     /// True in-ball neighbours per pixel of each fused stage (diagnostics).
     pub neighbour_counts: Vec<Option<Vec<u32>>>,
+    /// GCMF's mean update gate `z` of each fused stage (`[1]`, detached), where the ConvGRU ran
+    /// in Burn ops (every training step): diagnostics.
+    pub gate_means: Vec<Option<Tensor<1>>>,
 }
 
 /// The fusion hook: ACA + GCMF at each fused stage, plain fusion at the others, against that
@@ -280,6 +283,7 @@ struct GeometryFusion<'a> {
     steps: &'a [PmpStepOutput],
     cameras: &'a [Intrinsics],
     counts: Vec<Option<Vec<u32>>>,
+    gates: Vec<Option<Tensor<1>>>,
 }
 
 impl StageFusion for GeometryFusion<'_> {
@@ -305,7 +309,9 @@ impl StageFusion for GeometryFusion<'_> {
             projected: aca.project_points(step.features.clone()),
             neighbours: std::sync::Arc::new(neighbours),
         };
-        gcmf.forward(input.feature, &geo)
+        let (out, gate) = gcmf.forward_gated(input.feature, &geo);
+        self.gates[k] = gate;
+        out
     }
 
     fn feeds_next_stage(&self, stage: usize) -> bool {
@@ -329,10 +335,10 @@ impl GaaTso {
             Some(pmp) => pmp.forward(points, training),
             None => Vec::new(),
         };
-        let mut hook = GeometryFusion { model: self, steps: &steps, cameras, counts: vec![None; STAGES] };
+        let mut hook = GeometryFusion { model: self, steps: &steps, cameras, counts: vec![None; STAGES], gates: vec![None; STAGES] };
         let image = self.image.forward_with(rgb, raw_depth, &mut hook);
-        let neighbour_counts = hook.counts;
-        GaaTsoOutput { image, points: steps, neighbour_counts }
+        let (neighbour_counts, gate_means) = (hook.counts, hook.gates);
+        GaaTsoOutput { image, points: steps, neighbour_counts, gate_means }
     }
 }
 

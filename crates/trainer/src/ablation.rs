@@ -67,6 +67,7 @@ pub fn rows(base: &GaaTsoConfig) -> Vec<Row> {
     let oracle = GaaTsoConfig { input_cloud: InputCloud::GroundTruth, ..with(true, all(), Aggregation::Aca) };
     let gate_bias = |m: &GaaTsoConfig| GaaTsoConfig { fusion_start: FusionStart::GateBias, ..m.clone() };
     let (ours_gate, oracle_gate) = (gate_bias(&with(true, all(), Aggregation::Aca)), gate_bias(&oracle));
+    let oracle_open = GaaTsoConfig { fusion_start: FusionStart::Random, ..oracle.clone() };
     vec![
         Row { slug: "baseline", labels: &[("5", "Baseline")], model: with(false, vec![], Aggregation::Aca) },
         Row { slug: CONTROL, labels: &[("5", "Control: Baseline + pre-fusion heads")], model: control },
@@ -88,6 +89,7 @@ pub fn rows(base: &GaaTsoConfig) -> Vec<Row> {
         },
         Row { slug: "ours_gate_bias", labels: &[("start", "Ours, update-gate bias start")], model: ours_gate },
         Row { slug: "oracle_gate_bias", labels: &[("start", "Oracle, update-gate bias start")], model: oracle_gate },
+        Row { slug: "oracle_open", labels: &[("start", "Oracle, open start (Burn's init)")], model: oracle_open },
     ]
 }
 
@@ -359,7 +361,7 @@ mod tests {
     #[test]
     fn rows_are_the_papers_increments() {
         let rows = rows(&GaaTsoConfig::default());
-        assert_eq!(rows.len(), 12);
+        assert_eq!(rows.len(), 13);
         for r in &rows {
             r.model.validate().unwrap_or_else(|e| panic!("{}: {e}", r.slug));
         }
@@ -380,6 +382,9 @@ mod tests {
             assert_eq!(by(gate).fusion_start, FusionStart::GateBias);
             assert_eq!(GaaTsoConfig { fusion_start: by(plain).fusion_start, ..by(gate).clone() }, *by(plain));
         }
+        assert_eq!(by("oracle_open").fusion_start, FusionStart::Random);
+        let open = GaaTsoConfig { fusion_start: by("oracle_cloud").fusion_start, ..by("oracle_open").clone() };
+        assert_eq!(open, *by("oracle_cloud"), "the open oracle is the oracle but its start");
     }
 
     /// The control's image branch holds exactly the fused rows' modules (pre-fusion heads at

@@ -66,6 +66,8 @@ pub struct RunningLoss {
     pub point_floor: f64,
     #[serde(default)]
     pub neighbours: [f64; 3],
+    #[serde(default)]
+    pub gates: [f64; 3],
     pub samples: usize,
     pub batches: usize,
     pub seconds: f64,
@@ -438,6 +440,7 @@ mod tests {
                 point: 1e-300,
                 point_floor: 3.25,
                 neighbours: [1.5, 0.0, 7.25],
+                gates: [0.125, 0.0, 0.4375],
                 samples: 8,
                 batches: 2,
                 seconds: 0.7,
@@ -454,6 +457,7 @@ mod tests {
                 val: vec![ValRecord { split: "synthetic/s2".into(), masked: m, masked_images: 3, all: m }],
                 point_loss_floor: 2.5,
                 neighbours: [3.0, 0.0, 0.0],
+                gates: [0.5, 0.0, 0.0],
                 fusion: crate::history::FusionState {
                     stages: vec![crate::history::StageFusionState {
                         stage: 2,

@@ -49,6 +49,10 @@ pub struct EpochRecord {
     /// ACA's mean true in-ball neighbours per pixel at 1/4, 1/2, 1/1 (0 where not fused).
     #[serde(default)]
     pub neighbours: [f64; 3],
+    /// GCMF's mean update gate `z` per stage over the epoch's steps (0 where not fused, and in
+    /// runs of older releases). With ReZero the decoder feature moves by `α·z` of the update.
+    #[serde(default)]
+    pub gates: [f64; 3],
     /// The fusion paths' state at the epoch's end.
     #[serde(default)]
     pub fusion: FusionState,
@@ -122,15 +126,22 @@ fn csv_name(split: &str) -> String {
     split.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
 }
 
-/// Writes `metrics.csv`: epoch, lr, losses, throughput, then the six object-pixel metrics of
-/// each validation split (empty on epochs without validation).
+/// Writes `metrics.csv`: epoch, lr, losses, throughput, the point-branch diagnostics
+/// (`L_P`'s zero-move floor, ACA's in-ball neighbours and GCMF's mean update gate at 1/4, 1/2,
+/// 1/1; 0 where a run has none), then the six object-pixel metrics of each validation split
+/// (empty on epochs without validation).
 pub fn write_csv(path: &Path, history: &[EpochRecord]) -> Result<(), DataError> {
     let splits: Vec<String> = history
         .iter()
         .find(|r| !r.val.is_empty())
         .map_or(Vec::new(), |r| r.val.iter().map(|v| v.split.clone()).collect());
     write_atomic(path, |w| {
-        write!(w, "epoch,lr,loss,image_loss,point_loss,samples,seconds,samples_per_s")?;
+        write!(w, "epoch,lr,loss,image_loss,point_loss,samples,seconds,samples_per_s,point_loss_floor")?;
+        for what in ["aca_neighbours", "gcmf_gate"] {
+            for stage in ["q", "h", "f"] {
+                write!(w, ",{what}_{stage}")?;
+            }
+        }
         for s in &splits {
             let s = csv_name(s);
             for m in ["rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25"] {
@@ -145,6 +156,10 @@ pub fn write_csv(path: &Path, history: &[EpochRecord]) -> Result<(), DataError> 
                 "{},{:e},{},{},{},{},{:.3},{:.3}",
                 r.epoch, r.lr, r.loss, r.image_loss, r.point_loss, r.samples, r.seconds, rate
             )?;
+            write!(w, ",{}", r.point_loss_floor)?;
+            for x in r.neighbours.iter().chain(&r.gates) {
+                write!(w, ",{x}")?;
+            }
             for s in &splits {
                 match r.val.iter().find(|v| &v.split == s) {
                     Some(v) => {
@@ -272,6 +287,7 @@ mod tests {
             },
             point_loss_floor: 0.0,
             neighbours: [0.0; 3],
+            gates: [0.5, 0.0, 0.25],
             fusion: FusionState::default(),
         }
     }
@@ -285,7 +301,8 @@ mod tests {
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(lines.len(), 3);
         assert!(lines[0].ends_with("synthetic_test.delta_1.25"), "{}", lines[0]);
-        assert!(lines[1].starts_with("1,1e-3,1,0.9,0.1,8,2.000,4.000,0.1,"), "{}", lines[1]);
+        assert!(lines[0].contains(",point_loss_floor,aca_neighbours_q,") && lines[0].contains(",gcmf_gate_f,"));
+        assert!(lines[1].starts_with("1,1e-3,1,0.9,0.1,8,2.000,4.000,0,0,0,0,0.5,0,0.25,0.1,"), "{}", lines[1]);
         assert!(lines[2].ends_with(",,,,,,"), "{}", lines[2]);
         let png = dir.path().join("curve.png");
         write_curve(&png, &[record(1, true), record(2, false), record(3, true)], 5).unwrap();

@@ -33,6 +33,9 @@ pub struct StepLosses {
     /// Per stage (1/4, 1/2, 1/1), ACA's mean count of true in-ball neighbours per pixel, weighted
     /// as the losses; 0 at a stage without GCMF.
     pub neighbours: [f64; 3],
+    /// Per stage, GCMF's mean update gate `z` (ConvGRU), weighted as the losses; 0 at a stage
+    /// without GCMF.
+    pub gates: [f64; 3],
 }
 
 impl StepLosses {
@@ -125,16 +128,24 @@ fn share_forward(
         &batch.gt_points_valid,
         ctx.epoch,
     )?;
-    // The three logged terms in one read (one synchronisation on a GPU).
+    // The three logged terms and the stages' gate means in one read (one synchronisation on a
+    // GPU).
     let point = l.point.as_ref().map_or_else(|| Tensor::zeros([1], device), |p| p.total.clone().detach());
-    let terms =
-        model::host::read_f32(&Tensor::cat(vec![l.total.clone().detach(), l.image.total.clone().detach(), point], 0));
+    let gated: Vec<usize> = (0..3).filter(|&k| out.gate_means.get(k).is_some_and(Option::is_some)).collect();
+    let mut logged = vec![l.total.clone().detach(), l.image.total.clone().detach(), point];
+    logged.extend(gated.iter().filter_map(|&k| out.gate_means[k].clone()));
+    let terms = model::host::read_f32(&Tensor::cat(logged, 0));
+    let mut gates = [0.0; 3];
+    for (i, &k) in gated.iter().enumerate() {
+        gates[k] = terms[3 + i] as f64 * weight;
+    }
     let losses = StepLosses {
         total: terms[0] as f64 * weight,
         image: terms[1] as f64 * weight,
         point: terms[2] as f64 * weight,
         point_floor: floor * weight,
         neighbours,
+        gates,
     };
     Ok((l.total * weight as f32, losses))
 }
@@ -278,6 +289,9 @@ pub fn gradients(
         total.point_floor += l.point_floor;
         for (t, n) in total.neighbours.iter_mut().zip(l.neighbours) {
             *t += n;
+        }
+        for (t, z) in total.gates.iter_mut().zip(l.gates) {
+            *t += z;
         }
     }
     Ok((MultiGradientsParams { grads }, total))

@@ -491,6 +491,9 @@ impl<'a> Run<'a> {
         for (sum, n) in r.neighbours.iter_mut().zip(losses.neighbours) {
             *sum += n * count as f64;
         }
+        for (sum, z) in r.gates.iter_mut().zip(losses.gates) {
+            *sum += z * count as f64;
+        }
         r.samples += count;
         r.batches += 1;
         r.seconds += seconds;
@@ -567,6 +570,7 @@ impl<'a> Run<'a> {
             val: val.clone(),
             point_loss_floor: mean(r.point_floor),
             neighbours: r.neighbours.map(mean),
+            gates: r.gates.map(mean),
             fusion: crate::history::FusionState::of(self.model()),
         };
         let (choice, warning) = choose_best(epoch + 1, val.first(), self.state.best.as_ref());
@@ -612,7 +616,8 @@ impl<'a> Run<'a> {
 }
 
 /// The epoch's point-branch diagnostics: `L_P` beside its zero-move floor, ACA's in-ball
-/// neighbours per fused stage, and how far the fusion paths have left the identity.
+/// neighbours and GCMF's mean update gate per fused stage, and how far the fusion paths have
+/// left the identity.
 fn diagnostics_line(r: &EpochRecord) -> String {
     let mut s = format!("  L_P {:.3} (zero-move floor {:.3})", r.point_loss, r.point_loss_floor);
     let names = ["1/4", "1/2", "1/1"];
@@ -620,6 +625,11 @@ fn diagnostics_line(r: &EpochRecord) -> String {
         r.neighbours.iter().zip(names).filter(|(n, _)| **n > 0.0).map(|(n, name)| format!("{name} {n:.1}")).collect();
     if !fused.is_empty() {
         s += &format!("  ACA in-ball neighbours {}", fused.join(", "));
+    }
+    let gates: Vec<String> =
+        r.gates.iter().zip(names).filter(|(z, _)| **z > 0.0).map(|(z, name)| format!("{name} {z:.3}")).collect();
+    if !gates.is_empty() {
+        s += &format!("  GCMF mean update gate {}", gates.join(", "));
     }
     let fusion = r.fusion.summary();
     if !fusion.is_empty() {

@@ -42,12 +42,30 @@ impl ConvGru {
     /// function in two passes over blocks of rows); [`ConvGru::forward_ops`] is the Burn-op
     /// evaluation it is tested against, and what every other case runs.
     pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
-        super::host_gru::forward(self, &h, &x).unwrap_or_else(|| self.forward_ops(h, x))
+        self.forward_gated(h, x).0
+    }
+
+    /// [`ConvGru::forward`], and the mean of its update gate `z` over every element (detached,
+    /// `[1]`) where the Burn-op path ran (always under autodiff, so in every training step);
+    /// `None` where the host path ran, which does not keep `z`. The training's diagnostics.
+    pub fn forward_gated(&self, h: Tensor<4>, x: Tensor<4>) -> (Tensor<4>, Option<Tensor<1>>) {
+        match super::host_gru::forward(self, &h, &x) {
+            Some(out) => (out, None),
+            None => {
+                let (out, z) = self.forward_ops_gated(h, x);
+                (out, Some(z.detach().mean()))
+            }
+        }
     }
 
     /// [`ConvGru::forward`] in Burn ops on every backend: `h: [B, hidden, H, W]`,
     /// `x: [B, input, H, W]` → `[B, hidden, H, W]`.
     pub fn forward_ops(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        self.forward_ops_gated(h, x).0
+    }
+
+    /// [`ConvGru::forward_ops`] and its update gate `z: [B, hidden, H, W]`.
+    fn forward_ops_gated(&self, h: Tensor<4>, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let hidden = h.dims()[1];
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1); // [B, hidden + input, H, W]
         let weight = Tensor::cat(vec![self.conv_z.weight.val(), self.conv_r.weight.val()], 0);
@@ -59,7 +77,7 @@ impl ConvGru {
         let z = zr.clone().narrow(1, 0, hidden);
         let r = zr.narrow(1, hidden, hidden);
         let q = tanh(self.conv_q.forward(Tensor::cat(vec![r * h.clone(), x], 1))); // [B, hidden, H, W]
-        h.clone() + z * (q - h)
+        (h.clone() + z.clone() * (q - h), z)
     }
 
     /// RAFT's formulation as written, three convolutions: the reference of the tests.
@@ -165,5 +183,28 @@ mod tests {
         let t = |v: f32| Tensor::<4>::from_data(TensorData::new(vec![v], [1, 1, 1, 1]), &device);
         let got = gru.forward(t(h), t(x)).into_data().try_to_vec::<f32>().unwrap()[0];
         assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+    }
+
+    /// The logged gate is `z`'s mean where the Burn-op path runs (autodiff), and absent where
+    /// the host path runs; the state is the same either way.
+    #[test]
+    fn the_gate_mean_is_z_averaged_under_autodiff() {
+        let device = Device::flex();
+        let mut gru = ConvGru::new(1, 1, &device);
+        set(&mut gru.conv_z, centre(1.0, 0.0), 0.0, &device); // z = σ(h)
+        let hs = [0.5f32, -1.0, 2.0, 0.0];
+        let want = hs.iter().map(|v| 1.0 / (1.0 + (-v).exp())).sum::<f32>() / 4.0;
+        let t = |v: &[f32], d: &Device| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 1, 2, 2]), d);
+        let (out, gate) = gru.forward_gated(t(&hs, &device), t(&[0.0; 4], &device));
+        assert!(gate.is_none(), "the host path keeps no z");
+        let ad = device.autodiff();
+        let gru = gru.to_device(&ad);
+        let (out_ad, gate) = gru.forward_gated(t(&hs, &ad), t(&[0.0; 4], &ad));
+        let got = gate.expect("the Burn-op path gives z").into_data().try_to_vec::<f32>().unwrap()[0];
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        let v = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+        for (a, b) in v(out).iter().zip(v(out_ad)) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
     }
 }

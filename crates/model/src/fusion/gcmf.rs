@@ -132,7 +132,13 @@ impl Gcmf {
 
     /// `feature: [B, C, h, w]` → the fused feature `[B, C, h, w]`.
     pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry) -> Tensor<4> {
-        self.forward_with(feature, geo, Backprop::Recompute, FusionKernel::Host)
+        self.forward_gated(feature, geo).0
+    }
+
+    /// [`Gcmf::forward`] and the ConvGRU's mean update gate ([`ConvGru::forward_gated`]: `[1]`,
+    /// detached; `None` where the host GRU ran).
+    pub fn forward_gated(&self, feature: Tensor<4>, geo: &StageGeometry) -> (Tensor<4>, Option<Tensor<1>>) {
+        self.forward_traced(feature, geo, Backprop::Recompute, FusionKernel::Host)
     }
 
     /// [`Gcmf::forward`], with the chunks differentiated as `backprop` says and the attention
@@ -145,18 +151,30 @@ impl Gcmf {
         backprop: Backprop,
         kernel: FusionKernel,
     ) -> Tensor<4> {
+        self.forward_traced(feature, geo, backprop, kernel).0
+    }
+
+    /// [`Gcmf::forward_with`] and the mean update gate of [`Gcmf::forward_gated`].
+    fn forward_traced(
+        &self,
+        feature: Tensor<4>,
+        geo: &StageGeometry,
+        backprop: Backprop,
+        kernel: FusionKernel,
+    ) -> (Tensor<4>, Option<Tensor<1>>) {
         let [b, c, h, w] = feature.dims();
         let t1 = self.self_attend(feature.clone(), kernel); // [B·h·w, C]
         let t2 = self.cross_attend(t1, geo, backprop, kernel); // [B·h·w, C]
         let t2 = t2.reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
-        let gated = match kernel {
-            FusionKernel::Host => self.gru.forward(feature.clone(), t2),
-            FusionKernel::Ops => self.gru.forward_ops(feature.clone(), t2),
+        let (gated, gate) = match kernel {
+            FusionKernel::Host => self.gru.forward_gated(feature.clone(), t2),
+            FusionKernel::Ops => (self.gru.forward_ops(feature.clone(), t2), None),
         }; // [B, C, h, w]
-        match &self.rezero {
+        let out = match &self.rezero {
             Some(alpha) => feature.clone() + (gated - feature) * alpha.val().reshape([1, 1, 1, 1]),
             None => gated,
-        }
+        };
+        (out, gate)
     }
 
     /// The linear self-attention over the stage's tokens: `feature: [B, C, h, w]` →
