@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reference fixtures for the parity tests of the Rust port (README, "Parity with PyTorch").
+"""Reference fixtures for the parity tests of the Rust port (docs/weights.md, "Parity with the PyTorch references").
 
 Builds four blocks of the networks GAA-TSO is made of in PyTorch, written for this project
 from their papers' descriptions (not copied from the published repositories), runs each on

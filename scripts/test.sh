@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# The project's test command (README, "Tests"). CI runs exactly this through .ci/run.
+# The project's test command (README, "Tests"; CONTRIBUTING.md). CI runs exactly this through .ci/run.
 #
 #   1. formatting and clippy (warnings are errors; clippy runs inside the test build);
 #   2. every test of the workspace on the CPU backends (flex, ndarray);
 #   3. within step 2, the GPU code path (`trainer/wgpu`) on a software Vulkan adapter (Mesa
 #      lavapipe, Debian package `mesa-vulkan-drivers`);
 #   4. with GAA_CUDA_CHECK=1 (or GAA_FULL=1), a type check, with clippy's lints, of the CUDA
-#      backend (`trainer/cuda`), which cannot be built here (README, "Install").
+#      backend (`trainer/cuda`), which cannot be built here (docs/devices.md, "CUDA").
 #
 # GAA_SKIP_WGPU=1 leaves the GPU backend out of the build (and its tests out of the run).
 # The long suites are opt-in, so that a cold run on a new 2-core machine stays under an hour:

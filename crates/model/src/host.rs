@@ -34,7 +34,7 @@ pub fn read_f32_joined(parts: &[Tensor<1>]) -> Vec<Vec<f32>> {
         .collect()
 }
 
-/// How many device → host reads [`read_f32`] has made on this thread: the count the README
+/// How many device → host reads [`read_f32`] has made on this thread: the count docs/devices.md ("Host round-trips")
 /// reports per forward and per training step, and the tests hold.
 pub fn reads_on_this_thread() -> u64 {
     READS.with(|r| r.get())

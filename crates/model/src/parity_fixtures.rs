@@ -1,4 +1,4 @@
-//! The PyTorch parity fixtures for the unit tests (README, "Parity with PyTorch"): weights with
+//! The PyTorch parity fixtures for the unit tests (docs/weights.md, "Parity with the PyTorch references"): weights with
 //! the reference implementations' own names, inputs and outputs, written by
 //! `scripts/make_parity_fixtures.py` into `tests/fixtures/parity/`. Each block's test loads its
 //! fixture through the same readers as published weights (`image::pretrained`, Burn's store with

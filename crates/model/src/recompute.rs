@@ -1,12 +1,12 @@
 //! A function of row chunks differentiated by recomputation: the custom autodiff step behind
 //! GCMF's chunked ACA + cross-attention (docs/design.md, "Fusion cost"; docs/performance.md,
-//! section 8).
+//! "Recomputed chunks").
 //!
 //! Taped, a chunked function costs what Burn's autodiff costs per chunk: the chunks are built
 //! into one graph from one thread (Burn's graph must not be built from several), so the CPU
-//! backends' single-threaded element-wise ops (exp, sigmoid: docs/performance.md, sections 1
-//! and 5) run one chunk at a time, and every chunk's `[len, K, w]` activations are kept for the
-//! backward pass. [`chunked_rows`] records the whole function as one step instead:
+//! backends' single-threaded element-wise ops (exp, sigmoid: docs/performance.md,
+//! "Element-wise functions on one core", "flex's branchy sigmoid") run one chunk at a time,
+//! and every chunk's `[len, K, w]` activations are kept for the backward pass. [`chunked_rows`] records the whole function as one step instead:
 //! - forward: the chunks run without autodiff (side by side on the CPU backends) and only the
 //!   inputs are kept;
 //! - backward: each chunk is evaluated again on a graph of its own, from fresh leaves (its rows

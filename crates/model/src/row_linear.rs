@@ -3,9 +3,9 @@
 //! Burn 0.22's `linear` keeps a `[N, S, C]` input batched (`N` products of `[S, C] × [C, C']`
 //! with the weight broadcast) unless folding the batches into the rows brings the product
 //! closer to square; with GCMF's shapes (`S = K = 16` or `S = 1`, `C = 32`) it never folds. On
-//! flex the backward pass of that batched form is slow: one `[2048, 16, 32]` layer took 6.4× as
-//! long forward + backward as the same layer on the `[32768, 32]` rows (docs/performance.md,
-//! "Batched linear layers"). Folding is exact — every row meets the same weight — so the fusion
+//! flex the backward pass of that batched form is several times slower than the same layer on
+//! the folded rows (docs/performance.md, "Batched linear layers and their backward pass on
+//! flex"). Folding is exact — every row meets the same weight — so the fusion
 //! path applies its layers here, to the rows.
 
 use burn::nn::Linear;

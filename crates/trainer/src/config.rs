@@ -108,7 +108,7 @@ pub struct RunConfig {
     pub train: TrainConfig,
 }
 
-/// `[train]`: the optimisation recipe. The defaults are the paper's (README, "Training").
+/// `[train]`: the optimisation recipe. The defaults are the paper's (docs/usage.md, "Training").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
@@ -143,7 +143,7 @@ pub struct TrainConfig {
     pub protocol: crate::metrics::Protocol,
     /// Burn's balanced gradient checkpointing: element-wise results are recomputed in the
     /// backward pass instead of kept. The same gradients; at 320×240, batch 1, the step peaks at
-    /// about 1.9 GiB of heap instead of 3.6 GiB, in about the same time (README, "Performance").
+    /// about 1.9 GiB of heap instead of 3.6 GiB, in about the same time (docs/performance.md, "Memory").
     pub gradient_checkpointing: bool,
     /// Also save a checkpoint every this many steps within an epoch (0 = only at epoch ends), so
     /// a hard kill (`kill -9`, the OOM killer, a power loss) loses at most that much work. A

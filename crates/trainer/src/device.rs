@@ -6,8 +6,8 @@
 //! feature of this crate and `cuda` its `cuda` feature (Burn's CUDA backend, which loads the
 //! NVIDIA driver's `libcuda` when a CUDA device is first asked for). CI type-checks the CUDA code
 //! (`DOCS_RS=1 cargo check --features trainer/cuda`, the last step of `scripts/test.sh`) but
-//! cannot build it, because Burn 0.22.1's CUDA stack downloads LLVM at build time (README,
-//! "Install").
+//! cannot build it, because Burn 0.22.1's CUDA stack downloads LLVM at build time (docs/devices.md,
+//! "CUDA").
 
 use std::ffi::OsStr;
 use std::fmt;

@@ -1,4 +1,4 @@
-//! The paper's learning-rate schedule (README, "Training"): PyTorch's `MultiStepLR`, which burn 0.22 lacks.
+//! The paper's learning-rate schedule (docs/usage.md, "Training"): PyTorch's `MultiStepLR`, which burn 0.22 lacks.
 //! The rate is `lr · γ^m`, m = the number of milestones already reached; milestones are given
 //! in epochs and converted to optimiser steps with the number of batches per epoch (burn's
 //! schedulers count steps, not epochs).

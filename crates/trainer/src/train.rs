@@ -1,4 +1,4 @@
-//! The training loop behind `gaa-train` (README, "Training"): Adam with the paper's multi-step schedule,
+//! The training loop behind `gaa-train` (docs/usage.md, "Training"): Adam with the paper's multi-step schedule,
 //! validation after each epoch, `metrics.csv` and `loss_curve.png`, checkpoints after each
 //! epoch (last and best kept) and on interruption, `--resume` from the last one.
 //!

@@ -1,4 +1,4 @@
-//! Trained weights out to, and back in from, PyTorch's world (README, "Weights in and out"):
+//! Trained weights out to, and back in from, PyTorch's world (docs/weights.md):
 //! a `.safetensors` file with PyTorch-style names, and the run's config beside it.
 //!
 //! Names are the module paths of [`GaaTso`] without Burn's enum variants

@@ -1,4 +1,4 @@
-//! Device → host reads per forward and per training step (README, "Host round-trips"), counted
+//! Device → host reads per forward and per training step (docs/devices.md, "Host round-trips"), counted
 //! by `model::host`, through which every read of the network, its loss and the training step
 //! goes. The neighbour searches run on the host, so each PMP-Net step reads its cloud once and
 //! each fused stage reads its pixels, points and confidence in one joined transfer; the point

@@ -29,8 +29,7 @@ pub struct GcmfConfig {
     pub heads: usize,
     /// Pixels per cross-attention chunk. Small chunks keep each grouped `[pixels, K, C]`
     /// tensor a few MB, so the allocator reuses memory instead of mapping fresh pages for every
-    /// tensor: 2,048 ran the full-resolution stage about 1.8× faster than 16,384
-    /// (docs/design.md, "Fusion cost").
+    /// tensor (the measured effect: docs/design.md, "Fusion cost").
     pub chunk_pixels: usize,
     /// Where the fused feature goes: `false` (default) only to the stage's post-fusion head;
     /// `true` also to the next stage's encoder, in place of the decoder output `x4` it would

@@ -1,6 +1,6 @@
 //! GCMF's self-attention without autodiff on the CPU backends: the projections and the linear
 //! attention of [`AttentionLayer::attend`] for `L > 1` evaluated on the host in two passes over
-//! row blocks, side by side (docs/performance.md, section 9).
+//! row blocks, side by side (docs/performance.md, "Attention on the host").
 //!
 //! The same sum as `super::linear_attention` (`out_l = φ(q_l)·KV / (φ(q_l)·Σ_s φ(k_s) + 1e-6)`
 //! per head, `KV = Σ_s φ(k_s) ⊗ v_s`): pass one projects a block of source rows to keys and

@@ -1,7 +1,7 @@
 //! GCMF's chunk on the CPU backends: ACA's gated aggregation (Eqs. (5)–(7)) and the
 //! cross-attention's linear-attention kernel evaluated on the host, a block of pixels at a time,
 //! in one pass over each pixel's K neighbours, forward and backward (docs/design.md, "Fusion
-//! cost"; docs/performance.md, section 9).
+//! cost"; docs/performance.md, "Attention on the host").
 //!
 //! The same function as [`crate::aca::aggregate_rows`] followed by
 //! [`AttentionLayer::attend_ops`], term for term: the per-pixel and per-point terms still come

@@ -1,12 +1,12 @@
 //! GCMF's ConvGRU without autodiff on the CPU backends: [`ConvGru::forward`] evaluated on the
-//! host in two passes over blocks of image rows, side by side (docs/performance.md, section 10).
+//! host in two passes over blocks of image rows, side by side (docs/performance.md, "ConvGRU, tails and up-sampling on the host").
 //!
 //! Each 3×3 convolution is nine accumulated matrix products over a zero-padded channel-last
 //! copy of its input, as `image::host_conv` says. Pass one takes `z` and `r`
 //! (the stacked `[h, x]` convolution), `σ`, and writes `r ⊙ h` into a second padded input;
 //! pass two, once every row of that input exists, takes `q`, `tanh` and
 //! `h' = h + z ⊙ (q − h)`. Burn's CPU backends take the same work as two convolutions at a
-//! fraction of the GEMM rate plus `σ` and `tanh` on one core (section 1). Tested against the
+//! fraction of the GEMM rate plus `σ` and `tanh` on one core (docs/performance.md, "Element-wise functions on one core"). Tested against the
 //! Burn-op GRU on flex and ndarray (`tests` below); autodiff tensors and other backends take
 //! Burn ops.
 

@@ -4,10 +4,10 @@
 //! `tanh` as branch-free `f32` code that the compiler turns into vector instructions: inlined
 //! into the AVX2 paths they run eight lanes at a time.
 //!
-//! Why not `f32::exp` or `wide`: the first is a libm call per element (3–4 ns here), the second
-//! picks its instructions when it is compiled, which for the baseline `x86_64` target is SSE2
-//! (2.3 ns per element); this one, in the AVX2 path, took 0.85 ns (docs/performance.md,
-//! section 9). Exp is two of the chunk's per-(pixel, neighbour) passes.
+//! Why not `f32::exp` or `wide`: the first is a libm call per element, the second picks its
+//! instructions when it is compiled, which for the baseline `x86_64` target is SSE2; this one
+//! is inlined into the AVX2 path (the figures: docs/performance.md, "Attention on the host").
+//! Exp is two of the chunk's per-(pixel, neighbour) passes.
 
 use burn::tensor::Tensor;
 

@@ -1,6 +1,6 @@
 //! The tail of GCMF's attention layers without autodiff on the CPU backends:
 //! [`AttentionLayer::finish`], `x + LN₂(MLP([x, LN₁(merge(message))]))`, evaluated on the host a
-//! block of rows at a time, blocks side by side (docs/performance.md, section 10).
+//! block of rows at a time, blocks side by side (docs/performance.md, "ConvGRU, tails and up-sampling on the host").
 //!
 //! Per block: the merge product, the first LayerNorm, `[x, m]` side by side in one buffer, the
 //! two MLP products with the relu between, the second LayerNorm and the residual, all while the

@@ -1,18 +1,18 @@
 //! 3×3 convolutions with stride 1 and one pixel of zero padding, without autodiff on the CPU
-//! backends, as nine accumulated matrix products on the host (docs/performance.md, section 11).
+//! backends, as nine accumulated matrix products on the host (docs/performance.md, "3×3
+//! convolutions on the host").
 //!
 //! Stored channel-last and zero-padded to `(h + 2) × (w + 2)` positions, the input gives the
 //! output at padded-grid position `i = y·(w + 2) + x` as `Σ_{dy, dx} P[i + dy·(w + 2) + dx] ·
 //! W_{dy, dx}`: for a block of output rows each tap's operand is one contiguous
 //! `[rows·(w + 2), C_in]` matrix, so no im2col buffer is built (the two columns past each row's
 //! end are computed and dropped). flex runs these layers, whose outputs have few channels (2 to
-//! 64), at a third of its GEMM rate (section 6); this path is about 1.6× faster on the
-//! hourglass width. The image branch's stride-1 layers on flex (MSG-CHN's convolution pairs,
+//! 64), far below its GEMM rate (docs/performance.md, "Convolutions: forward near the GEMM,
+//! backward not"); this path is faster at the hourglass width. The image branch's stride-1 layers on flex (MSG-CHN's convolution pairs,
 //! up-sampling pairs and heads, ResNet's basic blocks) take this path; so does GCMF's ConvGRU
 //! on flex and ndarray (`fusion::host_gru`, with [`Padded3x3`]). The image layers on ndarray
 //! keep Burn's convolution: reading a tensor out of ndarray costs about as much as ndarray's
-//! own convolution of it (a `[1, 32, 240, 320]` input: 70 ms against 98 ms, and 6 ms for the
-//! heads' 32 → 2 layer). Autodiff inputs or weights (a layer being trained), other layouts and
+//! own convolution of it (docs/performance.md, "3×3 convolutions on the host"). Autodiff inputs or weights (a layer being trained), other layouts and
 //! other backends take Burn's convolution too. Tested against it on flex.
 
 use burn::nn::PaddingConfig2d;

@@ -17,7 +17,7 @@ use crate::fusion::host_math::values;
 /// The width is interpolated first, on the smaller tensor: Burn's CPU backends gather along the
 /// last axis one element at a time (about 40× the cost of the same gather along the rows).
 /// Without autodiff on flex and ndarray both passes run on the host instead, plane by plane
-/// (the same sums; docs/performance.md, section 10).
+/// (the same sums; docs/performance.md, "ConvGRU, tails and up-sampling on the host").
 pub fn upsample(x: Tensor<4>, factor: usize) -> Tensor<4> {
     if factor == 1 {
         return x;
