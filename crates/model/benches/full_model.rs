@@ -26,9 +26,10 @@ use std::time::Instant;
 use burn::tensor::{Device, Distribution, Tensor};
 use geom::Intrinsics;
 use model::aca::back_project;
-use model::fusion::{FusionKernel, StageGeometry};
+use model::fusion::StageGeometry;
 use model::image::{EncoderKind, ImageBranchConfig};
 use model::loss::ImageLossConfig;
+use model::ops::Policy;
 use model::recompute::Backprop;
 use model::{GaaTsoConfig, full_loss};
 
@@ -132,9 +133,9 @@ fn main() {
         println!("{:<34} {:>10} {:>10} {:>8} {:>8}", "component (forward)", "seconds", "peak MiB", "GFLOP", "GFLOP/s");
         let row = |label: &str, t: f64, m: f64, flop: Option<f64>| flop_row(label, t, Some(m), flop);
         let pixels = h * w;
-        let (t, m) = measure(|| net.image.encoder.forward(rgb.clone(), raw.clone()).map(sync));
+        let (t, m) = measure(|| net.image.encoder.forward(rgb.clone(), raw.clone(), Policy::Host).map(sync));
         row("encoder (ResNet-18 + taps)", t, m, common::flop::encoder(&net.image.encoder, pixels));
-        let (t_img, m_img) = measure(|| sync(net.image.forward(rgb.clone(), raw.clone()).depth()));
+        let (t_img, m_img) = measure(|| sync(net.image.forward(rgb.clone(), raw.clone(), Policy::Host).depth()));
         let hourglasses = common::flop::hourglasses(&net.image, pixels);
         row("hourglasses (branch − encoder)", t_img - t, m_img, Some(hourglasses));
         let pmp = net.point.as_ref().expect("point branch");
@@ -166,7 +167,7 @@ fn main() {
                 neighbours: std::sync::Arc::new(nbrs),
             };
             let feature = Tensor::<4>::random([1, 32, hk, wk], Distribution::Default, &device);
-            let (t, m) = measure(|| sync(gcmf.forward(feature.clone(), &geo)));
+            let (t, m) = measure(|| sync(gcmf.forward(feature.clone(), &geo, Policy::Host)));
             row(&format!("stage 1/{f}: GCMF (incl. ACA)"), t, m, Some(flop.total()));
         }
         println!("{:<34} {:>10} {:>10} {:>8} {:>8.1}", "GEMM 1024³ (same backend)", "", "", "", gemm);
@@ -268,7 +269,7 @@ fn fusion_stage(device: &Device, cfg: &GaaTsoConfig, pts: &Tensor<3>, cams: &[In
                 projected: aca.project_points(features.clone()),
                 neighbours: shared.clone(),
             };
-            let out = gcmf.forward(feature.clone(), &geo);
+            let out = gcmf.forward(feature.clone(), &geo, Policy::Host);
             if backward {
                 drop(out.sum().backward());
             } else {
@@ -306,20 +307,19 @@ fn fusion_parts(
     let px = pixels.clone().reshape([m, 3]);
     let cloud = points.clone().reshape([b * n, 3]);
     let projected = aca.project_points(features.clone());
-    let (t, _) = measure(|| sync(gcmf.self_attend(feature.clone(), FusionKernel::Host)));
+    let (t, _) = measure(|| sync(gcmf.self_attend(feature.clone(), Policy::Host)));
     stage_row("    self-attention", t, None, flop.self_attn);
-    let (t, _) = measure(|| sync(gcmf.self_attend(feature.clone(), FusionKernel::Ops)));
+    let (t, _) = measure(|| sync(gcmf.self_attend(feature.clone(), Policy::Reference)));
     stage_row("      (Burn ops)", t, None, flop.self_attn);
     let geo = StageGeometry { aca, pixels: px, points: cloud, projected, neighbours: Arc::new(nbrs.clone()) };
     let t1 = Tensor::<2>::random([m, c], Distribution::Default, &feature.device());
-    for (label, kernel) in
-        [("    ACA + cross-attention chunks", FusionKernel::Host), ("      (Burn ops)", FusionKernel::Ops)]
+    for (label, kernel) in [("    ACA + cross-attention chunks", Policy::Host), ("      (Burn ops)", Policy::Reference)]
     {
         let (t, _) = measure(|| sync(gcmf.cross_attend(t1.clone(), &geo, Backprop::Recompute, kernel)));
         stage_row(label, t, None, flop.aca + flop.cross);
     }
-    let (t, _) = measure(|| sync(gcmf.gru.forward(feature.clone(), feature.clone())));
+    let (t, _) = measure(|| sync(gcmf.gru.forward(feature.clone(), feature.clone(), Policy::Host)));
     stage_row("    ConvGRU", t, None, flop.gru);
-    let (t, _) = measure(|| sync(gcmf.gru.forward_ops(feature.clone(), feature.clone())));
+    let (t, _) = measure(|| sync(gcmf.gru.forward(feature.clone(), feature.clone(), Policy::Reference)));
     stage_row("      (Burn ops)", t, None, flop.gru);
 }

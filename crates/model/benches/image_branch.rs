@@ -75,14 +75,14 @@ fn main() {
                 let rgb = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
                 let raw = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.3, 1.5), &device);
                 let (fwd, fwd_mem) = time(reps, || {
-                    let _ = net.forward(rgb.clone(), raw.clone()).depth().into_data();
+                    let _ = net.forward(rgb.clone(), raw.clone(), model::ops::Policy::Host).depth().into_data();
                 });
                 let ad = device.clone().autodiff();
                 let net_ad = cfg.init([false; 3], &ad);
                 let (rgb_ad, raw_ad) = (rgb.clone().to_device(&ad), raw.clone().to_device(&ad));
                 let loss_cfg = ImageLossConfig::default();
                 let (bwd, bwd_mem) = time(reps, || {
-                    let out = net_ad.forward(rgb_ad.clone(), raw_ad.clone());
+                    let out = net_ad.forward(rgb_ad.clone(), raw_ad.clone(), model::ops::Policy::Host);
                     let loss = image_loss(&loss_cfg, &out, raw_ad.clone(), raw_ad.zeros_like(), 1).total;
                     let _ = loss.backward();
                 });

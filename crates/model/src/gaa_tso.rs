@@ -17,6 +17,7 @@ use crate::fusion::{FusionStart, Gcmf, GcmfConfig, PlainFusion, StageGeometry};
 use crate::image::branch::{STAGE_FACTORS, STAGES};
 use crate::image::{FusionInput, ImageBranch, ImageBranchConfig, ImageOutput, StageFusion};
 use crate::loss::{ImageLoss, ImageLossConfig, PointLoss, image_loss, point_loss};
+use crate::ops::Policy;
 use crate::point::{PmpConfig, PmpNet, PmpStepOutput};
 
 /// A cascade stage by its scale.
@@ -284,6 +285,7 @@ struct GeometryFusion<'a> {
     cameras: &'a [Intrinsics],
     counts: Vec<Option<Vec<u32>>>,
     gates: Vec<Option<Tensor<1>>>,
+    policy: Policy,
 }
 
 impl StageFusion for GeometryFusion<'_> {
@@ -309,7 +311,7 @@ impl StageFusion for GeometryFusion<'_> {
             projected: aca.project_points(step.features.clone()),
             neighbours: std::sync::Arc::new(neighbours),
         };
-        let (out, gate) = gcmf.forward_gated(input.feature, &geo);
+        let (out, gate) = gcmf.forward_gated(input.feature, &geo, self.policy);
         self.gates[k] = gate;
         out
     }
@@ -322,7 +324,8 @@ impl StageFusion for GeometryFusion<'_> {
 impl GaaTso {
     /// `rgb: [B, 3, H, W]` 0..1, `raw_depth: [B, 1, H, W]` metres, `points: [B, N, 3]` the
     /// sampled raw-depth cloud (camera frame), `cameras`: intrinsics at `H × W` per sample.
-    /// `training` switches PMP-Net's reference noise on.
+    /// `training` switches PMP-Net's reference noise on. The host kernels run where
+    /// `crate::ops` allows ([`Policy::Host`]).
     pub fn forward(
         &self,
         rgb: Tensor<4>,
@@ -331,12 +334,27 @@ impl GaaTso {
         cameras: &[Intrinsics],
         training: bool,
     ) -> GaaTsoOutput {
+        self.forward_with(rgb, raw_depth, points, cameras, training, Policy::Host)
+    }
+
+    /// [`GaaTso::forward`] with the policy passed down to every layer ([`Policy::Reference`]:
+    /// Burn ops everywhere, the reference of the tests).
+    pub fn forward_with(
+        &self,
+        rgb: Tensor<4>,
+        raw_depth: Tensor<4>,
+        points: Tensor<3>,
+        cameras: &[Intrinsics],
+        training: bool,
+        policy: Policy,
+    ) -> GaaTsoOutput {
         let steps = match &self.point {
             Some(pmp) => pmp.forward(points, training),
             None => Vec::new(),
         };
-        let mut hook = GeometryFusion { model: self, steps: &steps, cameras, counts: vec![None; STAGES], gates: vec![None; STAGES] };
-        let image = self.image.forward_with(rgb, raw_depth, &mut hook);
+        let (counts, gates) = (vec![None; STAGES], vec![None; STAGES]);
+        let mut hook = GeometryFusion { model: self, steps: &steps, cameras, counts, gates, policy };
+        let image = self.image.forward_with(rgb, raw_depth, &mut hook, policy);
         let (neighbour_counts, gate_means) = (hook.counts, hook.gates);
         GaaTsoOutput { image, points: steps, neighbour_counts, gate_means }
     }

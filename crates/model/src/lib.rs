@@ -9,6 +9,7 @@ pub mod gaa_tso;
 pub mod host;
 pub mod image;
 pub mod loss;
+pub mod ops;
 pub mod point;
 pub mod recompute;
 pub mod row_linear;

@@ -15,7 +15,7 @@
 //!   graph. Row inputs' gradients are the chunks' rows; whole inputs' and parameters' are the
 //!   chunks' sum. A caller that can compute a chunk's gradients by its own means hands
 //!   [`chunked_rows_with`] a [`ChunkBackward`], which the backward pass asks first (GCMF's host
-//!   chunk on the CPU backends, `fusion::host_chunk`).
+//!   chunk on flex, `fusion::chunk_terms`).
 //!
 //! The result is the taped function's, values and gradients (`tests` below; a whole ACA + GCMF
 //! stage against [`Backprop::Tape`] in `tests/full_model.rs` on flex and ndarray, and in the
@@ -45,6 +45,8 @@ use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, F
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
+
+use crate::ops::has_tracked_params;
 
 /// The chunk function: `(layers, rows, whole, range) → [range.len(), C]`, where `rows` are the
 /// row inputs cut to `range` and `whole` the inputs every chunk reads in full. It must be a
@@ -125,7 +127,7 @@ where
     assert!(!rows.is_empty() && chunk > 0, "chunked_rows needs a row input and a chunk of at least one row");
     let m = rows[0].dims()[0];
     let ranges: Vec<Range<usize>> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
-    // The layers count too (see `has_tracked_params`).
+    // The layers count too (see `ops::has_tracked_params`).
     let tracked = rows.iter().chain(&whole).any(|t| t.is_autodiff()) || has_tracked_params(layers);
     let cpu = is_cpu(&rows[0]);
     if !tracked {
@@ -153,7 +155,7 @@ where
 
 /// Whether the tensor lives on one of Burn's CPU backends (chunks may run side by side).
 #[allow(deprecated)]
-pub(crate) fn is_cpu<const D: usize>(t: &Tensor<D>) -> bool {
+fn is_cpu<const D: usize>(t: &Tensor<D>) -> bool {
     let inner = t.clone().inner();
     inner.clone().try_into_primitive::<Flex>().is_ok() || inner.try_into_primitive::<NdArray>().is_ok()
 }
@@ -255,22 +257,6 @@ impl<M: Module + Sync + 'static> Step<'_, M> {
         };
         Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
     }
-}
-
-/// Whether any parameter of `layers` is on autodiff (a layer being trained). The host paths ask
-/// this of their layer besides asking their inputs: `is_autodiff` follows the primitive, and an
-/// input moved onto an autodiff device with `to_device` keeps its backend's, so it can read as
-/// untracked while it meets tracked weights, which need Burn's ops for their gradient.
-pub(crate) fn has_tracked_params<M: Module>(layers: &M) -> bool {
-    struct AnyTracked(bool);
-    impl ModuleVisitor for AnyTracked {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.0 |= param.val().is_autodiff();
-        }
-    }
-    let mut v = AnyTracked(false);
-    layers.visit(&mut v);
-    v.0
 }
 
 /// The parameters of the layers as parents of the step, in [`Module::visit`] order.

@@ -108,6 +108,32 @@ fn every_ablation_config_runs_at_48x64() {
     check_configs(&Device::flex(), |_| true);
 }
 
+/// `crate::ops`'s policy: the whole network's evaluation forward on the host kernels equals
+/// Burn's ops everywhere (`Policy::Reference`), for every ablation config, on flex. Each kernel
+/// is held to 1e-5 against its Burn ops alone (the unit tests of `crate::ops` and the layers);
+/// through the cascade's dozens of layers at random initialisation the rounding differences add
+/// up (1e-7 to 1e-4 measured, varying with the draw, with the same ACA neighbours on both
+/// paths), so the whole network is held to 1e-3: enough for a wiring fault (a kernel given
+/// another layer's weights, a policy not passed on), which shows at 1e-2 and more.
+#[test]
+fn the_host_kernels_give_the_reference_forward_for_every_config() {
+    use model::ops::Policy;
+    let device = Device::flex();
+    let x = inputs(2, &device);
+    for (name, cfg) in ablations() {
+        let net = cfg.init(&device);
+        let run = |policy| {
+            let out = net.forward_with(x.rgb.clone(), x.raw.clone(), x.points.clone(), &x.cameras, false, policy);
+            (out.image.depth().into_data().try_to_vec::<f32>().unwrap(), out.neighbour_counts)
+        };
+        let ((host, counts_host), (reference, counts_reference)) = (run(Policy::Host), run(Policy::Reference));
+        assert_eq!(counts_host, counts_reference, "{name}: the same neighbours on both paths");
+        let worst = host.iter().zip(&reference).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0f32, f32::max);
+        eprintln!("{name}: largest relative difference {worst:e}");
+        assert!(worst <= 1e-3, "{name}: the host kernels differ from Burn's ops by {worst:e}");
+    }
+}
+
 #[test]
 fn the_baseline_and_the_full_model_run_on_ndarray() {
     // ndarray is several times slower than flex: two configs (Baseline, GCMF at every scale).

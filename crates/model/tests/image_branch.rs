@@ -7,6 +7,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use model::image::{EncoderKind, ImageBranch, ImageBranchConfig};
 use model::loss::{ImageLossConfig, LossRegion, image_loss};
+use model::ops::Policy;
 
 mod common;
 use common::GradCheck;
@@ -51,7 +52,7 @@ fn check_shapes(kind: EncoderKind, h: usize, w: usize, device: &Device) {
     let net = branch(kind, [true, false, true], device);
     ImageBranchConfig { encoder: kind, width: 32, pretrained: None }.check_input_size(h, w).unwrap();
     let (rgb, raw, _) = batch(2, h, w, device);
-    let out = net.forward(rgb, raw);
+    let out = net.forward(rgb, raw, Policy::Host);
     assert_eq!(out.stages.len(), 3);
     for (k, f) in [4, 2, 1].into_iter().enumerate() {
         let s = &out.stages[k];
@@ -128,7 +129,7 @@ fn check_gradients(kind: EncoderKind, device: &Device) {
     let net = branch(kind, [true, true, true], &device);
     let (rgb, raw, gt) = batch(2, 32, 48, &device);
     let mask = gt.clone().greater_elem(0.9).float();
-    let out = net.forward(rgb, raw);
+    let out = net.forward(rgb, raw, Policy::Host);
     let loss = image_loss(&ImageLossConfig::default(), &out, gt, mask, 1);
     let grads = GradientsParams::from_grads(loss.total.backward(), &net);
     let mut check = GradCheck::new(&grads);
@@ -170,7 +171,7 @@ fn one_adam_step(device: &Device) {
     let net = branch(EncoderKind::Msgchn, [false; 3], &device);
     let before = flat(&net);
     let (rgb, raw, gt) = batch(1, 32, 32, &device);
-    let out = net.forward(rgb, raw);
+    let out = net.forward(rgb, raw, Policy::Host);
     let loss = image_loss(&ImageLossConfig::default(), &out, gt.clone(), gt.zeros_like(), 1);
     let grads = GradientsParams::from_grads(loss.total.backward(), &net);
     let mut optim = adam().init();
@@ -199,7 +200,7 @@ fn fifty_steps_halve_the_loss_on_a_fixed_batch() {
     let mut optim = adam().init();
     let mut losses = Vec::new();
     for _ in 0..50 {
-        let out = net.forward(rgb.clone(), raw.clone());
+        let out = net.forward(rgb.clone(), raw.clone(), Policy::Host);
         let loss = image_loss(&cfg, &out, gt.clone(), gt.zeros_like(), 1).total;
         losses.push(loss.clone().into_data().try_to_vec::<f32>().unwrap()[0]);
         let grads = GradientsParams::from_grads(loss.backward(), &net);
@@ -214,7 +215,7 @@ fn the_loss_ignores_pixels_without_ground_truth() {
     let device = Device::flex();
     let net = branch(EncoderKind::Msgchn, [false; 3], &device);
     let (rgb, raw, _) = batch(1, 32, 32, &device);
-    let out = net.forward(rgb, raw);
+    let out = net.forward(rgb, raw, Policy::Host);
     // GT valid at three pixels only.
     let mut gt = vec![0.0f32; 32 * 32];
     for (i, z) in [(5, 0.7), (300, 0.8), (1000, 0.9)] {
@@ -247,7 +248,7 @@ fn an_all_zero_raw_depth_gives_finite_outputs() {
     for kind in ENCODERS {
         let net = branch(kind, [true; 3], &device);
         let (rgb, raw, _) = batch(1, 48, 64, &device);
-        let out = net.forward(rgb, raw.zeros_like());
+        let out = net.forward(rgb, raw.zeros_like(), Policy::Host);
         for s in &out.stages {
             for t in [&s.post.depth_full, &s.post.confidence_full] {
                 assert!(t.clone().into_data().try_to_vec::<f32>().unwrap().iter().all(|v| v.is_finite()), "{kind:?}");

@@ -7,7 +7,11 @@ use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use kernels::attention::LinearAttention;
+use kernels::tail::AttentionTail;
+
 use super::linear_attention::linear_attention;
+use crate::ops::{self, LayerValues, Policy, values};
 use crate::row_linear::forward_rows;
 
 #[derive(Module, Debug)]
@@ -24,7 +28,7 @@ pub struct AttentionLayer {
 }
 
 /// ε of the layer's two LayerNorms (PyTorch's and Burn's default; the host tail,
-/// `super::host_tail`, uses it too).
+/// `kernels::tail`, is given it too).
 pub const LAYER_NORM_EPSILON: f64 = 1e-5;
 
 fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
@@ -53,26 +57,24 @@ impl AttentionLayer {
     }
 
     /// `x: [N, L, C]` queries, `source: [N, S, C]` keys and values → `[N, L, C]`.
-    pub fn forward(&self, x: Tensor<3>, source: Tensor<3>) -> Tensor<3> {
-        let message = self.attend(x.clone(), source);
-        self.finish(x, message)
+    pub fn forward(&self, x: Tensor<3>, source: Tensor<3>, policy: Policy) -> Tensor<3> {
+        let message = self.attend(x.clone(), source, policy);
+        self.finish(x, message, policy)
     }
 
     /// The attention itself, `attn(Wq x, Wk s, Wv s)` with the heads joined again:
-    /// `x: [N, L, C]`, `source: [N, S, C]` → the message `[N, L, C]`.
-    /// Without autodiff on the CPU backends, `L > 1` is computed on the host
-    /// (`super::host_attention`; the same sum).
-    pub fn attend(&self, x: Tensor<3>, source: Tensor<3>) -> Tensor<3> {
-        if let Some(message) = super::host_attention::attend(self, &x, &source) {
-            return message;
-        }
-        self.attend_ops(x, source)
-    }
-
-    /// [`AttentionLayer::attend`] in Burn ops on every backend: the reference.
-    pub fn attend_ops(&self, x: Tensor<3>, source: Tensor<3>) -> Tensor<3> {
+    /// `x: [N, L, C]`, `source: [N, S, C]` → the message `[N, L, C]`. For `L > 1` on the host
+    /// kernel (`kernels::attention`, the same sum) where [`ops::host_path`] allows; single
+    /// queries (the cross-attention) have theirs in the chunk (`super::chunk_terms`).
+    pub fn attend(&self, x: Tensor<3>, source: Tensor<3>, policy: Policy) -> Tensor<3> {
         let [n, l, c] = x.dims();
         let s = source.dims()[1];
+        if l > 1 && ops::host_path(policy, &[&x, &source], &[self]) {
+            let [q, k, v] = [&self.q, &self.k, &self.v].map(LayerValues::linear);
+            let host = LinearAttention::new(q.dense(), k.dense(), v.dense(), c, self.heads);
+            let out = host.attend(&values(x.clone()), &values(source), n, l, s);
+            return ops::tensor(out, [n, l, c], &x.device());
+        }
         let (h, d) = (self.heads, c / self.heads);
         let q = forward_rows(&self.q, x).reshape([n, l, h, d]);
         let k = forward_rows(&self.k, source.clone()).reshape([n, s, h, d]);
@@ -81,17 +83,19 @@ impl AttentionLayer {
     }
 
     /// The rest of the layer, `x + LN(MLP([x, LN(merge(message))]))`: `x, message: [N, L, C]` →
-    /// `[N, L, C]`. Without autodiff on the CPU backends it is computed on the host
-    /// (`super::host_tail`; the same function).
-    pub fn finish(&self, x: Tensor<3>, message: Tensor<3>) -> Tensor<3> {
-        if let Some(out) = super::host_tail::finish(self, &x, &message) {
-            return out;
+    /// `[N, L, C]`; on the host kernel (`kernels::tail`, the same function) where
+    /// [`ops::host_path`] allows.
+    pub fn finish(&self, x: Tensor<3>, message: Tensor<3>, policy: Policy) -> Tensor<3> {
+        if ops::host_path(policy, &[&x, &message], &[self]) {
+            let [n, l, c] = x.dims();
+            let [merge, mlp1, mlp2] = [&self.merge, &self.mlp1, &self.mlp2].map(LayerValues::linear);
+            let [n1, n2] = [&self.norm1, &self.norm2].map(LayerValues::norm);
+            let norms = [n1.scale(), n2.scale()];
+            let eps = LAYER_NORM_EPSILON as f32;
+            let tail = AttentionTail::new(merge.dense(), mlp1.dense(), mlp2.dense(), norms, c, eps);
+            let out = tail.finish(&values(x.clone()), &values(message));
+            return ops::tensor(out, [n, l, c], &x.device());
         }
-        self.finish_ops(x, message)
-    }
-
-    /// [`AttentionLayer::finish`] in Burn ops on every backend: the reference.
-    pub fn finish_ops(&self, x: Tensor<3>, message: Tensor<3>) -> Tensor<3> {
         let m = self.norm1.forward(forward_rows(&self.merge, message));
         let m = forward_rows(&self.mlp2, relu(forward_rows(&self.mlp1, Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
         x + self.norm2.forward(m)
@@ -120,8 +124,41 @@ mod tests {
         load_pytorch(&mut layer, "loftr_layer.safetensors", &renames);
         let io = tensors("loftr_layer_io.safetensors");
         let t = |key: &str| tensor::<3>(&io, key, &device);
-        assert_matches(layer.forward(t("x"), t("x")), &io["self_out"], "self-attention");
-        assert_matches(layer.forward(t("x"), t("source")), &io["cross_out"], "cross-attention");
-        assert_matches(layer.forward(t("x1"), t("source1")), &io["single_out"], "one query against K = 16");
+        for policy in [Policy::Host, Policy::Reference] {
+            assert_matches(layer.forward(t("x"), t("x"), policy), &io["self_out"], "self-attention");
+            assert_matches(layer.forward(t("x"), t("source"), policy), &io["cross_out"], "cross-attention");
+            let single = layer.forward(t("x1"), t("source1"), policy);
+            assert_matches(single, &io["single_out"], "one query against K = 16");
+        }
+    }
+
+    /// The host attention and tail equal Burn's ops on flex, self- and cross-attention, with
+    /// biases and non-trivial norms, at row counts that fill no block evenly, on every vector
+    /// path; autodiff inputs and single queries take Burn ops.
+    #[test]
+    fn the_host_path_equals_burn_ops_on_flex() {
+        use burn::module::Param;
+        use burn::tensor::Distribution;
+        let device = Device::flex();
+        for (n, l, s, c, heads) in [(2, 37, 37, 16, 4), (1, 600, 50, 12, 3), (2, 1, 16, 8, 2)] {
+            let mut layer = AttentionLayer::new(c, heads, &device);
+            let r = |shape: [usize; 1]| {
+                Param::from_tensor(Tensor::random(shape, Distribution::Uniform(-0.5, 0.5), &device))
+            };
+            for lin in [&mut layer.q, &mut layer.k, &mut layer.v, &mut layer.merge] {
+                lin.bias = Some(r([c]));
+            }
+            layer.mlp1.bias = Some(r([2 * c]));
+            layer.mlp2.bias = Some(r([c]));
+            layer.norm1.gamma = r([c]);
+            layer.norm2.beta = Some(r([c]));
+            let x = Tensor::<3>::random([n, l, c], Distribution::Default, &device);
+            let src = Tensor::<3>::random([n, s, c], Distribution::Default, &device);
+            let want = values(layer.forward(x.clone(), src.clone(), Policy::Reference));
+            kernels::testing::at_every_simd_level(|level| {
+                let got = values(layer.forward(x.clone(), src.clone(), Policy::Host));
+                kernels::testing::assert_close(&got, &want, &format!("L {l}, S {s}, {level:?}"));
+            });
+        }
     }
 }

@@ -5,6 +5,7 @@
 //! `z = σ(conv_z([h, x]))`, `r = σ(conv_r([h, x]))`, `q = tanh(conv_q([r ⊙ h, x]))`,
 //! `h' = (1 − z) ⊙ h + z ⊙ q`.
 
+use crate::ops::{self, LayerValues, Policy, values};
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -35,37 +36,21 @@ impl ConvGru {
     /// `z` and `r` read the same `[h, x]`, so they are one convolution with the two kernels
     /// stacked (`[2·hidden, hidden + input, 3, 3]`): the input is unfolded once, and the product
     /// has twice the rows. `(1 − z) ⊙ h + z ⊙ q` is taken as `h + z ⊙ (q − h)`. Both are the same
-    /// function as the three separate convolutions (`forward_reference`, kept for the
-    /// tests), to rounding.
-    ///
-    /// Without autodiff on flex and ndarray this runs on the host (`fusion::host_gru`, the same
-    /// function in two passes over blocks of rows); [`ConvGru::forward_ops`] is the Burn-op
-    /// evaluation it is tested against, and what every other case runs.
-    pub fn forward(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
-        self.forward_gated(h, x).0
+    /// function as the three separate convolutions (`forward_reference`, kept for the tests),
+    /// to rounding. On the host kernel (`kernels::gru`, the same function in two passes over
+    /// blocks of rows) where [`ops::host_path`] allows.
+    pub fn forward(&self, h: Tensor<4>, x: Tensor<4>, policy: Policy) -> Tensor<4> {
+        self.forward_gated(h, x, policy).0
     }
 
     /// [`ConvGru::forward`], and the mean of its update gate `z` over every element (detached,
-    /// `[1]`) where the Burn-op path ran (always under autodiff, so in every training step);
-    /// `None` where the host path ran, which does not keep `z`. The training's diagnostics.
-    pub fn forward_gated(&self, h: Tensor<4>, x: Tensor<4>) -> (Tensor<4>, Option<Tensor<1>>) {
-        match super::host_gru::forward(self, &h, &x) {
-            Some(out) => (out, None),
-            None => {
-                let (out, z) = self.forward_ops_gated(h, x);
-                (out, Some(z.detach().mean()))
-            }
+    /// `[1]`) where Burn's ops ran (always under autodiff, so in every training step); `None`
+    /// where the host kernel ran, which does not keep `z`. The training's diagnostics.
+    pub fn forward_gated(&self, h: Tensor<4>, x: Tensor<4>, policy: Policy) -> (Tensor<4>, Option<Tensor<1>>) {
+        let convs = [&self.conv_z, &self.conv_r, &self.conv_q];
+        if convs.iter().all(|c| ops::same_3x3(c)) && ops::host_path(policy, &[&h, &x], &[self]) {
+            return (self.forward_host(&h, &x), None);
         }
-    }
-
-    /// [`ConvGru::forward`] in Burn ops on every backend: `h: [B, hidden, H, W]`,
-    /// `x: [B, input, H, W]` → `[B, hidden, H, W]`.
-    pub fn forward_ops(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
-        self.forward_ops_gated(h, x).0
-    }
-
-    /// [`ConvGru::forward_ops`] and its update gate `z: [B, hidden, H, W]`.
-    fn forward_ops_gated(&self, h: Tensor<4>, x: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let hidden = h.dims()[1];
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1); // [B, hidden + input, H, W]
         let weight = Tensor::cat(vec![self.conv_z.weight.val(), self.conv_r.weight.val()], 0);
@@ -77,7 +62,19 @@ impl ConvGru {
         let z = zr.clone().narrow(1, 0, hidden);
         let r = zr.narrow(1, hidden, hidden);
         let q = tanh(self.conv_q.forward(Tensor::cat(vec![r * h.clone(), x], 1))); // [B, hidden, H, W]
-        (h.clone() + z.clone() * (q - h), z)
+        let gate = z.clone().detach().mean();
+        (h.clone() + z * (q - h), Some(gate))
+    }
+
+    /// The host kernel on channel-last copies of `h` and `x`.
+    fn forward_host(&self, h: &Tensor<4>, x: &Tensor<4>) -> Tensor<4> {
+        let [b, hidden, rows, cols] = h.dims();
+        let input = x.dims()[1];
+        let [z, r, q] = [&self.conv_z, &self.conv_r, &self.conv_q].map(LayerValues::conv);
+        let host = kernels::gru::ConvGru::new(z.gate(), r.gate(), q.gate(), hidden, input, cols);
+        let last = |t: &Tensor<4>| values(t.clone().permute([0, 2, 3, 1])); // [B, H, W, C]
+        let out = host.forward(&last(h), &last(x), b, rows);
+        ops::tensor(out, [b, rows, cols, hidden], &h.device()).permute([0, 3, 1, 2])
     }
 
     /// RAFT's formulation as written, three convolutions: the reference of the tests.
@@ -121,7 +118,7 @@ mod tests {
         let mut gru = ConvGru::new(16, 24, &device);
         load_pytorch(&mut gru, "conv_gru.safetensors", &[(r"^conv([zrq])\.", "conv_$1.")]);
         let io = tensors("conv_gru_io.safetensors");
-        let out = gru.forward(tensor(&io, "h", &device), tensor(&io, "x", &device));
+        let out = gru.forward(tensor(&io, "h", &device), tensor(&io, "x", &device), Policy::Host);
         assert_matches(out, &io["out"], "the new hidden state");
     }
 
@@ -135,7 +132,7 @@ mod tests {
         let h = Tensor::<4>::random([2, 6, 7, 9], Distribution::Default, &device).require_grad();
         let x = Tensor::<4>::random([2, 5, 7, 9], Distribution::Default, &device).require_grad();
         let weights = Tensor::<4>::random([2, 6, 7, 9], Distribution::Default, &device);
-        let fast = gru.forward(h.clone(), x.clone());
+        let fast = gru.forward(h.clone(), x.clone(), Policy::Host);
         let slow = gru.forward_reference(h.clone(), x.clone());
         let close = |a: Vec<f32>, b: Vec<f32>, what: &str| {
             assert_eq!(a.len(), b.len());
@@ -164,7 +161,7 @@ mod tests {
         set(&mut gru.conv_z, centre(0.0, 0.0), -1e4, &device); // z = σ(−10⁴) = 0
         let h = Tensor::<4>::from_data(TensorData::new(vec![0.7f32], [1, 1, 1, 1]), &device);
         let x = Tensor::<4>::from_data(TensorData::new(vec![-3.0f32], [1, 1, 1, 1]), &device);
-        assert_eq!(gru.forward(h, x).into_data().try_to_vec::<f32>().unwrap(), vec![0.7]);
+        assert_eq!(gru.forward(h, x, Policy::Host).into_data().try_to_vec::<f32>().unwrap(), vec![0.7]);
     }
 
     #[test]
@@ -181,7 +178,7 @@ mod tests {
         let q = (r * h - x + 0.5).tanh();
         let want = (1.0 - z) * h + z * q;
         let t = |v: f32| Tensor::<4>::from_data(TensorData::new(vec![v], [1, 1, 1, 1]), &device);
-        let got = gru.forward(t(h), t(x)).into_data().try_to_vec::<f32>().unwrap()[0];
+        let got = gru.forward(t(h), t(x), Policy::Host).into_data().try_to_vec::<f32>().unwrap()[0];
         assert!((got - want).abs() < 1e-6, "{got} vs {want}");
     }
 
@@ -195,16 +192,36 @@ mod tests {
         let hs = [0.5f32, -1.0, 2.0, 0.0];
         let want = hs.iter().map(|v| 1.0 / (1.0 + (-v).exp())).sum::<f32>() / 4.0;
         let t = |v: &[f32], d: &Device| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 1, 2, 2]), d);
-        let (out, gate) = gru.forward_gated(t(&hs, &device), t(&[0.0; 4], &device));
+        let (out, gate) = gru.forward_gated(t(&hs, &device), t(&[0.0; 4], &device), Policy::Host);
         assert!(gate.is_none(), "the host path keeps no z");
         let ad = device.autodiff();
         let gru = gru.to_device(&ad);
-        let (out_ad, gate) = gru.forward_gated(t(&hs, &ad), t(&[0.0; 4], &ad));
+        let (out_ad, gate) = gru.forward_gated(t(&hs, &ad), t(&[0.0; 4], &ad), Policy::Host);
         let got = gate.expect("the Burn-op path gives z").into_data().try_to_vec::<f32>().unwrap()[0];
         assert!((got - want).abs() < 1e-6, "{got} vs {want}");
         let v = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
         for (a, b) in v(out).iter().zip(v(out_ad)) {
             assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+
+    /// The host kernel equals Burn's ops on flex: a batch of two, sizes that fill no block
+    /// evenly, a single row and a single column, on every vector path this CPU has.
+    #[test]
+    fn the_host_path_equals_burn_ops_on_flex() {
+        use burn::tensor::Distribution;
+        let device = Device::flex();
+        for (b, hidden, input, rows, cols) in [(2, 6, 5, 7, 9), (1, 8, 8, 1, 13), (1, 3, 4, 40, 1), (1, 16, 16, 45, 37)]
+        {
+            let gru = ConvGru::new(hidden, input, &device);
+            let h = Tensor::<4>::random([b, hidden, rows, cols], Distribution::Default, &device);
+            let x = Tensor::<4>::random([b, input, rows, cols], Distribution::Uniform(-3.0, 3.0), &device);
+            let want = values(gru.forward(h.clone(), x.clone(), Policy::Reference));
+            kernels::testing::at_every_simd_level(|level| {
+                let got = gru.forward(h.clone(), x.clone(), Policy::Host);
+                assert_eq!(got.dims(), [b, hidden, rows, cols]);
+                kernels::testing::assert_close(&values(got), &want, &format!("{rows}×{cols}, {level:?}"));
+            });
         }
     }
 }

@@ -4,8 +4,8 @@
 //! the attended feature as input. The aggregation and cross-attention run over pixel chunks, so
 //! a full-resolution stage never materialises all B·H·W·K grouped features at once; in training
 //! the chunks are one custom autodiff step, recomputed chunk by chunk in the backward pass
-//! (`crate::recompute`), so they are not kept either. On flex and ndarray the attention runs on
-//! the host (`super::host_chunk`, `super::host_attention`; [`FusionKernel`]).
+//! (`crate::recompute`), so they are not kept either. Where `crate::ops` allows, the attention,
+//! the chunks and the GRU run on the host kernels (`super::chunk_terms`, `kernels`).
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -15,10 +15,11 @@ use burn::tensor::{Device, Gradients, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::attention_layer::AttentionLayer;
+use super::chunk_terms;
 use super::conv_gru::ConvGru;
-use super::host_chunk;
 use super::start::{FusionStart, GATE_CLOSED_BIAS};
 use crate::aca::{Aca, AcaGate, PixelNeighbours, aggregate_rows};
+use crate::ops::Policy;
 use crate::recompute::{Backprop, ChunkBackward, ChunkFn, chunked_rows_with};
 
 /// `[model.gcmf]` of a config.
@@ -93,19 +94,6 @@ pub struct StageGeometry<'a> {
     pub neighbours: Arc<PixelNeighbours>,
 }
 
-/// How GCMF's attention is evaluated where no gradient is taken (evaluation, and the forward of
-/// the recomputed step in training).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum FusionKernel {
-    /// On flex and ndarray, the self-attention (`fusion::host_attention`), each chunk's ACA
-    /// aggregation and attention kernel (`fusion::host_chunk`), both attention layers' tails
-    /// (`fusion::host_tail`) and the ConvGRU (`fusion::host_gru`) on the host, in a few passes
-    /// over blocks of rows; on other backends Burn ops. The default.
-    Host,
-    /// Burn ops everywhere: the reference.
-    Ops,
-}
-
 /// The layers a chunk uses: ACA's gate and GCMF's cross-attention (the parameters of the
 /// recomputed step).
 #[derive(Module, Debug)]
@@ -130,27 +118,31 @@ impl Gcmf {
     }
 
     /// `feature: [B, C, h, w]` → the fused feature `[B, C, h, w]`.
-    pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry) -> Tensor<4> {
-        self.forward_gated(feature, geo).0
+    pub fn forward(&self, feature: Tensor<4>, geo: &StageGeometry, policy: Policy) -> Tensor<4> {
+        self.forward_gated(feature, geo, policy).0
     }
 
     /// [`Gcmf::forward`] and the ConvGRU's mean update gate ([`ConvGru::forward_gated`]: `[1]`,
     /// detached; `None` where the host GRU ran).
-    pub fn forward_gated(&self, feature: Tensor<4>, geo: &StageGeometry) -> (Tensor<4>, Option<Tensor<1>>) {
-        self.forward_traced(feature, geo, Backprop::Recompute, FusionKernel::Host)
+    pub fn forward_gated(
+        &self,
+        feature: Tensor<4>,
+        geo: &StageGeometry,
+        policy: Policy,
+    ) -> (Tensor<4>, Option<Tensor<1>>) {
+        self.forward_traced(feature, geo, Backprop::Recompute, policy)
     }
 
-    /// [`Gcmf::forward`], with the chunks differentiated as `backprop` says and the attention
-    /// evaluated without autodiff as `kernel` says ([`Backprop::Tape`] and
-    /// [`FusionKernel::Ops`] are the references the tests compare with).
+    /// [`Gcmf::forward`], with the chunks differentiated as `backprop` says ([`Backprop::Tape`]
+    /// and [`Policy::Reference`] are the references the tests compare with).
     pub fn forward_with(
         &self,
         feature: Tensor<4>,
         geo: &StageGeometry,
         backprop: Backprop,
-        kernel: FusionKernel,
+        policy: Policy,
     ) -> Tensor<4> {
-        self.forward_traced(feature, geo, backprop, kernel).0
+        self.forward_traced(feature, geo, backprop, policy).0
     }
 
     /// [`Gcmf::forward_with`] and the mean update gate of [`Gcmf::forward_gated`].
@@ -159,16 +151,13 @@ impl Gcmf {
         feature: Tensor<4>,
         geo: &StageGeometry,
         backprop: Backprop,
-        kernel: FusionKernel,
+        policy: Policy,
     ) -> (Tensor<4>, Option<Tensor<1>>) {
         let [b, c, h, w] = feature.dims();
-        let t1 = self.self_attend(feature.clone(), kernel); // [B·h·w, C]
-        let t2 = self.cross_attend(t1, geo, backprop, kernel); // [B·h·w, C]
+        let t1 = self.self_attend(feature.clone(), policy); // [B·h·w, C]
+        let t2 = self.cross_attend(t1, geo, backprop, policy); // [B·h·w, C]
         let t2 = t2.reshape([b, h * w, c]).swap_dims(1, 2).reshape([b, c, h, w]); // [B, C, h, w]
-        let (gated, gate) = match kernel {
-            FusionKernel::Host => self.gru.forward_gated(feature.clone(), t2),
-            FusionKernel::Ops => (self.gru.forward_ops(feature.clone(), t2), None),
-        }; // [B, C, h, w]
+        let (gated, gate) = self.gru.forward_gated(feature.clone(), t2, policy); // [B, C, h, w]
         let out = match &self.rezero {
             Some(alpha) => feature.clone() + (gated - feature) * alpha.val().reshape([1, 1, 1, 1]),
             None => gated,
@@ -178,31 +167,15 @@ impl Gcmf {
 
     /// The linear self-attention over the stage's tokens: `feature: [B, C, h, w]` →
     /// `[B·h·w, C]`.
-    pub fn self_attend(&self, feature: Tensor<4>, kernel: FusionKernel) -> Tensor<2> {
+    pub fn self_attend(&self, feature: Tensor<4>, policy: Policy) -> Tensor<2> {
         let [b, c, h, w] = feature.dims();
         let tokens = feature.reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
-        let out = match kernel {
-            FusionKernel::Host => {
-                let message = self.self_attn.attend(tokens.clone(), tokens.clone());
-                self.self_attn.finish(tokens, message)
-            }
-            FusionKernel::Ops => {
-                let message = self.self_attn.attend_ops(tokens.clone(), tokens.clone());
-                self.self_attn.finish_ops(tokens, message)
-            }
-        };
-        out.reshape([b * h * w, c])
+        self.self_attn.forward(tokens.clone(), tokens, policy).reshape([b * h * w, c])
     }
 
     /// Each pixel's self-attended token `t1: [B·h·w, C]` against its K aggregated 3D features
     /// (ACA), in chunks of `chunk_pixels` → `[B·h·w, C]`.
-    pub fn cross_attend(
-        &self,
-        t1: Tensor<2>,
-        geo: &StageGeometry,
-        backprop: Backprop,
-        kernel: FusionKernel,
-    ) -> Tensor<2> {
+    pub fn cross_attend(&self, t1: Tensor<2>, geo: &StageGeometry, backprop: Backprop, policy: Policy) -> Tensor<2> {
         let c = t1.dims()[1];
         let layers = ChunkLayers { gate: geo.aca.gate.clone(), cross_attn: self.cross_attn.clone() };
         let nbrs = geo.neighbours.clone();
@@ -210,37 +183,27 @@ impl Gcmf {
         let chunk: Arc<ChunkFn<ChunkLayers>> = Arc::new(move |l: &ChunkLayers, rows, whole, range| {
             let len = range.len();
             let query = rows[0].clone().reshape([len, 1, c]); // [len, 1, C]
-            let host = match kernel {
-                FusionKernel::Host => {
-                    let (q, xp, pts, proj) = (&rows[0], &rows[1], &whole[0], &whole[1]);
-                    host_chunk::message(l.gate.as_ref(), &l.cross_attn, q, xp, pts, proj, &nbrs, range.clone())
-                }
-                FusionKernel::Ops => None,
-            };
+            let (q, xp, pts, proj) = (&rows[0], &rows[1], &whole[0], &whole[1]);
+            let host =
+                chunk_terms::message(l.gate.as_ref(), &l.cross_attn, q, xp, pts, proj, &nbrs, range.clone(), policy);
             let message = host.map(|m| m.reshape([len, 1, c])).unwrap_or_else(|| {
                 let kv = aggregate_rows(l.gate.as_ref(), rows[1].clone(), &whole[0], &whole[1], &nbrs, range); // [len, K, C]
-                l.cross_attn.attend_ops(query.clone(), kv)
+                l.cross_attn.attend(query.clone(), kv, Policy::Reference)
             }); // [len, 1, C]
-            match kernel {
-                FusionKernel::Host => l.cross_attn.finish(query, message),
-                FusionKernel::Ops => l.cross_attn.finish_ops(query, message),
-            }
-            .reshape([len, c])
+            l.cross_attn.finish(query, message, policy).reshape([len, c])
         });
-        // The chunk's gradients in the recomputed step's backward pass: on the host where the
-        // forward was (`Host` on flex or ndarray), else Burn's autodiff through `chunk`.
+        // The chunk's gradients in the recomputed step's backward pass: on the host where
+        // `ops::host_backward` allows, else Burn's autodiff through `chunk`.
         let nbrs = geo.neighbours.clone();
-        let grad: Option<Arc<ChunkBackward<ChunkLayers>>> = (kernel == FusionKernel::Host).then(|| {
-            let f = move |l: &ChunkLayers,
-                          rows: &[Tensor<2>],
-                          whole: &[Tensor<2>],
-                          range: Range<usize>,
-                          grad_out: Tensor<2>,
-                          backward: &mut dyn FnMut(Tensor<1>) -> Gradients| {
-                host_chunk::backward(l.gate.as_ref(), &l.cross_attn, rows, whole, &nbrs, range, grad_out, backward)
-            };
-            Arc::new(f) as Arc<ChunkBackward<ChunkLayers>>
-        });
+        let f = move |l: &ChunkLayers,
+                      rows: &[Tensor<2>],
+                      whole: &[Tensor<2>],
+                      range: Range<usize>,
+                      grad_out: Tensor<2>,
+                      backward: &mut dyn FnMut(Tensor<1>) -> Gradients| {
+            chunk_terms::backward(l.gate.as_ref(), &l.cross_attn, rows, whole, &nbrs, range, grad_out, backward, policy)
+        };
+        let grad: Option<Arc<ChunkBackward<ChunkLayers>>> = Some(Arc::new(f));
         // Without gradients the chunks run side by side on the CPU: Burn's CPU backends take
         // exp and sigmoid on one core, and those are much of a chunk's time (docs/design.md,
         // "Fusion cost"). With gradients they are one recomputed step, side by side again.
@@ -286,9 +249,9 @@ mod tests {
             let geo = stage(&aca, (b, h, w, n), &device);
             let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
             let gcmf = GcmfConfig { heads: 2, chunk_pixels: 13, ..Default::default() }.init(c, &device);
-            let run = |kernel| gcmf.forward_with(feature.clone(), &geo, Backprop::Recompute, kernel);
-            let host = run(FusionKernel::Host).into_data().try_to_vec::<f32>().unwrap();
-            let ops = run(FusionKernel::Ops).into_data().try_to_vec::<f32>().unwrap();
+            let run = |policy| gcmf.forward_with(feature.clone(), &geo, Backprop::Recompute, policy);
+            let host = run(Policy::Host).into_data().try_to_vec::<f32>().unwrap();
+            let ops = run(Policy::Reference).into_data().try_to_vec::<f32>().unwrap();
             for (x, y) in host.iter().zip(&ops) {
                 assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{aggregation:?}: {x} vs {y}");
             }
@@ -301,11 +264,6 @@ mod tests {
     }
 
     #[test]
-    fn host_kernel_equals_ops_on_ndarray() {
-        host_kernel_equals_ops(crate::test_ndarray::ndarray_device());
-    }
-
-    #[test]
     fn chunking_does_not_change_the_result_and_shapes_hold() {
         let device = Device::flex();
         let (b, c, h, w, n) = (2, 8, 4, 6, 40);
@@ -313,10 +271,10 @@ mod tests {
         let geo = stage(&aca, (b, h, w, n), &device);
         let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
         let whole = GcmfConfig { heads: 2, chunk_pixels: 1000, ..Default::default() }.init(c, &device);
-        let a = whole.forward(feature.clone(), &geo);
+        let a = whole.forward(feature.clone(), &geo, Policy::Host);
         assert_eq!(a.dims(), [b, c, h, w]);
         let chunked = Gcmf { chunk_pixels: 7, ..whole };
-        let b2 = chunked.forward(feature, &geo);
+        let b2 = chunked.forward(feature, &geo, Policy::Host);
         let (a, b2) = (a.into_data().try_to_vec::<f32>().unwrap(), b2.into_data().try_to_vec::<f32>().unwrap());
         for (x, y) in a.iter().zip(&b2) {
             assert!((x - y).abs() < 1e-5);

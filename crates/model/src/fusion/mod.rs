@@ -3,20 +3,16 @@
 //! ConvGRU gate; and the plain fusion of Table 5's "+3D" row at stages without GCMF.
 
 pub mod attention_layer;
+mod chunk_terms;
 pub mod conv_gru;
 pub mod gcmf;
-mod host_attention;
-mod host_chunk;
-mod host_gru;
-pub(crate) mod host_math;
-mod host_tail;
 pub mod linear_attention;
 pub mod plain;
 pub mod start;
 
 pub use attention_layer::AttentionLayer;
 pub use conv_gru::ConvGru;
-pub use gcmf::{FusionKernel, Gcmf, GcmfConfig, StageGeometry};
+pub use gcmf::{Gcmf, GcmfConfig, StageGeometry};
 pub use linear_attention::linear_attention;
 pub use plain::PlainFusion;
 pub use start::{FusionStart, GATE_CLOSED_BIAS};

@@ -8,7 +8,7 @@ use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
-use super::msgchn_layers::conv_forward;
+use crate::ops::{self, Policy};
 
 /// torchvision's init: Kaiming-normal, fan-out, ReLU gain.
 pub(crate) const KAIMING: Initializer =
@@ -55,13 +55,13 @@ impl BasicBlock {
     }
 
     /// `[B, c_in, H, W] → [B, c_out, H/stride, W/stride]`.
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, x: Tensor<4>, policy: Policy) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => d.bn.forward(d.conv.forward(x.clone())),
+            Some(d) => d.bn.forward(ops::conv2d(&d.conv, x.clone(), policy)),
             None => x.clone(),
         };
-        let y = relu(self.bn1.forward(conv_forward(&self.conv1, x)));
-        let y = self.bn2.forward(conv_forward(&self.conv2, y));
+        let y = relu(self.bn1.forward(ops::conv2d(&self.conv1, x, policy)));
+        let y = self.bn2.forward(ops::conv2d(&self.conv2, y, policy));
         relu(y + identity)
     }
 }

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::encoder::{Encoder, EncoderKind};
 use super::hourglass::Hourglass;
 use super::resample::{masked_avg_pool, upsample};
+use crate::ops::Policy;
 
 /// `[model.image]` of a config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -147,10 +148,10 @@ impl ImageOutput {
     }
 }
 
-fn head_output(depth: Tensor<4>, confidence: Tensor<4>, factor: usize) -> HeadOutput {
+fn head_output(depth: Tensor<4>, confidence: Tensor<4>, factor: usize, policy: Policy) -> HeadOutput {
     HeadOutput {
-        depth_full: upsample(depth.clone(), factor),
-        confidence_full: upsample(confidence.clone(), factor),
+        depth_full: upsample(depth.clone(), factor, policy),
+        confidence_full: upsample(confidence.clone(), factor, policy),
         depth,
         confidence,
     }
@@ -158,16 +159,22 @@ fn head_output(depth: Tensor<4>, confidence: Tensor<4>, factor: usize) -> HeadOu
 
 impl ImageBranch {
     /// `rgb: [B, 3, H, W]` in 0..1, `raw_depth: [B, 1, H, W]` in metres (0 = missing), H and W
-    /// multiples of 16 → every stage's heads.
-    pub fn forward(&self, rgb: Tensor<4>, raw_depth: Tensor<4>) -> ImageOutput {
-        self.forward_with(rgb, raw_depth, &mut NoFusion)
+    /// multiples of 16 → every stage's heads; the host kernels as `policy` says (`crate::ops`).
+    pub fn forward(&self, rgb: Tensor<4>, raw_depth: Tensor<4>, policy: Policy) -> ImageOutput {
+        self.forward_with(rgb, raw_depth, &mut NoFusion, policy)
     }
 
     /// As [`ImageBranch::forward`], calling `fusion` at every stage that has a pre-fusion head.
-    pub fn forward_with(&self, rgb: Tensor<4>, raw_depth: Tensor<4>, fusion: &mut dyn StageFusion) -> ImageOutput {
+    pub fn forward_with(
+        &self,
+        rgb: Tensor<4>,
+        raw_depth: Tensor<4>,
+        fusion: &mut dyn StageFusion,
+        policy: Policy,
+    ) -> ImageOutput {
         let [_, _, h, w] = raw_depth.dims();
         assert!(h % 16 == 0 && w % 16 == 0, "image size {w}×{h}: check_input_size should have rejected it");
-        let enc = self.encoder.forward(rgb, raw_depth.clone()); // [B, C, H/2^i, W/2^i], i = 0..4
+        let enc = self.encoder.forward(rgb, raw_depth.clone(), policy); // [B, C, H/2^i, W/2^i], i = 0..4
         let mut stages = Vec::with_capacity(3);
         let mut prev_depth: Option<Tensor<4>> = None; // D_{k−1} at the previous stage's resolution
         let mut prev_feats: Option<[Tensor<4>; 3]> = None; // its decoder's (x2, x3, x4)
@@ -179,29 +186,29 @@ impl ImageBranch {
             let (input, base) = match prev_depth.take() {
                 None => (pooled, None),
                 Some(d) => {
-                    let p = upsample(d, 2); // [B, 1, H/f, W/f]
+                    let p = upsample(d, 2, policy); // [B, 1, H/f, W/f]
                     (Tensor::cat(vec![pooled, p.clone()], 1), Some(p)) // [B, 2, H/f, W/f]
                 }
             };
-            let decoded = stage.decode(input, guidance, prev_feats.take());
+            let decoded = stage.decode(input, guidance, prev_feats.take(), policy);
             let mut feature = decoded.feature; // [B, C, H/f, W/f]
             let mut x4 = decoded.x4;
             let pre = match &stage.pre_head {
                 Some(head) => {
-                    let (d, c) = head.forward(feature.clone(), base.clone());
+                    let (d, c) = head.forward(feature.clone(), base.clone(), policy);
                     feature =
                         fusion.fuse(FusionInput { stage: k, feature, pre_depth: d.clone(), pre_confidence: c.clone() });
                     if fusion.feeds_next_stage(k) {
                         x4 = feature.clone();
                     }
-                    Some(head_output(d, c, f))
+                    Some(head_output(d, c, f, policy))
                 }
                 None => None,
             };
-            let (d, c) = stage.post_head.forward(feature, base); // [B, 1, H/f, W/f] each
+            let (d, c) = stage.post_head.forward(feature, base, policy); // [B, 1, H/f, W/f] each
             prev_depth = Some(d.clone());
             prev_feats = Some([decoded.x2, decoded.x3, x4]);
-            stages.push(StageOutput { pre, post: head_output(d, c, f) });
+            stages.push(StageOutput { pre, post: head_output(d, c, f, policy) });
         }
         ImageOutput { stages }
     }

@@ -6,6 +6,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 use super::msgchn_layers::UpPair;
+use crate::ops::Policy;
 
 #[derive(Module, Debug)]
 pub struct DepthDecoder {
@@ -32,12 +33,12 @@ impl DepthDecoder {
     }
 
     /// `d`: depth encoder maps at (h, h/2, h/4); `c`: guidance at the same three scales.
-    pub fn forward(&self, d: [Tensor<4>; 3], c: [Tensor<4>; 3]) -> Decoded {
+    pub fn forward(&self, d: [Tensor<4>; 3], c: [Tensor<4>; 3], policy: Policy) -> Decoded {
         let [d0, d1, d2] = d;
         let [c0, c1, c2] = c;
         let x2 = d2 + c2; // [B, C, h/4, w/4]
-        let x3 = self.dec2.forward(x2.clone()); // [B, C, h/2, w/2]
-        let x4 = self.dec1.forward(d1 + c1 + x3.clone()); // [B, C, h, w]
+        let x3 = self.dec2.forward(x2.clone(), policy); // [B, C, h/2, w/2]
+        let x4 = self.dec1.forward(d1 + c1 + x3.clone(), policy); // [B, C, h, w]
         let feature = x4.clone() + d0 + c0;
         Decoded { x2, x3, x4, feature }
     }

@@ -7,6 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::msgchn_layers::ConvPair;
 use super::resample::upsample;
+use crate::ops::Policy;
 
 #[derive(Module, Debug)]
 pub struct DepthEncoder {
@@ -26,18 +27,18 @@ impl DepthEncoder {
 
     /// `x: [B, c_in, h, w]`; `prev = (x2, x3, x4)` of the previous stage's decoder at
     /// (h/8, h/4, h/2) → `[d0 [B,C,h,w], d1 [B,C,h/2,w/2], d2 [B,C,h/4,w/4]]`.
-    pub fn forward(&self, x: Tensor<4>, prev: Option<[Tensor<4>; 3]>) -> [Tensor<4>; 3] {
+    pub fn forward(&self, x: Tensor<4>, prev: Option<[Tensor<4>; 3]>, policy: Policy) -> [Tensor<4>; 3] {
         let (p2, p3, p4) = match prev {
             Some([a, b, c]) => (Some(a), Some(b), Some(c)),
             None => (None, None, None),
         };
         let add = |x: Tensor<4>, p: Option<Tensor<4>>| match p {
-            Some(p) => x + upsample(p, 2),
+            Some(p) => x + upsample(p, 2, policy),
             None => x,
         };
-        let d0 = add(self.init.forward(x), p4);
-        let d1 = add(self.enc1.forward(d0.clone()), p3);
-        let d2 = add(self.enc2.forward(d1.clone()), p2);
+        let d0 = add(self.init.forward(x, policy), p4);
+        let d1 = add(self.enc1.forward(d0.clone(), policy), p3);
+        let d2 = add(self.enc2.forward(d1.clone(), policy), p2);
         [d0, d1, d2]
     }
 }

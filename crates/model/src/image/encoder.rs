@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::msgchn_encoder::MsgChnEncoder;
 use super::resnet_encoder::{RESNET18_BLOCKS, RESNET34_BLOCKS, ResNetEncoder};
+use crate::ops::Policy;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -43,15 +44,15 @@ impl Encoder {
 
     /// `rgb: [B, 3, H, W]` (0..1), `raw_depth: [B, 1, H, W]` (metres) → guidance at 1, 1/2,
     /// 1/4, 1/8, 1/16, each `[B, C, ·, ·]`.
-    pub fn forward(&self, rgb: Tensor<4>, raw_depth: Tensor<4>) -> [Tensor<4>; 5] {
+    pub fn forward(&self, rgb: Tensor<4>, raw_depth: Tensor<4>, policy: Policy) -> [Tensor<4>; 5] {
         match self {
-            Self::MsgChn(e) => e.forward(rgb),
+            Self::MsgChn(e) => e.forward(rgb, policy),
             Self::ResNet(e) => {
                 let device = rgb.device();
                 let mean = Tensor::<1>::from_floats(MEAN, &device).reshape([1, 3, 1, 1]);
                 let std = Tensor::<1>::from_floats(STD, &device).reshape([1, 3, 1, 1]);
                 let x = Tensor::cat(vec![(rgb - mean) / std, raw_depth], 1); // [B, 4, H, W]
-                e.forward(x)
+                e.forward(x, policy)
             }
         }
     }

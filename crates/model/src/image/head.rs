@@ -7,6 +7,7 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
 
 use super::msgchn_layers::ConvPair;
+use crate::ops::Policy;
 
 #[derive(Module, Debug)]
 pub struct DepthHead {
@@ -20,8 +21,8 @@ impl DepthHead {
 
     /// `feature: [B, C, h, w]`, `base`: the up-sampled previous depth `[B, 1, h, w]` (stages 2
     /// and 3) → `(depth [B, 1, h, w], confidence [B, 1, h, w] in (0, 1))`.
-    pub fn forward(&self, feature: Tensor<4>, base: Option<Tensor<4>>) -> (Tensor<4>, Tensor<4>) {
-        let out = self.convs.forward(feature); // [B, 2, h, w]
+    pub fn forward(&self, feature: Tensor<4>, base: Option<Tensor<4>>, policy: Policy) -> (Tensor<4>, Tensor<4>) {
+        let out = self.convs.forward(feature, policy); // [B, 2, h, w]
         let [b, _, h, w] = out.dims();
         let depth = out.clone().slice([0..b, 0..1, 0..h, 0..w]);
         let logit = out.slice([0..b, 1..2, 0..h, 0..w]);

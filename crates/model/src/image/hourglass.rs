@@ -7,6 +7,7 @@ use burn::tensor::{Device, Tensor};
 use super::depth_decoder::{Decoded, DepthDecoder};
 use super::depth_encoder::DepthEncoder;
 use super::head::DepthHead;
+use crate::ops::Policy;
 
 #[derive(Module, Debug)]
 pub struct Hourglass {
@@ -30,7 +31,13 @@ impl Hourglass {
 
     /// Encoder and decoder: `input: [B, c_in, h, w]`, guidance at (h, h/2, h/4), the previous
     /// stage's `(x2, x3, x4)`.
-    pub fn decode(&self, input: Tensor<4>, guidance: [Tensor<4>; 3], prev: Option<[Tensor<4>; 3]>) -> Decoded {
-        self.decoder.forward(self.encoder.forward(input, prev), guidance)
+    pub fn decode(
+        &self,
+        input: Tensor<4>,
+        guidance: [Tensor<4>; 3],
+        prev: Option<[Tensor<4>; 3]>,
+        policy: Policy,
+    ) -> Decoded {
+        self.decoder.forward(self.encoder.forward(input, prev, policy), guidance, policy)
     }
 }

@@ -7,7 +7,6 @@ pub mod depth_decoder;
 pub mod depth_encoder;
 pub mod encoder;
 pub mod head;
-pub(crate) mod host_conv;
 pub mod hourglass;
 pub mod msgchn_encoder;
 pub mod msgchn_layers;

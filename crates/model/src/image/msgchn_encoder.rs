@@ -5,6 +5,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 use super::msgchn_layers::ConvPair;
+use crate::ops::Policy;
 
 #[derive(Module, Debug)]
 pub struct MsgChnEncoder {
@@ -21,12 +22,12 @@ impl MsgChnEncoder {
     }
 
     /// `[B, c_in, H, W]` → five maps `[B, C, H/2^i, W/2^i]`, i = 0..4.
-    pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 5] {
-        let x0 = self.init.forward(x);
-        let x1 = self.enc[0].forward(x0.clone());
-        let x2 = self.enc[1].forward(x1.clone());
-        let x3 = self.enc[2].forward(x2.clone());
-        let x4 = self.enc[3].forward(x3.clone());
+    pub fn forward(&self, x: Tensor<4>, policy: Policy) -> [Tensor<4>; 5] {
+        let x0 = self.init.forward(x, policy);
+        let x1 = self.enc[0].forward(x0.clone(), policy);
+        let x2 = self.enc[1].forward(x1.clone(), policy);
+        let x3 = self.enc[2].forward(x2.clone(), policy);
+        let x4 = self.enc[3].forward(x3.clone(), policy);
         [x0, x1, x2, x3, x4]
     }
 }

@@ -8,17 +8,13 @@ use burn::nn::{Initializer, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use crate::ops::{self, Policy};
+
 const XAVIER: Initializer = Initializer::XavierNormal { gain: 1.0 };
 const BIAS: f32 = 0.01;
 
 fn bias(c_out: usize, device: &Device) -> Option<Param<Tensor<1>>> {
     Some(Param::from_tensor(Tensor::full([c_out], BIAS, device)))
-}
-
-/// `conv(x)`: on the host for a 3×3 stride-1 layer without autodiff on flex
-/// ([`host_conv`](super::host_conv)), else Burn's convolution. `[B, C_in, H, W] → [B, C_out, H', W']`.
-pub fn conv_forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    super::host_conv::conv3x3(conv, &x).unwrap_or_else(|| conv.forward(x))
 }
 
 /// A `k×k` conv (padding `k/2`) with MSG-CHN's initialisation.
@@ -66,9 +62,9 @@ impl ConvPair {
     }
 
     /// `[B, c_in, H, W] → [B, c_out, H/stride, W/stride]`.
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub fn forward(&self, x: Tensor<4>, policy: Policy) -> Tensor<4> {
         let x = if self.pre_relu { relu(x) } else { x };
-        conv_forward(&self.second, relu(conv_forward(&self.first, x)))
+        ops::conv2d(&self.second, relu(ops::conv2d(&self.first, x, policy)), policy)
     }
 }
 
@@ -85,7 +81,7 @@ impl UpPair {
     }
 
     /// `[B, c, h, w] → [B, c, 2h, 2w]`.
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        conv_forward(&self.conv, relu(self.up.forward(relu(x))))
+    pub fn forward(&self, x: Tensor<4>, policy: Policy) -> Tensor<4> {
+        ops::conv2d(&self.conv, relu(self.up.forward(relu(x))), policy)
     }
 }

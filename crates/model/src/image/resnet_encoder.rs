@@ -13,6 +13,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::basic_block::{BasicBlock, conv_no_bias};
 use super::msgchn_layers::{ConvPair, conv};
+use crate::ops::{self, Policy};
 
 /// Blocks per layer (layer1..layer3) of torchvision's ResNet-18 and ResNet-34.
 pub const RESNET18_BLOCKS: [usize; 3] = [2, 2, 2];
@@ -63,18 +64,18 @@ impl ResNetEncoder {
     }
 
     /// `[B, c_in, H, W]` → five maps `[B, C, H/2^i, W/2^i]`, i = 0..4 (H, W multiples of 16).
-    pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 5] {
-        let x0 = self.full_res.forward(x.clone()); // [B, C, H, W]
-        let stem = relu(self.stem_bn.forward(self.stem_conv.forward(x))); // [B, 64, H/2, W/2]
+    pub fn forward(&self, x: Tensor<4>, policy: Policy) -> [Tensor<4>; 5] {
+        let x0 = self.full_res.forward(x.clone(), policy); // [B, C, H, W]
+        let stem = relu(self.stem_bn.forward(ops::conv2d(&self.stem_conv, x, policy))); // [B, 64, H/2, W/2]
         let mut taps = vec![stem.clone()];
         let mut y = self.pool.forward(stem); // [B, 64, H/4, W/4]
         for layer in &self.layers {
             for block in layer {
-                y = block.forward(y);
+                y = block.forward(y, policy);
             }
             taps.push(y.clone()); // [B, 64|128|256, H/4|8|16, W/4|8|16]
         }
-        let mut p = taps.into_iter().zip(&self.proj).map(|(t, proj)| proj.forward(t));
+        let mut p = taps.into_iter().zip(&self.proj).map(|(t, proj)| ops::conv2d(proj, t, policy));
         let (x1, x2, x3, x4) = (p.next().unwrap(), p.next().unwrap(), p.next().unwrap(), p.next().unwrap());
         [x0, x1, x2, x3, x4]
     }

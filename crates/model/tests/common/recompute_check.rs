@@ -9,7 +9,8 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Distribution, Gradients, Tensor};
 use geom::Intrinsics;
 use model::aca::{AcaConfig, Aggregation, back_project};
-use model::fusion::{FusionKernel, GcmfConfig, StageGeometry};
+use model::fusion::{GcmfConfig, StageGeometry};
+use model::ops::Policy;
 use model::recompute::{Backprop, recorded_steps};
 
 /// Every parameter's gradient (flattened; `None` where it has none), in visiting order.
@@ -31,8 +32,8 @@ impl ModuleVisitor for ParamGrads<'_> {
 /// parameter of ACA and GCMF agree to `tol` (relative, floor 1) between the recomputed step and
 /// the tape; chunks of 7 pixels do not divide the 48. Where the tape has no gradient (the
 /// ungated ACA never reads `X_p` or `P_k`) the recomputed step gives zero. The recomputed step
-/// must have been taken. On flex and ndarray its forward and backward run the host chunk
-/// (`model::fusion`'s `FusionKernel::Host`), so this checks those against the tape too.
+/// must have been taken. On flex its forward and backward run the host chunk (`Policy::Host`,
+/// `model::ops`), so this checks those against the tape too.
 pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, (c, heads): (usize, usize), tol: f32) {
     let (b, h, w, n) = (2, 4, 6, 40);
     let aca = AcaConfig { aggregation, ..Default::default() }.init(16, c, device);
@@ -54,7 +55,7 @@ pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, (
             projected: aca.project_points(point_features.clone()),
             neighbours: Arc::new(neighbours),
         };
-        let out = gcmf.forward_with(feature.clone(), &geo, backprop, FusionKernel::Host);
+        let out = gcmf.forward_with(feature.clone(), &geo, backprop, Policy::Host);
         let grads = (out.clone() * weights.clone()).sum().backward();
         let v4 = |t: Option<Tensor<4>>| t.map(|g| g.into_data().try_to_vec::<f32>().unwrap());
         let v3 = |t: Option<Tensor<3>>| t.map(|g| g.into_data().try_to_vec::<f32>().unwrap());

@@ -220,7 +220,7 @@ mod tests {
         let (b, summary) = load(branch(false, &device), state).unwrap();
         assert_eq!((summary.loaded, summary.skipped), (92, 0));
         let io = tensors("msgchn_io.safetensors");
-        let out = b.forward(tensor(&io, "rgb", &device), tensor(&io, "depth", &device));
+        let out = b.forward(tensor(&io, "rgb", &device), tensor(&io, "depth", &device), crate::ops::Policy::Host);
         assert_matches(out.stages[0].post.depth_full.clone(), &io["out_d14"], "the 1/4 stage, up-sampled");
         assert_matches(out.stages[1].post.depth_full.clone(), &io["out_d12"], "the 1/2 stage, up-sampled");
         assert_matches(out.depth(), &io["out_d11"], "the 1/1 stage");

@@ -1,15 +1,11 @@
-//! What the host paths share (the fusion's `super::host_chunk`, `host_attention`, `host_tail`
-//! and `host_gru`; `image::resample`'s up-sampling): host copies of tensors, a row-major matrix
-//! product (`gemm`), and `e^x`, the logistic function, the attention's feature map `φ` and
-//! `tanh` as branch-free `f32` code that the compiler turns into vector instructions: inlined
-//! into the AVX2 paths they run eight lanes at a time.
+//! Element-wise functions and the matrix product the kernels share: `e^x`, the logistic
+//! function, the attention's feature map `φ` and `tanh` as branch-free `f32` code that the
+//! compiler turns into vector instructions (inlined into the AVX2 paths they run eight lanes at
+//! a time), and a row-major `gemm` product.
 //!
 //! Why not `f32::exp` or `wide`: the first is a libm call per element, the second picks its
 //! instructions when it is compiled, which for the baseline `x86_64` target is SSE2; this one
 //! is inlined into the AVX2 path (the figures: docs/performance.md, "Attention on the host").
-//! Exp is two of the chunk's per-(pixel, neighbour) passes.
-
-use burn::tensor::Tensor;
 
 /// `e^x` to about 1.2e-7 relative for `x` in `[-87.3, 88]`; outside, the argument is clamped
 /// (below: about 1.2e-38 instead of a smaller value or 0; above: `e^88` instead of more). NaN
@@ -18,7 +14,7 @@ use burn::tensor::Tensor;
 /// Cody–Waite reduction `x = n·ln 2 + r`, `|r| ≤ ln 2 / 2` (`ln 2` in two parts), `e^r` by its
 /// Taylor polynomial to degree 7 (remainder below 6e-9), and `2^n` built in the exponent bits.
 #[inline(always)]
-pub(crate) fn exp(x: f32) -> f32 {
+pub fn exp(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding it rounds to an integer in the low bits
     let c = x.clamp(-87.3, 88.0);
     let t = c * std::f32::consts::LOG2_E + ROUND;
@@ -33,13 +29,13 @@ pub(crate) fn exp(x: f32) -> f32 {
 
 /// The logistic function `σ(x) = 1 / (1 + e^−x)`.
 #[inline(always)]
-pub(crate) fn logistic(x: f32) -> f32 {
+pub fn logistic(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
 }
 
 /// The logistic function in place.
 #[inline(always)]
-pub(crate) fn sigmoid(x: &mut [f32]) {
+pub fn sigmoid(x: &mut [f32]) {
     for v in x {
         *v = logistic(*v);
     }
@@ -49,7 +45,7 @@ pub(crate) fn sigmoid(x: &mut [f32]) {
 /// that difference would cancel, its odd Taylor polynomial to `x^11` (remainder below 1e-9
 /// relative). Saturates to ±1 (exactly, past `|x| ≈ 9`); NaN stays NaN.
 #[inline(always)]
-pub(crate) fn tanh(x: f32) -> f32 {
+pub fn tanh(x: f32) -> f32 {
     let x2 = x * x;
     let series = x
         * (1.0
@@ -62,49 +58,15 @@ pub(crate) fn tanh(x: f32) -> f32 {
 /// `φ(x) = elu(x) + 1 = e^min(x, 0) + max(x, 0)` in place (as `super::linear_attention::phi`;
 /// NaN stays NaN).
 #[inline(always)]
-pub(crate) fn phi(x: &mut [f32]) {
+pub fn phi(x: &mut [f32]) {
     for v in x {
         let y = exp(v.min(0.0)) + v.max(0.0);
         *v = if v.is_nan() { *v } else { y };
     }
 }
 
-/// A method `$name(&self, args) -> ret` that runs `self.$body(args)` compiled for AVX2 (as the
-/// method `$avx`) where the CPU has it (`geom::simd_level`), and as compiled for the portable
-/// target elsewhere: the same code, eight lanes or four. `$body` must be `#[inline(always)]`,
-/// so that it is compiled into each.
-macro_rules! with_avx2 {
-    ($name:ident, $avx:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty, $body:ident) => {
-        fn $name(&self, $($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            if geom::simd_level() >= geom::SimdLevel::Avx2 {
-                // SAFETY: the CPU has AVX2.
-                return unsafe { self.$avx($($arg),*) };
-            }
-            self.$body($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2")]
-        unsafe fn $avx(&self, $($arg: $ty),*) -> $ret {
-            self.$body($($arg),*)
-        }
-    };
-}
-pub(crate) use with_avx2;
-
-/// A tensor's values, row-major (on the CPU backends a copy, not a device transfer).
-pub(crate) fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
-}
-
-/// A layer's bias, or zeros without one.
-pub(crate) fn bias(b: Option<Tensor<1>>, c: usize) -> Vec<f32> {
-    b.map(values).unwrap_or_else(|| vec![0.0; c])
-}
-
 /// `out[m×n] = a[m×k] · b[k×n]`, row-major, single-threaded (the callers run side by side).
-pub(crate) fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
+pub fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
     matmul_t(out, a, false, b, false, m, k, n, false)
 }
 
@@ -112,17 +74,7 @@ pub(crate) fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, 
 /// with `a_t` its transpose, `a` stored `[k×m]`; `op(b)` is `b` stored `[k×n]`, or with `b_t`
 /// stored `[n×k]`. Single-threaded.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn matmul_t(
-    out: &mut [f32],
-    a: &[f32],
-    a_t: bool,
-    b: &[f32],
-    b_t: bool,
-    m: usize,
-    k: usize,
-    n: usize,
-    acc: bool,
-) {
+pub fn matmul_t(out: &mut [f32], a: &[f32], a_t: bool, b: &[f32], b_t: bool, m: usize, k: usize, n: usize, acc: bool) {
     assert!(out.len() >= m * n && a.len() >= m * k && b.len() >= k * n, "matmul: buffers too short");
     // (row stride, column stride) of op(a) [m×k] and op(b) [k×n] in their buffers.
     let (a_rs, a_cs) = if a_t { (1, m as isize) } else { (k as isize, 1) };
@@ -151,26 +103,6 @@ pub(crate) fn matmul_t(
             false,
             gemm::Parallelism::None,
         )
-    }
-}
-
-/// Test support: `f` at every vector path this CPU has (the level is process-wide; nextest runs
-/// each test in a process of its own), the detected level restored after.
-#[cfg(test)]
-pub(crate) fn at_every_simd_level(mut f: impl FnMut(geom::SimdLevel)) {
-    for level in geom::SimdLevel::available() {
-        geom::set_simd_level(level);
-        f(level);
-    }
-    geom::set_simd_level(geom::detected_simd_level());
-}
-
-/// Test support: `got` equals `want` to `1e-5·(1 + |want|)` value by value, and has its length.
-#[cfg(test)]
-pub(crate) fn assert_close(got: &[f32], want: &[f32], what: &str) {
-    assert_eq!(got.len(), want.len(), "{what}: lengths");
-    for (a, b) in got.iter().zip(want) {
-        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{what}: {a} vs {b}");
     }
 }
 

@@ -1,0 +1,543 @@
+//! GCMF's chunk: ACA's gated aggregation (Eqs. (5)–(7)) and the cross-attention's
+//! linear-attention kernel, a block of pixels at a time, in one pass over each pixel's K
+//! neighbours, forward ([`Chunk::message`]) and backward ([`Chunk::grads`]) (docs/design.md,
+//! "Fusion cost"; docs/performance.md, "Attention on the host").
+//!
+//! The per-pixel and per-point terms (the first layer of the position encoding split by its
+//! inputs, the gate's hidden layer folded, the query's projection) come in precomputed; what
+//! runs here is the `[len, K, C]` part: a block of 32 pixels (512 rows) is gathered, encoded,
+//! gated and attended while its rows are in the cache, the `C`-wide products are `gemm` calls
+//! on the block, and the rest is plain loops that the compiler vectorises. [`Chunk::grads`]
+//! takes the message's gradient back to those terms (the chain rule written out); `model`
+//! hands them on to the layers.
+
+use std::ops::Range;
+
+use crate::math::{matmul, matmul_t, phi, sigmoid};
+use crate::simd::with_avx2;
+
+/// Pixels per pass: with K = 16 and C = 32 each of the block's buffers is 64 KB.
+const BLOCK: usize = 32;
+
+/// ACA's gate terms on the host (row-major, the layouts of `model`'s chunk terms; the bias zero
+/// where the layer has none). Its gradients have the same layout.
+pub struct Gate {
+    pub per_pixel: Vec<f32>,
+    pub pe_point: Vec<f32>,
+    pub dist: Vec<f32>,
+    pub xp: Vec<f32>,
+    pub points: Vec<f32>,
+    pub folded: Vec<f32>,
+    pub gate_point: Vec<f32>,
+    pub gate2_w: Vec<f32>,
+    pub gate2_b: Vec<f32>,
+}
+
+impl Gate {
+    fn zeros_like(&self) -> Gate {
+        let z = |v: &Vec<f32>| vec![0.0; v.len()];
+        Gate {
+            per_pixel: z(&self.per_pixel),
+            pe_point: z(&self.pe_point),
+            dist: z(&self.dist),
+            xp: z(&self.xp),
+            points: z(&self.points),
+            folded: z(&self.folded),
+            gate_point: z(&self.gate_point),
+            gate2_w: z(&self.gate2_w),
+            gate2_b: z(&self.gate2_b),
+        }
+    }
+}
+
+/// One chunk's inputs on the host, row-major: `features: [P, C]` (the projected point
+/// features `F`), `query: [len, C]` (`x·W_q` + bias, before the feature map), `kv_w: [C, 2C]`
+/// (`[W_k | W_v]`), `kv_b: [2C]`; with ACA's gate, its terms ([`Gate`]).
+pub struct Chunk<'a> {
+    /// `[len·K]` rows of `features` (and `points`), checked in range.
+    pub idx: &'a [usize],
+    pub k: usize,
+    pub c: usize,
+    pub heads: usize,
+    pub features: Vec<f32>,
+    pub gate: Option<Gate>,
+    pub query: Vec<f32>,
+    pub kv_w: Vec<f32>,
+    pub kv_b: Vec<f32>,
+}
+
+/// The gradients of a chunk's message with respect to its host inputs (the same layouts).
+pub struct Grads {
+    pub features: Vec<f32>,
+    pub gate: Option<Gate>,
+    pub query: Vec<f32>,
+    pub kv_w: Vec<f32>,
+    pub kv_b: Vec<f32>,
+}
+
+/// A block's activations: what the forward computes and the backward reads again.
+struct Block {
+    /// `[rows, C]`: `F_pk`.
+    feats: Vec<f32>,
+    /// `[rows, C]`: `ρ = relu(pe1(PI_k))`.
+    rho: Vec<f32>,
+    /// `[rows, C]`: the gate's hidden layer, after its relu.
+    hidden: Vec<f32>,
+    /// `[rows, C]`: the gate `w_k = σ(·)`.
+    gate: Vec<f32>,
+    /// `[rows, C]`: the attention's input, `A_p = w_k ⊙ F_pk` (`F_pk` ungated).
+    input: Vec<f32>,
+    /// `[rows, 2C]`: `φ(k)` and `v`.
+    kv: Vec<f32>,
+    /// `[rows]`: `‖X_p − X_pk‖`.
+    dist: Vec<f32>,
+}
+
+impl Block {
+    fn new(rows: usize, c: usize) -> Self {
+        let z = |n| vec![0.0; n];
+        Block {
+            feats: z(rows * c),
+            rho: z(rows * c),
+            hidden: z(rows * c),
+            gate: z(rows * c),
+            input: z(rows * c),
+            kv: z(rows * 2 * c),
+            dist: z(rows),
+        }
+    }
+}
+
+/// `φ'(x)` from `y = φ(x)`: `e^x = y` for `x < 0` (where `y < 1`), else 1.
+#[inline(always)]
+fn phi_grad(y: f32) -> f32 {
+    if y < 1.0 { y } else { 1.0 }
+}
+
+impl Chunk<'_> {
+    fn len(&self) -> usize {
+        self.query.len() / self.c
+    }
+
+    /// → `[len, C]`.
+    pub fn message(&self) -> Vec<f32> {
+        let c = self.c;
+        let mut out = vec![0.0; self.len() * c];
+        let mut block = Block::new(BLOCK.min(self.len()) * self.k, c);
+        for (n, part) in out.chunks_mut(BLOCK * c).enumerate() {
+            let start = n * BLOCK;
+            self.block_message(start..start + part.len() / c, &mut block, part);
+        }
+        out
+    }
+
+    /// The gradients of the message against `d_message: [len, C]`.
+    pub fn grads(&self, d_message: &[f32]) -> Grads {
+        let c = self.c;
+        let mut g = Grads {
+            features: vec![0.0; self.features.len()],
+            gate: self.gate.as_ref().map(Gate::zeros_like),
+            query: vec![0.0; self.query.len()],
+            kv_w: vec![0.0; self.kv_w.len()],
+            kv_b: vec![0.0; self.kv_b.len()],
+        };
+        let mut block = Block::new(BLOCK.min(self.len()) * self.k, c);
+        let mut scratch = Block::new(BLOCK.min(self.len()) * self.k, c);
+        for (n, part) in d_message.chunks(BLOCK * c).enumerate() {
+            let start = n * BLOCK;
+            self.block_grads(start..start + part.len() / c, &mut block, &mut scratch, part, &mut g);
+        }
+        g
+    }
+
+    with_avx2!(block_message, block_message_avx2, (px: Range<usize>, b: &mut Block, out: &mut [f32]) -> (), block_message_body);
+    with_avx2!(
+        block_grads,
+        block_grads_avx2,
+        (px: Range<usize>, b: &mut Block, d: &mut Block, d_message: &[f32], g: &mut Grads) -> (),
+        block_grads_body
+    );
+
+    #[inline(always)]
+    fn block_message_body(&self, px: Range<usize>, b: &mut Block, out: &mut [f32]) {
+        self.block_forward(&px, b);
+        let (k, c) = (self.k, self.c);
+        let dh = c / self.heads;
+        let mut q = vec![0.0; c];
+        let mut den = vec![0.0f32; self.heads];
+        for (p, o) in out.chunks_exact_mut(c).enumerate() {
+            self.query_features(px.start + p, &mut q);
+            o.fill(0.0);
+            den.fill(0.0);
+            for row in b.kv[p * k * 2 * c..(p + 1) * k * 2 * c].chunks_exact(2 * c) {
+                let (key, value) = row.split_at(c);
+                for (h, den) in den.iter_mut().enumerate() {
+                    let hd = h * dh..(h + 1) * dh;
+                    let a: f32 = q[hd.clone()].iter().zip(&key[hd.clone()]).map(|(x, y)| x * y).sum();
+                    *den += a; // Σ_s a_s
+                    for (o, &v) in o[hd.clone()].iter_mut().zip(&value[hd]) {
+                        *o += a * v; // Σ_s a_s v_s
+                    }
+                }
+            }
+            for (h, &z) in den.iter().enumerate() {
+                for o in &mut o[h * dh..(h + 1) * dh] {
+                    *o /= z + 1e-6;
+                }
+            }
+        }
+    }
+
+    /// `φ(q)` of pixel `i`.
+    #[inline(always)]
+    fn query_features(&self, i: usize, q: &mut [f32]) {
+        q.copy_from_slice(&self.query[i * self.c..(i + 1) * self.c]);
+        phi(q);
+    }
+
+    /// The block's activations up to keys and values.
+    #[inline(always)]
+    fn block_forward(&self, px: &Range<usize>, b: &mut Block) {
+        let (k, c) = (self.k, self.c);
+        let rows = px.len() * k;
+        let idx = &self.idx[px.start * k..px.end * k];
+        for (row, &j) in b.feats[..rows * c].chunks_exact_mut(c).zip(idx) {
+            row.copy_from_slice(&self.features[j * c..(j + 1) * c]); // F_pk
+        }
+        if let Some(g) = &self.gate {
+            for (r, (row, &j)) in b.rho[..rows * c].chunks_exact_mut(c).zip(idx).enumerate() {
+                let i = px.start + r / k;
+                let (p, q) = (&g.xp[i * 3..i * 3 + 3], &g.points[j * 3..j * 3 + 3]);
+                let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                let dist = (d2 + 1e-12).sqrt(); // as in `position_encoding`
+                b.dist[r] = dist;
+                let (pix, pt) = (&g.per_pixel[i * c..(i + 1) * c], &g.pe_point[j * c..(j + 1) * c]);
+                for (((o, &a), &e), &w) in row.iter_mut().zip(pix).zip(pt).zip(&g.dist) {
+                    *o = (a + e + dist * w).max(0.0); // relu(pe1(PI_k))
+                }
+            }
+            matmul(&mut b.hidden[..rows * c], &b.rho[..rows * c], &g.folded, rows, c, c);
+            for (row, &j) in b.hidden[..rows * c].chunks_exact_mut(c).zip(idx) {
+                for (o, &a) in row.iter_mut().zip(&g.gate_point[j * c..(j + 1) * c]) {
+                    *o = (*o + a).max(0.0); // relu(gate1([F_pk, MLP(PI_k)]))
+                }
+            }
+            matmul(&mut b.gate[..rows * c], &b.hidden[..rows * c], &g.gate2_w, rows, c, c);
+            for ((w, f), x) in b.gate[..rows * c]
+                .chunks_exact_mut(c)
+                .zip(b.feats[..rows * c].chunks_exact(c))
+                .zip(b.input[..rows * c].chunks_exact_mut(c))
+            {
+                w.iter_mut().zip(&g.gate2_b).for_each(|(l, &bias)| *l += bias);
+                sigmoid(w);
+                for ((x, &w), &f) in x.iter_mut().zip(w.iter()).zip(f) {
+                    *x = w * f; // w_k ⊙ F_pk
+                }
+            }
+        } else {
+            b.input[..rows * c].copy_from_slice(&b.feats[..rows * c]);
+        }
+        matmul(&mut b.kv[..rows * 2 * c], &b.input[..rows * c], &self.kv_w, rows, c, 2 * c);
+        for row in b.kv[..rows * 2 * c].chunks_exact_mut(2 * c) {
+            row.iter_mut().zip(&self.kv_b).for_each(|(o, &bias)| *o += bias);
+            phi(&mut row[..c]); // φ(k)
+        }
+    }
+
+    /// The block's share of the gradients: its activations again (`b`), then the chain rule
+    /// back from `d_message: [px.len(), C]` (`d` holds the activations' gradients).
+    #[inline(always)]
+    fn block_grads_body(&self, px: Range<usize>, b: &mut Block, d: &mut Block, d_message: &[f32], g: &mut Grads) {
+        self.block_forward(&px, b);
+        let (k, c, heads) = (self.k, self.c, self.heads);
+        let dh = c / heads;
+        let rows = px.len() * k;
+        let idx = &self.idx[px.start * k..px.end * k];
+        // The attention: m_h = Σ_s a_s v_s / (Σ_s a_s + ε), a_s = φ(q)_h·φ(k_s)_h.
+        let (mut q, mut dq) = (vec![0.0; c], vec![0.0; c]);
+        let (mut num, mut den, mut d_num) = (vec![0.0; c], vec![0.0f32; heads], vec![0.0; c]);
+        let mut a = vec![0.0f32; k * heads];
+        for (p, dm) in d_message.chunks_exact(c).enumerate() {
+            let i = px.start + p;
+            self.query_features(i, &mut q);
+            num.fill(0.0);
+            den.fill(0.0);
+            let kv = &b.kv[p * k * 2 * c..(p + 1) * k * 2 * c];
+            for (s, row) in kv.chunks_exact(2 * c).enumerate() {
+                let (key, value) = row.split_at(c);
+                for h in 0..heads {
+                    let hd = h * dh..(h + 1) * dh;
+                    let w: f32 = q[hd.clone()].iter().zip(&key[hd.clone()]).map(|(x, y)| x * y).sum();
+                    a[s * heads + h] = w;
+                    den[h] += w;
+                    num[hd.clone()].iter_mut().zip(&value[hd]).for_each(|(n, &v)| *n += w * v);
+                }
+            }
+            // d_num = dm / z; d_z = −Σ_d dm·num / z² = −Σ_d d_num·m.
+            let mut d_den = vec![0.0f32; heads];
+            for h in 0..heads {
+                let z = den[h] + 1e-6;
+                for e in h * dh..(h + 1) * dh {
+                    d_num[e] = dm[e] / z;
+                    d_den[h] -= d_num[e] * num[e] / z;
+                }
+            }
+            dq.fill(0.0);
+            let d_kv = &mut d.kv[p * k * 2 * c..(p + 1) * k * 2 * c];
+            for (s, (row, drow)) in kv.chunks_exact(2 * c).zip(d_kv.chunks_exact_mut(2 * c)).enumerate() {
+                let (key, value) = row.split_at(c);
+                let (d_key, d_value) = drow.split_at_mut(c);
+                for h in 0..heads {
+                    let hd = h * dh..(h + 1) * dh;
+                    let w = a[s * heads + h];
+                    let da: f32 =
+                        d_num[hd.clone()].iter().zip(&value[hd.clone()]).map(|(x, y)| x * y).sum::<f32>() + d_den[h];
+                    for e in hd {
+                        d_value[e] = w * d_num[e];
+                        d_key[e] = da * q[e] * phi_grad(key[e]); // through φ(k)
+                        dq[e] += da * key[e];
+                    }
+                }
+            }
+            for (e, gq) in g.query[i * c..(i + 1) * c].iter_mut().enumerate() {
+                *gq += dq[e] * phi_grad(q[e]); // through φ(q)
+            }
+        }
+        // Keys and values: [k | v] = A·[W_k | W_v] + b.
+        for drow in d.kv[..rows * 2 * c].chunks_exact(2 * c) {
+            g.kv_b.iter_mut().zip(drow).for_each(|(gb, &x)| *gb += x);
+        }
+        matmul_t(&mut g.kv_w, &b.input[..rows * c], true, &d.kv[..rows * 2 * c], false, c, rows, 2 * c, true);
+        matmul_t(&mut d.input[..rows * c], &d.kv[..rows * 2 * c], false, &self.kv_w, true, rows, 2 * c, c, false);
+        let Some(gt) = &self.gate else {
+            for (drow, &j) in d.input[..rows * c].chunks_exact(c).zip(idx) {
+                g.features[j * c..(j + 1) * c].iter_mut().zip(drow).for_each(|(gf, &x)| *gf += x);
+            }
+            return;
+        };
+        let gg = g.gate.as_mut().expect("gated terms have gated gradients");
+        // A = w ⊙ F, w = σ(z): dF = dA ⊙ w, dz = dA ⊙ F ⊙ w(1 − w) (into d.gate).
+        for (r, &j) in idx.iter().enumerate() {
+            let span = r * c..(r + 1) * c;
+            let (da, w, f) = (&d.input[span.clone()], &b.gate[span.clone()], &b.feats[span.clone()]);
+            let gf = &mut g.features[j * c..(j + 1) * c];
+            for e in 0..c {
+                gf[e] += da[e] * w[e];
+            }
+            for (e, dz) in d.gate[span].iter_mut().enumerate() {
+                *dz = da[e] * f[e] * w[e] * (1.0 - w[e]);
+            }
+        }
+        for dz in d.gate[..rows * c].chunks_exact(c) {
+            gg.gate2_b.iter_mut().zip(dz).for_each(|(gb, &x)| *gb += x);
+        }
+        // z = H·W_2 + b_2, H = relu(ρ·W_f + G[j]).
+        matmul_t(&mut gg.gate2_w, &b.hidden[..rows * c], true, &d.gate[..rows * c], false, c, rows, c, true);
+        matmul_t(&mut d.hidden[..rows * c], &d.gate[..rows * c], false, &gt.gate2_w, true, rows, c, c, false);
+        for (r, &j) in idx.iter().enumerate() {
+            let span = r * c..(r + 1) * c;
+            let (dh_row, h_row) = (&mut d.hidden[span.clone()], &b.hidden[span]);
+            for (x, &h) in dh_row.iter_mut().zip(h_row) {
+                if h <= 0.0 {
+                    *x = 0.0; // relu
+                }
+            }
+            gg.gate_point[j * c..(j + 1) * c].iter_mut().zip(dh_row.iter()).for_each(|(a, &x)| *a += x);
+        }
+        matmul_t(&mut gg.folded, &b.rho[..rows * c], true, &d.hidden[..rows * c], false, c, rows, c, true);
+        matmul_t(&mut d.rho[..rows * c], &d.hidden[..rows * c], false, &gt.folded, true, rows, c, c, false);
+        // ρ = relu(P[i] + Q[j] + ‖X_p − X_pk‖·a_4).
+        for (r, &j) in idx.iter().enumerate() {
+            let i = px.start + r / k;
+            let span = r * c..(r + 1) * c;
+            let (dr, rho) = (&mut d.rho[span.clone()], &b.rho[span]);
+            let mut d_dist = 0.0;
+            for e in 0..c {
+                if rho[e] <= 0.0 {
+                    dr[e] = 0.0; // relu
+                }
+                d_dist += dr[e] * gt.dist[e];
+                gg.dist[e] += dr[e] * b.dist[r];
+                gg.per_pixel[i * c + e] += dr[e];
+                gg.pe_point[j * c + e] += dr[e];
+            }
+            // ‖·‖ = √(Σ rel² + 1e-12): ∂/∂X_p = rel / ‖·‖, ∂/∂X_pk = −rel / ‖·‖.
+            let scale = d_dist / b.dist[r];
+            for e in 0..3 {
+                let rel = gt.xp[i * 3 + e] - gt.points[j * 3 + e];
+                gg.xp[i * 3 + e] += scale * rel;
+                gg.points[j * 3 + e] -= scale * rel;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv3x3::tests::values;
+    use crate::testing::at_every_simd_level;
+
+    /// A chunk of `len` pixels against `p` points, `k` neighbours each (some repeated), gated or not.
+    fn inputs(len: usize, p: usize, k: usize, c: usize, gated: bool, seed: u64) -> (Vec<usize>, Vec<Vec<f32>>) {
+        let idx: Vec<usize> = (0..len * k).map(|i| (i * 7 + i / k) % p).collect();
+        let v = |n: usize, j: u64| values(n, seed + j);
+        let mut parts = vec![v(p * c, 0), v(len * c, 1), v(c * 2 * c, 2), v(2 * c, 3)];
+        if gated {
+            parts.extend([
+                v(len * c, 4),
+                v(p * c, 5),
+                v(c, 6),
+                v(len * 3, 7),
+                v(p * 3, 8),
+                v(c * c, 9),
+                v(p * c, 10),
+                v(c * c, 11),
+                v(c, 12),
+            ]);
+        }
+        (idx, parts)
+    }
+
+    fn chunk<'a>(idx: &'a [usize], parts: &[Vec<f32>], k: usize, c: usize, heads: usize) -> Chunk<'a> {
+        Chunk {
+            idx,
+            k,
+            c,
+            heads,
+            features: parts[0].clone(),
+            query: parts[1].clone(),
+            kv_w: parts[2].clone(),
+            kv_b: parts[3].clone(),
+            gate: (parts.len() > 4).then(|| Gate {
+                per_pixel: parts[4].clone(),
+                pe_point: parts[5].clone(),
+                dist: parts[6].clone(),
+                xp: parts[7].clone(),
+                points: parts[8].clone(),
+                folded: parts[9].clone(),
+                gate_point: parts[10].clone(),
+                gate2_w: parts[11].clone(),
+                gate2_b: parts[12].clone(),
+            }),
+        }
+    }
+
+    /// Eqs. (5)–(7) and the attention as written, pixel by pixel, in f64.
+    fn reference(ch: &Chunk) -> Vec<f64> {
+        let (k, c, heads) = (ch.k, ch.c, ch.heads);
+        let d = c / heads;
+        let phi = |v: f64| if v > 0.0 { v + 1.0 } else { v.exp() };
+        let len = ch.query.len() / c;
+        let mut out = vec![0.0; len * c];
+        for i in 0..len {
+            let q: Vec<f64> = ch.query[i * c..(i + 1) * c].iter().map(|&v| phi(v as f64)).collect();
+            let mut kvs = Vec::new();
+            for s in 0..k {
+                let j = ch.idx[i * k + s];
+                let f: Vec<f64> = ch.features[j * c..(j + 1) * c].iter().map(|&v| v as f64).collect();
+                let a = match &ch.gate {
+                    None => f,
+                    Some(g) => {
+                        let dist =
+                            ((0..3).map(|e| ((g.xp[i * 3 + e] - g.points[j * 3 + e]) as f64).powi(2)).sum::<f64>()
+                                + 1e-12)
+                                .sqrt();
+                        let rho: Vec<f64> = (0..c)
+                            .map(|e| {
+                                (g.per_pixel[i * c + e] as f64 + g.pe_point[j * c + e] as f64 + dist * g.dist[e] as f64)
+                                    .max(0.0)
+                            })
+                            .collect();
+                        let hidden: Vec<f64> = (0..c)
+                            .map(|o| {
+                                ((0..c).map(|e| rho[e] * g.folded[e * c + o] as f64).sum::<f64>()
+                                    + g.gate_point[j * c + o] as f64)
+                                    .max(0.0)
+                            })
+                            .collect();
+                        (0..c)
+                            .map(|o| {
+                                let z = (0..c).map(|e| hidden[e] * g.gate2_w[e * c + o] as f64).sum::<f64>()
+                                    + g.gate2_b[o] as f64;
+                                f[o] / (1.0 + (-z).exp())
+                            })
+                            .collect()
+                    }
+                };
+                let kv: Vec<f64> = (0..2 * c)
+                    .map(|o| ch.kv_b[o] as f64 + (0..c).map(|e| a[e] * ch.kv_w[e * 2 * c + o] as f64).sum::<f64>())
+                    .collect();
+                kvs.push(kv);
+            }
+            for h in 0..heads {
+                let (mut num, mut den) = (vec![0.0; d], 1e-6);
+                for kv in &kvs {
+                    let w: f64 = (0..d).map(|e| q[h * d + e] * phi(kv[h * d + e])).sum();
+                    den += w;
+                    (0..d).for_each(|e| num[e] += w * kv[c + h * d + e]);
+                }
+                (0..d).for_each(|e| out[i * c + h * d + e] = num[e] / den);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_message_equals_the_equations_as_written() {
+        for (gated, c, heads) in [(true, 12, 3), (false, 16, 4), (true, 8, 1)] {
+            let (idx, parts) = inputs(70, 9, 16, c, gated, c as u64);
+            let ch = chunk(&idx, &parts, 16, c, heads);
+            let want = reference(&ch);
+            at_every_simd_level(|level| {
+                for (a, b) in ch.message().iter().zip(&want) {
+                    assert!((*a as f64 - b).abs() <= 2e-5 * (1.0 + b.abs()), "gated {gated}, {level:?}: {a} vs {b}");
+                }
+            });
+        }
+    }
+
+    /// Every gradient against central differences of `Σ message ⊙ r` (in f64 through the
+    /// reference), on a chunk small enough to perturb every input.
+    #[test]
+    fn the_gradients_equal_central_differences() {
+        let (len, p, k, c, heads) = (3, 5, 4, 4, 2);
+        let (idx, parts) = inputs(len, p, k, c, true, 3);
+        let r = values(len * c, 99);
+        let loss = |parts: &[Vec<f32>]| -> f64 {
+            reference(&chunk(&idx, parts, k, c, heads)).iter().zip(&r).map(|(m, &r)| m * r as f64).sum()
+        };
+        let ch = chunk(&idx, &parts, k, c, heads);
+        let g = ch.grads(&r);
+        let gg = g.gate.as_ref().unwrap();
+        let got = [
+            &g.features,
+            &g.query,
+            &g.kv_w,
+            &g.kv_b,
+            &gg.per_pixel,
+            &gg.pe_point,
+            &gg.dist,
+            &gg.xp,
+            &gg.points,
+            &gg.folded,
+            &gg.gate_point,
+            &gg.gate2_w,
+            &gg.gate2_b,
+        ];
+        for (t, grad) in got.iter().enumerate() {
+            for e in 0..parts[t].len() {
+                let step = 1e-3f32;
+                let (mut up, mut down) = (parts.clone(), parts.clone());
+                up[t][e] += step;
+                down[t][e] -= step;
+                let want = (loss(&up) - loss(&down)) / (2.0 * step as f64);
+                assert!(
+                    (grad[e] as f64 - want).abs() <= 2e-3 * (1.0 + want.abs()),
+                    "term {t}, entry {e}: {} vs {want}",
+                    grad[e]
+                );
+            }
+        }
+    }
+}

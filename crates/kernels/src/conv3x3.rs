@@ -1,0 +1,205 @@
+//! 3×3 convolutions with stride 1 and one pixel of zero padding, as nine accumulated matrix
+//! products (docs/performance.md, "3×3 convolutions on the host").
+//!
+//! Stored channel-last and zero-padded to `(h + 2) × (w + 2)` positions, the input gives the
+//! output at padded-grid position `i = y·(w + 2) + x` as `Σ_{dy, dx} P[i + dy·(w + 2) + dx] ·
+//! W_{dy, dx}`: for a block of output rows each tap's operand is one contiguous
+//! `[rows·(w + 2), C_in]` matrix, so no im2col buffer is built (the two columns past each row's
+//! end are computed and dropped). [`Conv3x3`] is a whole layer on channel-first images;
+//! [`Padded3x3`] is the product over a padded grid that `crate::gru` shares.
+
+use rayon::prelude::*;
+
+use crate::math::matmul_t;
+
+/// Padded-grid positions per block of output rows (about; whole rows are taken).
+pub const POSITIONS: usize = 640;
+
+/// A 3×3 stride-1 layer with one pixel of zero padding: its kernels per tap and its bias.
+pub struct Conv3x3 {
+    /// `[9, C_in, O]` ([`tap_kernels`]).
+    taps: Vec<f32>,
+    /// `[O]`.
+    bias: Vec<f32>,
+    cin: usize,
+}
+
+impl Conv3x3 {
+    /// From the layer's weights as Burn and PyTorch store them, `[O, C_in, 3, 3]`, and its bias
+    /// (`[O]`, zeros without one).
+    pub fn new(weights: &[f32], bias: Option<&[f32]>, cin: usize) -> Self {
+        let o = weights.len() / (cin * 9);
+        assert_eq!(weights.len(), o * cin * 9, "Conv3x3: weights are not [O, C_in, 3, 3]");
+        let bias = bias.map_or_else(|| vec![0.0; o], <[f32]>::to_vec);
+        assert_eq!(bias.len(), o, "Conv3x3: one bias per output channel");
+        Self { taps: tap_kernels(weights, cin), bias, cin }
+    }
+
+    /// Output channels.
+    pub fn outputs(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// `x: [B, C_in, H, W]` (row-major) → `[B, O, H, W]`; blocks of rows side by side.
+    pub fn forward(&self, x: &[f32], b: usize, rows: usize, cols: usize) -> Vec<f32> {
+        let (cin, o) = (self.cin, self.outputs());
+        assert_eq!(x.len(), b * cin * rows * cols, "Conv3x3: input is not [B, C_in, H, W]");
+        let layer = Padded3x3 { kernels: self.taps.clone(), cin, cols };
+        let (plane, pw) = (rows * cols, cols + 2);
+        let block = POSITIONS.div_ceil(pw).max(1);
+        let mut out = vec![0.0; b * o * plane];
+        for (image, out) in x.chunks_exact(cin * plane).zip(out.chunks_exact_mut(o * plane)) {
+            let padded = pad_channel_last(image, cin, rows, cols);
+            // Each block's products `[n_rows·(W + 2), C_out]`, transposed with the bias added to
+            // `[C_out, n_rows·W]` while they are in cache; then copied plane by plane.
+            let blocks: Vec<Vec<f32>> = (0..rows)
+                .step_by(block)
+                .collect::<Vec<_>>()
+                .into_par_iter()
+                .map(|y0| {
+                    let n_rows = block.min(rows - y0);
+                    let mut acc = vec![0.0; n_rows * pw * o];
+                    layer.convolve(&padded, y0, n_rows, &mut acc);
+                    let mut planes = vec![0.0; o * n_rows * cols];
+                    for (oc, plane) in planes.chunks_exact_mut(n_rows * cols).enumerate() {
+                        for (r, row) in plane.chunks_exact_mut(cols).enumerate() {
+                            for (x, v) in row.iter_mut().enumerate() {
+                                *v = acc[(r * pw + x) * o + oc] + self.bias[oc];
+                            }
+                        }
+                    }
+                    planes
+                })
+                .collect();
+            out.par_chunks_mut(plane).enumerate().for_each(|(oc, channel)| {
+                for (i, planes) in blocks.iter().enumerate() {
+                    let n = planes.len() / o;
+                    channel[i * block * cols..i * block * cols + n].copy_from_slice(&planes[oc * n..(oc + 1) * n]);
+                }
+            });
+        }
+        out
+    }
+}
+
+/// Burn's `[O, C_in, 3, 3]` weights → per tap `[C_in, O]`, taps in row-major order.
+pub fn tap_kernels(weights: &[f32], cin: usize) -> Vec<f32> {
+    let o = weights.len() / (cin * 9);
+    let mut taps = vec![0.0; 9 * cin * o];
+    for (oi, per_out) in weights.chunks_exact(cin * 9).enumerate() {
+        for (ci, per_in) in per_out.chunks_exact(9).enumerate() {
+            for (t, &v) in per_in.iter().enumerate() {
+                taps[(t * cin + ci) * o + oi] = v;
+            }
+        }
+    }
+    taps
+}
+
+/// One channel-first image `[C, H, W]` → the padded channel-last grid `[(H + 2)·(W + 2) + 2, C]`
+/// (image row y is padded row y + 1; the two extra positions keep the last block's last tap
+/// inside the buffer).
+pub fn pad_channel_last(image: &[f32], c: usize, rows: usize, cols: usize) -> Vec<f32> {
+    let pw = cols + 2;
+    let mut padded = vec![0.0; ((rows + 2) * pw + 2) * c];
+    padded[pw * c..(rows + 1) * pw * c].par_chunks_mut(pw * c).enumerate().for_each(|(y, row)| {
+        for ci in 0..c {
+            let src = &image[(ci * rows + y) * cols..(ci * rows + y + 1) * cols];
+            for (x, &v) in src.iter().enumerate() {
+                row[(x + 1) * c + ci] = v;
+            }
+        }
+    });
+    padded
+}
+
+/// A layer's kernels per tap over a padded grid of `cols + 2` positions a row.
+pub struct Padded3x3 {
+    /// `[9, C_in, O]` ([`tap_kernels`]).
+    pub kernels: Vec<f32>,
+    pub cin: usize,
+    pub cols: usize,
+}
+
+impl Padded3x3 {
+    /// `Σ_taps P[i + offset(tap)] · W_tap` for the `[n_rows·(W + 2)]` grid positions of the
+    /// output rows from `y0` → `acc: [n_rows·(W + 2), O]`; the last two positions of each row
+    /// are not outputs. `padded` as [`pad_channel_last`] lays it out.
+    pub fn convolve(&self, padded: &[f32], y0: usize, n_rows: usize, acc: &mut [f32]) {
+        let (cin, pw) = (self.cin, self.cols + 2);
+        let (m, o) = (n_rows * pw, self.kernels.len() / (9 * cin));
+        for t in 0..9 {
+            let start = (y0 + t / 3) * pw + t % 3;
+            let a = &padded[start * cin..(start + m) * cin];
+            let w = &self.kernels[t * cin * o..(t + 1) * cin * o];
+            matmul_t(acc, a, false, w, false, m, cin, o, t > 0);
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::testing::assert_close;
+
+    /// A direct 3×3 convolution with zero padding: `x: [B, C_in, H, W]`, `w: [O, C_in, 3, 3]`.
+    pub(crate) fn direct(
+        x: &[f32],
+        w: &[f32],
+        bias: &[f32],
+        (b, cin, rows, cols): (usize, usize, usize, usize),
+    ) -> Vec<f32> {
+        let o = bias.len();
+        let mut out = vec![0.0; b * o * rows * cols];
+        for (n, oc, y, x0) in (0..b).flat_map(|n| {
+            (0..o).flat_map(move |oc| (0..rows).flat_map(move |y| (0..cols).map(move |x0| (n, oc, y, x0))))
+        }) {
+            let mut acc = bias[oc] as f64;
+            for ci in 0..cin {
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        let (yy, xx) = (y as isize + dy as isize - 1, x0 as isize + dx as isize - 1);
+                        if yy < 0 || xx < 0 || yy >= rows as isize || xx >= cols as isize {
+                            continue;
+                        }
+                        let v = x[((n * cin + ci) * rows + yy as usize) * cols + xx as usize];
+                        acc += (v * w[((oc * cin + ci) * 3 + dy) * 3 + dx]) as f64;
+                    }
+                }
+            }
+            out[((n * o + oc) * rows + y) * cols + x0] = acc as f32;
+        }
+        out
+    }
+
+    /// Seeded values in `[-1, 1)`.
+    pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn equals_the_direct_convolution() {
+        // Batch 2; a one-row and a one-column image; two output channels (the heads); the
+        // hourglass width at a size whose rows do not fill whole blocks; with and without bias.
+        for (i, (shape, o, with_bias)) in
+            [((2, 5, 7, 9), 3, true), ((1, 8, 1, 40), 4, true), ((1, 4, 33, 1), 5, false), ((1, 32, 45, 37), 2, true)]
+                .into_iter()
+                .enumerate()
+        {
+            let (b, cin, rows, cols) = shape;
+            let x = values(b * cin * rows * cols, i as u64);
+            let w = values(o * cin * 9, 100 + i as u64);
+            let bias = if with_bias { values(o, 200 + i as u64) } else { vec![0.0; o] };
+            let layer = Conv3x3::new(&w, with_bias.then_some(&bias[..]), cin);
+            assert_close(&layer.forward(&x, b, rows, cols), &direct(&x, &w, &bias, shape), &format!("{shape:?} → {o}"));
+        }
+    }
+}

@@ -1,0 +1,32 @@
+//! GAA-TSO's CPU kernels, on plain slices and weight structs, with no Burn dependency.
+//!
+//! The network's CPU path evaluates its costliest layers here instead of as Burn ops: Burn's
+//! CPU backends take each element-wise op as a pass over a whole tensor, with exp, sigmoid and
+//! tanh on one core (docs/performance.md, "Where the CPU time goes"); these kernels make one
+//! pass per block of rows, their products are `gemm` calls, their loops are compiled for AVX2
+//! where the CPU has it, and blocks run side by side. Which layers take them, on which backend
+//! and when, is decided in one place, `model::ops` (docs/design.md, "Host paths on the CPU
+//! backends").
+//!
+//! - [`conv3x3`]: 3×3 stride-1 convolutions (the image branch, and the GRU's products);
+//! - [`gru`]: GCMF's ConvGRU;
+//! - [`attention`]: GCMF's linear self-attention with its projections;
+//! - [`tail`]: the attention layers' merge, norms, MLP and residual;
+//! - [`chunk`]: ACA's gated aggregation and the cross-attention, forward and backward;
+//! - [`resample`]: bilinear up-sampling with aligned corners;
+//! - [`math`]: the element-wise functions and the matrix product they share.
+//!
+//! Each kernel is tested here against its definition written out (a direct convolution, the
+//! attention as a double loop, the chunk's equations in f64 and its gradients against central
+//! differences) at every vector level this CPU has; `model` tests each adapter against Burn's
+//! ops and tape.
+
+pub mod attention;
+pub mod chunk;
+pub mod conv3x3;
+pub mod gru;
+pub mod math;
+pub mod resample;
+pub mod simd;
+pub mod tail;
+pub mod testing;

@@ -1,0 +1,20 @@
+//! Support for the kernels' tests and their callers' (`model`'s adapters compare these kernels
+//! with Burn's ops): run a check at every vector level, and compare buffers.
+
+/// Test support: `f` at every vector path this CPU has (the level is process-wide; nextest runs
+/// each test in a process of its own), the detected level restored after.
+pub fn at_every_simd_level(mut f: impl FnMut(geom::SimdLevel)) {
+    for level in geom::SimdLevel::available() {
+        geom::set_simd_level(level);
+        f(level);
+    }
+    geom::set_simd_level(geom::detected_simd_level());
+}
+
+/// Test support: `got` equals `want` to `1e-5·(1 + |want|)` value by value, and has its length.
+pub fn assert_close(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    for (a, b) in got.iter().zip(want) {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{what}: {a} vs {b}");
+    }
+}

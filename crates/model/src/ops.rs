@@ -1,0 +1,245 @@
+//! The one place that decides whether a layer runs on the host kernels (`kernels`, plain
+//! slices) or as Burn ops, and the conversions between the two (docs/design.md, "Host paths on
+//! the CPU backends", which has the backend × autodiff → path table).
+//!
+//! A layer takes its host kernel when all of these hold ([`host_path`]):
+//! - the policy passed down from [`crate::GaaTso::forward`] is [`Policy::Host`] (the default;
+//!   [`Policy::Reference`] runs Burn ops everywhere, the reference the tests compare with);
+//! - its inputs are on flex (ndarray, wgpu and CUDA always take Burn ops: ndarray stays the
+//!   Burn-op reference our users name, and reading a tensor out of it costs about what its
+//!   own convolution does);
+//! - no input is tracked by autodiff, and no parameter of the layer is (a layer being trained
+//!   needs Burn's tape for its gradients; see [`has_tracked_params`]).
+//!
+//! The one exception is the fusion's chunk inside the recomputed step's backward pass
+//! (`crate::recompute`), whose inputs are tracked by construction: [`host_backward`] asks only
+//! for the policy and the backend. Each layer has one `forward` that takes the policy; nothing
+//! else chooses a path.
+//!
+//! Burn 0.22's backend-extension traits (a backend implementing our own op trait) were
+//! considered for this and not used: they dispatch on the backend type, but the choice here
+//! also depends on the autodiff state of the inputs and the parameters, and the host code would
+//! need a trait implementation per backend and autodiff wrapper. The custom autodiff step of
+//! `crate::recompute` is where Burn's extension API is used.
+
+use burn::backend::Flex;
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::{Device, Tensor, TensorData};
+
+/// Which evaluation a forward pass uses where a layer has a host kernel.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Policy {
+    /// The host kernels wherever [`host_path`] allows them, Burn ops elsewhere. The default.
+    #[default]
+    Host,
+    /// Burn ops everywhere: the reference.
+    Reference,
+}
+
+/// A tensor as the dispatch sees it: on which backend, and whether autodiff tracks it.
+pub trait Placed {
+    /// On flex (under autodiff or not).
+    fn on_flex(&self) -> bool;
+    fn tracked(&self) -> bool;
+}
+
+impl<const D: usize> Placed for Tensor<D> {
+    fn on_flex(&self) -> bool {
+        self.clone().inner().try_into_primitive::<Flex>().is_ok()
+    }
+
+    fn tracked(&self) -> bool {
+        self.is_autodiff()
+    }
+}
+
+/// A layer as the dispatch sees it: whether any parameter is tracked.
+pub trait Tracked {
+    fn tracked_params(&self) -> bool;
+}
+
+impl<M: Module> Tracked for M {
+    fn tracked_params(&self) -> bool {
+        has_tracked_params(self)
+    }
+}
+
+/// May the layers `layers` evaluate `inputs` on the host kernels? (The rules: module docs.)
+pub fn host_path(policy: Policy, inputs: &[&dyn Placed], layers: &[&dyn Tracked]) -> bool {
+    policy == Policy::Host
+        && inputs.iter().all(|t| t.on_flex() && !t.tracked())
+        && !layers.iter().any(|l| l.tracked_params())
+}
+
+/// May a gradient inside the recomputed step's backward pass be taken on the host? Its inputs
+/// are tracked by construction, so only the policy and the backend count.
+pub fn host_backward(policy: Policy, input: &dyn Placed) -> bool {
+    policy == Policy::Host && input.on_flex()
+}
+
+/// Whether any parameter of `layers` is on autodiff (a layer being trained). Asked besides the
+/// inputs because `is_autodiff` follows the primitive: an input moved onto an autodiff device
+/// with `to_device` keeps its backend's, so it can read as untracked while it meets tracked
+/// weights, which need Burn's ops for their gradient.
+pub fn has_tracked_params<M: Module>(layers: &M) -> bool {
+    struct AnyTracked(bool);
+    impl ModuleVisitor for AnyTracked {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0 |= param.val().is_autodiff();
+        }
+    }
+    let mut v = AnyTracked(false);
+    layers.visit(&mut v);
+    v.0
+}
+
+/// A tensor's values, row-major (on the CPU a copy, not a device transfer).
+pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
+}
+
+/// A parameter's values, if there is one (a layer's optional bias).
+pub fn param_values<const D: usize>(p: &Option<Param<Tensor<D>>>) -> Option<Vec<f32>> {
+    p.as_ref().map(|p| values(p.val()))
+}
+
+/// A layer's weight and bias on the host, in Burn's layout, lent to a kernel's weight struct.
+pub struct LayerValues {
+    pub weight: Vec<f32>,
+    pub bias: Option<Vec<f32>>,
+}
+
+impl LayerValues {
+    /// A linear layer: `[C_in, C_out]` and `[C_out]`.
+    pub fn linear(m: &burn::nn::Linear) -> Self {
+        Self { weight: values(m.weight.val()), bias: param_values(&m.bias) }
+    }
+
+    /// A convolution: `[C_out, C_in, kh, kw]` and `[C_out]`.
+    pub fn conv(c: &Conv2d) -> Self {
+        Self { weight: values(c.weight.val()), bias: param_values(&c.bias) }
+    }
+
+    /// A LayerNorm: `γ` and `β`.
+    pub fn norm(n: &burn::nn::LayerNorm) -> Self {
+        Self { weight: values(n.gamma.val()), bias: param_values(&n.beta) }
+    }
+
+    pub fn dense(&self) -> kernels::attention::Dense<'_> {
+        kernels::attention::Dense { weight: &self.weight, bias: self.bias.as_deref() }
+    }
+
+    pub fn scale(&self) -> kernels::tail::Norm<'_> {
+        kernels::tail::Norm { gamma: &self.weight, beta: self.bias.as_deref() }
+    }
+
+    pub fn gate(&self) -> kernels::gru::GateWeights<'_> {
+        kernels::gru::GateWeights { weight: &self.weight, bias: self.bias.as_deref() }
+    }
+}
+
+/// Row-major `values` of `shape` as a tensor on `device`.
+pub fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// A 3×3 convolution, stride 1, no dilation or groups, one pixel of zero padding on each side:
+/// the layers that `kernels::conv3x3` evaluates.
+pub fn same_3x3(conv: &Conv2d) -> bool {
+    let pad = matches!(conv.padding, PaddingConfig2d::Explicit(1, 1, 1, 1) | PaddingConfig2d::Same);
+    conv.kernel_size == [3, 3] && conv.stride == [1, 1] && conv.dilation == [1, 1] && conv.groups == 1 && pad
+}
+
+/// `conv(x)`: `x: [B, C_in, H, W]` → `[B, C_out, H', W']`, on the host kernel
+/// (`kernels::conv3x3`) where `conv` is [`same_3x3`] and [`host_path`] allows it, else Burn's
+/// convolution. Every convolution of the image branch goes through here.
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
+    if !same_3x3(conv) || !host_path(policy, &[&x], &[conv]) {
+        return conv.forward(x);
+    }
+    let [b, cin, rows, cols] = x.dims();
+    let w = LayerValues::conv(conv);
+    let layer = kernels::conv3x3::Conv3x3::new(&w.weight, w.bias.as_deref(), cin);
+    let o = layer.outputs();
+    tensor(layer.forward(&values(x.clone()), b, rows, cols), [b, o, rows, cols], &x.device())
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::Distribution;
+
+    use super::*;
+    use kernels::testing::assert_close;
+
+    fn conv(c: Conv2dConfig, device: &Device) -> Conv2d {
+        c.init(device)
+    }
+
+    fn same(cin: usize, o: usize) -> Conv2dConfig {
+        Conv2dConfig::new([cin, o], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+    }
+
+    /// The host convolution equals Burn's on flex, with and without bias, at shapes whose rows
+    /// fill no block evenly.
+    #[test]
+    fn the_host_convolution_equals_burns_on_flex() {
+        let device = Device::flex();
+        for (shape, o, with_bias) in [([2, 5, 7, 9], 3, true), ([1, 4, 33, 1], 5, false), ([1, 32, 45, 37], 2, true)] {
+            let mut layer = conv(same(shape[1], o).with_bias(with_bias), &device);
+            if with_bias {
+                let b = Tensor::random([o], Distribution::Uniform(-1.0, 1.0), &device);
+                layer.bias = Some(Param::from_tensor(b));
+            }
+            let x = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &device);
+            let host = conv2d(&layer, x.clone(), Policy::Host);
+            let reference = conv2d(&layer, x, Policy::Reference);
+            assert_eq!(host.dims(), [shape[0], o, shape[2], shape[3]]);
+            assert_close(&values(host), &values(reference), &format!("{shape:?} → {o}"));
+        }
+    }
+
+    /// The table of docs/design.md: the host path only on flex, without autodiff on inputs or
+    /// weights, under the `Host` policy, for layers it implements.
+    #[test]
+    fn the_host_path_is_taken_only_where_the_rules_allow() {
+        let flex = Device::flex();
+        let x = Tensor::<4>::random([1, 4, 6, 6], Distribution::Default, &flex);
+        let layer = conv(same(4, 4), &flex);
+        assert!(host_path(Policy::Host, &[&x], &[&layer]));
+        assert!(!host_path(Policy::Reference, &[&x], &[&layer]), "the reference policy");
+        for other in [
+            same(4, 4).with_stride([2, 2]),
+            Conv2dConfig::new([4, 4], [3, 3]),
+            Conv2dConfig::new([4, 4], [1, 1]),
+            same(4, 4).with_dilation([2, 2]),
+            same(4, 4).with_groups(2),
+        ] {
+            assert!(!same_3x3(&conv(other, &flex)));
+        }
+        let ad = flex.clone().autodiff();
+        let tracked = Tensor::<4>::random([1, 4, 6, 6], Distribution::Default, &ad);
+        assert!(!host_path(Policy::Host, &[&tracked], &[&conv(same(4, 4), &ad)]), "autodiff input");
+        // Data moved onto the autodiff device reads as untracked, but the weights are tracked.
+        let moved = x.clone().to_device(&ad);
+        assert!(!host_path(Policy::Host, &[&moved], &[&conv(same(4, 4), &ad)]), "tracked weights");
+        assert!(host_backward(Policy::Host, &tracked) && !host_backward(Policy::Reference, &tracked));
+        let nd = crate::test_ndarray::ndarray_device();
+        let on_ndarray = Tensor::<4>::random([1, 4, 6, 6], Distribution::Default, &nd);
+        assert!(!host_path(Policy::Host, &[&on_ndarray], &[&conv(same(4, 4), &nd)]), "ndarray takes Burn ops");
+        assert!(!host_backward(Policy::Host, &on_ndarray));
+    }
+
+    /// A layer being trained with an untracked input takes Burn's convolution, so its weights
+    /// get their gradient.
+    #[test]
+    fn tracked_weights_take_burn_ops_and_get_gradients() {
+        let ad = Device::flex().autodiff();
+        let layer = conv(same(3, 4), &ad);
+        let x = Tensor::<4>::random([1, 3, 5, 6], Distribution::Default, &Device::flex()).to_device(&ad);
+        let grads = conv2d(&layer, x, Policy::Host).sum().backward();
+        assert!(layer.weight.grad(&grads).is_some(), "the weights of a trained layer get a gradient");
+    }
+}
