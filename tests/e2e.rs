@@ -439,7 +439,7 @@ fn non_finite_gradients_under_a_finite_loss_stop_training() {
     let run_dir = dir.path().join("r");
     let out = Command::new(TRAIN)
         .args(["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&run_dir)])
-        .env(trainer::step::FAULT_NAN_GRADIENT_ENV, "3")
+        .env(trainer::run::step::FAULT_NAN_GRADIENT_ENV, "3")
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

@@ -24,7 +24,7 @@ use trainer::config::TrainConfig;
 #[path = "../../model/benches/common/args.rs"]
 mod bench_args;
 use trainer::predict::Predictor;
-use trainer::step::{StepContext, gradients};
+use trainer::run::step::{StepContext, gradients};
 
 const B: usize = 4;
 

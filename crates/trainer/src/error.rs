@@ -11,6 +11,9 @@ pub enum TrainError {
     Data(#[from] data::DataError),
     #[error(transparent)]
     Device(#[from] crate::DeviceError),
+    /// Loading a model or completing a frame (`crates/infer`).
+    #[error(transparent)]
+    Infer(#[from] infer::InferError),
     /// A config file that cannot be read, parsed or used; names the file and the field.
     #[error(transparent)]
     Config(#[from] crate::config::ConfigFileError),

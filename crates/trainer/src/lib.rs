@@ -1,28 +1,25 @@
-//! Training, evaluation and inference for GAA-TSO. The binaries (`gaa-train`, `gaa-eval`,
-//! `gaa-infer`) are thin: they parse arguments, pick a [`device::DeviceSpec`] and call in here.
+//! Training, evaluation and the ablation benchmark of GAA-TSO, and the binaries (`gaa-train`,
+//! `gaa-eval`, `gaa-infer`, `gaa-export`, `gaa-synth`, `gaa-ablation`). The binaries are thin:
+//! they parse arguments, pick a [`device::DeviceSpec`] and call in here. Loading a model and
+//! completing frames is the inference library's (`crates/infer`), which this crate builds on.
+//!
+//! - [`run`]: a training run (the loop, the step, the loader, the schedule, its records,
+//!   signals and progress);
+//! - [`checkpoint`]: writing checkpoints and reading back the training state, and the export
+//!   of a trained network ([`checkpoint::export`]);
+//! - [`eval`]: scoring a model or saved predictions, and its report;
+//! - [`ablation`]: the paper's Tables 5 and 6 on synthetic scenes, and their report;
+//! - [`device`]: the `--device` names and the backends behind them.
 
 pub mod ablation;
-pub mod ablation_report;
 pub mod checkpoint;
-pub mod config;
 pub mod device;
 pub mod error;
 pub mod eval;
-pub mod history;
-pub mod infer;
-pub mod loader;
-pub mod metrics;
-pub mod overrides;
-pub mod predict;
-pub mod progress;
-pub mod report_html;
-pub mod run_lock;
-pub mod run_record;
-pub mod schedule;
-pub mod signals;
-pub mod step;
-pub mod train;
-pub mod weights;
+pub mod run;
+
+// The run config, the metrics and prediction are the inference library's (`crates/infer`).
+pub use infer::{config, metrics, overrides, predict};
 
 pub use device::{DEVICE_NAMES, DeviceArg, DeviceError, DeviceSpec, ndarray_device, parse_device_list};
 pub use error::TrainError;

@@ -12,7 +12,7 @@ use burn::tensor::Device;
 use trainer::TrainError;
 use trainer::checkpoint::{self, Checkpoints};
 use trainer::config::RunConfig;
-use trainer::schedule::MultiStepLr;
+use trainer::run::schedule::MultiStepLr;
 
 #[path = "../../data/tests/common/mutate.rs"]
 mod mutate;
@@ -60,11 +60,11 @@ fn mutated_checkpoint_files_give_ok_or_a_named_error_never_a_panic() {
     let model = config.model.init(&Device::flex());
     let per_file = mutations_per_file();
 
-    let load_model = || checkpoint::load_model(&ck, model.clone()).map(drop);
+    let load_model = || checkpoint::load_model(&ck, model.clone()).map(drop).map_err(TrainError::from);
     let load_optim = || checkpoint::load_optim(&ck, AdamConfig::new().init()).map(drop);
     let load_scheduler = || checkpoint::load_scheduler(&ck, &mut MultiStepLr::new(1e-3, 0.1, &[2], 2));
     let load_state = || checkpoint::load_state(&ck).map(drop);
-    let load_config = || checkpoint::load_config(&ck).map(drop);
+    let load_config = || checkpoint::load_config(&ck).map(drop).map_err(TrainError::from);
     let last = || Checkpoints::new(&run).last().map(drop);
     let readers: [(&str, &Reader); 6] = [
         ("epoch-0001/model.bpk", &load_model),

@@ -11,7 +11,7 @@ use model::GaaTsoConfig;
 use model::host::reads_on_this_thread;
 use model::image::{EncoderKind, ImageBranchConfig};
 use model::loss::ImageLossConfig;
-use trainer::step::{StepContext, gradients, gradients_are_finite};
+use trainer::run::step::{StepContext, gradients, gradients_are_finite};
 
 mod common;
 use common::synthetic_samples;

@@ -10,7 +10,7 @@ use data::DepthBatcher;
 use model::GaaTsoConfig;
 use model::loss::ImageLossConfig;
 use trainer::DeviceSpec;
-use trainer::step::{StepContext, gradients};
+use trainer::run::step::{StepContext, gradients};
 
 mod common;
 use common::{synthetic_samples, trained_params};
@@ -96,9 +96,9 @@ num_points = 128
 "#;
     let cfg = trainer::config::RunConfig::parse(text).unwrap();
     let devices = vec![DeviceSpec::Flex, DeviceSpec::NdArray];
-    let mut opts = trainer::train::TrainOptions::new(dir.path().join("run"), devices);
-    opts.progress = trainer::progress::ProgressMode::Quiet;
-    let summary = trainer::train::train(&cfg, &opts).unwrap();
+    let mut opts = trainer::run::train::TrainOptions::new(dir.path().join("run"), devices);
+    opts.progress = trainer::run::progress::ProgressMode::Quiet;
+    let summary = trainer::run::train::train(&cfg, &opts).unwrap();
     assert_eq!(summary.history.len(), 1);
     assert!(summary.history[0].loss.is_finite());
     assert_eq!(summary.history[0].val.len(), 1);
@@ -106,10 +106,10 @@ num_points = 128
     // Resumed on one device (a second epoch): accepted, with a note that the batch is no longer
     // split the same way; the run goes on from its checkpoint.
     let two = trainer::config::RunConfig::parse(&text.replace("epochs = 1", "epochs = 2")).unwrap();
-    let mut opts = trainer::train::TrainOptions::new(dir.path().join("run"), vec![DeviceSpec::Flex]);
-    opts.progress = trainer::progress::ProgressMode::Quiet;
+    let mut opts = trainer::run::train::TrainOptions::new(dir.path().join("run"), vec![DeviceSpec::Flex]);
+    opts.progress = trainer::run::progress::ProgressMode::Quiet;
     opts.resume = true;
-    let resumed = trainer::train::train(&two, &opts).unwrap();
+    let resumed = trainer::run::train::train(&two, &opts).unwrap();
     assert_eq!(resumed.history.len(), 2);
     assert_eq!(resumed.history[0], summary.history[0], "the first epoch is the checkpoint's");
     assert!(resumed.history[1].loss.is_finite());
@@ -118,7 +118,7 @@ num_points = 128
     let counts: Vec<usize> =
         record["invocations"].as_array().unwrap().iter().map(|i| i["devices"].as_array().unwrap().len()).collect();
     assert_eq!(counts, [2, 1]);
-    let note = trainer::train::device_count_note(2, 1).unwrap();
+    let note = trainer::run::train::device_count_note(2, 1).unwrap();
     assert!(note.contains("1 device(s)") && note.contains("last trained on 2"), "{note}");
-    assert_eq!(trainer::train::device_count_note(1, 1), None);
+    assert_eq!(trainer::run::train::device_count_note(1, 1), None);
 }

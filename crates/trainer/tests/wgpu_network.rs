@@ -29,7 +29,7 @@ use model::loss::ImageLossConfig;
 use model::{GaaTso, GaaTsoConfig};
 use trainer::DeviceSpec;
 use trainer::predict::Predictor;
-use trainer::step::{StepContext, StepLosses, gradients};
+use trainer::run::step::{StepContext, StepLosses, gradients};
 
 mod common;
 use common::{synthetic_samples, trained_params};

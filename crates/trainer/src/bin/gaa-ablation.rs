@@ -11,8 +11,8 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::Parser;
+use trainer::ablation::report::{ReportContext, write};
 use trainer::ablation::{AblationOptions, AblationResults, load_saved, run, score_raw, test_split};
-use trainer::ablation_report::{ReportContext, write};
 use trainer::config::RunConfig;
 use trainer::{DeviceArg, DeviceSpec, TrainError};
 

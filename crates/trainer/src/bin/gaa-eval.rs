@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use clap::builder::TypedValueParser;
 use clap::{ArgGroup, Parser, ValueEnum};
 use trainer::config::RunConfig;
 use trainer::eval::{EvalOptions, PredictionSource, evaluate, open_tests, prepare_report_folder};
@@ -51,7 +52,8 @@ struct Args {
     split: Option<String>,
     /// Metric protocol (resolution and empty-mask rule of the reference code); default: the
     /// config's `train.protocol`.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(Protocol::NAMES)
+        .map(|s| s.parse::<Protocol>().expect("one of the names")))]
     protocol: Option<Protocol>,
     /// Picture panels (RGB | raw | GT | prediction | error) for the first N images of each split.
     #[arg(long, default_value_t = 8)]

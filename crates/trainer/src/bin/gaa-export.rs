@@ -7,7 +7,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use trainer::TrainError;
-use trainer::weights::export;
+use trainer::checkpoint::export::export;
 
 #[derive(Parser)]
 #[command(

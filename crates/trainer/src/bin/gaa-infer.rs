@@ -9,7 +9,8 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use trainer::infer::{Completer, IntrinsicsArg, attach_masks, complete_frame, frames, plan_outputs, read_frame};
+use infer::Completer;
+use infer::frames::{IntrinsicsArg, attach_masks, complete_frame, frames, plan_outputs, read_frame};
 use trainer::{DeviceArg, DeviceSpec, TrainError};
 
 #[derive(Parser)]

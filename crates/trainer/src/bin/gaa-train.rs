@@ -9,9 +9,9 @@ use std::sync::atomic::AtomicBool;
 
 use clap::Parser;
 use trainer::config::RunConfig;
-use trainer::progress::ProgressMode;
-use trainer::signals::{EXIT_INTERRUPTED, StopSignals};
-use trainer::train::{TrainOptions, resume_config, train};
+use trainer::run::progress::ProgressMode;
+use trainer::run::signals::{EXIT_INTERRUPTED, StopSignals};
+use trainer::run::train::{TrainOptions, resume_config, train};
 use trainer::{DeviceArg, DeviceSpec, TrainError};
 
 #[derive(Parser)]

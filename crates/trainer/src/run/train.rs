@@ -6,7 +6,7 @@
 //! ```text
 //! RUN/config.toml       the resolved config (every default written out)
 //! RUN/metrics.csv       one row per epoch
-//! RUN/steps.csv         one row per optimiser step (crate::run_record)
+//! RUN/steps.csv         one row per optimiser step (crate::run::record)
 //! RUN/run.json          one entry per invocation: version, commit, command, devices, times, end
 //! RUN/val_panels/epoch-NNNN/<split>/NNNN.png   the first `train.val_panels` images
 //! RUN/loss_curve.png    training loss and validation RMSE per epoch
@@ -33,14 +33,14 @@ use crate::config::RunConfig;
 use crate::device::DeviceSpec;
 use crate::error::TrainError;
 use crate::eval::{EvalOptions, PredictionSource, evaluate_split};
-use crate::history::{EpochRecord, ValRecord, write_csv, write_curve};
-use crate::loader::{EpochBatches, LoaderOptions, batches_per_epoch};
 use crate::predict::Predictor;
-use crate::progress::{ProgressMode, StepReport, TrainProgress};
-use crate::run_lock::RunLock;
-use crate::run_record::{RunRecord, StepLog, StepRow};
-use crate::schedule::MultiStepLr;
-use crate::step::{StepContext, StepLosses, gradients, gradients_are_finite, single_cloud_warning};
+use crate::run::history::{EpochRecord, ValRecord, write_csv, write_curve};
+use crate::run::loader::{EpochBatches, LoaderOptions, batches_per_epoch};
+use crate::run::lock::RunLock;
+use crate::run::progress::{ProgressMode, StepReport, TrainProgress};
+use crate::run::record::{RunRecord, StepLog, StepRow};
+use crate::run::schedule::MultiStepLr;
+use crate::run::step::{StepContext, StepLosses, gradients, gradients_are_finite, single_cloud_warning};
 
 /// How `gaa-train` runs (everything that is not the config).
 pub struct TrainOptions {
@@ -164,7 +164,7 @@ struct Run<'a> {
     progress: TrainProgress,
     step_log: StepLog,
     steps_this_run: u64,
-    /// [`crate::step::FAULT_NAN_GRADIENT_ENV`], read once.
+    /// [`crate::run::step::FAULT_NAN_GRADIENT_ENV`], read once.
     fault_nan_gradient_at: Option<u64>,
 }
 
@@ -242,7 +242,7 @@ impl<'a> Run<'a> {
             val_sources,
             steps_per_epoch,
             steps_this_run: 0,
-            fault_nan_gradient_at: crate::step::fault_nan_gradient_step(),
+            fault_nan_gradient_at: crate::run::step::fault_nan_gradient_step(),
         };
         run.train_set.skip_log().set_sink(run.progress.sink());
         if resume_from.is_some() {
@@ -459,7 +459,7 @@ impl<'a> Run<'a> {
             Err(e) => return Err(e),
         };
         if self.fault_nan_gradient_at == Some(self.state.step + 1) {
-            crate::step::poison_gradients(self.model(), &mut grads);
+            crate::run::step::poison_gradients(self.model(), &mut grads);
         }
         if !losses.is_finite() {
             return Err(diverged(format!("non-finite loss ({})", losses.total)));
@@ -571,7 +571,7 @@ impl<'a> Run<'a> {
             point_loss_floor: mean(r.point_floor),
             neighbours: r.neighbours.map(mean),
             gates: r.gates.map(mean),
-            fusion: crate::history::FusionState::of(self.model()),
+            fusion: crate::run::history::FusionState::of(self.model()),
         };
         let (choice, warning) = choose_best(epoch + 1, val.first(), self.state.best.as_ref());
         if let Some(w) = warning {

@@ -15,11 +15,8 @@ use burn::module::Module;
 use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use data::io::atomic::write_bytes_atomic;
-use model::GaaTso;
-use model::weight_check::load_pytorch_named;
 
 use crate::checkpoint;
-use crate::config::RunConfig;
 use crate::error::TrainError;
 
 /// What [`export`] wrote.
@@ -33,15 +30,7 @@ pub struct ExportSummary {
     pub parameters: usize,
 }
 
-/// The config file beside an exported `.safetensors` (`model.safetensors` → `model.toml`).
-pub fn config_beside(weights: &Path) -> PathBuf {
-    weights.with_extension("toml")
-}
-
-/// Whether `path` names an exported weight file rather than a checkpoint or run folder.
-pub fn is_exported(path: &Path) -> bool {
-    path.is_file() && path.extension().is_some_and(|e| e.eq_ignore_ascii_case("safetensors"))
-}
+pub use infer::exported::{config_beside, is_exported, load_exported};
 
 /// Writes the model of `checkpoint` (a checkpoint or run folder, [`checkpoint::resolve`]) to
 /// `out` (`.safetensors`) and its config to [`config_beside`]`(out)`, each atomically. Existing
@@ -75,30 +64,15 @@ pub fn export(checkpoint_path: &Path, out: &Path, overwrite: bool) -> Result<Exp
     Ok(ExportSummary { weights: out.to_path_buf(), config: config_out, checkpoint: dir, tensors, parameters })
 }
 
-/// The config and model of an exported file (see the module documentation), on `device`.
-/// Every tensor of the model must come from the file and every tensor of the file must fit.
-pub fn load_exported(weights: &Path, device: &Device) -> Result<(RunConfig, GaaTso), TrainError> {
-    let config = config_beside(weights);
-    if !config.is_file() {
-        return Err(TrainError::checkpoint(
-            weights,
-            format!("its config {} is missing (gaa-export writes both)", config.display()),
-        ));
-    }
-    let cfg = RunConfig::load(&config)?;
-    let bytes = std::fs::read(weights).map_err(|e| TrainError::checkpoint(weights, e))?;
-    let mut model = cfg.model.init(device);
-    let store = SafetensorsStore::from_bytes(Some(bytes)).skip_enum_variants(true);
-    load_pytorch_named(&mut model, store).map_err(|m| TrainError::checkpoint(weights, m))?;
-    Ok((cfg, model))
-}
-
 #[cfg(test)]
 mod tests {
     use burn::tensor::{Distribution, Tensor};
     use geom::Intrinsics;
 
+    use model::GaaTso;
+
     use super::*;
+    use crate::config::RunConfig;
 
     /// A tiny full model (every block type: ResNet encoder with BatchNorm, PMP-Net, ACA's
     /// linear layers, GCMF's LayerNorms and ConvGRU) saved as a checkpoint.

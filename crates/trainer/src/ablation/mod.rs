@@ -16,6 +16,8 @@
 //! records the hash of the run's resolved config; a saved run whose config differs from the
 //! one asked for is refused, never reused.
 
+pub mod report;
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -32,10 +34,10 @@ use crate::config::RunConfig;
 use crate::device::DeviceSpec;
 use crate::error::TrainError;
 use crate::eval::{EvalOptions, PredictionSource, evaluate_split, open_tests};
-use crate::history::EpochRecord;
 use crate::metrics::Metrics;
 use crate::predict::Predictor;
-use crate::train::{TrainOptions, train};
+use crate::run::history::EpochRecord;
+use crate::run::train::{TrainOptions, train};
 
 /// One configuration of the benchmark.
 #[derive(Clone, Debug)]
@@ -174,7 +176,7 @@ fn run_one(
         return Ok(r);
     }
     let mut topts = TrainOptions::new(dir.clone(), vec![opts.device.clone()]);
-    topts.progress = crate::progress::ProgressMode::Quiet;
+    topts.progress = crate::run::progress::ProgressMode::Quiet;
     topts.stop_after_steps = opts.stop_after_steps;
     // A run cut short resumes from its last checkpoint, if it was started with this config.
     let started = dir.join(crate::checkpoint::CONFIG_FILE);

@@ -2,6 +2,9 @@
 //! dataset's ground truth, with the metric protocols of [`crate::metrics`]; writes
 //! `metrics.json`, `per_image.csv`, `report.html` and picture panels.
 
+pub mod report_html;
+mod split_report;
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -12,13 +15,11 @@ use data::io::decode::{read_exr_depth, read_npy_depth, read_png_depth};
 use data::vis::panels::evaluation_panel;
 use data::{DataError, DepthDataset, PreprocessConfig, Sample, SampleSource, SourceConfig};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
 
 use crate::error::TrainError;
-use crate::metrics::{
-    EvalImage, ImageResult, Metrics, Protocol, average, evaluate_image, format_table, resize_nearest,
-};
+use crate::metrics::{EvalImage, Metrics, Protocol, average, evaluate_image, format_table, resize_nearest};
 use crate::predict::Predictor;
+pub use split_report::SplitReport;
 
 /// Where the predicted depth of a sample comes from.
 pub enum PredictionSource {
@@ -98,20 +99,6 @@ fn save_prediction(dir: &Path, s: &Sample, pred: &[f32]) -> Result<(), DataError
     let path = |ext: &str| dir.join(format!("{}.{ext}", s.id));
     data::io::encode::write_depth_png(&path("png"), pred, s.width, s.height, 0.001)?;
     data::io::encode::write_depth_npy(&path("npy"), pred, s.width, s.height)
-}
-
-/// One split's results.
-#[derive(Clone, Debug, Serialize)]
-pub struct SplitReport {
-    pub split: String,
-    pub protocol: Protocol,
-    /// Object-mask pixels with valid GT (the paper's numbers).
-    pub masked: Metrics,
-    pub masked_images: usize,
-    /// Every valid GT pixel.
-    pub all: Metrics,
-    pub all_images: usize,
-    pub images: Vec<ImageResult>,
 }
 
 /// Panels of the first `panels` images of each split go under `out/panels/<split>/`.
@@ -241,7 +228,7 @@ fn replace_panels(staged: tempfile::TempDir, out: &Path) -> Result<(), TrainErro
 }
 
 /// Evaluates every split, prints the table, writes `metrics.json`, `per_image.csv` and
-/// `report.html` ([`crate::report_html`]).
+/// `report.html` ([`crate::eval::report_html`]).
 pub fn evaluate(
     sources: &[Arc<dyn SampleSource>],
     preprocess: &PreprocessConfig,
@@ -284,7 +271,7 @@ pub fn evaluate(
         }
         Ok(())
     })?;
-    crate::report_html::write_report(out, &reports, opts.panels)?;
+    crate::eval::report_html::write_report(out, &reports, opts.panels)?;
     Ok(reports)
 }
 

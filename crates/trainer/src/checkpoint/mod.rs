@@ -16,44 +16,58 @@
 //! the previous `last.json` naming a complete checkpoint. Checkpoints neither pointer names are
 //! removed afterwards, but only those the run itself wrote: `written.json` lists every
 //! checkpoint folder this run created (a name enters it before its folder does), and pruning
-//! never touches a folder it does not list, whatever its name. `checksums.json` ([`manifest`]) holds every file's size and CRC-32, and
-//! each load checks them, so a damaged file is refused rather than loaded as other weights.
+//! never touches a folder it does not list, whatever its name. `checksums.json`
+//! (`infer::checkpoint::manifest`) holds every file's size and CRC-32, and each load checks
+//! them, so a damaged file is refused rather than loaded as other weights. Reading a
+//! checkpoint's model and config is the inference library's (`infer::checkpoint`); this module
+//! writes checkpoints and reads back what only training needs (optimiser, scheduler, state).
 //!
 //! The RNG state is the seed plus the position (epoch, batch): the epoch order, augmentation,
 //! point sampling and PMP-Net's noise are all drawn from generators seeded by them, so nothing
 //! else needs saving for a resumed run to repeat the uninterrupted one.
 
-mod manifest;
+pub mod export;
 
-use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::optim::lr_scheduler::{LrScheduler, LrSchedulerRecord};
-use burn::store::ModuleRecord;
-use burn::tensor::Bytes;
 use data::io::atomic::{staging_dir, sync_dir, write_bytes_atomic};
+pub use infer::checkpoint::{
+    CONFIG_FILE, MODEL_FILE, STATE_FILE, load_config, load_model, resolve, set_trust_unverified,
+};
+use infer::checkpoint::{MANIFEST_FILE, Manifest, Pointer, decode, pointed, read_bytes, read_checked};
 use model::GaaTso;
 use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
-use crate::history::{EpochRecord, ValRecord};
-use crate::schedule::MultiStepLr;
-use manifest::{MANIFEST_FILE, Manifest, read_checked};
-pub use manifest::{TrustArg, set_trust_unverified};
+use crate::run::history::{EpochRecord, ValRecord};
+use crate::run::schedule::MultiStepLr;
 
-pub const MODEL_FILE: &str = "model.bpk";
 const OPTIM_FILE: &str = "optim.bpk";
 const SCHEDULER_FILE: &str = "scheduler.bpk";
-/// The loop state, in TOML: its floats are written shortest-round-trip and read back by Rust's
-/// correctly rounded parser, so a resumed run continues from bit-identical sums (serde_json's
-/// default float parser can be one ulp off, which showed in the resumed losses).
-const STATE_FILE: &str = "state.toml";
-/// The state file of checkpoints written before `state.toml`; still read.
+/// The state file of checkpoints written before `state.toml`; still read. (`state.toml` holds
+/// the loop state: its floats are written shortest-round-trip and read back by Rust's correctly
+/// rounded parser, so a resumed run continues from bit-identical sums; serde_json's default
+/// float parser can be one ulp off, which showed in the resumed losses.)
 const OLD_STATE_FILE: &str = "state.json";
-/// The run's resolved config, copied into each checkpoint so that one is self-contained.
-pub const CONFIG_FILE: &str = "config.toml";
+
+/// `--trust-unverified`, flattened into the arguments of every binary that loads checkpoints.
+#[derive(Clone, Copy, Debug, Default, clap::Args)]
+pub struct TrustArg {
+    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
+    /// with the file deleted) without verifying their files.
+    #[arg(long)]
+    pub trust_unverified: bool,
+}
+
+impl TrustArg {
+    /// Sets the process-wide switch ([`set_trust_unverified`]) as the user asked.
+    pub fn apply(self) {
+        set_trust_unverified(self.trust_unverified);
+    }
+}
 
 /// Sums over the batches of the epoch in progress.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -61,7 +75,7 @@ pub struct RunningLoss {
     pub total: f64,
     pub image: f64,
     pub point: f64,
-    /// Sums of [`crate::step::StepLosses`]' diagnostics (absent in older checkpoints).
+    /// Sums of [`crate::run::step::StepLosses`]' diagnostics (absent in older checkpoints).
     #[serde(default)]
     pub point_floor: f64,
     #[serde(default)]
@@ -152,11 +166,6 @@ impl TrainState {
             data_fingerprint: None,
         }
     }
-}
-
-#[derive(Serialize, Deserialize)]
-struct Pointer {
-    dir: String,
 }
 
 /// `written.json`: the checkpoint folders this run wrote and has not pruned yet.
@@ -251,17 +260,7 @@ impl Checkpoints {
     }
 
     fn pointed(&self, which: &str) -> Result<Option<PathBuf>, TrainError> {
-        let path = self.root.join(format!("{which}.json"));
-        if !path.exists() {
-            return Ok(None);
-        }
-        let bytes = std::fs::read(&path).map_err(|e| io(&path, e))?;
-        let p: Pointer = serde_json::from_slice(&bytes).map_err(|e| io(&path, format!("unreadable pointer: {e}")))?;
-        let dir = self.root.join(&p.dir);
-        if !dir.join(STATE_FILE).exists() {
-            return Err(io(&path, format!("names `{}`, which is missing or incomplete", p.dir)));
-        }
-        Ok(Some(dir))
+        Ok(pointed(&self.root, which)?)
     }
 
     /// The latest checkpoint, if any.
@@ -331,22 +330,6 @@ impl Checkpoints {
     }
 }
 
-/// A checkpoint folder from what a user names: the folder itself (it holds `model.bpk`) or a
-/// run folder, whose best checkpoint is taken (its last one when it has no best yet).
-pub fn resolve(path: &Path) -> Result<PathBuf, TrainError> {
-    if path.join(MODEL_FILE).is_file() {
-        return Ok(path.to_path_buf());
-    }
-    let cks = Checkpoints::new(path);
-    if let Some(dir) = cks.best()? {
-        return Ok(dir);
-    }
-    if let Some(dir) = cks.last()? {
-        return Ok(dir);
-    }
-    Err(io(path, "neither a checkpoint folder (with model.bpk) nor a run folder with checkpoints/"))
-}
-
 pub fn load_state(dir: &Path) -> Result<TrainState, TrainError> {
     let old = dir.join(OLD_STATE_FILE);
     if !dir.join(STATE_FILE).exists() && old.exists() {
@@ -356,16 +339,6 @@ pub fn load_state(dir: &Path) -> Result<TrainState, TrainError> {
     let path = dir.join(STATE_FILE);
     let text = String::from_utf8(read_checked(dir, STATE_FILE)?).map_err(|e| io(&path, e))?;
     toml::from_str(&text).map_err(|e| io(&path, format!("unreadable state: {e}")))
-}
-
-/// Loads the weights into `model` (built from the checkpoint's config).
-pub fn load_model(dir: &Path, model: GaaTso) -> Result<GaaTso, TrainError> {
-    let path = dir.join(MODEL_FILE);
-    let bytes = read_bytes(dir, MODEL_FILE)?;
-    decode(&path, || {
-        let record = ModuleRecord::from_bytes(bytes).map_err(|e| io(&path, e))?;
-        model.try_load_record(record).map_err(|e| io(&path, format!("does not fit the configured model: {e}")))
-    })
 }
 
 pub fn load_optim(dir: &Path, optim: ModuleOptimizer) -> Result<ModuleOptimizer, TrainError> {
@@ -382,26 +355,6 @@ pub fn load_scheduler(dir: &Path, scheduler: &mut MultiStepLr) -> Result<(), Tra
     Ok(())
 }
 
-/// A record file read whole into memory and checked against the manifest. Burn's file loaders
-/// may keep a record backed by its file and reopen it by path on first use; a loaded model must
-/// not depend on a checkpoint that a running trainer can prune a moment later.
-fn read_bytes(dir: &Path, name: &str) -> Result<Bytes, TrainError> {
-    Ok(Bytes::from_bytes_vec(read_checked(dir, name)?))
-}
-
-/// Runs one of Burn's record decoders. Some of them panic on malformed input (an optimiser
-/// record whose tensors lost their parameter ids, say): that is an error naming the file.
-fn decode<T>(path: &Path, f: impl FnOnce() -> Result<T, TrainError>) -> Result<T, TrainError> {
-    catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|panic| {
-        let what = panic
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| panic.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "the decoder panicked".into());
-        Err(io(path, format!("malformed record: {what}")))
-    })
-}
-
 /// Writes `dir/checksums.json` for the files `names` of `dir`, as [`Checkpoints::save`] does:
 /// for the tests that build a checkpoint folder by hand.
 #[cfg(test)]
@@ -411,12 +364,6 @@ pub(crate) fn write_manifest(dir: &Path, names: &[&str]) {
         sums.add(name, &std::fs::read(dir.join(name)).expect("a file of the checkpoint"));
     }
     std::fs::write(dir.join(MANIFEST_FILE), sums.to_json()).expect("a writable folder");
-}
-
-/// The config a checkpoint was trained with.
-pub fn load_config(dir: &Path) -> Result<crate::config::RunConfig, TrainError> {
-    read_checked(dir, CONFIG_FILE)?;
-    crate::config::RunConfig::load(&dir.join(CONFIG_FILE)).map_err(TrainError::from)
 }
 
 #[cfg(test)]
@@ -458,8 +405,8 @@ mod tests {
                 point_loss_floor: 2.5,
                 neighbours: [3.0, 0.0, 0.0],
                 gates: [0.5, 0.0, 0.0],
-                fusion: crate::history::FusionState {
-                    stages: vec![crate::history::StageFusionState {
+                fusion: crate::run::history::FusionState {
+                    stages: vec![crate::run::history::StageFusionState {
                         stage: 2,
                         gcmf_alpha: Some(0.015625),
                         ..Default::default()

@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::TrainError;
+use crate::error::InferError;
 
 pub const MANIFEST_FILE: &str = "checksums.json";
 
@@ -49,24 +49,24 @@ impl Manifest {
     }
 
     /// The manifest of checkpoint `dir`, or `None` for a checkpoint without one.
-    pub fn read(dir: &Path) -> Result<Option<Self>, TrainError> {
+    pub fn read(dir: &Path) -> Result<Option<Self>, InferError> {
         let path = dir.join(MANIFEST_FILE);
         if !path.exists() {
             return Ok(None);
         }
-        let bytes = std::fs::read(&path).map_err(|e| TrainError::checkpoint(&path, e))?;
+        let bytes = std::fs::read(&path).map_err(|e| InferError::checkpoint(&path, e))?;
         serde_json::from_slice(&bytes)
             .map(Some)
-            .map_err(|e| TrainError::checkpoint(&path, format!("unreadable checksums: {e}")))
+            .map_err(|e| InferError::checkpoint(&path, format!("unreadable checksums: {e}")))
     }
 
     /// Checks `bytes`, read from `dir/name`, against the manifest. A file the manifest does not
     /// list is accepted (no manifest lists itself).
-    pub fn check(&self, dir: &Path, name: &str, bytes: &[u8]) -> Result<(), TrainError> {
+    pub fn check(&self, dir: &Path, name: &str, bytes: &[u8]) -> Result<(), InferError> {
         let Some(want) = self.files.get(name) else { return Ok(()) };
         let got = FileSum { bytes: bytes.len() as u64, crc32: crc32(bytes) };
         if got != *want {
-            return Err(TrainError::checkpoint(
+            return Err(InferError::checkpoint(
                 dir.join(name),
                 format!(
                     "corrupt: {} bytes with CRC-32 {}, where {MANIFEST_FILE} records {} bytes with CRC-32 {} \
@@ -87,34 +87,18 @@ pub fn set_trust_unverified(trust: bool) {
     TRUST_UNVERIFIED.store(trust, Ordering::Relaxed);
 }
 
-/// `--trust-unverified`, flattened into the arguments of every binary that loads checkpoints.
-#[derive(Clone, Copy, Debug, Default, clap::Args)]
-pub struct TrustArg {
-    /// Load checkpoints that have no checksums.json (written by a release before checksums, or
-    /// with the file deleted) without verifying their files.
-    #[arg(long)]
-    pub trust_unverified: bool,
-}
-
-impl TrustArg {
-    /// Sets the process-wide switch ([`set_trust_unverified`]) as the user asked.
-    pub fn apply(self) {
-        set_trust_unverified(self.trust_unverified);
-    }
-}
-
 /// Reads `dir/name` whole, checked against the checkpoint's manifest; a checkpoint without one
 /// is refused unless [`set_trust_unverified`] allowed it.
-pub fn read_checked(dir: &Path, name: &str) -> Result<Vec<u8>, TrainError> {
+pub fn read_checked(dir: &Path, name: &str) -> Result<Vec<u8>, InferError> {
     read_verified(dir, name, TRUST_UNVERIFIED.load(Ordering::Relaxed))
 }
 
 /// [`read_checked`] with the trust decision given.
-fn read_verified(dir: &Path, name: &str, trust_unverified: bool) -> Result<Vec<u8>, TrainError> {
+fn read_verified(dir: &Path, name: &str, trust_unverified: bool) -> Result<Vec<u8>, InferError> {
     let path = dir.join(name);
     let manifest = Manifest::read(dir)?;
     if manifest.is_none() && !trust_unverified {
-        return Err(TrainError::checkpoint(
+        return Err(InferError::checkpoint(
             &path,
             format!(
                 "cannot be verified: the checkpoint has no {MANIFEST_FILE} (deleted, or written by a release \
@@ -122,7 +106,7 @@ fn read_verified(dir: &Path, name: &str, trust_unverified: bool) -> Result<Vec<u
             ),
         ));
     }
-    let bytes = std::fs::read(&path).map_err(|e| TrainError::checkpoint(&path, e))?;
+    let bytes = std::fs::read(&path).map_err(|e| InferError::checkpoint(&path, e))?;
     if let Some(m) = manifest {
         m.check(dir, name, &bytes)?;
     }

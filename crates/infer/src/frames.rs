@@ -1,6 +1,6 @@
-//! `gaa-infer`: a trained model on live frames (docs/design.md, "From a frame to a grasp
-//! planner's point cloud"). For each frame (an RGB image and its raw depth) it writes, at the
-//! frame's own resolution:
+//! Frames from files and completions to files, as `gaa-infer` handles them (docs/design.md,
+//! "From a frame to a grasp planner's point cloud"). For each frame (an RGB image and its raw
+//! depth) [`complete_frame`] writes, at the frame's own resolution:
 //!
 //! | file | content |
 //! |---|---|
@@ -11,33 +11,25 @@
 //! | `<name>.ply` | the completed depth back-projected (camera frame, metres), with the RGB colours; binary little-endian |
 //! | `<name>_panel.png` | RGB \| raw \| completed \| confidence, with colour bars |
 //!
-//! The network runs at the config's resolution (320×240 by default); its outputs are resized
-//! back to the frame — the depth bilinearly on smooth surfaces and by the nearest value across
-//! depth edges ([`data::upsample`]: no blocks, and no depth invented between a foreground edge
-//! and the background behind it), the confidence bilinearly — and the point cloud uses the
-//! frame's intrinsics. `--keep-raw M` keeps the sensor's depth where it agrees with the
-//! completion to M metres ([`CompleteOptions`]). [`Completer`] does the same in memory.
-//!
-//! Nothing is overwritten unasked ([`plan_outputs`], before the first frame is read): an output
-//! that exists already needs `--overwrite`, an output that would replace an input (the raw
-//! depth, an RGB frame, the intrinsics file) or another frame's output is refused outright, and
-//! a folder's previous outputs are never read as frames ([`frames`]).
+//! The completion itself is [`crate::Completer`]'s. Nothing is overwritten unasked
+//! ([`plan_outputs`], before the first frame is read): an output that exists already needs
+//! `--overwrite`, an output that would replace an input (the raw depth, an RGB frame, the
+//! intrinsics file) or another frame's output is refused outright, and a folder's previous
+//! outputs are never read as frames ([`frames`]).
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::Device;
 use data::io::atomic::write_atomic;
 use data::io::decode::{
     file_error as file, read_exr_depth, read_mask, read_npy_intrinsics, read_png_depth, read_rgb, read_yaml_intrinsics,
 };
 use data::io::encode::{write_depth_exr, write_depth_npy, write_depth_png, write_ply};
-use data::upsample::{DEFAULT_EDGE_JUMP, resize_bilinear, resize_depth_edge_aware};
 use data::vis::panels::completion_panel;
-use data::{DataError, PreprocessConfig, Sample};
-use geom::{BackProjected, Intrinsics, Pose};
+use data::{DataError, Sample};
+use geom::{BackProjected, Intrinsics};
 
-use crate::error::TrainError;
-use crate::predict::Predictor;
+use crate::complete::Completer;
+use crate::error::InferError;
 
 /// Where the camera intrinsics come from.
 #[derive(Clone, Debug, PartialEq)]
@@ -318,137 +310,6 @@ pub fn read_frame(frame: &Frame, depth_scale: f32, intrinsics: &IntrinsicsArg) -
     Sample::from_rgb_raster(frame.name.clone(), rgb, depth.data, vec![0.0; n], mask, k)
 }
 
-/// How a completion is brought to the frame's resolution.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct CompleteOptions {
-    /// Keep the sensor's depth wherever it is valid and within this many metres of the
-    /// completion (`--keep-raw M`): the sensor's detail where the network agrees it is right,
-    /// the completion where they disagree (glass, metal, holes). `None`: the completion
-    /// everywhere.
-    pub keep_raw: Option<f32>,
-    /// Keep the sensor's valid depth everywhere outside the frame's object mask
-    /// (`--keep-raw-outside MASK`; [`Sample::mask`], from a segmentation of the transparent and
-    /// specular objects): the completion only on the objects and in the sensor's holes.
-    pub keep_raw_outside_mask: bool,
-    /// The edge test of the depth upsampling ([`data::upsample::resize_depth_edge_aware`]).
-    pub edge_jump: f32,
-}
-
-impl Default for CompleteOptions {
-    fn default() -> Self {
-        Self { keep_raw: None, keep_raw_outside_mask: false, edge_jump: DEFAULT_EDGE_JUMP }
-    }
-}
-
-/// A completed frame at the frame's resolution, in memory.
-#[derive(Clone, Debug)]
-pub struct Completion {
-    pub width: usize,
-    pub height: usize,
-    /// `[H, W]`, metres, 0 = none.
-    pub depth: Vec<f32>,
-    /// `[H, W]`, the final head's confidence, 0..1.
-    pub confidence: Vec<f32>,
-    /// The completed depth back-projected (camera frame, metres), with each point's pixel.
-    pub cloud: BackProjected,
-}
-
-/// A trained model ready to complete frames: loaded once, then [`Completer::complete`] per
-/// frame, with no file in between (what a ROS node or a Python binding wraps).
-///
-/// ```no_run
-/// use burn::tensor::Device;
-/// use geom::Intrinsics;
-/// use trainer::infer::Completer;
-///
-/// let (completer, _dir) = Completer::from_checkpoint("runs/quickstart".as_ref(), Device::flex())?;
-/// let (w, h) = (640, 480);
-/// let rgb = vec![0.5f32; w * h * 3]; // [H, W, 3], 0..1
-/// let depth = vec![1.0f32; w * h]; // [H, W], metres, 0 = none
-/// let k = Intrinsics::new(600.0, 600.0, 320.0, 240.0)?;
-/// let done = completer.complete(&rgb, &depth, w, h, k)?;
-/// println!("{} points, depth at the centre {} m", done.cloud.len(), done.depth[240 * w + 320]);
-/// # Ok::<(), Box<dyn std::error::Error>>(())
-/// ```
-pub struct Completer {
-    predictor: Predictor,
-    preprocess: PreprocessConfig,
-    pub options: CompleteOptions,
-}
-
-impl Completer {
-    pub fn new(predictor: Predictor, preprocess: PreprocessConfig) -> Self {
-        Self { predictor, preprocess, options: CompleteOptions::default() }
-    }
-
-    /// The preprocessing of the model's training (its input size and depth range).
-    pub fn preprocess(&self) -> &PreprocessConfig {
-        &self.preprocess
-    }
-
-    /// The model of a checkpoint (or of a run folder's best checkpoint) with its training's
-    /// preprocessing; also returns the checkpoint folder used.
-    pub fn from_checkpoint(path: &Path, device: Device) -> Result<(Self, PathBuf), TrainError> {
-        let (predictor, cfg, dir) = Predictor::from_checkpoint(path, device)?;
-        Ok((Self::new(predictor, cfg.data.preprocess), dir))
-    }
-
-    /// Completes one frame: `rgb` `[H, W, 3]` in 0..1, `depth` `[H, W]` in metres (0, NaN or
-    /// negative = none), `intrinsics` at this resolution (checked against it:
-    /// [`Intrinsics::check_frame`]).
-    pub fn complete(
-        &self,
-        rgb: &[f32],
-        depth: &[f32],
-        width: usize,
-        height: usize,
-        intrinsics: Intrinsics,
-    ) -> Result<Completion, TrainError> {
-        // Intrinsics of another resolution would give a cloud at the wrong scale.
-        intrinsics.check_frame(width, height).map_err(|e| DataError::config("intrinsics", e))?;
-        let n = width * height;
-        let frame = Sample {
-            id: "frame".into(),
-            width,
-            height,
-            rgb: rgb.to_vec(),
-            raw_depth: depth.to_vec(),
-            gt_depth: vec![0.0; n],
-            mask: vec![false; n],
-            intrinsics,
-            pose: Pose::identity(),
-        }
-        .validated()?;
-        self.complete_sample(&frame)
-    }
-
-    /// As [`Completer::complete`], on a frame read by [`read_frame`].
-    pub fn complete_sample(&self, frame: &Sample) -> Result<Completion, TrainError> {
-        let (w, h) = (frame.width, frame.height);
-        let input = self.preprocess.apply(frame.clone())?;
-        let pred = self.predictor.predict(std::slice::from_ref(&input))?.remove(0);
-        let size = (input.width, input.height);
-        let mut depth = resize_depth_edge_aware(&pred.depth, size, (w, h), self.options.edge_jump);
-        let confidence = resize_bilinear(&pred.confidence, size, (w, h));
-        if let Some(tol) = self.options.keep_raw {
-            for (z, &raw) in depth.iter_mut().zip(&frame.raw_depth) {
-                if raw > 0.0 && (*z - raw).abs() <= tol {
-                    *z = raw;
-                }
-            }
-        }
-        if self.options.keep_raw_outside_mask {
-            for ((z, &raw), &object) in depth.iter_mut().zip(&frame.raw_depth).zip(&frame.mask) {
-                if raw > 0.0 && !object {
-                    *z = raw;
-                }
-            }
-        }
-        let cloud = geom::back_project_depth(&depth, w, h, &frame.intrinsics, None)?;
-        Ok(Completion { width: w, height: h, depth, confidence, cloud })
-    }
-}
-
 /// What was written for one frame.
 #[derive(Clone, Debug)]
 pub struct FrameOutput {
@@ -458,7 +319,7 @@ pub struct FrameOutput {
 }
 
 /// Completes one frame and writes its files to `paths` (from [`plan_outputs`]).
-pub fn complete_frame(completer: &Completer, frame: &Sample, paths: &OutputPaths) -> Result<FrameOutput, TrainError> {
+pub fn complete_frame(completer: &Completer, frame: &Sample, paths: &OutputPaths) -> Result<FrameOutput, InferError> {
     let done = completer.complete_sample(frame)?;
     let (w, h) = (done.width, done.height);
     write_depth_png(&paths.depth_png, &done.depth, w, h, 0.001)?;
@@ -479,7 +340,12 @@ fn colours(cloud: &BackProjected, frame: &Sample) -> Vec<[f32; 3]> {
 
 #[cfg(test)]
 mod tests {
+    use burn::tensor::Device;
+    use data::PreprocessConfig;
+    use geom::Pose;
+
     use super::*;
+    use crate::predict::Predictor;
 
     #[test]
     fn intrinsics_argument_forms() {

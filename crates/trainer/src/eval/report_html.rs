@@ -12,7 +12,7 @@ use std::path::Path;
 use data::DataError;
 use data::io::atomic::write_atomic;
 
-use crate::eval::SplitReport;
+use super::split_report::SplitReport;
 use crate::metrics::Metrics;
 
 pub const REPORT_FILE: &str = "report.html";

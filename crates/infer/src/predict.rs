@@ -1,6 +1,6 @@
 //! A trained model applied to samples: completed depth and confidence, in batches, without
-//! autodiff and with PMP-Net's noise off. Used by validation, `gaa-eval --checkpoint` and
-//! `gaa-infer`.
+//! autodiff and with PMP-Net's noise off. Used by [`crate::Completer`], training's validation,
+//! `gaa-eval --checkpoint` and `gaa-infer`.
 
 use std::path::{Path, PathBuf};
 
@@ -10,7 +10,7 @@ use model::{GaaTso, InputCloud};
 
 use crate::checkpoint;
 use crate::config::RunConfig;
-use crate::error::TrainError;
+use crate::error::InferError;
 
 /// One sample's outputs at the sample's size, row-major.
 #[derive(Clone, Debug)]
@@ -30,8 +30,8 @@ pub struct Predictor {
     pmp_noise: bool,
 }
 
-fn host(t: Tensor<4>) -> Result<Vec<f32>, TrainError> {
-    t.try_to_vec_as::<f32>().map_err(|e| TrainError::Readback { what: "the prediction", message: e.to_string() })
+fn host(t: Tensor<4>) -> Result<Vec<f32>, InferError> {
+    t.try_to_vec_as::<f32>().map_err(|e| InferError::Readback { what: "the prediction", message: e.to_string() })
 }
 
 impl Predictor {
@@ -55,10 +55,10 @@ impl Predictor {
 
     /// The model of a checkpoint (a checkpoint folder or a run folder, see
     /// [`checkpoint::resolve`], or a `.safetensors` file written by `gaa-export`, see
-    /// [`crate::weights`]), with the config it was trained with.
-    pub fn from_checkpoint(path: &Path, device: Device) -> Result<(Self, RunConfig, PathBuf), TrainError> {
-        if crate::weights::is_exported(path) {
-            let (cfg, model) = crate::weights::load_exported(path, &device)?;
+    /// [`crate::exported`]), with the config it was trained with.
+    pub fn from_checkpoint(path: &Path, device: Device) -> Result<(Self, RunConfig, PathBuf), InferError> {
+        if crate::exported::is_exported(path) {
+            let (cfg, model) = crate::exported::load_exported(path, &device)?;
             let p = Self::new(model, device, cfg.train.num_points, cfg.train.seed);
             return Ok((p, cfg, path.to_path_buf()));
         }
@@ -75,7 +75,7 @@ impl Predictor {
     }
 
     /// Samples of one size (the dataset's preprocessing guarantees it).
-    pub fn predict(&self, samples: &[Sample]) -> Result<Vec<Prediction>, TrainError> {
+    pub fn predict(&self, samples: &[Sample]) -> Result<Vec<Prediction>, InferError> {
         if samples.is_empty() {
             return Ok(Vec::new());
         }

@@ -32,7 +32,7 @@ impl Metrics {
     }
 }
 
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Protocol {
     #[default]
@@ -41,7 +41,22 @@ pub enum Protocol {
     Std,
 }
 
+impl std::str::FromStr for Protocol {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::NAMES
+            .iter()
+            .position(|&n| n == s)
+            .map(|i| [Self::Transcg, Self::Cleargrasp, Self::Std][i])
+            .ok_or_else(|| format!("unknown protocol `{s}`; one of {}", Self::NAMES.join(", ")))
+    }
+}
+
 impl Protocol {
+    /// The names a config and `--protocol` use.
+    pub const NAMES: [&'static str; 3] = ["transcg", "cleargrasp", "std"];
+
     /// The evaluation size `(width, height)`, `None` = the size given.
     pub fn size(self) -> Option<(usize, usize)> {
         match self {

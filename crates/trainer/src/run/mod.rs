@@ -1,0 +1,15 @@
+//! A training run: the loop behind `gaa-train` ([`train`]), one optimiser step ([`step`]), the
+//! deterministic loader ([`loader`]), the paper's schedule ([`schedule`]), what a run records
+//! (per epoch [`history`], per invocation and step [`record`]), the lock on its folder
+//! ([`lock`]), Ctrl-C and SIGTERM ([`signals`]) and progress on a terminal or in a log
+//! ([`progress`]).
+
+pub mod history;
+pub mod loader;
+pub mod lock;
+pub mod progress;
+pub mod record;
+pub mod schedule;
+pub mod signals;
+pub mod step;
+pub mod train;
