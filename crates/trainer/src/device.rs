@@ -24,7 +24,9 @@ use thiserror::Error;
 /// One device named on the command line.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum DeviceSpec {
-    /// wgpu if it is compiled in and finds an adapter, otherwise flex.
+    /// CUDA, then wgpu on a hardware adapter, where compiled in and found; otherwise flex. A
+    /// software adapter (Mesa's lavapipe or llvmpipe, SwiftShader: wgpu reports them as CPU
+    /// devices) is skipped: flex is much faster on the same CPU.
     Auto,
     /// The pure-Rust CPU backend (the default CPU backend).
     Flex,
@@ -101,7 +103,7 @@ pub fn parse_device_list(s: &str) -> Result<Vec<DeviceSpec>, DeviceError> {
 
 /// The accepted device names, with what each means (the `--device` help of every binary).
 pub const DEVICE_NAMES: [(&str, &str); 8] = [
-    ("auto", "cuda, then wgpu, where built in and a device is found; else flex"),
+    ("auto", "cuda, then wgpu on a hardware GPU, where built in and found; else flex"),
     ("flex", "the pure-Rust CPU backend"),
     ("ndarray", "the ndarray CPU backend"),
     ("wgpu", "wgpu on its preferred adapter (needs --features trainer/wgpu)"),
@@ -162,7 +164,7 @@ impl DeviceSpec {
     pub fn resolve(&self) -> DeviceSpec {
         match self {
             Self::Auto if cuda_device_count() > 0 => Self::Cuda(None),
-            Self::Auto if wgpu_adapter_present() => Self::Wgpu(None),
+            Self::Auto if wgpu_adapters().hardware => Self::Wgpu(None),
             Self::Auto => Self::Flex,
             other => other.clone(),
         }
@@ -228,7 +230,13 @@ impl DeviceSpec {
         };
         match (self, self.resolve()) {
             (Self::Auto, r @ Self::Cuda(_)) => format!("{} (auto: a CUDA device was found)", what(&r)),
-            (Self::Auto, r @ Self::Wgpu(_)) => format!("{} (auto: a wgpu adapter was found)", what(&r)),
+            (Self::Auto, r @ Self::Wgpu(_)) => format!("{} (auto: a wgpu GPU adapter was found)", what(&r)),
+            (Self::Auto, r) if wgpu_adapters().software.is_some() => format!(
+                "{} (auto: no CUDA device, and the only wgpu adapter is a software one, {}, which is \
+                 far slower than flex on the same CPU; `--device wgpu` uses it anyway)",
+                what(&r),
+                wgpu_adapters().software.unwrap_or_default()
+            ),
             (Self::Auto, r) if wgpu_compiled() || cuda_compiled() => {
                 format!("{} (auto: no CUDA device and no wgpu adapter found)", what(&r))
             }
@@ -242,15 +250,37 @@ impl DeviceSpec {
     }
 }
 
+/// The wgpu adapters of this machine, as `auto` sees them.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct WgpuAdapters {
+    /// At least one adapter that is not a CPU device (a GPU).
+    pub hardware: bool,
+    /// A software adapter's name (lavapipe, llvmpipe, SwiftShader: what wgpu reports as a CPU
+    /// device), where there is one.
+    pub software: Option<String>,
+}
+
+/// Asks wgpu once per process (listing the adapters opens none; naming the software one opens
+/// it) and keeps the answer.
+pub fn wgpu_adapters() -> WgpuAdapters {
+    static ADAPTERS: std::sync::OnceLock<WgpuAdapters> = std::sync::OnceLock::new();
+    ADAPTERS.get_or_init(probe_wgpu).clone()
+}
+
 #[cfg(feature = "wgpu")]
-fn wgpu_adapter_present() -> bool {
+fn probe_wgpu() -> WgpuAdapters {
     use burn::tensor::DeviceType;
-    !Device::enumerate(DeviceType::Wgpu).is_empty()
+    let cpu = Device::wgpu(DeviceKind::Cpu);
+    let devices: Vec<Device> = Device::enumerate(DeviceType::Wgpu).into_iter().collect();
+    let software = devices.iter().find(|d| **d == cpu).map(|d| {
+        d.identity().map_or_else(|| "a CPU device".to_string(), |id| format!("`{}`", id.name))
+    });
+    WgpuAdapters { hardware: devices.iter().any(|d| *d != cpu), software }
 }
 
 #[cfg(not(feature = "wgpu"))]
-fn wgpu_adapter_present() -> bool {
-    false
+fn probe_wgpu() -> WgpuAdapters {
+    WgpuAdapters::default()
 }
 
 /// The CUDA devices on this machine: 0 without an NVIDIA driver (Burn asks whether `libcuda`
@@ -362,5 +392,27 @@ mod tests {
             assert!(error(DeviceSpec::Cuda(Some(count))).contains(&format!("has {count} CUDA device(s)")));
             assert_eq!(DeviceSpec::Auto.resolve(), DeviceSpec::Cuda(None));
         }
+    }
+
+    /// `auto` never picks a software adapter: on a machine whose only wgpu adapter is a CPU
+    /// device (Mesa's lavapipe, as in CI) it falls back to flex and says which adapter it
+    /// skipped and how to use it anyway; where a GPU adapter exists it takes wgpu.
+    #[cfg(feature = "wgpu")]
+    #[test]
+    fn auto_skips_software_adapters() {
+        if cuda_device_count() > 0 {
+            return;
+        }
+        let adapters = wgpu_adapters();
+        let said = DeviceSpec::Auto.describe();
+        eprintln!("device: {said}");
+        if adapters.hardware {
+            assert_eq!(DeviceSpec::Auto.resolve(), DeviceSpec::Wgpu(None), "{said}");
+            return;
+        }
+        let skipped = adapters.software.expect("the wgpu tests need an adapter: lavapipe at least");
+        assert_eq!(DeviceSpec::Auto.resolve(), DeviceSpec::Flex);
+        assert!(said.starts_with("flex") && said.contains(&skipped) && said.contains("--device wgpu"), "{said}");
+        assert_eq!(DeviceSpec::Wgpu(None).resolve(), DeviceSpec::Wgpu(None), "wgpu is still there when asked");
     }
 }
