@@ -11,13 +11,14 @@
 //! - [`Predictor`]: the network on batches of preprocessed samples ([`predict`]).
 //! - [`checkpoint`], [`exported`]: loading a model, every file checked.
 //! - [`config`]: the run config a model was trained with; [`metrics`]: the papers' metrics
-//!   and protocols.
+//!   and protocols; [`device`]: the device names (`flex`, `wgpu`, `cuda:1`, `auto`, …).
 //!
 //! The binaries of `trainer` (`gaa-infer`, `gaa-eval`, training's validation) use it.
 
 pub mod checkpoint;
 pub mod complete;
 pub mod config;
+pub mod device;
 pub mod error;
 pub mod exported;
 pub mod frames;
