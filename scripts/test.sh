@@ -76,6 +76,20 @@ else
   cargo test --workspace "${feature_args[@]}"
 fi
 
+if [ "${GAA_SKIP_PYTHON:-0}" != 1 ]; then
+  step "the Python module (gaa_tso, built above with the workspace) under pytest"
+  target=${CARGO_TARGET_DIR:-target}
+  venv="$target/python-venv"
+  if [ ! -x "$venv/bin/python" ]; then
+    python3 -m venv "$venv"
+  fi
+  "$venv/bin/pip" install -q --disable-pip-version-check numpy pytest
+  module=$(mktemp -d)
+  cp "$target/debug/libgaa_tso.so" "$module/gaa_tso.abi3.so"
+  GAA_BIN_DIR="$target/debug" PYTHONPATH="$module" "$venv/bin/python" -m pytest -q python/tests
+  rm -rf "$module"
+fi
+
 if [ "${GAA_CUDA_CHECK:-0}" = 1 ] && [ "${GAA_SKIP_CUDA_CHECK:-0}" != 1 ]; then
   step "cargo check of the CUDA backend (features: trainer/cuda; type check and clippy only, no build)"
   # Burn 0.22.1's CUDA stack needs a prebuilt LLVM, which two build scripts (tracel-llvm-bundler's

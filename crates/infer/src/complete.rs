@@ -92,7 +92,8 @@ impl Completer {
 
     /// Completes one frame: `rgb` `[H, W, 3]` in 0..1, `depth` `[H, W]` in metres (0, NaN or
     /// negative = none), `intrinsics` at this resolution (checked against it:
-    /// [`Intrinsics::check_frame`]).
+    /// [`Intrinsics::check_frame`]). The frame's id is `frame`: PMP-Net's input cloud is drawn
+    /// from the model's seed and the id, as `gaa-infer` draws it for a file named `frame.*`.
     pub fn complete(
         &self,
         rgb: &[f32],
@@ -100,6 +101,23 @@ impl Completer {
         width: usize,
         height: usize,
         intrinsics: Intrinsics,
+    ) -> Result<Completion, InferError> {
+        self.complete_with(rgb, depth, None, width, height, intrinsics, &self.options)
+    }
+
+    /// [`Completer::complete`] with `options` instead of [`Completer::options`], and the
+    /// frame's object mask (`[H, W]`, for [`CompleteOptions::keep_raw_outside_mask`]; none:
+    /// no object pixel).
+    #[allow(clippy::too_many_arguments)]
+    pub fn complete_with(
+        &self,
+        rgb: &[f32],
+        depth: &[f32],
+        mask: Option<&[bool]>,
+        width: usize,
+        height: usize,
+        intrinsics: Intrinsics,
+        options: &CompleteOptions,
     ) -> Result<Completion, InferError> {
         // Intrinsics of another resolution would give a cloud at the wrong scale.
         intrinsics.check_frame(width, height).map_err(|e| DataError::config("intrinsics", e))?;
@@ -111,30 +129,35 @@ impl Completer {
             rgb: rgb.to_vec(),
             raw_depth: depth.to_vec(),
             gt_depth: vec![0.0; n],
-            mask: vec![false; n],
+            mask: mask.map_or_else(|| vec![false; n], <[bool]>::to_vec),
             intrinsics,
             pose: Pose::identity(),
         }
         .validated()?;
-        self.complete_sample(&frame)
+        self.complete_sample_with(&frame, options)
     }
 
     /// As [`Completer::complete`], on a frame read by [`crate::frames::read_frame`].
     pub fn complete_sample(&self, frame: &Sample) -> Result<Completion, InferError> {
+        self.complete_sample_with(frame, &self.options)
+    }
+
+    /// [`Completer::complete_sample`] with `options` instead of [`Completer::options`].
+    pub fn complete_sample_with(&self, frame: &Sample, options: &CompleteOptions) -> Result<Completion, InferError> {
         let (w, h) = (frame.width, frame.height);
         let input = self.preprocess.apply(frame.clone())?;
         let pred = self.predictor.predict(std::slice::from_ref(&input))?.remove(0);
         let size = (input.width, input.height);
-        let mut depth = resize_depth_edge_aware(&pred.depth, size, (w, h), self.options.edge_jump);
+        let mut depth = resize_depth_edge_aware(&pred.depth, size, (w, h), options.edge_jump);
         let confidence = resize_bilinear(&pred.confidence, size, (w, h));
-        if let Some(tol) = self.options.keep_raw {
+        if let Some(tol) = options.keep_raw {
             for (z, &raw) in depth.iter_mut().zip(&frame.raw_depth) {
                 if raw > 0.0 && (*z - raw).abs() <= tol {
                     *z = raw;
                 }
             }
         }
-        if self.options.keep_raw_outside_mask {
+        if options.keep_raw_outside_mask {
             for ((z, &raw), &object) in depth.iter_mut().zip(&frame.raw_depth).zip(&frame.mask) {
                 if raw > 0.0 && !object {
                     *z = raw;
