@@ -271,6 +271,68 @@ fn an_interrupted_run_resumes_to_the_uninterrupted_result() {
 /// `kill -9` after a periodic step checkpoint (`train.checkpoint_every_steps`): `--resume`
 /// continues from it to the uninterrupted run's weights, bit for bit.
 #[cfg(unix)]
+/// `--init-from` starts a new run from a trained network: after one step its parameters are
+/// the source's moved by one Adam step (at most about `lr` each; the batch-norm running
+/// statistics, a small share of the values, move by their momentum instead), where a run of
+/// its own init is far from them; from an exported file too. A config whose `[model]` does not fit is refused,
+/// and so is `--init-from` with `--resume`.
+#[test]
+fn a_new_run_starts_from_a_trained_network_with_init_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = write(dir.path(), "tiny.toml", &tiny_config(1));
+    let source = dir.path().join("source");
+    ok(TRAIN, &["--config", s(&cfg), "--device", "flex", "--quiet", "--out", s(&source)]);
+    let weights = |dir: &Path| {
+        let cfg = trainer::checkpoint::load_config(dir).unwrap();
+        params(&trainer::checkpoint::load_model(dir, cfg.model.init(&burn::tensor::Device::flex())).unwrap())
+    };
+    let trained = weights(&source.join("checkpoints/epoch-0001"));
+    let one_step = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        // Another seed than the source's, so a fresh run's own init is another network.
+        let fixed = ["--config", s(&cfg), "--set", "train.seed=7", "--device", "flex", "--quiet", "--out", s(&out)];
+        let args = [&fixed[..], &["--stop-after-steps", "1"], extra].concat();
+        let stopped = run(TRAIN, &args);
+        assert_eq!(stopped.status.code(), Some(130), "{}", String::from_utf8_lossy(&stopped.stderr));
+        weights(&out.join("checkpoints/step-0000001"))
+    };
+    let lr = 2e-3; // tiny_config's
+    // The share of values within 1.5·lr of the source's (98% measured after one step).
+    let near = |w: &[f32]| {
+        assert_eq!(w.len(), trained.len());
+        w.iter().zip(&trained).filter(|(a, b)| (*a - *b).abs() <= 1.5 * lr).count() as f64 / w.len() as f64
+    };
+    let fine_tuned = near(&one_step("fine", &["--init-from", s(&source)]));
+    assert!(fine_tuned >= 0.95, "{:.1}% of the values near the source's", 100.0 * fine_tuned);
+    let fresh = near(&one_step("fresh", &[]));
+    assert!(fresh <= 0.5, "a fresh run starts elsewhere, but {:.1}% are near the source's", 100.0 * fresh);
+    let weights_file = dir.path().join("model.safetensors");
+    ok(EXPORT, &["--checkpoint", s(&source), "--out", s(&weights_file), "--quiet"]);
+    let from_file = near(&one_step("file", &["--init-from", s(&weights_file)]));
+    assert!(from_file >= 0.95, "{:.1}% of the values near the exported source's", 100.0 * from_file);
+    // Another network: refused, naming the source.
+    let wider = write(dir.path(), "wide.toml", &tiny_config(1).replace("width = 8 }", "width = 16 }"));
+    let out = run(
+        TRAIN,
+        &[
+            "--config",
+            s(&wider),
+            "--device",
+            "flex",
+            "--quiet",
+            "--out",
+            s(&dir.path().join("wide")),
+            "--init-from",
+            s(&source),
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("does not fit") && err.contains("epoch-0001"), "{err}");
+    let both = run(TRAIN, &["--resume", "--out", s(&source), "--init-from", s(&source)]);
+    assert_eq!(both.status.code(), Some(2));
+}
+
 #[test]
 fn a_run_killed_with_sigkill_resumes_from_its_step_checkpoint() {
     use std::process::Stdio;
@@ -359,6 +421,20 @@ fn resuming_on_changed_data_needs_a_flag() {
     let (one, two) = (write(dir.path(), "one.toml", &config(1)), write(dir.path(), "two.toml", &config(2)));
     let run_dir = dir.path().join("run");
     ok(TRAIN, &["--config", s(&one), "--device", "flex", "--quiet", "--out", s(&run_dir)]);
+    // The same data moved to another folder (a job staging it to a new $TMPDIR): accepted,
+    // its fingerprint is the checkpoint's. Resumed into a copy of the run, to go on below.
+    let moved = dir.path().join("staged");
+    std::fs::rename(&root, &moved).unwrap();
+    let moved_cfg = write(dir.path(), "moved.toml", &config(2).replace(&format!("{root:?}"), &format!("{moved:?}")));
+    let copy = dir.path().join("copy");
+    let cp = Command::new("cp").args(["-r", s(&run_dir), s(&copy)]).status().unwrap();
+    assert!(cp.success());
+    ok(TRAIN, &["--config", s(&moved_cfg), "--resume", "--device", "flex", "--quiet", "--out", s(&copy)]);
+    assert!(copy.join("checkpoints/epoch-0002/model.bpk").is_file());
+    let saved = std::fs::read_to_string(copy.join("config.toml")).unwrap();
+    let roots: Vec<&str> = saved.lines().filter(|l| l.starts_with("root = ")).collect();
+    assert!(roots.len() == 2 && roots.iter().all(|l| l.ends_with("staged\"")), "the new root is recorded:\n{saved}");
+    std::fs::rename(&moved, &root).unwrap();
     // The same folder, one scene more.
     std::fs::remove_dir_all(&root).unwrap();
     write_transcg(&root, &scene, &scenes(6)).unwrap();

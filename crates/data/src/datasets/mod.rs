@@ -64,6 +64,18 @@ pub enum SourceConfig {
 }
 
 impl SourceConfig {
+    /// The dataset's folder (`None` for synthetic scenes, which have none).
+    pub fn root_mut(&mut self) -> Option<&mut PathBuf> {
+        match self {
+            Self::ClearGraspReal { root, .. }
+            | Self::ClearGraspSynthetic { root, .. }
+            | Self::Ood { root, .. }
+            | Self::TransCg { root, .. }
+            | Self::Std { root, .. } => Some(root),
+            Self::Synthetic { .. } => None,
+        }
+    }
+
     /// Lists the split (reading only metadata, never the samples).
     pub fn open(&self) -> Result<Box<dyn SampleSource>, DataError> {
         Ok(match self {

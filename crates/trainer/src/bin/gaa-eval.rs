@@ -55,7 +55,8 @@ struct Args {
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(Protocol::NAMES)
         .map(|s| s.parse::<Protocol>().expect("one of the names")))]
     protocol: Option<Protocol>,
-    /// Picture panels (RGB | raw | GT | prediction | error) for the first N images of each split.
+    /// Picture panels (RGB | raw | GT | prediction | error) of the N worst images of each split
+    /// (by object RMSE, then all-pixel RMSE).
     #[arg(long, default_value_t = 8)]
     panels: usize,
     /// Device for --checkpoint (auto: CUDA, then wgpu, where built in and found; else flex).

@@ -27,6 +27,11 @@ struct Args {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Start a new run from a whole trained network, e.g. to fine-tune on your own scenes: a
+    /// run folder (its best checkpoint), a checkpoint folder or a `gaa-export`ed .safetensors.
+    /// The optimiser and the schedule start anew; the config's [model] must fit its tensors.
+    #[arg(long, value_name = "RUN|CHECKPOINT|FILE", conflicts_with = "resume")]
+    init_from: Option<PathBuf>,
     /// With --resume: continue even though the training data's listing (sample count and ids)
     /// differs from the checkpoint's (the epoch order and the schedule then differ too).
     #[arg(long, requires = "resume")]
@@ -80,6 +85,7 @@ fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
     opts.progress = ProgressMode::detect(a.quiet);
     opts.log_every = a.log_every;
     opts.stop_after_steps = a.stop_after_steps;
+    opts.init_from = a.init_from.clone();
     opts.interrupt = interrupt;
     let summary = train(&cfg, &opts)?;
     eprintln!("last checkpoint: {}", summary.last.display());

@@ -101,10 +101,14 @@ fn save_prediction(dir: &Path, s: &Sample, pred: &[f32]) -> Result<(), DataError
     data::io::encode::write_depth_npy(&path("npy"), pred, s.width, s.height)
 }
 
-/// Panels of the first `panels` images of each split go under `out/panels/<split>/`.
+/// Panels of `panels` images of each split go under `out/panels/<split>/`: the worst by object
+/// RMSE (`worst_panels`, `gaa-eval`'s), or the first (training's validation, which shows the
+/// same images every epoch).
 pub struct EvalOptions {
     pub protocol: Protocol,
     pub panels: usize,
+    /// Panels of the worst images (by object RMSE, then all-pixel RMSE) instead of the first.
+    pub worst_panels: bool,
     pub progress: bool,
     /// Samples per model batch.
     pub batch_size: usize,
@@ -120,7 +124,16 @@ pub struct EvalOptions {
 impl EvalOptions {
     /// The options of a plain evaluation: every image, 8 panels, a progress bar.
     pub fn new(protocol: Protocol) -> Self {
-        Self { protocol, panels: 8, progress: true, batch_size: 4, max_images: 0, stop: None, save_predictions: None }
+        Self {
+            protocol,
+            panels: 8,
+            worst_panels: true,
+            progress: true,
+            batch_size: 4,
+            max_images: 0,
+            stop: None,
+            save_predictions: None,
+        }
     }
 }
 
@@ -143,6 +156,10 @@ pub fn evaluate_split(
     );
     bar.set_message(split.clone());
     let mut images = Vec::with_capacity(n);
+    // With `worst_panels`, the panel candidates so far: (score, index, sample, prediction).
+    let mut worst: Vec<(f64, usize, Sample, Vec<f32>)> = Vec::new();
+    let panel_dir = panels.join(split.replace('/', "_"));
+    let mut drawn = Vec::new();
     let indices: Vec<usize> = (0..n).collect();
     for chunk in indices.chunks(opts.batch_size.max(1)) {
         if opts.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst)) {
@@ -155,16 +172,25 @@ pub fn evaluate_split(
             if let Some(dir) = &opts.save_predictions {
                 save_prediction(dir, s, pred)?;
             }
-            if i < opts.panels {
-                let name = format!("{i:04}.png");
-                evaluation_panel(&panels.join(split.replace('/', "_")).join(name), s, pred)?;
+            if !opts.worst_panels && i < opts.panels {
+                evaluation_panel(&panel_dir.join(format!("{i:04}.png")), s, pred)?;
+                drawn.push(i);
             }
             let img = EvalImage { width: s.width, height: s.height, pred, gt: &s.gt_depth, mask: &s.mask };
-            images.push(evaluate_image(opts.protocol, s.id.clone(), &img));
+            let result = evaluate_image(opts.protocol, s.id.clone(), &img);
+            if opts.worst_panels && opts.panels > 0 {
+                keep_worst(&mut worst, opts.panels, panel_score(&result), i, s, pred);
+            }
+            images.push(result);
             bar.inc(1);
         }
     }
     bar.finish_and_clear();
+    worst.sort_by_key(|w| w.1);
+    for (_, i, s, pred) in &worst {
+        evaluation_panel(&panel_dir.join(format!("{i:04}.png")), s, pred)?;
+        drawn.push(*i);
+    }
     // Raw depth outside the model's range is zeroed; say how much, and warn when it is most.
     let drop = dataset.range_drop();
     match (drop.is_warning(), opts.progress) {
@@ -174,7 +200,37 @@ pub fn evaluate_split(
     }
     let (masked, masked_images) = average(opts.protocol, images.iter().map(|r| r.masked));
     let (all, all_images) = average(opts.protocol, images.iter().map(|r| r.all));
-    Ok(SplitReport { split, protocol: opts.protocol, masked, masked_images, all, all_images, images })
+    Ok(SplitReport { split, protocol: opts.protocol, masked, masked_images, all, all_images, images, panels: drawn })
+}
+
+/// How bad an image is, for choosing the panels: its object RMSE, else its all-pixel RMSE
+/// (below any object score), else nothing to show.
+fn panel_score(r: &crate::metrics::ImageResult) -> f64 {
+    match (r.masked, r.all) {
+        (Some(m), _) if m.rmse.is_finite() => 1e6 + m.rmse,
+        (_, Some(a)) if a.rmse.is_finite() => a.rmse,
+        _ => f64::NEG_INFINITY,
+    }
+}
+
+/// Keeps the `n` highest-scoring images seen so far (ties: the earlier image).
+fn keep_worst(
+    worst: &mut Vec<(f64, usize, Sample, Vec<f32>)>,
+    n: usize,
+    score: f64,
+    i: usize,
+    s: &Sample,
+    pred: &[f32],
+) {
+    if worst.len() < n {
+        worst.push((score, i, s.clone(), pred.to_vec()));
+        return;
+    }
+    let (least, at) =
+        worst.iter().enumerate().map(|(k, w)| (w.0, k)).fold((f64::INFINITY, 0), |a, b| if b.0 < a.0 { b } else { a });
+    if score > least {
+        worst[at] = (score, i, s.clone(), pred.to_vec());
+    }
 }
 
 /// Opens the test splits of a config (listing each once; samples are read while evaluating).
@@ -271,7 +327,7 @@ pub fn evaluate(
         }
         Ok(())
     })?;
-    crate::eval::report_html::write_report(out, &reports, opts.panels)?;
+    crate::eval::report_html::write_report(out, &reports)?;
     Ok(reports)
 }
 
@@ -339,5 +395,32 @@ mod tests {
         assert_ne!(std::fs::read_to_string(out.join("metrics.json")).unwrap(), "old");
         let left: Vec<_> = std::fs::read_dir(&out).unwrap().flatten().map(|e| e.file_name()).collect();
         assert!(left.iter().all(|n| !n.to_string_lossy().starts_with(".writing-")), "{left:?}");
+    }
+
+    /// gaa-eval draws the panels of the worst images (by object RMSE), training's validation
+    /// those of the first; the report says which were drawn.
+    #[test]
+    fn panels_are_of_the_worst_images_or_of_the_first() {
+        let cfg = data::synthetic::SceneConfig { width: 16, height: 12, ..Default::default() };
+        let source: Arc<dyn SampleSource> = Arc::new(data::synthetic::SyntheticScenes::new(cfg, 6, 1));
+        let pre = PreprocessConfig { width: 16, height: 12, ..Default::default() };
+        let dir = tempfile::tempdir().unwrap();
+        let opts = EvalOptions { panels: 2, progress: false, ..EvalOptions::new(Protocol::Transcg) };
+        let r = evaluate_split(source.clone(), &pre, &PredictionSource::Raw, &opts, dir.path()).unwrap();
+        let mut by_score: Vec<(f64, usize)> = r.images.iter().map(panel_score).zip(0..).collect();
+        by_score.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut want: Vec<usize> = by_score[..2].iter().map(|w| w.1).collect();
+        want.sort();
+        assert_eq!(r.panels, want, "the two worst, in index order");
+        assert_ne!(r.panels, [0, 1], "this draw's worst are not the first two (else the test shows nothing)");
+        let split_dir = dir.path().join(r.split.replace('/', "_"));
+        for i in &want {
+            assert!(split_dir.join(format!("{i:04}.png")).is_file());
+        }
+        assert_eq!(std::fs::read_dir(&split_dir).unwrap().count(), 2);
+        let first = EvalOptions { worst_panels: false, ..opts };
+        let other = tempfile::tempdir().unwrap();
+        let r = evaluate_split(source, &pre, &PredictionSource::Raw, &first, other.path()).unwrap();
+        assert_eq!(r.panels, [0, 1]);
     }
 }

@@ -56,9 +56,9 @@ const body=th.closest('table').tBodies[0];const rows=[...body.rows];const up=th.
 const key=r=>{const t=r.cells[col].textContent;const n=parseFloat(t);return isNaN(n)?(up?Infinity:-Infinity):n};\
 rows.sort((a,b)=>up?key(a)-key(b):key(b)-key(a));rows.forEach(r=>body.appendChild(r));});";
 
-/// Writes `out/report.html` for `reports`; `panels` images of each split were drawn under
-/// `out/panels/<split>/NNNN.png` (the first `panels` of its images, in order).
-pub fn write_report(out: &Path, reports: &[SplitReport], panels: usize) -> Result<(), DataError> {
+/// Writes `out/report.html` for `reports`; the images of [`SplitReport::panels`] were drawn
+/// under `out/panels/<split>/NNNN.png`.
+pub fn write_report(out: &Path, reports: &[SplitReport]) -> Result<(), DataError> {
     let mut h = String::new();
     let head: String = Metrics::HEADER.iter().map(|c| format!("<th>{c}</th>")).collect();
     let _ = write!(
@@ -97,7 +97,7 @@ pub fn write_report(out: &Path, reports: &[SplitReport], panels: usize) -> Resul
                 Some(m) => format!("<td>{:.4}</td><td>{:.4}</td>", m.rmse, m.mae),
                 None => "<td>–</td><td>–</td>".into(),
             };
-            let panel = if i < panels {
+            let panel = if r.panels.contains(&i) {
                 let src = format!("panels/{}/{i:04}.png", r.split.replace('/', "_"));
                 format!("<a href=\"{0}\"><img src=\"{0}\" alt=\"panel of {1}\"></a>", escape(&src), escape(&img.id))
             } else {
@@ -141,8 +141,9 @@ mod tests {
             all: m(0.06),
             all_images: 3,
             images,
+            panels: vec![0],
         };
-        write_report(dir.path(), &[r], 1).unwrap();
+        write_report(dir.path(), &[r]).unwrap();
         let html = std::fs::read_to_string(dir.path().join(REPORT_FILE)).unwrap();
         let (worst, middle, empty) =
             (html.find(">a/2<").unwrap(), html.find(">a/&lt;0&gt;<").unwrap(), html.find(">a/1<").unwrap());

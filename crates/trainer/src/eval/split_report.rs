@@ -17,4 +17,6 @@ pub struct SplitReport {
     pub all: Metrics,
     pub all_images: usize,
     pub images: Vec<ImageResult>,
+    /// The indices into `images` whose panels were drawn (`panels/<split>/NNNN.png`), ascending.
+    pub panels: Vec<usize>,
 }

@@ -61,6 +61,9 @@ pub struct TrainOptions {
     pub allow_changed_data: bool,
     /// Stop as on Ctrl-C after this many steps of this invocation (tests of the interrupted path).
     pub stop_after_steps: Option<u64>,
+    /// A new run starts from this whole trained network (`--init-from`: a run folder, a
+    /// checkpoint folder or a `gaa-export`ed `.safetensors`), with a new optimiser and schedule.
+    pub init_from: Option<PathBuf>,
 }
 
 impl TrainOptions {
@@ -74,6 +77,7 @@ impl TrainOptions {
             interrupt: Arc::new(AtomicBool::new(false)),
             allow_changed_data: false,
             stop_after_steps: None,
+            init_from: None,
         }
     }
 }
@@ -99,6 +103,21 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
     let saved = RunConfig::load(&saved_path)?;
     let Some(given) = given else { return Ok(saved) };
     let mut cmp = given.clone();
+    // A dataset that moved (a Slurm job staging its data to a new `$TMPDIR`) is the same
+    // data: its `root` may change. That it is the same is checked against the checkpoint's
+    // data fingerprint (sample count and ids) when the state is loaded.
+    for (now, then) in [
+        (&mut cmp.data.train, &saved.data.train),
+        (&mut cmp.data.val, &saved.data.val),
+        (&mut cmp.data.test, &saved.data.test),
+    ] {
+        for (a, b) in now.iter_mut().zip(then) {
+            let mut b = b.clone();
+            if let (Some(root), Some(old)) = (a.root_mut(), b.root_mut()) {
+                *root = old.clone();
+            }
+        }
+    }
     cmp.train.epochs = saved.train.epochs;
     cmp.train.gradient_checkpointing = saved.train.gradient_checkpointing;
     cmp.train.checkpoint_every_steps = saved.train.checkpoint_every_steps;
@@ -111,7 +130,7 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
             "train"
         };
         return Err(usage(format!(
-            "--resume: the config's [{section}] differs from the run's {} (only train.epochs, train.gradient_checkpointing and train.checkpoint_every_steps may change)",
+            "--resume: the config's [{section}] differs from the run's {} (only train.epochs, train.gradient_checkpointing, train.checkpoint_every_steps and the datasets' root may change)",
             saved_path.display()
         )));
     }
@@ -213,6 +232,16 @@ impl<'a> Run<'a> {
             model = checkpoint::load_model(dir, model)?;
             optim = checkpoint::load_optim(dir, optim)?;
             checkpoint::load_scheduler(dir, &mut scheduler)?;
+        } else if let Some(source) = &opts.init_from {
+            if let Some(p) = &cfg.model.image.pretrained {
+                return Err(TrainError::Usage(format!(
+                    "--init-from {} gives every weight, and model.image.pretrained = {} the image branch's: \
+                     drop one",
+                    source.display(),
+                    p.display()
+                )));
+            }
+            (model, pretrained) = Self::init_from(source, model)?;
         } else {
             (model, pretrained) = Self::pretrained(cfg, model)?;
         }
@@ -268,6 +297,26 @@ impl<'a> Run<'a> {
         let (model, s) = model::image::pretrained::load_into_model(model, path)?;
         let notes: String = s.notes.iter().map(|n| format!("; {n}")).collect();
         let line = format!("pretrained: {} tensors from {} ({} skipped{notes})", s.loaded, path.display(), s.skipped);
+        Ok((model, Some(line)))
+    }
+
+    /// A fresh run's whole network from `--init-from` (a run or checkpoint folder, or an
+    /// exported `.safetensors`), and the line that says so. Every tensor must fit the run's
+    /// configured model; the errors name the file (and, for an exported file, the tensors).
+    fn init_from(source: &Path, model: GaaTso) -> Result<(GaaTso, Option<String>), TrainError> {
+        let (model, from) = if infer::exported::is_exported(source) {
+            let bytes = std::fs::read(source).map_err(|e| TrainError::checkpoint(source, e))?;
+            let store = burn::store::SafetensorsStore::from_bytes(Some(bytes)).skip_enum_variants(true);
+            let mut model = model;
+            model::weight_check::load_pytorch_named(&mut model, store)
+                .map_err(|m| TrainError::checkpoint(source, format!("does not fit the configured model: {m}")))?;
+            (model, source.to_path_buf())
+        } else {
+            let dir = checkpoint::resolve(source)?;
+            (checkpoint::load_model(&dir, model)?, dir)
+        };
+        let n = model.num_params();
+        let line = format!("initialised from {} ({n} parameters; new optimiser and schedule)", from.display());
         Ok((model, Some(line)))
     }
 
@@ -535,6 +584,8 @@ impl<'a> Run<'a> {
         let eval = EvalOptions {
             protocol: tc.protocol,
             panels: tc.val_panels,
+            // The same images every validated epoch, to watch the model improve.
+            worst_panels: false,
             progress: false,
             batch_size: tc.batch_size,
             max_images: tc.val_max_images,
