@@ -29,6 +29,12 @@ fn run(args: &[&str]) -> (bool, String, String) {
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
+/// The panels drawn for the split `transcg/train` (gaa-eval draws the worst images').
+fn panels(out: &std::path::Path) -> usize {
+    std::fs::read_dir(out.join("panels/transcg_train"))
+        .map_or(0, |d| d.flatten().filter(|e| e.path().extension().is_some_and(|x| x == "png")).count())
+}
+
 #[test]
 fn raw_baseline_and_a_prediction_folder() {
     let tmp = tempfile::tempdir().unwrap();
@@ -46,7 +52,7 @@ fn raw_baseline_and_a_prediction_folder() {
     assert!(raw_rmse > 0.005, "the raw depth is wrong on the objects: {raw_rmse}");
     let csv = std::fs::read_to_string(raw_out.join("per_image.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 4 * 2, "header + 4 images × 2 regions");
-    assert!(raw_out.join("panels/transcg_train/0001.png").exists());
+    assert_eq!(panels(&raw_out), 2, "the two worst images' panels");
 
     // Predictions = the GT PNGs, named after the sample ids.
     let preds = tmp.path().join("preds");
@@ -99,7 +105,7 @@ fn predictions_of_the_wrong_size_or_empty_are_refused() {
     assert!(!out.join("metrics.json").exists());
     let (ok, _, stderr) = run(&[&args[..], &["--resize-predictions", "--panels", "1"]].concat());
     assert!(ok, "{stderr}");
-    assert!(out.join("panels/transcg_train/0000.png").is_file());
+    assert_eq!(panels(&out), 1);
 
     // An empty NumPy prediction beside the PNG (.npy is read first).
     let npy = preds.join("transcg/scene2/0/d435.npy");
@@ -110,7 +116,7 @@ fn predictions_of_the_wrong_size_or_empty_are_refused() {
     assert_eq!(out_run.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("scene2/0/d435.npy") && stderr.contains("empty"), "{stderr}");
     // The failed overwrite left the earlier report whole.
-    assert!(out.join("panels/transcg_train/0000.png").is_file() && out.join("metrics.json").is_file());
+    assert!(panels(&out) == 1 && out.join("metrics.json").is_file());
 
     // An overwrite with a config that does not load leaves it too.
     let bad = tmp.path().join("typo.toml");
@@ -118,7 +124,7 @@ fn predictions_of_the_wrong_size_or_empty_are_refused() {
     let (ok, _, stderr) =
         run(&["--config", bad.to_str().unwrap(), "--baseline", "raw", "--overwrite", "--out", out.to_str().unwrap()]);
     assert!(!ok && stderr.contains("widht"), "{stderr}");
-    assert!(out.join("panels/transcg_train/0000.png").is_file() && out.join("metrics.json").is_file());
+    assert!(panels(&out) == 1 && out.join("metrics.json").is_file());
 }
 
 #[test]
