@@ -54,10 +54,12 @@ impl LinearAttention {
         assert!(x.len() == n * l * c && source.len() == n * s * c, "LinearAttention: inputs are not [N, L, C]");
         let mut out = vec![0.0; n * l * c];
         for b in 0..n {
-            let sums = source[b * s * c..(b + 1) * s * c]
-                .par_chunks(ROWS * c)
-                .map(|rows| self.key_sums(rows))
-                .reduce(|| Sums::zero(self), Sums::add);
+            // Each block's sums side by side, added in block order: the same result on every
+            // run (rayon's `reduce` adds in whatever tree its work-stealing splits into, and a
+            // last-bit difference can flip a neighbour choice downstream).
+            let blocks: Vec<Sums> =
+                source[b * s * c..(b + 1) * s * c].par_chunks(ROWS * c).map(|rows| self.key_sums(rows)).collect();
+            let sums = blocks.into_iter().fold(Sums::zero(self), Sums::add);
             let xb = &x[b * l * c..(b + 1) * l * c];
             out[b * l * c..(b + 1) * l * c]
                 .par_chunks_mut(ROWS * c)
