@@ -79,7 +79,7 @@ fn train_eval_infer_through_the_binaries() {
     ok(EVAL, &["--config", s(&cfg), "--predictions", s(&preds), "--panels", "0", "--quiet", "--out", s(&rescored)]);
     let table = |d: &Path| {
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("metrics.json")).unwrap()).unwrap();
-        (v[0]["masked"].clone(), v[0]["all"].clone())
+        (v["splits"][0]["masked"].clone(), v["splits"][0]["all"].clone())
     };
     assert_eq!(table(&ev), table(&rescored), "the saved predictions score differently");
     // --save-predictions into a folder that is not empty is refused (its files untouched)
@@ -129,6 +129,38 @@ fn train_eval_infer_through_the_binaries() {
     let (model_rmse, raw_rmse) =
         (common::object_rmse(&ev.join("metrics.json")), common::object_rmse(&raw.join("metrics.json")));
     assert!(model_rmse < raw_rmse, "trained {model_rmse} vs raw {raw_rmse}");
+    // metrics.json says what was scored: the checkpoint with its weights' CRC-32 and the run's
+    // config hash (run.json's), the exported file with its own, the raw depth with none.
+    let json = |p: &Path| serde_json::from_slice::<serde_json::Value>(&std::fs::read(p).unwrap()).unwrap();
+    let evaluated = |d: &Path| json(&d.join("metrics.json"))["evaluated"].clone();
+    let (e, record) = (evaluated(&ev), json(&run_dir.join("run.json")));
+    assert_eq!(e["evaluated"], "checkpoint");
+    assert_eq!(e["config_crc32"], record["invocations"][0]["config_crc32"], "the run's config hash");
+    let ck = Path::new(e["path"].as_str().unwrap());
+    let crc = |p: &Path| infer::checkpoint::manifest::crc32(&std::fs::read(p).unwrap());
+    assert_eq!(e["weights_crc32"].as_str(), Some(crc(&ck.join("model.bpk")).as_str()));
+    assert!(e["device"].as_str().unwrap().contains("flex") && e["date"].as_str().unwrap().ends_with('Z'), "{e}");
+    let x = evaluated(&exported);
+    assert_eq!(
+        (x["evaluated"].as_str(), x["weights_crc32"].as_str()),
+        (Some("exported model"), Some(crc(&weights).as_str()))
+    );
+    assert_eq!(
+        (evaluated(&raw)["evaluated"].as_str(), evaluated(&raw)["weights_crc32"].as_str()),
+        (Some("raw depth"), None)
+    );
+    // gaa-eval --compare: the model (B) against the raw depth (A), paired per image.
+    let cmp = dir.path().join("compare");
+    let out = ok(EVAL, &["--compare", s(&raw), s(&ev.join("metrics.json")), "--top", "3", "--out", s(&cmp)]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("object RMSE per image, B − A") && stdout.contains("largest differences"), "{stdout}");
+    let csv = std::fs::read_to_string(cmp.join("compare.csv")).unwrap();
+    let diffs: Vec<f64> = csv.lines().skip(1).map(|l| l.rsplit(',').next().unwrap().parse().unwrap()).collect();
+    assert_eq!(diffs.len(), 4, "{csv}");
+    assert!(diffs.iter().sum::<f64>() < 0.0, "the model is better than the raw depth: {csv}");
+    assert!(std::fs::read_to_string(cmp.join("report.html")).unwrap().contains("raw depth"));
+    let again = run(EVAL, &["--compare", s(&raw), s(&ev), "--out", s(&cmp)]);
+    assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("--overwrite"));
 
     // gaa-infer, folder mode: frames written as a robot would record them.
     let (rgb_dir, depth_dir) = (dir.path().join("rgb"), dir.path().join("depth"));
@@ -159,7 +191,9 @@ fn train_eval_infer_through_the_binaries() {
         "--out",
         s(&inf),
     ];
-    ok(INFER, &infer_args);
+    let out = ok(INFER, &infer_args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("latency per frame") && stderr.contains("over 1 frame(s) after the first"), "{stderr}");
     for i in 0..2 {
         for suffix in ["_depth.png", "_depth.exr", "_depth.npy", "_confidence.png", ".ply", "_panel.png"] {
             assert!(inf.join(format!("frame{i}{suffix}")).is_file(), "frame{i}{suffix} missing");
@@ -549,7 +583,7 @@ fn a_run_trained_on_wgpu_scores_the_same_on_flex() {
         let ev = dir.path().join(format!("eval-{device}"));
         ok(EVAL, &["--checkpoint", s(&run_dir), "--device", device, "--panels", "0", "--out", s(&ev)]);
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(ev.join("metrics.json")).unwrap()).unwrap();
-        v[0].clone()
+        v["splits"][0].clone()
     };
     let (flex, gpu) = (score("flex"), score("wgpu-cpu"));
     for part in ["masked", "all"] {

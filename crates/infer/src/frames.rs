@@ -316,11 +316,16 @@ pub struct FrameOutput {
     pub paths: OutputPaths,
     /// Points in the PLY file.
     pub points: usize,
+    /// How long the completion took (preprocessing, the network, the point cloud), without
+    /// the file writes.
+    pub completion: std::time::Duration,
 }
 
 /// Completes one frame and writes its files to `paths` (from [`plan_outputs`]).
 pub fn complete_frame(completer: &Completer, frame: &Sample, paths: &OutputPaths) -> Result<FrameOutput, InferError> {
+    let started = std::time::Instant::now();
     let done = completer.complete_sample(frame)?;
+    let completion = started.elapsed();
     let (w, h) = (done.width, done.height);
     write_depth_png(&paths.depth_png, &done.depth, w, h, 0.001)?;
     write_depth_exr(&paths.depth_exr, &done.depth, w, h)?;
@@ -330,7 +335,7 @@ pub fn complete_frame(completer: &Completer, frame: &Sample, paths: &OutputPaths
     write_atomic(&paths.confidence, |wr| img.write_to(wr, image::ImageFormat::Png).map_err(std::io::Error::other))?;
     write_ply(&paths.ply, &done.cloud.points, &colours(&done.cloud, frame))?;
     completion_panel(&paths.panel, frame, &done.depth, &done.confidence)?;
-    Ok(FrameOutput { paths: paths.clone(), points: done.cloud.len() })
+    Ok(FrameOutput { paths: paths.clone(), points: done.cloud.len(), completion })
 }
 
 /// Each point's colour: `frame`'s RGB at the pixel it was back-projected from.

@@ -8,6 +8,7 @@
 //! - [`frames`]: frames read from files (RGB, 16-bit PNG or EXR depth, intrinsics as values,
 //!   ClearGrasp YAML, TransCG NumPy or JSON) and completions written to them (PNG, EXR, NumPy,
 //!   binary PLY, a picture), never over an input.
+//! - [`latency`]: median and p95 time per frame after a warm-up frame.
 //! - [`Predictor`]: the network on batches of preprocessed samples ([`predict`]).
 //! - [`checkpoint`], [`exported`]: loading a model, every file checked.
 //! - [`config`]: the run config a model was trained with; [`metrics`]: the papers' metrics
@@ -22,6 +23,7 @@ pub mod device;
 pub mod error;
 pub mod exported;
 pub mod frames;
+pub mod latency;
 pub mod metrics;
 pub mod overrides;
 pub mod predict;

@@ -78,7 +78,7 @@ fn raw_baseline_and_a_prediction_folder() {
         "--out",
         out.to_str().unwrap(),
     ]);
-    assert!(!ok && stderr.contains("scene3/0/d435.png"), "{stderr}");
+    assert!(!ok && stderr.contains("scene3/0/d435: no prediction") && stderr.contains("d435.png"), "{stderr}");
 }
 
 /// A prediction of another size than the frame's and the evaluated one is refused, naming both
@@ -192,7 +192,8 @@ fn usage_protocol_from_the_config_and_depth_scale() {
     assert!(ok, "{stderr}");
     assert!(stdout.contains("Cleargrasp protocol"), "{stdout}");
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(o.join("metrics.json")).unwrap()).unwrap();
-    assert_eq!(v[0]["protocol"], "cleargrasp");
+    assert_eq!(v["splits"][0]["protocol"], "cleargrasp");
+    assert_eq!(v["evaluated"]["evaluated"], "raw depth");
 
     // The GT in units of 0.5 mm (a 16-bit PNG of twice the millimetres): right only with the scale.
     let preds = tmp.path().join("preds");

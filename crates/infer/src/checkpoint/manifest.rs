@@ -32,7 +32,9 @@ pub struct Manifest {
     files: BTreeMap<String, FileSum>,
 }
 
-fn crc32(bytes: &[u8]) -> String {
+/// CRC-32 (IEEE) of `bytes` as 8 hex digits: the checksum of `checksums.json`, `run.json`'s
+/// config hash and `metrics.json`'s weights and config hashes.
+pub fn crc32(bytes: &[u8]) -> String {
     let mut h = crc32fast::Hasher::new();
     h.update(bytes);
     format!("{:08x}", h.finalize())

@@ -1,6 +1,7 @@
 //! `gaa-eval (--checkpoint RUN | --predictions DIR | --baseline raw) [--config C.toml] [--split S]
 //! [--protocol …] --out DIR`: scores a trained model, saved depth maps of any method, or the raw
 //! depth on the config's `[[data.test]]` datasets and prints the paper's table per split.
+//! `gaa-eval --compare A B --out DIR`: pairs two such evaluations image by image.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -8,7 +9,12 @@ use std::process::ExitCode;
 use clap::builder::TypedValueParser;
 use clap::{ArgGroup, Parser, ValueEnum};
 use trainer::config::RunConfig;
-use trainer::eval::{EvalOptions, PredictionSource, evaluate, open_tests, prepare_report_folder};
+use trainer::eval::compare::{CompareOptions, Metric, Region, compare, format_comparison, unshared_splits, write_csv};
+use trainer::eval::compare_html::write_compare_report;
+use trainer::eval::{
+    COMPARE_ENTRIES, EvalOptions, MetricsFile, PredictionSource, Provenance, REPORT_ENTRIES, evaluate, open_tests,
+    prepare_report_folder,
+};
 use trainer::metrics::Protocol;
 use trainer::predict::Predictor;
 use trainer::{DeviceArg, DeviceSpec, TrainError};
@@ -23,7 +29,7 @@ enum Baseline {
 #[command(
     version,
     about = "Evaluate depth completion (RMSE, REL, MAE, δ1.05/1.10/1.25) on the config's test datasets",
-    group(ArgGroup::new("what").required(true).args(["checkpoint", "predictions", "baseline"]))
+    group(ArgGroup::new("what").required(true).args(["checkpoint", "predictions", "baseline", "compare"]))
 )]
 struct Args {
     /// A trained model: a run folder (its best checkpoint) or a checkpoint folder.
@@ -36,6 +42,22 @@ struct Args {
     /// Score a built-in baseline.
     #[arg(long, value_enum)]
     baseline: Option<Baseline>,
+    /// Compare two earlier evaluations (their --out folders, or their metrics.json) image by
+    /// image: per split the mean of B − A ± sd and SE, the images each one wins, and the images
+    /// where they differ most; writes report.html and compare.csv to --out.
+    #[arg(long, num_args = 2, value_names = ["A", "B"])]
+    compare: Vec<PathBuf>,
+    /// With --compare: the metric compared.
+    #[arg(long, default_value = "rmse", requires = "compare",
+          value_parser = clap::builder::PossibleValuesParser::new(Metric::NAMES).map(|s| s.parse::<Metric>().expect("one of the names")))]
+    metric: Metric,
+    /// With --compare: the pixels compared, the object mask (the paper's numbers) or all valid.
+    #[arg(long, default_value = "object", requires = "compare",
+          value_parser = clap::builder::PossibleValuesParser::new(Region::NAMES).map(|s| s.parse::<Region>().expect("one of the names")))]
+    region: Region,
+    /// With --compare: how many of the largest per-image differences to print per split.
+    #[arg(long, default_value_t = 10, requires = "compare")]
+    top: usize,
     /// Metres per unit of a 16-bit PNG prediction (0.001 = millimetres).
     #[arg(long, default_value_t = 0.001, requires = "predictions")]
     depth_scale: f32,
@@ -88,9 +110,42 @@ struct Args {
     trust: trainer::checkpoint::TrustArg,
 }
 
+/// `--compare A B`: reads both, prints the paired summary, writes report.html and compare.csv.
+fn run_compare(a: &Args) -> Result<(), TrainError> {
+    prepare_report_folder(&a.out, &COMPARE_ENTRIES, a.overwrite)?;
+    let (pa, pb) = (&a.compare[0], &a.compare[1]);
+    let (fa, fb) = (MetricsFile::read(pa)?, MetricsFile::read(pb)?);
+    let opts = CompareOptions { metric: a.metric, region: a.region };
+    let cmp = compare(&fa, &fb, opts)?;
+    for (label, p, f) in [("A", pa, &fa), ("B", pb, &fb)] {
+        let what = f.evaluated.path.as_deref().map(|p| format!(" {p}")).unwrap_or_default();
+        println!("{label}: {} ({}{what})", p.display(), f.evaluated.evaluated);
+    }
+    if fa.evaluated.protocol != fb.evaluated.protocol {
+        eprintln!(
+            "warning: A was scored with the {:?} protocol and B with {:?}: their values are not comparable",
+            fa.evaluated.protocol, fb.evaluated.protocol
+        );
+    }
+    let unshared = unshared_splits(&fa, &fb);
+    if !unshared.is_empty() {
+        eprintln!("splits in only one of the two, left out: {unshared:?}");
+    }
+    print!("{}", format_comparison(&cmp, opts, a.top));
+    std::fs::create_dir_all(&a.out).map_err(|e| data::io::decode::file_error(&a.out, e))?;
+    write_csv(&a.out, &cmp, opts)?;
+    let (sa, sb) = (pa.display().to_string(), pb.display().to_string());
+    write_compare_report(&a.out, (&sa, &fa.evaluated), (&sb, &fb.evaluated), &cmp, opts)?;
+    eprintln!("wrote {}", a.out.join("report.html").display());
+    Ok(())
+}
+
 fn run(a: Args) -> Result<(), TrainError> {
     a.trust.apply();
-    prepare_report_folder(&a.out, a.overwrite)?;
+    if !a.compare.is_empty() {
+        return run_compare(&a);
+    }
+    prepare_report_folder(&a.out, &REPORT_ENTRIES, a.overwrite)?;
     if let Some(dir) = &a.save_predictions {
         let used = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
         if used && !a.overwrite {
@@ -106,24 +161,32 @@ fn run(a: Args) -> Result<(), TrainError> {
     let given = a.config.as_ref().map(|p| RunConfig::load(p)).transpose().map_err(TrainError::from)?;
     let need_config =
         |c: Option<RunConfig>| c.ok_or_else(|| TrainError::Usage("--config is needed to know what to evaluate".into()));
-    let (predictions, cfg) = match (&a.checkpoint, &a.predictions) {
+    // What is scored, from where, with which weights (for metrics.json's `evaluated`).
+    let (predictions, cfg, what) = match (&a.checkpoint, &a.predictions) {
         (Some(ck), _) => {
             let device = a.device.open(a.quiet)?;
             let (p, own, dir) = Predictor::from_checkpoint(ck, device)?;
             if !a.quiet {
                 eprintln!("model: {}", dir.display());
             }
-            let mut cfg = given.unwrap_or(own.clone());
+            let mut cfg = given.clone().unwrap_or(own.clone());
             // The model's input size is fixed by its training.
             cfg.data.preprocess = own.data.preprocess;
-            (PredictionSource::Model(Box::new(p)), cfg)
+            let what = if infer::exported::is_exported(&dir) {
+                ("exported model", Some(dir.clone()), Some(dir.clone()), Some(a.device.describe()))
+            } else {
+                let weights = dir.join(infer::checkpoint::MODEL_FILE);
+                ("checkpoint", Some(dir.clone()), Some(weights), Some(a.device.describe()))
+            };
+            (PredictionSource::Model(Box::new(p)), cfg, what)
         }
         (None, Some(dir)) => (
             PredictionSource::Folder { dir: dir.clone(), depth_scale: a.depth_scale, resize: a.resize_predictions },
-            need_config(given)?,
+            need_config(given.clone())?,
+            ("predictions", Some(dir.clone()), None, None),
         ),
-        // The argument group requires one of the three.
-        (None, None) => (PredictionSource::Raw, need_config(given)?),
+        // The argument group requires one of the four.
+        (None, None) => (PredictionSource::Raw, need_config(given.clone())?, ("raw depth", None, None, None)),
     };
     let mut tests = open_tests(&cfg.data.test)?;
     if let Some(want) = &a.split {
@@ -141,7 +204,18 @@ fn run(a: Args) -> Result<(), TrainError> {
         save_predictions: a.save_predictions.clone(),
         ..EvalOptions::new(a.protocol.unwrap_or(cfg.train.protocol))
     };
-    evaluate(&tests, &cfg.data.preprocess, &predictions, &opts, &a.out)?;
+    let config_toml = cfg.to_toml();
+    let (evaluated, path, weights, device) = what;
+    let provenance = Provenance::new(
+        evaluated,
+        path.as_deref(),
+        weights.as_deref(),
+        a.config.as_deref(),
+        &config_toml,
+        opts.protocol,
+        device,
+    )?;
+    evaluate(&tests, &cfg.data.preprocess, &predictions, &opts, &a.out, &provenance)?;
     eprintln!("wrote {}", a.out.join("metrics.json").display());
     if let Some(dir) = &a.save_predictions {
         eprintln!("predictions: {}", dir.display());

@@ -91,11 +91,13 @@ fn run(a: Args) -> Result<(), TrainError> {
     }
     let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(list.len() as u64) };
     bar.set_style(ProgressStyle::with_template("[{bar:30}] {pos}/{len} frames, {per_sec} {msg}").expect("template"));
+    let mut times = Vec::with_capacity(list.len());
     for (f, paths) in list.iter().zip(&plans) {
         bar.set_message(f.name.clone());
         let frame = read_frame(f, a.depth_scale, &a.intrinsics)?;
         let drop = completer.preprocess().range_drop(&frame.raw_depth);
         let o = complete_frame(&completer, &frame, paths)?;
+        times.push(o.completion);
         let mut line = format!("{}: {} points → {}", f.name, o.points, o.paths.ply.display());
         if drop.near + drop.far > 0 {
             let warning = if drop.is_warning() { "warning: " } else { "" };
@@ -116,6 +118,11 @@ fn run(a: Args) -> Result<(), TrainError> {
         bar.inc(1);
     }
     bar.finish_and_clear();
+    if let Some(latency) = infer::latency::Latency::of(&times)
+        && !a.quiet
+    {
+        eprintln!("{}", latency.describe());
+    }
     eprintln!("wrote {} frame(s) to {}", list.len(), a.out.display());
     Ok(())
 }

@@ -1,11 +1,14 @@
 //! Evaluation of saved predictions (any method's) or of the raw-depth baseline against a
 //! dataset's ground truth, with the metric protocols of [`crate::metrics`]; writes
-//! `metrics.json`, `per_image.csv`, `report.html` and picture panels.
+//! `metrics.json` ([`metrics_file`]), `per_image.csv`, `report.html` and picture panels; and
+//! the paired comparison of two evaluations ([`compare`]).
 
+pub mod compare;
+pub mod compare_html;
+pub mod metrics_file;
 pub mod report_html;
 mod split_report;
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -19,6 +22,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::error::TrainError;
 use crate::metrics::{EvalImage, Metrics, Protocol, average, evaluate_image, format_table, resize_nearest};
 use crate::predict::Predictor;
+pub use metrics_file::{MetricsFile, Provenance};
 pub use split_report::SplitReport;
 
 /// Where the predicted depth of a sample comes from.
@@ -73,8 +77,13 @@ fn load_saved(
     } else if png.exists() {
         (read_png_depth(&png, depth_scale)?, png)
     } else {
-        let message = "missing: no prediction there, nor beside it as .npy or .exr".into();
-        return Err(DataError::File { path: png, message });
+        let stem = s.id.rsplit('/').next().unwrap_or(&s.id);
+        let message = format!(
+            "no prediction: none of {stem}.npy, {stem}.exr, {stem}.png is there. Predictions are named by \
+             sample id under the folder (`<id>.npy|.exr|.png`, the id's slashes as folders){}",
+            first_file_under(dir).map(|f| format!("; the folder holds e.g. {}", f.display())).unwrap_or_default()
+        );
+        return Err(DataError::File { path: dir.join(&s.id), message });
     };
     let (got, eval) = (raster.size(), (s.width, s.height));
     if got != eval && !resize {
@@ -91,6 +100,21 @@ fn load_saved(
         }
     }
     Ok(resize_nearest(&raster.data, got, eval))
+}
+
+/// A file under `dir` (depth-first, the first name in order, at most 6 folders deep), to show
+/// in the error of a prediction that is missing what layout the folder has.
+fn first_file_under(dir: &Path) -> Option<PathBuf> {
+    let mut at = dir.to_path_buf();
+    for _ in 0..6 {
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(&at).ok()?.flatten().map(|e| e.path()).collect();
+        entries.sort();
+        if let Some(f) = entries.iter().find(|p| p.is_file()) {
+            return Some(f.clone());
+        }
+        at = entries.into_iter().find(|p| p.is_dir())?;
+    }
+    None
 }
 
 /// Writes the prediction of `s` under `dir` as `<id>.png` (16-bit, millimetres) and `<id>.npy`
@@ -243,13 +267,16 @@ pub fn open_tests(tests: &[SourceConfig]) -> Result<Vec<Arc<dyn SampleSource>>, 
 
 /// What [`evaluate`] writes under its output folder.
 pub const REPORT_ENTRIES: [&str; 4] = ["metrics.json", "per_image.csv", "report.html", "panels"];
+/// What `gaa-eval --compare` writes under its output folder.
+pub const COMPARE_ENTRIES: [&str; 2] = [compare::COMPARE_CSV, report_html::REPORT_FILE];
 
 /// Checks `gaa-eval --out` before anything is computed: a folder holding an earlier report
-/// (any of [`REPORT_ENTRIES`]) is refused unless `overwrite`. Nothing is removed here: with
-/// `overwrite`, [`evaluate`] replaces the old report only once the new one is complete, so an
-/// evaluation that fails (a typo in the config, a missing prediction) leaves the old one whole.
-pub fn prepare_report_folder(out: &Path, overwrite: bool) -> Result<(), TrainError> {
-    let existing: Vec<PathBuf> = REPORT_ENTRIES.iter().map(|e| out.join(e)).filter(|p| p.exists()).collect();
+/// (any of `entries`: [`REPORT_ENTRIES`] or [`COMPARE_ENTRIES`]) is refused unless `overwrite`.
+/// Nothing is removed here: with `overwrite`, [`evaluate`] replaces the old report only once
+/// the new one is complete, so an evaluation that fails (a typo in the config, a missing
+/// prediction) leaves the old one whole.
+pub fn prepare_report_folder(out: &Path, entries: &[&str], overwrite: bool) -> Result<(), TrainError> {
+    let existing: Vec<PathBuf> = entries.iter().map(|e| out.join(e)).filter(|p| p.exists()).collect();
     let Some(first) = existing.first() else { return Ok(()) };
     if !overwrite {
         return Err(data::io::decode::file_error(
@@ -283,14 +310,15 @@ fn replace_panels(staged: tempfile::TempDir, out: &Path) -> Result<(), TrainErro
     Ok(())
 }
 
-/// Evaluates every split, prints the table, writes `metrics.json`, `per_image.csv` and
-/// `report.html` ([`crate::eval::report_html`]).
+/// Evaluates every split, prints the table, writes `metrics.json` (with `evaluated`, what was
+/// scored), `per_image.csv` and `report.html` ([`crate::eval::report_html`]).
 pub fn evaluate(
     sources: &[Arc<dyn SampleSource>],
     preprocess: &PreprocessConfig,
     predictions: &PredictionSource,
     opts: &EvalOptions,
     out: &Path,
+    evaluated: &Provenance,
 ) -> Result<Vec<SplitReport>, TrainError> {
     // Panels are drawn into a staging folder beside the report and put in place at the end, so
     // a failed evaluation never leaves an earlier report's pictures removed or mixed with new ones.
@@ -304,31 +332,38 @@ pub fn evaluate(
     println!("object pixels ({:?} protocol):\n{}", opts.protocol, format_table(&rows));
     let rows: Vec<(String, Metrics)> = reports.iter().map(|r| (r.split.clone(), r.all)).collect();
     println!("all valid pixels:\n{}", format_table(&rows));
-    let json = serde_json::to_string_pretty(&reports).expect("plain values");
-    write_atomic(&out.join("metrics.json"), |w| w.write_all(json.as_bytes()))?;
+    let file = MetricsFile { evaluated: evaluated.clone(), splits: reports };
+    file.write(out)?;
+    write_per_image(out, &file.splits)?;
+    crate::eval::report_html::write_report(out, evaluated, &file.splits)?;
+    Ok(file.splits)
+}
+
+/// `per_image.csv`: one row per image and region (`object`, `all`), the metrics in
+/// [`Metrics::HEADER`]'s order, empty where the image has no such pixels; fields quoted where
+/// they need it (an id with a comma or quote).
+fn write_per_image(out: &Path, reports: &[SplitReport]) -> Result<(), TrainError> {
     write_atomic(&out.join("per_image.csv"), |w| {
-        writeln!(w, "split,id,region,rmse,rel,mae,delta_1.05,delta_1.10,delta_1.25")?;
-        for r in &reports {
+        let mut csv = csv::Writer::from_writer(w);
+        csv.write_record(["split", "id", "region", "rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25"])?;
+        for r in reports {
             for img in &r.images {
                 for (region, m) in [("object", img.masked), ("all", img.all)] {
-                    match m {
-                        Some(m) => {
-                            let v = m.values();
-                            writeln!(
-                                w,
-                                "{},{},{region},{},{},{},{},{},{}",
-                                r.split, img.id, v[0], v[1], v[2], v[3], v[4], v[5]
-                            )?
-                        }
-                        None => writeln!(w, "{},{},{region},,,,,,", r.split, img.id)?,
-                    }
+                    let values: Vec<String> = match m {
+                        Some(m) => m.values().iter().map(f64::to_string).collect(),
+                        None => vec![String::new(); 6],
+                    };
+                    csv.write_record(
+                        [r.split.as_str(), img.id.as_str(), region]
+                            .into_iter()
+                            .chain(values.iter().map(String::as_str)),
+                    )?;
                 }
             }
         }
-        Ok(())
+        csv.flush()
     })?;
-    crate::eval::report_html::write_report(out, &reports)?;
-    Ok(reports)
+    Ok(())
 }
 
 #[cfg(test)]
@@ -355,16 +390,16 @@ mod tests {
     fn an_earlier_report_is_kept_unless_overwrite() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path();
-        prepare_report_folder(out, false).unwrap();
+        prepare_report_folder(out, &REPORT_ENTRIES, false).unwrap();
         std::fs::write(out.join("notes.txt"), "mine").unwrap();
-        prepare_report_folder(out, false).expect("other files are not a report");
+        prepare_report_folder(out, &REPORT_ENTRIES, false).expect("other files are not a report");
         std::fs::create_dir_all(out.join("panels/split")).unwrap();
         std::fs::write(out.join("panels/split/0000.png"), "old").unwrap();
         std::fs::write(out.join("metrics.json"), "{}").unwrap();
-        let e = prepare_report_folder(out, false).unwrap_err().to_string();
+        let e = prepare_report_folder(out, &REPORT_ENTRIES, false).unwrap_err().to_string();
         assert!(e.contains("metrics.json") && e.contains("--overwrite"), "{e}");
         assert!(out.join("panels/split/0000.png").is_file());
-        prepare_report_folder(out, true).unwrap();
+        prepare_report_folder(out, &REPORT_ENTRIES, true).unwrap();
         assert!(out.join("panels/split/0000.png").is_file(), "nothing is removed before the new report is done");
         assert!(out.join("notes.txt").is_file() && out.join("metrics.json").is_file());
     }
@@ -385,16 +420,36 @@ mod tests {
         let opts = EvalOptions { panels: 1, progress: false, ..EvalOptions::new(Protocol::Transcg) };
         // Predictions from a folder that holds none: the evaluation fails on the first image.
         let missing = PredictionSource::Folder { dir: dir.path().join("none"), depth_scale: 0.001, resize: false };
-        prepare_report_folder(&out, true).unwrap();
-        assert!(evaluate(std::slice::from_ref(&source), &pre, &missing, &opts, &out).is_err());
+        prepare_report_folder(&out, &REPORT_ENTRIES, true).unwrap();
+        let evaluated = Provenance::new("raw depth", None, None, None, "", Protocol::Transcg, None).unwrap();
+        assert!(evaluate(std::slice::from_ref(&source), &pre, &missing, &opts, &out, &evaluated).is_err());
         assert_eq!(std::fs::read_to_string(out.join("panels/old_split/0000.png")).unwrap(), "old");
         assert_eq!(std::fs::read_to_string(out.join("metrics.json")).unwrap(), "old");
-        evaluate(&[source], &pre, &PredictionSource::Raw, &opts, &out).unwrap();
+        evaluate(&[source], &pre, &PredictionSource::Raw, &opts, &out, &evaluated).unwrap();
         assert!(!out.join("panels/old_split").exists(), "an old picture is left among the new");
         assert!(out.join("panels").read_dir().unwrap().count() == 1);
         assert_ne!(std::fs::read_to_string(out.join("metrics.json")).unwrap(), "old");
         let left: Vec<_> = std::fs::read_dir(&out).unwrap().flatten().map(|e| e.file_name()).collect();
         assert!(left.iter().all(|n| !n.to_string_lossy().starts_with(".writing-")), "{left:?}");
+        assert_eq!(MetricsFile::read(&out).unwrap().evaluated, evaluated, "metrics.json records what was scored");
+        let csv = std::fs::read_to_string(out.join("per_image.csv")).unwrap();
+        assert!(csv.starts_with("split,id,region,rmse,") && csv.lines().count() == 1 + 2 * 2, "{csv}");
+    }
+
+    #[test]
+    fn a_missing_prediction_names_the_file_it_expected_and_what_the_folder_holds() {
+        let dir = tempfile::tempdir().unwrap();
+        let preds = dir.path().join("preds");
+        std::fs::create_dir_all(preds.join("synthetic/s1")).unwrap();
+        std::fs::write(preds.join("synthetic/s1/frame0.npy"), "x").unwrap();
+        let cfg = data::synthetic::SceneConfig { width: 16, height: 12, ..Default::default() };
+        let source: Arc<dyn SampleSource> = Arc::new(data::synthetic::SyntheticScenes::new(cfg, 1, 1));
+        let pre = PreprocessConfig { width: 16, height: 12, ..Default::default() };
+        let folder = PredictionSource::Folder { dir: preds.clone(), depth_scale: 0.001, resize: false };
+        let opts = EvalOptions { panels: 0, progress: false, ..EvalOptions::new(Protocol::Transcg) };
+        let e = evaluate_split(source, &pre, &folder, &opts, dir.path()).unwrap_err().to_string();
+        assert!(e.contains("synthetic/s1/000000:") && e.contains("000000.npy, 000000.exr, 000000.png"), "{e}");
+        assert!(e.contains("frame0.npy"), "what is there: {e}");
     }
 
     /// gaa-eval draws the panels of the worst images (by object RMSE), training's validation

@@ -12,13 +12,14 @@ use std::path::Path;
 use data::DataError;
 use data::io::atomic::write_atomic;
 
+use super::metrics_file::Provenance;
 use super::split_report::SplitReport;
 use crate::metrics::Metrics;
 
 pub const REPORT_FILE: &str = "report.html";
 
 /// `&`, `<`, `>`, `"` and `'` escaped for HTML text and attribute values.
-fn escape(s: &str) -> String {
+pub(super) fn escape(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
     for c in s.chars() {
         match c {
@@ -46,9 +47,30 @@ fn cells(m: Option<Metrics>) -> String {
     }
 }
 
-const STYLE: &str = "body{font-family:sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse;margin:0.5em 0 1.5em}\
+pub(super) const STYLE: &str = "body{font-family:sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse;margin:0.5em 0 1.5em}\
 th,td{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#eee;cursor:pointer}td.id{text-align:left}\
 img{max-width:640px;image-rendering:pixelated}";
+
+/// What was evaluated, in one line: the source, its weights' checksum, the config's hash, the
+/// device, the build and the date (all of it is in `metrics.json`'s `evaluated`).
+pub(super) fn describe(p: &Provenance) -> String {
+    let mut s = escape(&p.evaluated);
+    if let Some(path) = &p.path {
+        let _ = write!(s, " <code>{}</code>", escape(path));
+    }
+    if let Some(c) = &p.weights_crc32 {
+        let _ = write!(s, ", weights CRC-32 {c}");
+    }
+    let _ = write!(s, ", config CRC-32 {}", p.config_crc32);
+    if let Some(d) = &p.device {
+        let _ = write!(s, ", on {}", escape(d));
+    }
+    if let Some(g) = &p.git_commit {
+        let _ = write!(s, ", build {}", escape(g));
+    }
+    let _ = write!(s, ", {}", escape(&p.date));
+    s
+}
 
 /// Re-sorts a table body by the clicked column (numbers numerically, a dash last).
 const SCRIPT: &str = "document.querySelectorAll('table.images th').forEach((th,col)=>th.onclick=()=>{\
@@ -56,9 +78,9 @@ const body=th.closest('table').tBodies[0];const rows=[...body.rows];const up=th.
 const key=r=>{const t=r.cells[col].textContent;const n=parseFloat(t);return isNaN(n)?(up?Infinity:-Infinity):n};\
 rows.sort((a,b)=>up?key(a)-key(b):key(b)-key(a));rows.forEach(r=>body.appendChild(r));});";
 
-/// Writes `out/report.html` for `reports`; the images of [`SplitReport::panels`] were drawn
-/// under `out/panels/<split>/NNNN.png`.
-pub fn write_report(out: &Path, reports: &[SplitReport]) -> Result<(), DataError> {
+/// Writes `out/report.html` for `reports` of what `evaluated` names; the images of
+/// [`SplitReport::panels`] were drawn under `out/panels/<split>/NNNN.png`.
+pub fn write_report(out: &Path, evaluated: &Provenance, reports: &[SplitReport]) -> Result<(), DataError> {
     let mut h = String::new();
     let head: String = Metrics::HEADER.iter().map(|c| format!("<th>{c}</th>")).collect();
     let _ = write!(
@@ -66,7 +88,8 @@ pub fn write_report(out: &Path, reports: &[SplitReport]) -> Result<(), DataError
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>GAA-TSO evaluation</title>\
          <style>{STYLE}</style></head><body>\n<h1>Evaluation</h1>\n<p>Files: <a href=\"metrics.json\">metrics.json</a>, \
          <a href=\"per_image.csv\">per_image.csv</a>. RMSE, REL, MAE in metres; δ in %. Object pixels are the paper's \
-         numbers.</p>\n"
+         numbers.</p>\n<p>Evaluated: {}</p>\n",
+        describe(evaluated)
     );
     for r in reports {
         let split = escape(&r.split);
@@ -143,7 +166,8 @@ mod tests {
             images,
             panels: vec![0],
         };
-        write_report(dir.path(), &[r]).unwrap();
+        let evaluated = Provenance::new("raw depth", None, None, None, "", Protocol::Transcg, None).unwrap();
+        write_report(dir.path(), &evaluated, &[r]).unwrap();
         let html = std::fs::read_to_string(dir.path().join(REPORT_FILE)).unwrap();
         let (worst, middle, empty) =
             (html.find(">a/2<").unwrap(), html.find(">a/&lt;0&gt;<").unwrap(), html.find(">a/1<").unwrap());
@@ -152,5 +176,6 @@ mod tests {
         assert_eq!(html.matches("<img ").count(), 1, "only the drawn panels");
         assert!(html.contains("href=\"metrics.json\"") && !html.contains("http"), "self-contained");
         assert!(html.contains("<td>0.2000</td>"), "the split's object RMSE");
+        assert!(html.contains("Evaluated: raw depth, config CRC-32 00000000"), "what was evaluated");
     }
 }

@@ -1,12 +1,12 @@
 //! One split's results, what `metrics.json` and `report.html` ([`super::report_html`]) are
 //! written from.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::metrics::{ImageResult, Metrics, Protocol};
 
 /// One split's results.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct SplitReport {
     pub split: String,
     pub protocol: Protocol,

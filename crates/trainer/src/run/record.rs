@@ -18,6 +18,7 @@ use data::io::decode::file_error;
 use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
+use infer::checkpoint::manifest::crc32;
 
 pub const RUN_FILE: &str = "run.json";
 pub const STEPS_FILE: &str = "steps.csv";
@@ -51,12 +52,6 @@ struct RunFile {
 
 fn now() -> String {
     humantime::format_rfc3339_seconds(SystemTime::now()).to_string()
-}
-
-fn crc32(bytes: &[u8]) -> String {
-    let mut h = crc32fast::Hasher::new();
-    h.update(bytes);
-    format!("{:08x}", h.finalize())
 }
 
 /// The `run.json` of one invocation, kept up to date by [`RunRecord::finish`].

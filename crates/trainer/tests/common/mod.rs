@@ -43,7 +43,7 @@ pub fn trained_params(m: &model::GaaTso) -> Vec<f32> {
 #[allow(dead_code)] // used by some of the test files only
 pub fn object_rmse(metrics_json: &std::path::Path) -> f64 {
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(metrics_json).unwrap()).unwrap();
-    v[0]["masked"]["rmse"].as_f64().unwrap()
+    v["splits"][0]["masked"]["rmse"].as_f64().unwrap()
 }
 
 /// `n` preprocessed synthetic scenes of 64×48 (scene seed 4), as the loader hands them out.
