@@ -83,7 +83,8 @@ if [ "${GAA_SKIP_PYTHON:-0}" != 1 ]; then
   if [ ! -x "$venv/bin/python" ]; then
     python3 -m venv "$venv"
   fi
-  "$venv/bin/pip" install -q --disable-pip-version-check numpy pytest
+  # tensorboard: its reader checks gaa-train --tensorboard's event files (test_tensorboard.py).
+  "$venv/bin/pip" install -q --disable-pip-version-check numpy pytest tensorboard
   module=$(mktemp -d)
   cp "$target/debug/libgaa_tso.so" "$module/gaa_tso.abi3.so"
   GAA_BIN_DIR="$target/debug" PYTHONPATH="$module" "$venv/bin/python" -m pytest -q python/tests

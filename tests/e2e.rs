@@ -159,6 +159,29 @@ fn train_eval_infer_through_the_binaries() {
     assert_eq!(diffs.len(), 4, "{csv}");
     assert!(diffs.iter().sum::<f64>() < 0.0, "the model is better than the raw depth: {csv}");
     assert!(std::fs::read_to_string(cmp.join("report.html")).unwrap().contains("raw depth"));
+    // RUST_LOG reaches our crates' events; without it there are none of their debug lines.
+    let logged = Command::new(EVAL)
+        .env("RUST_LOG", "infer=debug")
+        .args([
+            "--checkpoint",
+            s(&run_dir),
+            "--device",
+            "flex",
+            "--panels",
+            "0",
+            "--out",
+            s(&dir.path().join("logged")),
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&logged.stderr);
+    assert!(logged.status.success() && stderr.contains("debug infer::checkpoint: loaded "), "{stderr}");
+    let quiet = Command::new(EVAL)
+        .env_remove("RUST_LOG")
+        .args(["--config", s(&cfg), "--baseline", "raw", "--panels", "0", "--out", s(&dir.path().join("q"))])
+        .output()
+        .unwrap();
+    assert!(!String::from_utf8_lossy(&quiet.stderr).contains("debug "), "no debug lines by default");
     let again = run(EVAL, &["--compare", s(&raw), s(&ev), "--out", s(&cmp)]);
     assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("--overwrite"));
 

@@ -65,9 +65,11 @@ pub fn resolve(path: &Path) -> Result<PathBuf, InferError> {
     }
     let root = path.join("checkpoints");
     if let Some(dir) = pointed(&root, "best")? {
+        tracing::debug!("{}: its best checkpoint, {}", path.display(), dir.display());
         return Ok(dir);
     }
     if let Some(dir) = pointed(&root, "last")? {
+        tracing::debug!("{}: no best checkpoint yet, its last, {}", path.display(), dir.display());
         return Ok(dir);
     }
     Err(io(path, "neither a checkpoint folder (with model.bpk) nor a run folder with checkpoints/"))
@@ -79,7 +81,10 @@ pub fn load_model(dir: &Path, model: GaaTso) -> Result<GaaTso, InferError> {
     let bytes = read_bytes(dir, MODEL_FILE)?;
     decode(&path, || {
         let record = ModuleRecord::from_bytes(bytes).map_err(|e| io(&path, e))?;
-        model.try_load_record(record).map_err(|e| io(&path, format!("does not fit the configured model: {e}")))
+        let model =
+            model.try_load_record(record).map_err(|e| io(&path, format!("does not fit the configured model: {e}")))?;
+        tracing::debug!("loaded {} ({} parameters)", path.display(), model.num_params());
+        Ok(model)
     })
 }
 

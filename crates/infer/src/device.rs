@@ -245,6 +245,11 @@ fn probe_wgpu() -> WgpuAdapters {
         .iter()
         .find(|d| **d == cpu)
         .map(|d| d.identity().map_or_else(|| "a CPU device".to_string(), |id| format!("`{}`", id.name)));
+    for d in &devices {
+        let name = d.identity().map_or_else(|| "(no name)".to_string(), |id| id.name.clone());
+        let kind = if *d == cpu { "software (CPU)" } else { "hardware" };
+        tracing::debug!("wgpu adapter: {name}, {kind}");
+    }
     WgpuAdapters { hardware: devices.iter().any(|d| *d != cpu), software }
 }
 

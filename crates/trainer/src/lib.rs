@@ -9,13 +9,15 @@
 //!   of a trained network ([`checkpoint::export`]);
 //! - [`eval`]: scoring a model or saved predictions, and its report;
 //! - [`ablation`]: the paper's Tables 5 and 6 on synthetic scenes, and their report;
-//! - [`device`]: the `--device` names and the backends behind them.
+//! - [`device`]: the `--device` names and the backends behind them;
+//! - [`logging`]: the binaries' log subscriber (`RUST_LOG`), which also hears the `log` crate.
 
 pub mod ablation;
 pub mod checkpoint;
 pub mod device;
 pub mod error;
 pub mod eval;
+pub mod logging;
 pub mod run;
 
 // The run config, the metrics and prediction are the inference library's (`crates/infer`).

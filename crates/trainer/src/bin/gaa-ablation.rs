@@ -120,5 +120,6 @@ fn main_inner(a: Args) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    trainer::logging::init();
     trainer::error::exit_code(main_inner(Args::parse()))
 }

@@ -43,5 +43,6 @@ fn run(a: Args) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    trainer::logging::init();
     trainer::error::exit_code(run(Args::parse()))
 }

@@ -48,6 +48,7 @@ enum Style {
 }
 
 fn main() -> ExitCode {
+    trainer::logging::init();
     let a = Args::parse();
     let style = match a.style {
         Style::V1 => SceneStyle::V1,

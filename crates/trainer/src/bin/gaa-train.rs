@@ -53,6 +53,10 @@ struct Args {
     /// steps (0: only the epoch lines). On a terminal, live bars are drawn instead.
     #[arg(long, value_name = "N", default_value_t = 100)]
     log_every: u64,
+    /// Also write the losses, learning rate, throughput and validation metrics as TensorBoard
+    /// event files under DIR (`tensorboard --logdir DIR`); a resume adds a file that continues them.
+    #[arg(long, value_name = "DIR")]
+    tensorboard: Option<PathBuf>,
     /// Stop as on Ctrl-C after this many steps (for testing the interrupted path).
     #[arg(long, hide = true)]
     stop_after_steps: Option<u64>,
@@ -86,6 +90,7 @@ fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
     opts.log_every = a.log_every;
     opts.stop_after_steps = a.stop_after_steps;
     opts.init_from = a.init_from.clone();
+    opts.tensorboard = a.tensorboard.clone();
     opts.interrupt = interrupt;
     let summary = train(&cfg, &opts)?;
     eprintln!("last checkpoint: {}", summary.last.display());
@@ -97,6 +102,7 @@ fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    trainer::logging::init();
     let args = Args::parse();
     let interrupt = Arc::new(AtomicBool::new(false));
     let signals = StopSignals::install(interrupt.clone())

@@ -1,8 +1,8 @@
 //! A training run: the loop behind `gaa-train` ([`train`]), one optimiser step ([`step`]), the
 //! deterministic loader ([`loader`]), the paper's schedule ([`schedule`]), what a run records
 //! (per epoch [`history`], per invocation and step [`record`]), the lock on its folder
-//! ([`lock`]), Ctrl-C and SIGTERM ([`signals`]) and progress on a terminal or in a log
-//! ([`progress`]).
+//! ([`lock`]), Ctrl-C and SIGTERM ([`signals`]), progress on a terminal or in a log
+//! ([`progress`]) and TensorBoard event files ([`tensorboard`]).
 
 pub mod history;
 pub mod loader;
@@ -12,4 +12,5 @@ pub mod record;
 pub mod schedule;
 pub mod signals;
 pub mod step;
+pub mod tensorboard;
 pub mod train;

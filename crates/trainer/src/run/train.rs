@@ -41,6 +41,7 @@ use crate::run::progress::{ProgressMode, StepReport, TrainProgress};
 use crate::run::record::{RunRecord, StepLog, StepRow};
 use crate::run::schedule::MultiStepLr;
 use crate::run::step::{StepContext, StepLosses, gradients, gradients_are_finite, single_cloud_warning};
+use crate::run::tensorboard::EventWriter;
 
 /// How `gaa-train` runs (everything that is not the config).
 pub struct TrainOptions {
@@ -64,6 +65,8 @@ pub struct TrainOptions {
     /// A new run starts from this whole trained network (`--init-from`: a run folder, a
     /// checkpoint folder or a `gaa-export`ed `.safetensors`), with a new optimiser and schedule.
     pub init_from: Option<PathBuf>,
+    /// Also write TensorBoard event files under this folder (`--tensorboard`).
+    pub tensorboard: Option<PathBuf>,
 }
 
 impl TrainOptions {
@@ -78,6 +81,7 @@ impl TrainOptions {
             allow_changed_data: false,
             stop_after_steps: None,
             init_from: None,
+            tensorboard: None,
         }
     }
 }
@@ -182,6 +186,8 @@ struct Run<'a> {
     best_saved: Option<PathBuf>,
     progress: TrainProgress,
     step_log: StepLog,
+    /// `--tensorboard`'s event file.
+    board: Option<EventWriter>,
     steps_this_run: u64,
     /// [`crate::run::step::FAULT_NAN_GRADIENT_ENV`], read once.
     fault_nan_gradient_at: Option<u64>,
@@ -259,6 +265,7 @@ impl<'a> Run<'a> {
             optim,
             scheduler,
             step_log: StepLog::open(&opts.out, state.step)?,
+            board: opts.tensorboard.as_ref().map(|d| EventWriter::create(d, state.step)).transpose()?,
             state,
             last_saved: resume_from.clone(),
             best_saved: cks.best()?,
@@ -408,8 +415,11 @@ impl<'a> Run<'a> {
 
     /// Saves the checkpoint of an interrupted run (named after its step) and returns the error
     /// that reports it.
-    fn interrupted(&self) -> Result<TrainError, TrainError> {
+    fn interrupted(&mut self) -> Result<TrainError, TrainError> {
         self.progress.clear();
+        if let Some(board) = &mut self.board {
+            board.flush()?;
+        }
         let dir = self.cks.save(&format!("step-{:07}", self.state.step), &self.snapshot(), false)?;
         Ok(TrainError::Interrupted(dir))
     }
@@ -560,6 +570,14 @@ impl<'a> Run<'a> {
             lr,
             samples_per_second,
         })?;
+        if let Some(board) = &mut self.board {
+            let mut values = vec![("loss/total", losses.total), ("loss/image", losses.image)];
+            if self.model.as_ref().is_some_and(|m| m.point.is_some()) {
+                values.push(("loss/point", losses.point));
+            }
+            values.extend([("train/lr", lr), ("train/samples_per_s", samples_per_second)]);
+            board.scalars(self.state.step, &values)?;
+        }
         self.progress.step(&StepReport {
             epoch: epoch + 1,
             batch: self.state.batch,
@@ -641,6 +659,10 @@ impl<'a> Run<'a> {
             self.best_saved = Some(dir.clone());
         }
         self.last_saved = Some(dir);
+        if let Some(board) = &mut self.board {
+            board.scalars(self.state.step, &epoch_scalars(&record))?;
+            board.flush()?;
+        }
         write_csv(&self.opts.out.join("metrics.csv"), &self.state.history)?;
         write_curve(&self.opts.out.join("loss_curve.png"), &self.state.history, tc.epochs)?;
         let val_text = val.first().map_or(String::new(), |v| {
@@ -664,6 +686,28 @@ impl<'a> Run<'a> {
         self.progress.end_epoch(self.state.epoch);
         Ok(())
     }
+}
+
+/// An epoch's TensorBoard scalars: its mean losses and each validated split's metrics.
+fn epoch_scalars(r: &EpochRecord) -> Vec<(String, f64)> {
+    let mut v = vec![("epoch/loss".to_string(), r.loss), ("epoch/image_loss".to_string(), r.image_loss)];
+    if r.point_loss_floor > 0.0 || r.point_loss > 0.0 {
+        v.push(("epoch/point_loss".to_string(), r.point_loss));
+    }
+    for s in &r.val {
+        let m = s.masked;
+        let tags = [
+            ("object_rmse", m.rmse),
+            ("object_mae", m.mae),
+            ("object_rel", m.rel),
+            ("object_delta_1.05", m.delta_105),
+            ("object_delta_1.10", m.delta_110),
+            ("object_delta_1.25", m.delta_125),
+            ("all_rmse", s.all.rmse),
+        ];
+        v.extend(tags.into_iter().map(|(name, value)| (format!("val/{}/{name}", s.split), value)));
+    }
+    v
 }
 
 /// The epoch's point-branch diagnostics: `L_P` beside its zero-move floor, ACA's in-ball
