@@ -10,9 +10,11 @@
 //! - [`eval`]: scoring a model or saved predictions, and its report;
 //! - [`ablation`]: the paper's Tables 5 and 6 on synthetic scenes, and their report;
 //! - [`device`]: the `--device` names and the backends behind them;
+//! - [`chart`]: the loss curves and the ablation chart (PNG and SVG);
 //! - [`logging`]: the binaries' log subscriber (`RUST_LOG`), which also hears the `log` crate.
 
 pub mod ablation;
+pub mod chart;
 pub mod checkpoint;
 pub mod device;
 pub mod error;

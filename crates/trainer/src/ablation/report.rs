@@ -1,18 +1,17 @@
 //! The report of the synthetic ablation benchmark ([`crate::ablation`]): a Markdown page with
 //! mean ± standard deviation per row (object pixels and all valid pixels), the per-seed
-//! figures, the mean learning curves, and a PNG chart of RMSE and δ1.05 per row with each seed
-//! and the spread.
+//! figures, the mean learning curves, and a chart (PNG and SVG) of RMSE and δ1.05 per row with
+//! each seed and the spread.
 
 use std::io::Write;
 use std::path::Path;
 
 use data::DataError;
 use data::io::atomic::write_atomic;
-use image::Rgb;
 
 use crate::ablation::{CONTROL, RowResults, RunResult, mean_sd, summarise};
+use crate::chart::{BarPanel, BarRow, Figure, Panel, write_figure};
 use crate::metrics::Metrics;
-use data::vis::canvas::{BLACK, Canvas, GREY, label};
 
 /// Everything the page states besides the results.
 pub struct ReportContext<'a> {
@@ -227,68 +226,35 @@ pub fn markdown(rows: &RowResults, raw: (&Metrics, &Metrics), ctx: &ReportContex
     s
 }
 
-const PANEL_W: i64 = 420;
-const PANEL_H: i64 = 300;
-const LEFT: i64 = 70;
-const TOP: i64 = 30;
-const BOTTOM: i64 = 90;
-
-/// One panel: a bar per row at its mean, a whisker of ± 1 sd, a dot per seed; the raw depth as
-/// a dashed reference line.
-fn panel(c: &mut Canvas, x0: i64, title: &str, names: &[String], values: &[Vec<f64>], raw: f64) {
-    let top = values.iter().flatten().copied().chain([raw]).fold(0.0f64, f64::max) * 1.1;
-    let top = if top > 0.0 { top } else { 1.0 };
-    let (px, py) = (x0 + LEFT, TOP);
-    let y_of = |v: f64| py + PANEL_H - ((v / top) * PANEL_H as f64).round() as i64;
-    c.text(px, 8, title, BLACK);
-    c.line((px, py), (px, py + PANEL_H), BLACK);
-    c.line((px, py + PANEL_H), (px + PANEL_W, py + PANEL_H), BLACK);
-    for i in 0..=4 {
-        let v = top * i as f64 / 4.0;
-        let y = y_of(v);
-        c.line((px - 4, y), (px, y), BLACK);
-        let l = label(v);
-        c.text(px - 8 - Canvas::text_width(&l), y - 4, &l, BLACK);
-    }
-    let slot = PANEL_W / names.len().max(1) as i64;
-    for (i, (name, v)) in names.iter().zip(values).enumerate() {
-        let cx = px + slot * i as i64 + slot / 2;
-        if !v.is_empty() {
-            let (m, sd) = mean_sd(v);
-            c.fill(cx - slot / 3, y_of(m), 2 * slot / 3, py + PANEL_H - y_of(m), Rgb([120, 160, 220]));
-            c.line((cx, y_of(m + sd)), (cx, y_of((m - sd).max(0.0))), BLACK);
-            c.line((cx - 5, y_of(m + sd)), (cx + 5, y_of(m + sd)), BLACK);
-            c.line((cx - 5, y_of((m - sd).max(0.0))), (cx + 5, y_of((m - sd).max(0.0))), BLACK);
-            for &x in v {
-                c.fill(cx + slot / 4 - 2, y_of(x) - 2, 5, 5, Rgb([200, 60, 20]));
-            }
-        }
-        // One word per line, and every other row's name lower down, so that a name may be as
-        // wide as two slots without touching its neighbours'.
-        let top = py + PANEL_H + 8 + 28 * (i as i64 % 2);
-        for (j, word) in name.split(' ').enumerate() {
-            c.text(cx - Canvas::text_width(word) / 2, top + 12 * j as i64, word, BLACK);
-        }
-    }
-    let y = y_of(raw);
-    let mut x = px;
-    while x < px + PANEL_W {
-        c.line((x, y), ((x + 6).min(px + PANEL_W), y), GREY);
-        x += 12;
-    }
-    c.text(px + PANEL_W - Canvas::text_width("raw"), y - 12, "raw", Rgb([110, 110, 110]));
-}
-
-/// The chart: RMSE (m) and δ1.05 (%) on object pixels, one bar per row.
+/// The chart (PNG, and SVG beside it): object RMSE (m) and δ1.05 (%), one bar per row at its
+/// mean with ± 1 sd and a dot per seed, the raw depth as a dashed line.
 pub fn chart(path: &Path, rows: &RowResults, raw: &Metrics) -> Result<(), DataError> {
-    let names: Vec<String> = rows.iter().map(|(r, _)| r.slug.replace('_', " ")).collect();
-    let rmse: Vec<Vec<f64>> = rows.iter().map(|(_, rs)| rs.iter().map(|r| r.masked.rmse).collect()).collect();
-    let d105: Vec<Vec<f64>> = rows.iter().map(|(_, rs)| rs.iter().map(|r| r.masked.delta_105).collect()).collect();
-    let w = 2 * (LEFT + PANEL_W + 20);
-    let mut c = Canvas::new(w as u32, (TOP + PANEL_H + BOTTOM) as u32, Rgb([250, 250, 250]));
-    panel(&mut c, 0, "object RMSE (m), lower is better", &names, &rmse, raw.rmse);
-    panel(&mut c, LEFT + PANEL_W + 20, "object δ1.05 (%), higher is better", &names, &d105, raw.delta_105);
-    write_atomic(path, |w| c.img.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))
+    let bars = |pick: fn(&RunResult) -> f64| -> Vec<BarRow> {
+        rows.iter()
+            .map(|(r, rs)| {
+                let values: Vec<f64> = rs.iter().map(pick).collect();
+                let (mean, sd) = if values.is_empty() { (f64::NAN, 0.0) } else { mean_sd(&values) };
+                BarRow { name: r.slug.to_string(), values, mean, sd }
+            })
+            .collect()
+    };
+    let panel = |title: &str, x_title: &str, rows: Vec<BarRow>, raw: f64| {
+        Panel::Bars(BarPanel {
+            title: title.into(),
+            x_title: x_title.into(),
+            rows,
+            reference: Some(("raw depth".into(), raw)),
+        })
+    };
+    let figure = Figure {
+        panels: vec![
+            panel("Object RMSE, lower is better", "RMSE (m)", bars(|r| r.masked.rmse), raw.rmse),
+            panel("Object δ1.05, higher is better", "δ1.05 (%)", bars(|r| r.masked.delta_105), raw.delta_105),
+        ],
+        panel_width: 560,
+        height: (120 + 34 * rows.len() as u32).max(260),
+    };
+    write_figure(path, &figure)
 }
 
 /// Writes the page and the chart beside it.
@@ -363,7 +329,12 @@ mod tests {
         assert!(page.contains("| raw sensor depth | 0.5000 |"));
         let dir = tempfile::tempdir().unwrap();
         write(&dir.path().join("a.md"), "c.png", &rs, (&raw, &raw), &ctx).unwrap();
-        assert!(image::open(dir.path().join("c.png")).unwrap().width() > 800);
+        let img = image::open(dir.path().join("c.png")).unwrap();
+        assert_eq!((img.width(), img.height()), (1120, (120 + 34 * rs.len() as u32).max(260)));
+        let svg = std::fs::read_to_string(dir.path().join("c.svg")).unwrap();
+        for text in ["RMSE (m)", "δ1.05 (%)", "raw depth", "one seed", "baseline_preheads", "oracle_cloud"] {
+            assert!(svg.lines().any(|l| l == text), "{text} missing from the chart");
+        }
     }
 
     /// Per-image differences of 0 and 0.2 m in equal numbers: sd 0.1 m, so over 400 images the

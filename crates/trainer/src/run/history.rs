@@ -1,6 +1,6 @@
-//! The per-epoch record of a run: `metrics.csv` (one row per epoch) and `loss_curve.png`
-//! (training loss and validation RMSE against the epoch), both rewritten atomically after
-//! every epoch from the history kept in the checkpoint state.
+//! The per-epoch record of a run: `metrics.csv` (one row per epoch) and `loss_curve.png` with
+//! `loss_curve.svg` (training loss and validation RMSE against the epoch, [`crate::chart`]), all
+//! rewritten atomically after every epoch from the history kept in the checkpoint state.
 
 use std::io::Write;
 use std::path::Path;
@@ -9,8 +9,8 @@ use data::DataError;
 use data::io::atomic::write_atomic;
 use serde::{Deserialize, Serialize};
 
+use crate::chart::{Figure, LinePanel, PALETTE, Panel, Series, write_figure};
 use crate::metrics::Metrics;
-use data::vis::canvas::{BLACK, Canvas, GREY, WHITE, label};
 
 /// Validation of one split after an epoch.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -176,72 +176,15 @@ pub fn write_csv(path: &Path, history: &[EpochRecord]) -> Result<(), DataError> 
     })
 }
 
-const PLOT_W: i64 = 360;
-const PLOT_H: i64 = 200;
-const MARGIN_L: i64 = 80;
-const MARGIN_T: i64 = 24;
-const MARGIN_B: i64 = 28;
-
-/// Colours of the validation splits in the curve, in config order (then repeated).
-const SPLIT_COLOURS: [[u8; 3]; 4] = [[200, 60, 20], [20, 150, 60], [140, 40, 170], [200, 150, 0]];
-
-/// One series of a plot: its name (empty for a lone series), points and colour.
-struct Series {
-    name: String,
-    points: Vec<(usize, f64)>,
-    colour: image::Rgb<u8>,
-}
-
-/// One plot of `series` against epochs 1..=n on a shared y range, with its title (followed by
-/// the series' names in their colours) and y range written out.
-fn plot(c: &mut Canvas, x0: i64, title: &str, series: &[Series], n_epochs: usize) {
-    let finite: Vec<f64> = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|v| v.is_finite()).collect();
-    let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-    let (lo, hi) = if lo.is_finite() { (lo, if hi > lo { hi } else { lo + 1e-9 }) } else { (0.0, 1.0) };
-    let left = x0 + MARGIN_L;
-    c.text(left, 6, title, BLACK);
-    let mut x = left + Canvas::text_width(title) + 8;
-    for s in series.iter().filter(|s| !s.name.is_empty()) {
-        c.text(x, 6, &s.name, s.colour);
-        x += Canvas::text_width(&s.name) + 8;
-    }
-    c.fill(left, MARGIN_T, PLOT_W, PLOT_H, WHITE);
-    for k in 0..=4 {
-        let y = MARGIN_T + PLOT_H * k / 4;
-        c.line((left, y), (left + PLOT_W, y), GREY);
-        c.text(x0 + 4, y - 4, &label(hi - (hi - lo) * k as f64 / 4.0), BLACK);
-    }
-    c.line((left, MARGIN_T), (left, MARGIN_T + PLOT_H), BLACK);
-    c.line((left, MARGIN_T + PLOT_H), (left + PLOT_W, MARGIN_T + PLOT_H), BLACK);
-    let span = (n_epochs.max(2) - 1) as f64;
-    let px = |e: usize| left + ((e.saturating_sub(1)) as f64 / span * PLOT_W as f64).round() as i64;
-    let py = |v: f64| MARGIN_T + ((hi - v) / (hi - lo) * PLOT_H as f64).round() as i64;
-    c.text(left, MARGIN_T + PLOT_H + 8, "epoch 1", BLACK);
-    let last = format!("{n_epochs}");
-    c.text(left + PLOT_W - Canvas::text_width(&last), MARGIN_T + PLOT_H + 8, &last, BLACK);
-    for s in series {
-        let pts: Vec<(i64, i64)> = s.points.iter().filter(|p| p.1.is_finite()).map(|&(e, v)| (px(e), py(v))).collect();
-        for w in pts.windows(2) {
-            c.line(w[0], w[1], s.colour);
-        }
-        for &(x, y) in &pts {
-            c.fill(x - 2, y - 2, 5, 5, s.colour);
-        }
-    }
-}
-
-/// Writes `loss_curve.png`: the training loss and, when validated, every validation split's
-/// object RMSE, per epoch (splits named in the title in their colours).
+/// Writes `loss_curve.png` and `loss_curve.svg`: the training loss and, when validated, every
+/// validation split's object RMSE, per epoch, against epochs 1 to `total_epochs`.
 pub fn write_curve(path: &Path, history: &[EpochRecord], total_epochs: usize) -> Result<(), DataError> {
-    let width = 2 * (MARGIN_L + PLOT_W + 16);
-    let mut c = Canvas::new(width as u32, (MARGIN_T + PLOT_H + MARGIN_B) as u32, image::Rgb([245, 245, 245]));
+    let n = total_epochs.max(history.last().map_or(1, |r| r.epoch)).max(2) as f64;
     let loss = Series {
         name: String::new(),
-        points: history.iter().map(|r| (r.epoch, r.loss)).collect(),
-        colour: image::Rgb([20, 90, 200]),
+        points: history.iter().map(|r| (r.epoch as f64, r.loss)).collect(),
+        colour: PALETTE[0],
     };
-    let n = total_epochs.max(history.last().map_or(1, |r| r.epoch));
-    plot(&mut c, 0, "training loss L", &[loss], n);
     let splits: Vec<String> = history
         .iter()
         .find(|r| !r.val.is_empty())
@@ -250,20 +193,33 @@ pub fn write_curve(path: &Path, history: &[EpochRecord], total_epochs: usize) ->
         .iter()
         .enumerate()
         .map(|(k, split)| Series {
-            name: if splits.len() > 1 { split.clone() } else { String::new() },
+            name: split.clone(),
             points: history
                 .iter()
-                .filter_map(|r| r.val.iter().find(|v| &v.split == split).map(|v| (r.epoch, v.masked.rmse)))
+                .filter_map(|r| r.val.iter().find(|v| &v.split == split).map(|v| (r.epoch as f64, v.masked.rmse)))
                 .collect(),
-            colour: image::Rgb(SPLIT_COLOURS[k % SPLIT_COLOURS.len()]),
+            colour: PALETTE[(k + 1) % PALETTE.len()],
         })
         .collect();
-    let title = match &splits[..] {
-        [one] => format!("val RMSE (m), {one}"),
-        _ => "val RMSE (m):".to_string(),
+    let panel = |title: &str, y_title: &str, series: Vec<Series>| {
+        Panel::Lines(LinePanel {
+            title: title.into(),
+            x_title: "epoch".into(),
+            y_title: y_title.into(),
+            series,
+            x_span: (1.0, n),
+            empty_note: "no validation split".into(),
+        })
     };
-    plot(&mut c, MARGIN_L + PLOT_W + 16, &title, &val, n);
-    write_atomic(path, |w| c.img.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other))
+    let figure = Figure {
+        panels: vec![
+            panel("Training loss", "L = L_I + λ·L_P", vec![loss]),
+            panel("Validation, object pixels", "RMSE (m)", val),
+        ],
+        panel_width: 520,
+        height: 340,
+    };
+    write_figure(path, &figure)
 }
 
 #[cfg(test)]
@@ -307,7 +263,15 @@ mod tests {
         let png = dir.path().join("curve.png");
         write_curve(&png, &[record(1, true), record(2, false), record(3, true)], 5).unwrap();
         let img = image::open(&png).unwrap();
-        assert_eq!(img.width() as i64, 2 * (MARGIN_L + PLOT_W + 16));
+        assert_eq!((img.width(), img.height()), (1040, 340));
+        let svg = std::fs::read_to_string(dir.path().join("curve.svg")).unwrap();
+        assert!(svg.starts_with("<svg") && svg.contains("epoch") && svg.contains("RMSE (m)"), "axis titles");
+        // Ticks on a 1-2-5 step: the loss runs 1/3 to 1, so 0.2 … 1.0 by 0.2 (one decimal).
+        let texts: Vec<&str> = svg.lines().collect();
+        for tick in ["0.2", "0.4", "1.0"] {
+            assert!(texts.contains(&tick), "tick {tick}");
+        }
+        assert!(!svg.contains("0.33"), "no tick at the data's own values");
     }
 
     /// Two validation splits: both are drawn, each in its colour.
@@ -325,7 +289,9 @@ mod tests {
         let png = dir.path().join("curve.png");
         write_curve(&png, &[two(1), two(2), two(3)], 3).unwrap();
         let img = image::open(&png).unwrap().to_rgb8();
-        let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
-        assert!(count(SPLIT_COLOURS[0]) > 20 && count(SPLIT_COLOURS[1]) > 20, "both splits drawn");
+        let count = |c: plotters::style::RGBColor| img.pixels().filter(|p| p.0 == [c.0, c.1, c.2]).count();
+        assert!(count(PALETTE[1]) > 20 && count(PALETTE[2]) > 20, "both splits drawn");
+        let svg = std::fs::read_to_string(dir.path().join("curve.svg")).unwrap();
+        assert!(svg.contains("synthetic test") && svg.contains("other"), "both splits in the legend");
     }
 }
