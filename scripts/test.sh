@@ -91,6 +91,17 @@ if [ "${GAA_SKIP_PYTHON:-0}" != 1 ]; then
   rm -rf "$module"
 fi
 
+if [ "${GAA_WHEEL_CHECK:-0}" = 1 ]; then
+  step "pip install ./python (maturin builds the release wheel) and the Python tests against it"
+  target=${CARGO_TARGET_DIR:-target}
+  wheel_venv=$(mktemp -d)/venv
+  python3 -m venv "$wheel_venv"
+  "$wheel_venv/bin/pip" install -q --disable-pip-version-check ./python numpy pytest tensorboard
+  # No PYTHONPATH: the tests import the installed wheel.
+  GAA_BIN_DIR="$target/debug" "$wheel_venv/bin/python" -m pytest -q python/tests
+  rm -rf "$(dirname "$wheel_venv")"
+fi
+
 if [ "${GAA_CUDA_CHECK:-0}" = 1 ] && [ "${GAA_SKIP_CUDA_CHECK:-0}" != 1 ]; then
   step "cargo check of the CUDA backend (features: trainer/cuda; type check and clippy only, no build)"
   # Burn 0.22.1's CUDA stack needs a prebuilt LLVM, which two build scripts (tracel-llvm-bundler's
