@@ -9,6 +9,7 @@
 //! backends").
 //!
 //! - [`conv3x3`]: 3×3 stride-1 convolutions (the image branch, and the GRU's products);
+//! - [`conv_grad`]: a convolution's weight gradient as one product per kernel offset;
 //! - [`gru`]: GCMF's ConvGRU;
 //! - [`attention`]: GCMF's linear self-attention with its projections;
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
@@ -24,6 +25,7 @@
 pub mod attention;
 pub mod chunk;
 pub mod conv3x3;
+pub mod conv_grad;
 pub mod gru;
 pub mod math;
 pub mod resample;

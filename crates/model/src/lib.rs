@@ -3,6 +3,7 @@
 
 pub mod aca;
 pub mod config_error;
+pub mod conv_backward;
 pub mod error;
 pub mod fusion;
 pub mod gaa_tso;

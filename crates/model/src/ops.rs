@@ -156,6 +156,13 @@ pub fn same_3x3(conv: &Conv2d) -> bool {
 /// (`kernels::conv3x3`) where `conv` is [`same_3x3`] and [`host_path`] allows it, else Burn's
 /// convolution. Every convolution of the image branch goes through here.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
+    // Training on flex: Burn's forward, the weight gradient as matrix products.
+    if policy == Policy::Host
+        && (x.is_autodiff() || conv.tracked_params())
+        && let Some(y) = crate::conv_backward::conv2d(conv, &x)
+    {
+        return y;
+    }
     if !same_3x3(conv) || !host_path(policy, &[&x], &[conv]) {
         return conv.forward(x);
     }

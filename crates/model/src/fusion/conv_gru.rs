@@ -58,10 +58,18 @@ impl ConvGru {
             (Some(bz), Some(br)) => Some(Tensor::cat(vec![bz.val(), br.val()], 0)),
             _ => None,
         };
-        let zr = sigmoid(conv2d(hx, weight, bias, ConvOptions::new([1, 1], [1, 1], [1, 1], 1))); // [B, 2·hidden, H, W]
+        // Training on flex: the weight gradients as matrix products (`crate::conv_backward`).
+        let stacked = match policy {
+            Policy::Host => {
+                crate::conv_backward::conv2d_with(&hx, weight.clone(), bias.clone(), [1, 1], [1, 1], [1, 1])
+            }
+            Policy::Reference => None,
+        };
+        let zr = stacked.unwrap_or_else(|| conv2d(hx, weight, bias, ConvOptions::new([1, 1], [1, 1], [1, 1], 1)));
+        let zr = sigmoid(zr); // [B, 2·hidden, H, W]
         let z = zr.clone().narrow(1, 0, hidden);
         let r = zr.narrow(1, hidden, hidden);
-        let q = tanh(self.conv_q.forward(Tensor::cat(vec![r * h.clone(), x], 1))); // [B, hidden, H, W]
+        let q = tanh(ops::conv2d(&self.conv_q, Tensor::cat(vec![r * h.clone(), x], 1), policy)); // [B, hidden, H, W]
         let gate = z.clone().detach().mean();
         (h.clone() + z * (q - h), Some(gate))
     }

@@ -1,0 +1,192 @@
+//! The weight gradient of a 2-D convolution (groups 1) as one matrix product per kernel
+//! offset: `dW[:, :, ky, kx] = G · X_(ky,kx)ᵀ`, where `G` is the output gradient as
+//! `[C_out, B·H_out·W_out]` and `X_(ky,kx)` the input samples that offset reads, `[C_in,
+//! B·H_out·W_out]` (zero where it reads padding). The same arithmetic as Burn's autodiff, which
+//! takes it as a convolution with the batch as input channels; on flex that convolution goes to a
+//! direct kernel at small batches and widths (docs/performance.md, "The training step at the
+//! benchmark's size").
+
+use rayon::prelude::*;
+
+use crate::math::matmul_t;
+
+/// A convolution's sizes: input `[batch, cin, h, w]`, kernel `[cout, cin, kh, kw]`, output
+/// `[batch, cout, oh, ow]`, with its stride, zero padding (each side) and dilation per axis.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvShape {
+    pub batch: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: [usize; 2],
+    pub padding: [usize; 2],
+    pub dilation: [usize; 2],
+}
+
+impl ConvShape {
+    /// The output's height and width.
+    pub fn out_size(&self) -> (usize, usize) {
+        let out = |n: usize, k: usize, a: usize| {
+            (n + 2 * self.padding[a]).saturating_sub(self.dilation[a] * (k - 1) + 1) / self.stride[a] + 1
+        };
+        (out(self.h, self.kh, 0), out(self.w, self.kw, 1))
+    }
+}
+
+/// `dW` `[cout, cin, kh, kw]` (row-major) from the input `x` `[batch, cin, h, w]` and the output
+/// gradient `g` `[batch, cout, oh, ow]`.
+pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
+    let (oh, ow) = s.out_size();
+    let plane = oh * ow;
+    let n = s.batch * plane;
+    assert!(x.len() == s.batch * s.cin * s.h * s.w && g.len() == s.batch * s.cout * plane, "weight_grad: sizes");
+    // G as [cout, n]: each batch's planes side by side.
+    let mut gm = vec![0.0f32; s.cout * n];
+    gm.par_chunks_mut(n).enumerate().for_each(|(co, row)| {
+        for b in 0..s.batch {
+            row[b * plane..(b + 1) * plane].copy_from_slice(&g[(b * s.cout + co) * plane..][..plane]);
+        }
+    });
+    let offsets: Vec<(usize, usize)> = (0..s.kh).flat_map(|ky| (0..s.kw).map(move |kx| (ky, kx))).collect();
+    // One [cout, cin] product per offset, side by side (each single-threaded).
+    let per_offset: Vec<Vec<f32>> = offsets
+        .par_iter()
+        .map(|&(ky, kx)| {
+            let mut cols = vec![0.0f32; s.cin * n];
+            for ci in 0..s.cin {
+                for b in 0..s.batch {
+                    let src = &x[(b * s.cin + ci) * s.h * s.w..][..s.h * s.w];
+                    let dst = &mut cols[ci * n + b * plane..][..plane];
+                    for oy in 0..oh {
+                        let iy = (oy * s.stride[0] + ky * s.dilation[0]) as isize - s.padding[0] as isize;
+                        if iy < 0 || iy >= s.h as isize {
+                            continue;
+                        }
+                        let row = &src[iy as usize * s.w..][..s.w];
+                        for ox in 0..ow {
+                            let ix = (ox * s.stride[1] + kx * s.dilation[1]) as isize - s.padding[1] as isize;
+                            if ix >= 0 && ix < s.w as isize {
+                                dst[oy * ow + ox] = row[ix as usize];
+                            }
+                        }
+                    }
+                }
+            }
+            let mut prod = vec![0.0f32; s.cout * s.cin];
+            matmul_t(&mut prod, &gm, false, &cols, true, s.cout, n, s.cin, false);
+            prod
+        })
+        .collect();
+    let mut dw = vec![0.0f32; s.cout * s.cin * s.kh * s.kw];
+    for (&(ky, kx), prod) in offsets.iter().zip(&per_offset) {
+        for (i, &v) in prod.iter().enumerate() {
+            dw[(i * s.kh + ky) * s.kw + kx] = v;
+        }
+    }
+    dw
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::assert_close;
+
+    /// The definition, in f64: `dW[co, ci, ky, kx] = Σ_b,oy,ox g[b, co, oy, ox] · x[b, ci, iy, ix]`.
+    fn direct(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
+        let (oh, ow) = s.out_size();
+        let mut dw = vec![0.0f32; s.cout * s.cin * s.kh * s.kw];
+        for co in 0..s.cout {
+            for ci in 0..s.cin {
+                for ky in 0..s.kh {
+                    for kx in 0..s.kw {
+                        let mut acc = 0.0f64;
+                        for b in 0..s.batch {
+                            for oy in 0..oh {
+                                for ox in 0..ow {
+                                    let iy = (oy * s.stride[0] + ky * s.dilation[0]) as isize - s.padding[0] as isize;
+                                    let ix = (ox * s.stride[1] + kx * s.dilation[1]) as isize - s.padding[1] as isize;
+                                    if iy < 0 || ix < 0 || iy >= s.h as isize || ix >= s.w as isize {
+                                        continue;
+                                    }
+                                    let xv = x[((b * s.cin + ci) * s.h + iy as usize) * s.w + ix as usize] as f64;
+                                    acc += g[((b * s.cout + co) * oh + oy) * ow + ox] as f64 * xv;
+                                }
+                            }
+                        }
+                        dw[((co * s.cin + ci) * s.kh + ky) * s.kw + kx] = acc as f32;
+                    }
+                }
+            }
+        }
+        dw
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) % 2001) as f32 / 1000.0 - 1.0)
+            .collect()
+    }
+
+    #[test]
+    fn the_gemm_weight_gradient_is_the_definition() {
+        let shapes = [
+            ConvShape {
+                batch: 4,
+                cin: 3,
+                cout: 16,
+                h: 9,
+                w: 13,
+                kh: 3,
+                kw: 3,
+                stride: [1, 1],
+                padding: [1, 1],
+                dilation: [1, 1],
+            },
+            ConvShape {
+                batch: 2,
+                cin: 5,
+                cout: 4,
+                h: 10,
+                w: 7,
+                kh: 3,
+                kw: 3,
+                stride: [2, 2],
+                padding: [1, 1],
+                dilation: [1, 1],
+            },
+            ConvShape {
+                batch: 1,
+                cin: 2,
+                cout: 3,
+                h: 8,
+                w: 8,
+                kh: 5,
+                kw: 3,
+                stride: [1, 2],
+                padding: [2, 0],
+                dilation: [1, 2],
+            },
+            ConvShape {
+                batch: 3,
+                cin: 4,
+                cout: 2,
+                h: 6,
+                w: 5,
+                kh: 1,
+                kw: 1,
+                stride: [1, 1],
+                padding: [0, 0],
+                dilation: [1, 1],
+            },
+        ];
+        for s in shapes {
+            let (oh, ow) = s.out_size();
+            let x = values(s.batch * s.cin * s.h * s.w, 7);
+            let g = values(s.batch * s.cout * oh * ow, 11);
+            assert_close(&weight_grad(&x, &g, &s), &direct(&x, &g, &s), &format!("{s:?}"));
+        }
+    }
+}

@@ -1,0 +1,243 @@
+//! Convolutions trained on flex with their weight gradient as matrix products
+//! (`kernels::conv_grad`): a custom autodiff step whose forward is Burn's convolution and whose
+//! backward takes the input gradient from Burn (`conv2d_x_backward`), the weight gradient from
+//! the kernel and the bias gradient as a sum.
+//!
+//! Why: Burn's autodiff takes a convolution's weight gradient as another convolution with the
+//! batch as input channels, and flex runs that one with its direct small-channel kernel at the
+//! benchmark's batch of 4 and width of 16: 72% of the Baseline's training time
+//! (docs/performance.md, "The training step at the benchmark's size"). The arithmetic is the
+//! same; the gradients are Burn's to rounding (tested against the tape).
+//!
+//! It applies to a [`Conv2d`] with groups 1 and symmetric padding on `Autodiff<Flex>`, with
+//! either checkpointing strategy, when something of it is tracked; [`crate::ops::conv2d`]
+//! decides, everything else keeps Burn's convolution.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Tensor, TensorData};
+use kernels::conv_grad::{ConvShape, weight_grad};
+
+use crate::ops::values;
+
+/// The step's backward pass.
+#[derive(Debug)]
+struct ConvWeightGemm;
+
+/// What the backward pass needs: the input and weight values, the options and sizes, and which
+/// of the three parent slots (input, weight, bias) stand for a real parent.
+#[derive(Clone, Debug)]
+struct State<B: Backend> {
+    x: FloatTensor<B>,
+    w: FloatTensor<B>,
+    options: ConvOptions<2>,
+    shape: ConvShape,
+    real: [bool; 3],
+}
+
+impl<B> Backward<B, 3> for ConvWeightGemm
+where
+    B: Backend,
+    DispatchTensor: DispatchKindConversion<B>,
+{
+    type State = State<B>;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let s = ops.state;
+        let grad = grads.consume::<B>(&ops.node); // [B, C_out, H_out, W_out]
+        let parent = |i: usize| ops.parents[i].as_ref().filter(|_| s.real[i]).map(|p| p.id);
+        if let Some(id) = parent(0) {
+            let dx = B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad.clone(), s.options.clone());
+            grads.register::<B>(id, dx);
+        }
+        let (wid, bid) = (parent(1), parent(2));
+        if wid.is_none() && bid.is_none() {
+            return;
+        }
+        let grad = Tensor::<4>::from_primitive::<B>(grad);
+        let device = grad.device();
+        let g = values(grad);
+        let sh = s.shape;
+        if let Some(id) = wid {
+            let x = values(Tensor::<4>::from_primitive::<B>(s.x.clone()));
+            let dw = weight_grad(&x, &g, &sh);
+            let dw = Tensor::<4>::from_data(TensorData::new(dw, [sh.cout, sh.cin, sh.kh, sh.kw]), &device);
+            grads.register::<B>(id, dw.try_into_primitive::<B>().expect("invariant: on the step's backend"));
+        }
+        if let Some(id) = bid {
+            let (oh, ow) = sh.out_size();
+            let plane = oh * ow;
+            let mut db = vec![0.0f64; sh.cout];
+            for (k, chunk) in g.chunks(plane).enumerate() {
+                db[k % sh.cout] += chunk.iter().map(|&v| v as f64).sum::<f64>();
+            }
+            let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
+            let db = Tensor::<1>::from_data(TensorData::new(db, [sh.cout]), &device);
+            grads.register::<B>(id, db.try_into_primitive::<B>().expect("invariant: on the step's backend"));
+        }
+    }
+}
+
+/// The symmetric zero padding of `conv` for an input of `h × w`, if it has one.
+fn padding(conv: &Conv2d) -> Option<[usize; 2]> {
+    match conv.padding {
+        PaddingConfig2d::Valid => Some([0, 0]),
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
+        // `Same` is symmetric for stride 1 and odd kernels.
+        PaddingConfig2d::Same if conv.stride == [1, 1] && conv.kernel_size.iter().all(|k| k % 2 == 1) => {
+            Some([conv.dilation[0] * (conv.kernel_size[0] - 1) / 2, conv.dilation[1] * (conv.kernel_size[1] - 1) / 2])
+        }
+        _ => None,
+    }
+}
+
+/// `conv(x)` through the step, or `None` where it does not apply (another backend, groups,
+/// asymmetric padding, nothing tracked).
+pub fn conv2d(conv: &Conv2d, x: &Tensor<4>) -> Option<Tensor<4>> {
+    if conv.groups != 1 {
+        return None;
+    }
+    let padding = padding(conv)?;
+    let bias = conv.bias.as_ref().map(|b| b.val());
+    conv2d_with(x, conv.weight.val(), bias, conv.stride, padding, conv.dilation)
+}
+
+/// The step for a convolution given as tensors: `x: [B, C_in, H, W]`, `weight: [C_out, C_in,
+/// k_h, k_w]`, symmetric zero `padding` per axis, groups 1 → `[B, C_out, H_out, W_out]`.
+pub fn conv2d_with(
+    x: &Tensor<4>,
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    stride: [usize; 2],
+    padding: [usize; 2],
+    dilation: [usize; 2],
+) -> Option<Tensor<4>> {
+    let [batch, cin, h, w] = x.dims();
+    let [cout, _, kh, kw] = weight.dims();
+    let shape = ConvShape { batch, cin, cout, h, w, kh, kw, stride, padding, dilation };
+    let options = ConvOptions::new(stride, padding, dilation, 1);
+    let args = Args { x, weight: &weight, bias: bias.as_ref(), options: &options, shape };
+    run::<Flex, NoCheckpointing>(&args).or_else(|| run::<Flex, BalancedCheckpointing>(&args))
+}
+
+/// One convolution's operands.
+struct Args<'a> {
+    x: &'a Tensor<4>,
+    weight: &'a Tensor<4>,
+    bias: Option<&'a Tensor<1>>,
+    options: &'a ConvOptions<2>,
+    shape: ConvShape,
+}
+
+fn run<B, C>(a: &Args) -> Option<Tensor<4>>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
+{
+    let (x, weight, bias, options, shape) = (a.x, a.weight.clone(), a.bias.cloned(), a.options, a.shape);
+    // The tracked ones, as the step's parents (in slots input, weight, bias).
+    let tracked = |t: Option<Result<FloatTensor<Autodiff<B, C>>, _>>| t.transpose();
+    let xa = tracked(x.is_autodiff().then(|| x.clone().try_into_primitive::<Autodiff<B, C>>())).ok()?;
+    let wa = tracked(weight.is_autodiff().then(|| weight.clone().try_into_primitive::<Autodiff<B, C>>())).ok()?;
+    let ba =
+        tracked(bias.as_ref().filter(|b| b.is_autodiff()).map(|b| b.clone().try_into_primitive::<Autodiff<B, C>>()))
+            .ok()?;
+    let real = [xa.is_some(), wa.is_some(), ba.is_some()];
+    let first = xa.as_ref().or(wa.as_ref()).or(ba.as_ref())?;
+    let guard = |t: &Option<FloatTensor<Autodiff<B, C>>>| t.as_ref().unwrap_or(first).node();
+    let guards = [guard(&xa), guard(&wa), guard(&ba)];
+    let inner = |t: Tensor<4>| t.inner().try_into_primitive::<B>().ok();
+    let (xi, wi) = (inner(x.clone())?, inner(weight)?);
+    let bi = match bias {
+        Some(b) => Some(b.inner().try_into_primitive::<B>().ok()?),
+        None => None,
+    };
+    let out = B::conv2d(xi.clone(), wi.clone(), bi, options.clone());
+    let out = match ConvWeightGemm.prepare::<C>(guards).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish(State { x: xi, w: wi, options: options.clone(), shape, real }, out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::{Device, Distribution};
+    use kernels::testing::assert_close;
+
+    use crate::ops::{Policy, conv2d as dispatched};
+
+    use super::*;
+
+    /// Within 1e-5 of the largest value: a weight gradient sums B·H·W products, so a value near
+    /// zero is a cancellation whose rounding is that of the terms, not of the result.
+    fn assert_close_scaled(got: &[f32], want: &[f32], what: &str) {
+        let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst:e} at scale {scale}");
+    }
+
+    /// Output and every gradient (input, weight, bias) equal Burn's tape, for the image branch's
+    /// shapes at the benchmark's batch (3×3 stride 1 and 2, 1×1, `Same`, without bias), and the
+    /// step is the one that ran.
+    #[test]
+    fn the_gemm_weight_gradient_step_equals_burns_tape() {
+        let ad = Device::flex().autodiff();
+        let cases = [
+            (Conv2dConfig::new([16, 16], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)), [4, 16, 16, 24]),
+            (
+                Conv2dConfig::new([8, 16], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)),
+                [4, 8, 17, 12],
+            ),
+            (Conv2dConfig::new([5, 3], [1, 1]).with_bias(false), [2, 5, 7, 9]),
+            (Conv2dConfig::new([4, 6], [5, 3]).with_padding(PaddingConfig2d::Same), [3, 4, 10, 8]),
+        ];
+        for (config, shape) in cases {
+            let layer = config.init(&ad);
+            let x = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
+            let direction = |y: &Tensor<4>| Tensor::<4>::random(y.dims(), Distribution::Uniform(-1.0, 1.0), &ad);
+            assert!(conv2d(&layer, &x).is_some(), "{shape:?}: the step applies");
+            let host = dispatched(&layer, x.clone(), Policy::Host);
+            let reference = dispatched(&layer, x.clone(), Policy::Reference);
+            let r = direction(&host);
+            assert_close(&values(host.clone()), &values(reference.clone()), &format!("{shape:?} forward"));
+            let (gh, gr) = ((host * r.clone()).sum().backward(), (reference * r).sum().backward());
+            let grad = |g: &burn::tensor::Gradients| {
+                let gx = values(x.grad(g).expect("an input gradient"));
+                let gw = values(layer.weight.grad(g).expect("a weight gradient"));
+                let gb = layer.bias.as_ref().map(|b| values(b.grad(g).expect("a bias gradient")));
+                (gx, gw, gb)
+            };
+            let ((hx, hw, hb), (rx, rw, rb)) = (grad(&gh), grad(&gr));
+            assert_close(&hx, &rx, &format!("{shape:?} input gradient"));
+            assert_close_scaled(&hw, &rw, &format!("{shape:?} weight gradient"));
+            if let (Some(hb), Some(rb)) = (hb, rb) {
+                assert_close_scaled(&hb, &rb, &format!("{shape:?} bias gradient"));
+            }
+        }
+    }
+
+    /// Groups and asymmetric padding keep Burn's convolution; so does a layer off autodiff.
+    #[test]
+    fn other_convolutions_keep_burns() {
+        let ad = Device::flex().autodiff();
+        let x = Tensor::<4>::random([1, 4, 6, 6], Distribution::Default, &ad).require_grad();
+        let grouped = Conv2dConfig::new([4, 4], [3, 3]).with_groups(2).init(&ad);
+        let asymmetric =
+            Conv2dConfig::new([4, 4], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 0, 0, 1)).init(&ad);
+        assert!(conv2d(&grouped, &x).is_none() && conv2d(&asymmetric, &x).is_none());
+        let plain = Conv2dConfig::new([4, 4], [3, 3]).init(&Device::flex());
+        assert!(conv2d(&plain, &x.inner()).is_none(), "nothing on autodiff");
+    }
+}
