@@ -19,8 +19,8 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
-use burn::nn::PaddingConfig2d;
-use burn::nn::conv::Conv2d;
+use burn::nn::conv::{Conv1d, Conv2d};
+use burn::nn::{PaddingConfig1d, PaddingConfig2d};
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Tensor, TensorData};
 use kernels::conv_grad::{ConvShape, weight_grad};
@@ -107,6 +107,31 @@ pub fn conv2d(conv: &Conv2d, x: &Tensor<4>) -> Option<Tensor<4>> {
     let padding = padding(conv)?;
     let bias = conv.bias.as_ref().map(|b| b.val());
     conv2d_with(x, conv.weight.val(), bias, conv.stride, padding, conv.dilation)
+}
+
+/// `conv(x)` for a 1-D convolution with kernel 1 (PMP-Net's shared MLPs and units), `x: [B,
+/// C_in, N]` → `[B, C_out, N]`, as a 1-row 2-D convolution through the step.
+pub fn conv1d_pointwise(conv: &Conv1d, x: &Tensor<3>) -> Option<Tensor<3>> {
+    let valid =
+        matches!(conv.padding, PaddingConfig1d::Valid | PaddingConfig1d::Explicit(0, 0) | PaddingConfig1d::Same);
+    if conv.kernel_size != 1 || conv.stride != 1 || conv.groups != 1 || !valid {
+        return None;
+    }
+    let weight: Tensor<4> = conv.weight.val().unsqueeze_dim(2); // [C_out, C_in, 1, 1]
+    let bias = conv.bias.as_ref().map(|b| b.val());
+    let y = conv2d_with(&x.clone().unsqueeze_dim(2), weight, bias, [1, 1], [0, 0], [1, 1])?;
+    Some(y.squeeze_dim(2))
+}
+
+/// `conv(x)` for a 2-D convolution outside the image branch (PMP-Net's per-neighbour MLPs):
+/// the step where it applies, else Burn's convolution.
+pub fn conv2d_or_burn(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    conv2d(conv, &x).unwrap_or_else(|| conv.forward(x))
+}
+
+/// `conv(x)` for a pointwise 1-D convolution: the step where it applies, else Burn's.
+pub fn pointwise(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
+    conv1d_pointwise(conv, &x).unwrap_or_else(|| conv.forward(x))
 }
 
 /// The step for a convolution given as tensors: `x: [B, C_in, H, W]`, `weight: [C_out, C_in,
@@ -226,6 +251,27 @@ mod tests {
                 assert_close_scaled(&hb, &rb, &format!("{shape:?} bias gradient"));
             }
         }
+    }
+
+    /// A pointwise 1-D convolution through the step: output and gradients equal Burn's tape.
+    #[test]
+    fn the_pointwise_1d_step_equals_burns_tape() {
+        use burn::nn::conv::Conv1dConfig;
+        let ad = Device::flex().autodiff();
+        let layer = Conv1dConfig::new(6, 16, 1).init(&ad);
+        let x = Tensor::<3>::random([4, 6, 50], Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
+        let host = pointwise(&layer, x.clone());
+        assert!(conv1d_pointwise(&layer, &x).is_some());
+        let reference = layer.forward(x.clone());
+        let r = Tensor::<3>::random(host.dims(), Distribution::Uniform(-1.0, 1.0), &ad);
+        assert_close(&values(host.clone()), &values(reference.clone()), "forward");
+        let (gh, gr) = ((host * r.clone()).sum().backward(), (reference * r).sum().backward());
+        assert_close(&values(x.grad(&gh).unwrap()), &values(x.grad(&gr).unwrap()), "input gradient");
+        let w = |g| values(layer.weight.grad(g).unwrap());
+        assert_close_scaled(&w(&gh), &w(&gr), "weight gradient");
+        let b = |g| values(layer.bias.as_ref().unwrap().grad(g).unwrap());
+        assert_close_scaled(&b(&gh), &b(&gr), "bias gradient");
+        assert!(conv1d_pointwise(&Conv1dConfig::new(6, 16, 3).init(&ad), &x).is_none(), "kernel 3 keeps Burn's");
     }
 
     /// Groups and asymmetric padding keep Burn's convolution; so does a layer off autodiff.

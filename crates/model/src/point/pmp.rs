@@ -169,7 +169,8 @@ impl PmpStep {
         } else {
             Tensor::zeros([b, self.head_noise, n], &device)
         };
-        let raw = self.head_out.forward(self.head.forward(Tensor::cat(vec![l0.clone(), z], 1))); // [B, 3, N]
+        let raw =
+            crate::conv_backward::pointwise(&self.head_out, self.head.forward(Tensor::cat(vec![l0.clone(), z], 1))); // [B, 3, N]
         let delta = (tanh(raw) * 10f32.powi(1 - self.step as i32)).swap_dims(1, 2); // [B, N, 3]
         let out = PmpStepOutput { points: points + delta.clone(), delta, features: l0.clone() };
         (out, PmpState { l0, l1, l2 })

@@ -22,7 +22,7 @@ impl Gate {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(crate::conv_backward::pointwise(&self.conv, x))
     }
 }
 
