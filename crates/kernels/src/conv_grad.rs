@@ -38,55 +38,74 @@ impl ConvShape {
 
 /// `dW` `[cout, cin, kh, kw]` (row-major) from the input `x` `[batch, cin, h, w]` and the output
 /// gradient `g` `[batch, cout, oh, ow]`.
+///
+/// One `[cout, cin]` product per kernel offset and image, `G_b · X_b,(ky,kx)ᵀ` with `G_b = g[b]`
+/// as `[cout, oh·ow]` (read in place) and `X_b,(ky,kx)` the samples of `x[b]` the offset reads
+/// (`[cin, oh·ow]`; `x[b]` itself, not copied, for a 1×1 stride-1 kernel without padding), the
+/// products run side by side and are summed per offset. A batch of 4 gives a 1×1 kernel four
+/// tasks, so both cores of the development machine work on PMP-Net's pointwise layers too.
 pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
     let (oh, ow) = s.out_size();
     let plane = oh * ow;
-    let n = s.batch * plane;
-    assert!(x.len() == s.batch * s.cin * s.h * s.w && g.len() == s.batch * s.cout * plane, "weight_grad: sizes");
-    // G as [cout, n]: each batch's planes side by side.
-    let mut gm = vec![0.0f32; s.cout * n];
-    gm.par_chunks_mut(n).enumerate().for_each(|(co, row)| {
-        for b in 0..s.batch {
-            row[b * plane..(b + 1) * plane].copy_from_slice(&g[(b * s.cout + co) * plane..][..plane]);
-        }
-    });
+    let image = s.cin * s.h * s.w;
+    assert!(x.len() == s.batch * image && g.len() == s.batch * s.cout * plane, "weight_grad: sizes");
+    let pointwise = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0] && (oh, ow) == (s.h, s.w);
     let offsets: Vec<(usize, usize)> = (0..s.kh).flat_map(|ky| (0..s.kw).map(move |kx| (ky, kx))).collect();
-    // One [cout, cin] product per offset, side by side (each single-threaded).
-    let per_offset: Vec<Vec<f32>> = offsets
+    let tasks: Vec<(usize, usize)> = (0..offsets.len()).flat_map(|o| (0..s.batch).map(move |b| (o, b))).collect();
+    let partial: Vec<Vec<f32>> = tasks
         .par_iter()
-        .map(|&(ky, kx)| {
-            let mut cols = vec![0.0f32; s.cin * n];
-            for ci in 0..s.cin {
-                for b in 0..s.batch {
-                    let src = &x[(b * s.cin + ci) * s.h * s.w..][..s.h * s.w];
-                    let dst = &mut cols[ci * n + b * plane..][..plane];
-                    for oy in 0..oh {
-                        let iy = (oy * s.stride[0] + ky * s.dilation[0]) as isize - s.padding[0] as isize;
-                        if iy < 0 || iy >= s.h as isize {
-                            continue;
-                        }
-                        let row = &src[iy as usize * s.w..][..s.w];
-                        for ox in 0..ow {
-                            let ix = (ox * s.stride[1] + kx * s.dilation[1]) as isize - s.padding[1] as isize;
-                            if ix >= 0 && ix < s.w as isize {
-                                dst[oy * ow + ox] = row[ix as usize];
-                            }
-                        }
-                    }
-                }
-            }
+        .map(|&(o, b)| {
+            let gb = &g[b * s.cout * plane..][..s.cout * plane];
+            let xb = &x[b * image..][..image];
             let mut prod = vec![0.0f32; s.cout * s.cin];
-            matmul_t(&mut prod, &gm, false, &cols, true, s.cout, n, s.cin, false);
+            if pointwise {
+                matmul_t(&mut prod, gb, false, xb, true, s.cout, plane, s.cin, false);
+            } else {
+                let cols = offset_samples(xb, offsets[o], s, oh, ow);
+                matmul_t(&mut prod, gb, false, &cols, true, s.cout, plane, s.cin, false);
+            }
             prod
         })
         .collect();
     let mut dw = vec![0.0f32; s.cout * s.cin * s.kh * s.kw];
-    for (&(ky, kx), prod) in offsets.iter().zip(&per_offset) {
+    for (&(o, _), prod) in tasks.iter().zip(&partial) {
+        let (ky, kx) = offsets[o];
         for (i, &v) in prod.iter().enumerate() {
-            dw[(i * s.kh + ky) * s.kw + kx] = v;
+            dw[(i * s.kh + ky) * s.kw + kx] += v;
         }
     }
     dw
+}
+
+/// The samples of one image `xb` `[cin, h, w]` that kernel offset `(ky, kx)` reads at every
+/// output site, `[cin, oh·ow]`, zero where it reads padding.
+fn offset_samples(xb: &[f32], (ky, kx): (usize, usize), s: &ConvShape, oh: usize, ow: usize) -> Vec<f32> {
+    let mut cols = vec![0.0f32; s.cin * oh * ow];
+    // The output columns whose input column lies inside the image: ox·s + kx·d − p ∈ [0, w).
+    let ix = |ox: usize| (ox * s.stride[1] + kx * s.dilation[1]) as isize - s.padding[1] as isize;
+    let first = (0..ow).find(|&ox| ix(ox) >= 0).unwrap_or(ow);
+    let last = (first..ow).take_while(|&ox| ix(ox) < s.w as isize).last().map_or(first, |ox| ox + 1);
+    for ci in 0..s.cin {
+        let src = &xb[ci * s.h * s.w..][..s.h * s.w];
+        let dst = &mut cols[ci * oh * ow..][..oh * ow];
+        for oy in 0..oh {
+            let iy = (oy * s.stride[0] + ky * s.dilation[0]) as isize - s.padding[0] as isize;
+            if iy < 0 || iy >= s.h as isize || first >= last {
+                continue;
+            }
+            let row = &src[iy as usize * s.w..][..s.w];
+            let out = &mut dst[oy * ow..][first..last];
+            if s.stride[1] == 1 {
+                let from = ix(first) as usize;
+                out.copy_from_slice(&row[from..from + (last - first)]);
+            } else {
+                for (o, v) in out.iter_mut().zip(first..last) {
+                    *o = row[ix(v) as usize];
+                }
+            }
+        }
+    }
+    cols
 }
 
 #[cfg(test)]

@@ -1,17 +1,22 @@
 //! Convolutions trained on flex with their weight gradient as matrix products
-//! (`kernels::conv_grad`): a custom autodiff step whose forward is Burn's convolution and whose
-//! backward takes the input gradient from Burn (`conv2d_x_backward`), the weight gradient from
-//! the kernel and the bias gradient as a sum.
+//! (`kernels::conv_grad`): a custom autodiff step whose forward is Burn's convolution (or
+//! transposed convolution) and whose backward takes the input gradient from Burn
+//! (`conv2d_x_backward`, `conv_transpose2d_x_backward`), the weight gradient from the kernel and
+//! the bias gradient as a sum.
 //!
 //! Why: Burn's autodiff takes a convolution's weight gradient as another convolution with the
 //! batch as input channels, and flex runs that one with its direct small-channel kernel at the
 //! benchmark's batch of 4 and width of 16: 72% of the Baseline's training time
-//! (docs/performance.md, "The training step at the benchmark's size"). The arithmetic is the
-//! same; the gradients are Burn's to rounding (tested against the tape).
+//! (docs/performance.md, "The training step at the benchmark's size"). A transposed
+//! convolution's weight gradient is the same product with the roles of input and output
+//! gradient swapped (`dW[ci, co, ky, kx] = Σ x[b, ci, iy, ix] · g[b, co, iy·s − p + ky, …]`, a
+//! convolution's weight gradient with `g` as its input and `x` as its output gradient). The
+//! arithmetic is the same; the gradients are Burn's to rounding (tested against the tape).
 //!
-//! It applies to a [`Conv2d`] with groups 1 and symmetric padding on `Autodiff<Flex>`, with
-//! either checkpointing strategy, when something of it is tracked; [`crate::ops::conv2d`]
-//! decides, everything else keeps Burn's convolution.
+//! It applies to a [`Conv2d`] with groups 1 and symmetric padding and to a [`ConvTranspose2d`]
+//! with groups 1 and output padding below the stride, on `Autodiff<Flex>`, with either
+//! checkpointing strategy, when something of it is tracked; [`crate::ops::conv2d`] and
+//! [`crate::ops::conv_transpose2d`] decide, everything else keeps Burn's.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
@@ -19,9 +24,9 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
-use burn::nn::conv::{Conv1d, Conv2d};
+use burn::nn::conv::{Conv1d, Conv2d, ConvTranspose2d};
 use burn::nn::{PaddingConfig1d, PaddingConfig2d};
-use burn::tensor::ops::ConvOptions;
+use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
 use burn::tensor::{Tensor, TensorData};
 use kernels::conv_grad::{ConvShape, weight_grad};
 
@@ -31,13 +36,23 @@ use crate::ops::values;
 #[derive(Debug)]
 struct ConvWeightGemm;
 
-/// What the backward pass needs: the input and weight values, the options and sizes, and which
-/// of the three parent slots (input, weight, bias) stand for a real parent.
+/// Which operation the step stands for, with Burn's options for it.
+#[derive(Clone, Debug)]
+enum Kind {
+    Conv(ConvOptions<2>),
+    Transpose(ConvTransposeOptions<2>),
+}
+
+/// What the backward pass needs: the input and weight values, the operation, and which of the
+/// three parent slots (input, weight, bias) stand for a real parent. `shape` is the weight
+/// gradient's convolution: the operation's own for [`Kind::Conv`]; for [`Kind::Transpose`] the
+/// one whose input is the output gradient and whose output gradient is `x`, so that its
+/// `[cout, cin, kh, kw]` weight gradient is the transposed weight's `[C_in, C_out, kh, kw]`.
 #[derive(Clone, Debug)]
 struct State<B: Backend> {
     x: FloatTensor<B>,
     w: FloatTensor<B>,
-    options: ConvOptions<2>,
+    kind: Kind,
     shape: ConvShape,
     real: [bool; 3],
 }
@@ -54,7 +69,10 @@ where
         let grad = grads.consume::<B>(&ops.node); // [B, C_out, H_out, W_out]
         let parent = |i: usize| ops.parents[i].as_ref().filter(|_| s.real[i]).map(|p| p.id);
         if let Some(id) = parent(0) {
-            let dx = B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad.clone(), s.options.clone());
+            let dx = match &s.kind {
+                Kind::Conv(o) => B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad.clone(), o.clone()),
+                Kind::Transpose(o) => B::conv_transpose2d_x_backward(s.w.clone(), grad.clone(), o.clone()),
+            };
             grads.register::<B>(id, dx);
         }
         let (wid, bid) = (parent(1), parent(2));
@@ -62,24 +80,26 @@ where
             return;
         }
         let grad = Tensor::<4>::from_primitive::<B>(grad);
+        let [_, channels, oh, ow] = grad.dims();
         let device = grad.device();
         let g = values(grad);
         let sh = s.shape;
         if let Some(id) = wid {
             let x = values(Tensor::<4>::from_primitive::<B>(s.x.clone()));
-            let dw = weight_grad(&x, &g, &sh);
+            let dw = match s.kind {
+                Kind::Conv(_) => weight_grad(&x, &g, &sh),
+                Kind::Transpose(_) => weight_grad(&g, &x, &sh),
+            };
             let dw = Tensor::<4>::from_data(TensorData::new(dw, [sh.cout, sh.cin, sh.kh, sh.kw]), &device);
             grads.register::<B>(id, dw.try_into_primitive::<B>().expect("invariant: on the step's backend"));
         }
         if let Some(id) = bid {
-            let (oh, ow) = sh.out_size();
-            let plane = oh * ow;
-            let mut db = vec![0.0f64; sh.cout];
-            for (k, chunk) in g.chunks(plane).enumerate() {
-                db[k % sh.cout] += chunk.iter().map(|&v| v as f64).sum::<f64>();
+            let mut db = vec![0.0f64; channels];
+            for (k, chunk) in g.chunks(oh * ow).enumerate() {
+                db[k % channels] += chunk.iter().map(|&v| v as f64).sum::<f64>();
             }
             let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
-            let db = Tensor::<1>::from_data(TensorData::new(db, [sh.cout]), &device);
+            let db = Tensor::<1>::from_data(TensorData::new(db, [channels]), &device);
             grads.register::<B>(id, db.try_into_primitive::<B>().expect("invariant: on the step's backend"));
         }
     }
@@ -147,8 +167,51 @@ pub fn conv2d_with(
     let [batch, cin, h, w] = x.dims();
     let [cout, _, kh, kw] = weight.dims();
     let shape = ConvShape { batch, cin, cout, h, w, kh, kw, stride, padding, dilation };
-    let options = ConvOptions::new(stride, padding, dilation, 1);
-    let args = Args { x, weight: &weight, bias: bias.as_ref(), options: &options, shape };
+    let kind = Kind::Conv(ConvOptions::new(stride, padding, dilation, 1));
+    let args = Args { x, weight: &weight, bias: bias.as_ref(), kind, shape };
+    run::<Flex, NoCheckpointing>(&args).or_else(|| run::<Flex, BalancedCheckpointing>(&args))
+}
+
+/// `conv(x)` for a transposed convolution, `x: [B, C_in, H, W]` → `[B, C_out, H', W']`
+/// (`H' = (H − 1)·s − 2p + d·(k − 1) + p_out + 1`), through the step; `None` where it does not
+/// apply (another backend, groups, output padding not below the stride, nothing tracked).
+pub fn conv_transpose2d(conv: &ConvTranspose2d, x: &Tensor<4>) -> Option<Tensor<4>> {
+    let [batch, _, h, w] = x.dims();
+    let [cin, cout_per_group, kh, kw] = conv.weight.val().dims();
+    if conv.groups != 1 || (0..2).any(|a| conv.padding_out[a] >= conv.stride[a].max(conv.dilation[a])) {
+        return None;
+    }
+    let out = |a: usize, n: usize, k: usize| {
+        ((n - 1) * conv.stride[a] + conv.dilation[a] * (k - 1) + conv.padding_out[a] + 1)
+            .checked_sub(2 * conv.padding[a])
+    };
+    let (oh, ow) = (out(0, h, kh)?, out(1, w, kw)?);
+    // The weight gradient's convolution: the output gradient `[B, C_out, H', W']` as its input,
+    // `x` as its output gradient.
+    let shape = ConvShape {
+        batch,
+        cin: cout_per_group,
+        cout: cin,
+        h: oh,
+        w: ow,
+        kh,
+        kw,
+        stride: conv.stride,
+        padding: conv.padding,
+        dilation: conv.dilation,
+    };
+    if shape.out_size() != (h, w) {
+        return None;
+    }
+    let kind = Kind::Transpose(ConvTransposeOptions::new(
+        conv.stride,
+        conv.padding,
+        conv.padding_out,
+        conv.dilation,
+        conv.groups,
+    ));
+    let (weight, bias) = (conv.weight.val(), conv.bias.as_ref().map(|b| b.val()));
+    let args = Args { x, weight: &weight, bias: bias.as_ref(), kind, shape };
     run::<Flex, NoCheckpointing>(&args).or_else(|| run::<Flex, BalancedCheckpointing>(&args))
 }
 
@@ -157,7 +220,7 @@ struct Args<'a> {
     x: &'a Tensor<4>,
     weight: &'a Tensor<4>,
     bias: Option<&'a Tensor<1>>,
-    options: &'a ConvOptions<2>,
+    kind: Kind,
     shape: ConvShape,
 }
 
@@ -167,7 +230,7 @@ where
     C: CheckpointStrategy,
     DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
 {
-    let (x, weight, bias, options, shape) = (a.x, a.weight.clone(), a.bias.cloned(), a.options, a.shape);
+    let (x, weight, bias, shape) = (a.x, a.weight.clone(), a.bias.cloned(), a.shape);
     // The tracked ones, as the step's parents (in slots input, weight, bias).
     let tracked = |t: Option<Result<FloatTensor<Autodiff<B, C>>, _>>| t.transpose();
     let xa = tracked(x.is_autodiff().then(|| x.clone().try_into_primitive::<Autodiff<B, C>>())).ok()?;
@@ -185,9 +248,12 @@ where
         Some(b) => Some(b.inner().try_into_primitive::<B>().ok()?),
         None => None,
     };
-    let out = B::conv2d(xi.clone(), wi.clone(), bi, options.clone());
+    let out = match &a.kind {
+        Kind::Conv(o) => B::conv2d(xi.clone(), wi.clone(), bi, o.clone()),
+        Kind::Transpose(o) => B::conv_transpose2d(xi.clone(), wi.clone(), bi, o.clone()),
+    };
     let out = match ConvWeightGemm.prepare::<C>(guards).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => prep.finish(State { x: xi, w: wi, options: options.clone(), shape, real }, out),
+        OpsKind::Tracked(prep) => prep.finish(State { x: xi, w: wi, kind: a.kind.clone(), shape, real }, out),
         OpsKind::UnTracked(prep) => prep.finish(out),
     };
     Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
@@ -251,6 +317,48 @@ mod tests {
                 assert_close_scaled(&hb, &rb, &format!("{shape:?} bias gradient"));
             }
         }
+    }
+
+    /// Transposed convolutions through the step (MSG-CHN's up-sampling step, 3×3 stride 2 with
+    /// output padding 1, at the benchmark's batch; a 2×2 stride 2 without bias; stride 1 with
+    /// channels changing): output and every gradient equal Burn's tape.
+    #[test]
+    fn the_transposed_step_equals_burns_tape() {
+        use crate::ops::conv_transpose2d as dispatched_t;
+        use burn::nn::conv::ConvTranspose2dConfig;
+        let ad = Device::flex().autodiff();
+        let cases = [
+            (
+                ConvTranspose2dConfig::new([16, 16], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding([1, 1])
+                    .with_padding_out([1, 1]),
+                [4, 16, 8, 12],
+            ),
+            (ConvTranspose2dConfig::new([6, 4], [2, 2]).with_stride([2, 2]).with_bias(false), [3, 6, 5, 7]),
+            (ConvTranspose2dConfig::new([5, 8], [3, 3]).with_padding([1, 1]), [2, 5, 9, 6]),
+        ];
+        for (config, shape) in cases {
+            let layer = config.init(&ad);
+            let x = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
+            assert!(conv_transpose2d(&layer, &x).is_some(), "{shape:?}: the step applies");
+            let host = dispatched_t(&layer, x.clone(), Policy::Host);
+            let reference = dispatched_t(&layer, x.clone(), Policy::Reference);
+            assert_eq!(host.dims(), reference.dims());
+            let r = Tensor::<4>::random(host.dims(), Distribution::Uniform(-1.0, 1.0), &ad);
+            assert_close(&values(host.clone()), &values(reference.clone()), &format!("{shape:?} forward"));
+            let (gh, gr) = ((host * r.clone()).sum().backward(), (reference * r).sum().backward());
+            assert_close(&values(x.grad(&gh).unwrap()), &values(x.grad(&gr).unwrap()), &format!("{shape:?} dx"));
+            let w = |g| values(layer.weight.grad(g).unwrap());
+            assert_close_scaled(&w(&gh), &w(&gr), &format!("{shape:?} weight gradient"));
+            if let Some(bias) = layer.bias.as_ref() {
+                let b = |g| values(bias.grad(g).unwrap());
+                assert_close_scaled(&b(&gh), &b(&gr), &format!("{shape:?} bias gradient"));
+            }
+        }
+        let grouped = ConvTranspose2dConfig::new([4, 4], [3, 3]).with_groups(2).init(&ad);
+        let x = Tensor::<4>::random([1, 4, 5, 5], Distribution::Default, &ad).require_grad();
+        assert!(conv_transpose2d(&grouped, &x).is_none(), "groups keep Burn's");
     }
 
     /// A pointwise 1-D convolution through the step: output and gradients equal Burn's tape.

@@ -25,7 +25,7 @@
 use burn::backend::Flex;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::PaddingConfig2d;
-use burn::nn::conv::Conv2d;
+use burn::nn::conv::{Conv2d, ConvTranspose2d};
 use burn::tensor::{Device, Tensor, TensorData};
 
 /// Which evaluation a forward pass uses where a layer has a host kernel.
@@ -171,6 +171,20 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
     let layer = kernels::conv3x3::Conv3x3::new(&w.weight, w.bias.as_deref(), cin);
     let o = layer.outputs();
     tensor(layer.forward(&values(x.clone()), b, rows, cols), [b, o, rows, cols], &x.device())
+}
+
+/// `conv(x)` for a transposed convolution: `x: [B, C_in, H, W]` → `[B, C_out, H', W']`. Trained
+/// on flex ([`Policy::Host`]), Burn's forward with the weight gradient as matrix products
+/// ([`crate::conv_backward`]); otherwise Burn's transposed convolution. MSG-CHN's up-sampling
+/// steps go through here.
+pub fn conv_transpose2d(conv: &ConvTranspose2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
+    if policy == Policy::Host
+        && (x.is_autodiff() || conv.tracked_params())
+        && let Some(y) = crate::conv_backward::conv_transpose2d(conv, &x)
+    {
+        return y;
+    }
+    conv.forward(x)
 }
 
 #[cfg(test)]

@@ -82,6 +82,6 @@ impl UpPair {
 
     /// `[B, c, h, w] → [B, c, 2h, 2w]`.
     pub fn forward(&self, x: Tensor<4>, policy: Policy) -> Tensor<4> {
-        ops::conv2d(&self.conv, relu(self.up.forward(relu(x))), policy)
+        ops::conv2d(&self.conv, relu(ops::conv_transpose2d(&self.up, relu(x), policy)), policy)
     }
 }
