@@ -1,13 +1,22 @@
-//! Training and evaluation throughput at 320×240, batch 4, through the trainer's own step
-//! (`step::gradients` + Adam) and predictor, on synthetic scenes: GAA-TSO (ResNet-18, fusion at
-//! 1/4, 1/2, 1/1, 2,048 points) beside the image-only Baseline measured in the same run.
+//! Training and evaluation throughput through the trainer's own step (`step::gradients` + Adam)
+//! and predictor, on synthetic scenes, every figure beside the image-only Baseline measured in
+//! the same run. Two parts (`--parts full,rows`, both by default):
+//!
+//! * `full`: 320×240, batch 4, GAA-TSO (ResNet-18, fusion at 1/4, 1/2, 1/1, 2,048 points),
+//!   training and evaluation;
+//! * `rows`: the synthetic benchmark at its own size (`configs/ablation_starts.toml`: v2 scenes at
+//!   96×64, batch 4, MSG-CHN width 16, PMP-Net width 32, 1,024 points), the training step of
+//!   every row of Table 5 and Table 6 (`trainer::ablation::rows`), as issue 33's goal is stated
+//!   (Ours ≤ 2× the Baseline, +3D ≤ 1.5×). `scripts/bench_pytorch.py` times PyTorch's MSG-CHN
+//!   at the same size (docs/performance.md, "Against PyTorch").
 //!
 //! `cargo bench -p trainer --bench throughput [-- FLAGS]`, with the workspace's shared bench
 //! flags (`crates/model/benches/common/args.rs`): `--backends flex,ndarray` (the default),
-//! `--steps N` timed training steps (default 2), `--no-warmup` skips the untimed warm-up step
-//! and batch (for the slow ndarray runs; the CPU backends have no autotuning, so the first step
-//! differs only by its allocations), `--no-checkpointing` trains without gradient checkpointing
-//! (on by default, as `train.gradient_checkpointing` is in `gaa-train`).
+//! `--steps N` timed training steps (default 2 in `full`, 6 in `rows`), `--no-warmup` skips the
+//! untimed warm-up step and batch (for the slow ndarray runs; the CPU backends have no
+//! autotuning, so the first step differs only by its allocations), `--no-checkpointing` trains
+//! without gradient checkpointing (on by default, as `train.gradient_checkpointing` is in
+//! `gaa-train`; the `rows` part follows the config, which leaves it on).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -16,10 +25,10 @@ use burn::optim::AdamConfig;
 use burn::tensor::Device;
 use data::synthetic::{SceneConfig, SyntheticScenes};
 use data::{DepthBatcher, DepthDataset, PreprocessConfig, Sample, SampleSource};
-use model::GaaTsoConfig;
 use model::image::{EncoderKind, ImageBranchConfig};
 use model::loss::ImageLossConfig;
-use trainer::config::TrainConfig;
+use model::{GaaTsoConfig, InputCloud};
+use trainer::config::{RunConfig, TrainConfig};
 
 #[path = "../../model/benches/common/args.rs"]
 mod bench_args;
@@ -71,9 +80,75 @@ fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], warm_up: b
     (2 * B) as f64 / t.elapsed().as_secs_f64()
 }
 
+/// The synthetic benchmark's config, the size issue 33's goal is stated at.
+const BENCHMARK_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/ablation_starts.toml");
+
+/// Training samples/s of one row of the benchmark: its config's loss, λ, points, checkpointing
+/// and paired image init (`init_seeded`), on the first batch of its training scenes.
+fn row_rate(cfg: &RunConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
+    let tc = &cfg.train;
+    let ad = tc.autodiff(device);
+    let mut model = cfg.model.init_seeded(tc.seed, &ad);
+    let mut optim = AdamConfig::new().with_epsilon(tc.adam_epsilon).init();
+    let batcher = DepthBatcher::fixed(tc.num_points, tc.seed)
+        .with_ground_truth_input(cfg.model.input_cloud == InputCloud::GroundTruth);
+    let devices = [ad];
+    let mut run = |model: model::GaaTso, b: u64| {
+        let ctx = StepContext { loss: &tc.loss.image, lambda: tc.lambda, epoch: 1, batcher: &batcher, seed: b };
+        let (g, _) = gradients(&model, samples.to_vec(), &devices, &ctx).unwrap();
+        optim.step_multi(tc.lr, model, g)
+    };
+    if warm_up {
+        model = run(model, 0);
+    }
+    let mut t = Vec::with_capacity(steps);
+    for b in 0..steps {
+        let s = Instant::now();
+        model = run(model, 1 + b as u64);
+        t.push(s.elapsed().as_secs_f64());
+    }
+    // The median step: a stray slow step (another process, a page-fault burst) moves the mean.
+    t.sort_by(f64::total_cmp);
+    samples.len() as f64 / t[t.len() / 2]
+}
+
+/// Part `rows`: every row of the benchmark at its size, beside the Baseline.
+fn rows(devices: &[(&str, Device)], steps: usize, warm_up: bool) {
+    let base = RunConfig::load(std::path::Path::new(BENCHMARK_CONFIG)).unwrap_or_else(|e| {
+        eprintln!("{BENCHMARK_CONFIG}: {e}");
+        std::process::exit(1)
+    });
+    let train = data::open_all(&base.data.train).expect("the benchmark's synthetic scenes");
+    let set = DepthDataset::new(Arc::from(train), base.data.preprocess.clone()).expect("its preprocessing");
+    let samples: Vec<Sample> = (0..base.train.batch_size).map(|i| set.sample(i).unwrap()).collect();
+    let p = &base.data.preprocess;
+    println!(
+        "\nthe benchmark's size ({}): {}×{}, batch {}, {} points; training: median of {steps} steps{}",
+        BENCHMARK_CONFIG.rsplit('/').next().unwrap_or(BENCHMARK_CONFIG),
+        p.width,
+        p.height,
+        samples.len(),
+        base.train.num_points,
+        if warm_up { " after a warm-up" } else { "" }
+    );
+    println!("{:<8} {:<18} {:<44} {:>13} {:>11}", "backend", "row", "tables", "train samp/s", "× Baseline");
+    for (name, device) in devices {
+        let mut baseline = None;
+        for row in trainer::ablation::rows(&base.model) {
+            let cfg = trainer::ablation::row_config(&base, &row, base.train.seed);
+            let rate = row_rate(&cfg, device, &samples, steps, warm_up);
+            // The Baseline is the first row; every other row's time is given as a multiple of its.
+            let base_rate = *baseline.get_or_insert(rate);
+            let tables: Vec<String> = row.labels.iter().map(|(t, l)| format!("{t}: {l}")).collect();
+            let tables = tables.join("; ");
+            let tables: String = tables.chars().take(44).collect();
+            println!("{name:<8} {:<18} {tables:<44} {rate:>13.3} {:>10.2}×", row.slug, base_rate / rate);
+        }
+    }
+}
+
 fn main() {
     let args = bench_args::BenchArgs::get();
-    let steps = args.steps.unwrap_or(2);
     let warm_up = !args.no_warmup;
     let mut devices = Vec::new();
     for name in args.backends.iter().map(|b| b.trim()) {
@@ -86,6 +161,16 @@ fn main() {
             }
         }
     }
+    if args.part("full", true) {
+        full(&devices, args.steps.unwrap_or(2), warm_up);
+    }
+    if args.part("rows", true) {
+        rows(&devices, args.steps.unwrap_or(6), warm_up);
+    }
+}
+
+/// Part `full`: GAA-TSO at 320×240 beside the Baseline, training and evaluation.
+fn full(devices: &[(&str, Device)], steps: usize, warm_up: bool) {
     let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32, pretrained: None };
     let full = GaaTsoConfig { image: image.clone(), ..Default::default() };
     let base = GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
@@ -98,8 +183,8 @@ fn main() {
     for (name, device) in devices {
         let mut rates = Vec::new();
         for (label, cfg) in [("Baseline", &base), ("GAA-TSO", &full)] {
-            let tr = train_rate(cfg, &device, &samples, steps, warm_up);
-            let ev = eval_rate(cfg, &device, &samples, warm_up);
+            let tr = train_rate(cfg, device, &samples, steps, warm_up);
+            let ev = eval_rate(cfg, device, &samples, warm_up);
             println!("{name:<8} {label:<9} {tr:>14.3} {ev:>14.3}");
             rates.push((tr, ev));
         }
