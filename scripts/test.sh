@@ -86,8 +86,10 @@ if [ "${GAA_SKIP_PYTHON:-0}" != 1 ]; then
   # tensorboard: its reader checks gaa-train --tensorboard's event files (test_tensorboard.py).
   "$venv/bin/pip" install -q --disable-pip-version-check numpy pytest tensorboard
   # The test build above compiles the module's crate only as its unit-test harness: build the
-  # library itself (the cdylib Python imports), with the same feature set, so only it is new.
-  cargo build --workspace --lib "${feature_args[@]}"
+  # library itself (the cdylib Python imports). `--all-targets` keeps the dev-dependencies in
+  # the feature resolution, so Burn's crates resolve to the test build's features and only the
+  # cdylib is new (`--lib` alone resolves them differently and rebuilds the whole Burn stack).
+  cargo build --workspace --all-targets "${feature_args[@]}"
   module=$(mktemp -d)
   cp "$target/debug/libgaa_tso.so" "$module/gaa_tso.abi3.so"
   GAA_BIN_DIR="$target/debug" PYTHONPATH="$module" "$venv/bin/python" -m pytest -q python/tests
