@@ -149,57 +149,25 @@ mod tests {
             .collect()
     }
 
+    /// `[batch, cin, cout]`, `[h, w]`, `[kh, kw]`, stride, padding, dilation.
+    fn shape(
+        [batch, cin, cout]: [usize; 3],
+        [h, w]: [usize; 2],
+        [kh, kw]: [usize; 2],
+        stride: [usize; 2],
+        padding: [usize; 2],
+        dilation: [usize; 2],
+    ) -> ConvShape {
+        ConvShape { batch, cin, cout, h, w, kh, kw, stride, padding, dilation }
+    }
+
     #[test]
     fn the_gemm_weight_gradient_is_the_definition() {
         let shapes = [
-            ConvShape {
-                batch: 4,
-                cin: 3,
-                cout: 16,
-                h: 9,
-                w: 13,
-                kh: 3,
-                kw: 3,
-                stride: [1, 1],
-                padding: [1, 1],
-                dilation: [1, 1],
-            },
-            ConvShape {
-                batch: 2,
-                cin: 5,
-                cout: 4,
-                h: 10,
-                w: 7,
-                kh: 3,
-                kw: 3,
-                stride: [2, 2],
-                padding: [1, 1],
-                dilation: [1, 1],
-            },
-            ConvShape {
-                batch: 1,
-                cin: 2,
-                cout: 3,
-                h: 8,
-                w: 8,
-                kh: 5,
-                kw: 3,
-                stride: [1, 2],
-                padding: [2, 0],
-                dilation: [1, 2],
-            },
-            ConvShape {
-                batch: 3,
-                cin: 4,
-                cout: 2,
-                h: 6,
-                w: 5,
-                kh: 1,
-                kw: 1,
-                stride: [1, 1],
-                padding: [0, 0],
-                dilation: [1, 1],
-            },
+            shape([4, 3, 16], [9, 13], [3, 3], [1, 1], [1, 1], [1, 1]),
+            shape([2, 5, 4], [10, 7], [3, 3], [2, 2], [1, 1], [1, 1]),
+            shape([1, 2, 3], [8, 8], [5, 3], [1, 2], [2, 0], [1, 2]),
+            shape([3, 4, 2], [6, 5], [1, 1], [1, 1], [0, 0], [1, 1]),
         ];
         for s in shapes {
             let (oh, ow) = s.out_size();

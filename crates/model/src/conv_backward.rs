@@ -177,8 +177,8 @@ pub fn conv2d_with(
 /// apply (another backend, groups, output padding not below the stride, nothing tracked).
 pub fn conv_transpose2d(conv: &ConvTranspose2d, x: &Tensor<4>) -> Option<Tensor<4>> {
     let [batch, _, h, w] = x.dims();
-    let [cin, cout_per_group, kh, kw] = conv.weight.val().dims();
-    if conv.groups != 1 || (0..2).any(|a| conv.padding_out[a] >= conv.stride[a].max(conv.dilation[a])) {
+    let [cin, cout, kh, kw] = conv.weight.val().dims();
+    if conv.groups != 1 {
         return None;
     }
     let out = |a: usize, n: usize, k: usize| {
@@ -190,7 +190,7 @@ pub fn conv_transpose2d(conv: &ConvTranspose2d, x: &Tensor<4>) -> Option<Tensor<
     // `x` as its output gradient.
     let shape = ConvShape {
         batch,
-        cin: cout_per_group,
+        cin: cout,
         cout: cin,
         h: oh,
         w: ow,
@@ -200,6 +200,8 @@ pub fn conv_transpose2d(conv: &ConvTranspose2d, x: &Tensor<4>) -> Option<Tensor<
         padding: conv.padding,
         dilation: conv.dilation,
     };
+    // Holds exactly when the output padding is below the stride (otherwise the output's last
+    // rows or columns are read by no input site of the weight gradient's convolution).
     if shape.out_size() != (h, w) {
         return None;
     }

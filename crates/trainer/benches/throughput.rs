@@ -26,7 +26,6 @@ use burn::tensor::Device;
 use data::synthetic::{SceneConfig, SyntheticScenes};
 use data::{DepthBatcher, DepthDataset, PreprocessConfig, Sample, SampleSource};
 use model::image::{EncoderKind, ImageBranchConfig};
-use model::loss::ImageLossConfig;
 use model::{GaaTsoConfig, InputCloud};
 use trainer::config::{RunConfig, TrainConfig};
 
@@ -43,28 +42,45 @@ fn batch() -> Vec<Sample> {
     (0..B).map(|i| ds.sample(i).unwrap()).collect()
 }
 
-/// Training samples/s over `steps` steps after a warm-up step.
-fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
-    let gradient_checkpointing = !bench_args::BenchArgs::get().no_checkpointing;
-    let ad = TrainConfig { gradient_checkpointing, ..Default::default() }.autodiff(device);
-    let mut model = cfg.init(&ad);
-    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
-    let loss = ImageLossConfig::default();
-    let batcher = DepthBatcher::default();
-    let devices = [ad];
+/// Seconds of each of `steps` training steps of `model` (on the autodiff device `ad`) on
+/// `samples`, after an untimed warm-up step when `warm_up`, through the trainer's step with
+/// `tc`'s loss, λ, points, learning rate and Adam ε; `gt_input` feeds the ground-truth cloud.
+fn step_seconds(
+    mut model: model::GaaTso,
+    tc: &TrainConfig,
+    gt_input: bool,
+    ad: &Device,
+    samples: &[Sample],
+    steps: usize,
+    warm_up: bool,
+) -> Vec<f64> {
+    let mut optim = AdamConfig::new().with_epsilon(tc.adam_epsilon).init();
+    let batcher = DepthBatcher::fixed(tc.num_points, tc.seed).with_ground_truth_input(gt_input);
+    let devices = [ad.clone()];
     let mut run = |model: model::GaaTso| {
-        let ctx = StepContext { loss: &loss, lambda: 0.01, epoch: 1, batcher: &batcher, seed: 0 };
+        let ctx = StepContext { loss: &tc.loss.image, lambda: tc.lambda, epoch: 1, batcher: &batcher, seed: 0 };
         let (g, _) = gradients(&model, samples.to_vec(), &devices, &ctx).unwrap();
-        optim.step_multi(1e-3, model, g)
+        optim.step_multi(tc.lr, model, g)
     };
     if warm_up {
         model = run(model);
     }
-    let t = Instant::now();
+    let mut seconds = Vec::with_capacity(steps);
     for _ in 0..steps {
+        let t = Instant::now();
         model = run(model);
+        seconds.push(t.elapsed().as_secs_f64());
     }
-    (steps * B) as f64 / t.elapsed().as_secs_f64()
+    seconds
+}
+
+/// Training samples/s over `steps` steps (the config's defaults otherwise).
+fn train_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
+    let gradient_checkpointing = !bench_args::BenchArgs::get().no_checkpointing;
+    let tc = TrainConfig { gradient_checkpointing, ..Default::default() };
+    let ad = tc.autodiff(device);
+    let t = step_seconds(cfg.init(&ad), &tc, false, &ad, samples, steps, warm_up);
+    (steps * B) as f64 / t.iter().sum::<f64>()
 }
 
 /// Evaluation samples/s (forward without autodiff, outputs read back) over two batches.
@@ -88,25 +104,8 @@ const BENCHMARK_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../confi
 fn row_rate(cfg: &RunConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
     let tc = &cfg.train;
     let ad = tc.autodiff(device);
-    let mut model = cfg.model.init_seeded(tc.seed, &ad);
-    let mut optim = AdamConfig::new().with_epsilon(tc.adam_epsilon).init();
-    let batcher = DepthBatcher::fixed(tc.num_points, tc.seed)
-        .with_ground_truth_input(cfg.model.input_cloud == InputCloud::GroundTruth);
-    let devices = [ad];
-    let mut run = |model: model::GaaTso, b: u64| {
-        let ctx = StepContext { loss: &tc.loss.image, lambda: tc.lambda, epoch: 1, batcher: &batcher, seed: b };
-        let (g, _) = gradients(&model, samples.to_vec(), &devices, &ctx).unwrap();
-        optim.step_multi(tc.lr, model, g)
-    };
-    if warm_up {
-        model = run(model, 0);
-    }
-    let mut t = Vec::with_capacity(steps);
-    for b in 0..steps {
-        let s = Instant::now();
-        model = run(model, 1 + b as u64);
-        t.push(s.elapsed().as_secs_f64());
-    }
+    let gt_input = cfg.model.input_cloud == InputCloud::GroundTruth;
+    let mut t = step_seconds(cfg.model.init_seeded(tc.seed, &ad), tc, gt_input, &ad, samples, steps, warm_up);
     // The median step: a stray slow step (another process, a page-fault burst) moves the mean.
     t.sort_by(f64::total_cmp);
     samples.len() as f64 / t[t.len() / 2]

@@ -5,7 +5,7 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::{PALETTE, font, ticks};
+use super::{PALETTE, draw_legend, font, ticks};
 
 /// One row: its name, values (one per seed) and their mean and standard deviation.
 pub struct BarRow {
@@ -109,14 +109,7 @@ pub(super) fn draw<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &BarPan
         legend = true;
     }
     if legend {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.9))
-            .border_style(RGBColor(190, 190, 190))
-            .label_font(font(13))
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart)?;
     }
     Ok(())
 }

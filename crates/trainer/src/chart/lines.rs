@@ -4,7 +4,7 @@
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::{font, ticks};
+use super::{draw_legend, font, ticks};
 
 /// One line.
 pub struct Series {
@@ -83,14 +83,7 @@ pub(super) fn draw<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, p: &LinePa
         chart.draw_series(pts.iter().map(|&xy| Circle::new(xy, 3, colour.filled()))).map_err(err)?;
     }
     if p.series.iter().any(|s| !s.name.is_empty()) {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(190, 190, 190))
-            .label_font(font(13))
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart)?;
     }
     Ok(())
 }

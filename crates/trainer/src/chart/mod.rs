@@ -16,6 +16,7 @@ use std::sync::Once;
 use data::DataError;
 use data::io::atomic::write_atomic;
 use data::io::decode::file_error;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::{FontDesc, FontFamily, FontStyle};
 
@@ -38,6 +39,21 @@ fn register_font() {
 /// The text style of a chart at `size` pixels.
 pub(crate) fn font(size: u32) -> TextStyle<'static> {
     FontDesc::new(FontFamily::SansSerif, size as f64, FontStyle::Normal).into()
+}
+
+/// Draws the legend of `chart`'s labelled series, boxed in the upper right corner (both panel
+/// kinds use it).
+pub(crate) fn draw_legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+) -> Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.9))
+        .border_style(RGBColor(190, 190, 190))
+        .label_font(font(13))
+        .draw()
+        .map_err(|e| e.to_string())
 }
 
 /// The 10 colours series and rows take in order (Tableau 10, distinct in print and for the
