@@ -11,6 +11,7 @@
 //! - [`conv3x3`]: 3×3 stride-1 convolutions (the image branch, and the GRU's products);
 //! - [`conv_grad`]: a convolution's weight gradient as one product per kernel offset;
 //! - [`gru`]: GCMF's ConvGRU;
+//! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set abstractions;
 //! - [`attention`]: GCMF's linear self-attention with its projections;
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
 //! - [`chunk`]: ACA's gated aggregation and the cross-attention, forward and backward;
@@ -27,6 +28,7 @@ pub mod chunk;
 pub mod conv3x3;
 pub mod conv_grad;
 pub mod gru;
+pub mod linear_bn;
 pub mod math;
 pub mod resample;
 pub mod simd;

@@ -9,6 +9,7 @@ pub mod fusion;
 pub mod gaa_tso;
 pub mod host;
 pub mod image;
+pub mod linear_bn;
 pub mod loss;
 pub mod ops;
 pub mod point;

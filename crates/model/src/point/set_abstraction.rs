@@ -70,9 +70,11 @@ impl SetAbstraction {
         let c = features.dims()[1];
         let device = xyz.device();
         if self.npoint == 0 {
-            // One centre at the origin: [B, 3 + C, 1, N] → max over N.
-            let x = Tensor::cat(vec![xyz.clone().swap_dims(1, 2), features], 1).reshape([b, 3 + c, 1, n]);
-            let out = self.mlp.forward(x).max_dim(3).reshape([b, 0, 1]); // [B, C', 1]
+            // One centre at the origin: rows [B·N, 3 + C] → max over N.
+            let x = Tensor::cat(vec![xyz, features.swap_dims(1, 2)], 2).reshape([b * n, 3 + c]);
+            let out = self.mlp.forward_rows(x); // [B·N, C']
+            let c_out = out.dims()[1];
+            let out = out.reshape([b, n, c_out]).max_dim(1).swap_dims(1, 2); // [B, C', 1]
             return (Tensor::zeros([b, 1, 3], &device), vec![vec![[0.0; 3]]; b], out);
         }
         let s = self.npoint.min(n);
@@ -98,11 +100,14 @@ impl SetAbstraction {
         }
         let new_xyz = gather_rows(xyz.clone(), global_index(&centres, n, &device)).reshape([b, s, 3]);
         let group_idx = global_index(&groups, n, &device);
+        // The (centre, neighbour) pairs as rows [B·S·K, 3 + C]: relative coordinates, then features.
         let grouped_xyz =
-            gather_rows(xyz, group_idx.clone()).reshape([b, s, k, 3]) - new_xyz.clone().reshape([b, s, 1, 3]);
-        let grouped_feat = gather_rows(features.swap_dims(1, 2), group_idx).reshape([b, s, k, c]);
-        let x = Tensor::cat(vec![grouped_xyz, grouped_feat], 3).permute([0, 3, 1, 2]); // [B, 3 + C, S, K]
-        let out = self.mlp.forward(x).max_dim(3).reshape([b, 0, s]); // [B, C', S]
+            gather_rows(xyz, group_idx.clone()).reshape([b * s, k, 3]) - new_xyz.clone().reshape([b * s, 1, 3]);
+        let grouped_feat = gather_rows(features.swap_dims(1, 2), group_idx); // [B·S·K, C]
+        let x = Tensor::cat(vec![grouped_xyz.reshape([b * s * k, 3]), grouped_feat], 1);
+        let out = self.mlp.forward_rows(x); // [B·S·K, C']
+        let c_out = out.dims()[1];
+        let out = out.reshape([b * s, k, c_out]).max_dim(1).reshape([b, s, c_out]).swap_dims(1, 2); // [B, C', S]
         (new_xyz, centres_host, out)
     }
 }

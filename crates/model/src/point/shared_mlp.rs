@@ -1,14 +1,12 @@
 //! PMP-Net's shared MLPs (`models/utils.py`): 1×1 convolutions, each followed by BatchNorm and
-//! ReLU, over per-point (`Conv1d`) or per-neighbour (`Conv2d`) features. In training on flex the
-//! convolutions take `crate::conv_backward`'s step (their weight gradient as a matrix product).
+//! ReLU, over per-point (`Conv1d`) or per-neighbour (`Conv2d`) features. Both run over rows (a
+//! point or a (centre, neighbour) pair per row), each layer `crate::linear_bn`'s: in training on
+//! flex one host step for the product, the norm and the ReLU, forward and backward.
 
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
-
-use crate::conv_backward::{conv2d_or_burn, pointwise};
 
 /// `Conv1d(k = 1) → BN → ReLU`, one per entry of `channels`.
 #[derive(Module, Debug)]
@@ -29,16 +27,20 @@ impl PointMlp {
         Self { convs, norms }
     }
 
-    /// `[B, c_in, N] → [B, c_out, N]`.
-    pub fn forward(&self, mut x: Tensor<3>) -> Tensor<3> {
+    /// `[B, c_in, N] → [B, c_out, N]`, the points as rows in between (each layer
+    /// `crate::linear_bn::layer_1d`, the host step in training on flex).
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, c, n] = x.dims();
+        let mut rows = x.swap_dims(1, 2).reshape([b * n, c]); // [B·N, c_in]
         for (conv, bn) in self.convs.iter().zip(&self.norms) {
-            x = relu(bn.forward(pointwise(conv, x)));
+            rows = crate::linear_bn::layer_1d(conv, bn, rows);
         }
-        x
+        let c_out = rows.dims()[1];
+        rows.reshape([b, n, c_out]).swap_dims(1, 2)
     }
 }
 
-/// `Conv2d(1×1) → BN → ReLU`, one per entry of `channels`, over `[B, C, npoint, K]`.
+/// `Conv2d(1×1) → BN → ReLU`, one per entry of `channels`, over the rows of `[B·npoint·K, C]`.
 #[derive(Module, Debug)]
 pub struct GroupMlp {
     pub convs: Vec<Conv2d>,
@@ -57,10 +59,12 @@ impl GroupMlp {
         Self { convs, norms }
     }
 
-    /// `[B, c_in, S, K] → [B, c_out, S, K]`.
-    pub fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
+    /// Rows `[M, c_in] → [M, c_out]`: the (centre, neighbour) pairs of a set abstraction as rows,
+    /// each layer `crate::linear_bn::layer` (the host step in training on flex). The same values
+    /// as the `[B, c_in, S, K]` layout of PointNet++, without its change of layout.
+    pub fn forward_rows(&self, mut x: Tensor<2>) -> Tensor<2> {
         for (conv, bn) in self.convs.iter().zip(&self.norms) {
-            x = relu(bn.forward(conv2d_or_burn(conv, x)));
+            x = crate::linear_bn::layer(conv, bn, x);
         }
         x
     }

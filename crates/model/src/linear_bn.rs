@@ -1,0 +1,310 @@
+//! One shared-MLP layer over rows, `[M, C_in] → relu(BN(x·Wᵀ + b)): [M, C_out]`, with the
+//! weight of a 1×1 [`Conv2d`] (PointNet++'s layer, so checkpoints keep PMP-Net's names and
+//! shapes) and a [`BatchNorm`]. PMP-Net's set abstractions call it with their (centre,
+//! neighbour) pairs as rows (`crate::point::shared_mlp::GroupMlp::forward_rows`).
+//!
+//! In training on flex it is a custom autodiff step whose forward and backward are
+//! `kernels::linear_bn` (one pass per block of rows for each part, no layout change); the
+//! running statistics are updated as Burn's `BatchNorm::forward` updates them. Elsewhere
+//! (evaluation, ndarray, the GPU backends, a frozen norm) it is Burn's ops: a matrix product,
+//! the norm on `[M, C]`, ReLU. Both give the same values to rounding (tested against Burn's
+//! tape). docs/performance.md, "PMP-Net's set abstraction on the host", has the figures.
+
+use std::cell::Cell;
+use std::sync::Arc;
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
+use burn::nn::BatchNorm;
+use burn::nn::conv::{Conv1d, Conv2d};
+use burn::tensor::activation::relu;
+use burn::tensor::{Tensor, TensorData};
+use kernels::linear_bn::{Layer, Saved};
+
+use crate::ops::values;
+
+/// `relu(bn(conv(x)))` for rows `x: [M, C_in]` → `[M, C_out]` (`conv` a 1×1 convolution
+/// `[C_out, C_in, 1, 1]`): the host step in training on flex, Burn's ops elsewhere.
+pub fn layer(conv: &Conv2d, bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+    assert!(conv.weight.dims()[2..] == [1, 1] && conv.groups == 1, "a 1×1 convolution without groups");
+    weights_layer(conv.weight.val(), conv.bias.as_ref().map(|b| b.val()), bn, x)
+}
+
+/// As [`layer`] for a pointwise 1-D convolution (`[C_out, C_in, 1]`, kernel 1, stride 1).
+pub fn layer_1d(conv: &Conv1d, bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+    assert!(conv.kernel_size == 1 && conv.stride == 1 && conv.groups == 1, "a pointwise convolution");
+    weights_layer(conv.weight.val(), conv.bias.as_ref().map(|b| b.val()), bn, x)
+}
+
+/// The layer for a weight `[C_out, C_in, 1, …]` of any rank `D`: the step where it applies
+/// (training on flex, something tracked), else Burn's ops.
+fn weights_layer<const D: usize>(
+    weight: Tensor<D>,
+    bias: Option<Tensor<1>>,
+    bn: &BatchNorm,
+    x: Tensor<2>,
+) -> Tensor<2> {
+    let args = Args { weight: &weight, bias: bias.as_ref(), bn, x: &x };
+    if bn.training.is_enabled()
+        && let Some(y) = run::<Flex, NoCheckpointing, D>(&args).or_else(|| run::<Flex, BalancedCheckpointing, D>(&args))
+    {
+        return y;
+    }
+    burn_layer(weight, bias, bn, x)
+}
+
+/// The same layer as Burn's ops: the reference, and the path outside training on flex.
+pub fn burn_layer<const D: usize>(
+    weight: Tensor<D>,
+    bias: Option<Tensor<1>>,
+    bn: &BatchNorm,
+    x: Tensor<2>,
+) -> Tensor<2> {
+    let [cout, cin] = [weight.dims()[0], weight.dims()[1]];
+    let mut y = x.matmul(weight.reshape([cout, cin]).transpose()); // [M, C_out]
+    if let Some(b) = bias {
+        y = y + b.unsqueeze_dim(0);
+    }
+    relu(bn.forward(y))
+}
+
+thread_local! {
+    static TAKEN: Cell<u64> = const { Cell::new(0) };
+}
+
+/// How many times the host step has been taken on this thread (tests check that it is).
+pub fn steps_on_this_thread() -> u64 {
+    TAKEN.with(|t| t.get())
+}
+
+/// One layer's operands.
+struct Args<'a, const D: usize> {
+    weight: &'a Tensor<D>,
+    bias: Option<&'a Tensor<1>>,
+    bn: &'a BatchNorm,
+    x: &'a Tensor<2>,
+}
+
+/// The step's backward pass.
+#[derive(Debug)]
+struct LinearBnStep;
+
+/// What the backward pass needs, on the host; `real` marks which parent slots (input, weight,
+/// bias, gamma, beta) stand for a tracked tensor.
+#[derive(Debug)]
+struct State {
+    x: Vec<f32>,
+    w: Vec<f32>,
+    b: Option<Vec<f32>>,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    cin: usize,
+    cout: usize,
+    eps: f32,
+    out: Vec<f32>,
+    saved: Saved,
+    real: [bool; 5],
+    /// The weight's shape, `[C_out, C_in, 1, …]`.
+    w_shape: Vec<usize>,
+}
+
+impl State {
+    fn layer(&self) -> Layer<'_> {
+        Layer {
+            w: &self.w,
+            b: self.b.as_deref(),
+            gamma: &self.gamma,
+            beta: &self.beta,
+            cin: self.cin,
+            cout: self.cout,
+            eps: self.eps,
+        }
+    }
+}
+
+impl<B> Backward<B, 5> for LinearBnStep
+where
+    B: Backend,
+    DispatchTensor: DispatchKindConversion<B>,
+{
+    type State = Arc<State>;
+
+    fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let s = &ops.state;
+        let grad = Tensor::<2>::from_primitive::<B>(grads.consume::<B>(&ops.node)); // [M, C_out]
+        let device = grad.device();
+        let parent = |i: usize| ops.parents[i].as_ref().filter(|_| s.real[i]).map(|p| p.id);
+        let g = s.layer().backward(&s.x, &s.out, &s.saved, &values(grad), parent(0).is_some());
+        let mut put = |id, v: Vec<f32>, shape: Vec<usize>| {
+            let t = Tensor::<1>::from_data(TensorData::new(v, [shape.iter().product::<usize>()]), &device);
+            let t = match *shape.as_slice() {
+                [_] => t.try_into_primitive::<B>(),
+                [a, b] => t.reshape([a, b]).try_into_primitive::<B>(),
+                [a, b, c] => t.reshape([a, b, c]).try_into_primitive::<B>(),
+                [a, b, c, d] => t.reshape([a, b, c, d]).try_into_primitive::<B>(),
+                _ => unreachable!("weights of rank 1 to 4"),
+            };
+            grads.register::<B>(id, t.expect("invariant: on the step's backend"));
+        };
+        let m = s.x.len() / s.cin;
+        if let (Some(id), Some(dx)) = (parent(0), g.dx) {
+            put(id, dx, vec![m, s.cin]);
+        }
+        if let Some(id) = parent(1) {
+            put(id, g.dw, s.w_shape.clone());
+        }
+        for (slot, v) in [(2, g.db), (3, g.dgamma), (4, g.dbeta)] {
+            if let Some(id) = parent(slot) {
+                put(id, v, vec![s.cout]);
+            }
+        }
+    }
+}
+
+/// The step on `Autodiff<B, C>`, or `None` when the tensors are not of it or nothing is tracked.
+fn run<B, C, const D: usize>(a: &Args<D>) -> Option<Tensor<2>>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
+{
+    let (weight, bias, bn, x) = (a.weight.clone(), a.bias.cloned(), a.bn, a.x);
+    let (gamma, beta) = (bn.gamma.val(), bn.beta.val());
+    // The tracked ones, as the step's parents.
+    let parents = [
+        lift::<B, C, 2>(Some(x.clone()))?,
+        lift::<B, C, D>(Some(weight.clone()))?,
+        lift::<B, C, 1>(bias.clone())?,
+        lift::<B, C, 1>(Some(gamma.clone()))?,
+        lift::<B, C, 1>(Some(beta.clone()))?,
+    ];
+    let real = parents.each_ref().map(|p| p.is_some());
+    let first = parents.iter().flatten().next()?.clone();
+    let guards = parents.each_ref().map(|p| p.as_ref().unwrap_or(&first).node());
+    // The values, read on the host (flex's tensors: a copy), and the layer on them.
+    x.clone().inner().try_into_primitive::<B>().ok()?;
+    let [m, cin] = x.dims();
+    let w_shape = weight.dims().to_vec();
+    let cout = w_shape[0];
+    let state = {
+        let (xv, w, b) = (values(x.clone().inner()), values(weight.inner()), bias.map(|b| values(b.inner())));
+        let (gamma, beta) = (values(gamma.inner()), values(beta.inner()));
+        let eps = bn.epsilon as f32;
+        let layer = Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps };
+        let (out, saved) = layer.forward(&xv);
+        State { x: xv, w, b, gamma, beta, cin, cout, eps, out, saved, real, w_shape }
+    };
+    update_running(bn, &state.saved, &x.device());
+    let inner_device = x.clone().inner().device();
+    let out = Tensor::<2>::from_data(TensorData::new(state.out.clone(), [m, cout]), &inner_device);
+    let out = out.try_into_primitive::<B>().ok()?;
+    TAKEN.with(|t| t.set(t.get() + 1));
+    let out = match LinearBnStep.prepare::<C>(guards).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish(Arc::new(state), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+}
+
+/// `t` as a parent of the step when autodiff tracks it (`Some(None)` for a constant or an absent
+/// bias); `None` when it is on autodiff but of another backend or strategy (the step then does
+/// not apply).
+#[allow(clippy::type_complexity)]
+fn lift<B, C, const D: usize>(t: Option<Tensor<D>>) -> Option<Option<FloatTensor<Autodiff<B, C>>>>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<B, C>>,
+{
+    match t.filter(|t| t.is_autodiff()) {
+        Some(t) => t.try_into_primitive::<Autodiff<B, C>>().ok().map(Some),
+        None => Some(None),
+    }
+}
+
+/// The running statistics, updated as `BatchNorm::forward` in training updates them:
+/// `r ← (1 − momentum)·r + momentum·s` with the batch's mean and (biased) variance.
+fn update_running(bn: &BatchNorm, saved: &Saved, device: &burn::tensor::Device) {
+    let stat = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), device);
+    let m = bn.momentum;
+    let mean = bn.running_mean.value_sync().to_device(device).mul_scalar(1.0 - m).add(stat(&saved.mean).mul_scalar(m));
+    let var = bn.running_var.value_sync().to_device(device).mul_scalar(1.0 - m).add(stat(&saved.var).mul_scalar(m));
+    bn.running_mean.update(mean.detach());
+    bn.running_var.update(var.detach());
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::nn::BatchNormConfig;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::{Device, Distribution};
+    use kernels::testing::assert_close;
+
+    use super::*;
+
+    fn steps_taken<T>(f: impl FnOnce() -> T) -> u64 {
+        let before = steps_on_this_thread();
+        f();
+        steps_on_this_thread() - before
+    }
+
+    /// Within 1e-5 of the largest value (a weight gradient sums M products).
+    fn assert_close_scaled(got: &[f32], want: &[f32], what: &str) {
+        let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst:e} at scale {scale}");
+    }
+
+    /// PMP-Net's set-abstraction shapes at the benchmark's size (and a small odd one, with and
+    /// without bias): the step's output, every gradient (input, weight, bias, γ, β) and the
+    /// running statistics it leaves equal Burn's ops and tape; outside training it is not taken.
+    #[test]
+    fn the_step_equals_burns_tape_and_running_statistics() {
+        let ad = Device::flex().autodiff();
+        for (m, cin, cout, bias) in [(4 * 512 * 32, 6, 16, true), (4 * 128 * 32, 35, 32, true), (37, 5, 3, false)] {
+            let conv = Conv2dConfig::new([cin, cout], [1, 1]).with_bias(bias).init(&ad);
+            let (bn_step, bn_burn) = (BatchNormConfig::new(cout).init(&ad), BatchNormConfig::new(cout).init(&ad));
+            let x = Tensor::<2>::random([m, cin], Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
+            let before = steps_on_this_thread();
+            let host = layer(&conv, &bn_step, x.clone());
+            assert_eq!(steps_on_this_thread() - before, 1, "{m}: the step is taken");
+            let bias = conv.bias.as_ref().map(|b| b.val());
+            let reference = burn_layer(conv.weight.val(), bias, &bn_burn, x.clone());
+            let what = format!("[{m}, {cin}] → {cout}");
+            assert_close(&values(host.clone()), &values(reference.clone()), &format!("{what}: output"));
+            let r = Tensor::<2>::random([m, cout], Distribution::Uniform(-1.0, 1.0), &ad);
+            let (gh, gr) = ((host * r.clone()).sum().backward(), (reference * r).sum().backward());
+            assert_close(&values(x.grad(&gh).unwrap()), &values(x.grad(&gr).unwrap()), &format!("{what}: dx"));
+            let w = |g| values(conv.weight.grad(g).unwrap());
+            assert_close_scaled(&w(&gh), &w(&gr), &format!("{what}: dW"));
+            for (name, h, r) in [
+                ("dγ", bn_step.gamma.grad(&gh), bn_burn.gamma.grad(&gr)),
+                ("dβ", bn_step.beta.grad(&gh), bn_burn.beta.grad(&gr)),
+            ] {
+                assert_close_scaled(&values(h.unwrap()), &values(r.unwrap()), &format!("{what}: {name}"));
+            }
+            if let Some(b) = conv.bias.as_ref() {
+                // Σ dy over M rows: zero up to the rounding of M terms under batch norm, on both sides.
+                let (h, r) = (values(b.grad(&gh).unwrap()), values(b.grad(&gr).unwrap()));
+                let bound = (5e-7 * m as f32).max(1e-4);
+                assert!(h.iter().chain(&r).all(|v| v.abs() < bound), "{what}: db {h:?} against {r:?}");
+            }
+            for (name, h, r) in [
+                ("running mean", bn_step.running_mean.value(), bn_burn.running_mean.value()),
+                ("running variance", bn_step.running_var.value(), bn_burn.running_var.value()),
+            ] {
+                assert_close(&values(h), &values(r), &format!("{what}: {name}"));
+            }
+        }
+        // Outside training: evaluation mode, a device without autodiff.
+        let flex = Device::flex();
+        let conv = Conv2dConfig::new([4, 8], [1, 1]).init(&flex);
+        let bn = BatchNormConfig::new(8).init(&flex);
+        let x = Tensor::<2>::random([10, 4], Distribution::Uniform(-1.0, 1.0), &flex);
+        assert_eq!(steps_taken(|| layer(&conv, &bn, x.clone())), 0, "not on a device without autodiff");
+    }
+}
