@@ -5,6 +5,7 @@
 //! recomputed with Burn ops from the gathered points, so gradients reach both clouds.
 
 use burn::tensor::{Tensor, TensorData};
+use rayon::prelude::*;
 
 use crate::{ModelError, host};
 
@@ -27,13 +28,19 @@ pub fn chamfer_sq_against(p: Tensor<3>, q: Tensor<3>, q_host: &[f32], valid: &[b
     let m = q.dims()[1];
     let device = p.device();
     let (pv, qv) = (host::read_f32(&p), q_host);
+    // The images' searches side by side (each is one k-d tree per direction), joined in order.
+    let found: Vec<geom::Correspondences> = (0..b)
+        .into_par_iter()
+        .map(|i| {
+            geom::correspondences(
+                &host::points(&pv[i * n * 3..(i + 1) * n * 3]),
+                &host::points(&qv[i * m * 3..(i + 1) * m * 3]),
+            )
+            .map_err(|e| ModelError::NonFinite { at: "the Chamfer loss's clouds", detail: e.to_string() })
+        })
+        .collect::<Result<_, _>>()?;
     let (mut p_to_q, mut q_to_p) = (Vec::with_capacity(b * n), Vec::with_capacity(b * m));
-    for i in 0..b {
-        let c = geom::correspondences(
-            &host::points(&pv[i * n * 3..(i + 1) * n * 3]),
-            &host::points(&qv[i * m * 3..(i + 1) * m * 3]),
-        )
-        .map_err(|e| ModelError::NonFinite { at: "the Chamfer loss's clouds", detail: e.to_string() })?;
+    for (i, c) in found.iter().enumerate() {
         p_to_q.extend(host::offset(i, m, &c.a_to_b));
         q_to_p.extend(host::offset(i, n, &c.b_to_a));
     }
@@ -52,19 +59,21 @@ pub fn chamfer_sq_against(p: Tensor<3>, q: Tensor<3>, q_host: &[f32], valid: &[b
 /// `[B, M, 3]`), without gradients: the point loss's zero-move floor. `f64` sums.
 pub fn chamfer_sq_host(p: &[f32], q: &[f32], b: usize, valid: &[bool]) -> Result<f64, ModelError> {
     let (n, m) = (p.len() / (3 * b.max(1)), q.len() / (3 * b.max(1)));
-    let (mut total, mut count) = (0.0f64, 0usize);
-    for i in (0..b).filter(|&i| valid[i]) {
-        let (pi, qi) = (host::points(&p[i * n * 3..(i + 1) * n * 3]), host::points(&q[i * m * 3..(i + 1) * m * 3]));
-        let c = geom::correspondences(&pi, &qi)
-            .map_err(|e| ModelError::NonFinite { at: "the Chamfer loss's clouds", detail: e.to_string() })?;
-        let mean = |from: &[[f32; 3]], to: &[[f32; 3]], idx: &[u32]| {
-            from.iter().zip(idx).map(|(a, &j)| geom::sq_dist(a, &to[j as usize]) as f64).sum::<f64>()
-                / from.len() as f64
-        };
-        total += mean(&pi, &qi, &c.a_to_b) + mean(&qi, &pi, &c.b_to_a);
-        count += 1;
-    }
-    Ok(total / count.max(1) as f64)
+    let mean = |from: &[[f32; 3]], to: &[[f32; 3]], idx: &[u32]| {
+        from.iter().zip(idx).map(|(a, &j)| geom::sq_dist(a, &to[j as usize]) as f64).sum::<f64>() / from.len() as f64
+    };
+    // Per image side by side, added in order.
+    let per_image: Vec<f64> = (0..b)
+        .into_par_iter()
+        .filter(|&i| valid[i])
+        .map(|i| {
+            let (pi, qi) = (host::points(&p[i * n * 3..(i + 1) * n * 3]), host::points(&q[i * m * 3..(i + 1) * m * 3]));
+            let c = geom::correspondences(&pi, &qi)
+                .map_err(|e| ModelError::NonFinite { at: "the Chamfer loss's clouds", detail: e.to_string() })?;
+            Ok(mean(&pi, &qi, &c.a_to_b) + mean(&qi, &pi, &c.b_to_a))
+        })
+        .collect::<Result<_, ModelError>>()?;
+    Ok(per_image.iter().sum::<f64>() / per_image.len().max(1) as f64)
 }
 
 #[cfg(test)]

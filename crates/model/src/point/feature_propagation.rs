@@ -6,6 +6,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use geom::PointIndex;
+use rayon::prelude::*;
 
 use super::shared_mlp::PointMlp;
 use crate::host::{gather_rows, global_index};
@@ -33,12 +34,18 @@ impl FeaturePropagation {
         let [b, _, n] = dense.dims();
         let [_, c2, s] = sparse.dims();
         let device = dense.device();
+        // Invariants, not data checks: both clouds come from `host::clouds` (finite,
+        // non-empty), so neither the index nor the search can fail. The batch's clouds side by side.
+        let found: Vec<geom::ThreeNn> = dense_xyz
+            .par_iter()
+            .zip(sparse_xyz)
+            .map(|(d, sp)| {
+                let index = PointIndex::new(sp).expect("invariant: a non-empty cloud of finite points");
+                geom::three_nn(&index, d).expect("invariant: finite queries")
+            })
+            .collect();
         let (mut idx, mut weights) = (Vec::with_capacity(b), Vec::with_capacity(b * n * 3));
-        for (d, sp) in dense_xyz.iter().zip(sparse_xyz) {
-            // Invariants, not data checks: both clouds come from `host::clouds` (finite,
-            // non-empty), so neither the index nor the search can fail.
-            let index = PointIndex::new(sp).expect("invariant: a non-empty cloud of finite points");
-            let nn = geom::three_nn(&index, d).expect("invariant: finite queries");
+        for nn in found {
             idx.push(nn.indices);
             weights.extend(nn.weights);
         }

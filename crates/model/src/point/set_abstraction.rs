@@ -9,6 +9,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use geom::{PointIndex, QueryLayout};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::shared_mlp::GroupMlp;
@@ -26,6 +27,9 @@ pub enum SaGrouping {
     /// centimetres), a receptive field about 3× smaller than the reference's.
     Nearest,
 }
+
+/// One cloud's centres (indices and positions) and their groups (`S × K` indices).
+type Grouping = (Vec<u32>, Vec<[f32; 3]>, Vec<u32>);
 
 #[derive(Module, Debug)]
 pub struct SetAbstraction {
@@ -79,24 +83,31 @@ impl SetAbstraction {
         }
         let s = self.npoint.min(n);
         let k = self.nsample;
+        // The searches below cannot fail on any input: the host clouds are non-empty (N ≥ 1)
+        // and finite (`host::clouds` replaces non-finite coordinates), s ≤ N, and the radius
+        // and K are the layer's own constants. So these are invariants, not data checks. The
+        // clouds of the batch are searched side by side.
+        let searched: Vec<Grouping> = xyz_host
+            .par_iter()
+            .map(|cloud| {
+                let fps = geom::farthest_point_sample(cloud, s).expect("invariant: 1 ≤ s ≤ N");
+                let queries: Vec<[f32; 3]> = fps.iter().map(|&i| cloud[i as usize]).collect();
+                let index = PointIndex::new(cloud).expect("invariant: a non-empty cloud of finite points");
+                let nb = match self.grouping {
+                    SaGrouping::FirstK => geom::ball_query_first_k(&index, &queries, self.radius, k),
+                    SaGrouping::Nearest => geom::ball_query(&index, &queries, self.radius, k, QueryLayout::list()),
+                }
+                .expect("invariant: finite queries, the layer's radius and K");
+                (fps, queries, nb.indices)
+            })
+            .collect();
         let mut centres = Vec::with_capacity(b);
         let mut centres_host = Vec::with_capacity(b);
         let mut groups = Vec::with_capacity(b);
-        // The searches below cannot fail on any input: the host clouds are non-empty (N ≥ 1)
-        // and finite (`host::clouds` replaces non-finite coordinates), s ≤ N, and the radius
-        // and K are the layer's own constants. So these are invariants, not data checks.
-        for cloud in xyz_host {
-            let fps = geom::farthest_point_sample(cloud, s).expect("invariant: 1 ≤ s ≤ N");
-            let queries: Vec<[f32; 3]> = fps.iter().map(|&i| cloud[i as usize]).collect();
-            let index = PointIndex::new(cloud).expect("invariant: a non-empty cloud of finite points");
-            let nb = match self.grouping {
-                SaGrouping::FirstK => geom::ball_query_first_k(&index, &queries, self.radius, k),
-                SaGrouping::Nearest => geom::ball_query(&index, &queries, self.radius, k, QueryLayout::list()),
-            }
-            .expect("invariant: finite queries, the layer's radius and K");
+        for (fps, queries, group) in searched {
             centres.push(fps);
             centres_host.push(queries);
-            groups.push(nb.indices);
+            groups.push(group);
         }
         let new_xyz = gather_rows(xyz.clone(), global_index(&centres, n, &device)).reshape([b, s, 3]);
         let group_idx = global_index(&groups, n, &device);
