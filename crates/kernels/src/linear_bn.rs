@@ -110,14 +110,23 @@ impl Layer<'_> {
         (out, Saved { xhat: y, mean, var })
     }
 
-    /// The gradients for the output gradient `dout: [M × cout]`, from the forward's input `x`,
-    /// its output `out` and what it saved; `dx` only when `need_dx`.
-    pub fn backward(&self, x: &[f32], out: &[f32], saved: &Saved, dout: &[f32], need_dx: bool) -> Grads {
+    /// The gradients for the output gradient `dout: [M × cout]`, from the forward's input `x`
+    /// and what it saved; `dx` only when `need_dx`. The output is not needed: its ReLU mask is
+    /// `γ·ŷ + β > 0`, recomputed from `ŷ` exactly as the forward computed it.
+    pub fn backward(&self, x: &[f32], saved: &Saved, dout: &[f32], need_dx: bool) -> Grads {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
-        assert!(out.len() == m * cout && dout.len() == m * cout && saved.xhat.len() == m * cout, "linear_bn: sizes");
+        assert!(dout.len() == m * cout && saved.xhat.len() == m * cout, "linear_bn: sizes");
         // a = dz·[z > 0] (Burn's ReLU passes no gradient where its output is 0).
-        let mut a: Vec<f32> = dout.iter().zip(out).map(|(&g, &z)| if z > 0.0 { g } else { 0.0 }).collect();
+        let mut a: Vec<f32> = dout
+            .iter()
+            .zip(&saved.xhat)
+            .enumerate()
+            .map(|(i, (&g, &h))| {
+                let c = i % cout;
+                if (self.gamma[c] * h + self.beta[c]).max(0.0) > 0.0 { g } else { 0.0 }
+            })
+            .collect();
         let dbeta = column_sums(&a, cout, |v, _| v as f64);
         let dgamma = column_sums_with(&a, &saved.xhat, cout);
         let inv = self.inv_std(&saved.var);
@@ -267,7 +276,7 @@ mod tests {
             close(&saved.xhat, &xhat, 2e-5, "ŷ");
             close(&saved.mean, &mean, 1e-6, "mean");
             close(&saved.var, &var, 1e-5, "variance");
-            let grads = l.backward(&x, &out, &saved, &g, true);
+            let grads = l.backward(&x, &saved, &g, true);
             // Central differences of L = Σ out·g in f64, with the parameters as f64 copies.
             let loss = |x: &[f64], w: &[f64], b: &[f64], gm: &[f64], bt: &[f64]| -> f64 {
                 let (cinu, coutu) = (cin, cout);
@@ -318,7 +327,7 @@ mod tests {
                 check(&grads.db, 2, &[0, 3], "db");
             }
             assert!(grads.db.iter().all(|v| v.abs() < 1e-3), "db is Σ dy, zero up to rounding under batch norm");
-            assert!(l.backward(&x, &out, &saved, &g, false).dx.is_none(), "dx only when asked for");
+            assert!(l.backward(&x, &saved, &g, false).dx.is_none(), "dx only when asked for");
         }
     }
 
@@ -334,7 +343,7 @@ mod tests {
         let l = Layer { w: &w, b: None, gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5 };
         let run = || {
             let (out, saved) = l.forward(&x);
-            let grads = l.backward(&x, &out, &saved, &g, true);
+            let grads = l.backward(&x, &saved, &g, true);
             (out, grads.dx.unwrap(), grads.dw, grads.dgamma)
         };
         let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);

@@ -57,7 +57,10 @@ fn weights_layer<const D: usize>(
     burn_layer(weight, bias, bn, x)
 }
 
-/// The same layer as Burn's ops: the reference, and the path outside training on flex.
+/// The same layer as Burn's ops: the reference, and the path outside training on flex. Where
+/// the norm uses its running statistics (evaluation, or a frozen norm), they are folded into the
+/// product (`W' = s·W`, `b' = s·(b − μ) + β` with `s = γ/√(σ² + ε)`, the norm's own arithmetic
+/// regrouped), so the layer is one product and a ReLU.
 pub fn burn_layer<const D: usize>(
     weight: Tensor<D>,
     bias: Option<Tensor<1>>,
@@ -65,7 +68,18 @@ pub fn burn_layer<const D: usize>(
     x: Tensor<2>,
 ) -> Tensor<2> {
     let [cout, cin] = [weight.dims()[0], weight.dims()[1]];
-    let mut y = x.matmul(weight.reshape([cout, cin]).transpose()); // [M, C_out]
+    let w = weight.reshape([cout, cin]);
+    if !(x.device().is_autodiff() && bn.training.is_enabled()) {
+        let device = x.device();
+        let mean = bn.running_mean.value().to_device(&device);
+        let var = bn.running_var.value().to_device(&device);
+        let s = bn.gamma.val() / (var + bn.epsilon).sqrt(); // [C_out]
+        let b = bias.unwrap_or_else(|| Tensor::zeros([cout], &device));
+        let shift = (b - mean) * s.clone() + bn.beta.val();
+        let w = w * s.unsqueeze_dim(1);
+        return relu(x.matmul(w.transpose()) + shift.unsqueeze_dim(0));
+    }
+    let mut y = x.matmul(w.transpose()); // [M, C_out]
     if let Some(b) = bias {
         y = y + b.unsqueeze_dim(0);
     }
@@ -93,11 +107,13 @@ struct Args<'a, const D: usize> {
 #[derive(Debug)]
 struct LinearBnStep;
 
-/// What the backward pass needs, on the host; `real` marks which parent slots (input, weight,
-/// bias, gamma, beta) stand for a tracked tensor.
+/// What the backward pass needs: the input as the tensor it was (its buffer is shared, not
+/// copied, so the step keeps no more than Burn's convolution kept), the parameters' values and
+/// `ŷ` on the host; `real` marks which parent slots (input, weight, bias, gamma, beta) stand for a
+/// tracked tensor.
 #[derive(Debug)]
-struct State {
-    x: Vec<f32>,
+struct State<B: Backend> {
+    x: FloatTensor<B>,
     w: Vec<f32>,
     b: Option<Vec<f32>>,
     gamma: Vec<f32>,
@@ -105,14 +121,13 @@ struct State {
     cin: usize,
     cout: usize,
     eps: f32,
-    out: Vec<f32>,
     saved: Saved,
     real: [bool; 5],
     /// The weight's shape, `[C_out, C_in, 1, …]`.
     w_shape: Vec<usize>,
 }
 
-impl State {
+impl<B: Backend> State<B> {
     fn layer(&self) -> Layer<'_> {
         Layer {
             w: &self.w,
@@ -131,14 +146,15 @@ where
     B: Backend,
     DispatchTensor: DispatchKindConversion<B>,
 {
-    type State = Arc<State>;
+    type State = Arc<State<B>>;
 
     fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let s = &ops.state;
         let grad = Tensor::<2>::from_primitive::<B>(grads.consume::<B>(&ops.node)); // [M, C_out]
         let device = grad.device();
         let parent = |i: usize| ops.parents[i].as_ref().filter(|_| s.real[i]).map(|p| p.id);
-        let g = s.layer().backward(&s.x, &s.out, &s.saved, &values(grad), parent(0).is_some());
+        let x = values(Tensor::<2>::from_primitive::<B>(s.x.clone()));
+        let g = s.layer().backward(&x, &s.saved, &values(grad), parent(0).is_some());
         let mut put = |id, v: Vec<f32>, shape: Vec<usize>| {
             let t = Tensor::<1>::from_data(TensorData::new(v, [shape.iter().product::<usize>()]), &device);
             let t = match *shape.as_slice() {
@@ -150,7 +166,7 @@ where
             };
             grads.register::<B>(id, t.expect("invariant: on the step's backend"));
         };
-        let m = s.x.len() / s.cin;
+        let m = x.len() / s.cin;
         if let (Some(id), Some(dx)) = (parent(0), g.dx) {
             put(id, dx, vec![m, s.cin]);
         }
@@ -186,21 +202,21 @@ where
     let first = parents.iter().flatten().next()?.clone();
     let guards = parents.each_ref().map(|p| p.as_ref().unwrap_or(&first).node());
     // The values, read on the host (flex's tensors: a copy), and the layer on them.
-    x.clone().inner().try_into_primitive::<B>().ok()?;
+    let xi = x.clone().inner().try_into_primitive::<B>().ok()?;
     let [m, cin] = x.dims();
     let w_shape = weight.dims().to_vec();
     let cout = w_shape[0];
-    let state = {
+    let (state, out) = {
         let (xv, w, b) = (values(x.clone().inner()), values(weight.inner()), bias.map(|b| values(b.inner())));
         let (gamma, beta) = (values(gamma.inner()), values(beta.inner()));
         let eps = bn.epsilon as f32;
         let layer = Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps };
         let (out, saved) = layer.forward(&xv);
-        State { x: xv, w, b, gamma, beta, cin, cout, eps, out, saved, real, w_shape }
+        (State { x: xi, w, b, gamma, beta, cin, cout, eps, saved, real, w_shape }, out)
     };
     update_running(bn, &state.saved, &x.device());
     let inner_device = x.clone().inner().device();
-    let out = Tensor::<2>::from_data(TensorData::new(state.out.clone(), [m, cout]), &inner_device);
+    let out = Tensor::<2>::from_data(TensorData::new(out, [m, cout]), &inner_device);
     let out = out.try_into_primitive::<B>().ok()?;
     TAKEN.with(|t| t.set(t.get() + 1));
     let out = match LinearBnStep.prepare::<C>(guards).compute_bound().stateful() {
@@ -239,6 +255,7 @@ fn update_running(bn: &BatchNorm, saved: &Saved, device: &burn::tensor::Device) 
 
 #[cfg(test)]
 mod tests {
+    use burn::module::Module;
     use burn::nn::BatchNormConfig;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::{Device, Distribution};
@@ -265,6 +282,7 @@ mod tests {
     #[test]
     fn the_step_equals_burns_tape_and_running_statistics() {
         let ad = Device::flex().autodiff();
+        let mut last = None;
         for (m, cin, cout, bias) in [(4 * 512 * 32, 6, 16, true), (4 * 128 * 32, 35, 32, true), (37, 5, 3, false)] {
             let conv = Conv2dConfig::new([cin, cout], [1, 1]).with_bias(bias).init(&ad);
             let (bn_step, bn_burn) = (BatchNormConfig::new(cout).init(&ad), BatchNormConfig::new(cout).init(&ad));
@@ -299,12 +317,16 @@ mod tests {
             ] {
                 assert_close(&values(h), &values(r), &format!("{what}: {name}"));
             }
+            last = Some((conv, bn_step));
         }
-        // Outside training: evaluation mode, a device without autodiff.
+        let (conv_last, bn_last) = last.expect("three cases");
+        // Outside training (a device without autodiff), with the running statistics the steps
+        // above left: the folded layer equals Burn's norm in evaluation, and no step is taken.
         let flex = Device::flex();
-        let conv = Conv2dConfig::new([4, 8], [1, 1]).init(&flex);
-        let bn = BatchNormConfig::new(8).init(&flex);
-        let x = Tensor::<2>::random([10, 4], Distribution::Uniform(-1.0, 1.0), &flex);
+        let (conv, bn) = (conv_last.valid(), bn_last.valid());
+        let x = Tensor::<2>::random([300, 5], Distribution::Uniform(-1.0, 1.0), &flex);
         assert_eq!(steps_taken(|| layer(&conv, &bn, x.clone())), 0, "not on a device without autodiff");
+        let want = relu(bn.forward(x.clone().matmul(conv.weight.val().reshape([3, 5]).transpose())));
+        assert_close(&values(layer(&conv, &bn, x)), &values(want), "the folded evaluation layer");
     }
 }
