@@ -124,7 +124,7 @@ impl Layer<'_> {
             .enumerate()
             .map(|(i, (&g, &h))| {
                 let c = i % cout;
-                if (self.gamma[c] * h + self.beta[c]).max(0.0) > 0.0 { g } else { 0.0 }
+                if self.gamma[c] * h + self.beta[c] > 0.0 { g } else { 0.0 }
             })
             .collect();
         let dbeta = column_sums(&a, cout, |v, _| v as f64);

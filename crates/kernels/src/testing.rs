@@ -18,3 +18,13 @@ pub fn assert_close(got: &[f32], want: &[f32], what: &str) {
         assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "{what}: {a} vs {b}");
     }
 }
+
+/// Test support: `got` equals `want` to within `1e-5` of `want`'s largest magnitude (at least 1),
+/// and has its length: for sums of many products (a weight gradient), where a value near zero is
+/// a cancellation whose rounding is that of the terms, not of the result.
+pub fn assert_close_scaled(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst:e} at scale {scale}");
+}

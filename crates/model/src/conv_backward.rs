@@ -143,12 +143,6 @@ pub fn conv1d_pointwise(conv: &Conv1d, x: &Tensor<3>) -> Option<Tensor<3>> {
     Some(y.squeeze_dim(2))
 }
 
-/// `conv(x)` for a 2-D convolution outside the image branch (PMP-Net's per-neighbour MLPs):
-/// the step where it applies, else Burn's convolution.
-pub fn conv2d_or_burn(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    conv2d(conv, &x).unwrap_or_else(|| conv.forward(x))
-}
-
 /// `conv(x)` for a pointwise 1-D convolution: the step where it applies, else Burn's.
 pub fn pointwise(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
     conv1d_pointwise(conv, &x).unwrap_or_else(|| conv.forward(x))
@@ -265,19 +259,11 @@ where
 mod tests {
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::{Device, Distribution};
-    use kernels::testing::assert_close;
+    use kernels::testing::{assert_close, assert_close_scaled};
 
     use crate::ops::{Policy, conv2d as dispatched};
 
     use super::*;
-
-    /// Within 1e-5 of the largest value: a weight gradient sums B·H·W products, so a value near
-    /// zero is a cancellation whose rounding is that of the terms, not of the result.
-    fn assert_close_scaled(got: &[f32], want: &[f32], what: &str) {
-        let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst:e} at scale {scale}");
-    }
 
     /// Output and every gradient (input, weight, bias) equal Burn's tape, for the image branch's
     /// shapes at the benchmark's batch (3×3 stride 1 and 2, 1×1, `Same`, without bias), and the

@@ -202,12 +202,14 @@ where
     let first = parents.iter().flatten().next()?.clone();
     let guards = parents.each_ref().map(|p| p.as_ref().unwrap_or(&first).node());
     // The values, read on the host (flex's tensors: a copy), and the layer on them.
-    let xi = x.clone().inner().try_into_primitive::<B>().ok()?;
+    let inner = x.clone().inner();
+    let inner_device = inner.device();
+    let xi = inner.clone().try_into_primitive::<B>().ok()?;
     let [m, cin] = x.dims();
     let w_shape = weight.dims().to_vec();
     let cout = w_shape[0];
     let (state, out) = {
-        let (xv, w, b) = (values(x.clone().inner()), values(weight.inner()), bias.map(|b| values(b.inner())));
+        let (xv, w, b) = (values(inner), values(weight.inner()), bias.map(|b| values(b.inner())));
         let (gamma, beta) = (values(gamma.inner()), values(beta.inner()));
         let eps = bn.epsilon as f32;
         let layer = Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps };
@@ -215,7 +217,6 @@ where
         (State { x: xi, w, b, gamma, beta, cin, cout, eps, saved, real, w_shape }, out)
     };
     update_running(bn, &state.saved, &x.device());
-    let inner_device = x.clone().inner().device();
     let out = Tensor::<2>::from_data(TensorData::new(out, [m, cout]), &inner_device);
     let out = out.try_into_primitive::<B>().ok()?;
     TAKEN.with(|t| t.set(t.get() + 1));
@@ -259,21 +260,15 @@ mod tests {
     use burn::nn::BatchNormConfig;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::{Device, Distribution};
-    use kernels::testing::assert_close;
+    use kernels::testing::{assert_close, assert_close_scaled};
 
     use super::*;
 
-    fn steps_taken<T>(f: impl FnOnce() -> T) -> u64 {
+    /// `f()` and how many host steps it took.
+    fn counted<T>(f: impl FnOnce() -> T) -> (T, u64) {
         let before = steps_on_this_thread();
-        f();
-        steps_on_this_thread() - before
-    }
-
-    /// Within 1e-5 of the largest value (a weight gradient sums M products).
-    fn assert_close_scaled(got: &[f32], want: &[f32], what: &str) {
-        let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst:e} at scale {scale}");
+        let out = f();
+        (out, steps_on_this_thread() - before)
     }
 
     /// PMP-Net's set-abstraction shapes at the benchmark's size (and a small odd one, with and
@@ -287,9 +282,8 @@ mod tests {
             let conv = Conv2dConfig::new([cin, cout], [1, 1]).with_bias(bias).init(&ad);
             let (bn_step, bn_burn) = (BatchNormConfig::new(cout).init(&ad), BatchNormConfig::new(cout).init(&ad));
             let x = Tensor::<2>::random([m, cin], Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
-            let before = steps_on_this_thread();
-            let host = layer(&conv, &bn_step, x.clone());
-            assert_eq!(steps_on_this_thread() - before, 1, "{m}: the step is taken");
+            let (host, taken) = counted(|| layer(&conv, &bn_step, x.clone()));
+            assert_eq!(taken, 1, "{m}: the step is taken");
             let bias = conv.bias.as_ref().map(|b| b.val());
             let reference = burn_layer(conv.weight.val(), bias, &bn_burn, x.clone());
             let what = format!("[{m}, {cin}] → {cout}");
@@ -325,8 +319,9 @@ mod tests {
         let flex = Device::flex();
         let (conv, bn) = (conv_last.valid(), bn_last.valid());
         let x = Tensor::<2>::random([300, 5], Distribution::Uniform(-1.0, 1.0), &flex);
-        assert_eq!(steps_taken(|| layer(&conv, &bn, x.clone())), 0, "not on a device without autodiff");
-        let want = relu(bn.forward(x.clone().matmul(conv.weight.val().reshape([3, 5]).transpose())));
-        assert_close(&values(layer(&conv, &bn, x)), &values(want), "the folded evaluation layer");
+        let (folded, taken) = counted(|| layer(&conv, &bn, x.clone()));
+        assert_eq!(taken, 0, "not on a device without autodiff");
+        let want = relu(bn.forward(x.matmul(conv.weight.val().reshape([3, 5]).transpose())));
+        assert_close(&values(folded), &values(want), "the folded evaluation layer");
     }
 }
