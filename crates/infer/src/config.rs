@@ -152,7 +152,19 @@ pub struct TrainConfig {
     /// (batch 16 at 320×240 on one GPU); a checkpoint costs about a second. May be changed on
     /// `--resume`.
     pub checkpoint_every_steps: u64,
+    /// GCMF's ReZero scales `α` (`model.fusion_start = "rezero"`) learn at this multiple of the
+    /// scheduled rate; every other parameter at the rate itself (our knob, not the paper's:
+    /// docs/results/ablation_v2.md, "Next: can the fused path open?"). Adam's step does not
+    /// depend on the gradient's scale, so a factor on α's rate is how α moves faster. Left out
+    /// of the saved config at its default, 1, so the config hashes of runs made before it
+    /// existed still hold.
+    #[serde(skip_serializing_if = "is_one")]
+    pub rezero_lr_factor: f64,
     pub loss: LossConfig,
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 /// `[train.loss]`.
@@ -183,6 +195,7 @@ impl Default for TrainConfig {
             protocol: crate::metrics::Protocol::Transcg,
             gradient_checkpointing: true,
             checkpoint_every_steps: 1000,
+            rezero_lr_factor: 1.0,
             loss: LossConfig::default(),
         }
     }
@@ -223,6 +236,9 @@ impl TrainConfig {
         }
         if !(self.adam_epsilon.is_finite() && self.adam_epsilon > 0.0) {
             return field("adam_epsilon", "must be a positive number");
+        }
+        if !(self.rezero_lr_factor.is_finite() && self.rezero_lr_factor > 0.0) {
+            return field("rezero_lr_factor", "must be a positive number");
         }
         if !(self.lambda.is_finite() && self.lambda >= 0.0) {
             return field("lambda", "must be a number ≥ 0");

@@ -68,6 +68,10 @@ impl GcmfConfig {
     }
 }
 
+/// The field name of [`Gcmf::rezero`]: every ReZero scale's parameter path contains it (the
+/// trainer gives these parameters their own learning rate, `train.rezero_lr_factor`).
+pub const REZERO_FIELD: &str = "rezero";
+
 #[derive(Module, Debug)]
 pub struct Gcmf {
     pub self_attn: AttentionLayer,

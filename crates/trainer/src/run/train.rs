@@ -527,8 +527,9 @@ impl<'a> Run<'a> {
             return Err(diverged(format!("non-finite gradients (with a finite loss, {})", losses.total)));
         }
         let lr = self.scheduler.step();
+        let rates = crate::run::schedule::parameter_rates(lr, self.cfg.train.rezero_lr_factor);
         let model = self.model.take().expect("a model");
-        self.model = Some(self.optim.step_multi(lr, model, grads));
+        self.model = Some(self.optim.step_multi(rates, model, grads));
         Ok((losses, lr))
     }
 
