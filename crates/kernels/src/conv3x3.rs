@@ -82,6 +82,24 @@ impl Conv3x3 {
     }
 }
 
+/// The input gradient of a 3×3 stride-1 layer with one pixel of zero padding: `dx = Σ_o g_o ⋆
+/// W_o` is itself such a layer, from the output gradient `g: [B, O, H, W]` with the kernels
+/// transposed (`O` in, `C_in` out) and flipped (`W'[ci, o, dy, dx] = W[o, ci, 2 − dy, 2 − dx]`)
+/// → `dx: [B, C_in, H, W]`. `weights` as Burn stores them, `[O, C_in, 3, 3]`.
+pub fn input_gradient(g: &[f32], weights: &[f32], b: usize, cin: usize, rows: usize, cols: usize) -> Vec<f32> {
+    let o = weights.len() / (cin * 9);
+    assert_eq!(weights.len(), o * cin * 9, "input_gradient: weights are not [O, C_in, 3, 3]");
+    let mut flipped = vec![0.0; weights.len()]; // [C_in, O, 3, 3]
+    for (oi, per_out) in weights.chunks_exact(cin * 9).enumerate() {
+        for (ci, per_in) in per_out.chunks_exact(9).enumerate() {
+            for (t, &v) in per_in.iter().enumerate() {
+                flipped[(ci * o + oi) * 9 + 8 - t] = v;
+            }
+        }
+    }
+    Conv3x3::new(&flipped, None, o).forward(g, b, rows, cols)
+}
+
 /// Burn's `[O, C_in, 3, 3]` weights → per tap `[C_in, O]`, taps in row-major order.
 pub fn tap_kernels(weights: &[f32], cin: usize) -> Vec<f32> {
     let o = weights.len() / (cin * 9);
@@ -201,5 +219,35 @@ pub(crate) mod tests {
             let layer = Conv3x3::new(&w, with_bias.then_some(&bias[..]), cin);
             assert_close(&layer.forward(&x, b, rows, cols), &direct(&x, &w, &bias, shape), &format!("{shape:?} → {o}"));
         }
+    }
+
+    /// The input gradient against the adjoint of [`direct`] written out: `⟨direct(x), g⟩ =
+    /// ⟨x, dx⟩` for every `x`, so `dx[i] = Σ g · ∂direct/∂x[i]`, taken one basis vector at a
+    /// time on a small layer, and against the identity `⟨conv(x), g⟩ = ⟨x, dx⟩` at the
+    /// hourglass width.
+    #[test]
+    fn input_gradient_is_the_adjoint() {
+        let (b, cin, o, rows, cols) = (2, 3, 4, 5, 6);
+        let w = values(o * cin * 9, 7);
+        let g = values(b * o * rows * cols, 8);
+        let dx = input_gradient(&g, &w, b, cin, rows, cols);
+        let n = b * cin * rows * cols;
+        let zero = vec![0.0; o];
+        let want: Vec<f32> = (0..n)
+            .map(|i| {
+                let mut e = vec![0.0; n];
+                e[i] = 1.0;
+                let y = direct(&e, &w, &zero, (b, cin, rows, cols));
+                y.iter().zip(&g).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>() as f32
+            })
+            .collect();
+        assert_close(&dx, &want, "adjoint, basis vectors");
+        let (b, cin, o, rows, cols) = (1, 16, 16, 19, 23);
+        let (x, w, g) = (values(b * cin * rows * cols, 1), values(o * cin * 9, 2), values(b * o * rows * cols, 3));
+        let y = Conv3x3::new(&w, None, cin).forward(&x, b, rows, cols);
+        let dx = input_gradient(&g, &w, b, cin, rows, cols);
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>();
+        let (lhs, rhs) = (dot(&y, &g), dot(&x, &dx));
+        assert!((lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0), "{lhs} against {rhs}");
     }
 }

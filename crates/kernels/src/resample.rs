@@ -42,6 +42,32 @@ pub fn upsample(x: &[f32], planes: usize, h: usize, w: usize, factor: usize) -> 
     out
 }
 
+/// The adjoint of [`upsample`] (its backward pass): `g: [planes, f·h, f·w]` → `[planes, h, w]`,
+/// each output-gradient value shared between its two source samples as `(1 − t, t)`, the rows
+/// first, then the columns (the forward's order reversed), planes side by side.
+pub fn upsample_adjoint(g: &[f32], planes: usize, h: usize, w: usize, factor: usize) -> Vec<f32> {
+    let (ho, wo) = (h * factor, w * factor);
+    assert_eq!(g.len(), planes * ho * wo, "upsample_adjoint: gradient is not [planes, f·h, f·w]");
+    let (rows, cols) = (taps(h, ho), taps(w, wo));
+    let mut out = vec![0.0f32; planes * h * w];
+    out.par_chunks_mut(h * w).zip(g.par_chunks(ho * wo)).for_each(|(o, plane)| {
+        let mut wide = vec![0.0f32; h * wo]; // [h, wo]
+        for (row, &(lo, hi, t)) in plane.chunks_exact(wo).zip(&rows) {
+            for (x, &v) in row.iter().enumerate() {
+                wide[lo * wo + x] += v - v * t;
+                wide[hi * wo + x] += v * t;
+            }
+        }
+        for (dst, src_row) in o.chunks_exact_mut(w).zip(wide.chunks_exact(wo)) {
+            for (&v, &(lo, hi, t)) in src_row.iter().zip(&cols) {
+                dst[lo] += v - v * t;
+                dst[hi] += v * t;
+            }
+        }
+    });
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -69,6 +95,26 @@ mod tests {
                 want[(p * ho + y) * wo + x0] = (top * (1.0 - ty) + bottom * ty) as f32;
             }
             assert_close(&upsample(&x, planes, h, w, f), &want, &format!("{h}×{w} ×{f}"));
+        }
+    }
+
+    /// `⟨upsample(x), g⟩ = ⟨x, upsample_adjoint(g)⟩`, and the adjoint of each basis vector is
+    /// the matching column of the up-sampling written as a matrix.
+    #[test]
+    fn the_adjoint_is_the_transpose() {
+        for (planes, h, w, f) in [(3, 4, 5, 2), (1, 1, 6, 4), (2, 7, 1, 2), (2, 8, 12, 2)] {
+            let n = planes * h * w;
+            let m = n * f * f;
+            let g = values(m, 3);
+            let adj = upsample_adjoint(&g, planes, h, w, f);
+            let want: Vec<f32> = (0..n)
+                .map(|i| {
+                    let mut e = vec![0.0; n];
+                    e[i] = 1.0;
+                    upsample(&e, planes, h, w, f).iter().zip(&g).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>() as f32
+                })
+                .collect();
+            assert_close(&adj, &want, &format!("{planes}×{h}×{w} ×{f}"));
         }
     }
 }

@@ -55,6 +55,48 @@ struct State<B: Backend> {
     kind: Kind,
     shape: ConvShape,
     real: [bool; 3],
+    /// The input gradient on the host ([`Host3x3`]).
+    host_dx: bool,
+}
+
+/// Where a same-3×3 convolution (stride 1, one pixel of zero padding) runs on the host kernel
+/// (`kernels::conv3x3`) in training: its forward when it has at least [`HOST_MIN_CHANNELS`]
+/// input channels, its input gradient (the same kind of layer, output gradient in, kernels
+/// transposed and flipped) when it has that many output channels. At the benchmark's size the
+/// kernel took a quarter to a half of flex's time for 16 and 32 channels and three times flex's
+/// for one (docs/performance.md, "Same-3×3 convolutions on the host in training").
+#[derive(Clone, Copy, Debug, Default)]
+struct Host3x3 {
+    forward: bool,
+    input_gradient: bool,
+}
+
+/// The fewest channels of a product's inner dimension for which [`Host3x3`] takes the host.
+const HOST_MIN_CHANNELS: usize = 8;
+
+impl Host3x3 {
+    fn of(kind: &Kind, s: &ConvShape) -> Self {
+        let same = matches!(kind, Kind::Conv(_))
+            && (s.kh, s.kw) == (3, 3)
+            && s.stride == [1, 1]
+            && s.padding == [1, 1]
+            && s.dilation == [1, 1];
+        Self { forward: same && s.cin >= HOST_MIN_CHANNELS, input_gradient: same && s.cout >= HOST_MIN_CHANNELS }
+    }
+}
+
+/// Host values as a tensor primitive of `B` on `device`.
+fn primitive<B: Backend, const D: usize>(
+    v: Vec<f32>,
+    shape: [usize; D],
+    device: &burn::tensor::Device,
+) -> FloatTensor<B>
+where
+    DispatchTensor: DispatchKindConversion<B>,
+{
+    Tensor::<D>::from_data(TensorData::new(v, shape), device)
+        .try_into_primitive::<B>()
+        .expect("invariant: on the step's backend")
 }
 
 impl<B> Backward<B, 3> for ConvWeightGemm
@@ -68,30 +110,34 @@ where
         let s = ops.state;
         let grad = grads.consume::<B>(&ops.node); // [B, C_out, H_out, W_out]
         let parent = |i: usize| ops.parents[i].as_ref().filter(|_| s.real[i]).map(|p| p.id);
-        if let Some(id) = parent(0) {
-            let dx = match &s.kind {
-                Kind::Conv(o) => B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad.clone(), o.clone()),
-                Kind::Transpose(o) => B::conv_transpose2d_x_backward(s.w.clone(), grad.clone(), o.clone()),
+        let (xid, wid, bid) = (parent(0), parent(1), parent(2));
+        let grad_t = Tensor::<4>::from_primitive::<B>(grad.clone());
+        let [batch, channels, oh, ow] = grad_t.dims();
+        let device = grad_t.device();
+        let sh = s.shape;
+        // The output gradient's values, read once for the host's products.
+        let host_dx = xid.is_some() && s.host_dx;
+        let g = (host_dx || wid.is_some() || bid.is_some()).then(|| values(grad_t));
+        if let Some(id) = xid {
+            let dx = match (&s.kind, &g) {
+                (Kind::Conv(_), Some(g)) if host_dx => {
+                    let w = values(Tensor::<4>::from_primitive::<B>(s.w.clone()));
+                    let dx = kernels::conv3x3::input_gradient(g, &w, batch, sh.cin, oh, ow);
+                    primitive::<B, 4>(dx, [batch, sh.cin, oh, ow], &device)
+                }
+                (Kind::Conv(o), _) => B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad, o.clone()),
+                (Kind::Transpose(o), _) => B::conv_transpose2d_x_backward(s.w.clone(), grad, o.clone()),
             };
             grads.register::<B>(id, dx);
         }
-        let (wid, bid) = (parent(1), parent(2));
-        if wid.is_none() && bid.is_none() {
-            return;
-        }
-        let grad = Tensor::<4>::from_primitive::<B>(grad);
-        let [_, channels, oh, ow] = grad.dims();
-        let device = grad.device();
-        let g = values(grad);
-        let sh = s.shape;
+        let Some(g) = g else { return };
         if let Some(id) = wid {
             let x = values(Tensor::<4>::from_primitive::<B>(s.x.clone()));
             let dw = match s.kind {
                 Kind::Conv(_) => weight_grad(&x, &g, &sh),
                 Kind::Transpose(_) => weight_grad(&g, &x, &sh),
             };
-            let dw = Tensor::<4>::from_data(TensorData::new(dw, [sh.cout, sh.cin, sh.kh, sh.kw]), &device);
-            grads.register::<B>(id, dw.try_into_primitive::<B>().expect("invariant: on the step's backend"));
+            grads.register::<B>(id, primitive::<B, 4>(dw, [sh.cout, sh.cin, sh.kh, sh.kw], &device));
         }
         if let Some(id) = bid {
             let mut db = vec![0.0f64; channels];
@@ -99,8 +145,7 @@ where
                 db[k % channels] += chunk.iter().map(|&v| v as f64).sum::<f64>();
             }
             let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
-            let db = Tensor::<1>::from_data(TensorData::new(db, [channels]), &device);
-            grads.register::<B>(id, db.try_into_primitive::<B>().expect("invariant: on the step's backend"));
+            grads.register::<B>(id, primitive::<B, 1>(db, [channels], &device));
         }
     }
 }
@@ -244,12 +289,22 @@ where
         Some(b) => Some(b.inner().try_into_primitive::<B>().ok()?),
         None => None,
     };
+    let host = Host3x3::of(&a.kind, &shape);
     let out = match &a.kind {
+        Kind::Conv(_) if host.forward => {
+            let inner = |t: &FloatTensor<B>| Tensor::<4>::from_primitive::<B>(t.clone());
+            let device = inner(&xi).device();
+            let b = bi.map(|b| values(Tensor::<1>::from_primitive::<B>(b)));
+            let layer = kernels::conv3x3::Conv3x3::new(&values(inner(&wi)), b.as_deref(), shape.cin);
+            let y = layer.forward(&values(inner(&xi)), shape.batch, shape.h, shape.w);
+            primitive::<B, 4>(y, [shape.batch, shape.cout, shape.h, shape.w], &device)
+        }
         Kind::Conv(o) => B::conv2d(xi.clone(), wi.clone(), bi, o.clone()),
         Kind::Transpose(o) => B::conv_transpose2d(xi.clone(), wi.clone(), bi, o.clone()),
     };
+    let state = State { x: xi, w: wi, kind: a.kind.clone(), shape, real, host_dx: host.input_gradient };
     let out = match ConvWeightGemm.prepare::<C>(guards).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => prep.finish(State { x: xi, w: wi, kind: a.kind.clone(), shape, real }, out),
+        OpsKind::Tracked(prep) => prep.finish(state, out),
         OpsKind::UnTracked(prep) => prep.finish(out),
     };
     Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
@@ -281,6 +336,11 @@ mod tests {
             ),
             (Conv2dConfig::new([5, 3], [1, 1]).with_bias(false), [2, 5, 7, 9]),
             (Conv2dConfig::new([4, 6], [5, 3]).with_padding(PaddingConfig2d::Same), [3, 4, 10, 8]),
+            // Same-3×3 with few inputs (Burn's forward, the host's input gradient) and with few
+            // outputs (the host's forward, Burn's input gradient): MSG-CHN's first layers and
+            // its heads.
+            (Conv2dConfig::new([2, 16], [3, 3]).with_padding(PaddingConfig2d::Same), [4, 2, 13, 11]),
+            (Conv2dConfig::new([16, 1], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)), [2, 16, 9, 14]),
         ];
         for (config, shape) in cases {
             let layer = config.init(&ad);
@@ -305,6 +365,41 @@ mod tests {
                 assert_close_scaled(&hb, &rb, &format!("{shape:?} bias gradient"));
             }
         }
+    }
+
+    /// Which same-3×3 parts take the host: by the channels of each product's inner dimension,
+    /// never another kernel size, stride, padding or dilation, never a transposed convolution.
+    #[test]
+    fn host_3x3_is_chosen_by_shape() {
+        let shape = |cin, cout, k: usize, stride, padding, dilation| ConvShape {
+            batch: 4,
+            cin,
+            cout,
+            h: 8,
+            w: 8,
+            kh: k,
+            kw: k,
+            stride: [stride; 2],
+            padding: [padding; 2],
+            dilation: [dilation; 2],
+        };
+        let conv = |s: &ConvShape| Kind::Conv(ConvOptions::new(s.stride, s.padding, s.dilation, 1));
+        let of = |s: ConvShape| {
+            let h = Host3x3::of(&conv(&s), &s);
+            (h.forward, h.input_gradient)
+        };
+        assert_eq!(of(shape(16, 16, 3, 1, 1, 1)), (true, true));
+        assert_eq!(of(shape(1, 16, 3, 1, 1, 1)), (false, true));
+        assert_eq!(of(shape(16, 1, 3, 1, 1, 1)), (true, false));
+        for s in
+            [shape(16, 16, 3, 2, 1, 1), shape(16, 16, 3, 1, 0, 1), shape(16, 16, 3, 1, 2, 2), shape(16, 16, 1, 1, 0, 1)]
+        {
+            assert_eq!(of(s), (false, false), "{s:?}");
+        }
+        let s = shape(16, 16, 3, 1, 1, 1);
+        let t = Kind::Transpose(ConvTransposeOptions::new([1, 1], [1, 1], [0, 0], [1, 1], 1));
+        let h = Host3x3::of(&t, &s);
+        assert!(!h.forward && !h.input_gradient);
     }
 
     /// Transposed convolutions through the step (MSG-CHN's up-sampling step, 3×3 stride 2 with

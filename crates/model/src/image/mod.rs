@@ -13,6 +13,7 @@ pub mod msgchn_layers;
 pub mod pretrained;
 pub mod resample;
 pub mod resnet_encoder;
+pub mod upsample_step;
 
 pub use branch::{
     FusionInput, HeadOutput, ImageBranch, ImageBranchConfig, ImageOutput, NoFusion, StageFusion, StageOutput,

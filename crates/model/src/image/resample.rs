@@ -16,10 +16,17 @@ use crate::ops::{self, Policy};
 /// interpolation; the result equals PyTorch's `F.interpolate(mode='bilinear', align_corners=True)`.
 /// The width is interpolated first, on the smaller tensor: Burn's CPU backends gather along the
 /// last axis one element at a time. Where [`ops::host_path`] allows, the host kernel
-/// (`kernels::resample`, the same sums, plane by plane) runs instead.
+/// (`kernels::resample`, the same sums, plane by plane) runs instead, and in training on flex
+/// the kernel and its adjoint as one autodiff step ([`super::upsample_step`]).
 pub fn upsample(x: Tensor<4>, factor: usize, policy: Policy) -> Tensor<4> {
     if factor == 1 {
         return x;
+    }
+    // Training on flex: the host kernel and its adjoint as one autodiff step.
+    if policy == Policy::Host
+        && let Some(y) = super::upsample_step::upsample(&x, factor)
+    {
+        return y;
     }
     let [b, c, h, w] = x.dims();
     if ops::host_path(policy, &[&x], &[]) {
