@@ -64,7 +64,7 @@ struct State<B: Backend> {
 /// input channels, its input gradient (the same kind of layer, output gradient in, kernels
 /// transposed and flipped) when it has that many output channels. At the benchmark's size the
 /// kernel took a quarter to a half of flex's time for 16 and 32 channels and three times flex's
-/// for one (docs/performance.md, "Same-3×3 convolutions on the host in training").
+/// for one (docs/performance.md, "The Baseline's training step on the host").
 #[derive(Clone, Copy, Debug, Default)]
 struct Host3x3 {
     forward: bool,
