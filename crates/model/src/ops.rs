@@ -96,7 +96,19 @@ pub fn has_tracked_params<M: Module>(layers: &M) -> bool {
 }
 
 /// A tensor's values, row-major (on the CPU a copy, not a device transfer).
+///
+/// On flex a contiguous f32 tensor whose buffer is shared (a clone of it is alive, as for the
+/// operands the training steps read) is copied once, straight from its buffer; `into_data`
+/// copies such a buffer into bytes and the conversion to `Vec<f32>` may copy it again.
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    let t = t.inner();
+    if let Ok(flex) = t.clone().try_into_primitive::<Flex>()
+        // `t` and `flex` hold the buffer (the count read adds one): more holders, shared.
+        && std::sync::Arc::strong_count(&flex.data_arc()) > 3
+        && let Some(v) = flex.as_slice::<f32>()
+    {
+        return v.to_vec();
+    }
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
 }
 
@@ -197,6 +209,34 @@ mod tests {
 
     fn conv(c: Conv2dConfig, device: &Device) -> Conv2d {
         c.init(device)
+    }
+
+    /// `values` reads the same numbers on every path: a shared buffer (read from it), a unique
+    /// one, a view that is not contiguous (a transpose) or starts inside its buffer (a slice),
+    /// an autodiff tensor, and on ndarray.
+    #[test]
+    #[allow(deprecated)]
+    fn values_are_the_data_on_every_path() {
+        let flex = Device::flex();
+        let want: Vec<f32> = (0..24).map(|v| v as f32 * 0.5 - 3.0).collect();
+        let make = |d: &Device| Tensor::<2>::from_data(TensorData::new(want.clone(), [4, 6]), d);
+        let data = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let shared = make(&flex);
+        let _holder = shared.clone();
+        assert_eq!(values(shared), want, "shared");
+        assert_eq!(values(make(&flex)), want, "unique");
+        let t = make(&flex).transpose();
+        assert_eq!(values(t.clone()), data(t), "transposed");
+        let s = make(&flex).slice([1..3, 2..5]);
+        let _holder = s.clone();
+        assert_eq!(values(s.clone()), data(s), "a slice");
+        let rows = make(&flex).slice([1..3, 0..6]); // contiguous, inside its buffer
+        let _holder = rows.clone();
+        assert_eq!(values(rows), want[6..18].to_vec(), "whole rows");
+        let ad = make(&flex.clone().autodiff()).require_grad();
+        let _holder = ad.clone();
+        assert_eq!(values(ad), want, "autodiff");
+        assert_eq!(values(make(&Device::ndarray())), want, "ndarray");
     }
 
     fn same(cin: usize, o: usize) -> Conv2dConfig {
