@@ -2,7 +2,10 @@
 //! (`kernels::conv_grad`): a custom autodiff step whose forward is Burn's convolution (or
 //! transposed convolution) and whose backward takes the input gradient from Burn
 //! (`conv2d_x_backward`, `conv_transpose2d_x_backward`), the weight gradient from the kernel and
-//! the bias gradient as a sum.
+//! the bias gradient as a sum. A same-3×3 layer (stride 1, one pixel of zero padding) with
+//! enough channels takes its forward and its input gradient from the host kernel
+//! `kernels::conv3x3` instead of Burn's (`Host3x3` below; docs/performance.md, "The
+//! Baseline's training step on the host").
 //!
 //! Why: Burn's autodiff takes a convolution's weight gradient as another convolution with the
 //! batch as input channels, and flex runs that one with its direct small-channel kernel at the
