@@ -29,11 +29,11 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::nn::conv::{Conv1d, Conv2d, ConvTranspose2d};
 use burn::nn::{PaddingConfig1d, PaddingConfig2d};
+use burn::tensor::Tensor;
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
-use burn::tensor::{Tensor, TensorData};
 use kernels::conv_grad::{ConvShape, weight_grad};
 
-use crate::ops::values;
+use crate::ops::{primitive, values};
 
 /// The step's backward pass.
 #[derive(Debug)]
@@ -86,20 +86,6 @@ impl Host3x3 {
             && s.dilation == [1, 1];
         Self { forward: same && s.cin >= HOST_MIN_CHANNELS, input_gradient: same && s.cout >= HOST_MIN_CHANNELS }
     }
-}
-
-/// Host values as a tensor primitive of `B` on `device`.
-fn primitive<B: Backend, const D: usize>(
-    v: Vec<f32>,
-    shape: [usize; D],
-    device: &burn::tensor::Device,
-) -> FloatTensor<B>
-where
-    DispatchTensor: DispatchKindConversion<B>,
-{
-    Tensor::<D>::from_data(TensorData::new(v, shape), device)
-        .try_into_primitive::<B>()
-        .expect("invariant: on the step's backend")
 }
 
 impl<B> Backward<B, 3> for ConvWeightGemm

@@ -22,7 +22,8 @@
 //! need a trait implementation per backend and autodiff wrapper. The custom autodiff step of
 //! `crate::recompute` is where Burn's extension API is used.
 
-use burn::backend::Flex;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
@@ -155,6 +156,15 @@ impl LayerValues {
 /// Row-major `values` of `shape` as a tensor on `device`.
 pub fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// Row-major `values` of `shape` as a primitive of backend `B` on `device` (the inner device of
+/// a custom autodiff step), for the steps' outputs and gradients.
+pub fn primitive<B: Backend, const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> FloatTensor<B>
+where
+    DispatchTensor: DispatchKindConversion<B>,
+{
+    tensor(values, shape, device).try_into_primitive::<B>().expect("invariant: on the step's backend")
 }
 
 /// A 3×3 convolution, stride 1, no dilation or groups, one pixel of zero padding on each side:

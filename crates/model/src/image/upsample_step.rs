@@ -14,9 +14,9 @@ use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, Check
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::Tensor;
 
-use crate::ops::values;
+use crate::ops::{primitive, values};
 
 /// The step's backward pass.
 #[derive(Debug)]
@@ -43,8 +43,7 @@ where
         let grad = Tensor::<4>::from_primitive::<B>(grad);
         let device = grad.device();
         let dx = kernels::resample::upsample_adjoint(&values(grad), b * c, h, w, f);
-        let dx = Tensor::<4>::from_data(TensorData::new(dx, [b, c, h, w]), &device);
-        grads.register::<B>(parent.id, dx.try_into_primitive::<B>().expect("invariant: on the step's backend"));
+        grads.register::<B>(parent.id, primitive::<B, 4>(dx, [b, c, h, w], &device));
     }
 }
 
@@ -68,9 +67,7 @@ where
     let shape @ [b, c, h, w] = inner.dims();
     let device = inner.device();
     let y = kernels::resample::upsample(&values(inner), b * c, h, w, factor);
-    let y = Tensor::<4>::from_data(TensorData::new(y, [b, c, h * factor, w * factor]), &device)
-        .try_into_primitive::<B>()
-        .ok()?;
+    let y = primitive::<B, 4>(y, [b, c, h * factor, w * factor], &device);
     let out = match UpsampleStep.prepare::<C>([tracked.node()]).compute_bound().stateful() {
         OpsKind::Tracked(prep) => prep.finish(State { shape, factor }, y),
         OpsKind::UnTracked(prep) => prep.finish(y),
