@@ -9,6 +9,7 @@
 //! backends").
 //!
 //! - [`conv3x3`]: 3×3 stride-1 convolutions (the image branch, and the GRU's products);
+//! - [`conv3x3_stride2`]: 3×3 stride-2 convolutions and their adjoint (the transposed layers);
 //! - [`conv_grad`]: a convolution's weight gradient as one product per kernel offset;
 //! - [`gru`]: GCMF's ConvGRU;
 //! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set abstractions;
@@ -26,6 +27,7 @@
 pub mod attention;
 pub mod chunk;
 pub mod conv3x3;
+pub mod conv3x3_stride2;
 pub mod conv_grad;
 pub mod gru;
 pub mod linear_bn;

@@ -5,9 +5,12 @@
 //!
 //! `cargo bench -p model --bench image_branch [-- FLAGS]` (the shared flags of
 //! `benches/common/args.rs`): `--quick`: batch 1 only, 1 repeat; `--backends flex` or
-//! `ndarray`: that backend only; `--parts branch,conv` (both by default): `conv` times single
-//! 3×3 convolutions at 320×240 beside the matrix product of the same shape that an im2col
-//! convolution reduces to, the minimal reproduction of docs/performance.md, "Convolutions".
+//! `ndarray`: that backend only; `--parts branch,conv,strided` (all by default): `conv` times
+//! single 3×3 convolutions at 320×240 beside the matrix product of the same shape that an im2col
+//! convolution reduces to, the minimal reproduction of docs/performance.md, "Convolutions";
+//! `strided` times MSG-CHN's stride-2 and transposed 3×3 layers at the synthetic benchmark's
+//! size (batch 4, 96×64, width 16) and at 320×240 through `model::ops` with the host kernels
+//! (`Policy::Host`) and with Burn's (`Policy::Reference`), forward and forward + backward.
 
 use std::time::Instant;
 
@@ -63,6 +66,9 @@ fn main() {
         let gflops = gemm_gflops(&device);
         if args.part("conv", true) {
             convolutions(name, &device, reps, h, w);
+        }
+        if args.part("strided", true) {
+            strided(name, &device, if quick { 10 } else { 60 });
         }
         if !args.part("branch", true) {
             println!("{name:<8} GEMM 1024³: {gflops:.1} GFLOP/s");
@@ -132,6 +138,66 @@ fn convolutions(name: &str, device: &Device, reps: usize, h: usize, w: usize) {
             format!("{c_in} → {c_out}"),
             flop / fwd / 1e9,
             flop / gemm / 1e9
+        );
+    }
+}
+
+/// MSG-CHN's stride-2 3×3 convolution and its stride-2 transposed 3×3 up-sampling layer, both
+/// `c → c`, on the host kernels and on Burn's: the median forward and forward + backward (input
+/// and weight gradients) of `reps` runs each, the two policies alternating.
+fn strided(name: &str, device: &Device, reps: usize) {
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::{Conv2dConfig, ConvTranspose2dConfig};
+    use model::ops::{Policy, conv_transpose2d, conv2d};
+    println!(
+        "{:<8} {:<28} {:>11} {:>11} {:>7} {:>11} {:>11} {:>7}",
+        "backend", "layer [B, C, H, W] in", "fwd Burn s", "fwd host s", "ratio", "train Burn", "train host", "ratio"
+    );
+    let ad = device.clone().autodiff();
+    for (b, c, h, w) in [(4, 16, 64, 96), (4, 32, 32, 48), (1, 32, 240, 320)] {
+        let conv =
+            Conv2dConfig::new([c, c], [3, 3]).with_stride([2, 2]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1));
+        let up = ConvTranspose2dConfig::new([c, c], [3, 3])
+            .with_stride([2, 2])
+            .with_padding([1, 1])
+            .with_padding_out([1, 1]);
+        let (layer, layer_ad) = (conv.init(device), conv.init(&ad));
+        let (t, t_ad) = (up.init(device), up.init(&ad));
+        let x = Tensor::<4>::random([b, c, h, w], Distribution::Default, device);
+        let xs = Tensor::<4>::random([b, c, h / 2, w / 2], Distribution::Default, device);
+        let (x_ad, xs_ad) = (x.clone().autodiff(), xs.clone().autodiff());
+        let run = |what: &str, fwd: &dyn Fn(Policy), train: &dyn Fn(Policy)| {
+            let median = |f: &dyn Fn(Policy), p: Policy| time(reps, || f(p)).0;
+            let (fb, fh) = (median(fwd, Policy::Reference), median(fwd, Policy::Host));
+            let (tb, th) = (median(train, Policy::Reference), median(train, Policy::Host));
+            println!(
+                "{name:<8} {:<28} {fb:>11.4} {fh:>11.4} {:>7.2} {tb:>11.4} {th:>11.4} {:>7.2}",
+                format!("{what} {:?}", [b, c, h, w]),
+                fh / fb,
+                th / tb
+            );
+        };
+        run(
+            "stride-2",
+            &|p| {
+                let _ = conv2d(&layer, x.clone(), p).into_data();
+            },
+            &|p| {
+                let xa = x_ad.clone().require_grad();
+                let g = conv2d(&layer_ad, xa.clone(), p).sum().backward();
+                let _ = (xa.grad(&g).map(|t| t.into_data()), layer_ad.weight.grad(&g).map(|t| t.into_data()));
+            },
+        );
+        run(
+            "transposed",
+            &|p| {
+                let _ = conv_transpose2d(&t, xs.clone(), p).into_data();
+            },
+            &|p| {
+                let xa = xs_ad.clone().require_grad();
+                let g = conv_transpose2d(&t_ad, xa.clone(), p).sum().backward();
+                let _ = (xa.grad(&g).map(|t| t.into_data()), t_ad.weight.grad(&g).map(|t| t.into_data()));
+            },
         );
     }
 }

@@ -2,10 +2,12 @@
 //! (`kernels::conv_grad`): a custom autodiff step whose forward is Burn's convolution (or
 //! transposed convolution) and whose backward takes the input gradient from Burn
 //! (`conv2d_x_backward`, `conv_transpose2d_x_backward`), the weight gradient from the kernel and
-//! the bias gradient as a sum. A same-3×3 layer (stride 1, one pixel of zero padding) with
-//! enough channels takes its forward and its input gradient from the host kernel
-//! `kernels::conv3x3` instead of Burn's (`Host3x3` below; docs/performance.md, "The
-//! Baseline's training step on the host").
+//! the bias gradient as a sum. A 3×3 layer with one pixel of zero padding and enough channels
+//! takes parts from the host kernels instead of Burn's (`Host3x3` below): a stride-1 layer its
+//! forward and its input gradient (`kernels::conv3x3`), a stride-2 layer its forward and a
+//! stride-2 transposed layer its input gradient, which is a stride-2 convolution
+//! (`kernels::conv3x3_stride2`) (docs/performance.md, "The Baseline's training step on the
+//! host").
 //!
 //! Why: Burn's autodiff takes a convolution's weight gradient as another convolution with the
 //! batch as input channels, and flex runs that one with its direct small-channel kernel at the
@@ -58,33 +60,88 @@ struct State<B: Backend> {
     kind: Kind,
     shape: ConvShape,
     real: [bool; 3],
-    /// The input gradient on the host ([`Host3x3`]).
-    host_dx: bool,
+    /// Where the input gradient runs on the host ([`Host3x3`]).
+    host_dx: Option<Layer3x3>,
 }
 
-/// Where a same-3×3 convolution (stride 1, one pixel of zero padding) runs on the host kernel
-/// (`kernels::conv3x3`) in training: its forward when it has at least [`HOST_MIN_CHANNELS`]
-/// input channels, its input gradient (the same kind of layer, output gradient in, kernels
-/// transposed and flipped) when it has that many output channels. At the benchmark's size the
-/// kernel took a quarter to a half of flex's time for 16 and 32 channels and three times flex's
-/// for one (docs/performance.md, "The Baseline's training step on the host").
+/// The 3×3 layers with one pixel of zero padding whose forward or input gradient the host
+/// kernels cover.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Layer3x3 {
+    /// A convolution with stride 1 (`kernels::conv3x3`), forward and input gradient (the same
+    /// kind of layer, kernels transposed and flipped).
+    Same,
+    /// A convolution with stride 2 (`kernels::conv3x3_stride2`): its forward. Its input
+    /// gradient, a transposed convolution, stays Burn's.
+    Stride2,
+    /// A transposed convolution with stride 2 and output padding below it: its input gradient,
+    /// the stride-2 convolution of the output gradient (`kernels::conv3x3_stride2`). Its
+    /// forward stays Burn's.
+    Transposed2,
+}
+
+/// Where a 3×3 layer ([`Layer3x3`]) runs on the host kernels in training: its forward when the
+/// forward's products have at least [`HOST_MIN_CHANNELS`] channels in their inner dimension
+/// (the input channels), its input gradient when that layer's products have that many (the
+/// output channels). At the benchmark's size the same-3×3 kernel took a quarter to a half of
+/// flex's time for 16 and 32 channels and three times flex's for one, the stride-2 kernel
+/// 0.35–0.42 of flex's at 16 channels (docs/performance.md, "The Baseline's training step on
+/// the host", "Strided and transposed 3×3 layers on the host").
 #[derive(Clone, Copy, Debug, Default)]
 struct Host3x3 {
-    forward: bool,
-    input_gradient: bool,
+    forward: Option<Layer3x3>,
+    input_gradient: Option<Layer3x3>,
 }
 
 /// The fewest channels of a product's inner dimension for which [`Host3x3`] takes the host.
-const HOST_MIN_CHANNELS: usize = 8;
+pub(crate) const HOST_MIN_CHANNELS: usize = 8;
 
 impl Host3x3 {
     fn of(kind: &Kind, s: &ConvShape) -> Self {
-        let same = matches!(kind, Kind::Conv(_))
-            && (s.kh, s.kw) == (3, 3)
-            && s.stride == [1, 1]
-            && s.padding == [1, 1]
-            && s.dilation == [1, 1];
-        Self { forward: same && s.cin >= HOST_MIN_CHANNELS, input_gradient: same && s.cout >= HOST_MIN_CHANNELS }
+        let base = (s.kh, s.kw) == (3, 3) && s.padding == [1, 1] && s.dilation == [1, 1];
+        let (fwd, bwd) = (s.cin >= HOST_MIN_CHANNELS, s.cout >= HOST_MIN_CHANNELS);
+        match kind {
+            Kind::Conv(_) if base && s.stride == [1, 1] => {
+                Self { forward: fwd.then_some(Layer3x3::Same), input_gradient: bwd.then_some(Layer3x3::Same) }
+            }
+            Kind::Conv(_) if base && s.stride == [2, 2] => {
+                Self { forward: fwd.then_some(Layer3x3::Stride2), input_gradient: None }
+            }
+            // `s` is the weight gradient's convolution, whose input is the output gradient: the
+            // input gradient is that convolution's forward, inner dimension `s.cin`.
+            Kind::Transpose(o) if base && s.stride == [2, 2] && o.groups == 1 => {
+                Self { forward: None, input_gradient: fwd.then_some(Layer3x3::Transposed2) }
+            }
+            _ => Self::default(),
+        }
+    }
+
+    /// The forward on the host: `x: [B, C_in, H, W]`, `w` as Burn stores the weights, `bias` per
+    /// output channel → the output and its dims. For [`Layer3x3::Same`] and [`Layer3x3::Stride2`].
+    fn forward(layer: Layer3x3, x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape) -> (Vec<f32>, [usize; 4]) {
+        use kernels::conv3x3_stride2::{forward, out_size};
+        match layer {
+            Layer3x3::Same => {
+                let y = kernels::conv3x3::Conv3x3::new(w, bias, s.cin).forward(x, s.batch, s.h, s.w);
+                (y, [s.batch, s.cout, s.h, s.w])
+            }
+            Layer3x3::Stride2 | Layer3x3::Transposed2 => {
+                (forward(x, w, bias, s.batch, s.cin, s.h, s.w), [s.batch, s.cout, out_size(s.h), out_size(s.w)])
+            }
+        }
+    }
+
+    /// The input gradient on the host from the output gradient `g` → `dx` and its dims. For
+    /// [`Layer3x3::Same`] and [`Layer3x3::Transposed2`].
+    fn input_gradient(layer: Layer3x3, g: &[f32], w: &[f32], s: &ConvShape) -> (Vec<f32>, [usize; 4]) {
+        match layer {
+            Layer3x3::Same => {
+                (kernels::conv3x3::input_gradient(g, w, s.batch, s.cin, s.h, s.w), [s.batch, s.cin, s.h, s.w])
+            }
+            // A transposed layer's (`of` gives no stride-2 layer a host input gradient): the
+            // weight gradient's convolution run forward, `g` its input.
+            Layer3x3::Stride2 | Layer3x3::Transposed2 => Self::forward(Layer3x3::Stride2, g, w, None, s),
+        }
     }
 }
 
@@ -101,21 +158,21 @@ where
         let parent = |i: usize| ops.parents[i].as_ref().filter(|_| s.real[i]).map(|p| p.id);
         let (xid, wid, bid) = (parent(0), parent(1), parent(2));
         let grad_t = Tensor::<4>::from_primitive::<B>(grad.clone());
-        let [batch, channels, oh, ow] = grad_t.dims();
+        let [_, channels, oh, ow] = grad_t.dims();
         let device = grad_t.device();
         let sh = s.shape;
         // The output gradient's values, read once for the host's products.
-        let host_dx = xid.is_some() && s.host_dx;
-        let g = (host_dx || wid.is_some() || bid.is_some()).then(|| values(grad_t));
+        let host_dx = s.host_dx.filter(|_| xid.is_some());
+        let g = (host_dx.is_some() || wid.is_some() || bid.is_some()).then(|| values(grad_t));
         if let Some(id) = xid {
-            let dx = match (&s.kind, &g) {
-                (Kind::Conv(_), Some(g)) if host_dx => {
+            let dx = match (&s.kind, &g, host_dx) {
+                (_, Some(g), Some(layer)) => {
                     let w = values(Tensor::<4>::from_primitive::<B>(s.w.clone()));
-                    let dx = kernels::conv3x3::input_gradient(g, &w, batch, sh.cin, oh, ow);
-                    primitive::<B, 4>(dx, [batch, sh.cin, oh, ow], &device)
+                    let (dx, dims) = Host3x3::input_gradient(layer, g, &w, &sh);
+                    primitive::<B, 4>(dx, dims, &device)
                 }
-                (Kind::Conv(o), _) => B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad, o.clone()),
-                (Kind::Transpose(o), _) => B::conv_transpose2d_x_backward(s.w.clone(), grad, o.clone()),
+                (Kind::Conv(o), _, _) => B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad, o.clone()),
+                (Kind::Transpose(o), _, _) => B::conv_transpose2d_x_backward(s.w.clone(), grad, o.clone()),
             };
             grads.register::<B>(id, dx);
         }
@@ -279,17 +336,16 @@ where
         None => None,
     };
     let host = Host3x3::of(&a.kind, &shape);
-    let out = match &a.kind {
-        Kind::Conv(_) if host.forward => {
+    let out = match (&a.kind, host.forward) {
+        (_, Some(layer)) => {
             let inner = |t: &FloatTensor<B>| Tensor::<4>::from_primitive::<B>(t.clone());
             let device = inner(&xi).device();
             let b = bi.map(|b| values(Tensor::<1>::from_primitive::<B>(b)));
-            let layer = kernels::conv3x3::Conv3x3::new(&values(inner(&wi)), b.as_deref(), shape.cin);
-            let y = layer.forward(&values(inner(&xi)), shape.batch, shape.h, shape.w);
-            primitive::<B, 4>(y, [shape.batch, shape.cout, shape.h, shape.w], &device)
+            let (y, dims) = Host3x3::forward(layer, &values(inner(&xi)), &values(inner(&wi)), b.as_deref(), &shape);
+            primitive::<B, 4>(y, dims, &device)
         }
-        Kind::Conv(o) => B::conv2d(xi.clone(), wi.clone(), bi, o.clone()),
-        Kind::Transpose(o) => B::conv_transpose2d(xi.clone(), wi.clone(), bi, o.clone()),
+        (Kind::Conv(o), None) => B::conv2d(xi.clone(), wi.clone(), bi, o.clone()),
+        (Kind::Transpose(o), None) => B::conv_transpose2d(xi.clone(), wi.clone(), bi, o.clone()),
     };
     let state = State { x: xi, w: wi, kind: a.kind.clone(), shape, real, host_dx: host.input_gradient };
     let out = match ConvWeightGemm.prepare::<C>(guards).compute_bound().stateful() {
@@ -330,6 +386,27 @@ mod tests {
             // its heads.
             (Conv2dConfig::new([2, 16], [3, 3]).with_padding(PaddingConfig2d::Same), [4, 2, 13, 11]),
             (Conv2dConfig::new([16, 1], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)), [2, 16, 9, 14]),
+            // Stride 2 with its forward on the host (even sizes: MSG-CHN's encoder; odd: a
+            // ResNet block's), and with few inputs (all Burn's but the weight gradient).
+            (
+                Conv2dConfig::new([16, 32], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)),
+                [4, 16, 32, 48],
+            ),
+            (
+                Conv2dConfig::new([8, 8], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .with_bias(false),
+                [2, 8, 15, 9],
+            ),
+            (
+                Conv2dConfig::new([3, 16], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)),
+                [2, 3, 12, 10],
+            ),
         ];
         for (config, shape) in cases {
             let layer = config.init(&ad);
@@ -356,8 +433,9 @@ mod tests {
         }
     }
 
-    /// Which same-3×3 parts take the host: by the channels of each product's inner dimension,
-    /// never another kernel size, stride, padding or dilation, never a transposed convolution.
+    /// Which 3×3 parts take the host: by the channels of each product's inner dimension; a
+    /// stride-1 convolution's forward and input gradient, a stride-2 one's forward, a stride-2
+    /// transposed one's input gradient, always with one pixel of padding and no dilation.
     #[test]
     fn host_3x3_is_chosen_by_shape() {
         let shape = |cin, cout, k: usize, stride, padding, dilation| ConvShape {
@@ -377,18 +455,27 @@ mod tests {
             let h = Host3x3::of(&conv(&s), &s);
             (h.forward, h.input_gradient)
         };
-        assert_eq!(of(shape(16, 16, 3, 1, 1, 1)), (true, true));
-        assert_eq!(of(shape(1, 16, 3, 1, 1, 1)), (false, true));
-        assert_eq!(of(shape(16, 1, 3, 1, 1, 1)), (true, false));
+        let (same, s2, t2) = (Some(Layer3x3::Same), Some(Layer3x3::Stride2), Some(Layer3x3::Transposed2));
+        assert_eq!(of(shape(16, 16, 3, 1, 1, 1)), (same, same));
+        assert_eq!(of(shape(1, 16, 3, 1, 1, 1)), (None, same));
+        assert_eq!(of(shape(16, 1, 3, 1, 1, 1)), (same, None));
+        assert_eq!(of(shape(16, 16, 3, 2, 1, 1)), (s2, None));
+        assert_eq!(of(shape(2, 16, 3, 2, 1, 1)), (None, None));
         for s in
-            [shape(16, 16, 3, 2, 1, 1), shape(16, 16, 3, 1, 0, 1), shape(16, 16, 3, 1, 2, 2), shape(16, 16, 1, 1, 0, 1)]
+            [shape(16, 16, 3, 3, 1, 1), shape(16, 16, 3, 1, 0, 1), shape(16, 16, 3, 1, 2, 2), shape(16, 16, 1, 1, 0, 1)]
         {
-            assert_eq!(of(s), (false, false), "{s:?}");
+            assert_eq!(of(s), (None, None), "{s:?}");
         }
-        let s = shape(16, 16, 3, 1, 1, 1);
-        let t = Kind::Transpose(ConvTransposeOptions::new([1, 1], [1, 1], [0, 0], [1, 1], 1));
-        let h = Host3x3::of(&t, &s);
-        assert!(!h.forward && !h.input_gradient);
+        // A transposed layer by its weight gradient's convolution: `cin` its output channels,
+        // the inner dimension of its input gradient's products.
+        let t = |stride: usize| Kind::Transpose(ConvTransposeOptions::new([stride; 2], [1, 1], [1, 1], [1, 1], 1));
+        let ht = |s: ConvShape, stride| {
+            let h = Host3x3::of(&t(stride), &s);
+            (h.forward, h.input_gradient)
+        };
+        assert_eq!(ht(shape(16, 16, 3, 2, 1, 1), 2), (None, t2));
+        assert_eq!(ht(shape(4, 16, 3, 2, 1, 1), 2), (None, None));
+        assert_eq!(ht(shape(16, 16, 3, 1, 1, 1), 1), (None, None));
     }
 
     /// Transposed convolutions through the step (MSG-CHN's up-sampling step, 3×3 stride 2 with
@@ -407,6 +494,20 @@ mod tests {
                     .with_padding_out([1, 1]),
                 [4, 16, 8, 12],
             ),
+            // The input gradient on the host: with few outputs, and without output padding (an
+            // odd output) and bias; with few inputs Burn's.
+            (
+                ConvTranspose2dConfig::new([32, 8], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding([1, 1])
+                    .with_padding_out([1, 1]),
+                [2, 32, 6, 5],
+            ),
+            (
+                ConvTranspose2dConfig::new([8, 8], [3, 3]).with_stride([2, 2]).with_padding([1, 1]).with_bias(false),
+                [2, 8, 5, 7],
+            ),
+            (ConvTranspose2dConfig::new([8, 4], [3, 3]).with_stride([2, 2]).with_padding([1, 1]), [2, 8, 5, 7]),
             (ConvTranspose2dConfig::new([6, 4], [2, 2]).with_stride([2, 2]).with_bias(false), [3, 6, 5, 7]),
             (ConvTranspose2dConfig::new([5, 8], [3, 3]).with_padding([1, 1]), [2, 5, 9, 6]),
         ];

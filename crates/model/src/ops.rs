@@ -174,9 +174,17 @@ pub fn same_3x3(conv: &Conv2d) -> bool {
     conv.kernel_size == [3, 3] && conv.stride == [1, 1] && conv.dilation == [1, 1] && conv.groups == 1 && pad
 }
 
-/// `conv(x)`: `x: [B, C_in, H, W]` → `[B, C_out, H', W']`, on the host kernel
-/// (`kernels::conv3x3`) where `conv` is [`same_3x3`] and [`host_path`] allows it, else Burn's
-/// convolution. Every convolution of the image branch goes through here.
+/// A 3×3 convolution with stride 2, one pixel of zero padding, groups 1 and no dilation: the
+/// layers `kernels::conv3x3_stride2` evaluates.
+pub fn stride2_3x3(conv: &Conv2d) -> bool {
+    let pad = matches!(conv.padding, PaddingConfig2d::Explicit(1, 1, 1, 1));
+    conv.kernel_size == [3, 3] && conv.stride == [2, 2] && conv.dilation == [1, 1] && conv.groups == 1 && pad
+}
+
+/// `conv(x)`: `x: [B, C_in, H, W]` → `[B, C_out, H', W']`, on the host kernels where
+/// [`host_path`] allows it and `conv` is [`same_3x3`] (`kernels::conv3x3`) or [`stride2_3x3`]
+/// (`kernels::conv3x3_stride2`), else Burn's convolution. Every convolution of the image branch
+/// goes through here.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
     // Training on flex: Burn's forward, the weight gradient as matrix products.
     if policy == Policy::Host
@@ -185,11 +193,20 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
     {
         return y;
     }
-    if !same_3x3(conv) || !host_path(policy, &[&x], &[conv]) {
+    // A stride-2 layer with few input channels is faster on flex's direct kernel (as the
+    // stride-1 kernel measured: docs/performance.md, "The Baseline's training step on the host").
+    let (same, stride2) = (same_3x3(conv), stride2_3x3(conv) && x.dims()[1] >= crate::conv_backward::HOST_MIN_CHANNELS);
+    if !(same || stride2) || !host_path(policy, &[&x], &[conv]) {
         return conv.forward(x);
     }
     let [b, cin, rows, cols] = x.dims();
     let w = LayerValues::conv(conv);
+    if stride2 {
+        use kernels::conv3x3_stride2::{forward, out_size};
+        let o = conv.weight.dims()[0];
+        let y = forward(&values(x.clone()), &w.weight, w.bias.as_deref(), b, cin, rows, cols);
+        return tensor(y, [b, o, out_size(rows), out_size(cols)], &x.device());
+    }
     let layer = kernels::conv3x3::Conv3x3::new(&w.weight, w.bias.as_deref(), cin);
     let o = layer.outputs();
     tensor(layer.forward(&values(x.clone()), b, rows, cols), [b, o, rows, cols], &x.device())
@@ -269,6 +286,27 @@ mod tests {
             let reference = conv2d(&layer, x, Policy::Reference);
             assert_eq!(host.dims(), [shape[0], o, shape[2], shape[3]]);
             assert_close(&values(host), &values(reference), &format!("{shape:?} → {o}"));
+        }
+    }
+
+    /// In evaluation the stride-2 convolutions take the host kernel and equal Burn's: even and
+    /// odd sizes, with and without bias.
+    #[test]
+    fn the_host_stride_2_convolution_equals_burns_on_flex() {
+        let device = Device::flex();
+        for (shape, o, with_bias) in [([2, 16, 32, 48], 32, true), ([1, 8, 15, 9], 4, false)] {
+            let layer = conv(
+                Conv2dConfig::new([shape[1], o], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .with_bias(with_bias),
+                &device,
+            );
+            assert!(stride2_3x3(&layer));
+            let x = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &device);
+            let (host, reference) = (conv2d(&layer, x.clone(), Policy::Host), conv2d(&layer, x, Policy::Reference));
+            assert_eq!(host.dims(), reference.dims());
+            assert_close(&values(host), &values(reference), &format!("stride 2 {shape:?} → {o}"));
         }
     }
 

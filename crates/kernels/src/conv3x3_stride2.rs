@@ -1,0 +1,158 @@
+//! 3×3 convolutions with stride 2 and one pixel of zero padding as nine accumulated matrix
+//! products over phase grids (docs/performance.md, "Strided and transposed
+//! 3×3 layers on the host").
+//!
+//! The stride-2 layer reads the zero-padded input `P` at `(2y + dy, 2x + dx)`. Split `P` into
+//! its four phases `Q_ab[u, v] = P[2u + a, 2v + b]` (`a, b ∈ {0, 1}`), each stored channel-last
+//! on a grid of `W_out + 1` positions a row: tap `(dy, dx)` reads phase `(dy mod 2, dx mod 2)`
+//! at `(y + dy/2, x + dx/2)`, so for a block of output rows its operand is one contiguous
+//! `[rows·(W_out + 1), C_in]` matrix of that phase, as in `crate::conv3x3` (the one column past
+//! each row's end is computed and dropped).
+//!
+//! A layer's input gradient is the adjoint of this (a transposed convolution), and a stride-2
+//! transposed layer's input gradient is this layer: `model::conv_backward` takes the latter
+//! here. The adjoint itself stays Burn's: written the same way (each of the four phases one
+//! product per tap, of the output gradient padded by one pixel), it measured the same time as
+//! flex's transposed convolution at the benchmark's size and at 320×240, so it was not kept.
+
+use rayon::prelude::*;
+
+use crate::conv3x3::{POSITIONS, tap_kernels};
+use crate::math::matmul_t;
+
+/// The output size of the stride-2 layer on `n` rows (or columns): `⌈n/2⌉`.
+pub fn out_size(n: usize) -> usize {
+    n.div_ceil(2)
+}
+
+/// `x: [B, C_in, H, W]` (row-major) and Burn's `[O, C_in, 3, 3]` weights, optional bias `[O]`
+/// → `[B, O, ⌈H/2⌉, ⌈W/2⌉]`; blocks of rows side by side.
+pub fn forward(x: &[f32], weights: &[f32], bias: Option<&[f32]>, b: usize, cin: usize, h: usize, w: usize) -> Vec<f32> {
+    let o = weights.len() / (cin * 9);
+    assert_eq!(weights.len(), o * cin * 9, "conv3x3_stride2: weights are not [O, C_in, 3, 3]");
+    assert_eq!(x.len(), b * cin * h * w, "conv3x3_stride2: input is not [B, C_in, H, W]");
+    let taps = tap_kernels(weights, cin); // [9, C_in, O]
+    let (oh, ow) = (out_size(h), out_size(w));
+    let qw = ow + 1;
+    let block = POSITIONS.div_ceil(qw).max(1);
+    let mut out = vec![0.0; b * o * oh * ow];
+    for (image, out) in x.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(o * oh * ow)) {
+        let phases: Vec<Vec<f32>> = (0..4).into_par_iter().map(|p| phase_grid(image, cin, h, w, p)).collect();
+        let blocks: Vec<Vec<f32>> = (0..oh)
+            .step_by(block)
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .map(|y0| {
+                let n_rows = block.min(oh - y0);
+                let m = n_rows * qw;
+                let mut acc = vec![0.0; m * o];
+                for t in 0..9 {
+                    let (dy, dx) = (t / 3, t % 3);
+                    let start = (y0 + dy / 2) * qw + dx / 2;
+                    let a = &phases[(dy % 2) * 2 + dx % 2][start * cin..(start + m) * cin];
+                    matmul_t(&mut acc, a, false, &taps[t * cin * o..(t + 1) * cin * o], false, m, cin, o, t > 0);
+                }
+                // `[C_out, n_rows·W_out]` with the bias, while the products are in cache.
+                let mut planes = vec![0.0; o * n_rows * ow];
+                for (oc, plane) in planes.chunks_exact_mut(n_rows * ow).enumerate() {
+                    let bias = bias.map_or(0.0, |b| b[oc]);
+                    for (r, row) in plane.chunks_exact_mut(ow).enumerate() {
+                        for (x, v) in row.iter_mut().enumerate() {
+                            *v = acc[(r * qw + x) * o + oc] + bias;
+                        }
+                    }
+                }
+                planes
+            })
+            .collect();
+        out.par_chunks_mut(oh * ow).enumerate().for_each(|(oc, channel)| {
+            for (i, planes) in blocks.iter().enumerate() {
+                let n = planes.len() / o;
+                channel[i * block * ow..i * block * ow + n].copy_from_slice(&planes[oc * n..(oc + 1) * n]);
+            }
+        });
+    }
+    out
+}
+
+/// Phase `p = 2a + b` of one zero-padded image `[C, H, W]`, channel-last:
+/// `[(H_out + 1)·(W_out + 1) + 1, C]` with `Q[u, v] = x[2u + a − 1, 2v + b − 1]` (zero outside
+/// the image; the extra position keeps the last block's last tap inside the buffer).
+fn phase_grid(image: &[f32], c: usize, h: usize, w: usize, p: usize) -> Vec<f32> {
+    let (a, b) = (p / 2, p % 2);
+    let qw = out_size(w) + 1;
+    let rows = out_size(h) + 1;
+    let mut q = vec![0.0; (rows * qw + 1) * c];
+    for (u, row) in q.chunks_exact_mut(qw * c).take(rows).enumerate() {
+        let Some(y) = (2 * u + a).checked_sub(1).filter(|&y| y < h) else { continue };
+        for ci in 0..c {
+            let src = &image[(ci * h + y) * w..(ci * h + y + 1) * w];
+            for v in 0..qw {
+                if let Some(x) = (2 * v + b).checked_sub(1).filter(|&x| x < w) {
+                    row[v * c + ci] = src[x];
+                }
+            }
+        }
+    }
+    q
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv3x3::tests::values;
+    use crate::testing::assert_close;
+
+    /// A direct 3×3 stride-2 convolution with one pixel of zero padding, in f64.
+    fn direct(x: &[f32], w: &[f32], bias: &[f32], (b, cin, h, wd): (usize, usize, usize, usize)) -> Vec<f32> {
+        let o = bias.len();
+        let (oh, ow) = (out_size(h), out_size(wd));
+        let mut out = vec![0.0; b * o * oh * ow];
+        for n in 0..b {
+            for oc in 0..o {
+                for y in 0..oh {
+                    for x0 in 0..ow {
+                        let mut acc = bias[oc] as f64;
+                        for ci in 0..cin {
+                            for dy in 0..3 {
+                                for dx in 0..3 {
+                                    let (yy, xx) = ((2 * y + dy) as isize - 1, (2 * x0 + dx) as isize - 1);
+                                    if yy < 0 || xx < 0 || yy >= h as isize || xx >= wd as isize {
+                                        continue;
+                                    }
+                                    let v = x[((n * cin + ci) * h + yy as usize) * wd + xx as usize] as f64;
+                                    acc += v * w[((oc * cin + ci) * 3 + dy) * 3 + dx] as f64;
+                                }
+                            }
+                        }
+                        out[((n * o + oc) * oh + y) * ow + x0] = acc as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn equals_the_direct_convolution() {
+        // Even and odd sizes; one row, one column; rows that do not fill whole blocks; a bias
+        // and none.
+        for (i, (shape, o, with_bias)) in [
+            ((2, 5, 8, 10), 3, true),
+            ((1, 8, 7, 9), 4, true),
+            ((1, 3, 1, 40), 2, false),
+            ((1, 4, 33, 1), 5, true),
+            ((2, 16, 64, 96), 16, true),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (b, cin, h, w) = shape;
+            let x = values(b * cin * h * w, i as u64);
+            let wt = values(o * cin * 9, 100 + i as u64);
+            let bias = if with_bias { values(o, 200 + i as u64) } else { vec![0.0; o] };
+            let got = forward(&x, &wt, with_bias.then_some(&bias[..]), b, cin, h, w);
+            assert_close(&got, &direct(&x, &wt, &bias, shape), &format!("{shape:?} → {o}"));
+        }
+    }
+}
