@@ -8,7 +8,7 @@
 //! `ndarray`: that backend only; `--parts branch,conv,strided` (all by default): `conv` times
 //! single 3×3 convolutions at 320×240 beside the matrix product of the same shape that an im2col
 //! convolution reduces to, the minimal reproduction of docs/performance.md, "Convolutions";
-//! `strided` times MSG-CHN's stride-2 and transposed 3×3 layers at the synthetic benchmark's
+//! `strided` times MSG-CHN's 3×3 layers (stride 1, stride 2, transposed) at the synthetic benchmark's
 //! size (batch 4, 96×64, width 16) and at 320×240 through `model::ops` with the host kernels
 //! (`Policy::Host`) and with Burn's (`Policy::Reference`), forward and forward + backward.
 
@@ -142,8 +142,8 @@ fn convolutions(name: &str, device: &Device, reps: usize, h: usize, w: usize) {
     }
 }
 
-/// MSG-CHN's stride-2 3×3 convolution and its stride-2 transposed 3×3 up-sampling layer, both
-/// `c → c`, on the host kernels and on Burn's: the median forward and forward + backward (input
+/// MSG-CHN's 3×3 convolutions with stride 1 and 2 and its stride-2 transposed 3×3 up-sampling
+/// layer, all `c → c`, on the host kernels and on Burn's: the median forward and forward + backward (input
 /// and weight gradients) of `reps` runs each, the two policies alternating.
 fn strided(name: &str, device: &Device, reps: usize) {
     use burn::nn::PaddingConfig2d;
@@ -177,6 +177,19 @@ fn strided(name: &str, device: &Device, reps: usize) {
                 th / tb
             );
         };
+        let same = Conv2dConfig::new([c, c], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1));
+        let (same, same_ad) = (same.init(device), same.init(&ad));
+        run(
+            "stride-1",
+            &|p| {
+                let _ = conv2d(&same, x.clone(), p).into_data();
+            },
+            &|p| {
+                let xa = x_ad.clone().require_grad();
+                let g = conv2d(&same_ad, xa.clone(), p).sum().backward();
+                let _ = (xa.grad(&g).map(|t| t.into_data()), same_ad.weight.grad(&g).map(|t| t.into_data()));
+            },
+        );
         run(
             "stride-2",
             &|p| {

@@ -147,6 +147,8 @@ fn rows(devices: &[(&str, Device)], steps: usize, warm_up: bool) {
 }
 
 fn main() {
+    // The binaries' heap settings, so the rows are timed as `gaa-train` runs them.
+    trainer::heap::tune();
     let args = bench_args::BenchArgs::get();
     let warm_up = !args.no_warmup;
     let mut devices = Vec::new();

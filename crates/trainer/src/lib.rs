@@ -11,7 +11,8 @@
 //! - [`ablation`]: the paper's Tables 5 and 6 on synthetic scenes, and their report;
 //! - [`device`]: the `--device` names and the backends behind them;
 //! - [`chart`]: the loss curves and the ablation chart (PNG and SVG);
-//! - [`logging`]: the binaries' log subscriber (`RUST_LOG`), which also hears the `log` crate.
+//! - [`logging`]: the binaries' log subscriber (`RUST_LOG`), which also hears the `log` crate;
+//! - [`heap`]: the allocator's thresholds the binaries set for a training step's tensors.
 
 pub mod ablation;
 pub mod chart;
@@ -19,6 +20,7 @@ pub mod checkpoint;
 pub mod device;
 pub mod error;
 pub mod eval;
+pub mod heap;
 pub mod logging;
 pub mod run;
 

@@ -120,6 +120,8 @@ fn main_inner(a: Args) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    let heap = trainer::heap::tune();
     trainer::logging::init();
+    tracing::debug!(?heap, "heap thresholds");
     trainer::error::exit_code(main_inner(Args::parse()))
 }

@@ -128,6 +128,8 @@ fn run(a: Args) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    let heap = trainer::heap::tune();
     trainer::logging::init();
+    tracing::debug!(?heap, "heap thresholds");
     trainer::error::exit_code(run(Args::parse()))
 }

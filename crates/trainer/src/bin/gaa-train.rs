@@ -102,7 +102,9 @@ fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    let heap = trainer::heap::tune();
     trainer::logging::init();
+    tracing::debug!(?heap, "heap thresholds");
     let args = Args::parse();
     let interrupt = Arc::new(AtomicBool::new(false));
     let signals = StopSignals::install(interrupt.clone())
