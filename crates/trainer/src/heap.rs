@@ -31,11 +31,15 @@ pub enum Heap {
 /// `MALLOC_TOP_PAD_` or `GLIBC_TUNABLES`, whose settings then stand. Call it once, first thing
 /// in `main`; the binaries do.
 pub fn tune() -> Heap {
-    let user = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_", "GLIBC_TUNABLES"];
-    if user.iter().any(|v| std::env::var_os(v).is_some()) {
+    if user_settings(|v| std::env::var_os(v).is_some()) {
         return Heap::UserSettings;
     }
     set()
+}
+
+/// Whether any of glibc's allocator variables is set, by `is_set(name)`.
+fn user_settings(is_set: impl Fn(&str) -> bool) -> bool {
+    ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_", "GLIBC_TUNABLES"].into_iter().any(is_set)
 }
 
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -58,8 +62,9 @@ fn set() -> Heap {
 mod tests {
     use super::*;
 
-    /// Before [`set`] a 16 MiB block is mapped on its own; after it, it comes from the heap; a
-    /// user's variable leaves the settings alone.
+    /// After [`set`] a 16 MiB block comes from the heap; before it glibc maps it on its own
+    /// (unless earlier blocks in this process raised its dynamic threshold past 16 MiB, as other
+    /// tests can under `cargo test`, which runs them in one process: then only the after holds).
     #[test]
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     fn a_large_block_comes_from_the_heap_once_set() {
@@ -72,12 +77,19 @@ mod tests {
             drop(block);
             during.saturating_sub(before)
         };
-        assert!(grows() >= 16 << 20, "glibc's default maps a 16 MiB block");
+        let by_default = grows();
+        assert!(by_default == 0 || by_default >= 16 << 20, "mapped on its own or not at all");
         assert_eq!(set(), Heap::Tuned);
         assert_eq!(grows(), 0, "with the thresholds set it comes from the heap");
-        // SAFETY: the environment is this test process's own (nextest runs each test in a
-        // process of its own).
-        unsafe { std::env::set_var("MALLOC_TOP_PAD_", "0") };
-        assert_eq!(tune(), Heap::UserSettings);
+    }
+
+    /// Any one of glibc's variables leaves the allocator to the user; others do not.
+    #[test]
+    fn a_users_variable_wins() {
+        assert!(!user_settings(|_| false));
+        assert!(!user_settings(|v| v == "RUST_LOG"));
+        for var in ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_", "GLIBC_TUNABLES"] {
+            assert!(user_settings(|v| v == var), "{var}");
+        }
     }
 }
