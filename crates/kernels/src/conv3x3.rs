@@ -45,41 +45,56 @@ impl Conv3x3 {
         let (cin, o) = (self.cin, self.outputs());
         assert_eq!(x.len(), b * cin * rows * cols, "Conv3x3: input is not [B, C_in, H, W]");
         let layer = Padded3x3 { kernels: self.taps.clone(), cin, cols };
-        let (plane, pw) = (rows * cols, cols + 2);
-        let block = POSITIONS.div_ceil(pw).max(1);
+        let plane = rows * cols;
         let mut out = vec![0.0; b * o * plane];
         for (image, out) in x.chunks_exact(cin * plane).zip(out.chunks_exact_mut(o * plane)) {
             let padded = pad_channel_last(image, cin, rows, cols);
-            // Each block's products `[n_rows·(W + 2), C_out]`, transposed with the bias added to
-            // `[C_out, n_rows·W]` while they are in cache; then copied plane by plane.
-            let blocks: Vec<Vec<f32>> = (0..rows)
-                .step_by(block)
-                .collect::<Vec<_>>()
-                .into_par_iter()
-                .map(|y0| {
-                    let n_rows = block.min(rows - y0);
-                    let mut acc = vec![0.0; n_rows * pw * o];
-                    layer.convolve(&padded, y0, n_rows, &mut acc);
-                    let mut planes = vec![0.0; o * n_rows * cols];
-                    for (oc, plane) in planes.chunks_exact_mut(n_rows * cols).enumerate() {
-                        for (r, row) in plane.chunks_exact_mut(cols).enumerate() {
-                            for (x, v) in row.iter_mut().enumerate() {
-                                *v = acc[(r * pw + x) * o + oc] + self.bias[oc];
-                            }
-                        }
-                    }
-                    planes
-                })
-                .collect();
-            out.par_chunks_mut(plane).enumerate().for_each(|(oc, channel)| {
-                for (i, planes) in blocks.iter().enumerate() {
-                    let n = planes.len() / o;
-                    channel[i * block * cols..i * block * cols + n].copy_from_slice(&planes[oc * n..(oc + 1) * n]);
-                }
-            });
+            let convolve = |y0, n_rows, acc: &mut [f32]| layer.convolve(&padded, y0, n_rows, acc);
+            grid_to_planes(out, (rows, cols), cols + 2, &self.bias, convolve);
         }
         out
     }
+}
+
+/// One image's output `out: [O, rows, cols]` from products over a grid of `grid_w ≥ cols`
+/// positions a row: `convolve(y0, n_rows, acc)` fills `acc: [n_rows·grid_w, O]` for the output
+/// rows from `y0` (the positions past `cols` in each row are dropped). Blocks of about
+/// [`POSITIONS`] positions run side by side, each transposed with the bias added to
+/// `[O, n_rows·cols]` while it is in cache, then copied plane by plane.
+pub(crate) fn grid_to_planes(
+    out: &mut [f32],
+    (rows, cols): (usize, usize),
+    grid_w: usize,
+    bias: &[f32],
+    convolve: impl Fn(usize, usize, &mut [f32]) + Sync,
+) {
+    let o = bias.len();
+    let block = POSITIONS.div_ceil(grid_w).max(1);
+    let blocks: Vec<Vec<f32>> = (0..rows)
+        .step_by(block)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|y0| {
+            let n_rows = block.min(rows - y0);
+            let mut acc = vec![0.0; n_rows * grid_w * o];
+            convolve(y0, n_rows, &mut acc);
+            let mut planes = vec![0.0; o * n_rows * cols];
+            for (oc, plane) in planes.chunks_exact_mut(n_rows * cols).enumerate() {
+                for (r, row) in plane.chunks_exact_mut(cols).enumerate() {
+                    for (x, v) in row.iter_mut().enumerate() {
+                        *v = acc[(r * grid_w + x) * o + oc] + bias[oc];
+                    }
+                }
+            }
+            planes
+        })
+        .collect();
+    out.par_chunks_mut(rows * cols).enumerate().for_each(|(oc, channel)| {
+        for (i, planes) in blocks.iter().enumerate() {
+            let n = planes.len() / o;
+            channel[i * block * cols..i * block * cols + n].copy_from_slice(&planes[oc * n..(oc + 1) * n]);
+        }
+    });
 }
 
 /// The input gradient of a 3×3 stride-1 layer with one pixel of zero padding: `dx = Σ_o g_o ⋆

@@ -17,7 +17,7 @@
 
 use rayon::prelude::*;
 
-use crate::conv3x3::{POSITIONS, tap_kernels};
+use crate::conv3x3::{grid_to_planes, tap_kernels};
 use crate::math::matmul_t;
 
 /// The output size of the stride-2 layer on `n` rows (or columns): `⌈n/2⌉`.
@@ -32,45 +32,22 @@ pub fn forward(x: &[f32], weights: &[f32], bias: Option<&[f32]>, b: usize, cin: 
     assert_eq!(weights.len(), o * cin * 9, "conv3x3_stride2: weights are not [O, C_in, 3, 3]");
     assert_eq!(x.len(), b * cin * h * w, "conv3x3_stride2: input is not [B, C_in, H, W]");
     let taps = tap_kernels(weights, cin); // [9, C_in, O]
+    let bias = bias.map_or_else(|| vec![0.0; o], <[f32]>::to_vec);
     let (oh, ow) = (out_size(h), out_size(w));
     let qw = ow + 1;
-    let block = POSITIONS.div_ceil(qw).max(1);
     let mut out = vec![0.0; b * o * oh * ow];
     for (image, out) in x.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(o * oh * ow)) {
         let phases: Vec<Vec<f32>> = (0..4).into_par_iter().map(|p| phase_grid(image, cin, h, w, p)).collect();
-        let blocks: Vec<Vec<f32>> = (0..oh)
-            .step_by(block)
-            .collect::<Vec<_>>()
-            .into_par_iter()
-            .map(|y0| {
-                let n_rows = block.min(oh - y0);
-                let m = n_rows * qw;
-                let mut acc = vec![0.0; m * o];
-                for t in 0..9 {
-                    let (dy, dx) = (t / 3, t % 3);
-                    let start = (y0 + dy / 2) * qw + dx / 2;
-                    let a = &phases[(dy % 2) * 2 + dx % 2][start * cin..(start + m) * cin];
-                    matmul_t(&mut acc, a, false, &taps[t * cin * o..(t + 1) * cin * o], false, m, cin, o, t > 0);
-                }
-                // `[C_out, n_rows·W_out]` with the bias, while the products are in cache.
-                let mut planes = vec![0.0; o * n_rows * ow];
-                for (oc, plane) in planes.chunks_exact_mut(n_rows * ow).enumerate() {
-                    let bias = bias.map_or(0.0, |b| b[oc]);
-                    for (r, row) in plane.chunks_exact_mut(ow).enumerate() {
-                        for (x, v) in row.iter_mut().enumerate() {
-                            *v = acc[(r * qw + x) * o + oc] + bias;
-                        }
-                    }
-                }
-                planes
-            })
-            .collect();
-        out.par_chunks_mut(oh * ow).enumerate().for_each(|(oc, channel)| {
-            for (i, planes) in blocks.iter().enumerate() {
-                let n = planes.len() / o;
-                channel[i * block * ow..i * block * ow + n].copy_from_slice(&planes[oc * n..(oc + 1) * n]);
+        let convolve = |y0: usize, n_rows: usize, acc: &mut [f32]| {
+            let m = n_rows * qw;
+            for t in 0..9 {
+                let (dy, dx) = (t / 3, t % 3);
+                let start = (y0 + dy / 2) * qw + dx / 2;
+                let a = &phases[(dy % 2) * 2 + dx % 2][start * cin..(start + m) * cin];
+                matmul_t(acc, a, false, &taps[t * cin * o..(t + 1) * cin * o], false, m, cin, o, t > 0);
             }
-        });
+        };
+        grid_to_planes(out, (oh, ow), qw, &bias, convolve);
     }
     out
 }

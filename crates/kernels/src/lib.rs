@@ -9,7 +9,7 @@
 //! backends").
 //!
 //! - [`conv3x3`]: 3×3 stride-1 convolutions (the image branch, and the GRU's products);
-//! - [`conv3x3_stride2`]: 3×3 stride-2 convolutions and their adjoint (the transposed layers);
+//! - [`conv3x3_stride2`]: 3×3 stride-2 convolutions (also the transposed layers' input gradient);
 //! - [`conv_grad`]: a convolution's weight gradient as one product per kernel offset;
 //! - [`gru`]: GCMF's ConvGRU;
 //! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set abstractions;

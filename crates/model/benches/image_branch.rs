@@ -148,10 +148,18 @@ fn convolutions(name: &str, device: &Device, reps: usize, h: usize, w: usize) {
 fn strided(name: &str, device: &Device, reps: usize) {
     use burn::nn::PaddingConfig2d;
     use burn::nn::conv::{Conv2dConfig, ConvTranspose2dConfig};
+    use burn::tensor::Gradients;
     use model::ops::{Policy, conv_transpose2d, conv2d};
     println!(
         "{:<8} {:<28} {:>11} {:>11} {:>7} {:>11} {:>11} {:>7}",
-        "backend", "layer [B, C, H, W] in", "fwd Burn s", "fwd host s", "ratio", "train Burn", "train host", "ratio"
+        "backend",
+        "layer, input [B, C, H, W]",
+        "fwd Burn s",
+        "fwd host s",
+        "ratio",
+        "train Burn",
+        "train host",
+        "ratio"
     );
     let ad = device.clone().autodiff();
     for (b, c, h, w) in [(4, 16, 64, 96), (4, 32, 32, 48), (1, 32, 240, 320)] {
@@ -161,56 +169,47 @@ fn strided(name: &str, device: &Device, reps: usize) {
             .with_stride([2, 2])
             .with_padding([1, 1])
             .with_padding_out([1, 1]);
+        let same = Conv2dConfig::new([c, c], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1));
+        let (same, same_ad) = (same.init(device), same.init(&ad));
         let (layer, layer_ad) = (conv.init(device), conv.init(&ad));
         let (t, t_ad) = (up.init(device), up.init(&ad));
         let x = Tensor::<4>::random([b, c, h, w], Distribution::Default, device);
         let xs = Tensor::<4>::random([b, c, h / 2, w / 2], Distribution::Default, device);
-        let (x_ad, xs_ad) = (x.clone().autodiff(), xs.clone().autodiff());
-        let run = |what: &str, fwd: &dyn Fn(Policy), train: &dyn Fn(Policy)| {
+        // `layer(input, policy)` on `x` and `layer_ad` on `x` tracked, whose weight gradient
+        // `weight_grad` reads: both policies forward, then forward + backward.
+        type Layer<'a> = &'a dyn Fn(Tensor<4>, Policy) -> Tensor<4>;
+        let run = |what: &str, x: &Tensor<4>, layer: Layer, layer_ad: Layer, weight_grad: &dyn Fn(&Gradients)| {
+            let x_ad = x.clone().autodiff();
+            let fwd = |p| {
+                let _ = layer(x.clone(), p).into_data();
+            };
+            let train = |p| {
+                let xa = x_ad.clone().require_grad();
+                let g = layer_ad(xa.clone(), p).sum().backward();
+                let _ = xa.grad(&g).map(|t| t.into_data());
+                weight_grad(&g);
+            };
             let median = |f: &dyn Fn(Policy), p: Policy| time(reps, || f(p)).0;
-            let (fb, fh) = (median(fwd, Policy::Reference), median(fwd, Policy::Host));
-            let (tb, th) = (median(train, Policy::Reference), median(train, Policy::Host));
+            let (fb, fh) = (median(&fwd, Policy::Reference), median(&fwd, Policy::Host));
+            let (tb, th) = (median(&train, Policy::Reference), median(&train, Policy::Host));
             println!(
                 "{name:<8} {:<28} {fb:>11.4} {fh:>11.4} {:>7.2} {tb:>11.4} {th:>11.4} {:>7.2}",
-                format!("{what} {:?}", [b, c, h, w]),
+                format!("{what} {:?}", x.dims()),
                 fh / fb,
                 th / tb
             );
         };
-        let same = Conv2dConfig::new([c, c], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1));
-        let (same, same_ad) = (same.init(device), same.init(&ad));
-        run(
-            "stride-1",
-            &|p| {
-                let _ = conv2d(&same, x.clone(), p).into_data();
-            },
-            &|p| {
-                let xa = x_ad.clone().require_grad();
-                let g = conv2d(&same_ad, xa.clone(), p).sum().backward();
-                let _ = (xa.grad(&g).map(|t| t.into_data()), same_ad.weight.grad(&g).map(|t| t.into_data()));
-            },
-        );
-        run(
-            "stride-2",
-            &|p| {
-                let _ = conv2d(&layer, x.clone(), p).into_data();
-            },
-            &|p| {
-                let xa = x_ad.clone().require_grad();
-                let g = conv2d(&layer_ad, xa.clone(), p).sum().backward();
-                let _ = (xa.grad(&g).map(|t| t.into_data()), layer_ad.weight.grad(&g).map(|t| t.into_data()));
-            },
-        );
-        run(
-            "transposed",
-            &|p| {
-                let _ = conv_transpose2d(&t, xs.clone(), p).into_data();
-            },
-            &|p| {
-                let xa = xs_ad.clone().require_grad();
-                let g = conv_transpose2d(&t_ad, xa.clone(), p).sum().backward();
-                let _ = (xa.grad(&g).map(|t| t.into_data()), t_ad.weight.grad(&g).map(|t| t.into_data()));
-            },
-        );
+        let read = |w: Option<Tensor<4>>| {
+            let _ = w.map(|t| t.into_data());
+        };
+        run("stride-1", &x, &|x, p| conv2d(&same, x, p), &|x, p| conv2d(&same_ad, x, p), &|g| {
+            read(same_ad.weight.grad(g))
+        });
+        run("stride-2", &x, &|x, p| conv2d(&layer, x, p), &|x, p| conv2d(&layer_ad, x, p), &|g| {
+            read(layer_ad.weight.grad(g))
+        });
+        run("transposed", &xs, &|x, p| conv_transpose2d(&t, x, p), &|x, p| conv_transpose2d(&t_ad, x, p), &|g| {
+            read(t_ad.weight.grad(g))
+        });
     }
 }
