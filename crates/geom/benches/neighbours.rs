@@ -6,7 +6,8 @@
 //! tree-based query runs on one thread and on all threads, beside the brute-force scan on the
 //! same pools (the tree query with the image layout it gets from ACA, and with the layout-free
 //! list tiling); then the image-tile query on one thread with each vector instruction set the
-//! CPU has ([`geom::SimdLevel`]); FPS 2,048 → 512 and the tree build are timed too.
+//! CPU has ([`geom::SimdLevel`]); FPS 2,048 → 512 and the tree build are timed too; and PMP-Net's
+//! searches at the synthetic benchmark's 1,024 points on one thread beside the brute-force scans.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use geom::{Intrinsics, PointIndex, QueryLayout, back_project_depth, brute_force};
@@ -149,6 +150,44 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("kd-tree nearest", |b| {
         b.iter(|| geom::ball_query(&index, black_box(&centres), 0.2, 32, QueryLayout::list()).unwrap())
+    });
+    g.finish();
+
+    // PMP-Net's searches at the synthetic benchmark's size (the training step of issue 33):
+    // a cloud of 1,024 points, FPS to 512, the first set abstraction's grouping (r = 0.2 m,
+    // K = 32), the first feature propagation's three nearest (1,024 queries in the 512
+    // centres) and one direction of the Chamfer loss's nearest (1,024 in 1,024), each beside
+    // the brute-force reference on one thread.
+    let small: Vec<[f32; 3]> = wl.cloud.iter().step_by(2).copied().collect();
+    let small_index = PointIndex::new(&small).unwrap();
+    let fps: Vec<[f32; 3]> =
+        geom::farthest_point_sample(&small, 512).unwrap().iter().map(|&i| small[i as usize]).collect();
+    let fps_index = PointIndex::new(&fps).unwrap();
+    let mut g = c.benchmark_group("pmp_1024_points_1_thread");
+    g.sample_size(20);
+    g.bench_function("fps_1024_to_512", |b| {
+        b.iter(|| one.install(|| geom::farthest_point_sample(black_box(&small), 512).unwrap()))
+    });
+    g.bench_function("fps_1024_to_512 brute-force", |b| {
+        b.iter(|| one.install(|| brute_force::farthest_point_sample(black_box(&small), 512)))
+    });
+    g.bench_function("first_k_512_queries", |b| {
+        b.iter(|| one.install(|| geom::ball_query_first_k(&small_index, black_box(&fps), 0.2, 32).unwrap()))
+    });
+    g.bench_function("first_k_512_queries brute-force", |b| {
+        b.iter(|| one.install(|| brute_force::ball_query_first_k(&small, black_box(&fps), 0.2, 32)))
+    });
+    g.bench_function("three_nn_1024_in_512", |b| {
+        b.iter(|| one.install(|| geom::three_nn(&fps_index, black_box(&small)).unwrap()))
+    });
+    g.bench_function("three_nn_1024_in_512 brute-force", |b| {
+        b.iter(|| one.install(|| brute_force::three_nn(&fps, black_box(&small))))
+    });
+    g.bench_function("nearest_1024_in_1024", |b| {
+        b.iter(|| one.install(|| geom::knn(&small_index, black_box(&small), 1).unwrap()))
+    });
+    g.bench_function("nearest_1024_in_1024 brute-force", |b| {
+        b.iter(|| one.install(|| brute_force::knn(&small, black_box(&small), 1)))
     });
     g.finish();
 

@@ -13,6 +13,7 @@ use kiddo::SquaredEuclidean;
 use crate::checks::{check_k, check_queries, check_radius};
 use crate::cloud::{PointIndex, sq_dist};
 use crate::error::{GeomError, Result};
+use crate::lanes::{Lanes, SCAN_MAX_POINTS};
 use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
 use crate::tiled::{QueryLayout, tiled_query};
 
@@ -70,6 +71,17 @@ pub fn ball_query_first_k(cloud: &PointIndex, queries: &[[f32; 3]], radius: f32,
     check_queries(queries)?;
     let points = cloud.points();
     let r2 = radius * radius;
+    // A small cloud is scanned in index order, each scan stopping at its K-th hit: at
+    // PMP-Net's sizes (1,024 and 512 points, radii covering much of the cloud) the tree
+    // returned hundreds of hits per query to keep 32.
+    if points.len() <= SCAN_MAX_POINTS {
+        let soa = Lanes::new(points);
+        return Ok(par_rows(queries.len(), k, |i, hits, idx, dist| {
+            let q = &queries[i];
+            soa.first_in_ball(q, r2, k, hits);
+            first_k_row(hits, k, |j| sq_dist(q, &points[j as usize]), || cloud.nearest(q), idx, dist)
+        }));
+    }
     // kiddo's `within` may include the boundary; the strict test below decides.
     let probe = r2 * (1.0 + 1e-5) + f32::MIN_POSITIVE;
     Ok(par_rows(queries.len(), k, |i, hits, idx, dist| {

@@ -3,8 +3,14 @@
 use crate::checks::{check_k, check_queries};
 use crate::cloud::PointIndex;
 use crate::error::Result;
-use crate::neighbourhood::Neighbourhoods;
+use crate::lanes::{Lanes, SCAN_MAX_POINTS};
+use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
+use crate::scan::unpack;
 use crate::tiled::{QueryLayout, tiled_query};
+
+/// Rows up to this long are found by scanning a small cloud (each candidate inserted into the
+/// sorted row); longer ones go to the tiled query.
+const SCAN_MAX_K: usize = 8;
 
 /// The `K` nearest points of `cloud` to each query, sorted by (distance, index):
 /// `queries: [M]` → `[M × K]`. When the cloud has fewer than `K` points the row is padded by
@@ -22,6 +28,15 @@ pub fn knn_with_layout(
 ) -> Result<Neighbourhoods> {
     let k = check_k(k, queries.len())?;
     check_queries(queries)?;
+    if cloud.len() <= SCAN_MAX_POINTS && k.get() <= SCAN_MAX_K {
+        // A small cloud and a short row: one scan per query (the three nearest of the feature
+        // propagations, the Chamfer loss's nearest), the same rows as the tiled query.
+        let lanes = Lanes::new(cloud.points());
+        return Ok(par_rows(queries.len(), k.get(), |i, found, idx, dist| {
+            lanes.k_nearest(&queries[i], idx.len(), found);
+            fill_row(found.iter().map(|&key| unpack(key)), || unpack(found[0]), idx, dist)
+        }));
+    }
     Ok(tiled_query(cloud, queries, |_| f32::INFINITY, k, layout))
 }
 

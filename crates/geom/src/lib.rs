@@ -18,6 +18,7 @@ pub mod error;
 pub mod fps;
 pub mod intrinsics;
 pub mod knn;
+mod lanes;
 pub mod neighbourhood;
 pub mod pose;
 mod scan;

@@ -111,8 +111,9 @@ fn check_all(what: &str, points: &[[f32; 3]], queries: &[[f32; 3]], k: usize, rn
 #[test]
 fn random_clouds() {
     let mut rng = StdRng::seed_from_u64(7);
-    // K = 100 on 3,000 points: balls of more than 64 points and rows longer than 64.
-    for (n, m, k) in [(2048, 500, 16), (300, 200, 32), (50, 100, 8), (1000, 300, 1), (3000, 60, 100)] {
+    // K = 100 on 3,000 points: balls of more than 64 points and rows longer than 64. 5,000
+    // points: above the size up to which the first-K query scans instead of asking the tree.
+    for (n, m, k) in [(2048, 500, 16), (300, 200, 32), (50, 100, 8), (1000, 300, 1), (3000, 60, 100), (5000, 80, 32)] {
         let points = random_cloud(&mut rng, n, 0.5);
         let queries = random_cloud(&mut rng, m, 0.5);
         check_all(&format!("n={n} k={k}"), &points, &queries, k, &mut rng);

@@ -79,16 +79,24 @@ impl Layer<'_> {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
         let mut y = vec![0.0f32; m * cout];
-        y.par_chunks_mut(BLOCK * cout).zip(x.par_chunks(BLOCK * cin)).for_each(|(yb, xb)| {
-            let rows = xb.len() / cin;
-            matmul_t(yb, xb, false, self.w, true, rows, cin, cout, false);
-            if let Some(b) = self.b {
+        // The product per block, and the block's column sums while it is in cache.
+        let sums: Vec<Vec<f64>> = y
+            .par_chunks_mut(BLOCK * cout)
+            .zip(x.par_chunks(BLOCK * cin))
+            .map(|(yb, xb)| {
+                let rows = xb.len() / cin;
+                matmul_t(yb, xb, false, self.w, true, rows, cin, cout, false);
+                let mut s = vec![0.0f64; cout];
                 for row in yb.chunks_exact_mut(cout) {
-                    row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+                    if let Some(b) = self.b {
+                        row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+                    }
+                    s.iter_mut().zip(row.iter()).for_each(|(s, &v)| *s += v as f64);
                 }
-            }
-        });
-        let mean: Vec<f32> = column_sums(&y, cout, |v, _| v as f64).iter().map(|s| (s / m as f64) as f32).collect();
+                s
+            })
+            .collect();
+        let mean: Vec<f32> = add_in_order(sums, cout).iter().map(|s| (s / m as f64) as f32).collect();
         let var: Vec<f32> = column_sums(&y, cout, |v, c| {
             let d = v - mean[c];
             (d * d) as f64
@@ -117,18 +125,28 @@ impl Layer<'_> {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
         assert!(dout.len() == m * cout && saved.xhat.len() == m * cout, "linear_bn: sizes");
-        // a = dz·[z > 0] (Burn's ReLU passes no gradient where its output is 0).
-        let mut a: Vec<f32> = dout
-            .iter()
-            .zip(&saved.xhat)
-            .enumerate()
-            .map(|(i, (&g, &h))| {
-                let c = i % cout;
-                if self.gamma[c] * h + self.beta[c] > 0.0 { g } else { 0.0 }
+        // a = dz·[z > 0] (Burn's ReLU passes no gradient where its output is 0), and per block
+        // its column sums Σ a (dβ) and Σ a·ŷ (dγ), in one pass.
+        let mut a = vec![0.0f32; m * cout];
+        let parts: Vec<(Vec<f64>, Vec<f64>)> = a
+            .par_chunks_mut(BLOCK * cout)
+            .zip(dout.par_chunks(BLOCK * cout))
+            .zip(saved.xhat.par_chunks(BLOCK * cout))
+            .map(|((ab, gb), hb)| {
+                let (mut sa, mut sah) = (vec![0.0f64; cout], vec![0.0f64; cout]);
+                for ((ar, gr), hr) in ab.chunks_exact_mut(cout).zip(gb.chunks_exact(cout)).zip(hb.chunks_exact(cout)) {
+                    for c in 0..cout {
+                        let v = if self.gamma[c] * hr[c] + self.beta[c] > 0.0 { gr[c] } else { 0.0 };
+                        ar[c] = v;
+                        sa[c] += v as f64;
+                        sah[c] += (v * hr[c]) as f64;
+                    }
+                }
+                (sa, sah)
             })
             .collect();
-        let dbeta = column_sums(&a, cout, |v, _| v as f64);
-        let dgamma = column_sums_with(&a, &saved.xhat, cout);
+        let (dbeta, dgamma): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+        let (dbeta, dgamma) = (add_in_order(dbeta, cout), add_in_order(dgamma, cout));
         let inv = self.inv_std(&saved.var);
         let mean_a: Vec<f32> = dbeta.iter().map(|s| (s / m as f64) as f32).collect();
         let mean_ah: Vec<f32> = dgamma.iter().map(|s| (s / m as f64) as f32).collect();
@@ -182,24 +200,6 @@ fn column_sums(v: &[f32], cols: usize, f: impl Fn(f32, usize) -> f64 + Sync) -> 
             for row in blk.chunks_exact(cols) {
                 for (c, &x) in row.iter().enumerate() {
                     s[c] += f(x, c);
-                }
-            }
-            s
-        })
-        .collect();
-    add_in_order(parts, cols)
-}
-
-/// Per column: `Σ_rows a[r, c]·b[r, c]`, as [`column_sums`].
-fn column_sums_with(a: &[f32], b: &[f32], cols: usize) -> Vec<f64> {
-    let parts: Vec<Vec<f64>> = a
-        .par_chunks(BLOCK * cols)
-        .zip(b.par_chunks(BLOCK * cols))
-        .map(|(ab, bb)| {
-            let mut s = vec![0.0f64; cols];
-            for (ar, br) in ab.chunks_exact(cols).zip(bb.chunks_exact(cols)) {
-                for c in 0..cols {
-                    s[c] += (ar[c] * br[c]) as f64;
                 }
             }
             s

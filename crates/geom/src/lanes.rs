@@ -1,0 +1,257 @@
+//! Linear scans of a small cloud, eight points at a time: the cloud's coordinates as three
+//! arrays, each query's squared distances computed for a block of points at once. Where a
+//! cloud holds a few thousand points (PMP-Net's set abstractions, feature propagations and
+//! Chamfer loss at the benchmark's size) these beat the tree and the tiled queries, whose
+//! per-query set-up is larger than the scan. Distances are [`crate::cloud::sq_dist`]'s
+//! expression and ties go to the lowest index, so every scan gives the brute-force
+//! reference's rows to the bit, at every [`crate::SimdLevel`] (on AVX2 the distance blocks and
+//! the FPS round are written in intrinsics of the same arithmetic; docs/performance.md,
+//! "PMP-Net's neighbour searches as scans of eight points").
+
+use crate::scan::{pack, unpack};
+use crate::simd::{SimdLevel, simd_level};
+
+/// Clouds up to this size are scanned rather than searched.
+pub(crate) const SCAN_MAX_POINTS: usize = 4096;
+
+/// Points per block.
+const LANES: usize = 8;
+
+/// A cloud as three coordinate arrays, padded to whole blocks with points at infinity (never
+/// inside a ball, never nearest: their distance is `+∞`).
+pub(crate) struct Lanes {
+    xyz: [Vec<f32>; 3],
+    len: usize,
+}
+
+/// A method `$avx2` that runs `$portable::<true>` compiled for AVX2 where the CPU has it (and
+/// [`simd_level`] allows), else `$portable::<false>`: the same values either way.
+macro_rules! with_avx2 {
+    ($avx2:ident, $portable:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        pub(crate) fn $avx2(&self, $($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if simd_level() >= SimdLevel::Avx2 {
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2(l: &Lanes, $($arg: $ty),*) -> $ret {
+                    l.$portable::<true>($($arg),*)
+                }
+                // SAFETY: the CPU has AVX2 (`simd_level` never exceeds the detected level).
+                return unsafe { avx2(self, $($arg),*) };
+            }
+            self.$portable::<false>($($arg),*)
+        }
+    };
+}
+
+impl Lanes {
+    pub(crate) fn new(points: &[[f32; 3]]) -> Self {
+        let n = points.len().next_multiple_of(LANES);
+        let mut xyz = [vec![f32::INFINITY; n], vec![f32::INFINITY; n], vec![f32::INFINITY; n]];
+        for (i, p) in points.iter().enumerate() {
+            (0..3).for_each(|c| xyz[c][i] = p[c]);
+        }
+        Self { xyz, len: points.len() }
+    }
+
+    /// Slots of the padded arrays (a multiple of 8, at least the cloud's size).
+    pub(crate) fn padded_len(&self) -> usize {
+        self.xyz[0].len()
+    }
+
+    /// Blocks of eight points.
+    #[inline(always)]
+    fn blocks(&self) -> usize {
+        self.xyz[0].len() / LANES
+    }
+
+    /// The squared distances from `q` of block `c`'s points.
+    #[inline(always)]
+    fn distances(&self, q: &[f32; 3], c: usize) -> [f32; LANES] {
+        let block = |v: &[f32]| -> [f32; LANES] { v[c * LANES..(c + 1) * LANES].try_into().expect("a whole block") };
+        let (x, y, z) = (block(&self.xyz[0]), block(&self.xyz[1]), block(&self.xyz[2]));
+        let mut d = [0.0f32; LANES];
+        for l in 0..LANES {
+            let (dx, dy, dz) = (q[0] - x[l], q[1] - y[l], q[2] - z[l]);
+            d[l] = dx * dx + dy * dy + dz * dz;
+        }
+        d
+    }
+
+    /// Block `c`'s squared distances from `q` and the mask of those below `bound` (bit `l` for
+    /// lane `l`); with `AVX2` in explicit instructions (the same arithmetic, `sq_dist`'s order,
+    /// no fused multiply-adds), for callers compiled for AVX2.
+    #[inline(always)]
+    fn block<const AVX2: bool>(&self, q: &[f32; 3], c: usize, bound: f32) -> (u32, [f32; LANES]) {
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            // SAFETY: `AVX2` is set only inside functions compiled for AVX2, which run only where
+            // the CPU has it.
+            return unsafe { self.block_avx2(q, c, bound) };
+        }
+        let d = self.distances(q, c);
+        (below(&d, bound), d)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn block_avx2(&self, q: &[f32; 3], c: usize, bound: f32) -> (u32, [f32; LANES]) {
+        use std::arch::x86_64::*;
+        let o = c * LANES;
+        let [xs, ys, zs] = &self.xyz;
+        assert!(o + LANES <= xs.len() && xs.len() == ys.len() && xs.len() == zs.len());
+        let mut out = [0.0f32; LANES];
+        // SAFETY: the block lies inside every array (asserted above); unaligned loads.
+        let mask = unsafe {
+            let dx = _mm256_sub_ps(_mm256_set1_ps(q[0]), _mm256_loadu_ps(xs.as_ptr().add(o)));
+            let dy = _mm256_sub_ps(_mm256_set1_ps(q[1]), _mm256_loadu_ps(ys.as_ptr().add(o)));
+            let dz = _mm256_sub_ps(_mm256_set1_ps(q[2]), _mm256_loadu_ps(zs.as_ptr().add(o)));
+            let d = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+            _mm256_storeu_ps(out.as_mut_ptr(), d);
+            _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(d, _mm256_set1_ps(bound))) as u32
+        };
+        (mask, out)
+    }
+
+    with_avx2!(first_in_ball, first_in_ball_with, (q: &[f32; 3], r2: f32, k: usize, hits: &mut Vec<u64>) -> ());
+
+    /// The first `k` indices in increasing order with squared distance `< r2`, into `hits`
+    /// (cleared first).
+    #[inline(always)]
+    fn first_in_ball_with<const AVX2: bool>(&self, q: &[f32; 3], r2: f32, k: usize, hits: &mut Vec<u64>) {
+        hits.clear();
+        for c in 0..self.blocks() {
+            let mut mask = self.block::<AVX2>(q, c, r2).0;
+            while mask != 0 {
+                hits.push((c * LANES + mask.trailing_zeros() as usize) as u64);
+                if hits.len() == k {
+                    return;
+                }
+                mask &= mask - 1;
+            }
+        }
+    }
+
+    with_avx2!(k_nearest, k_nearest_with, (q: &[f32; 3], k: usize, found: &mut Vec<u64>) -> ());
+
+    /// The `min(k, n)` nearest as packed (distance, index) keys sorted by (distance, index),
+    /// into `found` (cleared first). For small `k`: each candidate is inserted into the sorted
+    /// list.
+    #[inline(always)]
+    fn k_nearest_with<const AVX2: bool>(&self, q: &[f32; 3], k: usize, found: &mut Vec<u64>) {
+        found.clear();
+        let mut bound = f32::INFINITY;
+        for c in 0..self.blocks() {
+            let (mut mask, d) = self.block::<AVX2>(q, c, bound);
+            while mask != 0 {
+                let l = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                // A later point at the k-th's distance has a higher index and loses the tie.
+                let key = pack((c * LANES + l) as u32, d[l]);
+                if found.len() == k {
+                    if key >= found[k - 1] {
+                        continue;
+                    }
+                    found.pop();
+                }
+                let at = found.partition_point(|&f| f < key);
+                found.insert(at, key);
+                if found.len() == k {
+                    bound = unpack(found[k - 1]).1;
+                }
+            }
+        }
+        debug_assert!(found.len() == k.min(self.len));
+    }
+
+    /// One round of farthest-point sampling ([`Self::farthest_round_portable`]); on AVX2 in
+    /// explicit instructions, because the compiler turns the portable loop's running-minimum
+    /// update into a masked store, which the next round's load of the same slots waits on
+    /// (0.92 against 0.15 ms for FPS 1,024 → 512 on the AMD machine it was measured on).
+    pub(crate) fn farthest_round(&self, running: &mut [f32], origin: &[f32; 3]) -> (f32, usize) {
+        #[cfg(target_arch = "x86_64")]
+        if simd_level() >= SimdLevel::Avx2 {
+            // SAFETY: the CPU has AVX2 (`simd_level` never exceeds the detected level).
+            return unsafe { self.farthest_round_avx2(running, origin) };
+        }
+        self.farthest_round_portable(running, origin)
+    }
+
+    /// [`Self::farthest_round_portable`] in AVX2 instructions: `minps(d, r)` is `d < r ? d : r`,
+    /// the same value; the lanes' first maxima are kept and joined as there.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn farthest_round_avx2(&self, running: &mut [f32], origin: &[f32; 3]) -> (f32, usize) {
+        use std::arch::x86_64::*;
+        let [xs, ys, zs] = &self.xyz;
+        assert!(running.len() == xs.len() && ys.len() == xs.len() && zs.len() == xs.len());
+        let (ox, oy, oz) = (_mm256_set1_ps(origin[0]), _mm256_set1_ps(origin[1]), _mm256_set1_ps(origin[2]));
+        let mut best = _mm256_set1_ps(-1.0);
+        let mut at = _mm256_setzero_si256();
+        for c in 0..self.blocks() {
+            let o = c * LANES;
+            // SAFETY: `o + 8 ≤ len` for every array (asserted above); unaligned loads and stores.
+            unsafe {
+                let dx = _mm256_sub_ps(ox, _mm256_loadu_ps(xs.as_ptr().add(o)));
+                let dy = _mm256_sub_ps(oy, _mm256_loadu_ps(ys.as_ptr().add(o)));
+                let dz = _mm256_sub_ps(oz, _mm256_loadu_ps(zs.as_ptr().add(o)));
+                // ((dx·dx + dy·dy) + dz·dz), `sq_dist`'s order, without fused multiply-adds.
+                let d =
+                    _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+                let v = _mm256_min_ps(d, _mm256_loadu_ps(running.as_ptr().add(o)));
+                _mm256_storeu_ps(running.as_mut_ptr().add(o), v);
+                let better = _mm256_cmp_ps::<_CMP_GT_OQ>(v, best);
+                best = _mm256_blendv_ps(best, v, better);
+                at = _mm256_blendv_epi8(at, _mm256_set1_epi32(c as i32), _mm256_castps_si256(better));
+            }
+        }
+        let (mut b, mut a) = ([0.0f32; LANES], [0u32; LANES]);
+        // SAFETY: arrays of eight lanes.
+        unsafe {
+            _mm256_storeu_ps(b.as_mut_ptr(), best);
+            _mm256_storeu_si256(a.as_mut_ptr().cast(), at);
+        }
+        join_lanes(&b, &a)
+    }
+
+    /// One round of farthest-point sampling, portable: `running ← min(running, d)` for every slot (of
+    /// [`Self::padded_len`]), returning the largest entry (at least −1) and its lowest slot.
+    /// Each lane keeps its first maximum (a strict `>`), and the lanes' maxima are joined by
+    /// value, then by slot.
+    #[inline(always)]
+    fn farthest_round_portable(&self, running: &mut [f32], origin: &[f32; 3]) -> (f32, usize) {
+        let mut best = [-1.0f32; LANES];
+        let mut at = [0u32; LANES];
+        for (c, r) in running.chunks_exact_mut(LANES).enumerate() {
+            let d = self.distances(origin, c);
+            for l in 0..LANES {
+                // `f32::min` for these operands (no NaN: finite points), written as the compare
+                // that `minps` is, so no NaN fix-up or masked store is emitted.
+                let v = if d[l] < r[l] { d[l] } else { r[l] };
+                r[l] = v;
+                let better = v > best[l];
+                best[l] = if better { v } else { best[l] };
+                at[l] = if better { c as u32 } else { at[l] };
+            }
+        }
+        join_lanes(&best, &at)
+    }
+}
+
+/// The largest of the lanes' maxima `best` (at least −1) and its lowest slot (`at[l]` the
+/// block of lane `l`'s maximum).
+fn join_lanes(best: &[f32; LANES], at: &[u32; LANES]) -> (f32, usize) {
+    (0..LANES)
+        .map(|l| (best[l], at[l] as usize * LANES + l))
+        .fold((-1.0, 0), |(bv, bi), (v, i)| if v > bv || (v == bv && i < bi) { (v, i) } else { (bv, bi) })
+}
+
+/// Bit `l` set where `d[l] < bound`.
+#[inline(always)]
+fn below(d: &[f32; LANES], bound: f32) -> u32 {
+    let mut mask = 0u32;
+    for (l, &v) in d.iter().enumerate() {
+        mask |= ((v < bound) as u32) << l;
+    }
+    mask
+}
