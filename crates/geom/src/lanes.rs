@@ -101,16 +101,34 @@ impl Lanes {
         let [xs, ys, zs] = &self.xyz;
         assert!(o + LANES <= xs.len() && xs.len() == ys.len() && xs.len() == zs.len());
         let mut out = [0.0f32; LANES];
-        // SAFETY: the block lies inside every array (asserted above); unaligned loads.
+        let q = [_mm256_set1_ps(q[0]), _mm256_set1_ps(q[1]), _mm256_set1_ps(q[2])];
+        // SAFETY: the block lies inside every array (asserted above); an unaligned store.
         let mask = unsafe {
-            let dx = _mm256_sub_ps(_mm256_set1_ps(q[0]), _mm256_loadu_ps(xs.as_ptr().add(o)));
-            let dy = _mm256_sub_ps(_mm256_set1_ps(q[1]), _mm256_loadu_ps(ys.as_ptr().add(o)));
-            let dz = _mm256_sub_ps(_mm256_set1_ps(q[2]), _mm256_loadu_ps(zs.as_ptr().add(o)));
-            let d = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+            let d = self.distances_avx2(&q, o);
             _mm256_storeu_ps(out.as_mut_ptr(), d);
             _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(d, _mm256_set1_ps(bound))) as u32
         };
         (mask, out)
+    }
+
+    /// The squared distances of the eight points from slot `o` to the query broadcast in `q`:
+    /// `((dx·dx + dy·dy) + dz·dz)`, `sq_dist`'s order, without fused multiply-adds.
+    ///
+    /// # Safety
+    /// `o + 8` must not exceed the arrays' length.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn distances_avx2(&self, q: &[std::arch::x86_64::__m256; 3], o: usize) -> std::arch::x86_64::__m256 {
+        use std::arch::x86_64::*;
+        let [xs, ys, zs] = &self.xyz;
+        // SAFETY: the caller keeps the block inside the arrays; unaligned loads.
+        unsafe {
+            let dx = _mm256_sub_ps(q[0], _mm256_loadu_ps(xs.as_ptr().add(o)));
+            let dy = _mm256_sub_ps(q[1], _mm256_loadu_ps(ys.as_ptr().add(o)));
+            let dz = _mm256_sub_ps(q[2], _mm256_loadu_ps(zs.as_ptr().add(o)));
+            _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz))
+        }
     }
 
     with_avx2!(first_in_ball, first_in_ball_with, (q: &[f32; 3], r2: f32, k: usize, hits: &mut Vec<u64>) -> ());
@@ -185,19 +203,14 @@ impl Lanes {
         use std::arch::x86_64::*;
         let [xs, ys, zs] = &self.xyz;
         assert!(running.len() == xs.len() && ys.len() == xs.len() && zs.len() == xs.len());
-        let (ox, oy, oz) = (_mm256_set1_ps(origin[0]), _mm256_set1_ps(origin[1]), _mm256_set1_ps(origin[2]));
+        let q = [_mm256_set1_ps(origin[0]), _mm256_set1_ps(origin[1]), _mm256_set1_ps(origin[2])];
         let mut best = _mm256_set1_ps(-1.0);
         let mut at = _mm256_setzero_si256();
         for c in 0..self.blocks() {
             let o = c * LANES;
             // SAFETY: `o + 8 ≤ len` for every array (asserted above); unaligned loads and stores.
             unsafe {
-                let dx = _mm256_sub_ps(ox, _mm256_loadu_ps(xs.as_ptr().add(o)));
-                let dy = _mm256_sub_ps(oy, _mm256_loadu_ps(ys.as_ptr().add(o)));
-                let dz = _mm256_sub_ps(oz, _mm256_loadu_ps(zs.as_ptr().add(o)));
-                // ((dx·dx + dy·dy) + dz·dz), `sq_dist`'s order, without fused multiply-adds.
-                let d =
-                    _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+                let d = self.distances_avx2(&q, o);
                 let v = _mm256_min_ps(d, _mm256_loadu_ps(running.as_ptr().add(o)));
                 _mm256_storeu_ps(running.as_mut_ptr().add(o), v);
                 let better = _mm256_cmp_ps::<_CMP_GT_OQ>(v, best);
