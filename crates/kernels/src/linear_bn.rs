@@ -19,6 +19,7 @@
 use rayon::prelude::*;
 
 use crate::math::matmul_t;
+use crate::simd::with_avx2;
 
 /// Rows per task. Fixed, so the sums' order (and the result, bit for bit) is the same on every
 /// machine.
@@ -86,35 +87,17 @@ impl Layer<'_> {
             .map(|(yb, xb)| {
                 let rows = xb.len() / cin;
                 matmul_t(yb, xb, false, self.w, true, rows, cin, cout, false);
-                let mut s = vec![0.0f64; cout];
-                for row in yb.chunks_exact_mut(cout) {
-                    if let Some(b) = self.b {
-                        row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
-                    }
-                    s.iter_mut().zip(row.iter()).for_each(|(s, &v)| *s += v as f64);
-                }
-                s
+                self.bias_and_sums(yb)
             })
             .collect();
         let mean: Vec<f32> = add_in_order(sums, cout).iter().map(|s| (s / m as f64) as f32).collect();
-        let var: Vec<f32> = column_sums(&y, cout, |v, c| {
-            let d = v - mean[c];
-            (d * d) as f64
-        })
-        .iter()
-        .map(|s| (s / m as f64) as f32)
-        .collect();
+        let squares: Vec<Vec<f64>> = y.par_chunks(BLOCK * cout).map(|yb| self.squared_deviations(yb, &mean)).collect();
+        let var: Vec<f32> = add_in_order(squares, cout).iter().map(|s| (s / m as f64) as f32).collect();
         let inv = self.inv_std(&var);
         let mut out = vec![0.0f32; m * cout];
-        y.par_chunks_mut(BLOCK * cout).zip(out.par_chunks_mut(BLOCK * cout)).for_each(|(yb, ob)| {
-            for (yr, or) in yb.chunks_exact_mut(cout).zip(ob.chunks_exact_mut(cout)) {
-                for c in 0..cout {
-                    let h = (yr[c] - mean[c]) * inv[c];
-                    yr[c] = h;
-                    or[c] = (self.gamma[c] * h + self.beta[c]).max(0.0);
-                }
-            }
-        });
+        y.par_chunks_mut(BLOCK * cout)
+            .zip(out.par_chunks_mut(BLOCK * cout))
+            .for_each(|(yb, ob)| self.normalise(yb, ob, &mean, &inv));
         (out, Saved { xhat: y, mean, var })
     }
 
@@ -132,18 +115,7 @@ impl Layer<'_> {
             .par_chunks_mut(BLOCK * cout)
             .zip(dout.par_chunks(BLOCK * cout))
             .zip(saved.xhat.par_chunks(BLOCK * cout))
-            .map(|((ab, gb), hb)| {
-                let (mut sa, mut sah) = (vec![0.0f64; cout], vec![0.0f64; cout]);
-                for ((ar, gr), hr) in ab.chunks_exact_mut(cout).zip(gb.chunks_exact(cout)).zip(hb.chunks_exact(cout)) {
-                    for c in 0..cout {
-                        let v = if self.gamma[c] * hr[c] + self.beta[c] > 0.0 { gr[c] } else { 0.0 };
-                        ar[c] = v;
-                        sa[c] += v as f64;
-                        sah[c] += (v * hr[c]) as f64;
-                    }
-                }
-                (sa, sah)
-            })
+            .map(|((ab, gb), hb)| self.relu_mask(ab, gb, hb))
             .collect();
         let (dbeta, dgamma): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
         let (dbeta, dgamma) = (add_in_order(dbeta, cout), add_in_order(dgamma, cout));
@@ -151,6 +123,7 @@ impl Layer<'_> {
         let mean_a: Vec<f32> = dbeta.iter().map(|s| (s / m as f64) as f32).collect();
         let mean_ah: Vec<f32> = dgamma.iter().map(|s| (s / m as f64) as f32).collect();
         let scale: Vec<f32> = self.gamma.iter().zip(&inv).map(|(g, i)| g * i).collect();
+        let means = Means { a: &mean_a, ah: &mean_ah, scale: &scale };
         // dy in place of a, and per block its part of dW and db.
         let parts: Vec<(Vec<f32>, Vec<f64>)> = a
             .par_chunks_mut(BLOCK * cout)
@@ -158,14 +131,7 @@ impl Layer<'_> {
             .zip(x.par_chunks(BLOCK * cin))
             .map(|((ab, hb), xb)| {
                 let rows = xb.len() / cin;
-                let mut db = vec![0.0f64; cout];
-                for (ar, hr) in ab.chunks_exact_mut(cout).zip(hb.chunks_exact(cout)) {
-                    for c in 0..cout {
-                        let d = scale[c] * (ar[c] - mean_a[c] - hr[c] * mean_ah[c]);
-                        ar[c] = d;
-                        db[c] += d as f64;
-                    }
-                }
+                let db = self.norm_backward(ab, hb, &means);
                 let mut dw = vec![0.0f32; cout * cin];
                 matmul_t(&mut dw, ab, true, xb, false, cout, rows, cin, false);
                 (dw, db)
@@ -188,24 +154,95 @@ impl Layer<'_> {
         let f = |v: Vec<f64>| v.into_iter().map(|s| s as f32).collect();
         Grads { dx, dw, db: f(db), dgamma: f(dgamma), dbeta: f(dbeta) }
     }
+
+    // The passes over one block of rows `[rows × cout]`. Each row's loop runs over the columns,
+    // so it is vectorised across them (eight lanes with AVX2); a column's sum still adds its
+    // rows one at a time in order, in f64, so the sums are the same whatever the lane count.
+    with_avx2!(bias_and_sums, bias_and_sums_avx2, (yb: &mut [f32]) -> Vec<f64>, bias_and_sums_body);
+    with_avx2!(squared_deviations, squared_deviations_avx2, (yb: &[f32], mean: &[f32]) -> Vec<f64>, squared_deviations_body);
+    with_avx2!(normalise, normalise_avx2, (yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32]) -> (), normalise_body);
+    with_avx2!(relu_mask, relu_mask_avx2, (ab: &mut [f32], gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), relu_mask_body);
+    with_avx2!(norm_backward, norm_backward_avx2, (ab: &mut [f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
+
+    /// `y += b` per row (when the layer has a bias); returns `Σ_rows y` per column.
+    #[inline(always)]
+    fn bias_and_sums_body(&self, yb: &mut [f32]) -> Vec<f64> {
+        let mut s = vec![0.0f64; self.cout];
+        for row in yb.chunks_exact_mut(self.cout) {
+            if let Some(b) = self.b {
+                row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+            }
+            s.iter_mut().zip(row.iter()).for_each(|(s, &v)| *s += v as f64);
+        }
+        s
+    }
+
+    /// `Σ_rows (y − μ)²` per column, each square in f32.
+    #[inline(always)]
+    fn squared_deviations_body(&self, yb: &[f32], mean: &[f32]) -> Vec<f64> {
+        let mut s = vec![0.0f64; self.cout];
+        for row in yb.chunks_exact(self.cout) {
+            s.iter_mut().zip(row).zip(mean).for_each(|((s, &v), &mu)| {
+                let d = v - mu;
+                *s += (d * d) as f64;
+            });
+        }
+        s
+    }
+
+    /// `ŷ = (y − μ)·inv` in place of `y`, and `out = max(γ·ŷ + β, 0)`.
+    #[inline(always)]
+    fn normalise_body(&self, yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32]) {
+        let per_column = || mean.iter().zip(inv).zip(self.gamma.iter().zip(self.beta));
+        for (yr, or) in yb.chunks_exact_mut(self.cout).zip(ob.chunks_exact_mut(self.cout)) {
+            yr.iter_mut().zip(or.iter_mut()).zip(per_column()).for_each(|((y, o), ((&mu, &inv), (&g, &b)))| {
+                let h = (*y - mu) * inv;
+                *y = h;
+                *o = (g * h + b).max(0.0);
+            });
+        }
+    }
+
+    /// `a = dz·[γ·ŷ + β > 0]` in place (`ab`, from `dz` in `gb`); returns `(Σ a, Σ a·ŷ)` per
+    /// column.
+    #[inline(always)]
+    fn relu_mask_body(&self, ab: &mut [f32], gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>) {
+        let cout = self.cout;
+        let (mut sa, mut sah) = (vec![0.0f64; cout], vec![0.0f64; cout]);
+        for ((ar, gr), hr) in ab.chunks_exact_mut(cout).zip(gb.chunks_exact(cout)).zip(hb.chunks_exact(cout)) {
+            let per_column = self.gamma.iter().zip(self.beta).zip(sa.iter_mut().zip(sah.iter_mut()));
+            ar.iter_mut().zip(gr).zip(hr).zip(per_column).for_each(|(((a, &g), &h), ((&gm, &bt), (sa, sah)))| {
+                let v = if gm * h + bt > 0.0 { g } else { 0.0 };
+                *a = v;
+                *sa += v as f64;
+                *sah += (v * h) as f64;
+            });
+        }
+        (sa, sah)
+    }
+
+    /// `dy = γ/√(σ² + ε)·(a − mean(a) − ŷ·mean(a·ŷ))` in place of `a`; returns `Σ dy` per
+    /// column.
+    #[inline(always)]
+    fn norm_backward_body(&self, ab: &mut [f32], hb: &[f32], means: &Means) -> Vec<f64> {
+        let mut db = vec![0.0f64; self.cout];
+        for (ar, hr) in ab.chunks_exact_mut(self.cout).zip(hb.chunks_exact(self.cout)) {
+            let per_column = means.a.iter().zip(means.ah).zip(means.scale.iter().zip(db.iter_mut()));
+            ar.iter_mut().zip(hr).zip(per_column).for_each(|((a, &h), ((&ma, &mah), (&sc, db)))| {
+                let d = sc * (*a - ma - h * mah);
+                *a = d;
+                *db += d as f64;
+            });
+        }
+        db
+    }
 }
 
-/// Per column `c` of the row-major `[M × cols]` `v`: `Σ_rows f(v[r, c], c)`, per block in `f64`,
-/// the blocks added in order.
-fn column_sums(v: &[f32], cols: usize, f: impl Fn(f32, usize) -> f64 + Sync) -> Vec<f64> {
-    let parts: Vec<Vec<f64>> = v
-        .par_chunks(BLOCK * cols)
-        .map(|blk| {
-            let mut s = vec![0.0f64; cols];
-            for row in blk.chunks_exact(cols) {
-                for (c, &x) in row.iter().enumerate() {
-                    s[c] += f(x, c);
-                }
-            }
-            s
-        })
-        .collect();
-    add_in_order(parts, cols)
+/// The backward pass's per-column terms: `mean(a)`, `mean(a·ŷ)` and `γ/√(σ² + ε)`.
+struct Means<'a> {
+    a: &'a [f32],
+    ah: &'a [f32],
+    scale: &'a [f32],
 }
 
 fn add_in_order(parts: Vec<Vec<f64>>, cols: usize) -> Vec<f64> {

@@ -1,0 +1,56 @@
+//! Shared-MLP layer benchmark (`cargo bench -p kernels --bench linear_bn`).
+//!
+//! One `relu(BN(x·Wᵀ + b))` layer of PMP-Net's set abstractions at the synthetic benchmark's size
+//! (batch 4, 1,024 points, PMP-Net width 32): SA1's layers over 4 × 512 centres × 32 neighbours
+//! = 65,536 rows (3 + 3 → 16, 16 → 16, 16 → 32) and SA2's over 4 × 128 × 32 = 16,384 rows
+//! (32 + 3 → 32, 32 → 64), forward and backward (with `dx`), on one thread and on all threads.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use kernels::linear_bn::Layer;
+use rayon::ThreadPoolBuilder;
+use std::hint::black_box;
+
+/// A deterministic stream in [-scale, scale).
+fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * scale
+        })
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    let one = ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let all = ThreadPoolBuilder::new().build().unwrap();
+    let mut g = c.benchmark_group("linear_bn");
+    g.sample_size(20);
+    for (name, m, cin, cout) in [
+        ("sa1_6_to_16", 65_536, 6, 16),
+        ("sa1_16_to_32", 65_536, 16, 32),
+        ("sa2_35_to_32", 16_384, 35, 32),
+        ("sa2_32_to_64", 16_384, 32, 64),
+    ] {
+        let x = values(m * cin, 1, 1.0);
+        let w = values(cout * cin, 2, 0.5);
+        let b = values(cout, 3, 0.1);
+        let gamma: Vec<f32> = values(cout, 4, 0.3).iter().map(|v| v + 1.0).collect();
+        let beta = values(cout, 5, 0.2);
+        let dout = values(m * cout, 6, 1.0);
+        let layer = Layer { w: &w, b: Some(&b), gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5 };
+        let (_, saved) = layer.forward(&x);
+        for (threads, pool) in [("1 thread", &one), ("all threads", &all)] {
+            g.bench_function(format!("{name} forward {threads}"), |bch| {
+                bch.iter(|| pool.install(|| layer.forward(black_box(&x))))
+            });
+            g.bench_function(format!("{name} backward {threads}"), |bch| {
+                bch.iter(|| pool.install(|| layer.backward(black_box(&x), &saved, black_box(&dout), true)))
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
