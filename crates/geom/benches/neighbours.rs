@@ -189,6 +189,21 @@ fn bench(c: &mut Criterion) {
     g.bench_function("nearest_1024_in_1024 brute-force", |b| {
         b.iter(|| one.install(|| brute_force::knn(&small, black_box(&small), 1)))
     });
+    // The Chamfer loss's correspondences: the scan both ways against the two one-way scans
+    // (their trees built beforehand, as the scan needs none), between the cloud and the other
+    // half of the workload's points.
+    let other: Vec<[f32; 3]> = wl.cloud.iter().skip(1).step_by(2).copied().collect();
+    let other_index = PointIndex::new(&other).unwrap();
+    g.bench_function("chamfer_1024_both_ways", |b| {
+        b.iter(|| one.install(|| geom::correspondences(black_box(&small), &other).unwrap()))
+    });
+    g.bench_function("chamfer_1024_both_ways two one-way scans", |b| {
+        b.iter(|| {
+            one.install(|| {
+                (geom::nearest(&other_index, black_box(&small)).unwrap(), geom::nearest(&small_index, &other).unwrap())
+            })
+        })
+    });
     g.finish();
 
     let mut g = c.benchmark_group("cloud_2048");

@@ -32,6 +32,21 @@ pub(crate) fn check_radius(index: usize, radius: f32) -> Result<()> {
     if radius.is_finite() && radius >= 0.0 { Ok(()) } else { Err(GeomError::BadRadius { index, radius }) }
 }
 
+/// A searched cloud: at least one point, at most `u32::MAX` (indices are `u32`), every
+/// coordinate finite ([`GeomError::NonFinitePoint`] names the first that is not).
+pub(crate) fn check_cloud(points: &[[f32; 3]]) -> Result<()> {
+    if points.is_empty() {
+        return Err(GeomError::EmptyCloud);
+    }
+    if points.len() > u32::MAX as usize {
+        return Err(GeomError::Tree(format!("{} points exceed the u32 index range", points.len())));
+    }
+    match points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+        Some(index) => Err(GeomError::NonFinitePoint { index, point: points[index] }),
+        None => Ok(()),
+    }
+}
+
 /// Fails on the first non-finite query point, naming its index.
 pub(crate) fn check_queries(queries: &[[f32; 3]]) -> Result<()> {
     match queries.iter().position(|q| q.iter().any(|c| !c.is_finite())) {

@@ -3,6 +3,7 @@
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
+use crate::checks::check_cloud;
 use crate::error::{GeomError, Result};
 
 /// Squared Euclidean distance, evaluated the same way everywhere in the crate (tree queries are
@@ -31,15 +32,7 @@ impl PointIndex {
     /// [`GeomError::NonFinitePoint`] (filter invalid depth before building, see
     /// [`crate::back_project_depth`]).
     pub fn new(points: &[[f32; 3]]) -> Result<Self> {
-        if points.is_empty() {
-            return Err(GeomError::EmptyCloud);
-        }
-        if points.len() > u32::MAX as usize {
-            return Err(GeomError::Tree(format!("{} points exceed the u32 index range", points.len())));
-        }
-        if let Some(index) = points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
-            return Err(GeomError::NonFinitePoint { index, point: points[index] });
-        }
+        check_cloud(points)?;
         let tree = ImmutableKdTree::new_from_slice(points).map_err(|e| GeomError::Tree(format!("{e:?}")))?;
         Ok(Self { points: points.to_vec(), tree })
     }

@@ -251,6 +251,142 @@ impl Lanes {
     }
 }
 
+impl Lanes {
+    /// Each query's nearest point of this cloud, and each point's nearest query, in one scan
+    /// that computes every distance once for both directions (the Chamfer loss's
+    /// correspondences). `rows` gets one `(index, squared distance)` per query; `cols` (of
+    /// [`Self::padded_len`], `(+∞, 0)` to start) keeps each point's nearest so far, queries
+    /// numbered from `first`. Ties go to the lowest index both ways: a lane keeps its first
+    /// minimum (a strict `<`) and the lanes' minima are joined by value, then by index; a point
+    /// keeps its first nearest query, and later calls must number later queries.
+    pub(crate) fn nearest_both_ways(
+        &self,
+        queries: &[[f32; 3]],
+        first: u32,
+        rows: &mut Vec<(u32, f32)>,
+        cols: &mut Columns,
+    ) {
+        assert!(
+            cols.d.len() == self.padded_len() && cols.at.len() == self.padded_len(),
+            "lanes: columns of another cloud"
+        );
+        #[cfg(target_arch = "x86_64")]
+        if simd_level() >= SimdLevel::Avx2 {
+            // SAFETY: the CPU has AVX2 (`simd_level` never exceeds the detected level).
+            return unsafe { self.nearest_both_ways_avx2(queries, first, rows, cols) };
+        }
+        self.nearest_both_ways_portable(queries, first, rows, cols)
+    }
+
+    /// [`Self::nearest_both_ways`] in AVX2 instructions: `minps(d, r)` is `d < r ? d : r`, the
+    /// same value as the portable loop's compare.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn nearest_both_ways_avx2(
+        &self,
+        queries: &[[f32; 3]],
+        first: u32,
+        rows: &mut Vec<(u32, f32)>,
+        cols: &mut Columns,
+    ) {
+        use std::arch::x86_64::*;
+        let [xs, ys, zs] = &self.xyz;
+        assert!(cols.d.len() == xs.len() && cols.at.len() == xs.len() && ys.len() == xs.len() && zs.len() == xs.len());
+        for (i, p) in queries.iter().enumerate() {
+            let q = [_mm256_set1_ps(p[0]), _mm256_set1_ps(p[1]), _mm256_set1_ps(p[2])];
+            let id = _mm256_set1_epi32((first as usize + i) as i32);
+            let mut best = _mm256_set1_ps(f32::INFINITY);
+            let mut at = _mm256_setzero_si256();
+            for c in 0..self.blocks() {
+                let o = c * LANES;
+                // SAFETY: `o + 8 ≤ len` for every array (asserted above); unaligned loads and
+                // stores.
+                unsafe {
+                    let d = self.distances_avx2(&q, o);
+                    let better = _mm256_cmp_ps::<_CMP_LT_OQ>(d, best);
+                    best = _mm256_min_ps(d, best);
+                    at = _mm256_blendv_epi8(at, _mm256_set1_epi32(c as i32), _mm256_castps_si256(better));
+                    let (cd, ca) = (cols.d.as_mut_ptr().add(o), cols.at.as_mut_ptr().add(o).cast::<__m256i>());
+                    let r = _mm256_loadu_ps(cd);
+                    let closer = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(d, r));
+                    _mm256_storeu_ps(cd, _mm256_min_ps(d, r));
+                    _mm256_storeu_si256(ca, _mm256_blendv_epi8(_mm256_loadu_si256(ca), id, closer));
+                }
+            }
+            let (mut b, mut a) = ([0.0f32; LANES], [0u32; LANES]);
+            // SAFETY: arrays of eight lanes.
+            unsafe {
+                _mm256_storeu_ps(b.as_mut_ptr(), best);
+                _mm256_storeu_si256(a.as_mut_ptr().cast(), at);
+            }
+            rows.push(join_minima(&b, &a));
+        }
+    }
+
+    /// [`Self::nearest_both_ways`], portable.
+    #[inline(always)]
+    fn nearest_both_ways_portable(
+        &self,
+        queries: &[[f32; 3]],
+        first: u32,
+        rows: &mut Vec<(u32, f32)>,
+        cols: &mut Columns,
+    ) {
+        for (i, p) in queries.iter().enumerate() {
+            let id = (first as usize + i) as u32;
+            let mut best = [f32::INFINITY; LANES];
+            let mut at = [0u32; LANES];
+            for (c, (cd, ca)) in cols.d.chunks_exact_mut(LANES).zip(cols.at.chunks_exact_mut(LANES)).enumerate() {
+                let d = self.distances(p, c);
+                for l in 0..LANES {
+                    let better = d[l] < best[l];
+                    best[l] = if better { d[l] } else { best[l] };
+                    at[l] = if better { c as u32 } else { at[l] };
+                    let closer = d[l] < cd[l];
+                    cd[l] = if closer { d[l] } else { cd[l] };
+                    ca[l] = if closer { id } else { ca[l] };
+                }
+            }
+            rows.push(join_minima(&best, &at));
+        }
+    }
+}
+
+/// Each point's nearest query so far, for [`Lanes::nearest_both_ways`]: squared distances `d`
+/// and query indices `at`, one slot per padded point.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Columns {
+    pub(crate) d: Vec<f32>,
+    pub(crate) at: Vec<u32>,
+}
+
+impl Columns {
+    /// No query yet: every distance `+∞`, every index 0.
+    pub(crate) fn new(lanes: &Lanes) -> Self {
+        Self { d: vec![f32::INFINITY; lanes.padded_len()], at: vec![0; lanes.padded_len()] }
+    }
+
+    /// Takes `later`'s nearer queries, slot by slot: `later` must hold later queries, so a tie
+    /// keeps this one's (lower) index.
+    pub(crate) fn join(&mut self, later: &Columns) {
+        for ((d, a), (&ld, &la)) in self.d.iter_mut().zip(self.at.iter_mut()).zip(later.d.iter().zip(&later.at)) {
+            if ld < *d {
+                (*d, *a) = (ld, la);
+            }
+        }
+    }
+}
+
+/// The smallest of the lanes' minima `best` and its lowest index (`at[l]` the block of lane
+/// `l`'s minimum); index 0 when every distance is `+∞`.
+fn join_minima(best: &[f32; LANES], at: &[u32; LANES]) -> (u32, f32) {
+    let (i, d) = (1..LANES).map(|l| (at[l] as usize * LANES + l, best[l])).fold(
+        (at[0] as usize * LANES, best[0]),
+        |(bi, bd), (i, d)| if d < bd || (d == bd && i < bi) { (i, d) } else { (bi, bd) },
+    );
+    (i as u32, d)
+}
+
 /// The largest of the lanes' maxima `best` (at least −1) and its lowest slot (`at[l]` the
 /// block of lane `l`'s maximum).
 fn join_lanes(best: &[f32; LANES], at: &[u32; LANES]) -> (f32, usize) {

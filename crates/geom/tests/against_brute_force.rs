@@ -106,6 +106,21 @@ fn check_all(what: &str, points: &[[f32; 3]], queries: &[[f32; 3]], k: usize, rn
     for (i, q) in queries.iter().enumerate() {
         assert_eq!((idx[i], d[i]), brute_force::nearest_one(points, q), "{what} nearest {i}");
     }
+
+    // The Chamfer loss's correspondences both ways (scanned for clouds up to 4,096 points).
+    if !queries.is_empty() {
+        let c = geom::correspondences(queries, points).unwrap();
+        for (i, q) in queries.iter().enumerate() {
+            assert_eq!((c.a_to_b[i], c.a_to_b_sq[i]), brute_force::nearest_one(points, q), "{what} query {i} to cloud");
+        }
+        for (j, p) in points.iter().enumerate() {
+            assert_eq!(
+                (c.b_to_a[j], c.b_to_a_sq[j]),
+                brute_force::nearest_one(queries, p),
+                "{what} point {j} to queries"
+            );
+        }
+    }
 }
 
 #[test]
