@@ -14,7 +14,7 @@ convolutions by their input size) and the rate that gives, beside PyTorch's 1024
 rate in the same run: the same columns as `cargo bench -p trainer --bench throughput -- --parts
 rows` and `cargo bench -p model --bench image_branch` print for ours.
 
-Run it in the same window as the Rust bench (`scripts/bench_peer.sh` runs both, alternating):
+Run it in the same window as the Rust bench (`scripts/bench_peer.sh` runs both, round by round):
 
     python scripts/bench_pytorch.py [--threads 2] [--steps 10] [--json out.json]
 
