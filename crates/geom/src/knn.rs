@@ -30,7 +30,7 @@ pub fn knn_with_layout(
     check_queries(queries)?;
     if cloud.len() <= SCAN_MAX_POINTS && k.get() <= SCAN_MAX_K {
         // A small cloud and a short row: one scan per query (the three nearest of the feature
-        // propagations, the Chamfer loss's nearest), the same rows as the tiled query.
+        // propagations, `nearest` on a small cloud), the same rows as the tiled query.
         let lanes = Lanes::new(cloud.points());
         return Ok(par_rows(queries.len(), k.get(), |i, found, idx, dist| {
             lanes.k_nearest(&queries[i], idx.len(), found);

@@ -249,9 +249,7 @@ impl Lanes {
         }
         join_lanes(&best, &at)
     }
-}
 
-impl Lanes {
     /// Each query's nearest point of this cloud, and each point's nearest query, in one scan
     /// that computes every distance once for both directions (the Chamfer loss's
     /// correspondences). `rows` gets one `(index, squared distance)` per query; `cols` (of

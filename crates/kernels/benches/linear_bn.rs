@@ -7,19 +7,9 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use kernels::linear_bn::Layer;
+use kernels::testing::values;
 use rayon::ThreadPoolBuilder;
 use std::hint::black_box;
-
-/// A deterministic stream in [-scale, scale).
-fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * scale
-        })
-        .collect()
-}
 
 fn bench(c: &mut Criterion) {
     let one = ThreadPoolBuilder::new().num_threads(1).build().unwrap();

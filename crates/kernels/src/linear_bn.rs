@@ -256,6 +256,7 @@ fn add_in_order(parts: Vec<Vec<f64>>, cols: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::values;
 
     /// The layer written out in f64: `(out, ŷ, μ, σ²)`.
     fn reference(l: &Layer, x: &[f64], m: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
@@ -275,16 +276,6 @@ mod tests {
         let out =
             (0..m * cout).map(|i| (l.gamma[i % cout] as f64 * xhat[i] + l.beta[i % cout] as f64).max(0.0)).collect();
         (out, xhat, mean, var)
-    }
-
-    fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * scale
-            })
-            .collect()
     }
 
     /// Over more rows than a block (so the blocks' sums are added), with and without a bias: the

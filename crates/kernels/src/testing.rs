@@ -28,3 +28,15 @@ pub fn assert_close_scaled(got: &[f32], want: &[f32], what: &str) {
     let worst = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst:e} at scale {scale}");
 }
+
+/// Test and bench support: `n` deterministic values in `[-scale, scale)` from `seed` (a
+/// 64-bit linear congruential stream, its top 24 bits).
+pub fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * scale
+        })
+        .collect()
+}
