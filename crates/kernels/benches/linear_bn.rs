@@ -6,7 +6,7 @@
 //! (32 + 3 → 32, 32 → 64), forward and backward (with `dx`), on one thread and on all threads.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use kernels::linear_bn::Layer;
+use kernels::linear_bn::{Activation, Layer};
 use kernels::testing::values;
 use rayon::ThreadPoolBuilder;
 use std::hint::black_box;
@@ -28,7 +28,8 @@ fn bench(c: &mut Criterion) {
         let gamma: Vec<f32> = values(cout, 4, 0.3).iter().map(|v| v + 1.0).collect();
         let beta = values(cout, 5, 0.2);
         let dout = values(m * cout, 6, 1.0);
-        let layer = Layer { w: &w, b: Some(&b), gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5 };
+        let layer =
+            Layer { w: &w, b: Some(&b), gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5, act: Activation::Relu };
         let (_, saved) = layer.forward(&x);
         for (threads, pool) in [("1 thread", &one), ("all threads", &all)] {
             g.bench_function(format!("{name} forward {threads}"), |bch| {

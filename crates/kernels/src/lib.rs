@@ -12,7 +12,9 @@
 //! - [`conv3x3_stride2`]: 3×3 stride-2 convolutions (also the transposed layers' input gradient);
 //! - [`conv_grad`]: a convolution's weight gradient as one product per kernel offset;
 //! - [`gru`]: GCMF's ConvGRU;
-//! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set abstractions;
+//! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set
+//!   abstractions and recurrent units;
+//! - [`group_max`]: the maximum over each group of rows and its adjoint, the set abstractions' pooling;
 //! - [`attention`]: GCMF's linear self-attention with its projections;
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
 //! - [`chunk`]: ACA's gated aggregation and the cross-attention, forward and backward;
@@ -29,6 +31,7 @@ pub mod chunk;
 pub mod conv3x3;
 pub mod conv3x3_stride2;
 pub mod conv_grad;
+pub mod group_max;
 pub mod gru;
 pub mod linear_bn;
 pub mod math;

@@ -1,5 +1,5 @@
-//! One layer of a shared MLP over rows, trained with batch statistics: `relu(BN(x·Wᵀ + b))`,
-//! forward and backward. PMP-Net's set abstractions apply such a layer to every (centre,
+//! One layer of a shared MLP over rows, trained with batch statistics: `act(BN(x·Wᵀ + b))`
+//! with `act` a ReLU or the logistic function, forward and backward. PMP-Net's set abstractions apply such a layer to every (centre,
 //! neighbour) pair (PointNet++'s `Conv2d(1×1) → BatchNorm → ReLU`, docs/performance.md, "PMP-Net's
 //! set abstraction on the host"): with the pairs as rows `[M, C]` the 1×1 convolution is a
 //! matrix product and the norm's statistics are column sums, so the layer needs no change of
@@ -11,22 +11,39 @@
 //! `μ_c = mean(y_c)`, `σ²_c = mean((y_c − μ_c)²)` (biased, as Burn's, which its running variance
 //! also takes), `ŷ = (y − μ)/√(σ² + ε)`, `z = γ·ŷ + β`. Backward with `a = dz·[z > 0]`:
 //! `dγ = Σ a·ŷ`, `dβ = Σ a`, `dy = γ/√(σ² + ε)·(a − mean(a) − ŷ·mean(a·ŷ))`, then the product's
-//! `dW = dyᵀ·x`, `db = Σ dy`, `dx = dy·W`.
+//! `dW = dyᵀ·x`, `db = Σ dy`, `dx = dy·W`. With the logistic function in place of the ReLU
+//! (PMP-Net's recurrent units' gates, `crate`'s users in `model::point::unit`), `a = dz·s·(1 − s)`
+//! with `s = σ(γ·ŷ + β)` recomputed from `ŷ`, the rest unchanged.
 //!
-//! Rows run in blocks of [`BLOCK`] side by side; the column sums are taken per block in `f64` and
-//! added in block order, so the result does not depend on the number of threads.
+//! Rows run in blocks of [`BLOCK`] side by side, and each part makes as few passes over the whole
+//! tensor as its sums allow. Forward: the product, its block's mean and squared deviations while
+//! the block is in cache (in `f64`, the blocks' statistics joined in block order by Chan et al.'s
+//! pairwise update), then one pass that normalises. Backward: one pass for the sums `Σ a`,
+//! `Σ a·ŷ`, then one that recomputes `a` per block and takes `dy`, its part of `dW` and `db`, and
+//! the block's `dx` while `dy` is in cache, so neither `a` nor `dy` is ever stored whole. The
+//! blocks are fixed and joined in order, so the result does not depend on the number of threads.
 
 use rayon::prelude::*;
 
-use crate::math::matmul_t;
+use crate::math::{logistic, matmul_t};
 use crate::simd::with_avx2;
 
 /// Rows per task. Fixed, so the sums' order (and the result, bit for bit) is the same on every
 /// machine.
 pub const BLOCK: usize = 2048;
 
+/// The function after the norm.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Activation {
+    /// `max(z, 0)`: the shared MLPs' layers.
+    #[default]
+    Relu,
+    /// `σ(z) = 1 / (1 + e^−z)` (`crate::math::logistic`): the recurrent units' gates.
+    Sigmoid,
+}
+
 /// A layer's parameters: `w: [cout × cin]` (a 1×1 convolution's weight), the optional bias
-/// `[cout]`, the norm's `gamma`, `beta` `[cout]` and `eps`.
+/// `[cout]`, the norm's `gamma`, `beta` `[cout]` and `eps`, and the activation after the norm.
 #[derive(Clone, Copy, Debug)]
 pub struct Layer<'a> {
     pub w: &'a [f32],
@@ -36,6 +53,7 @@ pub struct Layer<'a> {
     pub cin: usize,
     pub cout: usize,
     pub eps: f32,
+    pub act: Activation,
 }
 
 /// What the forward pass keeps for the backward pass, and the batch statistics (for the running
@@ -74,25 +92,25 @@ impl Layer<'_> {
         var.iter().map(|&v| 1.0 / (v + self.eps).sqrt()).collect()
     }
 
-    /// `x: [M × cin]` → `relu(BN(x·Wᵀ + b)): [M × cout]` with the batch's statistics, and what
+    /// `x: [M × cin]` → `act(BN(x·Wᵀ + b)): [M × cout]` with the batch's statistics, and what
     /// the backward pass needs.
     pub fn forward(&self, x: &[f32]) -> (Vec<f32>, Saved) {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
         let mut y = vec![0.0f32; m * cout];
-        // The product per block, and the block's column sums while it is in cache.
-        let sums: Vec<Vec<f64>> = y
+        // The product per block, and the block's statistics while it is in cache.
+        let stats: Vec<BlockStats> = y
             .par_chunks_mut(BLOCK * cout)
             .zip(x.par_chunks(BLOCK * cin))
             .map(|(yb, xb)| {
                 let rows = xb.len() / cin;
                 matmul_t(yb, xb, false, self.w, true, rows, cin, cout, false);
-                self.bias_and_sums(yb)
+                self.block_stats(yb)
             })
             .collect();
-        let mean: Vec<f32> = add_in_order(sums, cout).iter().map(|s| (s / m as f64) as f32).collect();
-        let squares: Vec<Vec<f64>> = y.par_chunks(BLOCK * cout).map(|yb| self.squared_deviations(yb, &mean)).collect();
-        let var: Vec<f32> = add_in_order(squares, cout).iter().map(|s| (s / m as f64) as f32).collect();
+        let total = stats.into_iter().reduce(BlockStats::join).expect("invariant: M ≥ 1, so one block");
+        let mean: Vec<f32> = total.mean.iter().map(|&v| v as f32).collect();
+        let var: Vec<f32> = total.m2.iter().map(|&v| (v / m as f64) as f32).collect();
         let inv = self.inv_std(&var);
         let mut out = vec![0.0f32; m * cout];
         y.par_chunks_mut(BLOCK * cout)
@@ -102,20 +120,19 @@ impl Layer<'_> {
     }
 
     /// The gradients for the output gradient `dout: [M × cout]`, from the forward's input `x`
-    /// and what it saved; `dx` only when `need_dx`. The output is not needed: its ReLU mask is
-    /// `γ·ŷ + β > 0`, recomputed from `ŷ` exactly as the forward computed it.
+    /// and what it saved; `dx` only when `need_dx`. The output is not needed: the activation's
+    /// derivative (the ReLU's mask `γ·ŷ + β > 0`, or `s·(1 − s)`) is recomputed from `ŷ` exactly as
+    /// the forward computed it.
     pub fn backward(&self, x: &[f32], saved: &Saved, dout: &[f32], need_dx: bool) -> Grads {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
         assert!(dout.len() == m * cout && saved.xhat.len() == m * cout, "linear_bn: sizes");
-        // a = dz·[z > 0] (Burn's ReLU passes no gradient where its output is 0), and per block
-        // its column sums Σ a (dβ) and Σ a·ŷ (dγ), in one pass.
-        let mut a = vec![0.0f32; m * cout];
-        let parts: Vec<(Vec<f64>, Vec<f64>)> = a
-            .par_chunks_mut(BLOCK * cout)
-            .zip(dout.par_chunks(BLOCK * cout))
+        // a = dz·act'(z) (Burn's ReLU passes no gradient where its output is 0): per block its
+        // column sums Σ a (dβ) and Σ a·ŷ (dγ), without storing a.
+        let parts: Vec<(Vec<f64>, Vec<f64>)> = dout
+            .par_chunks(BLOCK * cout)
             .zip(saved.xhat.par_chunks(BLOCK * cout))
-            .map(|((ab, gb), hb)| self.relu_mask(ab, gb, hb))
+            .map(|(gb, hb)| self.activation_sums(gb, hb))
             .collect();
         let (dbeta, dgamma): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
         let (dbeta, dgamma) = (add_in_order(dbeta, cout), add_in_order(dgamma, cout));
@@ -124,16 +141,25 @@ impl Layer<'_> {
         let mean_ah: Vec<f32> = dgamma.iter().map(|s| (s / m as f64) as f32).collect();
         let scale: Vec<f32> = self.gamma.iter().zip(&inv).map(|(g, i)| g * i).collect();
         let means = Means { a: &mean_a, ah: &mean_ah, scale: &scale };
-        // dy in place of a, and per block its part of dW and db.
-        let parts: Vec<(Vec<f32>, Vec<f64>)> = a
-            .par_chunks_mut(BLOCK * cout)
+        // Per block: dy (a recomputed), its part of dW and db, and its rows of dx.
+        let mut dx = vec![0.0f32; if need_dx { m * cin } else { 0 }];
+        let mut dx_blocks: Vec<&mut [f32]> = if need_dx { dx.chunks_mut(BLOCK * cin).collect() } else { Vec::new() };
+        let blocks = dout.len().div_ceil(BLOCK * cout);
+        dx_blocks.resize_with(blocks, || &mut []);
+        let parts: Vec<(Vec<f32>, Vec<f64>)> = dout
+            .par_chunks(BLOCK * cout)
             .zip(saved.xhat.par_chunks(BLOCK * cout))
             .zip(x.par_chunks(BLOCK * cin))
-            .map(|((ab, hb), xb)| {
+            .zip(dx_blocks.into_par_iter())
+            .map(|(((gb, hb), xb), dxb)| {
                 let rows = xb.len() / cin;
-                let db = self.norm_backward(ab, hb, &means);
+                let mut dy = vec![0.0f32; gb.len()];
+                let db = self.norm_backward(&mut dy, gb, hb, &means);
                 let mut dw = vec![0.0f32; cout * cin];
-                matmul_t(&mut dw, ab, true, xb, false, cout, rows, cin, false);
+                matmul_t(&mut dw, &dy, true, xb, false, cout, rows, cin, false);
+                if !dxb.is_empty() {
+                    matmul_t(dxb, &dy, false, self.w, false, rows, cout, cin, false);
+                }
                 (dw, db)
             })
             .collect();
@@ -143,77 +169,89 @@ impl Layer<'_> {
             dw.iter_mut().zip(pw).for_each(|(d, p)| *d += p);
             db.iter_mut().zip(pb).for_each(|(d, p)| *d += p);
         }
-        let dx = need_dx.then(|| {
-            let mut dx = vec![0.0f32; m * cin];
-            dx.par_chunks_mut(BLOCK * cin).zip(a.par_chunks(BLOCK * cout)).for_each(|(xb, ab)| {
-                let rows = ab.len() / cout;
-                matmul_t(xb, ab, false, self.w, false, rows, cout, cin, false);
-            });
-            dx
-        });
         let f = |v: Vec<f64>| v.into_iter().map(|s| s as f32).collect();
-        Grads { dx, dw, db: f(db), dgamma: f(dgamma), dbeta: f(dbeta) }
+        Grads { dx: need_dx.then_some(dx), dw, db: f(db), dgamma: f(dgamma), dbeta: f(dbeta) }
     }
 
     // The passes over one block of rows `[rows × cout]`. Each row's loop runs over the columns,
     // so it is vectorised across them (eight lanes with AVX2); a column's sum still adds its
     // rows one at a time in order, in f64, so the sums are the same whatever the lane count.
-    with_avx2!(bias_and_sums, bias_and_sums_avx2, (yb: &mut [f32]) -> Vec<f64>, bias_and_sums_body);
-    with_avx2!(squared_deviations, squared_deviations_avx2, (yb: &[f32], mean: &[f32]) -> Vec<f64>, squared_deviations_body);
+    with_avx2!(block_stats, block_stats_avx2, (yb: &mut [f32]) -> BlockStats, block_stats_body);
     with_avx2!(normalise, normalise_avx2, (yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32]) -> (), normalise_body);
-    with_avx2!(relu_mask, relu_mask_avx2, (ab: &mut [f32], gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), relu_mask_body);
-    with_avx2!(norm_backward, norm_backward_avx2, (ab: &mut [f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
+    with_avx2!(activation_sums, activation_sums_avx2, (gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), activation_sums_body);
+    with_avx2!(norm_backward, norm_backward_avx2, (dy: &mut [f32], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
 
-    /// `y += b` per row (when the layer has a bias); returns `Σ_rows y` per column.
+    /// `y += b` per row (when the layer has a bias), then the block's column means and sums of
+    /// squared deviations from them (about the mean rounded to f32, each square in f32, the sums
+    /// in f64), the block in cache.
     #[inline(always)]
-    fn bias_and_sums_body(&self, yb: &mut [f32]) -> Vec<f64> {
-        let mut s = vec![0.0f64; self.cout];
-        for row in yb.chunks_exact_mut(self.cout) {
+    fn block_stats_body(&self, yb: &mut [f32]) -> BlockStats {
+        let cout = self.cout;
+        let rows = yb.len() / cout;
+        let mut sum = vec![0.0f64; cout];
+        for row in yb.chunks_exact_mut(cout) {
             if let Some(b) = self.b {
                 row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
             }
-            s.iter_mut().zip(row.iter()).for_each(|(s, &v)| *s += v as f64);
+            sum.iter_mut().zip(row.iter()).for_each(|(s, &v)| *s += v as f64);
         }
-        s
-    }
-
-    /// `Σ_rows (y − μ)²` per column, each square in f32.
-    #[inline(always)]
-    fn squared_deviations_body(&self, yb: &[f32], mean: &[f32]) -> Vec<f64> {
-        let mut s = vec![0.0f64; self.cout];
-        for row in yb.chunks_exact(self.cout) {
-            s.iter_mut().zip(row).zip(mean).for_each(|((s, &v), &mu)| {
+        let mean: Vec<f64> = sum.iter().map(|s| s / rows as f64).collect();
+        let mean32: Vec<f32> = mean.iter().map(|&v| v as f32).collect();
+        let mut m2 = vec![0.0f64; cout];
+        for row in yb.chunks_exact(cout) {
+            m2.iter_mut().zip(row).zip(&mean32).for_each(|((s, &v), &mu)| {
                 let d = v - mu;
                 *s += (d * d) as f64;
             });
         }
-        s
+        BlockStats { rows: rows as f64, mean, m2 }
     }
 
-    /// `ŷ = (y − μ)·inv` in place of `y`, and `out = max(γ·ŷ + β, 0)`.
+    /// `ŷ = (y − μ)·inv` in place of `y`, and `out = act(γ·ŷ + β)`.
     #[inline(always)]
     fn normalise_body(&self, yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32]) {
+        match self.act {
+            Activation::Relu => self.normalise_with(yb, ob, mean, inv, |z| z.max(0.0)),
+            Activation::Sigmoid => self.normalise_with(yb, ob, mean, inv, logistic),
+        }
+    }
+
+    #[inline(always)]
+    fn normalise_with(&self, yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32], act: impl Fn(f32) -> f32) {
         let per_column = || mean.iter().zip(inv).zip(self.gamma.iter().zip(self.beta));
         for (yr, or) in yb.chunks_exact_mut(self.cout).zip(ob.chunks_exact_mut(self.cout)) {
             yr.iter_mut().zip(or.iter_mut()).zip(per_column()).for_each(|((y, o), ((&mu, &inv), (&g, &b)))| {
                 let h = (*y - mu) * inv;
                 *y = h;
-                *o = (g * h + b).max(0.0);
+                *o = act(g * h + b);
             });
         }
     }
 
-    /// `a = dz·[γ·ŷ + β > 0]` in place (`ab`, from `dz` in `gb`); returns `(Σ a, Σ a·ŷ)` per
-    /// column.
+    /// `a = dz·act'(γ·ŷ + β)` for `dz` in `gb`: the ReLU's mask `[z > 0]` or the logistic's
+    /// `s·(1 − s)`, the same expression wherever `a` is needed.
     #[inline(always)]
-    fn relu_mask_body(&self, ab: &mut [f32], gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>) {
+    fn grad_at(&self, act_grad: &impl Fn(f32, f32) -> f32, g: f32, h: f32, gm: f32, bt: f32) -> f32 {
+        act_grad(g, gm * h + bt)
+    }
+
+    /// `(Σ a, Σ a·ŷ)` per column.
+    #[inline(always)]
+    fn activation_sums_body(&self, gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>) {
+        match self.act {
+            Activation::Relu => self.activation_sums_with(gb, hb, relu_grad),
+            Activation::Sigmoid => self.activation_sums_with(gb, hb, logistic_grad),
+        }
+    }
+
+    #[inline(always)]
+    fn activation_sums_with(&self, gb: &[f32], hb: &[f32], act_grad: impl Fn(f32, f32) -> f32) -> (Vec<f64>, Vec<f64>) {
         let cout = self.cout;
         let (mut sa, mut sah) = (vec![0.0f64; cout], vec![0.0f64; cout]);
-        for ((ar, gr), hr) in ab.chunks_exact_mut(cout).zip(gb.chunks_exact(cout)).zip(hb.chunks_exact(cout)) {
+        for (gr, hr) in gb.chunks_exact(cout).zip(hb.chunks_exact(cout)) {
             let per_column = self.gamma.iter().zip(self.beta).zip(sa.iter_mut().zip(sah.iter_mut()));
-            ar.iter_mut().zip(gr).zip(hr).zip(per_column).for_each(|(((a, &g), &h), ((&gm, &bt), (sa, sah)))| {
-                let v = if gm * h + bt > 0.0 { g } else { 0.0 };
-                *a = v;
+            gr.iter().zip(hr).zip(per_column).for_each(|((&g, &h), ((&gm, &bt), (sa, sah)))| {
+                let v = self.grad_at(&act_grad, g, h, gm, bt);
                 *sa += v as f64;
                 *sah += (v * h) as f64;
             });
@@ -221,20 +259,75 @@ impl Layer<'_> {
         (sa, sah)
     }
 
-    /// `dy = γ/√(σ² + ε)·(a − mean(a) − ŷ·mean(a·ŷ))` in place of `a`; returns `Σ dy` per
-    /// column.
+    /// `dy = γ/√(σ² + ε)·(a − mean(a) − ŷ·mean(a·ŷ))` into `dy`, `a` recomputed from `dz` in
+    /// `gb`; returns `Σ dy` per column.
     #[inline(always)]
-    fn norm_backward_body(&self, ab: &mut [f32], hb: &[f32], means: &Means) -> Vec<f64> {
-        let mut db = vec![0.0f64; self.cout];
-        for (ar, hr) in ab.chunks_exact_mut(self.cout).zip(hb.chunks_exact(self.cout)) {
-            let per_column = means.a.iter().zip(means.ah).zip(means.scale.iter().zip(db.iter_mut()));
-            ar.iter_mut().zip(hr).zip(per_column).for_each(|((a, &h), ((&ma, &mah), (&sc, db)))| {
-                let d = sc * (*a - ma - h * mah);
-                *a = d;
-                *db += d as f64;
-            });
+    fn norm_backward_body(&self, dy: &mut [f32], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64> {
+        match self.act {
+            Activation::Relu => self.norm_backward_with(dy, gb, hb, means, relu_grad),
+            Activation::Sigmoid => self.norm_backward_with(dy, gb, hb, means, logistic_grad),
+        }
+    }
+
+    #[inline(always)]
+    fn norm_backward_with(
+        &self,
+        dy: &mut [f32],
+        gb: &[f32],
+        hb: &[f32],
+        means: &Means,
+        act_grad: impl Fn(f32, f32) -> f32,
+    ) -> Vec<f64> {
+        let cout = self.cout;
+        let mut db = vec![0.0f64; cout];
+        for ((dr, gr), hr) in dy.chunks_exact_mut(cout).zip(gb.chunks_exact(cout)).zip(hb.chunks_exact(cout)) {
+            let params = self.gamma.iter().zip(self.beta);
+            let per_column = params.zip(means.a.iter().zip(means.ah)).zip(means.scale.iter().zip(db.iter_mut()));
+            dr.iter_mut().zip(gr).zip(hr).zip(per_column).for_each(
+                |(((d, &g), &h), (((&gm, &bt), (&ma, &mah)), (&sc, db)))| {
+                    let a = self.grad_at(&act_grad, g, h, gm, bt);
+                    let v = sc * (a - ma - h * mah);
+                    *d = v;
+                    *db += v as f64;
+                },
+            );
         }
         db
+    }
+}
+
+/// The ReLU's gradient for `dz = g` at `z`: Burn's, none where the output is 0.
+#[inline(always)]
+fn relu_grad(g: f32, z: f32) -> f32 {
+    if z > 0.0 { g } else { 0.0 }
+}
+
+/// The logistic's gradient for `dz = g` at `z`: `g·s·(1 − s)`, `s = σ(z)`.
+#[inline(always)]
+fn logistic_grad(g: f32, z: f32) -> f32 {
+    let s = logistic(z);
+    g * (s * (1.0 - s))
+}
+
+/// One block's rows, column means and sums of squared deviations from them (`f64`).
+struct BlockStats {
+    rows: f64,
+    mean: Vec<f64>,
+    m2: Vec<f64>,
+}
+
+impl BlockStats {
+    /// Two blocks' statistics as one (Chan, Golub and LeVeque's pairwise update): with
+    /// `δ = μ_b − μ_a`, `μ = μ_a + δ·n_b/n`, `M2 = M2_a + M2_b + δ²·n_a·n_b/n`.
+    fn join(self, b: BlockStats) -> BlockStats {
+        let n = self.rows + b.rows;
+        let wb = b.rows / n;
+        let mean = self.mean.iter().zip(&b.mean).map(|(&ma, &mb)| ma + (mb - ma) * wb).collect();
+        let m2 = (self.m2.iter().zip(&b.m2))
+            .zip(self.mean.iter().zip(&b.mean))
+            .map(|((&sa, &sb), (&ma, &mb))| sa + sb + (mb - ma) * (mb - ma) * self.rows * wb)
+            .collect();
+        BlockStats { rows: n, mean, m2 }
     }
 }
 
@@ -274,14 +367,21 @@ mod tests {
         let xhat: Vec<f64> =
             (0..m * cout).map(|i| (y[i] - mean[i % cout]) / (var[i % cout] + l.eps as f64).sqrt()).collect();
         let out =
-            (0..m * cout).map(|i| (l.gamma[i % cout] as f64 * xhat[i] + l.beta[i % cout] as f64).max(0.0)).collect();
+            (0..m * cout).map(|i| act(l.act, l.gamma[i % cout] as f64 * xhat[i] + l.beta[i % cout] as f64)).collect();
         (out, xhat, mean, var)
     }
 
-    /// Over more rows than a block (so the blocks' sums are added), with and without a bias: the
-    /// output, `ŷ` and the statistics equal the layer written out in f64, and every gradient
-    /// equals the central difference of `L = Σ out·g` in f64 (the reference is smooth away from
-    /// the ReLU's kink; the test's rows stay at least 1e-3 from it).
+    fn act(a: Activation, z: f64) -> f64 {
+        match a {
+            Activation::Relu => z.max(0.0),
+            Activation::Sigmoid => 1.0 / (1.0 + (-z).exp()),
+        }
+    }
+
+    /// Over more rows than a block (so the blocks' sums are added), with and without a bias, for
+    /// both activations: the output, `ŷ` and the statistics equal the layer written out in f64,
+    /// and every gradient equals the central difference of `L = Σ out·g` in f64 (the reference is
+    /// smooth away from the ReLU's kink; the test's rows stay at least 1e-3 from it).
     #[test]
     fn forward_and_gradients_equal_the_definition() {
         let (m, cin, cout) = (BLOCK + 357, 5, 4);
@@ -291,14 +391,16 @@ mod tests {
         let gamma: Vec<f32> = values(cout, 4, 0.5).iter().map(|v| v + 1.0).collect();
         let beta = values(cout, 5, 0.4);
         let g = values(m * cout, 6, 1.0);
-        for bias in [Some(b.as_slice()), None] {
-            let l = Layer { w: &w, b: bias, gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5 };
+        let cases =
+            [Activation::Relu, Activation::Sigmoid].into_iter().flat_map(|a| [(a, Some(b.as_slice())), (a, None)]);
+        for (activation, bias) in cases {
+            let l = Layer { w: &w, b: bias, gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5, act: activation };
             let (out, saved) = l.forward(&x);
             let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
             let (want, xhat, mean, var) = reference(&l, &x64, m);
             let close = |a: &[f32], b: &[f64], tol: f64, what: &str| {
                 let worst = a.iter().zip(b).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
-                assert!(worst <= tol, "{what}: worst difference {worst:e}");
+                assert!(worst <= tol, "{activation:?}, {what}: worst difference {worst:e}");
             };
             close(&out, &want, 2e-5, "output");
             close(&saved.xhat, &xhat, 2e-5, "ŷ");
@@ -320,7 +422,9 @@ mod tests {
                         let v = (0..m).map(|r| (y[r * coutu + c] - mu).powi(2)).sum::<f64>() / m as f64;
                         let is = 1.0 / (v + 1e-5f32 as f64).sqrt();
                         (0..m)
-                            .map(|r| (gm[c] * (y[r * coutu + c] - mu) * is + bt[c]).max(0.0) * g[r * coutu + c] as f64)
+                            .map(|r| {
+                                act(activation, gm[c] * (y[r * coutu + c] - mu) * is + bt[c]) * g[r * coutu + c] as f64
+                            })
                             .sum::<f64>()
                     })
                     .sum()
@@ -342,7 +446,7 @@ mod tests {
                     let want = diff(which, i);
                     assert!(
                         (got[i] as f64 - want).abs() <= 2e-3 * want.abs().max(1.0),
-                        "{what}[{i}]: {} against {want}",
+                        "{activation:?}, {what}[{i}]: {} against {want}",
                         got[i]
                     );
                 }
@@ -368,7 +472,7 @@ mod tests {
         let gamma = vec![1.0; cout];
         let beta = values(cout, 9, 0.2);
         let g = values(m * cout, 10, 1.0);
-        let l = Layer { w: &w, b: None, gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5 };
+        let l = Layer { w: &w, b: None, gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5, act: Activation::Sigmoid };
         let run = || {
             let (out, saved) = l.forward(&x);
             let grads = l.backward(&x, &saved, &g, true);

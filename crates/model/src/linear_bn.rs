@@ -1,7 +1,9 @@
 //! One shared-MLP layer over rows, `[M, C_in] → relu(BN(x·Wᵀ + b)): [M, C_out]`, with the
 //! weight of a 1×1 [`Conv2d`] (PointNet++'s layer, so checkpoints keep PMP-Net's names and
 //! shapes) and a [`BatchNorm`]. PMP-Net's set abstractions call it with their (centre,
-//! neighbour) pairs as rows (`crate::point::shared_mlp::GroupMlp::forward_rows`).
+//! neighbour) pairs as rows (`crate::point::shared_mlp::GroupMlp::forward_rows`), its recurrent
+//! units with their points as rows and the logistic function in place of the ReLU for two of
+//! their gates (`crate::point::unit`, [`layer_1d_with`]).
 //!
 //! In training on flex it is a custom autodiff step whose forward and backward are
 //! `kernels::linear_bn` (one pass per block of rows for each part, no layout change); the
@@ -21,9 +23,9 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::nn::BatchNorm;
 use burn::nn::conv::{Conv1d, Conv2d};
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Tensor, TensorData};
-use kernels::linear_bn::{Layer, Saved};
+use kernels::linear_bn::{Activation, Layer, Saved};
 
 use crate::ops::values;
 
@@ -31,13 +33,19 @@ use crate::ops::values;
 /// `[C_out, C_in, 1, 1]`): the host step in training on flex, Burn's ops elsewhere.
 pub fn layer(conv: &Conv2d, bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
     assert!(conv.weight.dims()[2..] == [1, 1] && conv.groups == 1, "a 1×1 convolution without groups");
-    weights_layer(conv.weight.val(), conv.bias.as_ref().map(|b| b.val()), bn, x)
+    weights_layer(conv.weight.val(), conv.bias.as_ref().map(|b| b.val()), bn, x, Activation::Relu)
 }
 
 /// As [`layer`] for a pointwise 1-D convolution (`[C_out, C_in, 1]`, kernel 1, stride 1).
 pub fn layer_1d(conv: &Conv1d, bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+    layer_1d_with(conv, bn, x, Activation::Relu)
+}
+
+/// `act(bn(conv(x)))` for rows `x: [M, C_in]` and a pointwise 1-D convolution, with the ReLU or
+/// the logistic function after the norm.
+pub fn layer_1d_with(conv: &Conv1d, bn: &BatchNorm, x: Tensor<2>, act: Activation) -> Tensor<2> {
     assert!(conv.kernel_size == 1 && conv.stride == 1 && conv.groups == 1, "a pointwise convolution");
-    weights_layer(conv.weight.val(), conv.bias.as_ref().map(|b| b.val()), bn, x)
+    weights_layer(conv.weight.val(), conv.bias.as_ref().map(|b| b.val()), bn, x, act)
 }
 
 /// The layer for a weight `[C_out, C_in, 1, …]` of any rank `D`: the step where it applies
@@ -47,26 +55,32 @@ fn weights_layer<const D: usize>(
     bias: Option<Tensor<1>>,
     bn: &BatchNorm,
     x: Tensor<2>,
+    act: Activation,
 ) -> Tensor<2> {
-    let args = Args { weight: &weight, bias: bias.as_ref(), bn, x: &x };
+    let args = Args { weight: &weight, bias: bias.as_ref(), bn, x: &x, act };
     if bn.training.is_enabled()
         && let Some(y) = run::<Flex, NoCheckpointing, D>(&args).or_else(|| run::<Flex, BalancedCheckpointing, D>(&args))
     {
         return y;
     }
-    burn_layer(weight, bias, bn, x)
+    burn_layer(weight, bias, bn, x, act)
 }
 
 /// The same layer as Burn's ops: the reference, and the path outside training on flex. Where
 /// the norm uses its running statistics (evaluation, or a frozen norm), they are folded into the
 /// product (`W' = s·W`, `b' = s·(b − μ) + β` with `s = γ/√(σ² + ε)`, the norm's own arithmetic
-/// regrouped), so the layer is one product and a ReLU.
+/// regrouped), so the layer is one product and the activation.
 pub fn burn_layer<const D: usize>(
     weight: Tensor<D>,
     bias: Option<Tensor<1>>,
     bn: &BatchNorm,
     x: Tensor<2>,
+    act: Activation,
 ) -> Tensor<2> {
+    let act = |t: Tensor<2>| match act {
+        Activation::Relu => relu(t),
+        Activation::Sigmoid => sigmoid(t),
+    };
     let [cout, cin] = [weight.dims()[0], weight.dims()[1]];
     let w = weight.reshape([cout, cin]);
     if !(x.device().is_autodiff() && bn.training.is_enabled()) {
@@ -77,13 +91,13 @@ pub fn burn_layer<const D: usize>(
         let b = bias.unwrap_or_else(|| Tensor::zeros([cout], &device));
         let shift = (b - mean) * s.clone() + bn.beta.val();
         let w = w * s.unsqueeze_dim(1);
-        return relu(x.matmul(w.transpose()) + shift.unsqueeze_dim(0));
+        return act(x.matmul(w.transpose()) + shift.unsqueeze_dim(0));
     }
     let mut y = x.matmul(w.transpose()); // [M, C_out]
     if let Some(b) = bias {
         y = y + b.unsqueeze_dim(0);
     }
-    relu(bn.forward(y))
+    act(bn.forward(y))
 }
 
 thread_local! {
@@ -101,6 +115,7 @@ struct Args<'a, const D: usize> {
     bias: Option<&'a Tensor<1>>,
     bn: &'a BatchNorm,
     x: &'a Tensor<2>,
+    act: Activation,
 }
 
 /// The step's backward pass.
@@ -121,6 +136,7 @@ struct State<B: Backend> {
     cin: usize,
     cout: usize,
     eps: f32,
+    act: Activation,
     saved: Saved,
     real: [bool; 5],
     /// The weight's shape, `[C_out, C_in, 1, …]`.
@@ -137,6 +153,7 @@ impl<B: Backend> State<B> {
             cin: self.cin,
             cout: self.cout,
             eps: self.eps,
+            act: self.act,
         }
     }
 }
@@ -212,9 +229,10 @@ where
         let (xv, w, b) = (values(inner), values(weight.inner()), bias.map(|b| values(b.inner())));
         let (gamma, beta) = (values(gamma.inner()), values(beta.inner()));
         let eps = bn.epsilon as f32;
-        let layer = Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps };
+        let act = a.act;
+        let layer = Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps, act };
         let (out, saved) = layer.forward(&xv);
-        (State { x: xi, w, b, gamma, beta, cin, cout, eps, saved, real, w_shape }, out)
+        (State { x: xi, w, b, gamma, beta, cin, cout, eps, act, saved, real, w_shape }, out)
     };
     update_running(bn, &state.saved, &x.device());
     let out = Tensor::<2>::from_data(TensorData::new(out, [m, cout]), &inner_device);
@@ -271,22 +289,30 @@ mod tests {
         (out, steps_on_this_thread() - before)
     }
 
-    /// PMP-Net's set-abstraction shapes at the benchmark's size (and a small odd one, with and
-    /// without bias): the step's output, every gradient (input, weight, bias, γ, β) and the
-    /// running statistics it leaves equal Burn's ops and tape; outside training it is not taken.
+    /// PMP-Net's set-abstraction shapes at the benchmark's size, a recurrent unit's gate with the
+    /// logistic function (and small odd ones, with and without bias): the step's output, every
+    /// gradient (input, weight, bias, γ, β) and the running statistics it leaves equal Burn's ops
+    /// and tape; outside training it is not taken.
     #[test]
     fn the_step_equals_burns_tape_and_running_statistics() {
         let ad = Device::flex().autodiff();
         let mut last = None;
-        for (m, cin, cout, bias) in [(4 * 512 * 32, 6, 16, true), (4 * 128 * 32, 35, 32, true), (37, 5, 3, false)] {
+        let (rl, sg) = (Activation::Relu, Activation::Sigmoid);
+        for (m, cin, cout, bias, act) in [
+            (4 * 512 * 32, 6, 16, true, rl),
+            (4 * 128 * 32, 35, 32, true, rl),
+            (4 * 1024, 64, 32, true, sg),
+            (41, 6, 5, false, sg),
+            (37, 5, 3, false, rl),
+        ] {
             let conv = Conv2dConfig::new([cin, cout], [1, 1]).with_bias(bias).init(&ad);
             let (bn_step, bn_burn) = (BatchNormConfig::new(cout).init(&ad), BatchNormConfig::new(cout).init(&ad));
             let x = Tensor::<2>::random([m, cin], Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
-            let (host, taken) = counted(|| layer(&conv, &bn_step, x.clone()));
-            assert_eq!(taken, 1, "{m}: the step is taken");
             let bias = conv.bias.as_ref().map(|b| b.val());
-            let reference = burn_layer(conv.weight.val(), bias, &bn_burn, x.clone());
-            let what = format!("[{m}, {cin}] → {cout}");
+            let (host, taken) = counted(|| weights_layer(conv.weight.val(), bias.clone(), &bn_step, x.clone(), act));
+            assert_eq!(taken, 1, "{m}: the step is taken");
+            let reference = burn_layer(conv.weight.val(), bias, &bn_burn, x.clone(), act);
+            let what = format!("[{m}, {cin}] → {cout}, {act:?}");
             assert_close(&values(host.clone()), &values(reference.clone()), &format!("{what}: output"));
             let r = Tensor::<2>::random([m, cout], Distribution::Uniform(-1.0, 1.0), &ad);
             let (gh, gr) = ((host * r.clone()).sum().backward(), (reference * r).sum().backward());
@@ -317,7 +343,7 @@ mod tests {
             }
             last = Some((conv, bn_step));
         }
-        let (conv_last, bn_last) = last.expect("three cases");
+        let (conv_last, bn_last) = last.expect("the cases");
         // Outside training (a device without autodiff), with the running statistics the steps
         // above left: the folded layer equals Burn's norm in evaluation, and no step is taken.
         let flex = Device::flex();
@@ -325,7 +351,9 @@ mod tests {
         let x = Tensor::<2>::random([300, 5], Distribution::Uniform(-1.0, 1.0), &flex);
         let (folded, taken) = counted(|| layer(&conv, &bn, x.clone()));
         assert_eq!(taken, 0, "not on a device without autodiff");
-        let want = relu(bn.forward(x.matmul(conv.weight.val().reshape([3, 5]).transpose())));
-        assert_close(&values(folded), &values(want), "the folded evaluation layer");
+        let product = x.clone().matmul(conv.weight.val().reshape([3, 5]).transpose());
+        assert_close(&values(folded), &values(relu(bn.forward(product.clone()))), "the folded evaluation layer");
+        let folded = weights_layer(conv.weight.val(), None, &bn, x, Activation::Sigmoid);
+        assert_close(&values(folded), &values(sigmoid(bn.forward(product))), "the folded layer, logistic");
     }
 }

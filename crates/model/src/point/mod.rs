@@ -1,6 +1,7 @@
 //! The point-cloud branch: PMP-Net (paper §III-C), one file per block type.
 
 pub mod feature_propagation;
+pub mod group_max;
 pub mod pmp;
 pub mod set_abstraction;
 pub mod shared_mlp;

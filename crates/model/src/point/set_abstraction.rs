@@ -12,6 +12,7 @@ use geom::{PointIndex, QueryLayout};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::group_max::group_max;
 use super::shared_mlp::GroupMlp;
 use crate::host::{gather_rows, global_index};
 
@@ -78,7 +79,7 @@ impl SetAbstraction {
             let x = Tensor::cat(vec![xyz, features.swap_dims(1, 2)], 2).reshape([b * n, 3 + c]);
             let out = self.mlp.forward_rows(x); // [B·N, C']
             let c_out = out.dims()[1];
-            let out = out.reshape([b, n, c_out]).max_dim(1).swap_dims(1, 2); // [B, C', 1]
+            let out = group_max(out, n).reshape([b, 1, c_out]).swap_dims(1, 2); // [B, C', 1]
             return (Tensor::zeros([b, 1, 3], &device), vec![vec![[0.0; 3]]; b], out);
         }
         let s = self.npoint.min(n);
@@ -118,7 +119,7 @@ impl SetAbstraction {
         let x = Tensor::cat(vec![grouped_xyz.reshape([b * s * k, 3]), grouped_feat], 1);
         let out = self.mlp.forward_rows(x); // [B·S·K, C']
         let c_out = out.dims()[1];
-        let out = out.reshape([b * s, k, c_out]).max_dim(1).reshape([b, s, c_out]).swap_dims(1, 2); // [B, C', S]
+        let out = group_max(out, k).reshape([b, s, c_out]).swap_dims(1, 2); // [B, C', S]
         (new_xyz, centres_host, out)
     }
 }

@@ -1,0 +1,95 @@
+//! The maximum over each group of `k` consecutive rows, per column, and its adjoint: PointNet++'s
+//! pooling after a set abstraction's shared MLP, with the (centre, neighbour) pairs as rows
+//! `[G·k, C]` and each centre's `k` neighbours consecutive (docs/performance.md, "PMP-Net's
+//! recurrent units as rows, and the set abstractions' pooling").
+//!
+//! The row that gives a column's maximum is the first of the group to reach it (a strict `>`
+//! in row order), so the gradient goes to one row, as Burn's `max_dim` sends it to the index
+//! it returns. A NaN never compares greater, so it is the maximum only as a group's first row.
+
+use rayon::prelude::*;
+
+/// Groups per task.
+const GROUPS_PER_TASK: usize = 64;
+
+/// `x: [groups·k × c]` → the maxima `[groups × c]` and, per maximum, its row within the group
+/// (`0..k`).
+pub fn forward(x: &[f32], groups: usize, k: usize, c: usize) -> (Vec<f32>, Vec<u32>) {
+    assert!(k > 0 && c > 0 && k <= u32::MAX as usize, "group_max: k and c must be positive");
+    assert_eq!(x.len(), groups * k * c, "group_max: x is not [groups·k × c]");
+    let mut max = vec![0.0f32; groups * c];
+    let mut arg = vec![0u32; groups * c];
+    max.par_chunks_mut(GROUPS_PER_TASK * c)
+        .zip(arg.par_chunks_mut(GROUPS_PER_TASK * c))
+        .zip(x.par_chunks(GROUPS_PER_TASK * k * c))
+        .for_each(|((mb, ab), xb)| {
+            for ((m, a), group) in mb.chunks_exact_mut(c).zip(ab.chunks_exact_mut(c)).zip(xb.chunks_exact(k * c)) {
+                m.copy_from_slice(&group[..c]);
+                for (r, row) in group.chunks_exact(c).enumerate().skip(1) {
+                    for ((m, a), &v) in m.iter_mut().zip(a.iter_mut()).zip(row) {
+                        if v > *m {
+                            *m = v;
+                            *a = r as u32;
+                        }
+                    }
+                }
+            }
+        });
+    (max, arg)
+}
+
+/// The adjoint: `dmax: [groups × c]` → `dx: [groups·k × c]`, each value at the row its maximum
+/// came from, zero elsewhere.
+pub fn backward(dmax: &[f32], arg: &[u32], groups: usize, k: usize, c: usize) -> Vec<f32> {
+    assert!(dmax.len() == groups * c && arg.len() == groups * c, "group_max: dmax, arg not [groups × c]");
+    let mut dx = vec![0.0f32; groups * k * c];
+    dx.par_chunks_mut(GROUPS_PER_TASK * k * c)
+        .zip(dmax.par_chunks(GROUPS_PER_TASK * c))
+        .zip(arg.par_chunks(GROUPS_PER_TASK * c))
+        .for_each(|((xb, db), ab)| {
+            for ((group, d), a) in xb.chunks_exact_mut(k * c).zip(db.chunks_exact(c)).zip(ab.chunks_exact(c)) {
+                for (col, (&d, &r)) in d.iter().zip(a).enumerate() {
+                    group[r as usize * c + col] = d;
+                }
+            }
+        });
+    dx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::values;
+
+    /// Against the definition, over more groups than a task, with ties (repeated rows, as a
+    /// ball query pads its group with its first point) that must go to the first row, and one
+    /// group of a single row.
+    #[test]
+    fn maxima_their_rows_and_the_adjoint_follow_the_definition() {
+        for (groups, k, c) in [(GROUPS_PER_TASK * 2 + 5, 7, 3), (3, 1, 4), (1, 32, 33)] {
+            let mut x = values(groups * k * c, 11, 1.0);
+            // Group 0 repeats its first row everywhere: every column ties, row 0 wins.
+            for r in 1..k {
+                let (first, rest) = x.split_at_mut(r * c);
+                rest[..c].copy_from_slice(&first[..c]);
+            }
+            let (max, arg) = forward(&x, groups, k, c);
+            for g in 0..groups {
+                for col in 0..c {
+                    let column: Vec<f32> = (0..k).map(|r| x[(g * k + r) * c + col]).collect();
+                    let best = column.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let first = column.iter().position(|&v| v == best).unwrap();
+                    assert_eq!(max[g * c + col], best, "group {g}, column {col}");
+                    assert_eq!(arg[g * c + col] as usize, first, "group {g}, column {col}: the first row");
+                }
+            }
+            let d = values(groups * c, 12, 1.0);
+            let dx = backward(&d, &arg, groups, k, c);
+            for (i, &v) in dx.iter().enumerate() {
+                let (g, r, col) = (i / (k * c), i / c % k, i % c);
+                let want = if arg[g * c + col] as usize == r { d[g * c + col] } else { 0.0 };
+                assert_eq!(v, want, "dx[{i}]");
+            }
+        }
+    }
+}
