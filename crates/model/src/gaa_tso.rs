@@ -297,7 +297,7 @@ impl StageFusion for GeometryFusion<'_> {
         let pixels = back_project(input.pre_depth, &cams); // [B, h·w, 3]
         let (Some(aca), Some(gcmf)) = (&self.model.aca[k], &self.model.gcmf[k]) else {
             return match &self.model.plain[k] {
-                Some(plain) => plain.forward(input.feature, &pixels, &step.points, step.features.clone()),
+                Some(plain) => plain.forward(input.feature, &pixels, &step.points, step.features.clone(), self.policy),
                 None => input.feature,
             };
         };
