@@ -6,7 +6,8 @@
 //!
 //! The points are rows throughout (`[B·N, C]`), so each gate is one `crate::linear_bn` layer:
 //! in training on flex one host step for the product, the norm and the activation, forward and
-//! backward (docs/performance.md, "PMP-Net's recurrent units as rows").
+//! backward (docs/performance.md, "PMP-Net's recurrent units as rows, and the set abstractions'
+//! pooling").
 
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
