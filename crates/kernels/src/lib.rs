@@ -14,6 +14,7 @@
 //! - [`gru`]: GCMF's ConvGRU;
 //! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set
 //!   abstractions and recurrent units;
+//! - [`grouping`]: a set abstraction's (centre, neighbour) rows and their adjoint;
 //! - [`group_max`]: the maximum over each group of rows and its adjoint, the set abstractions' pooling;
 //! - [`attention`]: GCMF's linear self-attention with its projections;
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
@@ -32,6 +33,7 @@ pub mod conv3x3;
 pub mod conv3x3_stride2;
 pub mod conv_grad;
 pub mod group_max;
+pub mod grouping;
 pub mod gru;
 pub mod linear_bn;
 pub mod math;

@@ -2,6 +2,7 @@
 
 pub mod feature_propagation;
 pub mod group_max;
+pub mod grouping;
 pub mod pmp;
 pub mod set_abstraction;
 pub mod shared_mlp;

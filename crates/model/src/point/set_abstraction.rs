@@ -13,8 +13,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::group_max::group_max;
+use super::grouping::group;
 use super::shared_mlp::GroupMlp;
-use crate::host::{gather_rows, global_index};
 
 /// Which points of the ball a set-abstraction group takes (`model.point.sa_grouping`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -110,13 +110,8 @@ impl SetAbstraction {
             centres_host.push(queries);
             groups.push(group);
         }
-        let new_xyz = gather_rows(xyz.clone(), global_index(&centres, n, &device)).reshape([b, s, 3]);
-        let group_idx = global_index(&groups, n, &device);
         // The (centre, neighbour) pairs as rows [B·S·K, 3 + C]: relative coordinates, then features.
-        let grouped_xyz =
-            gather_rows(xyz, group_idx.clone()).reshape([b * s, k, 3]) - new_xyz.clone().reshape([b * s, 1, 3]);
-        let grouped_feat = gather_rows(features.swap_dims(1, 2), group_idx); // [B·S·K, C]
-        let x = Tensor::cat(vec![grouped_xyz.reshape([b * s * k, 3]), grouped_feat], 1);
+        let (x, new_xyz) = group(xyz, features, &centres, &groups, k);
         let out = self.mlp.forward_rows(x); // [B·S·K, C']
         let c_out = out.dims()[1];
         let out = group_max(out, k).reshape([b, s, c_out]).swap_dims(1, 2); // [B, C', S]
