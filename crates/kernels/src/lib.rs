@@ -15,6 +15,7 @@
 //! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set
 //!   abstractions and recurrent units;
 //! - [`grouping`]: a set abstraction's (centre, neighbour) rows and their adjoint;
+//! - [`interpolation`]: a feature propagation's three-nearest interpolation and its adjoint;
 //! - [`group_max`]: the maximum over each group of rows and its adjoint, the set abstractions' pooling;
 //! - [`attention`]: GCMF's linear self-attention with its projections;
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
@@ -35,6 +36,7 @@ pub mod conv_grad;
 pub mod group_max;
 pub mod grouping;
 pub mod gru;
+pub mod interpolation;
 pub mod linear_bn;
 pub mod math;
 pub mod resample;

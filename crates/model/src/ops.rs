@@ -22,8 +22,10 @@
 //! need a trait implementation per backend and autodiff wrapper. The custom autodiff step of
 //! `crate::recompute` is where Burn's extension API is used.
 
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::ops::{Backward, OpsKind};
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Backend, DispatchKindConversion, DispatchTensor, Flex};
+use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
@@ -165,6 +167,41 @@ where
     DispatchTensor: DispatchKindConversion<B>,
 {
     tensor(values, shape, device).try_into_primitive::<B>().expect("invariant: on the step's backend")
+}
+
+/// An input of a custom autodiff step on `Autodiff<B, C>`: its primitive there (whose node is the
+/// step's parent) and its values' tensor on `B`; `None` where `x` is of another backend or
+/// checkpointing strategy (the step does not apply).
+pub fn step_input<B, C, const D: usize>(x: &Tensor<D>) -> Option<(FloatTensor<Autodiff<B, C>>, Tensor<D>)>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
+{
+    let tracked = x.clone().try_into_primitive::<Autodiff<B, C>>().ok()?;
+    let inner = Tensor::<D>::from_primitive::<B>(x.clone().inner().try_into_primitive::<B>().ok()?);
+    Some((tracked, inner))
+}
+
+/// A custom step's output `out` recorded on the graph with `parents` (from [`step_input`]):
+/// with `state` for the backward pass where a parent is tracked, without it where none is.
+pub fn finish_step<B, C, S, const N: usize, const D: usize>(
+    step: S,
+    parents: [&FloatTensor<Autodiff<B, C>>; N],
+    state: S::State,
+    out: FloatTensor<B>,
+) -> Tensor<D>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    S: Backward<B, N>,
+    DispatchTensor: DispatchKindConversion<Autodiff<B, C>>,
+{
+    let out = match step.prepare::<C>(parents.map(|p| p.node())).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish(state, out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Tensor::from_primitive::<Autodiff<B, C>>(out)
 }
 
 /// A 3×3 convolution, stride 1, no dilation or groups, one pixel of zero padding on each side:

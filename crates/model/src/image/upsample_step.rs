@@ -12,11 +12,11 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::tensor::Tensor;
 
-use crate::ops::{primitive, values};
+use crate::ops::{finish_step, primitive, step_input, values};
 
 /// The step's backward pass.
 #[derive(Debug)]
@@ -62,17 +62,12 @@ where
     C: CheckpointStrategy,
     DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
 {
-    let tracked = x.clone().try_into_primitive::<Autodiff<B, C>>().ok()?;
-    let inner = Tensor::<4>::from_primitive::<B>(x.clone().inner().try_into_primitive::<B>().ok()?);
+    let (tracked, inner) = step_input::<B, C, 4>(x)?;
     let shape @ [b, c, h, w] = inner.dims();
     let device = inner.device();
     let y = kernels::resample::upsample(&values(inner), b * c, h, w, factor);
     let y = primitive::<B, 4>(y, [b, c, h * factor, w * factor], &device);
-    let out = match UpsampleStep.prepare::<C>([tracked.node()]).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => prep.finish(State { shape, factor }, y),
-        OpsKind::UnTracked(prep) => prep.finish(y),
-    };
-    Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+    Some(finish_step(UpsampleStep, [&tracked], State { shape, factor }, y))
 }
 
 #[cfg(test)]

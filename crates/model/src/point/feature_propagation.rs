@@ -4,12 +4,12 @@
 //! own features, then a shared MLP.
 
 use burn::module::Module;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use geom::PointIndex;
 use rayon::prelude::*;
 
+use super::interpolation::interpolate;
 use super::shared_mlp::PointMlp;
-use crate::host::{gather_rows, global_index};
 
 #[derive(Module, Debug)]
 pub struct FeaturePropagation {
@@ -32,8 +32,6 @@ impl FeaturePropagation {
         sparse: Tensor<3>,
     ) -> Tensor<3> {
         let [b, _, n] = dense.dims();
-        let [_, c2, s] = sparse.dims();
-        let device = dense.device();
         // Invariants, not data checks: both clouds come from `host::clouds` (finite,
         // non-empty), so neither the index nor the search can fail. The batch's clouds side by side.
         let found: Vec<geom::ThreeNn> = dense_xyz
@@ -49,9 +47,11 @@ impl FeaturePropagation {
             idx.push(nn.indices);
             weights.extend(nn.weights);
         }
-        let w = Tensor::<3>::from_data(TensorData::new(weights, [b, n, 3]), &device).reshape([b, n, 3, 1]);
-        let picked = gather_rows(sparse.swap_dims(1, 2), global_index(&idx, s, &device)).reshape([b, n, 3, c2]);
-        let interpolated = (picked * w).sum_dim(2).reshape([b, n, c2]).swap_dims(1, 2); // [B, C2, N]
-        self.mlp.forward(Tensor::cat(vec![interpolated, dense], 1))
+        let interpolated = interpolate(sparse, &idx, weights); // [B·N, C2]
+        let c1 = dense.dims()[1];
+        let rows = Tensor::cat(vec![interpolated, dense.swap_dims(1, 2).reshape([b * n, c1])], 1); // [B·N, C2 + C1]
+        let out = self.mlp.forward_rows(rows); // [B·N, C']
+        let c_out = out.dims()[1];
+        out.reshape([b, n, c_out]).swap_dims(1, 2)
     }
 }

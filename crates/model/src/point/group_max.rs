@@ -9,11 +9,11 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::tensor::Tensor;
 
-use crate::ops::{primitive, values};
+use crate::ops::{finish_step, primitive, step_input, values};
 
 /// `rows: [G·K, C]`, each group's `K` rows consecutive → the maximum of each group per column,
 /// `[G, C]`.
@@ -65,18 +65,13 @@ where
     C: CheckpointStrategy,
     DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
 {
-    let tracked = rows.clone().try_into_primitive::<Autodiff<B, C>>().ok()?;
-    let inner = Tensor::<2>::from_primitive::<B>(rows.clone().inner().try_into_primitive::<B>().ok()?);
+    let (tracked, inner) = step_input::<B, C, 2>(rows)?;
     let [m, c] = inner.dims();
     let groups = m / k;
     let device = inner.device();
     let (max, arg) = kernels::group_max::forward(&values(inner), groups, k, c);
     let y = primitive::<B, 2>(max, [groups, c], &device);
-    let out = match GroupMaxStep.prepare::<C>([tracked.node()]).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => prep.finish(State { arg, groups, k, c }, y),
-        OpsKind::UnTracked(prep) => prep.finish(y),
-    };
-    Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+    Some(finish_step(GroupMaxStep, [&tracked], State { arg, groups, k, c }, y))
 }
 
 #[cfg(test)]

@@ -8,13 +8,13 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::tensor::Tensor;
 use kernels::grouping::Groups;
 
 use crate::host::{gather_rows, global_index};
-use crate::ops::{primitive, values};
+use crate::ops::{finish_step, primitive, step_input, values};
 
 /// `xyz: [B, N, 3]`, `features: [B, C, N]`, per cloud its `S` centres and `S·K` neighbours (local
 /// indices) → the rows `[B·S·K, 3 + C]`, neighbour `j` of centre `i` of cloud `b` at row
@@ -93,20 +93,12 @@ where
     C: CheckpointStrategy,
     DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
 {
-    let nodes = [xyz, feat].map(|t| t.clone().try_into_primitive::<Autodiff<B, C>>().ok());
-    let [Some(px), Some(pf)] = nodes else { return None };
-    let inner = |t: &Tensor<2>| t.clone().inner().try_into_primitive::<B>().ok().map(Tensor::<2>::from_primitive::<B>);
-    let (xi, fi) = (inner(xyz)?, inner(feat)?);
+    let ((px, xi), (pf, fi)) = (step_input::<B, C, 2>(xyz)?, step_input::<B, C, 2>(feat)?);
     let device = xi.device();
     let rows = kernels::grouping::forward(&values(xi), &values(fi), centres, neighbours, g);
     let rows = primitive::<B, 2>(rows, [g.clouds * g.s * g.k, g.width()], &device);
-    let out = match GroupingStep.prepare::<C>([px.node(), pf.node()]).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => {
-            prep.finish(State { centres: centres.to_vec(), neighbours: neighbours.to_vec(), groups: g }, rows)
-        }
-        OpsKind::UnTracked(prep) => prep.finish(rows),
-    };
-    Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+    let state = State { centres: centres.to_vec(), neighbours: neighbours.to_vec(), groups: g };
+    Some(finish_step(GroupingStep, [&px, &pf], state, rows))
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 pub mod feature_propagation;
 pub mod group_max;
 pub mod grouping;
+pub mod interpolation;
 pub mod pmp;
 pub mod set_abstraction;
 pub mod shared_mlp;

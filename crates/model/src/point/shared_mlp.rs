@@ -31,12 +31,17 @@ impl PointMlp {
     /// `crate::linear_bn::layer_1d`, the host step in training on flex).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, c, n] = x.dims();
-        let mut rows = x.swap_dims(1, 2).reshape([b * n, c]); // [B·N, c_in]
+        let rows = self.forward_rows(x.swap_dims(1, 2).reshape([b * n, c])); // [B·N, c_out]
+        let c_out = rows.dims()[1];
+        rows.reshape([b, n, c_out]).swap_dims(1, 2)
+    }
+
+    /// The points as rows: `[M, c_in] → [M, c_out]`.
+    pub fn forward_rows(&self, mut rows: Tensor<2>) -> Tensor<2> {
         for (conv, bn) in self.convs.iter().zip(&self.norms) {
             rows = crate::linear_bn::layer_1d(conv, bn, rows);
         }
-        let c_out = rows.dims()[1];
-        rows.reshape([b, n, c_out]).swap_dims(1, 2)
+        rows
     }
 }
 
