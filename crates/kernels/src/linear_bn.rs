@@ -1,7 +1,7 @@
 //! One layer of a shared MLP over rows, trained with batch statistics: `act(BN(x·Wᵀ + b))`
-//! with `act` a ReLU or the logistic function, forward and backward. PMP-Net's set abstractions apply such a layer to every (centre,
-//! neighbour) pair (PointNet++'s `Conv2d(1×1) → BatchNorm → ReLU`, docs/performance.md, "PMP-Net's
-//! set abstraction on the host"): with the pairs as rows `[M, C]` the 1×1 convolution is a
+//! with `act` a ReLU or the logistic function, forward and backward. PMP-Net's set abstractions
+//! apply such a layer to every (centre, neighbour) pair (PointNet++'s `Conv2d(1×1) → BatchNorm →
+//! ReLU`, docs/performance.md, "PMP-Net's set abstraction on the host"): with the pairs as rows `[M, C]` the 1×1 convolution is a
 //! matrix product and the norm's statistics are column sums, so the layer needs no change of
 //! layout and one pass per block of rows for each of its parts, where Burn's ops take about
 //! ten passes over the whole tensor and four transposing copies (`batch_norm_train` and its
@@ -142,10 +142,10 @@ impl Layer<'_> {
         let scale: Vec<f32> = self.gamma.iter().zip(&inv).map(|(g, i)| g * i).collect();
         let means = Means { a: &mean_a, ah: &mean_ah, scale: &scale };
         // Per block: dy (a recomputed), its part of dW and db, and its rows of dx.
+        // Without dx, every block gets an empty slice.
         let mut dx = vec![0.0f32; if need_dx { m * cin } else { 0 }];
-        let mut dx_blocks: Vec<&mut [f32]> = if need_dx { dx.chunks_mut(BLOCK * cin).collect() } else { Vec::new() };
-        let blocks = dout.len().div_ceil(BLOCK * cout);
-        dx_blocks.resize_with(blocks, || &mut []);
+        let mut dx_blocks: Vec<&mut [f32]> = dx.chunks_mut(BLOCK * cin).collect();
+        dx_blocks.resize_with(m.div_ceil(BLOCK), Default::default);
         let parts: Vec<(Vec<f32>, Vec<f64>)> = dout
             .par_chunks(BLOCK * cout)
             .zip(saved.xhat.par_chunks(BLOCK * cout))
@@ -228,14 +228,8 @@ impl Layer<'_> {
         }
     }
 
-    /// `a = dz·act'(γ·ŷ + β)` for `dz` in `gb`: the ReLU's mask `[z > 0]` or the logistic's
-    /// `s·(1 − s)`, the same expression wherever `a` is needed.
-    #[inline(always)]
-    fn grad_at(&self, act_grad: &impl Fn(f32, f32) -> f32, g: f32, h: f32, gm: f32, bt: f32) -> f32 {
-        act_grad(g, gm * h + bt)
-    }
-
-    /// `(Σ a, Σ a·ŷ)` per column.
+    /// `(Σ a, Σ a·ŷ)` per column, `a = dz·act'(γ·ŷ + β)` for `dz` in `gb` (the ReLU's mask
+    /// `[z > 0]` or the logistic's `s·(1 − s)`).
     #[inline(always)]
     fn activation_sums_body(&self, gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>) {
         match self.act {
@@ -251,7 +245,7 @@ impl Layer<'_> {
         for (gr, hr) in gb.chunks_exact(cout).zip(hb.chunks_exact(cout)) {
             let per_column = self.gamma.iter().zip(self.beta).zip(sa.iter_mut().zip(sah.iter_mut()));
             gr.iter().zip(hr).zip(per_column).for_each(|((&g, &h), ((&gm, &bt), (sa, sah)))| {
-                let v = self.grad_at(&act_grad, g, h, gm, bt);
+                let v = act_grad(g, gm * h + bt);
                 *sa += v as f64;
                 *sah += (v * h) as f64;
             });
@@ -285,7 +279,7 @@ impl Layer<'_> {
             let per_column = params.zip(means.a.iter().zip(means.ah)).zip(means.scale.iter().zip(db.iter_mut()));
             dr.iter_mut().zip(gr).zip(hr).zip(per_column).for_each(
                 |(((d, &g), &h), (((&gm, &bt), (&ma, &mah)), (&sc, db)))| {
-                    let a = self.grad_at(&act_grad, g, h, gm, bt);
+                    let a = act_grad(g, gm * h + bt);
                     let v = sc * (a - ma - h * mah);
                     *d = v;
                     *db += v as f64;

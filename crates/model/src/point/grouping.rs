@@ -41,9 +41,7 @@ pub fn group(
         return (rows, new_xyz);
     }
     let idx = global_index(neighbours, n, &device);
-    let grouped_xyz = xyz_rows.reshape([b, n, 3]);
-    let grouped_xyz =
-        gather_rows(grouped_xyz, idx.clone()).reshape([b * s, k, 3]) - new_xyz.clone().reshape([b * s, 1, 3]);
+    let grouped_xyz = xyz_rows.select(0, idx.clone()).reshape([b * s, k, 3]) - new_xyz.clone().reshape([b * s, 1, 3]);
     let grouped_feat = feat_rows.select(0, idx); // [B·S·K, C]
     (Tensor::cat(vec![grouped_xyz.reshape([b * s * k, 3]), grouped_feat], 1), new_xyz)
 }

@@ -14,7 +14,7 @@ use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, F
 use burn::tensor::{Tensor, TensorData};
 use kernels::interpolation::Taps;
 
-use crate::host::{gather_rows, global_index};
+use crate::host::global_index;
 use crate::ops::{finish_step, primitive, step_input, values};
 
 /// `sparse: [B, C, S]`, per cloud the `3·N` indices of each dense point's three nearest (local)
@@ -32,7 +32,7 @@ pub fn interpolate(sparse: Tensor<3>, idx: &[Vec<u32>], weights: Vec<f32>) -> Te
     }
     let device = rows.device();
     let w = Tensor::<3>::from_data(TensorData::new(weights, [b, n, 3]), &device).reshape([b, n, 3, 1]);
-    let picked = gather_rows(rows.reshape([b, s, c]), global_index(idx, s, &device)).reshape([b, n, 3, c]);
+    let picked = rows.select(0, global_index(idx, s, &device)).reshape([b, n, 3, c]);
     (picked * w).sum_dim(2).reshape([b * n, c])
 }
 
@@ -85,6 +85,7 @@ mod tests {
     use kernels::testing::assert_close;
 
     use super::*;
+    use crate::host::gather_rows;
 
     /// Output and the sparse features' gradient equal Burn's ops and tape, with and without
     /// gradient checkpointing, the features channels-first as PMP-Net holds them; without
