@@ -4,8 +4,8 @@
 #
 #   scripts/bench_peer.sh [ROUNDS]          (default 2; PYTHON=... picks the interpreter)
 #
-# Each round runs PyTorch's MSG-CHN (scripts/bench_pytorch.py, 2 threads) and then every row of
-# our benchmark (`cargo bench -p trainer --bench throughput -- --backends flex --parts rows`,
+# Each round runs PyTorch's MSG-CHN and its estimate of the fused rows (scripts/bench_pytorch.py
+# --fused, 2 threads) and then every row of our benchmark (`cargo bench -p trainer --bench throughput -- --backends flex --parts rows`,
 # the bench profile: release optimisations, as the binaries users build), so the ratios are
 # read within a round. The VM's speed drifts by ±15–40% between windows: compare rounds, not
 # runs on different days. Logs go to target/bench-peer/.
@@ -23,7 +23,7 @@ echo "building the throughput bench (bench profile)…"
 cargo bench -p trainer --bench throughput --no-run
 for r in $(seq 1 "$rounds"); do
     echo "== round $r of $rounds: PyTorch"
-    "$python" scripts/bench_pytorch.py --threads 2 --steps 10 --json "$out/pytorch-$r.json" | tee "$out/pytorch-$r.log"
+    "$python" scripts/bench_pytorch.py --threads 2 --steps 10 --fused --json "$out/pytorch-$r.json" | tee "$out/pytorch-$r.log"
     echo "== round $r of $rounds: ours"
     cargo bench -p trainer --bench throughput -- --backends flex --parts rows | tee "$out/ours-$r.log"
 done

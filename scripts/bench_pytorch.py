@@ -14,6 +14,21 @@ convolutions by their input size) and the rate that gives, beside PyTorch's 1024
 rate in the same run: the same columns as `cargo bench -p trainer --bench throughput -- --parts
 rows` and `cargo bench -p model --bench image_branch` print for ours.
 
+With `--fused` it also times, at the synthetic benchmark's size, what GAA-TSO adds to MSG-CHN,
+written in PyTorch as a researcher would write it from the paper (the parity tests' PMP-Net,
+LoFTR layer and ConvGRU; ACA's gate as Eqs. (5)–(7) read, `PI` materialised):
+
+  * PMP-Net, three steps at width 32 on 1,024 points, forward + backward, the samplers' indices
+    recorded once and replayed (PMP-Net's own samplers are CUDA kernels; the parity file's are
+    Python loops, so timing them would not be fair to PyTorch);
+  * one GCMF + ACA stage at each of 1/4, 1/2 and 1/1 (self-attention, the gated aggregation of
+    K = 16 neighbours, cross-attention, ConvGRU, ReZero), forward + backward, the neighbours
+    drawn once outside the timing;
+
+and sums them with MSG-CHN's step into estimates of the +3D and Ours rows (a lower bound for
+PyTorch: no searches, no plain fusion, no confidence heads, no Chamfer loss, no graph joining
+the parts).
+
 Run it in the same window as the Rust bench (`scripts/bench_peer.sh` runs both, round by round):
 
     python scripts/bench_pytorch.py [--threads 2] [--steps 10] [--json out.json]
@@ -34,7 +49,8 @@ import torch.nn.functional as F
 from torch import nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from make_parity_fixtures import MsgChn  # noqa: E402  (the parity tests' MSG-CHN)
+import make_parity_fixtures as fixtures  # noqa: E402
+from make_parity_fixtures import ConvGru, LoftrLayer, MsgChn, PmpStep  # noqa: E402  (the parity tests' layers)
 
 
 def conv_gflop(model, depth, rgb):
@@ -130,11 +146,147 @@ def forward_case(width, batch, h, w, steps, gen):
             "forward_gflop": gflop, "params": sum(p.numel() for p in model.parameters()), "gflops": gflop / s}
 
 
+class Replay:
+    """The samplers of make_parity_fixtures, recorded on one forward and then replayed in call
+    order, so that the timed steps run PMP-Net's layers and not the Python samplers."""
+
+    def __init__(self):
+        self.recorded, self.at, self.current = [], 0, None
+
+    def record(self, forward):
+        fps, ball = fixtures.farthest_point_sample, fixtures.ball_query
+
+        def fps_recorded(pts, m):
+            self.recorded.append([fps(pts, m), None])
+            return self.recorded[-1][0]
+
+        def ball_recorded(xyz, centres, radius, k):
+            self.recorded[-1][1] = ball(xyz, centres, radius, k)
+            return self.recorded[-1][1]
+
+        fixtures.farthest_point_sample, fixtures.ball_query = fps_recorded, ball_recorded
+        try:
+            with torch.no_grad():
+                forward()
+        finally:
+            fixtures.farthest_point_sample, fixtures.ball_query = fps, ball
+
+    def farthest_point_sample(self, pts, m):
+        self.current = self.recorded[self.at % len(self.recorded)]
+        self.at += 1
+        return self.current[0]
+
+    def ball_query(self, xyz, centres, radius, k):
+        return self.current[1]
+
+
+def pmp_case(width, batch, n, steps, gen):
+    net = nn.ModuleList([PmpStep(s, width) for s in (1, 2, 3)])
+    xyz = (torch.rand(batch, 3, n, generator=gen) - 0.5) * torch.tensor([0.4, 0.3, 0.2])[None, :, None]
+    xyz[:, 2] += 0.3
+    r = torch.randn(batch, 3, n, generator=gen)
+
+    def forward():
+        x, state, moves = xyz, (None, None, None), []
+        for step in net:
+            x, delta, _, state = step(x, state)
+            moves.append(delta)
+        return x, moves
+
+    replay = Replay()
+    replay.record(forward)
+    sampler = (fixtures.farthest_point_sample, fixtures.ball_query, fixtures.three_nn_weights)
+
+    def three_nn_weights(dense, sparse):  # as PointNet++'s three_nn: no gradient to the weights
+        with torch.no_grad():
+            return sampler[2](dense, sparse)
+
+    fixtures.farthest_point_sample, fixtures.ball_query = replay.farthest_point_sample, replay.ball_query
+    fixtures.three_nn_weights = three_nn_weights
+
+    def step():
+        net.zero_grad(set_to_none=True)
+        x, moves = forward()
+        ((x * r).sum() + sum((d * d).sum() for d in moves)).backward()
+
+    try:
+        s = median_seconds(step, steps)
+    finally:
+        fixtures.farthest_point_sample, fixtures.ball_query, fixtures.three_nn_weights = sampler
+    return {"case": f"PMP-Net w{width}, 3 steps, {n} points, batch {batch}", "seconds": s,
+            "samples_per_s": batch / s, "params": sum(p.numel() for p in net.parameters())}
+
+
+class AcaGcmfStage(nn.Module):
+    """One fused stage as the paper reads: t1 = self-attention over the stage's pixels; the K
+    neighbours' features F_pk (the point features projected to C), gated by
+    w_k = σ(gate(F_pk, pe(PI_k))), PI_k = [X_p, X_pk, X_p − X_pk, ‖X_p − X_pk‖]; t2 =
+    cross-attention of t1 over them; ConvGRU(feature, t2), joined by ReZero."""
+
+    def __init__(self, c, point_c, heads=4):
+        super().__init__()
+        self.project = nn.Linear(point_c, c)
+        self.pe1, self.pe2 = nn.Linear(10, c), nn.Linear(c, c)
+        self.gate1, self.gate2 = nn.Linear(2 * c, c), nn.Linear(c, c)
+        self.self_attn, self.cross_attn = LoftrLayer(c, heads), LoftrLayer(c, heads)
+        self.gru = ConvGru(c, c)
+        self.alpha = nn.Parameter(torch.full((1,), 0.1))
+
+    def forward(self, feature, pixels, points, point_features, idx):
+        b, c, h, w = feature.shape
+        tokens = feature.flatten(2).transpose(1, 2)  # [B, hw, C]
+        t1 = self.self_attn(tokens, tokens).reshape(b * h * w, 1, c)
+        f = self.project(point_features)[idx]  # [M, K, C]
+        xk = points[idx]  # [M, K, 3]
+        xp = pixels[:, None, :].expand_as(xk)
+        rel = xp - xk
+        dist = (rel.pow(2).sum(-1, keepdim=True) + 1e-12).sqrt()
+        pe = self.pe2(torch.relu(self.pe1(torch.cat([xp, xk, rel, dist], -1))))
+        gate = torch.sigmoid(self.gate2(torch.relu(self.gate1(torch.cat([f, pe], -1)))))
+        t2 = self.cross_attn(t1, gate * f).reshape(b, h * w, c).transpose(1, 2).reshape(b, c, h, w)
+        return feature + self.alpha * (self.gru(feature, t2) - feature)
+
+
+def stage_case(c, point_c, batch, h, w, n, k, steps, gen):
+    stage = AcaGcmfStage(c, point_c)
+    m = batch * h * w
+    feature = torch.randn(batch, c, h, w, generator=gen)
+    pixels = torch.rand(m, 3, generator=gen)
+    points = torch.rand(batch * n, 3, generator=gen)
+    point_features = torch.randn(batch * n, point_c, generator=gen)
+    image = torch.arange(m) // (h * w)
+    idx = image[:, None] * n + torch.randint(0, n, (m, k), generator=gen)  # neighbours in the pixel's own cloud
+    r = torch.randn(batch, c, h, w, generator=gen)
+
+    def step():
+        stage.zero_grad(set_to_none=True)
+        (stage(feature, pixels, points, point_features, idx) * r).sum().backward()
+
+    s = median_seconds(step, steps)
+    return {"case": f"GCMF + ACA at {w}x{h}, C {c}, K {k}, batch {batch}", "seconds": s,
+            "samples_per_s": batch / s, "params": sum(p.numel() for p in stage.parameters())}
+
+
+def fused_rows(baseline, steps, gen):
+    """The fused parts at the synthetic benchmark's size, and the +3D and Ours estimates."""
+    pmp = pmp_case(32, 4, 1024, steps, gen)
+    stages = [stage_case(16, 32, 4, 64 // f, 96 // f, 1024, 16, steps, gen) for f in (4, 2, 1)]
+    plus3d = baseline["seconds"] + pmp["seconds"]
+    ours = plus3d + sum(st["seconds"] for st in stages)
+    estimates = [
+        {"case": "estimate: +3D (MSG-CHN step + PMP-Net)", "seconds": plus3d, "samples_per_s": 4 / plus3d},
+        {"case": "estimate: Ours (+3D + the three stages)", "seconds": ours, "samples_per_s": 4 / ours},
+    ]
+    return [pmp, *stages], estimates
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2, the dev machine's cores)")
     p.add_argument("--steps", type=int, default=10, help="timed steps per case after one warm-up (default 10)")
     p.add_argument("--json", help="also write the figures to this file")
+    p.add_argument("--fused", action="store_true",
+                   help="also time PMP-Net and the GCMF + ACA stages at the benchmark's size (about 1 min)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -149,9 +301,18 @@ def main():
     for r in rows:
         print(f"{r['case']:<36} {r['params']:>8} {1e3 * r['seconds']:>9.1f} {r['samples_per_s']:>10.2f} "
               f"{r['forward_gflop']:>11.3f} {r['gflops']:>8.1f} {100 * r['gflops'] / gemm:>7.0f}%")
+    fused = []
+    if a.fused:
+        parts, estimates = fused_rows(rows[0], a.steps, gen)
+        print(f"{'fused part, forward + backward':<48} {'params':>8} {'ms':>9} {'× MSG-CHN step':>15}")
+        for r in parts + estimates:
+            params = f"{r['params']:>8}" if "params" in r else " " * 8
+            print(f"{r['case']:<48} {params} {1e3 * r['seconds']:>9.1f} {r['seconds'] / rows[0]['seconds']:>15.2f}")
+        fused = parts + estimates
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"torch": torch.__version__, "threads": a.threads, "gemm_gflops": gemm, "rows": rows}, f, indent=2)
+            json.dump({"torch": torch.__version__, "threads": a.threads, "gemm_gflops": gemm, "rows": rows,
+                       "fused": fused}, f, indent=2)
 
 
 if __name__ == "__main__":

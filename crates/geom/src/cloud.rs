@@ -6,6 +6,8 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use crate::checks::check_cloud;
 use crate::error::{GeomError, Result};
 
+const TWO: std::num::NonZeroUsize = std::num::NonZeroUsize::new(2).unwrap();
+
 /// Squared Euclidean distance, evaluated the same way everywhere in the crate (tree queries are
 /// re-scored with it), so results are bit-identical to the brute-force references.
 #[inline(always)]
@@ -57,9 +59,17 @@ impl PointIndex {
     /// The nearest point to `q` and its squared distance; among equidistant points the lowest
     /// index, as the brute-force scan.
     pub(crate) fn nearest(&self, q: &[f32; 3]) -> (u32, f32) {
-        let hit = self.tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute().item;
+        // The two nearest: where the second lies outside the tie window of the first, the
+        // first is the answer and the window's radius query (as costly as the search) is not
+        // needed.
+        let two = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(TWO).execute();
+        let Some(first) = two.first() else { unreachable!("an index is never built from an empty cloud") };
+        let hit = first.item;
         let d = sq_dist(q, &self.points[hit as usize]);
         let probe = d * (1.0 + 1e-5) + f32::MIN_POSITIVE;
+        if two.get(1).is_none_or(|second| second.distance > probe) {
+            return (hit, d);
+        }
         let ties = self.tree.query(q).within::<SquaredEuclidean<f32>>(probe).unsorted().execute();
         ties.iter()
             .map(|h| (h.item, sq_dist(q, &self.points[h.item as usize])))

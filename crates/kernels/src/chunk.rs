@@ -1,7 +1,9 @@
 //! GCMF's chunk: ACA's gated aggregation (Eqs. (5)–(7)) and the cross-attention's
 //! linear-attention kernel, a block of pixels at a time, in one pass over each pixel's K
-//! neighbours, forward ([`Chunk::message`]) and backward ([`Chunk::grads`]) (docs/design.md,
-//! "Fusion cost"; docs/performance.md, "Attention on the host").
+//! neighbours, forward ([`Chunk::message`], or [`Chunk::forward`] keeping the activations) and
+//! backward ([`Chunk::grads`], from those activations) (docs/design.md, "Fusion cost";
+//! docs/performance.md, "Attention on the host" and "The chunk's activations kept for its
+//! gradients, and the fused rows against PyTorch").
 //!
 //! The per-pixel and per-point terms (the first layer of the position encoding split by its
 //! inputs, the gate's hidden layer folded, the query's projection) come in precomputed; what
@@ -94,18 +96,27 @@ struct Block {
 }
 
 impl Block {
-    fn new(rows: usize, c: usize) -> Self {
+    /// Buffers for `rows` rows; without ACA's gate, the gate's buffers stay empty.
+    fn new(rows: usize, c: usize, gated: bool) -> Self {
         let z = |n| vec![0.0; n];
+        let g = |n| if gated { vec![0.0; n] } else { Vec::new() };
         Block {
             feats: z(rows * c),
-            rho: z(rows * c),
-            hidden: z(rows * c),
-            gate: z(rows * c),
+            rho: g(rows * c),
+            hidden: g(rows * c),
+            gate: g(rows * c),
             input: z(rows * c),
             kv: z(rows * 2 * c),
-            dist: z(rows),
+            dist: g(rows),
         }
     }
+}
+
+/// A chunk's activations, block by block, as [`Chunk::forward`] leaves them for
+/// [`Chunk::grads`]: `(7·C + 1)·K` values a pixel (with C = 32 and K = 16, 14 KiB), for one
+/// chunk at a time (the recomputed step's backward pass computes them again chunk by chunk).
+pub struct Activations {
+    blocks: Vec<Block>,
 }
 
 /// `φ'(x)` from `y = φ(x)`: `e^x = y` for `x < 0` (where `y < 1`), else 1.
@@ -123,7 +134,7 @@ impl Chunk<'_> {
     pub fn message(&self) -> Vec<f32> {
         let c = self.c;
         let mut out = vec![0.0; self.len() * c];
-        let mut block = Block::new(BLOCK.min(self.len()) * self.k, c);
+        let mut block = Block::new(BLOCK.min(self.len()) * self.k, c, self.gate.is_some());
         for (n, part) in out.chunks_mut(BLOCK * c).enumerate() {
             let start = n * BLOCK;
             self.block_message(start..start + part.len() / c, &mut block, part);
@@ -131,9 +142,29 @@ impl Chunk<'_> {
         out
     }
 
-    /// The gradients of the message against `d_message: [len, C]`.
-    pub fn grads(&self, d_message: &[f32]) -> Grads {
+    /// The message, `[len, C]`, as [`Chunk::message`] gives it, and the activations that
+    /// [`Chunk::grads`] takes back.
+    pub fn forward(&self) -> (Vec<f32>, Activations) {
         let c = self.c;
+        let mut out = vec![0.0; self.len() * c];
+        let blocks = out
+            .chunks_mut(BLOCK * c)
+            .enumerate()
+            .map(|(n, part)| {
+                let px = n * BLOCK..n * BLOCK + part.len() / c;
+                let mut block = Block::new(px.len() * self.k, c, self.gate.is_some());
+                self.block_message(px, &mut block, part);
+                block
+            })
+            .collect();
+        (out, Activations { blocks })
+    }
+
+    /// The gradients of the message against `d_message: [len, C]`, from the activations of
+    /// [`Chunk::forward`] on the same inputs.
+    pub fn grads(&self, activations: &Activations, d_message: &[f32]) -> Grads {
+        let c = self.c;
+        assert_eq!(activations.blocks.len(), d_message.len().div_ceil(BLOCK * c), "activations of another chunk");
         let mut g = Grads {
             features: vec![0.0; self.features.len()],
             gate: self.gate.as_ref().map(Gate::zeros_like),
@@ -141,11 +172,10 @@ impl Chunk<'_> {
             kv_w: vec![0.0; self.kv_w.len()],
             kv_b: vec![0.0; self.kv_b.len()],
         };
-        let mut block = Block::new(BLOCK.min(self.len()) * self.k, c);
-        let mut scratch = Block::new(BLOCK.min(self.len()) * self.k, c);
-        for (n, part) in d_message.chunks(BLOCK * c).enumerate() {
+        let mut scratch = Block::new(BLOCK.min(self.len()) * self.k, c, self.gate.is_some());
+        for (n, (part, block)) in d_message.chunks(BLOCK * c).zip(&activations.blocks).enumerate() {
             let start = n * BLOCK;
-            self.block_grads(start..start + part.len() / c, &mut block, &mut scratch, part, &mut g);
+            self.block_grads(start..start + part.len() / c, block, &mut scratch, part, &mut g);
         }
         g
     }
@@ -154,7 +184,7 @@ impl Chunk<'_> {
     with_avx2!(
         block_grads,
         block_grads_avx2,
-        (px: Range<usize>, b: &mut Block, d: &mut Block, d_message: &[f32], g: &mut Grads) -> (),
+        (px: Range<usize>, b: &Block, d: &mut Block, d_message: &[f32], g: &mut Grads) -> (),
         block_grads_body
     );
 
@@ -244,11 +274,10 @@ impl Chunk<'_> {
         }
     }
 
-    /// The block's share of the gradients: its activations again (`b`), then the chain rule
-    /// back from `d_message: [px.len(), C]` (`d` holds the activations' gradients).
+    /// The block's share of the gradients: the chain rule from `d_message: [px.len(), C]` back
+    /// through the block's activations `b` (`d` holds the activations' gradients).
     #[inline(always)]
-    fn block_grads_body(&self, px: Range<usize>, b: &mut Block, d: &mut Block, d_message: &[f32], g: &mut Grads) {
-        self.block_forward(&px, b);
+    fn block_grads_body(&self, px: Range<usize>, b: &Block, d: &mut Block, d_message: &[f32], g: &mut Grads) {
         let (k, c, heads) = (self.k, self.c, self.heads);
         let dh = c / heads;
         let rows = px.len() * k;
@@ -508,7 +537,9 @@ mod tests {
             reference(&chunk(&idx, parts, k, c, heads)).iter().zip(&r).map(|(m, &r)| m * r as f64).sum()
         };
         let ch = chunk(&idx, &parts, k, c, heads);
-        let g = ch.grads(&r);
+        let (message, activations) = ch.forward();
+        assert_eq!(message, ch.message(), "forward's message is message()'s");
+        let g = ch.grads(&activations, &r);
         let gg = g.gate.as_ref().unwrap();
         let got = [
             &g.features,

@@ -10,8 +10,9 @@
 //! - [`message`]: forward passes without autodiff (evaluation, and the forward of the
 //!   recomputed step in training, `crate::recompute`).
 //! - [`backward`]: a chunk's gradients inside the recomputed step's backward pass. The terms
-//!   are computed again with Burn ops on the chunk's local graph; the kernel takes the
-//!   message's gradient back to the terms' (`kernels::chunk::Chunk::grads`), and Burn's autodiff
+//!   are computed again with Burn ops on the chunk's local graph; the kernel computes the
+//!   message again, keeping its activations (`kernels::chunk::Chunk::forward`), and takes the
+//!   message's gradient back to the terms' from them (`kernels::chunk::Chunk::grads`); Burn's autodiff
 //!   takes those on to the layers and inputs (through [`Terms::surrogate`]).
 //!
 //! Tested against the Burn-op chunk on flex, values and every gradient (`tests` below; the
@@ -93,14 +94,15 @@ pub(crate) fn backward(
     let chunk = terms.host(&idx, nbrs.slots, attn.heads);
     let c = chunk.c;
     // The tail of the layer on Burn's autodiff, from the message as a leaf.
-    let message = Tensor::<2>::from_data(TensorData::new(chunk.message(), [len, c]), &device).require_grad();
+    let (message, activations) = chunk.forward();
+    let message = Tensor::<2>::from_data(TensorData::new(message, [len, c]), &device).require_grad();
     let out = attn.finish(query.clone().reshape([len, 1, c]), message.clone().reshape([len, 1, c]), policy);
     let out = out.reshape([len, c]);
     let grads = backward((out * grad_out).sum());
     let Some(d_message) = message.grad(&grads) else {
         return true; // the output does not depend on the message: nothing more to add
     };
-    let host = chunk.grads(&values(d_message));
+    let host = chunk.grads(&activations, &values(d_message));
     backward(terms.surrogate(&host));
     true
 }
