@@ -15,7 +15,7 @@
 
 use std::ops::Range;
 
-use crate::math::{matmul, matmul_t, phi, sigmoid};
+use crate::math::{dot, matmul, matmul_t, phi, sigmoid};
 use crate::simd::with_avx2;
 
 /// Pixels per pass: with K = 16 and C = 32 each of the block's buffers is 64 KB.
@@ -350,11 +350,9 @@ impl Chunk<'_> {
             let span = r * c..(r + 1) * c;
             let (da, w, f) = (&d.input[span.clone()], &b.gate[span.clone()], &b.feats[span.clone()]);
             let gf = &mut g.features[j * c..(j + 1) * c];
-            for e in 0..c {
-                gf[e] += da[e] * w[e];
-            }
-            for (e, dz) in d.gate[span].iter_mut().enumerate() {
-                *dz = da[e] * f[e] * w[e] * (1.0 - w[e]);
+            for ((((gf, dz), &da), &w), &f) in gf.iter_mut().zip(&mut d.gate[span]).zip(da).zip(w).zip(f) {
+                *gf += da * w;
+                *dz = da * f * w * (1.0 - w);
             }
         }
         for dz in d.gate[..rows * c].chunks_exact(c) {
@@ -380,16 +378,19 @@ impl Chunk<'_> {
             let i = px.start + r / k;
             let span = r * c..(r + 1) * c;
             let (dr, rho) = (&mut d.rho[span.clone()], &b.rho[span]);
-            let mut d_dist = 0.0;
-            for e in 0..c {
-                if rho[e] <= 0.0 {
-                    dr[e] = 0.0; // relu
+            let (per_pixel, per_point) = (&mut gg.per_pixel[i * c..(i + 1) * c], &mut gg.pe_point[j * c..(j + 1) * c]);
+            let norm = b.dist[r];
+            // Element by element, with no sum across the row, so that it runs in vector lanes.
+            for ((((x, &y), a4), p), q) in dr.iter_mut().zip(rho).zip(gg.dist.iter_mut()).zip(per_pixel).zip(per_point)
+            {
+                if y <= 0.0 {
+                    *x = 0.0; // relu
                 }
-                d_dist += dr[e] * gt.dist[e];
-                gg.dist[e] += dr[e] * b.dist[r];
-                gg.per_pixel[i * c + e] += dr[e];
-                gg.pe_point[j * c + e] += dr[e];
+                *a4 += *x * norm;
+                *p += *x;
+                *q += *x;
             }
+            let d_dist = dot(dr, &gt.dist);
             // ‖·‖ = √(Σ rel² + 1e-12): ∂/∂X_p = rel / ‖·‖, ∂/∂X_pk = −rel / ‖·‖.
             let scale = d_dist / b.dist[r];
             for e in 0..3 {

@@ -1,7 +1,7 @@
-//! Element-wise functions and the matrix product the kernels share: `e^x`, the logistic
-//! function, the attention's feature map `φ` and `tanh` as branch-free `f32` code that the
-//! compiler turns into vector instructions (inlined into the AVX2 paths they run eight lanes at
-//! a time), and a row-major `gemm` product.
+//! Element-wise functions and the products the kernels share: `e^x`, the logistic function,
+//! the attention's feature map `φ` and `tanh` as branch-free `f32` code that the compiler turns
+//! into vector instructions (inlined into the AVX2 paths they run eight lanes at a time), a dot
+//! product in eight running sums, and a row-major `gemm` product.
 //!
 //! Why not `f32::exp` or `wide`: the first is a libm call per element, the second picks its
 //! instructions when it is compiled, which for the baseline `x86_64` target is SSE2; this one
@@ -65,6 +65,24 @@ pub fn phi(x: &mut [f32]) {
     }
 }
 
+/// `Σ a_i·b_i` over the shorter slice, in eight running sums (one vector's lanes on AVX2), then
+/// the sums in order and the tail: another order of addition than left to right, within its
+/// rounding. A sum from left to right is one dependent chain, which the compiler may not
+/// reorder, so a loop that carries one runs one element at a time.
+#[inline(always)]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut lanes = [0.0f32; 8];
+    for (x, y) in a.chunks_exact(8).zip(b.chunks_exact(8)) {
+        for ((s, &x), &y) in lanes.iter_mut().zip(x).zip(y) {
+            *s += x * y;
+        }
+    }
+    let tail: f32 = a[n / 8 * 8..].iter().zip(&b[n / 8 * 8..]).map(|(x, y)| x * y).sum();
+    lanes.iter().sum::<f32>() + tail
+}
+
 /// `out[m×n] = a[m×k] · b[k×n]`, row-major, single-threaded (the callers run side by side).
 pub fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
     matmul_t(out, a, false, b, false, m, k, n, false)
@@ -124,6 +142,16 @@ mod tests {
         assert_eq!(exp(1000.0), exp(88.0));
         assert!(exp(f32::NAN).is_nan() && exp(f32::NEG_INFINITY) >= 0.0);
         assert_eq!(exp(0.0), 1.0);
+    }
+
+    #[test]
+    fn dot_is_the_sum_of_products_at_every_length() {
+        for n in [0, 1, 7, 8, 9, 16, 31, 32, 33] {
+            let a: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..n + 3).map(|i| 1.5 - (i as f32 * 0.11).cos()).collect();
+            let want: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            assert!((dot(&a, &b) as f64 - want).abs() <= 1e-6 * (1.0 + want.abs()), "n = {n}");
+        }
     }
 
     #[test]
