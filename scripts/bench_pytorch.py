@@ -38,6 +38,7 @@ enough. The Rust tests and binaries never run it.
 """
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -146,6 +147,19 @@ def forward_case(width, batch, h, w, steps, gen):
             "forward_gflop": gflop, "params": sum(p.numel() for p in model.parameters()), "gflops": gflop / s}
 
 
+@contextlib.contextmanager
+def patched(**functions):
+    """make_parity_fixtures' module functions of these names replaced inside the block."""
+    saved = {name: getattr(fixtures, name) for name in functions}
+    for name, f in functions.items():
+        setattr(fixtures, name, f)
+    try:
+        yield
+    finally:
+        for name, f in saved.items():
+            setattr(fixtures, name, f)
+
+
 class Replay:
     """The samplers of make_parity_fixtures, recorded on one forward and then replayed in call
     order, so that the timed steps run PMP-Net's layers and not the Python samplers."""
@@ -164,12 +178,8 @@ class Replay:
             self.recorded[-1][1] = ball(xyz, centres, radius, k)
             return self.recorded[-1][1]
 
-        fixtures.farthest_point_sample, fixtures.ball_query = fps_recorded, ball_recorded
-        try:
-            with torch.no_grad():
-                forward()
-        finally:
-            fixtures.farthest_point_sample, fixtures.ball_query = fps, ball
+        with patched(farthest_point_sample=fps_recorded, ball_query=ball_recorded), torch.no_grad():
+            forward()
 
     def farthest_point_sample(self, pts, m):
         self.current = self.recorded[self.at % len(self.recorded)]
@@ -195,24 +205,22 @@ def pmp_case(width, batch, n, steps, gen):
 
     replay = Replay()
     replay.record(forward)
-    sampler = (fixtures.farthest_point_sample, fixtures.ball_query, fixtures.three_nn_weights)
+    three_nn = fixtures.three_nn_weights
 
     def three_nn_weights(dense, sparse):  # as PointNet++'s three_nn: no gradient to the weights
         with torch.no_grad():
-            return sampler[2](dense, sparse)
-
-    fixtures.farthest_point_sample, fixtures.ball_query = replay.farthest_point_sample, replay.ball_query
-    fixtures.three_nn_weights = three_nn_weights
+            return three_nn(dense, sparse)
 
     def step():
         net.zero_grad(set_to_none=True)
         x, moves = forward()
         ((x * r).sum() + sum((d * d).sum() for d in moves)).backward()
 
-    try:
+    samplers = patched(
+        farthest_point_sample=replay.farthest_point_sample, ball_query=replay.ball_query, three_nn_weights=three_nn_weights
+    )
+    with samplers:
         s = median_seconds(step, steps)
-    finally:
-        fixtures.farthest_point_sample, fixtures.ball_query, fixtures.three_nn_weights = sampler
     return {"case": f"PMP-Net w{width}, 3 steps, {n} points, batch {batch}", "seconds": s,
             "samples_per_s": batch / s, "params": sum(p.numel() for p in net.parameters())}
 

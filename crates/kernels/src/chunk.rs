@@ -392,7 +392,7 @@ impl Chunk<'_> {
             }
             let d_dist = dot(dr, &gt.dist);
             // ‖·‖ = √(Σ rel² + 1e-12): ∂/∂X_p = rel / ‖·‖, ∂/∂X_pk = −rel / ‖·‖.
-            let scale = d_dist / b.dist[r];
+            let scale = d_dist / norm;
             for e in 0..3 {
                 let rel = gt.xp[i * 3 + e] - gt.points[j * 3 + e];
                 gg.xp[i * 3 + e] += scale * rel;
