@@ -119,6 +119,15 @@ pub struct Activations {
     blocks: Vec<Block>,
 }
 
+impl Activations {
+    /// The bytes [`Chunk::forward`] keeps for `pixels` pixels of `k` neighbours at width `c`:
+    /// `(7·C + 1)·K` values a pixel with ACA's gate, `4·C·K` without.
+    pub fn bytes(pixels: usize, k: usize, c: usize, gated: bool) -> usize {
+        let per_row = if gated { 7 * c + 1 } else { 4 * c };
+        pixels * k * per_row * std::mem::size_of::<f32>()
+    }
+}
+
 /// `φ'(x)` from `y = φ(x)`: `e^x = y` for `x < 0` (where `y < 1`), else 1.
 #[inline(always)]
 fn phi_grad(y: f32) -> f32 {
@@ -524,6 +533,28 @@ mod tests {
                     assert!((*a as f64 - b).abs() <= 2e-5 * (1.0 + b.abs()), "gated {gated}, {level:?}: {a} vs {b}");
                 }
             });
+        }
+    }
+
+    /// What [`Activations::bytes`] counts is what [`Chunk::forward`] keeps, with a last block
+    /// shorter than the others.
+    #[test]
+    fn the_activations_take_the_bytes_counted() {
+        for (gated, c) in [(true, 12), (false, 16)] {
+            let (len, k) = (70, 16);
+            let (idx, parts) = inputs(len, 9, k, c, gated, 5);
+            let (_, kept) = chunk(&idx, &parts, k, c, 4).forward();
+            let values: usize = kept
+                .blocks
+                .iter()
+                .map(|b| {
+                    [&b.feats, &b.rho, &b.hidden, &b.gate, &b.input, &b.kv, &b.dist]
+                        .iter()
+                        .map(|v| v.len())
+                        .sum::<usize>()
+                })
+                .sum();
+            assert_eq!(values * 4, Activations::bytes(len, k, c, gated), "gated {gated}");
         }
     }
 

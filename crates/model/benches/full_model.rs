@@ -66,9 +66,15 @@ fn main() {
     let batch = args.batch.unwrap_or(1);
     let cams = vec![Intrinsics { fx: 230.0, fy: 307.0, cx: 160.0, cy: 120.0 }; batch];
     println!("GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; one timed run after a warm-up; peak = heap growth");
+    if let Some(mib) = args.kept_mib {
+        println!("(gcmf.kept_activations_mib = {mib})");
+    }
     for (name, device) in devices {
         let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32, pretrained: None };
-        let full_cfg = GaaTsoConfig { image: image.clone(), ..Default::default() };
+        let mut full_cfg = GaaTsoConfig { image: image.clone(), ..Default::default() };
+        if let Some(mib) = args.kept_mib {
+            full_cfg.gcmf.kept_activations_mib = mib;
+        }
         let base_cfg = GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
         let rgb = Tensor::<4>::random([batch, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
         let raw = Tensor::<4>::random([batch, 1, h, w], Distribution::Uniform(0.6, 1.0), &device);

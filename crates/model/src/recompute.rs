@@ -16,6 +16,11 @@
 //!   chunks' sum. A caller that can compute a chunk's gradients by its own means hands
 //!   [`chunked_rows_with`] a [`ChunkBackward`], which the backward pass asks first (GCMF's host
 //!   chunk on flex, `fusion::chunk_terms`).
+//! - kept: a caller may also hand it a [`ChunkKeep`], a forward that keeps what its backward
+//!   needs for the chunks it chooses (GCMF: as many as its memory budget holds,
+//!   `model.gcmf.kept_activations_mib`); the backward pass then gives each such chunk's
+//!   [`ChunkBackward`] what was kept instead of evaluating the chunk again (docs/performance.md,
+//!   "The forward's activations kept within a budget").
 //!
 //! The result is the taped function's, values and gradients (`tests` below; a whole ACA + GCMF
 //! stage against [`Backprop::Tape`] in `tests/full_model.rs` on flex and ndarray, and in the
@@ -29,9 +34,10 @@
 //! backends; on a GPU one at a time (the device is the parallel part). Tensors of any other
 //! backend take the taped path.
 
+use std::any::Any;
 use std::ops::Range;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
@@ -53,10 +59,20 @@ use crate::ops::has_tracked_params;
 /// function of its arguments only (it is evaluated again in the backward pass).
 pub type ChunkFn<M> = dyn Fn(&M, &[Tensor<2>], &[Tensor<2>], Range<usize>) -> Tensor<2> + Send + Sync;
 
+/// What a [`ChunkKeep`] kept of one chunk for that chunk's [`ChunkBackward`].
+pub type Kept = Box<dyn Any + Send>;
+
+/// A chunk's forward that keeps what its gradients need, for the recomputed step's forward
+/// pass: `(layers, rows, whole, range) → (output, kept)`, the output equal to the chunk
+/// function's, or `None` for a chunk it keeps nothing of (the chunk function then runs). The
+/// inputs are those of [`ChunkFn`], without autodiff.
+pub type ChunkKeep<M> = dyn Fn(&M, &[Tensor<2>], &[Tensor<2>], Range<usize>) -> Option<(Tensor<2>, Kept)> + Send + Sync;
+
 /// A chunk's gradients by the caller's own means, in place of Burn's autodiff through the
-/// chunk function: `(layers, rows, whole, range, grad_out, backward) → done`, with the layers,
-/// the chunk's rows of the row inputs and the whole inputs as the leaves of the chunk's local
-/// graph (autodiff), and `grad_out: [range.len(), C]` the gradient of the chunk's output.
+/// chunk function: `(layers, rows, whole, range, grad_out, kept, backward) → done`, with the
+/// layers, the chunk's rows of the row inputs and the whole inputs as the leaves of the chunk's
+/// local graph (autodiff), `grad_out: [range.len(), C]` the gradient of the chunk's output,
+/// and `kept` what the [`ChunkKeep`] kept of this chunk in the forward pass, if it did.
 /// `backward(loss)` takes a scalar of that graph backward, adds what it gives the leaves and
 /// layers to the chunk's gradients, and returns Burn's gradients (to read other leaves' from).
 /// Returns `false`, having called nothing, where it does not apply (the chunk function is
@@ -67,10 +83,24 @@ pub type ChunkBackward<M> = dyn Fn(
         &[Tensor<2>],
         Range<usize>,
         Tensor<2>,
+        Option<Kept>,
         &mut dyn FnMut(Tensor<1>) -> burn::tensor::Gradients,
     ) -> bool
     + Send
     + Sync;
+
+/// What a caller of [`chunked_rows_with`] computes by its own means: a chunk's gradients, and
+/// optionally a forward that keeps what they need.
+pub struct ChunkHost<M> {
+    pub backward: Arc<ChunkBackward<M>>,
+    pub keep: Option<Arc<ChunkKeep<M>>>,
+}
+
+impl<M> Clone for ChunkHost<M> {
+    fn clone(&self) -> Self {
+        Self { backward: self.backward.clone(), keep: self.keep.clone() }
+    }
+}
 
 /// How [`chunked_rows`] is differentiated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -111,14 +141,15 @@ where
 }
 
 /// [`chunked_rows`], where the recomputed step's backward pass takes each chunk's gradients
-/// from `grad` when it gives them ([`ChunkBackward`]).
+/// from `host` when it gives them ([`ChunkBackward`]), and its forward pass keeps what they
+/// need where `host.keep` does ([`ChunkKeep`]).
 pub fn chunked_rows_with<M>(
     layers: &M,
     rows: Vec<Tensor<2>>,
     whole: Vec<Tensor<2>>,
     chunk: usize,
     f: Arc<ChunkFn<M>>,
-    grad: Option<Arc<ChunkBackward<M>>>,
+    host: Option<ChunkHost<M>>,
     backprop: Backprop,
 ) -> Tensor<2>
 where
@@ -134,7 +165,7 @@ where
         return evaluate(layers, &rows, &whole, &ranges, &*f, cpu);
     }
     if backprop == Backprop::Recompute {
-        let s = Step { layers, rows: &rows, whole: &whole, ranges: &ranges, f: &f, grad: &grad, parallel: cpu };
+        let s = Step { layers, rows: &rows, whole: &whole, ranges: &ranges, f: &f, host: &host, parallel: cpu };
         #[allow(deprecated)]
         let done = s
             .run::<Flex, NoCheckpointing>()
@@ -175,6 +206,28 @@ fn evaluate<M: Module + Sync>(
     Tensor::cat(parts, 0)
 }
 
+/// [`evaluate`] through `keep` where it keeps a chunk (`f` where it does not), and what it kept
+/// of each chunk.
+fn evaluate_keeping<M: Module + Sync>(
+    layers: &M,
+    rows: &[Tensor<2>],
+    whole: &[Tensor<2>],
+    ranges: &[Range<usize>],
+    (f, keep): (&ChunkFn<M>, &ChunkKeep<M>),
+    parallel: bool,
+) -> (Tensor<2>, Vec<Mutex<Option<Kept>>>) {
+    let one = |r: &Range<usize>| {
+        let cut = cut(rows, r);
+        match keep(layers, &cut, whole, r.clone()) {
+            Some((out, kept)) => (out, Mutex::new(Some(kept))),
+            None => (f(layers, &cut, whole, r.clone()), Mutex::new(None)),
+        }
+    };
+    let (parts, kept): (Vec<Tensor<2>>, Vec<_>) =
+        if parallel { ranges.par_iter().map(one).unzip() } else { ranges.iter().map(one).unzip() };
+    (Tensor::cat(parts, 0), kept)
+}
+
 /// The rows `r` of each row input.
 fn cut(rows: &[Tensor<2>], r: &Range<usize>) -> Vec<Tensor<2>> {
     rows.iter()
@@ -192,7 +245,7 @@ struct Step<'a, M> {
     whole: &'a [Tensor<2>],
     ranges: &'a [Range<usize>],
     f: &'a Arc<ChunkFn<M>>,
-    grad: &'a Option<Arc<ChunkBackward<M>>>,
+    host: &'a Option<ChunkHost<M>>,
     parallel: bool,
 }
 
@@ -235,18 +288,27 @@ impl<M: Module + Sync + 'static> Step<'_, M> {
         }
         let guards: [_; MAX_PARENTS] = guards.try_into().ok()?;
 
-        let saved = Saved {
+        let mut saved = Saved {
             layers: self.layers.valid(),
             rows: self.rows.iter().map(|t| t.clone().inner()).collect(),
             whole: self.whole.iter().map(|t| t.clone().inner()).collect(),
             ranges: self.ranges.to_vec(),
             f: self.f.clone(),
-            grad: self.grad.clone(),
+            grad: self.host.as_ref().map(|h| h.backward.clone()),
+            kept: Vec::new(),
             param_shapes: params.shapes,
             slots,
             parallel: self.parallel,
         };
-        let out = evaluate(&saved.layers, &saved.rows, &saved.whole, &saved.ranges, &*saved.f, saved.parallel);
+        let (layers, rows, whole, ranges) = (&saved.layers, &saved.rows, &saved.whole, &saved.ranges);
+        let out = match self.host.as_ref().and_then(|h| h.keep.as_ref()) {
+            Some(keep) => {
+                let (out, kept) = evaluate_keeping(layers, rows, whole, ranges, (&*saved.f, &**keep), saved.parallel);
+                saved.kept = kept;
+                out
+            }
+            None => evaluate(layers, rows, whole, ranges, &*saved.f, saved.parallel),
+        };
         let out = out.try_into_primitive::<B>().ok()?;
         let out = match RecomputeChunks::<M>(std::marker::PhantomData).prepare::<C>(guards).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
@@ -312,6 +374,9 @@ struct Saved<M> {
     ranges: Vec<Range<usize>>,
     f: Arc<ChunkFn<M>>,
     grad: Option<Arc<ChunkBackward<M>>>,
+    /// What the forward pass kept of each chunk (empty without a [`ChunkKeep`]), taken by the
+    /// chunk's backward.
+    kept: Vec<Mutex<Option<Kept>>>,
     param_shapes: Vec<Vec<usize>>,
     /// The input (row inputs, whole inputs, parameters) each parent slot stands for.
     slots: Vec<usize>,
@@ -320,7 +385,12 @@ struct Saved<M> {
 
 impl<M> std::fmt::Debug for Saved<M> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Saved").field("chunks", &self.ranges.len()).field("parallel", &self.parallel).finish()
+        let kept = self.kept.iter().filter(|k| k.lock().is_ok_and(|k| k.is_some())).count();
+        f.debug_struct("Saved")
+            .field("chunks", &self.ranges.len())
+            .field("kept", &kept)
+            .field("parallel", &self.parallel)
+            .finish()
     }
 }
 
@@ -333,9 +403,13 @@ struct ChunkGrads {
 }
 
 impl<M: Module> Saved<M> {
-    /// Chunk `r` evaluated again on a graph of its own and taken backward against
-    /// `grad_out: [r.len(), C]` (by [`Saved::grad`] where it applies).
-    fn chunk_grads(&self, r: &Range<usize>, grad_out: Tensor<2>, wanted: &[bool]) -> ChunkGrads {
+    /// Chunk `i` of the ranges taken backward against `grad_out: [r.len(), C]` by
+    /// [`Saved::grad`] where it applies (with what the forward kept of it), else evaluated
+    /// again on a graph of its own and taken backward.
+    fn chunk_grads(&self, i: usize, grad_out: Tensor<2>, wanted: &[bool]) -> ChunkGrads {
+        let r = &self.ranges[i];
+        // A poisoned lock is another chunk's panic, already on its way up; this chunk recomputes.
+        let kept = self.kept.get(i).and_then(|k| k.lock().ok().and_then(|mut k| k.take()));
         let leaf = |t: Tensor<2>, want: bool| if want { t.autodiff().require_grad() } else { t.autodiff() };
         let rows: Vec<Tensor<2>> = cut(&self.rows, r).into_iter().zip(wanted).map(|(t, &w)| leaf(t, w)).collect();
         let whole: Vec<Tensor<2>> =
@@ -349,8 +423,10 @@ impl<M: Module> Saved<M> {
             acc.add(rows.iter().map(|t| t.grad(&grads)), whole.iter().map(|t| t.grad(&grads)), params.found);
             grads
         };
-        let done =
-            self.grad.as_ref().is_some_and(|g| g(&layers, &rows, &whole, r.clone(), grad_out.clone(), &mut backward));
+        let done = self
+            .grad
+            .as_ref()
+            .is_some_and(|g| g(&layers, &rows, &whole, r.clone(), grad_out.clone(), kept, &mut backward));
         if !done {
             drop(backward(((self.f)(&layers, &rows, &whole, r.clone()) * grad_out).sum()));
         }
@@ -418,9 +494,12 @@ where
         }
         let wanted: Vec<bool> = node.iter().map(Option::is_some).collect();
         let c = grad.dims()[1];
-        let one = |r: &Range<usize>| s.chunk_grads(r, grad.clone().slice([r.clone(), 0..c]), &wanted);
-        let chunks: Vec<ChunkGrads> =
-            if s.parallel { s.ranges.par_iter().map(one).collect() } else { s.ranges.iter().map(one).collect() };
+        let one = |(i, r): (usize, &Range<usize>)| s.chunk_grads(i, grad.clone().slice([r.clone(), 0..c]), &wanted);
+        let chunks: Vec<ChunkGrads> = if s.parallel {
+            s.ranges.par_iter().enumerate().map(one).collect()
+        } else {
+            s.ranges.iter().enumerate().map(one).collect()
+        };
 
         let mut register = |j: usize, g: FloatTensor<B>| {
             if let Some(id) = node[j] {
@@ -537,6 +616,56 @@ mod tests {
     #[test]
     fn recomputed_chunks_equal_the_tape_on_ndarray() {
         gradients_agree(crate::test_ndarray::ndarray_device().autodiff());
+    }
+
+    /// A [`ChunkKeep`] that keeps the first two chunks of five: each kept value reaches the
+    /// backward of the chunk it was kept for, the other chunks' backward gets none, and the
+    /// gradients are still the tape's (the backward here declines, so Burn's autodiff runs).
+    #[test]
+    fn what_the_forward_keeps_reaches_the_same_chunks_backward() {
+        let device = Device::flex().autodiff();
+        let layers = Two { a: LinearConfig::new(4, 4).init(&device), b: LinearConfig::new(4, 4).init(&device) };
+        let data: Vec<_> = [23, 23, 9, 2]
+            .map(|n| Tensor::<2>::random([n, 4], Distribution::Default, &device.clone().inner()).into_data())
+            .into();
+        let f = chunk_fn();
+        let keep: Arc<ChunkKeep<Two>> = {
+            let f = f.clone();
+            Arc::new(move |l: &Two, rows: &[Tensor<2>], whole: &[Tensor<2>], r: Range<usize>| {
+                (r.start < 10).then(|| (f(l, rows, whole, r.clone()), Box::new(r.start) as Kept))
+            })
+        };
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let backward: Arc<ChunkBackward<Two>> = {
+            let seen = seen.clone();
+            Arc::new(
+                move |_: &Two, _: &[Tensor<2>], _: &[Tensor<2>], r: Range<usize>, _, kept: Option<Kept>, _: &mut _| {
+                    let kept = kept.and_then(|k| k.downcast::<usize>().ok()).map(|k| *k);
+                    seen.lock().unwrap().push((r.start, kept));
+                    false
+                },
+            )
+        };
+        let run = |host: Option<ChunkHost<Two>>, backprop| {
+            let t: Vec<Tensor<2>> =
+                data.iter().map(|d| Tensor::<2>::from_data(d.clone(), &device).require_grad()).collect();
+            let out = chunked_rows_with(&layers, t[..2].to_vec(), t[2..].to_vec(), 5, f.clone(), host, backprop);
+            let g = (out.clone() * out.clone()).sum().backward();
+            let mut all = vec![out.inner().into_data().try_to_vec::<f32>().unwrap()];
+            all.extend(t.iter().map(|x| x.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap()));
+            all.push(layers.a.weight.val().grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap());
+            all
+        };
+        let kept = run(Some(ChunkHost { backward, keep: Some(keep) }), Backprop::Recompute);
+        let mut seen = seen.lock().unwrap().clone();
+        seen.sort();
+        assert_eq!(seen, [(0, Some(0)), (5, Some(5)), (10, None), (15, None), (20, None)]);
+        let taped = run(None, Backprop::Tape);
+        for (i, (a, b)) in kept.iter().zip(&taped).enumerate() {
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "tensor {i}: {x} vs {y}");
+            }
+        }
     }
 
     /// Inputs moved onto the autodiff device (`to_device` keeps flex's primitive, so they read

@@ -41,6 +41,10 @@ pub struct BenchArgs {
     /// GCMF pixels per cross-attention chunk (`model.gcmf.chunk_pixels`).
     #[arg(long)]
     pub chunk: Option<usize>,
+    /// MiB of chunk activations a training step's forward may keep per GCMF stage
+    /// (`model.gcmf.kept_activations_mib`; 0 recomputes every chunk).
+    #[arg(long)]
+    pub kept_mib: Option<usize>,
     /// Passed by `cargo bench` to every bench binary; ignored.
     #[arg(long, hide = true)]
     bench: bool,

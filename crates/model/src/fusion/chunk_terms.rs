@@ -8,12 +8,14 @@
 //! what the kernel takes is the `[len, K, w]` part.
 //!
 //! - [`message`]: forward passes without autodiff (evaluation, and the forward of the
-//!   recomputed step in training, `crate::recompute`).
+//!   recomputed step in training, `crate::recompute`); [`message_keeping`] also keeps the
+//!   kernel's activations for the backward pass (the chunks within GCMF's memory budget).
 //! - [`backward`]: a chunk's gradients inside the recomputed step's backward pass. The terms
 //!   are computed again with Burn ops on the chunk's local graph; the kernel computes the
-//!   message again, keeping its activations (`kernels::chunk::Chunk::forward`), and takes the
-//!   message's gradient back to the terms' from them (`kernels::chunk::Chunk::grads`); Burn's autodiff
-//!   takes those on to the layers and inputs (through [`Terms::surrogate`]).
+//!   message again, keeping its activations (`kernels::chunk::Chunk::forward`), unless the
+//!   forward pass kept them, and takes the message's gradient back to the terms' from them
+//!   (`kernels::chunk::Chunk::grads`); Burn's autodiff takes those on to the layers and inputs
+//!   (through [`Terms::surrogate`]).
 //!
 //! Tested against the Burn-op chunk on flex, values and every gradient (`tests` below; the
 //! whole stage against Burn's tape in `tests/full_model.rs`). Where [`ops::host_path`] (or, in
@@ -22,12 +24,13 @@
 use std::ops::Range;
 
 use burn::tensor::{Tensor, TensorData};
-use kernels::chunk::{Chunk, Gate, Grads};
+use kernels::chunk::{Activations, Chunk, Gate, Grads};
 
 use super::attention_layer::AttentionLayer;
 use crate::aca::position_encoding::FirstLayerTerms;
 use crate::aca::{AcaGate, PixelNeighbours};
 use crate::ops::{self, Policy, values};
+use crate::recompute::Kept;
 use crate::row_linear::forward_rows;
 
 /// A layer's bias values, or zeros without one.
@@ -51,6 +54,51 @@ pub(crate) fn message(
     range: Range<usize>,
     policy: Policy,
 ) -> Option<Tensor<2>> {
+    let (len, device) = (range.len(), query.device());
+    let (message, c) =
+        on_host(gate, attn, [query, xp, points, projected], nbrs, range, policy, |ch| (ch.message(), ch.c))?;
+    Some(Tensor::from_data(TensorData::new(message, [len, c]), &device))
+}
+
+/// What [`message_keeping`] keeps of a chunk for [`backward`].
+struct KeptChunk {
+    message: Vec<f32>,
+    activations: Activations,
+}
+
+/// [`message`], and the kernel's activations kept for the chunk's [`backward`] (the same
+/// message, `kernels::chunk::Chunk::forward`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn message_keeping(
+    gate: Option<&AcaGate>,
+    attn: &AttentionLayer,
+    query: &Tensor<2>,
+    xp: &Tensor<2>,
+    points: &Tensor<2>,
+    projected: &Tensor<2>,
+    nbrs: &PixelNeighbours,
+    range: Range<usize>,
+    policy: Policy,
+) -> Option<(Tensor<2>, Kept)> {
+    let (len, device) = (range.len(), query.device());
+    let ((message, activations), c) =
+        on_host(gate, attn, [query, xp, points, projected], nbrs, range, policy, |ch| (ch.forward(), ch.c))?;
+    let out = Tensor::from_data(TensorData::new(message.clone(), [len, c]), &device);
+    Some((out, Box::new(KeptChunk { message, activations })))
+}
+
+/// `run` on the chunk's host terms, or `None` where [`ops::host_path`] does not allow the host
+/// (or an index is out of range).
+#[allow(clippy::too_many_arguments)]
+fn on_host<T>(
+    gate: Option<&AcaGate>,
+    attn: &AttentionLayer,
+    [query, xp, points, projected]: [&Tensor<2>; 4],
+    nbrs: &PixelNeighbours,
+    range: Range<usize>,
+    policy: Policy,
+    run: impl FnOnce(&Chunk) -> T,
+) -> Option<T> {
     let layers: Vec<&dyn ops::Tracked> = match gate {
         Some(g) => vec![attn, g],
         None => vec![attn],
@@ -60,16 +108,16 @@ pub(crate) fn message(
     }
     let idx = checked_indices(nbrs, &range, projected.dims()[0])?;
     let terms = Terms::new(gate, attn, query, xp, points, projected);
-    let chunk = terms.host(&idx, nbrs.slots, attn.heads);
-    Some(Tensor::from_data(TensorData::new(chunk.message(), [range.len(), chunk.c]), &query.device()))
+    Some(run(&terms.host(&idx, nbrs.slots, attn.heads)))
 }
 
 /// The gradients of one chunk of the recomputed step (`crate::recompute::ChunkBackward`):
 /// `rows = [query, xp]` and `whole = [points, projected]` are the chunk's leaves on its local
 /// graph and `layers` its layers (autodiff), `grad_out: [len, C]` the gradient of the chunk's
-/// output, the attention layer's `finish` of the message. Each surrogate loss handed to
-/// `backward` adds its gradients to the chunk's. Returns `false` (nothing done) where
-/// [`ops::host_backward`] does not allow the host.
+/// output, the attention layer's `finish` of the message, `kept` what [`message_keeping`] kept
+/// of this chunk in the forward pass, if it ran. Each surrogate loss handed to `backward` adds
+/// its gradients to the chunk's. Returns `false` (nothing done) where [`ops::host_backward`]
+/// does not allow the host.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward(
     gate: Option<&AcaGate>,
@@ -79,6 +127,7 @@ pub(crate) fn backward(
     nbrs: &PixelNeighbours,
     range: Range<usize>,
     grad_out: Tensor<2>,
+    kept: Option<Kept>,
     backward: &mut dyn FnMut(Tensor<1>) -> burn::tensor::Gradients,
     policy: Policy,
 ) -> bool {
@@ -94,7 +143,10 @@ pub(crate) fn backward(
     let chunk = terms.host(&idx, nbrs.slots, attn.heads);
     let c = chunk.c;
     // The tail of the layer on Burn's autodiff, from the message as a leaf.
-    let (message, activations) = chunk.forward();
+    let (message, activations) = match kept.and_then(|k| k.downcast::<KeptChunk>().ok()) {
+        Some(k) => (k.message, k.activations),
+        None => chunk.forward(),
+    };
     let message = Tensor::<2>::from_data(TensorData::new(message, [len, c]), &device).require_grad();
     let out = attn.finish(query.clone().reshape([len, 1, c]), message.clone().reshape([len, 1, c]), policy);
     let out = out.reshape([len, c]);

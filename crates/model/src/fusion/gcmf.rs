@@ -4,8 +4,10 @@
 //! the attended feature as input. The aggregation and cross-attention run over pixel chunks, so
 //! a full-resolution stage never materialises all B·H·W·K grouped features at once; in training
 //! the chunks are one custom autodiff step, recomputed chunk by chunk in the backward pass
-//! (`crate::recompute`), so they are not kept either. Where `crate::ops` allows, the attention,
-//! the chunks and the GRU run on the host kernels (`super::chunk_terms`, `kernels`).
+//! (`crate::recompute`), so they are not kept either, except the host kernel's activations of
+//! as many chunks as `kept_activations_mib` holds, which that backward pass then reads instead
+//! of evaluating those chunks again. Where `crate::ops` allows, the attention, the chunks and
+//! the GRU run on the host kernels (`super::chunk_terms`, `kernels`).
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -20,7 +22,7 @@ use super::conv_gru::ConvGru;
 use super::start::{FusionStart, GATE_CLOSED_BIAS};
 use crate::aca::{Aca, AcaGate, PixelNeighbours, aggregate_rows};
 use crate::ops::Policy;
-use crate::recompute::{Backprop, ChunkBackward, ChunkFn, chunked_rows_with};
+use crate::recompute::{Backprop, ChunkBackward, ChunkFn, ChunkHost, ChunkKeep, Kept, chunked_rows_with};
 
 /// `[model.gcmf]` of a config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -36,11 +38,18 @@ pub struct GcmfConfig {
     /// `true` also to the next stage's encoder, in place of the decoder output `x4` it would
     /// receive (`docs/design.md`, "Where GCMF's output goes").
     pub feeds_next_stage: bool,
+    /// MiB of the host chunk's activations that a training step's forward pass may keep for
+    /// the backward pass, per stage: the chunks they cover (from the first) are not evaluated
+    /// again there. `0` keeps none (every chunk recomputed: the least memory). The default
+    /// covers a whole 1/1 stage at the synthetic benchmark's size (96×64, batch 4, width 16:
+    /// 170 MiB) and about a fifth of one at 320×240 (width 32: 1.1 GiB); docs/performance.md,
+    /// "The forward's activations kept within a budget".
+    pub kept_activations_mib: usize,
 }
 
 impl Default for GcmfConfig {
     fn default() -> Self {
-        Self { heads: 4, chunk_pixels: 2048, feeds_next_stage: false }
+        Self { heads: 4, chunk_pixels: 2048, feeds_next_stage: false, kept_activations_mib: 256 }
     }
 }
 
@@ -64,6 +73,7 @@ impl GcmfConfig {
             rezero: None,
             chunk_pixels: self.chunk_pixels,
             feeds_next_stage: self.feeds_next_stage,
+            kept_bytes: self.kept_activations_mib << 20,
         }
     }
 }
@@ -83,6 +93,9 @@ pub struct Gcmf {
     pub chunk_pixels: usize,
     #[module(skip)]
     pub feeds_next_stage: bool,
+    /// `kept_activations_mib` in bytes.
+    #[module(skip)]
+    pub kept_bytes: usize,
 }
 
 /// The stage's 3D side, prepared once: pixels, cloud, projected point features, neighbours.
@@ -186,16 +199,31 @@ impl Gcmf {
         // rows = [t1, X_p] cut to the chunk, whole = [P_k, projected F_k]: → [len, C].
         let chunk: Arc<ChunkFn<ChunkLayers>> = Arc::new(move |l: &ChunkLayers, rows, whole, range| {
             let len = range.len();
-            let query = rows[0].clone().reshape([len, 1, c]); // [len, 1, C]
             let (q, xp, pts, proj) = (&rows[0], &rows[1], &whole[0], &whole[1]);
             let host =
                 chunk_terms::message(l.gate.as_ref(), &l.cross_attn, q, xp, pts, proj, &nbrs, range.clone(), policy);
-            let message = host.map(|m| m.reshape([len, 1, c])).unwrap_or_else(|| {
+            let message = host.unwrap_or_else(|| {
+                let query = rows[0].clone().reshape([len, 1, c]); // [len, 1, C]
                 let kv = aggregate_rows(l.gate.as_ref(), rows[1].clone(), &whole[0], &whole[1], &nbrs, range); // [len, K, C]
-                l.cross_attn.attend(query.clone(), kv, Policy::Reference)
-            }); // [len, 1, C]
-            l.cross_attn.finish(query, message, policy).reshape([len, c])
+                l.cross_attn.attend(query, kv, Policy::Reference).reshape([len, c])
+            }); // [len, C]
+            finish(&l.cross_attn, &rows[0], message, policy)
         });
+        // The training step's forward: the host chunk keeping its activations, for the chunks
+        // within the budget (from the first).
+        let nbrs = geo.neighbours.clone();
+        let per_chunk = kernels::chunk::Activations::bytes(self.chunk_pixels, nbrs.slots, c, geo.aca.gate.is_some());
+        let (kept_chunks, chunk_pixels) = (self.kept_bytes / per_chunk.max(1), self.chunk_pixels);
+        let keep = move |l: &ChunkLayers, rows: &[Tensor<2>], whole: &[Tensor<2>], range: Range<usize>| {
+            if range.start / chunk_pixels >= kept_chunks {
+                return None;
+            }
+            let (q, xp, pts, proj) = (&rows[0], &rows[1], &whole[0], &whole[1]);
+            let (message, kept) =
+                chunk_terms::message_keeping(l.gate.as_ref(), &l.cross_attn, q, xp, pts, proj, &nbrs, range, policy)?;
+            Some((finish(&l.cross_attn, &rows[0], message, policy), kept))
+        };
+        let keep: Option<Arc<ChunkKeep<ChunkLayers>>> = (kept_chunks > 0).then(|| Arc::new(keep) as _);
         // The chunk's gradients in the recomputed step's backward pass: on the host where
         // `ops::host_backward` allows, else Burn's autodiff through `chunk`.
         let nbrs = geo.neighbours.clone();
@@ -204,17 +232,27 @@ impl Gcmf {
                       whole: &[Tensor<2>],
                       range: Range<usize>,
                       grad_out: Tensor<2>,
+                      kept: Option<Kept>,
                       backward: &mut dyn FnMut(Tensor<1>) -> Gradients| {
-            chunk_terms::backward(l.gate.as_ref(), &l.cross_attn, rows, whole, &nbrs, range, grad_out, backward, policy)
+            let gate = l.gate.as_ref();
+            chunk_terms::backward(gate, &l.cross_attn, rows, whole, &nbrs, range, grad_out, kept, backward, policy)
         };
-        let grad: Option<Arc<ChunkBackward<ChunkLayers>>> = Some(Arc::new(f));
+        let backward: Arc<ChunkBackward<ChunkLayers>> = Arc::new(f);
         // Without gradients the chunks run side by side on the CPU: Burn's CPU backends take
         // exp and sigmoid on one core, and those are much of a chunk's time (docs/design.md,
         // "Fusion cost"). With gradients they are one recomputed step, side by side again.
         let rows = vec![t1, geo.pixels.clone()];
         let whole = vec![geo.points.clone(), geo.projected.clone()];
-        chunked_rows_with(&layers, rows, whole, self.chunk_pixels, chunk, grad, backprop)
+        let host = ChunkHost { backward, keep };
+        chunked_rows_with(&layers, rows, whole, self.chunk_pixels, chunk, Some(host), backprop)
     }
+}
+
+/// The cross-attention layer's tail on a chunk's message: `query, message: [len, C]` →
+/// `[len, C]`.
+fn finish(attn: &AttentionLayer, query: &Tensor<2>, message: Tensor<2>, policy: Policy) -> Tensor<2> {
+    let [len, c] = query.dims();
+    attn.finish(query.clone().reshape([len, 1, c]), message.reshape([len, 1, c]), policy).reshape([len, c])
 }
 
 #[cfg(test)]
