@@ -79,16 +79,12 @@ pub struct Grads {
 
 /// A block's activations: what the forward computes and the backward reads again.
 struct Block {
-    /// `[rows, C]`: `F_pk`.
-    feats: Vec<f32>,
     /// `[rows, C]`: `ρ = relu(pe1(PI_k))`.
     rho: Vec<f32>,
     /// `[rows, C]`: the gate's hidden layer, after its relu.
     hidden: Vec<f32>,
     /// `[rows, C]`: the gate `w_k = σ(·)`.
     gate: Vec<f32>,
-    /// `[rows, C]`: the attention's input, `A_p = w_k ⊙ F_pk` (`F_pk` ungated).
-    input: Vec<f32>,
     /// `[rows, 2C]`: `φ(k)` and `v`.
     kv: Vec<f32>,
     /// `[rows]`: `‖X_p − X_pk‖`.
@@ -98,22 +94,31 @@ struct Block {
 impl Block {
     /// Buffers for `rows` rows; without ACA's gate, the gate's buffers stay empty.
     fn new(rows: usize, c: usize, gated: bool) -> Self {
-        let z = |n| vec![0.0; n];
         let g = |n| if gated { vec![0.0; n] } else { Vec::new() };
-        Block {
-            feats: z(rows * c),
-            rho: g(rows * c),
-            hidden: g(rows * c),
-            gate: g(rows * c),
-            input: z(rows * c),
-            kv: z(rows * 2 * c),
-            dist: g(rows),
-        }
+        Block { rho: g(rows * c), hidden: g(rows * c), gate: g(rows * c), kv: vec![0.0; rows * 2 * c], dist: g(rows) }
+    }
+}
+
+/// A block's gathered rows and the attention's input, which the backward pass gathers and
+/// multiplies again rather than keep (a copy and a product per value), and its gradient.
+struct Staging {
+    /// `[rows, C]`: `F_pk`.
+    feats: Vec<f32>,
+    /// `[rows, C]`: the attention's input, `A_p = w_k ⊙ F_pk` (`F_pk` ungated).
+    input: Vec<f32>,
+    /// `[rows, C]`: `∂/∂A_p` (backward only; empty in the forward).
+    d_input: Vec<f32>,
+}
+
+impl Staging {
+    fn new(rows: usize, c: usize, backward: bool) -> Self {
+        let z = |n| vec![0.0; n];
+        Staging { feats: z(rows * c), input: z(rows * c), d_input: if backward { z(rows * c) } else { Vec::new() } }
     }
 }
 
 /// A chunk's activations, block by block, as [`Chunk::forward`] leaves them for
-/// [`Chunk::grads`]: `(7·C + 1)·K` values a pixel (with C = 32 and K = 16, 14 KiB), for one
+/// [`Chunk::grads`]: `(5·C + 1)·K` values a pixel (with C = 32 and K = 16, 10 KiB), for one
 /// chunk at a time (the recomputed step's backward pass computes them again chunk by chunk).
 pub struct Activations {
     blocks: Vec<Block>,
@@ -121,9 +126,10 @@ pub struct Activations {
 
 impl Activations {
     /// The bytes [`Chunk::forward`] keeps for `pixels` pixels of `k` neighbours at width `c`:
-    /// `(7·C + 1)·K` values a pixel with ACA's gate, `4·C·K` without.
+    /// `(5·C + 1)·K` values a pixel with ACA's gate (ρ, the hidden layer, the gate, keys and
+    /// values, the distance), `2·C·K` without (keys and values).
     pub fn bytes(pixels: usize, k: usize, c: usize, gated: bool) -> usize {
-        let per_row = if gated { 7 * c + 1 } else { 4 * c };
+        let per_row = if gated { 5 * c + 1 } else { 2 * c };
         pixels * k * per_row * std::mem::size_of::<f32>()
     }
 }
@@ -143,10 +149,11 @@ impl Chunk<'_> {
     pub fn message(&self) -> Vec<f32> {
         let c = self.c;
         let mut out = vec![0.0; self.len() * c];
-        let mut block = Block::new(BLOCK.min(self.len()) * self.k, c, self.gate.is_some());
+        let rows = BLOCK.min(self.len()) * self.k;
+        let (mut block, mut st) = (Block::new(rows, c, self.gate.is_some()), Staging::new(rows, c, false));
         for (n, part) in out.chunks_mut(BLOCK * c).enumerate() {
             let start = n * BLOCK;
-            self.block_message(start..start + part.len() / c, &mut block, part);
+            self.block_message(start..start + part.len() / c, &mut block, &mut st, part);
         }
         out
     }
@@ -156,13 +163,14 @@ impl Chunk<'_> {
     pub fn forward(&self) -> (Vec<f32>, Activations) {
         let c = self.c;
         let mut out = vec![0.0; self.len() * c];
+        let mut st = Staging::new(BLOCK.min(self.len()) * self.k, c, false);
         let blocks = out
             .chunks_mut(BLOCK * c)
             .enumerate()
             .map(|(n, part)| {
                 let px = n * BLOCK..n * BLOCK + part.len() / c;
                 let mut block = Block::new(px.len() * self.k, c, self.gate.is_some());
-                self.block_message(px, &mut block, part);
+                self.block_message(px, &mut block, &mut st, part);
                 block
             })
             .collect();
@@ -181,25 +189,31 @@ impl Chunk<'_> {
             kv_w: vec![0.0; self.kv_w.len()],
             kv_b: vec![0.0; self.kv_b.len()],
         };
-        let mut scratch = Block::new(BLOCK.min(self.len()) * self.k, c, self.gate.is_some());
+        let rows = BLOCK.min(self.len()) * self.k;
+        let (mut d, mut st) = (Block::new(rows, c, self.gate.is_some()), Staging::new(rows, c, true));
         for (n, (part, block)) in d_message.chunks(BLOCK * c).zip(&activations.blocks).enumerate() {
             let start = n * BLOCK;
-            self.block_grads(start..start + part.len() / c, block, &mut scratch, part, &mut g);
+            self.block_grads(start..start + part.len() / c, block, &mut d, &mut st, part, &mut g);
         }
         g
     }
 
-    with_avx2!(block_message, block_message_avx2, (px: Range<usize>, b: &mut Block, out: &mut [f32]) -> (), block_message_body);
+    with_avx2!(
+        block_message,
+        block_message_avx2,
+        (px: Range<usize>, b: &mut Block, st: &mut Staging, out: &mut [f32]) -> (),
+        block_message_body
+    );
     with_avx2!(
         block_grads,
         block_grads_avx2,
-        (px: Range<usize>, b: &Block, d: &mut Block, d_message: &[f32], g: &mut Grads) -> (),
+        (px: Range<usize>, b: &Block, d: &mut Block, st: &mut Staging, d_message: &[f32], g: &mut Grads) -> (),
         block_grads_body
     );
 
     #[inline(always)]
-    fn block_message_body(&self, px: Range<usize>, b: &mut Block, out: &mut [f32]) {
-        self.block_forward(&px, b);
+    fn block_message_body(&self, px: Range<usize>, b: &mut Block, st: &mut Staging, out: &mut [f32]) {
+        self.block_forward(&px, b, st);
         let (k, c) = (self.k, self.c);
         let dh = c / self.heads;
         let mut q = vec![0.0; c];
@@ -234,15 +248,13 @@ impl Chunk<'_> {
         phi(q);
     }
 
-    /// The block's activations up to keys and values.
+    /// The block's activations up to keys and values (`st` its gathered rows and the
+    /// attention's input).
     #[inline(always)]
-    fn block_forward(&self, px: &Range<usize>, b: &mut Block) {
+    fn block_forward(&self, px: &Range<usize>, b: &mut Block, st: &mut Staging) {
         let (k, c) = (self.k, self.c);
         let rows = px.len() * k;
         let idx = &self.idx[px.start * k..px.end * k];
-        for (row, &j) in b.feats[..rows * c].chunks_exact_mut(c).zip(idx) {
-            row.copy_from_slice(&self.features[j * c..(j + 1) * c]); // F_pk
-        }
         if let Some(g) = &self.gate {
             for (r, (row, &j)) in b.rho[..rows * c].chunks_exact_mut(c).zip(idx).enumerate() {
                 let i = px.start + r / k;
@@ -262,35 +274,53 @@ impl Chunk<'_> {
                 }
             }
             matmul(&mut b.gate[..rows * c], &b.hidden[..rows * c], &g.gate2_w, rows, c, c);
-            for ((w, f), x) in b.gate[..rows * c]
-                .chunks_exact_mut(c)
-                .zip(b.feats[..rows * c].chunks_exact(c))
-                .zip(b.input[..rows * c].chunks_exact_mut(c))
-            {
+            for w in b.gate[..rows * c].chunks_exact_mut(c) {
                 w.iter_mut().zip(&g.gate2_b).for_each(|(l, &bias)| *l += bias);
                 sigmoid(w);
-                for ((x, &w), &f) in x.iter_mut().zip(w.iter()).zip(f) {
-                    *x = w * f; // w_k ⊙ F_pk
-                }
             }
-        } else {
-            b.input[..rows * c].copy_from_slice(&b.feats[..rows * c]);
         }
-        matmul(&mut b.kv[..rows * 2 * c], &b.input[..rows * c], &self.kv_w, rows, c, 2 * c);
+        self.stage(idx, &b.gate, st);
+        matmul(&mut b.kv[..rows * 2 * c], &st.input[..rows * c], &self.kv_w, rows, c, 2 * c);
         for row in b.kv[..rows * 2 * c].chunks_exact_mut(2 * c) {
             row.iter_mut().zip(&self.kv_b).for_each(|(o, &bias)| *o += bias);
             phi(&mut row[..c]); // φ(k)
         }
     }
 
+    /// The rows `F_pk` of `idx` gathered and the attention's input `A_p = w_k ⊙ F_pk` from the
+    /// block's gate (`F_pk` where there is none: `gate` empty), into `st`.
+    #[inline(always)]
+    fn stage(&self, idx: &[usize], gate: &[f32], st: &mut Staging) {
+        let (c, rows) = (self.c, idx.len());
+        for (row, &j) in st.feats[..rows * c].chunks_exact_mut(c).zip(idx) {
+            row.copy_from_slice(&self.features[j * c..(j + 1) * c]); // F_pk
+        }
+        if self.gate.is_none() {
+            st.input[..rows * c].copy_from_slice(&st.feats[..rows * c]);
+            return;
+        }
+        for ((x, &w), &f) in st.input[..rows * c].iter_mut().zip(&gate[..rows * c]).zip(&st.feats[..rows * c]) {
+            *x = w * f; // w_k ⊙ F_pk
+        }
+    }
+
     /// The block's share of the gradients: the chain rule from `d_message: [px.len(), C]` back
     /// through the block's activations `b` (`d` holds the activations' gradients).
     #[inline(always)]
-    fn block_grads_body(&self, px: Range<usize>, b: &Block, d: &mut Block, d_message: &[f32], g: &mut Grads) {
+    fn block_grads_body(
+        &self,
+        px: Range<usize>,
+        b: &Block,
+        d: &mut Block,
+        st: &mut Staging,
+        d_message: &[f32],
+        g: &mut Grads,
+    ) {
         let (k, c, heads) = (self.k, self.c, self.heads);
         let dh = c / heads;
         let rows = px.len() * k;
         let idx = &self.idx[px.start * k..px.end * k];
+        self.stage(idx, &b.gate, st); // the forward's products, again
         // The attention: m_h = Σ_s a_s v_s / (Σ_s a_s + ε), a_s = φ(q)_h·φ(k_s)_h.
         let (mut q, mut dq) = (vec![0.0; c], vec![0.0; c]);
         let (mut num, mut den, mut d_num) = (vec![0.0; c], vec![0.0f32; heads], vec![0.0; c]);
@@ -345,10 +375,10 @@ impl Chunk<'_> {
         for drow in d.kv[..rows * 2 * c].chunks_exact(2 * c) {
             g.kv_b.iter_mut().zip(drow).for_each(|(gb, &x)| *gb += x);
         }
-        matmul_t(&mut g.kv_w, &b.input[..rows * c], true, &d.kv[..rows * 2 * c], false, c, rows, 2 * c, true);
-        matmul_t(&mut d.input[..rows * c], &d.kv[..rows * 2 * c], false, &self.kv_w, true, rows, 2 * c, c, false);
+        matmul_t(&mut g.kv_w, &st.input[..rows * c], true, &d.kv[..rows * 2 * c], false, c, rows, 2 * c, true);
+        matmul_t(&mut st.d_input[..rows * c], &d.kv[..rows * 2 * c], false, &self.kv_w, true, rows, 2 * c, c, false);
         let Some(gt) = &self.gate else {
-            for (drow, &j) in d.input[..rows * c].chunks_exact(c).zip(idx) {
+            for (drow, &j) in st.d_input[..rows * c].chunks_exact(c).zip(idx) {
                 g.features[j * c..(j + 1) * c].iter_mut().zip(drow).for_each(|(gf, &x)| *gf += x);
             }
             return;
@@ -357,7 +387,7 @@ impl Chunk<'_> {
         // A = w ⊙ F, w = σ(z): dF = dA ⊙ w, dz = dA ⊙ F ⊙ w(1 − w) (into d.gate).
         for (r, &j) in idx.iter().enumerate() {
             let span = r * c..(r + 1) * c;
-            let (da, w, f) = (&d.input[span.clone()], &b.gate[span.clone()], &b.feats[span.clone()]);
+            let (da, w, f) = (&st.d_input[span.clone()], &b.gate[span.clone()], &st.feats[span.clone()]);
             let gf = &mut g.features[j * c..(j + 1) * c];
             for ((((gf, dz), &da), &w), &f) in gf.iter_mut().zip(&mut d.gate[span]).zip(da).zip(w).zip(f) {
                 *gf += da * w;
@@ -547,12 +577,7 @@ mod tests {
             let values: usize = kept
                 .blocks
                 .iter()
-                .map(|b| {
-                    [&b.feats, &b.rho, &b.hidden, &b.gate, &b.input, &b.kv, &b.dist]
-                        .iter()
-                        .map(|v| v.len())
-                        .sum::<usize>()
-                })
+                .map(|b| [&b.rho, &b.hidden, &b.gate, &b.kv, &b.dist].iter().map(|v| v.len()).sum::<usize>())
                 .sum();
             assert_eq!(values * 4, Activations::bytes(len, k, c, gated), "gated {gated}");
         }

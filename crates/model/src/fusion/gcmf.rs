@@ -42,7 +42,7 @@ pub struct GcmfConfig {
     /// the backward pass, per stage: the chunks they cover (from the first) are not evaluated
     /// again there. `0` keeps none (every chunk recomputed: the least memory). The default
     /// covers a whole 1/1 stage at the synthetic benchmark's size (96×64, batch 4, width 16:
-    /// 170 MiB) and about a fifth of one at 320×240 (width 32: 1.1 GiB); docs/performance.md,
+    /// 122 MiB) and about a third of one at 320×240 (width 32: 755 MiB); docs/performance.md,
     /// "The forward's activations kept within a budget".
     pub kept_activations_mib: usize,
 }
