@@ -41,15 +41,16 @@ pub struct GcmfConfig {
     /// MiB of the host chunk's activations that a training step's forward pass may keep for
     /// the backward pass, per stage: the chunks they cover (from the first) are not evaluated
     /// again there. `0` keeps none (every chunk recomputed: the least memory). The default
-    /// covers a whole 1/1 stage at the synthetic benchmark's size (96×64, batch 4, width 16:
-    /// 122 MiB) and about a third of one at 320×240 (width 32: 755 MiB); docs/performance.md,
-    /// "The forward's activations kept within a budget".
+    /// covers every stage at the synthetic benchmark's size (96×64, batch 4; 1/1 at width 16
+    /// takes 122 MiB) and a sixth of the 1/1 stage at 320×240 (width 32: 755 MiB), where what it
+    /// saves was within the timings' noise; docs/performance.md, "The forward's activations kept
+    /// within a budget".
     pub kept_activations_mib: usize,
 }
 
 impl Default for GcmfConfig {
     fn default() -> Self {
-        Self { heads: 4, chunk_pixels: 2048, feeds_next_stage: false, kept_activations_mib: 256 }
+        Self { heads: 4, chunk_pixels: 2048, feeds_next_stage: false, kept_activations_mib: 128 }
     }
 }
 

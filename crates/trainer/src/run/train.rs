@@ -100,8 +100,9 @@ fn usage(msg: impl Into<String>) -> TrainError {
 
 /// The config to use for `--resume`: the run's saved one; a config given on the command line
 /// must match it except for `train.epochs` (which may grow to extend a finished run),
-/// `train.gradient_checkpointing` (which changes memory, not results) and
-/// `train.checkpoint_every_steps` (which changes only how often a checkpoint is saved).
+/// `train.gradient_checkpointing` and `model.gcmf.kept_activations_mib` (which change memory,
+/// not results) and `train.checkpoint_every_steps` (which changes only how often a checkpoint
+/// is saved).
 pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, TrainError> {
     let saved_path = run.join(checkpoint::CONFIG_FILE);
     let saved = RunConfig::load(&saved_path)?;
@@ -125,6 +126,7 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
     cmp.train.epochs = saved.train.epochs;
     cmp.train.gradient_checkpointing = saved.train.gradient_checkpointing;
     cmp.train.checkpoint_every_steps = saved.train.checkpoint_every_steps;
+    cmp.model.gcmf.kept_activations_mib = saved.model.gcmf.kept_activations_mib;
     if cmp != saved {
         let section = if cmp.data != saved.data {
             "data"
@@ -134,7 +136,7 @@ pub fn resume_config(run: &Path, given: Option<RunConfig>) -> Result<RunConfig, 
             "train"
         };
         return Err(usage(format!(
-            "--resume: the config's [{section}] differs from the run's {} (only train.epochs, train.gradient_checkpointing, train.checkpoint_every_steps and the datasets' root may change)",
+            "--resume: the config's [{section}] differs from the run's {} (only train.epochs, train.gradient_checkpointing, train.checkpoint_every_steps, model.gcmf.kept_activations_mib and the datasets' root may change)",
             saved_path.display()
         )));
     }
@@ -732,4 +734,27 @@ fn diagnostics_line(r: &EpochRecord) -> String {
         s += &format!("  {fusion}");
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The memory knobs may change on `--resume`; the model may not.
+    #[test]
+    fn a_resume_may_change_the_kept_activations_but_not_the_model() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ablation_starts.toml");
+        let saved = RunConfig::load(&path).unwrap();
+        std::fs::write(dir.path().join(checkpoint::CONFIG_FILE), saved.to_toml()).unwrap();
+        let mut given = saved.clone();
+        given.model.gcmf.kept_activations_mib = 0;
+        given.train.gradient_checkpointing = !given.train.gradient_checkpointing;
+        let cfg = resume_config(dir.path(), Some(given.clone())).expect("memory knobs may change");
+        assert_eq!(cfg, given);
+        let mut other = saved;
+        other.model.gcmf.heads = 2;
+        let e = resume_config(dir.path(), Some(other)).unwrap_err();
+        assert!(e.to_string().contains("[model]"), "{e}");
+    }
 }
