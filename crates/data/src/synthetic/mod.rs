@@ -11,6 +11,8 @@ pub use render::{Pinhole, SensorFailure};
 pub use scene::{LayoutConfig, Material, Scene, SceneStyle, Shape, ShapeKind};
 pub use writer::{PARTIAL_MARKER, WriteOptions, write_transcg, write_transcg_reporting};
 
+use std::sync::{Arc, OnceLock};
+
 use geom::{Intrinsics, Pose};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -160,17 +162,36 @@ pub fn check_scene_count(field: &str, scenes: usize) -> Result<(), DataError> {
     Ok(())
 }
 
-/// `scenes` synthetic samples streamed from memory (nothing touches the disk).
+/// A synthetic set whose scenes take at most this many bytes in all keeps each scene after its
+/// first rendering (the 40 scenes of 96×64 of `configs/ablation_*.toml` take 5 MiB); a larger
+/// one renders every scene each time it is read.
+pub const KEPT_SCENE_BYTES: usize = 256 << 20;
+
+/// `scenes` synthetic samples streamed from memory (nothing touches the disk). A scene is the
+/// same function of `(config, seed, index)` every time, so a set within [`KEPT_SCENE_BYTES`]
+/// renders each scene once and hands out copies after (an epoch of the ablation's 40 scenes
+/// rendered again took 3.6% of the Baseline's training samples on the loader's threads).
 #[derive(Clone, Debug)]
 pub struct SyntheticScenes {
     cfg: SceneConfig,
     scenes: usize,
     seed: u64,
+    /// One slot per scene where the set is kept, else empty.
+    rendered: Arc<[OnceLock<Sample>]>,
 }
 
 impl SyntheticScenes {
     pub fn new(cfg: SceneConfig, scenes: usize, seed: u64) -> Self {
-        Self { cfg, scenes, seed }
+        // RGB, raw and true depth as f32, the mask as one byte.
+        let bytes = cfg.width.saturating_mul(cfg.height).saturating_mul(21).saturating_mul(scenes);
+        let rendered =
+            if bytes <= KEPT_SCENE_BYTES { (0..scenes).map(|_| OnceLock::new()).collect() } else { Arc::from([]) };
+        Self { cfg, scenes, seed, rendered }
+    }
+
+    /// Whether the set keeps its scenes after rendering them ([`KEPT_SCENE_BYTES`]).
+    pub fn keeps_scenes(&self) -> bool {
+        !self.rendered.is_empty()
     }
 
     pub fn config(&self) -> &SceneConfig {
@@ -192,8 +213,16 @@ impl SampleSource for SyntheticScenes {
     }
 
     fn load(&self, index: usize) -> Result<Sample, DataError> {
+        let slot = self.rendered.get(index);
+        if let Some(kept) = slot.and_then(OnceLock::get) {
+            return Ok(kept.clone());
+        }
         self.cfg.validate()?;
-        generate(&self.cfg, self.seed, index).validated()
+        let sample = generate(&self.cfg, self.seed, index).validated()?;
+        if let Some(slot) = slot {
+            let _ = slot.set(sample.clone()); // another thread may have set the same scene first
+        }
+        Ok(sample)
     }
 }
 
@@ -203,6 +232,20 @@ mod tests {
 
     fn small() -> SceneConfig {
         SceneConfig { width: 96, height: 72, min_objects: 3, max_objects: 5, ..Default::default() }
+    }
+
+    /// A kept scene is handed out as rendered, the second read as the first; a set over the
+    /// bound keeps nothing and renders the same scenes.
+    #[test]
+    fn kept_scenes_equal_fresh_renderings() {
+        let set = SyntheticScenes::new(small(), 3, 9);
+        assert!(set.keeps_scenes());
+        for i in [1, 1, 0] {
+            assert_eq!(set.load(i).unwrap(), generate(&small(), 9, i).validated().unwrap());
+        }
+        let big = SyntheticScenes::new(small(), KEPT_SCENE_BYTES / (96 * 72 * 21) + 1, 9);
+        assert!(!big.keeps_scenes());
+        assert_eq!(big.load(1).unwrap(), set.load(1).unwrap());
     }
 
     #[test]
