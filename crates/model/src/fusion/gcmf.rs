@@ -79,6 +79,12 @@ impl GcmfConfig {
     }
 }
 
+/// The bytes the host chunk keeps for `pixels` pixels of `k` neighbours at width `c`, with ACA's
+/// gate or without: what `kept_activations_mib` counts (`kernels::chunk::Activations::bytes`).
+pub fn kept_chunk_bytes(pixels: usize, k: usize, c: usize, gated: bool) -> usize {
+    kernels::chunk::Activations::bytes(pixels, k, c, gated)
+}
+
 /// The field name of [`Gcmf::rezero`]: every ReZero scale's parameter path contains it (the
 /// trainer gives these parameters their own learning rate, `train.rezero_lr_factor`).
 pub const REZERO_FIELD: &str = "rezero";
@@ -213,7 +219,7 @@ impl Gcmf {
         // The training step's forward: the host chunk keeping its activations, for the chunks
         // within the budget (from the first).
         let nbrs = geo.neighbours.clone();
-        let per_chunk = kernels::chunk::Activations::bytes(self.chunk_pixels, nbrs.slots, c, geo.aca.gate.is_some());
+        let per_chunk = kept_chunk_bytes(self.chunk_pixels, nbrs.slots, c, geo.aca.gate.is_some());
         let (kept_chunks, chunk_pixels) = (self.kept_bytes / per_chunk.max(1), self.chunk_pixels);
         let keep = move |l: &ChunkLayers, rows: &[Tensor<2>], whole: &[Tensor<2>], range: Range<usize>| {
             if range.start / chunk_pixels >= kept_chunks {

@@ -9,6 +9,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Distribution, Gradients, Tensor};
 use geom::Intrinsics;
 use model::aca::{AcaConfig, Aggregation, back_project};
+use model::fusion::gcmf::kept_chunk_bytes;
 use model::fusion::{Gcmf, GcmfConfig, StageGeometry};
 use model::ops::Policy;
 use model::recompute::{Backprop, recorded_steps};
@@ -50,7 +51,7 @@ pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, (
     let run = |backprop: Backprop, kept_chunks: usize| {
         let pixels = back_project(depth.clone(), &cams);
         let neighbours = aca.search(&pixels, &conf, &points, w);
-        let per_chunk = kernels::chunk::Activations::bytes(7, neighbours.slots, c, aca.gate.is_some());
+        let per_chunk = kept_chunk_bytes(7, neighbours.slots, c, aca.gate.is_some());
         let gcmf = Gcmf { kept_bytes: kept_chunks * per_chunk, ..gcmf.clone() };
         let geo = StageGeometry {
             aca: &aca,
