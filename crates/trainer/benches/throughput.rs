@@ -16,7 +16,9 @@
 //! untimed warm-up step and batch (for the slow ndarray runs; the CPU backends have no
 //! autotuning, so the first step differs only by its allocations), `--no-checkpointing` trains
 //! without gradient checkpointing (on by default, as `train.gradient_checkpointing` is in
-//! `gaa-train`; the `rows` part follows the config, which leaves it on).
+//! `gaa-train`; the `rows` part follows the config, which leaves it on), `--chunk N` and
+//! `--kept-mib N` set `model.gcmf.chunk_pixels` and `model.gcmf.kept_activations_mib` in both
+//! parts.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -99,6 +101,17 @@ fn eval_rate(cfg: &GaaTsoConfig, device: &Device, samples: &[Sample], warm_up: b
 /// The synthetic benchmark's config, the size issue 33's goal is stated at.
 const BENCHMARK_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/ablation_starts.toml");
 
+/// `cfg`'s GCMF settings as `--chunk` and `--kept-mib` give them.
+fn gcmf_flags(cfg: &mut GaaTsoConfig) {
+    let args = bench_args::BenchArgs::get();
+    if let Some(chunk) = args.chunk {
+        cfg.gcmf.chunk_pixels = chunk;
+    }
+    if let Some(mib) = args.kept_mib {
+        cfg.gcmf.kept_activations_mib = mib;
+    }
+}
+
 /// Training samples/s of one row of the benchmark: its config's loss, λ, points, checkpointing
 /// and paired image init (`init_seeded`), on the first batch of its training scenes.
 fn row_rate(cfg: &RunConfig, device: &Device, samples: &[Sample], steps: usize, warm_up: bool) -> f64 {
@@ -113,10 +126,11 @@ fn row_rate(cfg: &RunConfig, device: &Device, samples: &[Sample], steps: usize, 
 
 /// Part `rows`: every row of the benchmark at its size, beside the Baseline.
 fn rows(devices: &[(&str, Device)], steps: usize, warm_up: bool) {
-    let base = RunConfig::load(std::path::Path::new(BENCHMARK_CONFIG)).unwrap_or_else(|e| {
+    let mut base = RunConfig::load(std::path::Path::new(BENCHMARK_CONFIG)).unwrap_or_else(|e| {
         eprintln!("{BENCHMARK_CONFIG}: {e}");
         std::process::exit(1)
     });
+    gcmf_flags(&mut base.model);
     let train = data::open_all(&base.data.train).expect("the benchmark's synthetic scenes");
     let set = DepthDataset::new(Arc::from(train), base.data.preprocess.clone()).expect("its preprocessing");
     let samples: Vec<Sample> = (0..base.train.batch_size).map(|i| set.sample(i).unwrap()).collect();
@@ -173,7 +187,8 @@ fn main() {
 /// Part `full`: GAA-TSO at 320×240 beside the Baseline, training and evaluation.
 fn full(devices: &[(&str, Device)], steps: usize, warm_up: bool) {
     let image = ImageBranchConfig { encoder: EncoderKind::Resnet18, width: 32, pretrained: None };
-    let full = GaaTsoConfig { image: image.clone(), ..Default::default() };
+    let mut full = GaaTsoConfig { image: image.clone(), ..Default::default() };
+    gcmf_flags(&mut full);
     let base = GaaTsoConfig { image, point_branch: false, fusion_scales: vec![], ..Default::default() };
     let samples = batch();
     println!(
