@@ -96,12 +96,6 @@ pub struct ChunkHost<M> {
     pub keep: Option<Arc<ChunkKeep<M>>>,
 }
 
-impl<M> Clone for ChunkHost<M> {
-    fn clone(&self) -> Self {
-        Self { backward: self.backward.clone(), keep: self.keep.clone() }
-    }
-}
-
 /// How [`chunked_rows`] is differentiated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Backprop {
@@ -162,7 +156,7 @@ where
     let tracked = rows.iter().chain(&whole).any(|t| t.is_autodiff()) || has_tracked_params(layers);
     let cpu = is_cpu(&rows[0]);
     if !tracked {
-        return evaluate(layers, &rows, &whole, &ranges, &*f, cpu);
+        return evaluate(layers, &rows, &whole, &ranges, (&*f, None), cpu).0;
     }
     if backprop == Backprop::Recompute {
         let s = Step { layers, rows: &rows, whole: &whole, ranges: &ranges, f: &f, host: &host, parallel: cpu };
@@ -181,7 +175,7 @@ where
         }
     }
     // Taped: one graph, built from this thread.
-    evaluate(layers, &rows, &whole, &ranges, &*f, false)
+    evaluate(layers, &rows, &whole, &ranges, (&*f, None), false).0
 }
 
 /// Whether the tensor lives on one of Burn's CPU backends (chunks may run side by side).
@@ -191,34 +185,19 @@ fn is_cpu<const D: usize>(t: &Tensor<D>) -> bool {
     inner.clone().try_into_primitive::<Flex>().is_ok() || inner.try_into_primitive::<NdArray>().is_ok()
 }
 
-/// The chunks of `f`, in order or side by side, concatenated.
+/// The chunks of `f`, in order or side by side, concatenated, each through `keep` where it
+/// keeps that chunk, and what it kept of each chunk (`None` where nothing was kept).
 fn evaluate<M: Module + Sync>(
     layers: &M,
     rows: &[Tensor<2>],
     whole: &[Tensor<2>],
     ranges: &[Range<usize>],
-    f: &ChunkFn<M>,
-    parallel: bool,
-) -> Tensor<2> {
-    let one = |r: &Range<usize>| f(layers, &cut(rows, r), whole, r.clone());
-    let parts: Vec<Tensor<2>> =
-        if parallel { ranges.par_iter().map(one).collect() } else { ranges.iter().map(one).collect() };
-    Tensor::cat(parts, 0)
-}
-
-/// [`evaluate`] through `keep` where it keeps a chunk (`f` where it does not), and what it kept
-/// of each chunk.
-fn evaluate_keeping<M: Module + Sync>(
-    layers: &M,
-    rows: &[Tensor<2>],
-    whole: &[Tensor<2>],
-    ranges: &[Range<usize>],
-    (f, keep): (&ChunkFn<M>, &ChunkKeep<M>),
+    (f, keep): (&ChunkFn<M>, Option<&ChunkKeep<M>>),
     parallel: bool,
 ) -> (Tensor<2>, Vec<Mutex<Option<Kept>>>) {
     let one = |r: &Range<usize>| {
         let cut = cut(rows, r);
-        match keep(layers, &cut, whole, r.clone()) {
+        match keep.and_then(|keep| keep(layers, &cut, whole, r.clone())) {
             Some((out, kept)) => (out, Mutex::new(Some(kept))),
             None => (f(layers, &cut, whole, r.clone()), Mutex::new(None)),
         }
@@ -288,26 +267,22 @@ impl<M: Module + Sync + 'static> Step<'_, M> {
         }
         let guards: [_; MAX_PARENTS] = guards.try_into().ok()?;
 
-        let mut saved = Saved {
-            layers: self.layers.valid(),
-            rows: self.rows.iter().map(|t| t.clone().inner()).collect(),
-            whole: self.whole.iter().map(|t| t.clone().inner()).collect(),
+        let layers = self.layers.valid();
+        let rows: Vec<Tensor<2>> = self.rows.iter().map(|t| t.clone().inner()).collect();
+        let whole: Vec<Tensor<2>> = self.whole.iter().map(|t| t.clone().inner()).collect();
+        let keep = self.host.as_ref().and_then(|h| h.keep.as_deref());
+        let (out, kept) = evaluate(&layers, &rows, &whole, self.ranges, (&**self.f, keep), self.parallel);
+        let saved = Saved {
+            layers,
+            rows,
+            whole,
             ranges: self.ranges.to_vec(),
             f: self.f.clone(),
             grad: self.host.as_ref().map(|h| h.backward.clone()),
-            kept: Vec::new(),
+            kept,
             param_shapes: params.shapes,
             slots,
             parallel: self.parallel,
-        };
-        let (layers, rows, whole, ranges) = (&saved.layers, &saved.rows, &saved.whole, &saved.ranges);
-        let out = match self.host.as_ref().and_then(|h| h.keep.as_ref()) {
-            Some(keep) => {
-                let (out, kept) = evaluate_keeping(layers, rows, whole, ranges, (&*saved.f, &**keep), saved.parallel);
-                saved.kept = kept;
-                out
-            }
-            None => evaluate(layers, rows, whole, ranges, &*saved.f, saved.parallel),
         };
         let out = out.try_into_primitive::<B>().ok()?;
         let out = match RecomputeChunks::<M>(std::marker::PhantomData).prepare::<C>(guards).compute_bound().stateful() {
@@ -374,8 +349,7 @@ struct Saved<M> {
     ranges: Vec<Range<usize>>,
     f: Arc<ChunkFn<M>>,
     grad: Option<Arc<ChunkBackward<M>>>,
-    /// What the forward pass kept of each chunk (empty without a [`ChunkKeep`]), taken by the
-    /// chunk's backward.
+    /// What the forward pass kept of each chunk ([`ChunkKeep`]), taken by the chunk's backward.
     kept: Vec<Mutex<Option<Kept>>>,
     param_shapes: Vec<Vec<usize>>,
     /// The input (row inputs, whole inputs, parameters) each parent slot stands for.

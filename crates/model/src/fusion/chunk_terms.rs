@@ -39,24 +39,20 @@ fn bias(b: Option<Tensor<1>>, c: usize) -> Vec<f32> {
 }
 
 /// The attention's message for the chunk of pixels `range`, or `None` where
-/// [`ops::host_path`] does not allow the host: `query: [len, C]` (the
-/// self-attended tokens), `xp: [len, 3]`, `points: [B·N, 3]`, `projected: [B·N, C]` →
-/// `[len, C]`, what `attn.attend(query, aggregate_rows(..), Policy::Reference)` gives.
-#[allow(clippy::too_many_arguments)]
+/// [`ops::host_path`] does not allow the host: `inputs = [query, xp, points, projected]` with
+/// `query: [len, C]` (the self-attended tokens), `xp: [len, 3]`, `points: [B·N, 3]`,
+/// `projected: [B·N, C]` → `[len, C]`, what `attn.attend(query, aggregate_rows(..),
+/// Policy::Reference)` gives.
 pub(crate) fn message(
     gate: Option<&AcaGate>,
     attn: &AttentionLayer,
-    query: &Tensor<2>,
-    xp: &Tensor<2>,
-    points: &Tensor<2>,
-    projected: &Tensor<2>,
+    inputs: [&Tensor<2>; 4],
     nbrs: &PixelNeighbours,
     range: Range<usize>,
     policy: Policy,
 ) -> Option<Tensor<2>> {
-    let (len, device) = (range.len(), query.device());
-    let (message, c) =
-        on_host(gate, attn, [query, xp, points, projected], nbrs, range, policy, |ch| (ch.message(), ch.c))?;
+    let (len, device) = (range.len(), inputs[0].device());
+    let (message, c) = on_host(gate, attn, inputs, nbrs, range, policy, |ch| (ch.message(), ch.c))?;
     Some(Tensor::from_data(TensorData::new(message, [len, c]), &device))
 }
 
@@ -68,28 +64,22 @@ struct KeptChunk {
 
 /// [`message`], and the kernel's activations kept for the chunk's [`backward`] (the same
 /// message, `kernels::chunk::Chunk::forward`).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn message_keeping(
     gate: Option<&AcaGate>,
     attn: &AttentionLayer,
-    query: &Tensor<2>,
-    xp: &Tensor<2>,
-    points: &Tensor<2>,
-    projected: &Tensor<2>,
+    inputs: [&Tensor<2>; 4],
     nbrs: &PixelNeighbours,
     range: Range<usize>,
     policy: Policy,
 ) -> Option<(Tensor<2>, Kept)> {
-    let (len, device) = (range.len(), query.device());
-    let ((message, activations), c) =
-        on_host(gate, attn, [query, xp, points, projected], nbrs, range, policy, |ch| (ch.forward(), ch.c))?;
+    let (len, device) = (range.len(), inputs[0].device());
+    let ((message, activations), c) = on_host(gate, attn, inputs, nbrs, range, policy, |ch| (ch.forward(), ch.c))?;
     let out = Tensor::from_data(TensorData::new(message.clone(), [len, c]), &device);
     Some((out, Box::new(KeptChunk { message, activations })))
 }
 
 /// `run` on the chunk's host terms, or `None` where [`ops::host_path`] does not allow the host
 /// (or an index is out of range).
-#[allow(clippy::too_many_arguments)]
 fn on_host<T>(
     gate: Option<&AcaGate>,
     attn: &AttentionLayer,
@@ -350,10 +340,7 @@ mod tests {
                     let got = message(
                         aca.gate.as_ref(),
                         &attn,
-                        &q,
-                        &xp,
-                        &flat_pts,
-                        &projected,
+                        [&q, &xp, &flat_pts, &projected],
                         &nbrs,
                         range.clone(),
                         Policy::Host,
@@ -377,7 +364,8 @@ mod tests {
         let attn = AttentionLayer::new(8, 2, &device);
         let t = |r, c| Tensor::<2>::random([r, c], Distribution::Default, &device);
         let nbrs = PixelNeighbours { indices: vec![0; 16], counts: vec![1], slots: 16 };
-        let got = message(aca.gate.as_ref(), &attn, &t(1, 8), &t(1, 3), &t(2, 3), &t(2, 8), &nbrs, 0..1, Policy::Host);
+        let got =
+            message(aca.gate.as_ref(), &attn, [&t(1, 8), &t(1, 3), &t(2, 3), &t(2, 8)], &nbrs, 0..1, Policy::Host);
         assert!(got.is_none());
     }
 }

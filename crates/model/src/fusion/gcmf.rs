@@ -206,9 +206,8 @@ impl Gcmf {
         // rows = [t1, X_p] cut to the chunk, whole = [P_k, projected F_k]: → [len, C].
         let chunk: Arc<ChunkFn<ChunkLayers>> = Arc::new(move |l: &ChunkLayers, rows, whole, range| {
             let len = range.len();
-            let (q, xp, pts, proj) = (&rows[0], &rows[1], &whole[0], &whole[1]);
-            let host =
-                chunk_terms::message(l.gate.as_ref(), &l.cross_attn, q, xp, pts, proj, &nbrs, range.clone(), policy);
+            let inputs = [&rows[0], &rows[1], &whole[0], &whole[1]];
+            let host = chunk_terms::message(l.gate.as_ref(), &l.cross_attn, inputs, &nbrs, range.clone(), policy);
             let message = host.unwrap_or_else(|| {
                 let query = rows[0].clone().reshape([len, 1, c]); // [len, 1, C]
                 let kv = aggregate_rows(l.gate.as_ref(), rows[1].clone(), &whole[0], &whole[1], &nbrs, range); // [len, K, C]
@@ -225,9 +224,9 @@ impl Gcmf {
             if range.start / chunk_pixels >= kept_chunks {
                 return None;
             }
-            let (q, xp, pts, proj) = (&rows[0], &rows[1], &whole[0], &whole[1]);
+            let inputs = [&rows[0], &rows[1], &whole[0], &whole[1]];
             let (message, kept) =
-                chunk_terms::message_keeping(l.gate.as_ref(), &l.cross_attn, q, xp, pts, proj, &nbrs, range, policy)?;
+                chunk_terms::message_keeping(l.gate.as_ref(), &l.cross_attn, inputs, &nbrs, range, policy)?;
             Some((finish(&l.cross_attn, &rows[0], message, policy), kept))
         };
         let keep: Option<Arc<ChunkKeep<ChunkLayers>>> = (kept_chunks > 0).then(|| Arc::new(keep) as _);
