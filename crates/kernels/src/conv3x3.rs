@@ -8,8 +8,11 @@
 //! end are computed and dropped). [`Conv3x3`] is a whole layer on channel-first images;
 //! [`Padded3x3`] is the product over a padded grid that `crate::gru` shares.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
+use crate::fresh;
 use crate::math::matmul_t;
 
 /// Padded-grid positions per block of output rows (about; whole rows are taken).
@@ -46,53 +49,51 @@ impl Conv3x3 {
         assert_eq!(x.len(), b * cin * rows * cols, "Conv3x3: input is not [B, C_in, H, W]");
         let layer = Padded3x3 { kernels: self.taps.clone(), cin, cols };
         let plane = rows * cols;
-        let mut out = vec![0.0; b * o * plane];
-        for (image, out) in x.chunks_exact(cin * plane).zip(out.chunks_exact_mut(o * plane)) {
-            let padded = pad_channel_last(image, cin, rows, cols);
-            let convolve = |y0, n_rows, acc: &mut [f32]| layer.convolve(&padded, y0, n_rows, acc);
-            grid_to_planes(out, (rows, cols), cols + 2, &self.bias, convolve);
-        }
-        out
+        let write = |out: &mut [MaybeUninit<f32>]| {
+            for (image, out) in x.chunks_exact(cin * plane).zip(out.chunks_exact_mut(o * plane)) {
+                let padded = pad_channel_last(image, cin, rows, cols);
+                let convolve = |y0, n_rows, acc: &mut [f32]| layer.convolve(&padded, y0, n_rows, acc);
+                grid_to_planes(out, (rows, cols), cols + 2, &self.bias, convolve);
+            }
+        };
+        // SAFETY: `grid_to_planes` writes each image's `[O, rows, cols]` whole.
+        unsafe { fresh::filled(b * o * plane, write) }
     }
 }
 
-/// One image's output `out: [O, rows, cols]` from products over a grid of `grid_w ≥ cols`
-/// positions a row: `convolve(y0, n_rows, acc)` fills `acc: [n_rows·grid_w, O]` for the output
-/// rows from `y0` (the positions past `cols` in each row are dropped). Blocks of about
-/// [`POSITIONS`] positions run side by side, each transposed with the bias added to
-/// `[O, n_rows·cols]` while it is in cache, then copied plane by plane.
+/// One image's output `out: [O, rows, cols]`, every value written, from products over a grid
+/// of `grid_w ≥ cols` positions a row: `convolve(y0, n_rows, acc)` fills `acc: [n_rows·grid_w,
+/// O]` for the output rows from `y0` (the positions past `cols` in each row are dropped).
+/// Blocks of about [`POSITIONS`] positions run side by side, each writing its rows of every
+/// output channel, transposed and with the bias added, while its products are in cache.
 pub(crate) fn grid_to_planes(
-    out: &mut [f32],
+    out: &mut [MaybeUninit<f32>],
     (rows, cols): (usize, usize),
     grid_w: usize,
     bias: &[f32],
     convolve: impl Fn(usize, usize, &mut [f32]) + Sync,
 ) {
     let o = bias.len();
+    assert_eq!(out.len(), o * rows * cols, "grid_to_planes: output is not [O, rows, cols]");
     let block = POSITIONS.div_ceil(grid_w).max(1);
-    let blocks: Vec<Vec<f32>> = (0..rows)
-        .step_by(block)
-        .collect::<Vec<_>>()
-        .into_par_iter()
-        .map(|y0| {
-            let n_rows = block.min(rows - y0);
-            let mut acc = vec![0.0; n_rows * grid_w * o];
-            convolve(y0, n_rows, &mut acc);
-            let mut planes = vec![0.0; o * n_rows * cols];
-            for (oc, plane) in planes.chunks_exact_mut(n_rows * cols).enumerate() {
-                for (r, row) in plane.chunks_exact_mut(cols).enumerate() {
-                    for (x, v) in row.iter_mut().enumerate() {
-                        *v = acc[(r * grid_w + x) * o + oc] + bias[oc];
-                    }
+    // Block i's rows of each output channel: `parts[i][oc]`.
+    let mut parts: Vec<Vec<&mut [MaybeUninit<f32>]>> =
+        (0..rows.div_ceil(block)).map(|_| Vec::with_capacity(o)).collect();
+    for channel in out.chunks_exact_mut(rows * cols) {
+        for (part, its_rows) in parts.iter_mut().zip(channel.chunks_mut(block * cols)) {
+            part.push(its_rows);
+        }
+    }
+    parts.into_par_iter().enumerate().for_each_init(Vec::new, |acc: &mut Vec<f32>, (i, mut planes)| {
+        let (y0, n_rows) = (i * block, block.min(rows - i * block));
+        acc.resize(n_rows * grid_w * o, 0.0);
+        convolve(y0, n_rows, acc);
+        for (oc, plane) in planes.iter_mut().enumerate() {
+            for (r, row) in plane.chunks_exact_mut(cols).enumerate() {
+                for (x, v) in row.iter_mut().enumerate() {
+                    v.write(acc[(r * grid_w + x) * o + oc] + bias[oc]);
                 }
             }
-            planes
-        })
-        .collect();
-    out.par_chunks_mut(rows * cols).enumerate().for_each(|(oc, channel)| {
-        for (i, planes) in blocks.iter().enumerate() {
-            let n = planes.len() / o;
-            channel[i * block * cols..i * block * cols + n].copy_from_slice(&planes[oc * n..(oc + 1) * n]);
         }
     });
 }
@@ -115,14 +116,21 @@ pub fn input_gradient(g: &[f32], weights: &[f32], b: usize, cin: usize, rows: us
     Conv3x3::new(&flipped, None, o).forward(g, b, rows, cols)
 }
 
-/// Burn's `[O, C_in, 3, 3]` weights → per tap `[C_in, O]`, taps in row-major order.
+/// Burn's `[O, C_in, 3, 3]` weights → per tap `[C_in, O]`, taps in row-major order. Written
+/// in runs of 16 output channels, so the writes are contiguous and the reads stay within 16
+/// rows of the weights (a whole ResNet layer's kernels are megabytes, rearranged every forward).
 pub fn tap_kernels(weights: &[f32], cin: usize) -> Vec<f32> {
+    const RUN: usize = 16;
     let o = weights.len() / (cin * 9);
     let mut taps = vec![0.0; 9 * cin * o];
-    for (oi, per_out) in weights.chunks_exact(cin * 9).enumerate() {
-        for (ci, per_in) in per_out.chunks_exact(9).enumerate() {
-            for (t, &v) in per_in.iter().enumerate() {
-                taps[(t * cin + ci) * o + oi] = v;
+    for ob in (0..o).step_by(RUN) {
+        let n = RUN.min(o - ob);
+        for ci in 0..cin {
+            for t in 0..9 {
+                let at = (t * cin + ci) * o + ob;
+                for (k, v) in taps[at..at + n].iter_mut().enumerate() {
+                    *v = weights[((ob + k) * cin + ci) * 9 + t];
+                }
             }
         }
     }
@@ -134,16 +142,25 @@ pub fn tap_kernels(weights: &[f32], cin: usize) -> Vec<f32> {
 /// inside the buffer).
 pub fn pad_channel_last(image: &[f32], c: usize, rows: usize, cols: usize) -> Vec<f32> {
     let pw = cols + 2;
-    let mut padded = vec![0.0; ((rows + 2) * pw + 2) * c];
-    padded[pw * c..(rows + 1) * pw * c].par_chunks_mut(pw * c).enumerate().for_each(|(y, row)| {
-        for ci in 0..c {
-            let src = &image[(ci * rows + y) * cols..(ci * rows + y + 1) * cols];
-            for (x, &v) in src.iter().enumerate() {
-                row[(x + 1) * c + ci] = v;
+    let write = |padded: &mut [MaybeUninit<f32>]| {
+        let (top, rest) = padded.split_at_mut(pw * c);
+        let (inner, bottom) = rest.split_at_mut(rows * pw * c);
+        fresh::fill(top, 0.0);
+        fresh::fill(bottom, 0.0);
+        inner.par_chunks_mut(pw * c).enumerate().for_each(|(y, row)| {
+            fresh::fill(&mut row[..c], 0.0);
+            fresh::fill(&mut row[(cols + 1) * c..], 0.0);
+            for ci in 0..c {
+                let src = &image[(ci * rows + y) * cols..(ci * rows + y + 1) * cols];
+                for (x, &v) in src.iter().enumerate() {
+                    row[(x + 1) * c + ci].write(v);
+                }
             }
-        }
-    });
-    padded
+        });
+    };
+    // SAFETY: the padding rows, and each row's first and last position, are zeros; every other
+    // position of every row gets the image's values, one per channel.
+    unsafe { fresh::filled(((rows + 2) * pw + 2) * c, write) }
 }
 
 /// A layer's kernels per tap over a padded grid of `cols + 2` positions a row.

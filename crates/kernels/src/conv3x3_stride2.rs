@@ -15,9 +15,12 @@
 //! product per tap, of the output gradient padded by one pixel), it measured the same time as
 //! flex's transposed convolution at the benchmark's size and at 320×240, so it was not kept.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use crate::conv3x3::{grid_to_planes, tap_kernels};
+use crate::fresh;
 use crate::math::matmul_t;
 
 /// The output size of the stride-2 layer on `n` rows (or columns): `⌈n/2⌉`.
@@ -35,21 +38,23 @@ pub fn forward(x: &[f32], weights: &[f32], bias: Option<&[f32]>, b: usize, cin: 
     let bias = bias.map_or_else(|| vec![0.0; o], <[f32]>::to_vec);
     let (oh, ow) = (out_size(h), out_size(w));
     let qw = ow + 1;
-    let mut out = vec![0.0; b * o * oh * ow];
-    for (image, out) in x.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(o * oh * ow)) {
-        let phases: Vec<Vec<f32>> = (0..4).into_par_iter().map(|p| phase_grid(image, cin, h, w, p)).collect();
-        let convolve = |y0: usize, n_rows: usize, acc: &mut [f32]| {
-            let m = n_rows * qw;
-            for t in 0..9 {
-                let (dy, dx) = (t / 3, t % 3);
-                let start = (y0 + dy / 2) * qw + dx / 2;
-                let a = &phases[(dy % 2) * 2 + dx % 2][start * cin..(start + m) * cin];
-                matmul_t(acc, a, false, &taps[t * cin * o..(t + 1) * cin * o], false, m, cin, o, t > 0);
-            }
-        };
-        grid_to_planes(out, (oh, ow), qw, &bias, convolve);
-    }
-    out
+    let write = |out: &mut [MaybeUninit<f32>]| {
+        for (image, out) in x.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(o * oh * ow)) {
+            let phases: Vec<Vec<f32>> = (0..4).into_par_iter().map(|p| phase_grid(image, cin, h, w, p)).collect();
+            let convolve = |y0: usize, n_rows: usize, acc: &mut [f32]| {
+                let m = n_rows * qw;
+                for t in 0..9 {
+                    let (dy, dx) = (t / 3, t % 3);
+                    let start = (y0 + dy / 2) * qw + dx / 2;
+                    let a = &phases[(dy % 2) * 2 + dx % 2][start * cin..(start + m) * cin];
+                    matmul_t(acc, a, false, &taps[t * cin * o..(t + 1) * cin * o], false, m, cin, o, t > 0);
+                }
+            };
+            grid_to_planes(out, (oh, ow), qw, &bias, convolve);
+        }
+    };
+    // SAFETY: `grid_to_planes` writes each image's `[O, H_out, W_out]` whole.
+    unsafe { fresh::filled(b * o * oh * ow, write) }
 }
 
 /// Phase `p = 2a + b` of one zero-padded image `[C, H, W]`, channel-last:

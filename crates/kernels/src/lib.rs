@@ -21,7 +21,8 @@
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
 //! - [`chunk`]: ACA's gated aggregation and the cross-attention, forward and backward;
 //! - [`resample`]: bilinear up-sampling with aligned corners;
-//! - [`math`]: the element-wise functions and the matrix product they share.
+//! - [`math`]: the element-wise functions and the matrix product they share;
+//! - [`fresh`]: output buffers written whole without being zero-filled first.
 //!
 //! Each kernel is tested here against its definition written out (a direct convolution, the
 //! attention as a double loop, the chunk's equations in f64 and its gradients against central
@@ -33,6 +34,7 @@ pub mod chunk;
 pub mod conv3x3;
 pub mod conv3x3_stride2;
 pub mod conv_grad;
+pub mod fresh;
 pub mod group_max;
 pub mod grouping;
 pub mod gru;

@@ -3,7 +3,11 @@
 //! plane's rows are interpolated along the width, then the rows are mixed
 //! (docs/performance.md, "ConvGRU, tails and up-sampling on the host").
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
+
+use crate::fresh;
 
 /// For each of `n_out` samples of an axis of `n`, corners aligned: the two source samples and
 /// the weight of the second. Output `i` reads source position `i·(n − 1)/(n_out − 1)`.
@@ -23,23 +27,28 @@ pub fn upsample(x: &[f32], planes: usize, h: usize, w: usize, factor: usize) -> 
     assert_eq!(x.len(), planes * h * w, "upsample: input is not [planes, h, w]");
     let (ho, wo) = (h * factor, w * factor);
     let (rows, cols) = (taps(h, ho), taps(w, wo));
-    let mut out = vec![0.0f32; planes * ho * wo];
-    out.par_chunks_mut(ho * wo).zip(x.par_chunks(h * w)).for_each(|(o, plane)| {
-        let mut wide = vec![0.0f32; h * wo]; // [h, wo]
-        for (row, src_row) in wide.chunks_exact_mut(wo).zip(plane.chunks_exact(w)) {
-            for (v, &(lo, hi, t)) in row.iter_mut().zip(&cols) {
-                let a = src_row[lo];
-                *v = a + (src_row[hi] - a) * t;
+    let write = |out: &mut [MaybeUninit<f32>]| {
+        out.par_chunks_mut(ho * wo).zip(x.par_chunks(h * w)).for_each(|(o, plane)| {
+            let mut wide = vec![0.0f32; h * wo]; // [h, wo]
+            for (row, src_row) in wide.chunks_exact_mut(wo).zip(plane.chunks_exact(w)) {
+                for (v, &(lo, hi, t)) in row.iter_mut().zip(&cols) {
+                    let a = src_row[lo];
+                    *v = a + (src_row[hi] - a) * t;
+                }
             }
-        }
-        for (row, &(lo, hi, t)) in o.chunks_exact_mut(wo).zip(&rows) {
-            let (a, b) = (&wide[lo * wo..(lo + 1) * wo], &wide[hi * wo..(hi + 1) * wo]);
-            for ((v, &a), &b) in row.iter_mut().zip(a).zip(b) {
-                *v = a + (b - a) * t;
+            for (row, &(lo, hi, t)) in o.chunks_exact_mut(wo).zip(&rows) {
+                let (a, b) = (&wide[lo * wo..(lo + 1) * wo], &wide[hi * wo..(hi + 1) * wo]);
+                for ((v, &a), &b) in row.iter_mut().zip(a).zip(b) {
+                    v.write(a + (b - a) * t);
+                }
             }
-        }
-    });
-    out
+        });
+    };
+    if planes * ho * wo == 0 {
+        return Vec::new();
+    }
+    // SAFETY: each of the `planes` output planes is written row by row, all `ho` rows of `wo`.
+    unsafe { fresh::filled(planes * ho * wo, write) }
 }
 
 /// The adjoint of [`upsample`] (its backward pass): `g: [planes, f·h, f·w]` → `[planes, h, w]`,

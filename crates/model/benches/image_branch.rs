@@ -4,7 +4,7 @@
 //! read against each other.
 //!
 //! `cargo bench -p model --bench image_branch [-- FLAGS]` (the shared flags of
-//! `benches/common/args.rs`): `--quick`: batch 1 only, 1 repeat; `--backends flex` or
+//! `benches/common/args.rs`): `--quick`: batch 1 only, 1 repeat (`--steps N`: the median of N); `--backends flex` or
 //! `ndarray`: that backend only; `--parts branch,conv,strided` (all by default): `conv` times
 //! single 3×3 convolutions at 320×240 beside the matrix product of the same shape that an im2col
 //! convolution reduces to, the minimal reproduction of docs/performance.md, "Convolutions";
@@ -53,7 +53,7 @@ fn main() {
     let args = common::BenchArgs::get();
     let quick = args.quick;
     let (h, w) = (240, 320);
-    let reps = if quick { 1 } else { 3 };
+    let reps = args.steps.unwrap_or(if quick { 1 } else { 3 });
     let batches: &[usize] = if quick { &[1] } else { &[1, 4] };
     println!("image branch at {w}×{h}: median of {reps} runs; peak = heap growth during the runs");
     println!(

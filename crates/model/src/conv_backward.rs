@@ -35,7 +35,7 @@ use burn::tensor::Tensor;
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
 use kernels::conv_grad::{ConvShape, weight_grad};
 
-use crate::ops::{primitive, values};
+use crate::ops::{primitive, values, with_values};
 
 /// The step's backward pass.
 #[derive(Debug)]
@@ -161,38 +161,45 @@ where
         let [_, channels, oh, ow] = grad_t.dims();
         let device = grad_t.device();
         let sh = s.shape;
-        // The output gradient's values, read once for the host's products.
+        // The output gradient's values, read once (in place) for the host's products.
         let host_dx = s.host_dx.filter(|_| xid.is_some());
-        let g = (host_dx.is_some() || wid.is_some() || bid.is_some()).then(|| values(grad_t));
-        if let Some(id) = xid {
-            let dx = match (&s.kind, &g, host_dx) {
-                (_, Some(g), Some(layer)) => {
-                    let w = values(Tensor::<4>::from_primitive::<B>(s.w.clone()));
-                    let (dx, dims) = Host3x3::input_gradient(layer, g, &w, &sh);
-                    primitive::<B, 4>(dx, dims, &device)
-                }
-                (Kind::Conv(o), _, _) => B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad, o.clone()),
-                (Kind::Transpose(o), _, _) => B::conv_transpose2d_x_backward(s.w.clone(), grad, o.clone()),
-            };
-            grads.register::<B>(id, dx);
-        }
-        let Some(g) = g else { return };
-        if let Some(id) = wid {
-            let x = values(Tensor::<4>::from_primitive::<B>(s.x.clone()));
-            let dw = match s.kind {
-                Kind::Conv(_) => weight_grad(&x, &g, &sh),
-                Kind::Transpose(_) => weight_grad(&g, &x, &sh),
-            };
-            grads.register::<B>(id, primitive::<B, 4>(dw, [sh.cout, sh.cin, sh.kh, sh.kw], &device));
-        }
-        if let Some(id) = bid {
-            let mut db = vec![0.0f64; channels];
-            for (k, chunk) in g.chunks(oh * ow).enumerate() {
-                db[k % channels] += chunk.iter().map(|&v| v as f64).sum::<f64>();
+        let with_g = |f: &mut dyn FnMut(Option<&[f32]>)| {
+            if host_dx.is_some() || wid.is_some() || bid.is_some() {
+                with_values(&grad_t, |g| f(Some(g)))
+            } else {
+                f(None)
             }
-            let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
-            grads.register::<B>(id, primitive::<B, 1>(db, [channels], &device));
-        }
+        };
+        with_g(&mut |g| {
+            if let Some(id) = xid {
+                let dx = match (&s.kind, g, host_dx) {
+                    (_, Some(g), Some(layer)) => {
+                        let w = Tensor::<4>::from_primitive::<B>(s.w.clone());
+                        let (dx, dims) = with_values(&w, |w| Host3x3::input_gradient(layer, g, w, &sh));
+                        primitive::<B, 4>(dx, dims, &device)
+                    }
+                    (Kind::Conv(o), _, _) => B::conv2d_x_backward(s.x.clone(), s.w.clone(), grad.clone(), o.clone()),
+                    (Kind::Transpose(o), _, _) => B::conv_transpose2d_x_backward(s.w.clone(), grad.clone(), o.clone()),
+                };
+                grads.register::<B>(id, dx);
+            }
+            let Some(g) = g else { return };
+            if let Some(id) = wid {
+                let dw = with_values(&Tensor::<4>::from_primitive::<B>(s.x.clone()), |x| match s.kind {
+                    Kind::Conv(_) => weight_grad(x, g, &sh),
+                    Kind::Transpose(_) => weight_grad(g, x, &sh),
+                });
+                grads.register::<B>(id, primitive::<B, 4>(dw, [sh.cout, sh.cin, sh.kh, sh.kw], &device));
+            }
+            if let Some(id) = bid {
+                let mut db = vec![0.0f64; channels];
+                for (k, chunk) in g.chunks(oh * ow).enumerate() {
+                    db[k % channels] += chunk.iter().map(|&v| v as f64).sum::<f64>();
+                }
+                let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
+                grads.register::<B>(id, primitive::<B, 1>(db, [channels], &device));
+            }
+        });
     }
 }
 
@@ -341,7 +348,9 @@ where
             let inner = |t: &FloatTensor<B>| Tensor::<4>::from_primitive::<B>(t.clone());
             let device = inner(&xi).device();
             let b = bi.map(|b| values(Tensor::<1>::from_primitive::<B>(b)));
-            let (y, dims) = Host3x3::forward(layer, &values(inner(&xi)), &values(inner(&wi)), b.as_deref(), &shape);
+            let (y, dims) = with_values(&inner(&xi), |x| {
+                with_values(&inner(&wi), |w| Host3x3::forward(layer, x, w, b.as_deref(), &shape))
+            });
             primitive::<B, 4>(y, dims, &device)
         }
         (Kind::Conv(o), None) => B::conv2d(xi.clone(), wi.clone(), bi, o.clone()),

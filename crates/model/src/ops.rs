@@ -115,6 +115,18 @@ pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
 }
 
+/// `f` of a tensor's values, row-major, read in place where they lie contiguous in a flex
+/// buffer (no copy: a layer's input is usually shared with the skip connections that read it
+/// again, and [`values`] would copy it), else of a copy ([`values`]).
+pub fn with_values<const D: usize, R>(t: &Tensor<D>, f: impl FnOnce(&[f32]) -> R) -> R {
+    if let Ok(flex) = t.clone().inner().try_into_primitive::<Flex>()
+        && let Some(v) = flex.as_slice::<f32>()
+    {
+        return f(v);
+    }
+    f(&values(t.clone()))
+}
+
 /// A parameter's values, if there is one (a layer's optional bias).
 pub fn param_values<const D: usize>(p: &Option<Param<Tensor<D>>>) -> Option<Vec<f32>> {
     p.as_ref().map(|p| values(p.val()))
@@ -237,16 +249,23 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
         return conv.forward(x);
     }
     let [b, cin, rows, cols] = x.dims();
-    let w = LayerValues::conv(conv);
-    if stride2 {
-        use kernels::conv3x3_stride2::{forward, out_size};
-        let o = conv.weight.dims()[0];
-        let y = forward(&values(x.clone()), &w.weight, w.bias.as_deref(), b, cin, rows, cols);
-        return tensor(y, [b, o, out_size(rows), out_size(cols)], &x.device());
-    }
-    let layer = kernels::conv3x3::Conv3x3::new(&w.weight, w.bias.as_deref(), cin);
-    let o = layer.outputs();
-    tensor(layer.forward(&values(x.clone()), b, rows, cols), [b, o, rows, cols], &x.device())
+    let (o, bias) = (conv.weight.dims()[0], param_values(&conv.bias));
+    let y = with_values(&conv.weight.val(), |w| {
+        with_values(&x, |v| {
+            if stride2 {
+                kernels::conv3x3_stride2::forward(v, w, bias.as_deref(), b, cin, rows, cols)
+            } else {
+                kernels::conv3x3::Conv3x3::new(w, bias.as_deref(), cin).forward(v, b, rows, cols)
+            }
+        })
+    });
+    let (oh, ow) = if stride2 {
+        use kernels::conv3x3_stride2::out_size;
+        (out_size(rows), out_size(cols))
+    } else {
+        (rows, cols)
+    };
+    tensor(y, [b, o, oh, ow], &x.device())
 }
 
 /// `conv(x)` for a transposed convolution: `x: [B, C_in, H, W]` → `[B, C_out, H', W']`. Trained
@@ -275,9 +294,9 @@ mod tests {
         c.init(device)
     }
 
-    /// `values` reads the same numbers on every path: a shared buffer (read from it), a unique
-    /// one, a view that is not contiguous (a transpose) or starts inside its buffer (a slice),
-    /// an autodiff tensor, and on ndarray.
+    /// `values` and `with_values` read the same numbers on every path: a shared buffer (read
+    /// from it), a unique one, a view that is not contiguous (a transpose) or starts inside its
+    /// buffer (a slice), an autodiff tensor, and on ndarray.
     #[test]
     #[allow(deprecated)]
     fn values_are_the_data_on_every_path() {
@@ -285,22 +304,20 @@ mod tests {
         let want: Vec<f32> = (0..24).map(|v| v as f32 * 0.5 - 3.0).collect();
         let make = |d: &Device| Tensor::<2>::from_data(TensorData::new(want.clone(), [4, 6]), d);
         let data = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
-        let shared = make(&flex);
-        let _holder = shared.clone();
-        assert_eq!(values(shared), want, "shared");
+        let both = |t: Tensor<2>, want: &[f32], what: &str| {
+            assert_eq!(with_values(&t, <[f32]>::to_vec), want, "{what}: with_values");
+            let _holder = t.clone();
+            assert_eq!(values(t), want, "{what}: values");
+        };
+        both(make(&flex), &want, "shared");
         assert_eq!(values(make(&flex)), want, "unique");
         let t = make(&flex).transpose();
-        assert_eq!(values(t.clone()), data(t), "transposed");
+        both(t.clone(), &data(t), "transposed");
         let s = make(&flex).slice([1..3, 2..5]);
-        let _holder = s.clone();
-        assert_eq!(values(s.clone()), data(s), "a slice");
-        let rows = make(&flex).slice([1..3, 0..6]); // contiguous, inside its buffer
-        let _holder = rows.clone();
-        assert_eq!(values(rows), want[6..18].to_vec(), "whole rows");
-        let ad = make(&flex.clone().autodiff()).require_grad();
-        let _holder = ad.clone();
-        assert_eq!(values(ad), want, "autodiff");
-        assert_eq!(values(make(&Device::ndarray())), want, "ndarray");
+        both(s.clone(), &data(s), "a slice");
+        both(make(&flex).slice([1..3, 0..6]), &want[6..18], "whole rows"); // contiguous, inside its buffer
+        both(make(&flex.clone().autodiff()).require_grad(), &want, "autodiff");
+        both(make(&Device::ndarray()), &want, "ndarray");
     }
 
     fn same(cin: usize, o: usize) -> Conv2dConfig {

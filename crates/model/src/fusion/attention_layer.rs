@@ -72,7 +72,7 @@ impl AttentionLayer {
         if l > 1 && ops::host_path(policy, &[&x, &source], &[self]) {
             let [q, k, v] = [&self.q, &self.k, &self.v].map(LayerValues::linear);
             let host = LinearAttention::new(q.dense(), k.dense(), v.dense(), c, self.heads);
-            let out = host.attend(&values(x.clone()), &values(source), n, l, s);
+            let out = ops::with_values(&x, |x| host.attend(x, &values(source), n, l, s));
             return ops::tensor(out, [n, l, c], &x.device());
         }
         let (h, d) = (self.heads, c / self.heads);
@@ -93,7 +93,7 @@ impl AttentionLayer {
             let norms = [n1.scale(), n2.scale()];
             let eps = LAYER_NORM_EPSILON as f32;
             let tail = AttentionTail::new(merge.dense(), mlp1.dense(), mlp2.dense(), norms, c, eps);
-            let out = tail.finish(&values(x.clone()), &values(message));
+            let out = ops::with_values(&x, |x| tail.finish(x, &values(message)));
             return ops::tensor(out, [n, l, c], &x.device());
         }
         let m = self.norm1.forward(forward_rows(&self.merge, message));

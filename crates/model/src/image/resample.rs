@@ -30,7 +30,7 @@ pub fn upsample(x: Tensor<4>, factor: usize, policy: Policy) -> Tensor<4> {
     }
     let [b, c, h, w] = x.dims();
     if ops::host_path(policy, &[&x], &[]) {
-        let out = kernels::resample::upsample(&ops::values(x.clone()), b * c, h, w, factor);
+        let out = ops::with_values(&x, |v| kernels::resample::upsample(v, b * c, h, w, factor));
         return ops::tensor(out, [b, c, h * factor, w * factor], &x.device());
     }
     let x = lerp_axis(x, 3, w * factor);
