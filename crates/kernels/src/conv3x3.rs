@@ -88,10 +88,17 @@ pub(crate) fn grid_to_planes(
         let (y0, n_rows) = (i * block, block.min(rows - i * block));
         acc.resize(n_rows * grid_w * o, 0.0);
         convolve(y0, n_rows, acc);
-        for (oc, plane) in planes.iter_mut().enumerate() {
-            for (r, row) in plane.chunks_exact_mut(cols).enumerate() {
-                for (x, v) in row.iter_mut().enumerate() {
-                    v.write(acc[(r * grid_w + x) * o + oc] + bias[oc]);
+        // Eight positions at a time for every channel, so the eight rows of `acc` they read
+        // stay in the first-level cache while the channels' planes are written.
+        for r in 0..n_rows {
+            for x0 in (0..cols).step_by(8) {
+                let n = 8.min(cols - x0);
+                let rows_of = &acc[(r * grid_w + x0) * o..(r * grid_w + x0 + n) * o];
+                for (oc, plane) in planes.iter_mut().enumerate() {
+                    let dst = &mut plane[r * cols + x0..r * cols + x0 + n];
+                    for (v, row) in dst.iter_mut().zip(rows_of.chunks_exact(o)) {
+                        v.write(row[oc] + bias[oc]);
+                    }
                 }
             }
         }

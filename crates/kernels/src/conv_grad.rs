@@ -6,8 +6,12 @@
 //! direct kernel at small batches and widths (docs/performance.md, "The training step at the
 //! benchmark's size").
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
+use crate::conv3x3::pad_channel_last;
+use crate::fresh;
 use crate::math::matmul_t;
 
 /// A convolution's sizes: input `[batch, cin, h, w]`, kernel `[cout, cin, kh, kw]`, output
@@ -43,14 +47,31 @@ impl ConvShape {
 /// as `[cout, oh·ow]` (read in place) and `X_b,(ky,kx)` the samples of `x[b]` the offset reads
 /// (`[cin, oh·ow]`; `x[b]` itself, not copied, for a 1×1 stride-1 kernel without padding), the
 /// products run side by side and are summed per offset. A batch of 4 gives a 1×1 kernel four
-/// tasks, so both cores of the development machine work on PMP-Net's pointwise layers too.
+/// tasks, so both cores of the development machine work on PMP-Net's pointwise layers too. A
+/// 3×3 stride-1 layer with one pixel of padding gathers no samples: its nine products read the
+/// input padded channel-last and the gradient on that grid ([`gradient_grid`]), each built
+/// once per image.
 pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
     let (oh, ow) = s.out_size();
     let plane = oh * ow;
     let image = s.cin * s.h * s.w;
     assert!(x.len() == s.batch * image && g.len() == s.batch * s.cout * plane, "weight_grad: sizes");
     let pointwise = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0] && (oh, ow) == (s.h, s.w);
+    let same = (s.kh, s.kw) == (3, 3) && s.stride == [1, 1] && s.padding == [1, 1] && s.dilation == [1, 1];
     let offsets: Vec<(usize, usize)> = (0..s.kh).flat_map(|ky| (0..s.kw).map(move |kx| (ky, kx))).collect();
+    // A 3×3 stride-1 layer: per image, the input padded channel-last and the gradient on the
+    // same grid (see [`gradient_grid`]), built once for the nine offsets.
+    let grids: Vec<(Vec<f32>, Vec<f32>)> = if same {
+        (0..s.batch)
+            .into_par_iter()
+            .map(|b| {
+                let padded = pad_channel_last(&x[b * image..][..image], s.cin, s.h, s.w);
+                (padded, gradient_grid(&g[b * s.cout * plane..][..s.cout * plane], s.w))
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     let tasks: Vec<(usize, usize)> = (0..offsets.len()).flat_map(|o| (0..s.batch).map(move |b| (o, b))).collect();
     let partial: Vec<Vec<f32>> = tasks
         .par_iter()
@@ -58,7 +79,12 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
             let gb = &g[b * s.cout * plane..][..s.cout * plane];
             let xb = &x[b * image..][..image];
             let mut prod = vec![0.0f32; s.cout * s.cin];
-            if pointwise {
+            if let Some((padded, grid)) = grids.get(b) {
+                let (ky, kx) = offsets[o];
+                let (m, start) = (s.h * (s.w + 2), ky * (s.w + 2) + kx);
+                let rows = &padded[start * s.cin..(start + m) * s.cin];
+                matmul_t(&mut prod, grid, false, rows, false, s.cout, m, s.cin, false);
+            } else if pointwise {
                 matmul_t(&mut prod, gb, false, xb, true, s.cout, plane, s.cin, false);
             } else {
                 let cols = offset_samples(xb, offsets[o], s, oh, ow);
@@ -75,6 +101,27 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
         }
     }
     dw
+}
+
+/// One image's output gradient `[C_out, H, W]` on the padded input's grid of a 3×3 stride-1
+/// layer, `[C_out, H·(W + 2)]`: each row followed by two zeros. Output `(y, x)` reads padded
+/// position `(y + ky)·(W + 2) + x + kx` at offset `(ky, kx)`, so against the padded input
+/// ([`pad_channel_last`]) from that position on, each offset's weight gradient is one product
+/// with both operands read in place; the two zeros drop the positions past each row's end.
+fn gradient_grid(gb: &[f32], w: usize) -> Vec<f32> {
+    let write = |grid: &mut [MaybeUninit<f32>]| {
+        for (dst, src) in grid.chunks_exact_mut(w + 2).zip(gb.chunks_exact(w)) {
+            for (d, &v) in dst.iter_mut().zip(src) {
+                d.write(v);
+            }
+            fresh::fill(&mut dst[w..], 0.0);
+        }
+    };
+    if w == 0 {
+        return Vec::new();
+    }
+    // SAFETY: each of the `gb.len() / w` rows of `w + 2` values gets its `w` values and two zeros.
+    unsafe { fresh::filled(gb.len() / w * (w + 2), write) }
 }
 
 /// The samples of one image `xb` `[cin, h, w]` that kernel offset `(ky, kx)` reads at every
@@ -163,8 +210,12 @@ mod tests {
 
     #[test]
     fn the_gemm_weight_gradient_is_the_definition() {
+        // The 3×3 stride-1 layers (the first three) take the padded grid; the others the
+        // offsets' samples, and the 1×1 layer its input in place.
         let shapes = [
             shape([4, 3, 16], [9, 13], [3, 3], [1, 1], [1, 1], [1, 1]),
+            shape([2, 6, 5], [7, 1], [3, 3], [1, 1], [1, 1], [1, 1]),
+            shape([1, 9, 3], [1, 11], [3, 3], [1, 1], [1, 1], [1, 1]),
             shape([2, 5, 4], [10, 7], [3, 3], [2, 2], [1, 1], [1, 1]),
             shape([1, 2, 3], [8, 8], [5, 3], [1, 2], [2, 0], [1, 2]),
             shape([3, 4, 2], [6, 5], [1, 1], [1, 1], [0, 0], [1, 1]),

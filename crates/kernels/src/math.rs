@@ -83,6 +83,21 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     lanes.iter().sum::<f32>() + tail
 }
 
+/// `Σ a_i` in f64, from blocks of 256 values each summed in eight f32 running sums (as [`dot`]),
+/// so the loop is vectorised; the blocks' sums are added in f64.
+pub fn sum(a: &[f32]) -> f64 {
+    a.chunks(256)
+        .map(|block| {
+            let mut lanes = [0.0f32; 8];
+            for x in block.chunks_exact(8) {
+                lanes.iter_mut().zip(x).for_each(|(s, &x)| *s += x);
+            }
+            let tail: f32 = block[block.len() / 8 * 8..].iter().sum();
+            (lanes.iter().sum::<f32>() + tail) as f64
+        })
+        .sum()
+}
+
 /// `out[m×n] = a[m×k] · b[k×n]`, row-major, single-threaded (the callers run side by side).
 pub fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
     matmul_t(out, a, false, b, false, m, k, n, false)
@@ -151,6 +166,16 @@ mod tests {
             let b: Vec<f32> = (0..n + 3).map(|i| 1.5 - (i as f32 * 0.11).cos()).collect();
             let want: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
             assert!((dot(&a, &b) as f64 - want).abs() <= 1e-6 * (1.0 + want.abs()), "n = {n}");
+        }
+    }
+
+    /// `sum` at lengths around its lane and block sizes, against the f64 sum.
+    #[test]
+    fn sum_is_the_sum_at_every_length() {
+        for n in [0, 1, 7, 8, 9, 255, 256, 257, 1000, 6144] {
+            let a: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin() + 0.1).collect();
+            let want: f64 = a.iter().map(|&x| x as f64).sum();
+            assert!((sum(&a) - want).abs() <= 1e-6 * (1.0 + want.abs()), "n = {n}: {} against {want}", sum(&a));
         }
     }
 

@@ -194,7 +194,7 @@ where
             if let Some(id) = bid {
                 let mut db = vec![0.0f64; channels];
                 for (k, chunk) in g.chunks(oh * ow).enumerate() {
-                    db[k % channels] += chunk.iter().map(|&v| v as f64).sum::<f64>();
+                    db[k % channels] += kernels::math::sum(chunk);
                 }
                 let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
                 grads.register::<B>(id, primitive::<B, 1>(db, [channels], &device));
