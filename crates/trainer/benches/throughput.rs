@@ -18,7 +18,8 @@
 //! without gradient checkpointing (on by default, as `train.gradient_checkpointing` is in
 //! `gaa-train`; the `rows` part follows the config, which leaves it on), `--chunk N` and
 //! `--kept-mib N` set `model.gcmf.chunk_pixels` and `model.gcmf.kept_activations_mib` in both
-//! parts.
+//! parts, `--rows baseline,plus_3d,ours` times only those rows of `rows` (the Baseline always,
+//! first).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -147,7 +148,11 @@ fn rows(devices: &[(&str, Device)], steps: usize, warm_up: bool) {
     println!("{:<8} {:<18} {:<44} {:>13} {:>11}", "backend", "row", "tables", "train samp/s", "× Baseline");
     for (name, device) in devices {
         let mut baseline = None;
-        for row in trainer::ablation::rows(&base.model) {
+        let args = bench_args::BenchArgs::get();
+        for (i, row) in trainer::ablation::rows(&base.model).into_iter().enumerate() {
+            if i > 0 && !args.row(row.slug) {
+                continue;
+            }
             let cfg = trainer::ablation::row_config(&base, &row, base.train.seed);
             let rate = row_rate(&cfg, device, &samples, steps, warm_up);
             // The Baseline is the first row; every other row's time is given as a multiple of its.

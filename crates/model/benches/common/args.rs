@@ -45,6 +45,10 @@ pub struct BenchArgs {
     /// (`model.gcmf.kept_activations_mib`; 0 recomputes every chunk).
     #[arg(long)]
     pub kept_mib: Option<usize>,
+    /// Rows of the benchmark to time in the throughput bench's `rows` part, by slug,
+    /// comma-separated (default: all; the Baseline is always timed, first).
+    #[arg(long, value_delimiter = ',')]
+    pub rows: Vec<String>,
     /// Passed by `cargo bench` to every bench binary; ignored.
     #[arg(long, hide = true)]
     bench: bool,
@@ -59,6 +63,11 @@ impl BenchArgs {
     /// Whether `--backends` names `name`.
     pub fn backend(&self, name: &str) -> bool {
         self.backends.iter().any(|b| b.trim() == name)
+    }
+
+    /// Whether row `slug` of the benchmark is timed (`--rows`; all by default).
+    pub fn row(&self, slug: &str) -> bool {
+        self.rows.is_empty() || self.rows.iter().any(|r| r.trim() == slug)
     }
 
     /// Whether section `name` runs: `--parts` names it, or no `--parts` was given and the section
