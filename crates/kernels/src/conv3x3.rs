@@ -157,10 +157,16 @@ pub fn pad_channel_last(image: &[f32], c: usize, rows: usize, cols: usize) -> Ve
         inner.par_chunks_mut(pw * c).enumerate().for_each(|(y, row)| {
             fresh::fill(&mut row[..c], 0.0);
             fresh::fill(&mut row[(cols + 1) * c..], 0.0);
-            for ci in 0..c {
-                let src = &image[(ci * rows + y) * cols..(ci * rows + y + 1) * cols];
-                for (x, &v) in src.iter().enumerate() {
-                    row[(x + 1) * c + ci].write(v);
+            // Eight positions at a time for every channel: their `8·C` values stay in the
+            // first-level cache while the channels' rows are read.
+            for x0 in (0..cols).step_by(8) {
+                let n = 8.min(cols - x0);
+                let dst = &mut row[(x0 + 1) * c..(x0 + 1 + n) * c];
+                for ci in 0..c {
+                    let src = &image[(ci * rows + y) * cols + x0..][..n];
+                    for (d, &v) in dst.chunks_exact_mut(c).zip(src) {
+                        d[ci].write(v);
+                    }
                 }
             }
         });
