@@ -60,7 +60,7 @@ pub fn forward(x: &[f32], weights: &[f32], bias: Option<&[f32]>, b: usize, cin: 
 /// Phase `p = 2a + b` of one zero-padded image `[C, H, W]`, channel-last:
 /// `[(H_out + 1)·(W_out + 1) + 1, C]` with `Q[u, v] = x[2u + a − 1, 2v + b − 1]` (zero outside
 /// the image; the extra position keeps the last block's last tap inside the buffer).
-fn phase_grid(image: &[f32], c: usize, h: usize, w: usize, p: usize) -> Vec<f32> {
+pub(crate) fn phase_grid(image: &[f32], c: usize, h: usize, w: usize, p: usize) -> Vec<f32> {
     let (a, b) = (p / 2, p % 2);
     let qw = out_size(w) + 1;
     let rows = out_size(h) + 1;

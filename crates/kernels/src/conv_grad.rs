@@ -11,6 +11,7 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use crate::conv3x3::pad_channel_last;
+use crate::conv3x3_stride2::phase_grid;
 use crate::fresh;
 use crate::math::matmul_t;
 
@@ -48,29 +49,41 @@ impl ConvShape {
 /// (`[cin, oh·ow]`; `x[b]` itself, not copied, for a 1×1 stride-1 kernel without padding), the
 /// products run side by side and are summed per offset. A batch of 4 gives a 1×1 kernel four
 /// tasks, so both cores of the development machine work on PMP-Net's pointwise layers too. A
-/// 3×3 stride-1 layer with one pixel of padding gathers no samples: its nine products read the
-/// input padded channel-last and the gradient on that grid ([`gradient_grid`]), each built
-/// once per image.
+/// 3×3 layer of stride 1 or 2 with one pixel of padding gathers no samples: its nine products
+/// read the input on the grids its forward reads (padded channel-last, or the stride-2 layer's
+/// phases) and the gradient laid on the same grid ([`gradient_grid`]), each built once per
+/// image.
 pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
     let (oh, ow) = s.out_size();
     let plane = oh * ow;
     let image = s.cin * s.h * s.w;
     assert!(x.len() == s.batch * image && g.len() == s.batch * s.cout * plane, "weight_grad: sizes");
     let pointwise = s.kh == 1 && s.kw == 1 && s.stride == [1, 1] && s.padding == [0, 0] && (oh, ow) == (s.h, s.w);
-    let same = (s.kh, s.kw) == (3, 3) && s.stride == [1, 1] && s.padding == [1, 1] && s.dilation == [1, 1];
+    let base = (s.kh, s.kw) == (3, 3) && s.padding == [1, 1] && s.dilation == [1, 1];
+    let grid = match s.stride {
+        [1, 1] if base => Some(Grid::Same),
+        [2, 2] if base => Some(Grid::Stride2),
+        _ => None,
+    };
     let offsets: Vec<(usize, usize)> = (0..s.kh).flat_map(|ky| (0..s.kw).map(move |kx| (ky, kx))).collect();
-    // A 3×3 stride-1 layer: per image, the input padded channel-last and the gradient on the
-    // same grid (see [`gradient_grid`]), built once for the nine offsets.
-    let grids: Vec<(Vec<f32>, Vec<f32>)> = if same {
-        (0..s.batch)
+    // A 3×3 layer with stride 1 or 2: per image, the input on the forward's grids (padded
+    // channel-last, or its four phases) and the gradient on the same grid ([`gradient_grid`]),
+    // built once for the nine offsets.
+    let grids: Vec<(Vec<Vec<f32>>, Vec<f32>)> = match grid {
+        Some(layout) => (0..s.batch)
             .into_par_iter()
             .map(|b| {
-                let padded = pad_channel_last(&x[b * image..][..image], s.cin, s.h, s.w);
-                (padded, gradient_grid(&g[b * s.cout * plane..][..s.cout * plane], s.w))
+                let (xb, gb) = (&x[b * image..][..image], &g[b * s.cout * plane..][..s.cout * plane]);
+                match layout {
+                    Grid::Same => (vec![pad_channel_last(xb, s.cin, s.h, s.w)], gradient_grid(gb, ow, 2)),
+                    Grid::Stride2 => {
+                        let phases = (0..4).map(|p| phase_grid(xb, s.cin, s.h, s.w, p)).collect();
+                        (phases, gradient_grid(gb, ow, 1))
+                    }
+                }
             })
-            .collect()
-    } else {
-        Vec::new()
+            .collect(),
+        None => Vec::new(),
     };
     let tasks: Vec<(usize, usize)> = (0..offsets.len()).flat_map(|o| (0..s.batch).map(move |b| (o, b))).collect();
     let partial: Vec<Vec<f32>> = tasks
@@ -79,10 +92,16 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
             let gb = &g[b * s.cout * plane..][..s.cout * plane];
             let xb = &x[b * image..][..image];
             let mut prod = vec![0.0f32; s.cout * s.cin];
-            if let Some((padded, grid)) = grids.get(b) {
+            if let (Some(layout), Some((inputs, grid))) = (grid, grids.get(b)) {
+                // Output (y, x) reads grid position (y + ky / f)·gw + x + kx / f of input grid
+                // `phase` (f the stride, gw the grid's width).
                 let (ky, kx) = offsets[o];
-                let (m, start) = (s.h * (s.w + 2), ky * (s.w + 2) + kx);
-                let rows = &padded[start * s.cin..(start + m) * s.cin];
+                let (gw, phase, start) = match layout {
+                    Grid::Same => (ow + 2, 0, ky * (ow + 2) + kx),
+                    Grid::Stride2 => (ow + 1, (ky % 2) * 2 + kx % 2, (ky / 2) * (ow + 1) + kx / 2),
+                };
+                let m = oh * gw;
+                let rows = &inputs[phase][start * s.cin..(start + m) * s.cin];
                 matmul_t(&mut prod, grid, false, rows, false, s.cout, m, s.cin, false);
             } else if pointwise {
                 matmul_t(&mut prod, gb, false, xb, true, s.cout, plane, s.cin, false);
@@ -103,14 +122,24 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
     dw
 }
 
-/// One image's output gradient `[C_out, H, W]` on the padded input's grid of a 3×3 stride-1
-/// layer, `[C_out, H·(W + 2)]`: each row followed by two zeros. Output `(y, x)` reads padded
-/// position `(y + ky)·(W + 2) + x + kx` at offset `(ky, kx)`, so against the padded input
-/// ([`pad_channel_last`]) from that position on, each offset's weight gradient is one product
-/// with both operands read in place; the two zeros drop the positions past each row's end.
-fn gradient_grid(gb: &[f32], w: usize) -> Vec<f32> {
+/// The grids a 3×3 layer's input is read on (`crate::conv3x3`, `crate::conv3x3_stride2`).
+#[derive(Clone, Copy)]
+enum Grid {
+    /// Stride 1: padded channel-last, `W + 2` positions a row.
+    Same,
+    /// Stride 2: the four phases of the padded input, `W_out + 1` positions a row.
+    Stride2,
+}
+
+/// One image's output gradient `[C_out, H_out, W_out]` on the grid of its layer's input, rows
+/// of `W_out + extra` positions: each row followed by `extra` zeros (2 for a stride-1 layer's
+/// padded grid, 1 for a stride-2 layer's phases). Output `(y, x)` reads one grid position per
+/// kernel offset, at a fixed shift, so against that grid from the shifted position on, each
+/// offset's weight gradient is one product with both operands read in place; the zeros drop
+/// the positions past each row's end.
+fn gradient_grid(gb: &[f32], w: usize, extra: usize) -> Vec<f32> {
     let write = |grid: &mut [MaybeUninit<f32>]| {
-        for (dst, src) in grid.chunks_exact_mut(w + 2).zip(gb.chunks_exact(w)) {
+        for (dst, src) in grid.chunks_exact_mut(w + extra).zip(gb.chunks_exact(w)) {
             for (d, &v) in dst.iter_mut().zip(src) {
                 d.write(v);
             }
@@ -120,8 +149,9 @@ fn gradient_grid(gb: &[f32], w: usize) -> Vec<f32> {
     if w == 0 {
         return Vec::new();
     }
-    // SAFETY: each of the `gb.len() / w` rows of `w + 2` values gets its `w` values and two zeros.
-    unsafe { fresh::filled(gb.len() / w * (w + 2), write) }
+    // SAFETY: each of the `gb.len() / w` rows of `w + extra` values gets its `w` values and
+    // `extra` zeros.
+    unsafe { fresh::filled(gb.len() / w * (w + extra), write) }
 }
 
 /// The samples of one image `xb` `[cin, h, w]` that kernel offset `(ky, kx)` reads at every
@@ -210,13 +240,15 @@ mod tests {
 
     #[test]
     fn the_gemm_weight_gradient_is_the_definition() {
-        // The 3×3 stride-1 layers (the first three) take the padded grid; the others the
-        // offsets' samples, and the 1×1 layer its input in place.
+        // The 3×3 layers of stride 1 (the first three) and 2 (the next three) take their
+        // forward's grids; the others the offsets' samples, and the 1×1 layer its input in place.
         let shapes = [
             shape([4, 3, 16], [9, 13], [3, 3], [1, 1], [1, 1], [1, 1]),
             shape([2, 6, 5], [7, 1], [3, 3], [1, 1], [1, 1], [1, 1]),
             shape([1, 9, 3], [1, 11], [3, 3], [1, 1], [1, 1], [1, 1]),
             shape([2, 5, 4], [10, 7], [3, 3], [2, 2], [1, 1], [1, 1]),
+            shape([1, 3, 6], [7, 9], [3, 3], [2, 2], [1, 1], [1, 1]),
+            shape([2, 4, 3], [1, 2], [3, 3], [2, 2], [1, 1], [1, 1]),
             shape([1, 2, 3], [8, 8], [5, 3], [1, 2], [2, 0], [1, 2]),
             shape([3, 4, 2], [6, 5], [1, 1], [1, 1], [0, 0], [1, 1]),
         ];
