@@ -213,13 +213,6 @@ pub fn poison_gradients(model: &GaaTso, grads: &mut MultiGradientsParams) {
     model.visit(&mut Poison { grads, done: false });
 }
 
-/// Whether `device` is one of Burn's CPU backends (flex, ndarray), under autodiff or not.
-#[allow(deprecated)]
-fn on_the_cpu(device: &Device) -> bool {
-    use burn::backend::DispatchDevice;
-    matches!(device.clone().inner().as_dispatch(), DispatchDevice::Flex(_) | DispatchDevice::NdArray(_))
-}
-
 /// Splits `n` items into `parts` near-equal consecutive shares (the first ones one larger).
 pub fn shares(n: usize, parts: usize) -> Vec<usize> {
     let parts = parts.max(1);
@@ -255,10 +248,8 @@ pub fn gradients(
     let main = &devices[0];
     let n = samples.len();
     if devices.len() == 1 {
-        let step = || share_gradients(model.clone(), samples, main, main, 1.0, ctx, 0, None);
-        // On the CPU, on one of rayon's threads, which run the host kernels too
-        // (`model::host::on_pool`); a GPU's step stays on the calling thread (its streams).
-        let (g, l) = if on_the_cpu(main) { model::host::on_pool(step) } else { step() }?;
+        // On one of rayon's threads, which runs the host kernels too (`model::host::on_pool`).
+        let (g, l) = model::host::on_pool(|| share_gradients(model.clone(), samples, main, main, 1.0, ctx, 0, None))?;
         return Ok((MultiGradientsParams { grads: vec![(g, main.clone())] }, l));
     }
     let mut rest = samples;
@@ -310,15 +301,6 @@ pub fn gradients(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The CPU backends' steps run on rayon's threads, with or without autodiff.
-    #[test]
-    #[allow(deprecated)]
-    fn flex_and_ndarray_are_the_cpu() {
-        for device in [Device::flex(), Device::ndarray()] {
-            assert!(on_the_cpu(&device) && on_the_cpu(&device.clone().autodiff()), "{device:?}");
-        }
-    }
 
     #[test]
     fn a_nan_or_infinite_gradient_is_found() {
