@@ -1,6 +1,6 @@
 //! Buffers that a kernel writes whole, handed to it unwritten: zero-filling a layer's output or
 //! its padded copy of the input before overwriting every value was a pass over memory per layer
-//! (docs/performance.md, "Host convolutions without copies or zero-fills").
+//! (docs/performance.md, "The image branch's forward without copies").
 
 use std::mem::MaybeUninit;
 

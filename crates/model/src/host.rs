@@ -46,27 +46,6 @@ pub fn flat<const D: usize>(t: Tensor<D>) -> Tensor<1> {
     t.reshape([n])
 }
 
-/// `f` run on one of rayon's worker threads (the calling thread waits), its reads added to this
-/// thread's count ([`reads_on_this_thread`]).
-///
-/// A training step on the CPU backends runs this way: its Burn ops run on the thread that calls
-/// them and its host kernels on rayon's workers, so a step called from the main thread kept
-/// three busy threads on the pool's cores, the main thread's ops beside workers spinning for
-/// work; on a worker, the step's own thread is one of the pool's
-/// (docs/performance.md, "Host convolutions without copies or zero-fills").
-pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    let caller = std::thread::current().id();
-    let (out, reads) = rayon::scope(|_| {
-        // Called on a worker, `f` runs right here and its reads are this thread's already.
-        let elsewhere = std::thread::current().id() != caller;
-        let before = reads_on_this_thread();
-        let out = f();
-        (out, if elsewhere { reads_on_this_thread() - before } else { 0 })
-    });
-    READS.with(|r| r.set(r.get() + reads));
-    out
-}
-
 /// `x, y, z` triples of a read-back `[…, 3]` tensor as points, exactly as read.
 pub fn points(flat: &[f32]) -> Vec<[f32; 3]> {
     flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -130,27 +109,5 @@ mod tests {
         assert!(points(&v)[1][0].is_nan(), "points keeps what was read");
         let idx = global_index(&[vec![1, 0], vec![1]], 2, &device);
         assert_eq!(idx.into_data().convert::<i64>().try_into_vec::<i64>().unwrap(), vec![1, 0, 3]);
-    }
-
-    /// `on_pool` runs its closure on a worker thread and brings its reads back to the caller's
-    /// count, once, also when the caller is a worker itself.
-    #[test]
-    fn reads_on_the_pool_count_for_the_caller() {
-        let t = Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 2.0], [2]), &Device::flex());
-        let before = reads_on_this_thread();
-        let worker = on_pool(|| {
-            read_f32(&t);
-            read_f32(&t);
-            rayon::current_thread_index()
-        });
-        assert!(worker.is_some(), "ran on a worker");
-        assert_eq!(reads_on_this_thread() - before, 2);
-        let nested = on_pool(|| {
-            let before = reads_on_this_thread();
-            on_pool(|| read_f32(&t));
-            reads_on_this_thread() - before
-        });
-        assert_eq!(nested, 1, "a worker's call counts each read once");
-        assert_eq!(reads_on_this_thread() - before, 3);
     }
 }

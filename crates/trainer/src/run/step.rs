@@ -248,8 +248,7 @@ pub fn gradients(
     let main = &devices[0];
     let n = samples.len();
     if devices.len() == 1 {
-        // On one of rayon's threads, which runs the host kernels too (`model::host::on_pool`).
-        let (g, l) = model::host::on_pool(|| share_gradients(model.clone(), samples, main, main, 1.0, ctx, 0, None))?;
+        let (g, l) = share_gradients(model.clone(), samples, main, main, 1.0, ctx, 0, None)?;
         return Ok((MultiGradientsParams { grads: vec![(g, main.clone())] }, l));
     }
     let mut rest = samples;
