@@ -166,6 +166,7 @@ fn rows(devices: &[(&str, Device)], steps: usize, warm_up: bool) {
 }
 
 fn main() {
+    trainer::threads::join_pool(); // as `gaa-train` does
     // The binaries' heap settings, so the rows are timed as `gaa-train` runs them.
     trainer::heap::tune();
     let args = bench_args::BenchArgs::get();

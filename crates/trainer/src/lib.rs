@@ -23,6 +23,7 @@ pub mod eval;
 pub mod heap;
 pub mod logging;
 pub mod run;
+pub mod threads;
 
 // The run config, the metrics and prediction are the inference library's (`crates/infer`).
 pub use infer::{config, metrics, overrides, predict};

@@ -102,9 +102,10 @@ fn run(a: Args, interrupt: Arc<AtomicBool>) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    let joined = trainer::threads::join_pool();
     let heap = trainer::heap::tune();
     trainer::logging::init();
-    tracing::debug!(?heap, "heap thresholds");
+    tracing::debug!(?heap, joined, "heap thresholds; the main thread in rayon's pool");
     let args = Args::parse();
     let interrupt = Arc::new(AtomicBool::new(false));
     let signals = StopSignals::install(interrupt.clone())
