@@ -120,8 +120,9 @@ fn main_inner(a: Args) -> Result<(), TrainError> {
 }
 
 fn main() -> ExitCode {
+    let joined = trainer::threads::join_pool(); // it trains in this process, as `gaa-train`
     let heap = trainer::heap::tune();
     trainer::logging::init();
-    tracing::debug!(?heap, "heap thresholds");
+    tracing::debug!(?heap, joined, "heap thresholds; the main thread in rayon's pool");
     trainer::error::exit_code(main_inner(Args::parse()))
 }
