@@ -7,16 +7,26 @@
 //! `[rows·(w + 2), C_in]` matrix, so no im2col buffer is built (the two columns past each row's
 //! end are computed and dropped). [`Conv3x3`] is a whole layer on channel-first images;
 //! [`Padded3x3`] is the product over a padded grid that `crate::gru` shares.
+//!
+//! With fewer than [`FEW_CHANNELS`] input channels those products' inner dimension is too short
+//! for the GEMM, and with fewer output channels their other side is (the GEMM's kernel is 16
+//! channels wide); such a layer (MSG-CHN's first layers, its two-channel heads and their input
+//! gradient) is evaluated directly instead: each output row as `9·C_in` scaled input rows summed
+//! in vector lanes.
 
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
 use crate::fresh;
-use crate::math::matmul_t;
+use crate::math::{View, matmul_views};
 
 /// Padded-grid positions per block of output rows (about; whole rows are taken).
 pub const POSITIONS: usize = 640;
+
+/// Below this many input or output channels [`Conv3x3::forward`] evaluates the layer directly,
+/// not as products.
+pub const FEW_CHANNELS: usize = 8;
 
 /// A 3×3 stride-1 layer with one pixel of zero padding: its kernels per tap and its bias.
 pub struct Conv3x3 {
@@ -43,10 +53,14 @@ impl Conv3x3 {
         self.bias.len()
     }
 
-    /// `x: [B, C_in, H, W]` (row-major) → `[B, O, H, W]`; blocks of rows side by side.
+    /// `x: [B, C_in, H, W]` (row-major) → `[B, O, H, W]`; blocks of rows side by side (with
+    /// fewer than [`FEW_CHANNELS`] input or output channels, the output planes).
     pub fn forward(&self, x: &[f32], b: usize, rows: usize, cols: usize) -> Vec<f32> {
         let (cin, o) = (self.cin, self.outputs());
         assert_eq!(x.len(), b * cin * rows * cols, "Conv3x3: input is not [B, C_in, H, W]");
+        if cin < FEW_CHANNELS || o < FEW_CHANNELS {
+            return self.forward_direct(x, b, rows, cols);
+        }
         let layer = Padded3x3 { kernels: self.taps.clone(), cin, cols };
         let plane = rows * cols;
         let write = |out: &mut [MaybeUninit<f32>]| {
@@ -59,6 +73,69 @@ impl Conv3x3 {
         // SAFETY: `grid_to_planes` writes each image's `[O, rows, cols]` whole.
         unsafe { fresh::filled(b * o * plane, write) }
     }
+}
+
+impl Conv3x3 {
+    /// The layer directly: every output plane of every image side by side, each row the bias
+    /// plus `Σ_{ci, dy, dx} W[o, ci, dy, dx] · P_ci[y + dy, dx ..]` over the input planes padded
+    /// channel-first ([`pad_planes`]).
+    fn forward_direct(&self, x: &[f32], b: usize, rows: usize, cols: usize) -> Vec<f32> {
+        let (cin, o) = (self.cin, self.outputs());
+        let plane = rows * cols;
+        let padded = pad_planes(x, b * cin, rows, cols);
+        let pp = (rows + 2) * (cols + 2);
+        let write = |out: &mut [MaybeUninit<f32>]| {
+            out.par_chunks_exact_mut(plane).enumerate().for_each(|(k, out)| {
+                let (image, oc) = (k / o, k % o);
+                let inputs = &padded[image * cin * pp..(image + 1) * cin * pp];
+                self.plane_direct(inputs, oc, rows, cols, out);
+            });
+        };
+        // SAFETY: `plane_direct` writes each `[rows, cols]` output plane whole.
+        unsafe { fresh::filled(b * o * plane, write) }
+    }
+
+    crate::simd::with_avx2!(
+        plane_direct,
+        plane_direct_avx2,
+        (inputs: &[f32], oc: usize, rows: usize, cols: usize, out: &mut [MaybeUninit<f32>]) -> (),
+        plane_direct_body
+    );
+
+    /// Output plane `oc` of one image from its padded input planes `inputs: [C_in, (H + 2)·(W + 2)]`.
+    #[inline(always)]
+    fn plane_direct_body(&self, inputs: &[f32], oc: usize, rows: usize, cols: usize, out: &mut [MaybeUninit<f32>]) {
+        let (cin, o, pw) = (self.cin, self.outputs(), cols + 2);
+        let mut acc = vec![0.0f32; cols];
+        for (y, dst) in out.chunks_exact_mut(cols).enumerate() {
+            acc.fill(self.bias[oc]);
+            for (ci, input) in inputs.chunks_exact((rows + 2) * pw).enumerate() {
+                for t in 0..9 {
+                    let (dy, dx) = (t / 3, t % 3);
+                    let w = self.taps[(t * cin + ci) * o + oc];
+                    let src = &input[(y + dy) * pw + dx..][..cols];
+                    for (a, &v) in acc.iter_mut().zip(src) {
+                        *a += w * v;
+                    }
+                }
+            }
+            for (d, &a) in dst.iter_mut().zip(&acc) {
+                d.write(a);
+            }
+        }
+    }
+}
+
+/// `n` channel-first planes `[n, H, W]` → each zero-padded by one pixel, `[n, (H + 2)·(W + 2)]`.
+fn pad_planes(x: &[f32], n: usize, rows: usize, cols: usize) -> Vec<f32> {
+    let pw = cols + 2;
+    let mut padded = vec![0.0; n * (rows + 2) * pw];
+    padded.par_chunks_exact_mut((rows + 2) * pw).zip(x.par_chunks_exact(rows * cols)).for_each(|(dst, src)| {
+        for (d, s) in dst.chunks_exact_mut(pw).skip(1).zip(src.chunks_exact(cols)) {
+            d[1..=cols].copy_from_slice(s);
+        }
+    });
+    padded
 }
 
 /// One image's output `out: [O, rows, cols]`, every value written, from products over a grid
@@ -188,14 +265,18 @@ impl Padded3x3 {
     /// `Σ_taps P[i + offset(tap)] · W_tap` for the `[n_rows·(W + 2)]` grid positions of the
     /// output rows from `y0` → `acc: [n_rows·(W + 2), O]`; the last two positions of each row
     /// are not outputs. `padded` as [`pad_channel_last`] lays it out.
+    ///
+    /// One product per kernel row: its three taps read adjacent grid positions, so their
+    /// operands side by side are the window `[positions, 3·C_in]` with rows `C_in` apart, read
+    /// in place, and their kernels stacked are the `[3·C_in, O]` that [`tap_kernels`] lays out.
     pub fn convolve(&self, padded: &[f32], y0: usize, n_rows: usize, acc: &mut [f32]) {
         let (cin, pw) = (self.cin, self.cols + 2);
         let (m, o) = (n_rows * pw, self.kernels.len() / (9 * cin));
-        for t in 0..9 {
-            let start = (y0 + t / 3) * pw + t % 3;
-            let a = &padded[start * cin..(start + m) * cin];
-            let w = &self.kernels[t * cin * o..(t + 1) * cin * o];
-            matmul_t(acc, a, false, w, false, m, cin, o, t > 0);
+        for dy in 0..3 {
+            let start = (y0 + dy) * pw;
+            let a = View::rows(&padded[start * cin..(start + m + 2) * cin], cin);
+            let w = View::rows(&self.kernels[dy * 3 * cin * o..(dy + 1) * 3 * cin * o], o);
+            matmul_views(acc, a, w, m, 3 * cin, o, dy > 0);
         }
     }
 }
@@ -252,18 +333,30 @@ pub(crate) mod tests {
     fn equals_the_direct_convolution() {
         // Batch 2; a one-row and a one-column image; two output channels (the heads); the
         // hourglass width at a size whose rows do not fill whole blocks; with and without bias.
-        for (i, (shape, o, with_bias)) in
-            [((2, 5, 7, 9), 3, true), ((1, 8, 1, 40), 4, true), ((1, 4, 33, 1), 5, false), ((1, 32, 45, 37), 2, true)]
-                .into_iter()
-                .enumerate()
-        {
-            let (b, cin, rows, cols) = shape;
-            let x = values(b * cin * rows * cols, i as u64);
-            let w = values(o * cin * 9, 100 + i as u64);
-            let bias = if with_bias { values(o, 200 + i as u64) } else { vec![0.0; o] };
-            let layer = Conv3x3::new(&w, with_bias.then_some(&bias[..]), cin);
-            assert_close(&layer.forward(&x, b, rows, cols), &direct(&x, &w, &bias, shape), &format!("{shape:?} → {o}"));
-        }
+        // Fewer than `FEW_CHANNELS` input or output channels take the direct path: one channel
+        // to the hourglass width, two (MSG-CHN's first layer, a head's input gradient), seven;
+        // the hourglass width to two (a head).
+        let cases = [
+            ((2, 5, 7, 9), 3, true),
+            ((1, 8, 1, 40), 4, true),
+            ((1, 4, 33, 1), 5, false),
+            ((1, 32, 45, 37), 2, true),
+            ((2, 1, 13, 17), 16, false),
+            ((4, 2, 16, 24), 16, true),
+            ((1, 7, 3, 2), 9, true),
+            ((2, 16, 9, 30), 2, true),
+        ];
+        crate::testing::at_every_simd_level(|level| {
+            for (i, (shape, o, with_bias)) in cases.into_iter().enumerate() {
+                let (b, cin, rows, cols) = shape;
+                let x = values(b * cin * rows * cols, i as u64);
+                let w = values(o * cin * 9, 100 + i as u64);
+                let bias = if with_bias { values(o, 200 + i as u64) } else { vec![0.0; o] };
+                let layer = Conv3x3::new(&w, with_bias.then_some(&bias[..]), cin);
+                let want = direct(&x, &w, &bias, shape);
+                assert_close(&layer.forward(&x, b, rows, cols), &want, &format!("{shape:?} → {o}, {level:?}"));
+            }
+        });
     }
 
     /// The input gradient against the adjoint of [`direct`] written out: `⟨direct(x), g⟩ =

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use crate::conv3x3::pad_channel_last;
 use crate::conv3x3_stride2::phase_grid;
 use crate::fresh;
-use crate::math::matmul_t;
+use crate::math::{View, matmul_t, matmul_views};
 
 /// A convolution's sizes: input `[batch, cin, h, w]`, kernel `[cout, cin, kh, kw]`, output
 /// `[batch, cout, oh, ow]`, with its stride, zero padding (each side) and dilation per axis.
@@ -85,13 +85,19 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
             .collect(),
         None => Vec::new(),
     };
-    let tasks: Vec<(usize, usize)> = (0..offsets.len()).flat_map(|o| (0..s.batch).map(move |b| (o, b))).collect();
+    // Offsets per product: a stride-1 3×3 layer's three offsets of one kernel row read adjacent
+    // positions of the padded grid, so their operands side by side are one window `[positions,
+    // 3·C_in]` with rows `C_in` apart (`math::View`), and one product gives the three.
+    let per_task = if matches!(grid, Some(Grid::Same)) { 3 } else { 1 };
+    let width = per_task * s.cin;
+    let tasks: Vec<(usize, usize)> =
+        (0..offsets.len()).step_by(per_task).flat_map(|o| (0..s.batch).map(move |b| (o, b))).collect();
     let partial: Vec<Vec<f32>> = tasks
         .par_iter()
         .map(|&(o, b)| {
             let gb = &g[b * s.cout * plane..][..s.cout * plane];
             let xb = &x[b * image..][..image];
-            let mut prod = vec![0.0f32; s.cout * s.cin];
+            let mut prod = vec![0.0f32; s.cout * width];
             if let (Some(layout), Some((inputs, grid))) = (grid, grids.get(b)) {
                 // Output (y, x) reads grid position (y + ky / f)·gw + x + kx / f of input grid
                 // `phase` (f the stride, gw the grid's width).
@@ -101,8 +107,8 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
                     Grid::Stride2 => (ow + 1, (ky % 2) * 2 + kx % 2, (ky / 2) * (ow + 1) + kx / 2),
                 };
                 let m = oh * gw;
-                let rows = &inputs[phase][start * s.cin..(start + m) * s.cin];
-                matmul_t(&mut prod, grid, false, rows, false, s.cout, m, s.cin, false);
+                let rows = View::rows(&inputs[phase][start * s.cin..(start + m - 1) * s.cin + width], s.cin);
+                matmul_views(&mut prod, View::rows(grid, m), rows, s.cout, m, width, false);
             } else if pointwise {
                 matmul_t(&mut prod, gb, false, xb, true, s.cout, plane, s.cin, false);
             } else {
@@ -114,9 +120,11 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
         .collect();
     let mut dw = vec![0.0f32; s.cout * s.cin * s.kh * s.kw];
     for (&(o, _), prod) in tasks.iter().zip(&partial) {
-        let (ky, kx) = offsets[o];
+        // `prod[co, j·C_in + ci]` is offset `o + j`'s.
         for (i, &v) in prod.iter().enumerate() {
-            dw[(i * s.kh + ky) * s.kw + kx] += v;
+            let (co, j, ci) = (i / width, (i % width) / s.cin, i % s.cin);
+            let (ky, kx) = offsets[o + j];
+            dw[((co * s.cin + ci) * s.kh + ky) * s.kw + kx] += v;
         }
     }
     dw

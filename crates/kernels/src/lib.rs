@@ -10,6 +10,8 @@
 //!
 //! - [`conv3x3`]: 3×3 stride-1 convolutions (the image branch, and the GRU's products);
 //! - [`conv3x3_stride2`]: 3×3 stride-2 convolutions (also the transposed layers' input gradient);
+//! - [`conv3x3_transposed2`]: 3×3 stride-2 transposed convolutions (also the stride-2 layers'
+//!   input gradient);
 //! - [`conv_grad`]: a convolution's weight gradient as one product per kernel offset;
 //! - [`gru`]: GCMF's ConvGRU;
 //! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set
@@ -33,6 +35,7 @@ pub mod attention;
 pub mod chunk;
 pub mod conv3x3;
 pub mod conv3x3_stride2;
+pub mod conv3x3_transposed2;
 pub mod conv_grad;
 pub mod fresh;
 pub mod group_max;

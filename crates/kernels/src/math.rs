@@ -108,12 +108,41 @@ pub fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usiz
 /// stored `[n×k]`. Single-threaded.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_t(out: &mut [f32], a: &[f32], a_t: bool, b: &[f32], b_t: bool, m: usize, k: usize, n: usize, acc: bool) {
-    assert!(out.len() >= m * n && a.len() >= m * k && b.len() >= k * n, "matmul: buffers too short");
+    assert!(a.len() >= m * k && b.len() >= k * n, "matmul: buffers too short");
     // (row stride, column stride) of op(a) [m×k] and op(b) [k×n] in their buffers.
-    let (a_rs, a_cs) = if a_t { (1, m as isize) } else { (k as isize, 1) };
-    let (b_rs, b_cs) = if b_t { (1, k as isize) } else { (n as isize, 1) };
-    // SAFETY: the buffers hold the matrices the strides describe (lengths checked above), and
-    // `out` is exclusively borrowed, so it aliases neither input.
+    let a = if a_t { View { data: a, rs: 1, cs: m } } else { View::rows(a, k) };
+    let b = if b_t { View { data: b, rs: 1, cs: k } } else { View::rows(b, n) };
+    matmul_views(out, a, b, m, k, n, acc)
+}
+
+/// A matrix read in place from a slice: element `(i, j)` at `data[i·rs + j·cs]`. Its rows may
+/// overlap: on a channel-last grid of `C` channels, the window with rows `C` apart and `3·C`
+/// wide is the three `[positions, C]` operands of one kernel row's taps side by side.
+#[derive(Clone, Copy, Debug)]
+pub struct View<'a> {
+    pub data: &'a [f32],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<'a> View<'a> {
+    /// Rows `rs` apart, each contiguous.
+    pub fn rows(data: &'a [f32], rs: usize) -> Self {
+        Self { data, rs, cs: 1 }
+    }
+
+    /// Whether `rows × cols` elements lie inside `data`.
+    fn holds(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `out[m×n] = a·b`, or `+=` with `acc`: `a` `[m×k]` and `b` `[k×n]` as [`View`]s, `out`
+/// row-major. Single-threaded (the callers run side by side).
+pub fn matmul_views(out: &mut [f32], a: View, b: View, m: usize, k: usize, n: usize, acc: bool) {
+    assert!(out.len() >= m * n && a.holds(m, k) && b.holds(k, n), "matmul: buffers too short");
+    // SAFETY: the views hold the matrices their strides describe (checked above), and `out` is
+    // exclusively borrowed, so it aliases neither input.
     unsafe {
         gemm::gemm(
             m,
@@ -123,12 +152,12 @@ pub fn matmul_t(out: &mut [f32], a: &[f32], a_t: bool, b: &[f32], b_t: bool, m: 
             1,
             n as isize,
             acc,
-            a.as_ptr(),
-            a_cs,
-            a_rs,
-            b.as_ptr(),
-            b_cs,
-            b_rs,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
             1.0,
             1.0,
             false,
@@ -195,6 +224,23 @@ mod tests {
             assert!(out.iter().zip(&want).all(|(o, w)| (o - w).abs() < 1e-5), "a_t = {a_t}, b_t = {b_t}");
             matmul_t(&mut out, aa, a_t, bb, b_t, m, k, n, true);
             assert!(out.iter().zip(&want).all(|(o, w)| (o - 2.0 * w).abs() < 1e-5), "accumulated");
+        }
+    }
+
+    /// A window with overlapping rows reads each row in place: three adjacent positions of a
+    /// channel-last grid as one `[positions, 3·C]` operand.
+    #[test]
+    fn matmul_views_reads_overlapping_rows() {
+        let (c, m, n) = (2, 5, 3);
+        let grid: Vec<f32> = (0..(m + 2) * c).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..3 * c * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let mut out = vec![0.0; m * n];
+        matmul_views(&mut out, View::rows(&grid, c), View::rows(&b, n), m, 3 * c, n, false);
+        for (i, row) in out.chunks_exact(n).enumerate() {
+            for (j, &v) in row.iter().enumerate() {
+                let want: f32 = (0..3 * c).map(|l| grid[(i + l / c) * c + l % c] * b[l * n + j]).sum();
+                assert!((v - want).abs() < 1e-5, "({i}, {j}): {v} vs {want}");
+            }
         }
     }
 

@@ -4,10 +4,10 @@
 //! (`conv2d_x_backward`, `conv_transpose2d_x_backward`), the weight gradient from the kernel and
 //! the bias gradient as a sum. A 3×3 layer with one pixel of zero padding and enough channels
 //! takes parts from the host kernels instead of Burn's (`Host3x3` below): a stride-1 layer its
-//! forward and its input gradient (`kernels::conv3x3`), a stride-2 layer its forward and a
-//! stride-2 transposed layer its input gradient, which is a stride-2 convolution
-//! (`kernels::conv3x3_stride2`) (docs/performance.md, "The Baseline's training step on the
-//! host").
+//! forward and its input gradient (`kernels::conv3x3`); a stride-2 layer and a stride-2
+//! transposed layer both, since each one's input gradient is the other's forward
+//! (`kernels::conv3x3_stride2`, `kernels::conv3x3_transposed2`) (docs/performance.md, "The
+//! Baseline's training step on the host", "Transposed convolutions on the host").
 //!
 //! Why: Burn's autodiff takes a convolution's weight gradient as another convolution with the
 //! batch as input channels, and flex runs that one with its direct small-channel kernel at the
@@ -71,22 +71,24 @@ enum Layer3x3 {
     /// A convolution with stride 1 (`kernels::conv3x3`), forward and input gradient (the same
     /// kind of layer, kernels transposed and flipped).
     Same,
-    /// A convolution with stride 2 (`kernels::conv3x3_stride2`): its forward. Its input
-    /// gradient, a transposed convolution, stays Burn's.
+    /// A convolution with stride 2 (`kernels::conv3x3_stride2`): its forward, and its input
+    /// gradient, the transposed layer of the output gradient (`kernels::conv3x3_transposed2`).
     Stride2,
-    /// A transposed convolution with stride 2 and output padding below it: its input gradient,
-    /// the stride-2 convolution of the output gradient (`kernels::conv3x3_stride2`). Its
-    /// forward stays Burn's.
+    /// A transposed convolution with stride 2 and output padding below it
+    /// (`kernels::conv3x3_transposed2`): its forward, and its input gradient, the stride-2
+    /// convolution of the output gradient (`kernels::conv3x3_stride2`).
     Transposed2,
 }
 
-/// Where a 3×3 layer ([`Layer3x3`]) runs on the host kernels in training: its forward when the
+/// Where a 3×3 layer ([`Layer3x3`]) runs on the host kernels in training. A stride-1 layer
+/// always: `kernels::conv3x3` evaluates one with fewer than eight input or output channels
+/// directly, not as products. A stride-2 layer or a transposed one: its forward when the
 /// forward's products have at least [`HOST_MIN_CHANNELS`] channels in their inner dimension
 /// (the input channels), its input gradient when that layer's products have that many (the
 /// output channels). At the benchmark's size the same-3×3 kernel took a quarter to a half of
-/// flex's time for 16 and 32 channels and three times flex's for one, the stride-2 kernel
-/// 0.35–0.42 of flex's at 16 channels (docs/performance.md, "The Baseline's training step on
-/// the host", "Strided and transposed 3×3 layers on the host").
+/// flex's time for 16 and 32 channels, the stride-2 kernel 0.35–0.42 of flex's at 16 channels
+/// (docs/performance.md, "The Baseline's training step on the host", "Strided and transposed
+/// 3×3 layers on the host", "Transposed convolutions on the host").
 #[derive(Clone, Copy, Debug, Default)]
 struct Host3x3 {
     forward: Option<Layer3x3>,
@@ -101,23 +103,26 @@ impl Host3x3 {
         let base = (s.kh, s.kw) == (3, 3) && s.padding == [1, 1] && s.dilation == [1, 1];
         let (fwd, bwd) = (s.cin >= HOST_MIN_CHANNELS, s.cout >= HOST_MIN_CHANNELS);
         match kind {
+            // Any width: `kernels::conv3x3` evaluates a layer with few inputs directly.
             Kind::Conv(_) if base && s.stride == [1, 1] => {
-                Self { forward: fwd.then_some(Layer3x3::Same), input_gradient: bwd.then_some(Layer3x3::Same) }
+                Self { forward: Some(Layer3x3::Same), input_gradient: Some(Layer3x3::Same) }
             }
             Kind::Conv(_) if base && s.stride == [2, 2] => {
-                Self { forward: fwd.then_some(Layer3x3::Stride2), input_gradient: None }
+                Self { forward: fwd.then_some(Layer3x3::Stride2), input_gradient: bwd.then_some(Layer3x3::Stride2) }
             }
             // `s` is the weight gradient's convolution, whose input is the output gradient: the
-            // input gradient is that convolution's forward, inner dimension `s.cin`.
-            Kind::Transpose(o) if base && s.stride == [2, 2] && o.groups == 1 => {
-                Self { forward: None, input_gradient: fwd.then_some(Layer3x3::Transposed2) }
-            }
+            // input gradient is that convolution's forward, inner dimension `s.cin`, and the
+            // layer's forward is its adjoint, inner dimension `s.cout`.
+            Kind::Transpose(o) if base && s.stride == [2, 2] && o.groups == 1 => Self {
+                forward: bwd.then_some(Layer3x3::Transposed2),
+                input_gradient: fwd.then_some(Layer3x3::Transposed2),
+            },
             _ => Self::default(),
         }
     }
 
-    /// The forward on the host: `x: [B, C_in, H, W]`, `w` as Burn stores the weights, `bias` per
-    /// output channel → the output and its dims. For [`Layer3x3::Same`] and [`Layer3x3::Stride2`].
+    /// The forward on the host: `x` the layer's input, `w` as Burn stores the weights, `bias`
+    /// per output channel → the output and its dims.
     fn forward(layer: Layer3x3, x: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape) -> (Vec<f32>, [usize; 4]) {
         use kernels::conv3x3_stride2::{forward, out_size};
         match layer {
@@ -125,23 +130,34 @@ impl Host3x3 {
                 let y = kernels::conv3x3::Conv3x3::new(w, bias, s.cin).forward(x, s.batch, s.h, s.w);
                 (y, [s.batch, s.cout, s.h, s.w])
             }
-            Layer3x3::Stride2 | Layer3x3::Transposed2 => {
+            Layer3x3::Stride2 => {
                 (forward(x, w, bias, s.batch, s.cin, s.h, s.w), [s.batch, s.cout, out_size(s.h), out_size(s.w)])
             }
+            Layer3x3::Transposed2 => Self::adjoint(x, w, bias, s),
         }
     }
 
-    /// The input gradient on the host from the output gradient `g` → `dx` and its dims. For
-    /// [`Layer3x3::Same`] and [`Layer3x3::Transposed2`].
+    /// The input gradient on the host from the output gradient `g` → `dx` and its dims.
     fn input_gradient(layer: Layer3x3, g: &[f32], w: &[f32], s: &ConvShape) -> (Vec<f32>, [usize; 4]) {
         match layer {
             Layer3x3::Same => {
                 (kernels::conv3x3::input_gradient(g, w, s.batch, s.cin, s.h, s.w), [s.batch, s.cin, s.h, s.w])
             }
-            // A transposed layer's (`of` gives no stride-2 layer a host input gradient): the
-            // weight gradient's convolution run forward, `g` its input.
-            Layer3x3::Stride2 | Layer3x3::Transposed2 => Self::forward(Layer3x3::Stride2, g, w, None, s),
+            Layer3x3::Stride2 => Self::adjoint(g, w, None, s),
+            // The weight gradient's convolution run forward, `g` its input.
+            Layer3x3::Transposed2 => Self::forward(Layer3x3::Stride2, g, w, None, s),
         }
+    }
+
+    /// The adjoint of the stride-2 convolution `s` (a transposed layer) from `y: [B, s.cout,
+    /// H_out, W_out]` to `[B, s.cin, s.h, s.w]`. `w` is `s`'s `[s.cout, s.cin, 3, 3]`, which is
+    /// the transposed layer's `[C_in, C_out, 3, 3]` as Burn stores it; the output padding is what
+    /// gives back `s.h × s.w` (1 for an even size, 0 for an odd one).
+    fn adjoint(y: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape) -> (Vec<f32>, [usize; 4]) {
+        let (oh, ow) = s.out_size();
+        let pad_out = [s.h + 1 - 2 * oh, s.w + 1 - 2 * ow];
+        let x = kernels::conv3x3_transposed2::forward(y, w, bias, (s.batch, s.cout, oh, ow), pad_out);
+        (x, [s.batch, s.cin, s.h, s.w])
     }
 }
 
@@ -390,9 +406,8 @@ mod tests {
             ),
             (Conv2dConfig::new([5, 3], [1, 1]).with_bias(false), [2, 5, 7, 9]),
             (Conv2dConfig::new([4, 6], [5, 3]).with_padding(PaddingConfig2d::Same), [3, 4, 10, 8]),
-            // Same-3×3 with few inputs (Burn's forward, the host's input gradient) and with few
-            // outputs (the host's forward, Burn's input gradient): MSG-CHN's first layers and
-            // its heads.
+            // Same-3×3 with few inputs and with few outputs (both directions direct on the
+            // host): MSG-CHN's first layers and its heads.
             (Conv2dConfig::new([2, 16], [3, 3]).with_padding(PaddingConfig2d::Same), [4, 2, 13, 11]),
             (Conv2dConfig::new([16, 1], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)), [2, 16, 9, 14]),
             // Stride 2 with its forward on the host (even sizes: MSG-CHN's encoder; odd: a
@@ -442,9 +457,9 @@ mod tests {
         }
     }
 
-    /// Which 3×3 parts take the host: by the channels of each product's inner dimension; a
-    /// stride-1 convolution's forward and input gradient, a stride-2 one's forward, a stride-2
-    /// transposed one's input gradient, always with one pixel of padding and no dilation.
+    /// Which 3×3 parts take the host: by the channels of each product's inner dimension; the
+    /// forward and input gradient of a stride-1 convolution, a stride-2 one and a stride-2
+    /// transposed one, always with one pixel of padding and no dilation.
     #[test]
     fn host_3x3_is_chosen_by_shape() {
         let shape = |cin, cout, k: usize, stride, padding, dilation| ConvShape {
@@ -466,24 +481,28 @@ mod tests {
         };
         let (same, s2, t2) = (Some(Layer3x3::Same), Some(Layer3x3::Stride2), Some(Layer3x3::Transposed2));
         assert_eq!(of(shape(16, 16, 3, 1, 1, 1)), (same, same));
-        assert_eq!(of(shape(1, 16, 3, 1, 1, 1)), (None, same));
-        assert_eq!(of(shape(16, 1, 3, 1, 1, 1)), (same, None));
-        assert_eq!(of(shape(16, 16, 3, 2, 1, 1)), (s2, None));
-        assert_eq!(of(shape(2, 16, 3, 2, 1, 1)), (None, None));
+        // At any width: the host evaluates a stride-1 layer with few channels directly.
+        assert_eq!(of(shape(1, 16, 3, 1, 1, 1)), (same, same));
+        assert_eq!(of(shape(16, 1, 3, 1, 1, 1)), (same, same));
+        assert_eq!(of(shape(16, 16, 3, 2, 1, 1)), (s2, s2));
+        assert_eq!(of(shape(2, 16, 3, 2, 1, 1)), (None, s2));
+        assert_eq!(of(shape(16, 4, 3, 2, 1, 1)), (s2, None));
         for s in
             [shape(16, 16, 3, 3, 1, 1), shape(16, 16, 3, 1, 0, 1), shape(16, 16, 3, 1, 2, 2), shape(16, 16, 1, 1, 0, 1)]
         {
             assert_eq!(of(s), (None, None), "{s:?}");
         }
         // A transposed layer by its weight gradient's convolution: `cin` its output channels,
-        // the inner dimension of its input gradient's products.
+        // the inner dimension of its input gradient's products, `cout` its input channels,
+        // its forward's.
         let t = |stride: usize| Kind::Transpose(ConvTransposeOptions::new([stride; 2], [1, 1], [1, 1], [1, 1], 1));
         let ht = |s: ConvShape, stride| {
             let h = Host3x3::of(&t(stride), &s);
             (h.forward, h.input_gradient)
         };
-        assert_eq!(ht(shape(16, 16, 3, 2, 1, 1), 2), (None, t2));
-        assert_eq!(ht(shape(4, 16, 3, 2, 1, 1), 2), (None, None));
+        assert_eq!(ht(shape(16, 16, 3, 2, 1, 1), 2), (t2, t2));
+        assert_eq!(ht(shape(4, 16, 3, 2, 1, 1), 2), (t2, None));
+        assert_eq!(ht(shape(16, 4, 3, 2, 1, 1), 2), (None, t2));
         assert_eq!(ht(shape(16, 16, 3, 1, 1, 1), 1), (None, None));
     }
 

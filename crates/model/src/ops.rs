@@ -268,10 +268,23 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
     tensor(y, [b, o, oh, ow], &x.device())
 }
 
+/// A transposed 3×3 convolution with stride 2, one pixel of padding, output padding 0 or 1,
+/// groups 1 and no dilation: the layers `kernels::conv3x3_transposed2` evaluates.
+pub fn transposed2_3x3(conv: &ConvTranspose2d) -> bool {
+    conv.kernel_size == [3, 3]
+        && conv.stride == [2, 2]
+        && conv.padding == [1, 1]
+        && conv.padding_out.iter().all(|&p| p < 2)
+        && conv.dilation == [1, 1]
+        && conv.groups == 1
+}
+
 /// `conv(x)` for a transposed convolution: `x: [B, C_in, H, W]` → `[B, C_out, H', W']`. Trained
-/// on flex ([`Policy::Host`]), Burn's forward with the weight gradient as matrix products
-/// ([`crate::conv_backward`]); otherwise Burn's transposed convolution. MSG-CHN's up-sampling
-/// steps go through here.
+/// on flex ([`Policy::Host`]), through [`crate::conv_backward`] (the weight gradient as matrix
+/// products, a [`transposed2_3x3`] layer's forward and input gradient on the host kernels);
+/// in inference a [`transposed2_3x3`] layer with enough input channels on
+/// `kernels::conv3x3_transposed2` where [`host_path`] allows it; otherwise Burn's transposed
+/// convolution. MSG-CHN's up-sampling steps go through here.
 pub fn conv_transpose2d(conv: &ConvTranspose2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
     if policy == Policy::Host
         && (x.is_autodiff() || conv.tracked_params())
@@ -279,7 +292,18 @@ pub fn conv_transpose2d(conv: &ConvTranspose2d, x: Tensor<4>, policy: Policy) ->
     {
         return y;
     }
-    conv.forward(x)
+    let [b, cin, h, w] = x.dims();
+    if !transposed2_3x3(conv) || cin < crate::conv_backward::HOST_MIN_CHANNELS || !host_path(policy, &[&x], &[conv]) {
+        return conv.forward(x);
+    }
+    let (o, bias) = (conv.weight.dims()[1], param_values(&conv.bias));
+    let y = with_values(&conv.weight.val(), |wt| {
+        with_values(&x, |v| {
+            kernels::conv3x3_transposed2::forward(v, wt, bias.as_deref(), (b, cin, h, w), conv.padding_out)
+        })
+    });
+    use kernels::conv3x3_transposed2::out_size;
+    tensor(y, [b, o, out_size(h, conv.padding_out[0]), out_size(w, conv.padding_out[1])], &x.device())
 }
 
 #[cfg(test)]
@@ -362,6 +386,40 @@ mod tests {
             assert_eq!(host.dims(), reference.dims());
             assert_close(&values(host), &values(reference), &format!("stride 2 {shape:?} → {o}"));
         }
+    }
+
+    /// In evaluation the stride-2 transposed convolutions with enough input channels take the
+    /// host kernel and equal Burn's: both output paddings, with and without bias; the others
+    /// (few input channels, stride 1) keep Burn's.
+    #[test]
+    fn the_host_transposed_convolution_equals_burns_on_flex() {
+        use burn::nn::conv::ConvTranspose2dConfig;
+        let device = Device::flex();
+        let t = |c: [usize; 2], pad_out: usize| {
+            ConvTranspose2dConfig::new(c, [3, 3])
+                .with_stride([2, 2])
+                .with_padding([1, 1])
+                .with_padding_out([pad_out; 2])
+        };
+        for (config, shape) in [
+            (t([16, 16], 1), [2, 16, 16, 24]),
+            (t([8, 5], 0).with_bias(false), [1, 8, 7, 9]),
+            (t([4, 8], 1), [2, 4, 6, 5]),
+            (ConvTranspose2dConfig::new([8, 8], [3, 3]).with_padding([1, 1]), [1, 8, 5, 6]),
+        ] {
+            let mut layer = config.init(&device);
+            if let Some(b) = layer.bias.as_mut() {
+                *b = Param::from_tensor(Tensor::random(b.dims(), Distribution::Uniform(-1.0, 1.0), &device));
+            }
+            let x = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &device);
+            let host = conv_transpose2d(&layer, x.clone(), Policy::Host);
+            let reference = conv_transpose2d(&layer, x, Policy::Reference);
+            assert_eq!(host.dims(), reference.dims());
+            assert_close(&values(host), &values(reference), &format!("transposed {shape:?}"));
+        }
+        let stride1 = ConvTranspose2dConfig::new([8, 8], [3, 3]).with_padding([1, 1]).init(&device);
+        assert!(transposed2_3x3(&t([8, 8], 1).init(&device)) && !transposed2_3x3(&stride1));
+        assert!(!transposed2_3x3(&t([8, 8], 1).with_dilation([2, 2]).init(&device)));
     }
 
     /// The table of docs/design.md: the host path only on flex, without autodiff on inputs or
