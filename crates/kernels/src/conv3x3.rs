@@ -28,6 +28,35 @@ pub const POSITIONS: usize = 640;
 /// not as products.
 pub const FEW_CHANNELS: usize = 8;
 
+/// What a layer applies to its input as it reads it (into its padded copy): nothing, or the
+/// ReLU before it (MSG-CHN's pre-activation blocks), so that in inference the rectified input is
+/// never written as a tensor of its own.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum InputMap {
+    #[default]
+    Identity,
+    /// `max(v, 0)`.
+    Relu,
+}
+
+/// `$body` with `$f` bound to `$map` as a closure, compiled once per map (no branch in its
+/// loops).
+macro_rules! with_map {
+    ($map:expr, $f:ident => $body:expr) => {
+        match $map {
+            $crate::conv3x3::InputMap::Identity => {
+                let $f = |v: f32| v;
+                $body
+            }
+            $crate::conv3x3::InputMap::Relu => {
+                let $f = |v: f32| v.max(0.0);
+                $body
+            }
+        }
+    };
+}
+pub(crate) use with_map;
+
 /// A 3×3 stride-1 layer with one pixel of zero padding: its kernels per tap and its bias.
 pub struct Conv3x3 {
     /// `[9, C_in, O]` ([`tap_kernels`]).
@@ -35,6 +64,7 @@ pub struct Conv3x3 {
     /// `[O]`.
     bias: Vec<f32>,
     cin: usize,
+    input: InputMap,
 }
 
 impl Conv3x3 {
@@ -45,7 +75,12 @@ impl Conv3x3 {
         assert_eq!(weights.len(), o * cin * 9, "Conv3x3: weights are not [O, C_in, 3, 3]");
         let bias = bias.map_or_else(|| vec![0.0; o], <[f32]>::to_vec);
         assert_eq!(bias.len(), o, "Conv3x3: one bias per output channel");
-        Self { taps: tap_kernels(weights, cin), bias, cin }
+        Self { taps: tap_kernels(weights, cin), bias, cin, input: InputMap::Identity }
+    }
+
+    /// The same layer applying `map` to its input as it reads it.
+    pub fn with_input(self, input: InputMap) -> Self {
+        Self { input, ..self }
     }
 
     /// Output channels.
@@ -65,7 +100,7 @@ impl Conv3x3 {
         let plane = rows * cols;
         let write = |out: &mut [MaybeUninit<f32>]| {
             for (image, out) in x.chunks_exact(cin * plane).zip(out.chunks_exact_mut(o * plane)) {
-                let padded = pad_channel_last(image, cin, rows, cols);
+                let padded = pad_channel_last_mapped(image, cin, rows, cols, self.input);
                 let convolve = |y0, n_rows, acc: &mut [f32]| layer.convolve(&padded, y0, n_rows, acc);
                 grid_to_planes(out, (rows, cols), cols + 2, &self.bias, convolve);
             }
@@ -82,7 +117,7 @@ impl Conv3x3 {
     fn forward_direct(&self, x: &[f32], b: usize, rows: usize, cols: usize) -> Vec<f32> {
         let (cin, o) = (self.cin, self.outputs());
         let plane = rows * cols;
-        let padded = pad_planes(x, b * cin, rows, cols);
+        let padded = pad_planes(x, b * cin, rows, cols, self.input);
         let pp = (rows + 2) * (cols + 2);
         let write = |out: &mut [MaybeUninit<f32>]| {
             out.par_chunks_exact_mut(plane).enumerate().for_each(|(k, out)| {
@@ -126,14 +161,17 @@ impl Conv3x3 {
     }
 }
 
-/// `n` channel-first planes `[n, H, W]` → each zero-padded by one pixel, `[n, (H + 2)·(W + 2)]`.
-fn pad_planes(x: &[f32], n: usize, rows: usize, cols: usize) -> Vec<f32> {
+/// `n` channel-first planes `[n, H, W]` → each zero-padded by one pixel, `[n, (H + 2)·(W + 2)]`,
+/// `map` applied to the values.
+fn pad_planes(x: &[f32], n: usize, rows: usize, cols: usize, map: InputMap) -> Vec<f32> {
     let pw = cols + 2;
     let mut padded = vec![0.0; n * (rows + 2) * pw];
-    padded.par_chunks_exact_mut((rows + 2) * pw).zip(x.par_chunks_exact(rows * cols)).for_each(|(dst, src)| {
-        for (d, s) in dst.chunks_exact_mut(pw).skip(1).zip(src.chunks_exact(cols)) {
-            d[1..=cols].copy_from_slice(s);
-        }
+    with_map!(map, f => {
+        padded.par_chunks_exact_mut((rows + 2) * pw).zip(x.par_chunks_exact(rows * cols)).for_each(|(dst, src)| {
+            for (d, s) in dst.chunks_exact_mut(pw).skip(1).zip(src.chunks_exact(cols)) {
+                d[1..=cols].iter_mut().zip(s).for_each(|(d, &v)| *d = f(v));
+            }
+        })
     });
     padded
 }
@@ -225,6 +263,15 @@ pub fn tap_kernels(weights: &[f32], cin: usize) -> Vec<f32> {
 /// (image row y is padded row y + 1; the two extra positions keep the last block's last tap
 /// inside the buffer).
 pub fn pad_channel_last(image: &[f32], c: usize, rows: usize, cols: usize) -> Vec<f32> {
+    pad_channel_last_mapped(image, c, rows, cols, InputMap::Identity)
+}
+
+/// [`pad_channel_last`] with `map` applied to the image's values.
+pub fn pad_channel_last_mapped(image: &[f32], c: usize, rows: usize, cols: usize, map: InputMap) -> Vec<f32> {
+    with_map!(map, f => pad_channel_last_with(image, c, rows, cols, f))
+}
+
+fn pad_channel_last_with(image: &[f32], c: usize, rows: usize, cols: usize, f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
     let pw = cols + 2;
     let write = |padded: &mut [MaybeUninit<f32>]| {
         let (top, rest) = padded.split_at_mut(pw * c);
@@ -242,7 +289,7 @@ pub fn pad_channel_last(image: &[f32], c: usize, rows: usize, cols: usize) -> Ve
                 for ci in 0..c {
                     let src = &image[(ci * rows + y) * cols + x0..][..n];
                     for (d, &v) in dst.chunks_exact_mut(c).zip(src) {
-                        d[ci].write(v);
+                        d[ci].write(f(v));
                     }
                 }
             }
@@ -355,6 +402,11 @@ pub(crate) mod tests {
                 let layer = Conv3x3::new(&w, with_bias.then_some(&bias[..]), cin);
                 let want = direct(&x, &w, &bias, shape);
                 assert_close(&layer.forward(&x, b, rows, cols), &want, &format!("{shape:?} → {o}, {level:?}"));
+                // The ReLU applied as the input is read.
+                let rectified: Vec<f32> = x.iter().map(|v| v.max(0.0)).collect();
+                let layer = layer.with_input(InputMap::Relu);
+                let want = direct(&rectified, &w, &bias, shape);
+                assert_close(&layer.forward(&x, b, rows, cols), &want, &format!("ReLU {shape:?} → {o}, {level:?}"));
             }
         });
     }

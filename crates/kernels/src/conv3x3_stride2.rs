@@ -19,7 +19,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::conv3x3::{grid_to_planes, tap_kernels};
+use crate::conv3x3::{InputMap, grid_to_planes, tap_kernels, with_map};
 use crate::fresh;
 use crate::math::matmul_t;
 
@@ -28,9 +28,15 @@ pub fn out_size(n: usize) -> usize {
     n.div_ceil(2)
 }
 
-/// `x: [B, C_in, H, W]` (row-major) and Burn's `[O, C_in, 3, 3]` weights, optional bias `[O]`
-/// → `[B, O, ⌈H/2⌉, ⌈W/2⌉]`; blocks of rows side by side.
-pub fn forward(x: &[f32], weights: &[f32], bias: Option<&[f32]>, b: usize, cin: usize, h: usize, w: usize) -> Vec<f32> {
+/// `x: [B, C_in, H, W]` (row-major) and Burn's `[O, C_in, 3, 3]` weights, optional bias `[O]`,
+/// `input` applied to `x` as it is read → `[B, O, ⌈H/2⌉, ⌈W/2⌉]`; blocks of rows side by side.
+pub fn forward(
+    x: &[f32],
+    weights: &[f32],
+    bias: Option<&[f32]>,
+    (b, cin, h, w): (usize, usize, usize, usize),
+    input: InputMap,
+) -> Vec<f32> {
     let o = weights.len() / (cin * 9);
     assert_eq!(weights.len(), o * cin * 9, "conv3x3_stride2: weights are not [O, C_in, 3, 3]");
     assert_eq!(x.len(), b * cin * h * w, "conv3x3_stride2: input is not [B, C_in, H, W]");
@@ -40,7 +46,8 @@ pub fn forward(x: &[f32], weights: &[f32], bias: Option<&[f32]>, b: usize, cin: 
     let qw = ow + 1;
     let write = |out: &mut [MaybeUninit<f32>]| {
         for (image, out) in x.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(o * oh * ow)) {
-            let phases: Vec<Vec<f32>> = (0..4).into_par_iter().map(|p| phase_grid(image, cin, h, w, p)).collect();
+            let phases: Vec<Vec<f32>> =
+                (0..4).into_par_iter().map(|p| phase_grid(image, cin, h, w, p, input)).collect();
             let convolve = |y0: usize, n_rows: usize, acc: &mut [f32]| {
                 let m = n_rows * qw;
                 for t in 0..9 {
@@ -58,9 +65,13 @@ pub fn forward(x: &[f32], weights: &[f32], bias: Option<&[f32]>, b: usize, cin: 
 }
 
 /// Phase `p = 2a + b` of one zero-padded image `[C, H, W]`, channel-last:
-/// `[(H_out + 1)·(W_out + 1) + 1, C]` with `Q[u, v] = x[2u + a − 1, 2v + b − 1]` (zero outside
-/// the image; the extra position keeps the last block's last tap inside the buffer).
-pub(crate) fn phase_grid(image: &[f32], c: usize, h: usize, w: usize, p: usize) -> Vec<f32> {
+/// `[(H_out + 1)·(W_out + 1) + 1, C]` with `Q[u, v] = map(x[2u + a − 1, 2v + b − 1])` (zero
+/// outside the image; the extra position keeps the last block's last tap inside the buffer).
+pub(crate) fn phase_grid(image: &[f32], c: usize, h: usize, w: usize, p: usize, map: InputMap) -> Vec<f32> {
+    with_map!(map, f => phase_grid_with(image, (c, h, w), p, f))
+}
+
+fn phase_grid_with(image: &[f32], (c, h, w): (usize, usize, usize), p: usize, f: impl Fn(f32) -> f32) -> Vec<f32> {
     let (a, b) = (p / 2, p % 2);
     let qw = out_size(w) + 1;
     let rows = out_size(h) + 1;
@@ -71,7 +82,7 @@ pub(crate) fn phase_grid(image: &[f32], c: usize, h: usize, w: usize, p: usize) 
             let src = &image[(ci * h + y) * w..(ci * h + y + 1) * w];
             for v in 0..qw {
                 if let Some(x) = (2 * v + b).checked_sub(1).filter(|&x| x < w) {
-                    row[v * c + ci] = src[x];
+                    row[v * c + ci] = f(src[x]);
                 }
             }
         }
@@ -133,8 +144,11 @@ mod tests {
             let x = values(b * cin * h * w, i as u64);
             let wt = values(o * cin * 9, 100 + i as u64);
             let bias = if with_bias { values(o, 200 + i as u64) } else { vec![0.0; o] };
-            let got = forward(&x, &wt, with_bias.then_some(&bias[..]), b, cin, h, w);
+            let got = forward(&x, &wt, with_bias.then_some(&bias[..]), shape, InputMap::Identity);
             assert_close(&got, &direct(&x, &wt, &bias, shape), &format!("{shape:?} → {o}"));
+            let got = forward(&x, &wt, with_bias.then_some(&bias[..]), shape, InputMap::Relu);
+            let rectified: Vec<f32> = x.iter().map(|v| v.max(0.0)).collect();
+            assert_close(&got, &direct(&rectified, &wt, &bias, shape), &format!("ReLU {shape:?} → {o}"));
         }
     }
 }

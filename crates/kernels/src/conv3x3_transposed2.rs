@@ -19,7 +19,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::conv3x3::{POSITIONS, pad_channel_last};
+use crate::conv3x3::{InputMap, POSITIONS, pad_channel_last_mapped};
 use crate::fresh;
 use crate::math::matmul_t;
 
@@ -36,14 +36,15 @@ fn phase_taps(a: usize) -> &'static [(usize, usize)] {
 }
 
 /// `x: [B, C_in, H, W]` (row-major) and Burn's transposed weights `[C_in, O, 3, 3]`, optional
-/// bias `[O]`, output padding `pad_out` per axis (each 0 or 1) → `[B, O, 2H − 1 + p_h, 2W − 1 +
-/// p_w]`. Every (image, block of rows) runs side by side.
+/// bias `[O]`, output padding `pad_out` per axis (each 0 or 1), `input` applied to `x` as it is
+/// read → `[B, O, 2H − 1 + p_h, 2W − 1 + p_w]`. Every (image, block of rows) runs side by side.
 pub fn forward(
     x: &[f32],
     weights: &[f32],
     bias: Option<&[f32]>,
     (b, cin, h, w): (usize, usize, usize, usize),
     pad_out: [usize; 2],
+    input: InputMap,
 ) -> Vec<f32> {
     let o = weights.len() / (cin * 9);
     assert_eq!(weights.len(), cin * o * 9, "conv3x3_transposed2: weights are not [C_in, O, 3, 3]");
@@ -57,7 +58,7 @@ pub fn forward(
     let block = POSITIONS.div_ceil(qw).clamp(1, h);
     let blocks = h.div_ceil(block);
     let padded: Vec<Vec<f32>> =
-        x.par_chunks_exact(cin * h * w).map(|image| pad_channel_last(image, cin, h, w)).collect();
+        x.par_chunks_exact(cin * h * w).map(|image| pad_channel_last_mapped(image, cin, h, w, input)).collect();
     let write = |out: &mut [MaybeUninit<f32>]| {
         // Item (image, block)'s output rows of each channel: `items[i][oc]`.
         let mut items: Vec<Vec<&mut [MaybeUninit<f32>]>> = (0..b * blocks).map(|_| Vec::with_capacity(o)).collect();
@@ -206,8 +207,11 @@ mod tests {
             let x = values(b * cin * h * w, i as u64);
             let wt = values(cin * o * 9, 100 + i as u64);
             let bias = if with_bias { values(o, 200 + i as u64) } else { vec![0.0; o] };
-            let got = forward(&x, &wt, with_bias.then_some(&bias[..]), shape, pad);
+            let got = forward(&x, &wt, with_bias.then_some(&bias[..]), shape, pad, InputMap::Identity);
             assert_close(&got, &direct(&x, &wt, &bias, shape, pad), &format!("{shape:?} → {o}, {pad:?}"));
+            let got = forward(&x, &wt, with_bias.then_some(&bias[..]), shape, pad, InputMap::Relu);
+            let rectified: Vec<f32> = x.iter().map(|v| v.max(0.0)).collect();
+            assert_close(&got, &direct(&rectified, &wt, &bias, shape, pad), &format!("ReLU {shape:?}, {pad:?}"));
         }
     }
 
@@ -221,8 +225,8 @@ mod tests {
             let wt = values(o * cin * 9, 20 + i as u64); // [O, C_in, 3, 3]: the transposed layer's [C_in', O']
             let (oh, ow) = (half(h), half(w));
             let g = values(b * o * oh * ow, 30 + i as u64);
-            let y = stride2(&x, &wt, None, b, cin, h, w);
-            let dx = forward(&g, &wt, None, (b, o, oh, ow), [1 - h % 2, 1 - w % 2]);
+            let y = stride2(&x, &wt, None, (b, cin, h, w), InputMap::Identity);
+            let dx = forward(&g, &wt, None, (b, o, oh, ow), [1 - h % 2, 1 - w % 2], InputMap::Identity);
             assert_eq!(dx.len(), x.len());
             let dot = |u: &[f32], v: &[f32]| u.iter().zip(v).map(|(&p, &q)| p as f64 * q as f64).sum::<f64>();
             let (l, r) = (dot(&y, &g), dot(&x, &dx));

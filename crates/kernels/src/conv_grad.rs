@@ -10,7 +10,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::conv3x3::pad_channel_last;
+use crate::conv3x3::{InputMap, pad_channel_last};
 use crate::conv3x3_stride2::phase_grid;
 use crate::fresh;
 use crate::math::{View, matmul_t, matmul_views};
@@ -77,7 +77,7 @@ pub fn weight_grad(x: &[f32], g: &[f32], s: &ConvShape) -> Vec<f32> {
                 match layout {
                     Grid::Same => (vec![pad_channel_last(xb, s.cin, s.h, s.w)], gradient_grid(gb, ow, 2)),
                     Grid::Stride2 => {
-                        let phases = (0..4).map(|p| phase_grid(xb, s.cin, s.h, s.w, p)).collect();
+                        let phases = (0..4).map(|p| phase_grid(xb, s.cin, s.h, s.w, p, InputMap::Identity)).collect();
                         (phases, gradient_grid(gb, ow, 1))
                     }
                 }

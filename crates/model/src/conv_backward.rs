@@ -34,6 +34,7 @@ use burn::nn::{PaddingConfig1d, PaddingConfig2d};
 use burn::tensor::Tensor;
 use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
 use kernels::conv_grad::{ConvShape, weight_grad};
+use kernels::conv3x3::InputMap;
 
 use crate::ops::{primitive, values, with_values};
 
@@ -131,7 +132,8 @@ impl Host3x3 {
                 (y, [s.batch, s.cout, s.h, s.w])
             }
             Layer3x3::Stride2 => {
-                (forward(x, w, bias, s.batch, s.cin, s.h, s.w), [s.batch, s.cout, out_size(s.h), out_size(s.w)])
+                let y = forward(x, w, bias, (s.batch, s.cin, s.h, s.w), InputMap::Identity);
+                (y, [s.batch, s.cout, out_size(s.h), out_size(s.w)])
             }
             Layer3x3::Transposed2 => Self::adjoint(x, w, bias, s),
         }
@@ -156,7 +158,8 @@ impl Host3x3 {
     fn adjoint(y: &[f32], w: &[f32], bias: Option<&[f32]>, s: &ConvShape) -> (Vec<f32>, [usize; 4]) {
         let (oh, ow) = s.out_size();
         let pad_out = [s.h + 1 - 2 * oh, s.w + 1 - 2 * ow];
-        let x = kernels::conv3x3_transposed2::forward(y, w, bias, (s.batch, s.cout, oh, ow), pad_out);
+        let x =
+            kernels::conv3x3_transposed2::forward(y, w, bias, (s.batch, s.cout, oh, ow), pad_out, InputMap::Identity);
         (x, [s.batch, s.cin, s.h, s.w])
     }
 }

@@ -30,6 +30,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
 use burn::tensor::{Device, Tensor, TensorData};
+use kernels::conv3x3::InputMap;
 
 /// Which evaluation a forward pass uses where a layer has a host kernel.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -233,29 +234,46 @@ pub fn stride2_3x3(conv: &Conv2d) -> bool {
 /// `conv(x)`: `x: [B, C_in, H, W]` → `[B, C_out, H', W']`, on the host kernels where
 /// [`host_path`] allows it and `conv` is [`same_3x3`] (`kernels::conv3x3`) or [`stride2_3x3`]
 /// (`kernels::conv3x3_stride2`), else Burn's convolution. Every convolution of the image branch
-/// goes through here.
+/// goes through here or [`conv2d_of_relu`].
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
-    // Training on flex: Burn's forward, the weight gradient as matrix products.
-    if policy == Policy::Host
-        && (x.is_autodiff() || conv.tracked_params())
-        && let Some(y) = crate::conv_backward::conv2d(conv, &x)
-    {
-        return y;
+    conv2d_mapped(conv, x, policy, InputMap::Identity)
+}
+
+/// `conv(relu(x))`, as [`conv2d`]; on the host kernels the ReLU is applied as they read `x`, so
+/// no rectified tensor is written. MSG-CHN's pre-activation layers go through here.
+pub fn conv2d_of_relu(conv: &Conv2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
+    conv2d_mapped(conv, x, policy, InputMap::Relu)
+}
+
+/// Burn's ReLU where `input` asks for one.
+fn burn_input(x: Tensor<4>, input: InputMap) -> Tensor<4> {
+    match input {
+        InputMap::Identity => x,
+        InputMap::Relu => burn::tensor::activation::relu(x),
+    }
+}
+
+fn conv2d_mapped(conv: &Conv2d, x: Tensor<4>, policy: Policy, input: InputMap) -> Tensor<4> {
+    // Training on flex: Burn's ReLU, then the step of `conv_backward` (the weight gradient as
+    // matrix products, a 3×3 layer's forward and input gradient on the host).
+    if policy == Policy::Host && (x.is_autodiff() || conv.tracked_params()) {
+        let x = burn_input(x, input);
+        return crate::conv_backward::conv2d(conv, &x).unwrap_or_else(|| conv.forward(x));
     }
     // A stride-2 layer with few input channels is faster on flex's direct kernel (as the
     // stride-1 kernel measured: docs/performance.md, "The Baseline's training step on the host").
     let (same, stride2) = (same_3x3(conv), stride2_3x3(conv) && x.dims()[1] >= crate::conv_backward::HOST_MIN_CHANNELS);
     if !(same || stride2) || !host_path(policy, &[&x], &[conv]) {
-        return conv.forward(x);
+        return conv.forward(burn_input(x, input));
     }
     let [b, cin, rows, cols] = x.dims();
     let (o, bias) = (conv.weight.dims()[0], param_values(&conv.bias));
     let y = with_values(&conv.weight.val(), |w| {
         with_values(&x, |v| {
             if stride2 {
-                kernels::conv3x3_stride2::forward(v, w, bias.as_deref(), b, cin, rows, cols)
+                kernels::conv3x3_stride2::forward(v, w, bias.as_deref(), (b, cin, rows, cols), input)
             } else {
-                kernels::conv3x3::Conv3x3::new(w, bias.as_deref(), cin).forward(v, b, rows, cols)
+                kernels::conv3x3::Conv3x3::new(w, bias.as_deref(), cin).with_input(input).forward(v, b, rows, cols)
             }
         })
     });
@@ -284,22 +302,30 @@ pub fn transposed2_3x3(conv: &ConvTranspose2d) -> bool {
 /// products, a [`transposed2_3x3`] layer's forward and input gradient on the host kernels);
 /// in inference a [`transposed2_3x3`] layer with enough input channels on
 /// `kernels::conv3x3_transposed2` where [`host_path`] allows it; otherwise Burn's transposed
-/// convolution. MSG-CHN's up-sampling steps go through here.
+/// convolution.
 pub fn conv_transpose2d(conv: &ConvTranspose2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
-    if policy == Policy::Host
-        && (x.is_autodiff() || conv.tracked_params())
-        && let Some(y) = crate::conv_backward::conv_transpose2d(conv, &x)
-    {
-        return y;
+    conv_transpose2d_mapped(conv, x, policy, InputMap::Identity)
+}
+
+/// `conv(relu(x))` for a transposed convolution, as [`conv_transpose2d`]; on the host kernel
+/// the ReLU is applied as it reads `x`. MSG-CHN's up-sampling steps go through here.
+pub fn conv_transpose2d_of_relu(conv: &ConvTranspose2d, x: Tensor<4>, policy: Policy) -> Tensor<4> {
+    conv_transpose2d_mapped(conv, x, policy, InputMap::Relu)
+}
+
+fn conv_transpose2d_mapped(conv: &ConvTranspose2d, x: Tensor<4>, policy: Policy, input: InputMap) -> Tensor<4> {
+    if policy == Policy::Host && (x.is_autodiff() || conv.tracked_params()) {
+        let x = burn_input(x, input);
+        return crate::conv_backward::conv_transpose2d(conv, &x).unwrap_or_else(|| conv.forward(x));
     }
     let [b, cin, h, w] = x.dims();
     if !transposed2_3x3(conv) || cin < crate::conv_backward::HOST_MIN_CHANNELS || !host_path(policy, &[&x], &[conv]) {
-        return conv.forward(x);
+        return conv.forward(burn_input(x, input));
     }
     let (o, bias) = (conv.weight.dims()[1], param_values(&conv.bias));
     let y = with_values(&conv.weight.val(), |wt| {
         with_values(&x, |v| {
-            kernels::conv3x3_transposed2::forward(v, wt, bias.as_deref(), (b, cin, h, w), conv.padding_out)
+            kernels::conv3x3_transposed2::forward(v, wt, bias.as_deref(), (b, cin, h, w), conv.padding_out, input)
         })
     });
     use kernels::conv3x3_transposed2::out_size;
@@ -420,6 +446,49 @@ mod tests {
         let stride1 = ConvTranspose2dConfig::new([8, 8], [3, 3]).with_padding([1, 1]).init(&device);
         assert!(transposed2_3x3(&t([8, 8], 1).init(&device)) && !transposed2_3x3(&stride1));
         assert!(!transposed2_3x3(&t([8, 8], 1).with_dilation([2, 2]).init(&device)));
+    }
+
+    /// `conv2d_of_relu` and `conv_transpose2d_of_relu` are the convolution of Burn's ReLU, on the
+    /// host (the ReLU applied as the kernel reads: a stride-1 layer on products and directly,
+    /// stride 2, transposed), with Burn's ops, and in training (Burn's ReLU, then the step), where
+    /// the gradient reaches the input through the ReLU.
+    #[test]
+    fn a_convolution_of_the_relu_equals_burns() {
+        use burn::nn::conv::ConvTranspose2dConfig;
+        use burn::tensor::activation::relu;
+        let device = Device::flex();
+        let ad = device.clone().autodiff();
+        let x = Tensor::<4>::random([2, 8, 10, 14], Distribution::Uniform(-1.0, 1.0), &device);
+        let stride2 =
+            Conv2dConfig::new([8, 16], [3, 3]).with_stride([2, 2]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1));
+        for (config, what) in [(same(8, 16), "stride 1"), (same(8, 3), "stride 1, direct"), (stride2, "stride 2")] {
+            let layer = conv(config.clone(), &device);
+            let want = values(conv2d(&layer, relu(x.clone()), Policy::Reference));
+            for policy in [Policy::Host, Policy::Reference] {
+                assert_close(&values(conv2d_of_relu(&layer, x.clone(), policy)), &want, &format!("{what}, {policy:?}"));
+            }
+            let layer_ad = conv(config, &ad);
+            let xa = x.clone().autodiff().require_grad();
+            let (host, reference) = (
+                conv2d_of_relu(&layer_ad, xa.clone(), Policy::Host),
+                conv2d(&layer_ad, relu(xa.clone()), Policy::Reference),
+            );
+            let (gh, gr) = (host.sum().backward(), reference.sum().backward());
+            assert_close(&values(xa.grad(&gh).unwrap()), &values(xa.grad(&gr).unwrap()), &format!("{what}: dx"));
+        }
+        let up = ConvTranspose2dConfig::new([8, 8], [3, 3])
+            .with_stride([2, 2])
+            .with_padding([1, 1])
+            .with_padding_out([1, 1]);
+        let layer = up.init(&device);
+        let want = values(conv_transpose2d(&layer, relu(x.clone()), Policy::Reference));
+        for policy in [Policy::Host, Policy::Reference] {
+            assert_close(
+                &values(conv_transpose2d_of_relu(&layer, x.clone(), policy)),
+                &want,
+                &format!("transposed, {policy:?}"),
+            );
+        }
     }
 
     /// The table of docs/design.md: the host path only on flex, without autodiff on inputs or

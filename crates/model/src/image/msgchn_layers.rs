@@ -5,7 +5,6 @@
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{Initializer, PaddingConfig2d};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
 use crate::ops::{self, Policy};
@@ -63,8 +62,12 @@ impl ConvPair {
 
     /// `[B, c_in, H, W] → [B, c_out, H/stride, W/stride]`.
     pub fn forward(&self, x: Tensor<4>, policy: Policy) -> Tensor<4> {
-        let x = if self.pre_relu { relu(x) } else { x };
-        ops::conv2d(&self.second, relu(ops::conv2d(&self.first, x, policy)), policy)
+        let y = if self.pre_relu {
+            ops::conv2d_of_relu(&self.first, x, policy)
+        } else {
+            ops::conv2d(&self.first, x, policy)
+        };
+        ops::conv2d_of_relu(&self.second, y, policy)
     }
 }
 
@@ -82,6 +85,6 @@ impl UpPair {
 
     /// `[B, c, h, w] → [B, c, 2h, 2w]`.
     pub fn forward(&self, x: Tensor<4>, policy: Policy) -> Tensor<4> {
-        ops::conv2d(&self.conv, relu(ops::conv_transpose2d(&self.up, relu(x), policy)), policy)
+        ops::conv2d_of_relu(&self.conv, ops::conv_transpose2d_of_relu(&self.up, x, policy), policy)
     }
 }
