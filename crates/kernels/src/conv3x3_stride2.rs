@@ -1,19 +1,18 @@
-//! 3×3 convolutions with stride 2 and one pixel of zero padding as nine accumulated matrix
-//! products over phase grids (docs/performance.md, "Strided and transposed
-//! 3×3 layers on the host").
+//! 3×3 convolutions with stride 2 and one pixel of zero padding as accumulated matrix products
+//! over phase grids (docs/performance.md, "Strided and transposed 3×3 layers on the host",
+//! "Transposed convolutions on the host").
 //!
 //! The stride-2 layer reads the zero-padded input `P` at `(2y + dy, 2x + dx)`. Split `P` into
 //! its four phases `Q_ab[u, v] = P[2u + a, 2v + b]` (`a, b ∈ {0, 1}`), each stored channel-last
 //! on a grid of `W_out + 1` positions a row: tap `(dy, dx)` reads phase `(dy mod 2, dx mod 2)`
 //! at `(y + dy/2, x + dx/2)`, so for a block of output rows its operand is one contiguous
 //! `[rows·(W_out + 1), C_in]` matrix of that phase, as in `crate::conv3x3` (the one column past
-//! each row's end is computed and dropped).
+//! each row's end is computed and dropped). Taps `(dy, 0)` and `(dy, 2)` read the same phase one
+//! position apart, so each kernel row is two products, six in all.
 //!
-//! A layer's input gradient is the adjoint of this (a transposed convolution), and a stride-2
-//! transposed layer's input gradient is this layer: `model::conv_backward` takes the latter
-//! here. The adjoint itself stays Burn's: written the same way (each of the four phases one
-//! product per tap, of the output gradient padded by one pixel), it measured the same time as
-//! flex's transposed convolution at the benchmark's size and at 320×240, so it was not kept.
+//! A layer's input gradient is the adjoint of this, a stride-2 transposed convolution
+//! (`crate::conv3x3_transposed2`), and a stride-2 transposed layer's input gradient is this
+//! layer: `model::conv_backward` takes both.
 
 use std::mem::MaybeUninit;
 
@@ -21,7 +20,7 @@ use rayon::prelude::*;
 
 use crate::conv3x3::{InputMap, grid_to_planes, tap_kernels, with_map};
 use crate::fresh;
-use crate::math::matmul_t;
+use crate::math::{View, matmul_views};
 
 /// The output size of the stride-2 layer on `n` rows (or columns): `⌈n/2⌉`.
 pub fn out_size(n: usize) -> usize {
@@ -40,7 +39,13 @@ pub fn forward(
     let o = weights.len() / (cin * 9);
     assert_eq!(weights.len(), o * cin * 9, "conv3x3_stride2: weights are not [O, C_in, 3, 3]");
     assert_eq!(x.len(), b * cin * h * w, "conv3x3_stride2: input is not [B, C_in, H, W]");
-    let taps = tap_kernels(weights, cin); // [9, C_in, O]
+    // Per kernel row, taps (dy, 0) and (dy, 2) then (dy, 1): the first two read adjacent
+    // positions of the same phase, so they are one product over a `[positions, 2·C_in]` window
+    // (`math::View`) with their kernels stacked.
+    let taps: Vec<f32> = {
+        let t = tap_kernels(weights, cin); // [9, C_in, O]
+        [0, 2, 1, 3, 5, 4, 6, 8, 7].iter().flat_map(|&k| &t[k * cin * o..(k + 1) * cin * o]).copied().collect()
+    };
     let bias = bias.map_or_else(|| vec![0.0; o], <[f32]>::to_vec);
     let (oh, ow) = (out_size(h), out_size(w));
     let qw = ow + 1;
@@ -50,11 +55,14 @@ pub fn forward(
                 (0..4).into_par_iter().map(|p| phase_grid(image, cin, h, w, p, input)).collect();
             let convolve = |y0: usize, n_rows: usize, acc: &mut [f32]| {
                 let m = n_rows * qw;
-                for t in 0..9 {
-                    let (dy, dx) = (t / 3, t % 3);
-                    let start = (y0 + dy / 2) * qw + dx / 2;
-                    let a = &phases[(dy % 2) * 2 + dx % 2][start * cin..(start + m) * cin];
-                    matmul_t(acc, a, false, &taps[t * cin * o..(t + 1) * cin * o], false, m, cin, o, t > 0);
+                for dy in 0..3 {
+                    let start = (y0 + dy / 2) * qw;
+                    let kernels = &taps[3 * dy * cin * o..3 * (dy + 1) * cin * o];
+                    let (pair, middle) = kernels.split_at(2 * cin * o);
+                    let even = &phases[(dy % 2) * 2][start * cin..(start + m + 1) * cin];
+                    matmul_views(acc, View::rows(even, cin), View::rows(pair, o), m, 2 * cin, o, dy > 0);
+                    let odd = &phases[(dy % 2) * 2 + 1][start * cin..(start + m) * cin];
+                    matmul_views(acc, View::rows(odd, cin), View::rows(middle, o), m, cin, o, true);
                 }
             };
             grid_to_planes(out, (oh, ow), qw, &bias, convolve);
@@ -75,19 +83,36 @@ fn phase_grid_with(image: &[f32], (c, h, w): (usize, usize, usize), p: usize, f:
     let (a, b) = (p / 2, p % 2);
     let qw = out_size(w) + 1;
     let rows = out_size(h) + 1;
-    let mut q = vec![0.0; (rows * qw + 1) * c];
-    for (u, row) in q.chunks_exact_mut(qw * c).take(rows).enumerate() {
-        let Some(y) = (2 * u + a).checked_sub(1).filter(|&y| y < h) else { continue };
-        for ci in 0..c {
-            let src = &image[(ci * h + y) * w..(ci * h + y + 1) * w];
-            for v in 0..qw {
-                if let Some(x) = (2 * v + b).checked_sub(1).filter(|&x| x < w) {
-                    row[v * c + ci] = f(src[x]);
+    // Columns `v` of a row that read the image, `x = 2v + b − 1` in `0..w`: from `1 − b`, below
+    // `(w − b)/2 + 1` (and the grid's width).
+    let (v_lo, v_hi) = (1 - b, ((w - b) / 2 + 1).min(qw));
+    let write = |q: &mut [MaybeUninit<f32>]| {
+        let (grid, extra) = q.split_at_mut(rows * qw * c);
+        fresh::fill(extra, 0.0);
+        for (u, row) in grid.chunks_exact_mut(qw * c).enumerate() {
+            let Some(y) = (2 * u + a).checked_sub(1).filter(|&y| y < h) else {
+                fresh::fill(row, 0.0);
+                continue;
+            };
+            fresh::fill(&mut row[..v_lo * c], 0.0);
+            fresh::fill(&mut row[v_hi * c..], 0.0);
+            // Eight positions at a time for every channel, as `crate::conv3x3::pad_channel_last`.
+            for v0 in (v_lo..v_hi).step_by(8) {
+                let n = 8.min(v_hi - v0);
+                let dst = &mut row[v0 * c..(v0 + n) * c];
+                for ci in 0..c {
+                    let src = &image[(ci * h + y) * w + 2 * v0 + b - 1..];
+                    for (j, d) in dst.chunks_exact_mut(c).enumerate() {
+                        d[ci].write(f(src[2 * j]));
+                    }
                 }
             }
         }
-    }
-    q
+    };
+    // SAFETY: every row is written whole: zeros where it reads no image value (a row outside
+    // the image, the columns before `v_lo` and from `v_hi`), the image's values between; the
+    // extra position is zeros.
+    unsafe { fresh::filled((rows * qw + 1) * c, write) }
 }
 
 #[cfg(test)]

@@ -8,8 +8,9 @@
 //! output phases `(oy mod 2, ox mod 2)` is then a stride-1 product over the input, one tap per
 //! (row, column) pair of its kernel rows and columns, nine taps over the four phases. With the
 //! input padded channel-last (`crate::conv3x3::pad_channel_last`), a tap's operand for a block of
-//! phase rows is one contiguous `[rows·(W + 2), C_in]` matrix, as in `crate::conv3x3`; the
-//! block's four results are interleaved into its output rows.
+//! phase rows is one contiguous `[rows·(W + 2), C_in]` matrix, as in `crate::conv3x3`, and an odd
+//! column's two taps (input columns `n` and `n + 1`) one `[rows·(W + 2), 2·C_in]` window: six
+//! products. The block's four results are interleaved into its output rows.
 //!
 //! The layer is MSG-CHN's up-sampling step, and it is also a stride-2 3×3 layer's input gradient
 //! (the adjoint of `crate::conv3x3_stride2`, with output padding 1 for an even input size and 0
@@ -21,7 +22,7 @@ use rayon::prelude::*;
 
 use crate::conv3x3::{InputMap, POSITIONS, pad_channel_last_mapped};
 use crate::fresh;
-use crate::math::matmul_t;
+use crate::math::{View, matmul_views};
 
 /// The output size on `n` input rows (or columns) with output padding `pad_out`: `2·n − 1 +
 /// pad_out`.
@@ -50,7 +51,13 @@ pub fn forward(
     assert_eq!(weights.len(), cin * o * 9, "conv3x3_transposed2: weights are not [C_in, O, 3, 3]");
     assert_eq!(x.len(), b * cin * h * w, "conv3x3_transposed2: input is not [B, C_in, H, W]");
     assert!(h > 0 && w > 0 && pad_out.iter().all(|&p| p < 2), "conv3x3_transposed2: sizes");
-    let taps = transposed_taps(weights, cin, o); // [9, C_in, O]
+    // Per kernel row, taps (ky, 2) and (ky, 0), then (ky, 1): an odd output column's two taps
+    // read adjacent input columns (offsets 0 and 1), so they are one product over a
+    // `[positions, 2·C_in]` window (`math::View`) with their kernels stacked.
+    let taps: Vec<f32> = {
+        let t = transposed_taps(weights, cin, o); // [9, C_in, O]
+        [2, 0, 1, 5, 3, 4, 8, 6, 7].iter().flat_map(|&k| &t[k * cin * o..(k + 1) * cin * o]).copied().collect()
+    };
     let bias = bias.map_or_else(|| vec![0.0; o], <[f32]>::to_vec);
     let (oh, ow) = (out_size(h, pad_out[0]), out_size(w, pad_out[1]));
     let qw = w + 2;
@@ -76,16 +83,15 @@ pub fn forward(
             let p = &padded[image];
             for (phase, acc) in acc.chunks_exact_mut(m * o).enumerate() {
                 let (a, c) = (phase / 2, phase % 2);
-                let mut first = true;
-                for &(ky, dy) in phase_taps(a) {
-                    for &(kx, dx) in phase_taps(c) {
-                        // Input row `m0 + dy` is padded row `m0 + dy + 1`, column `dx` column `dx + 1`.
-                        let start = (m0 + dy + 1) * qw + dx + 1;
-                        let t = ky * 3 + kx;
-                        let kernel = &taps[t * cin * o..(t + 1) * cin * o];
-                        matmul_t(acc, &p[start * cin..(start + m) * cin], false, kernel, false, m, cin, o, !first);
-                        first = false;
-                    }
+                // An even column's tap (kx = 1) or an odd column's two (kx = 2, 0): the kernels
+                // from `3·ky + 2` or `3·ky`, and the window's width.
+                let (first_tap, width) = if c == 0 { (2, cin) } else { (0, 2 * cin) };
+                for (i, &(ky, dy)) in phase_taps(a).iter().enumerate() {
+                    // Input row `m0 + dy` is padded row `m0 + dy + 1`, column 0 column 1.
+                    let start = (m0 + dy + 1) * qw + 1;
+                    let at = (3 * ky + first_tap) * cin * o;
+                    let window = View::rows(&p[start * cin..(start + m - 1) * cin + width], cin);
+                    matmul_views(acc, window, View::rows(&taps[at..at + width * o], o), m, width, o, i > 0);
                 }
             }
             let rows_here = planes[0].len() / ow;
