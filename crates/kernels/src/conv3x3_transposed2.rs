@@ -30,8 +30,9 @@ pub fn out_size(n: usize, pad_out: usize) -> usize {
     2 * n - 1 + pad_out
 }
 
-/// The kernel rows (or columns) of output phase `a` (`oy mod 2`) with the input offset each
-/// reads at: `(k, d)` with `iy = m + d` for output row `2m + a`.
+/// The kernel rows of output phase `a` (`oy mod 2`) with the input offset each reads at: `(k,
+/// d)` with `iy = m + d` for output row `2m + a` (the columns are alike; `forward` takes an odd
+/// column's two taps as one product).
 fn phase_taps(a: usize) -> &'static [(usize, usize)] {
     if a == 0 { &[(1, 0)] } else { &[(0, 1), (2, 0)] }
 }

@@ -108,8 +108,7 @@ pub fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usiz
 /// stored `[n×k]`. Single-threaded.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_t(out: &mut [f32], a: &[f32], a_t: bool, b: &[f32], b_t: bool, m: usize, k: usize, n: usize, acc: bool) {
-    assert!(a.len() >= m * k && b.len() >= k * n, "matmul: buffers too short");
-    // (row stride, column stride) of op(a) [m×k] and op(b) [k×n] in their buffers.
+    // op(a) [m×k] and op(b) [k×n] as views of their buffers (`matmul_views` checks the lengths).
     let a = if a_t { View { data: a, rs: 1, cs: m } } else { View::rows(a, k) };
     let b = if b_t { View { data: b, rs: 1, cs: k } } else { View::rows(b, n) };
     matmul_views(out, a, b, m, k, n, acc)

@@ -104,7 +104,8 @@ impl Host3x3 {
         let base = (s.kh, s.kw) == (3, 3) && s.padding == [1, 1] && s.dilation == [1, 1];
         let (fwd, bwd) = (s.cin >= HOST_MIN_CHANNELS, s.cout >= HOST_MIN_CHANNELS);
         match kind {
-            // Any width: `kernels::conv3x3` evaluates a layer with few inputs directly.
+            // Any width: `kernels::conv3x3` evaluates a layer with few input or output channels
+            // directly.
             Kind::Conv(_) if base && s.stride == [1, 1] => {
                 Self { forward: Some(Layer3x3::Same), input_gradient: Some(Layer3x3::Same) }
             }

@@ -62,12 +62,8 @@ impl ConvPair {
 
     /// `[B, c_in, H, W] → [B, c_out, H/stride, W/stride]`.
     pub fn forward(&self, x: Tensor<4>, policy: Policy) -> Tensor<4> {
-        let y = if self.pre_relu {
-            ops::conv2d_of_relu(&self.first, x, policy)
-        } else {
-            ops::conv2d(&self.first, x, policy)
-        };
-        ops::conv2d_of_relu(&self.second, y, policy)
+        let first = if self.pre_relu { ops::conv2d_of_relu } else { ops::conv2d };
+        ops::conv2d_of_relu(&self.second, first(&self.first, x, policy), policy)
     }
 }
 
