@@ -23,6 +23,8 @@
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
 //! - [`chunk`]: ACA's gated aggregation and the cross-attention, forward and backward;
 //! - [`resample`]: bilinear up-sampling with aligned corners;
+//! - [`activation`]: the logistic function and `tanh` over a tensor, and their gradients (the
+//!   ConvGRU's gates in training);
 //! - [`math`]: the element-wise functions and the matrix product they share;
 //! - [`fresh`]: output buffers written whole without being zero-filled first.
 //!
@@ -31,6 +33,7 @@
 //! differences) at every vector level this CPU has; `model` tests each adapter against Burn's
 //! ops and tape.
 
+pub mod activation;
 pub mod attention;
 pub mod chunk;
 pub mod conv3x3;

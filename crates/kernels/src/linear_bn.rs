@@ -25,7 +25,10 @@
 
 use rayon::prelude::*;
 
-use crate::math::{logistic, matmul_t};
+use std::mem::MaybeUninit;
+
+use crate::fresh;
+use crate::math::{logistic, matmul_t_fresh};
 use crate::simd::with_avx2;
 
 /// Rows per task. Fixed, so the sums' order (and the result, bit for bit) is the same on every
@@ -97,25 +100,28 @@ impl Layer<'_> {
     pub fn forward(&self, x: &[f32]) -> (Vec<f32>, Saved) {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
-        let mut y = vec![0.0f32; m * cout];
         // The product per block, and the block's statistics while it is in cache.
-        let stats: Vec<BlockStats> = y
-            .par_chunks_mut(BLOCK * cout)
-            .zip(x.par_chunks(BLOCK * cin))
-            .map(|(yb, xb)| {
-                let rows = xb.len() / cin;
-                matmul_t(yb, xb, false, self.w, true, rows, cin, cout, false);
-                self.block_stats(yb)
-            })
-            .collect();
+        let mut stats: Vec<BlockStats> = Vec::new();
+        let product = |y: &mut [MaybeUninit<f32>]| {
+            stats = (y.par_chunks_mut(BLOCK * cout).zip(x.par_chunks(BLOCK * cin)))
+                .map(|(yb, xb)| {
+                    let rows = xb.len() / cin;
+                    self.block_stats(matmul_t_fresh(yb, xb, false, self.w, true, rows, cin, cout))
+                })
+                .collect();
+        };
+        // SAFETY: the blocks cover `y`, and `matmul_t_fresh` writes each whole.
+        let mut y = unsafe { fresh::filled(m * cout, product) };
         let total = stats.into_iter().reduce(BlockStats::join).expect("invariant: M ≥ 1, so one block");
         let mean: Vec<f32> = total.mean.iter().map(|&v| v as f32).collect();
         let var: Vec<f32> = total.m2.iter().map(|&v| (v / m as f64) as f32).collect();
         let inv = self.inv_std(&var);
-        let mut out = vec![0.0f32; m * cout];
-        y.par_chunks_mut(BLOCK * cout)
-            .zip(out.par_chunks_mut(BLOCK * cout))
-            .for_each(|(yb, ob)| self.normalise(yb, ob, &mean, &inv));
+        let normalised = |out: &mut [MaybeUninit<f32>]| {
+            (y.par_chunks_mut(BLOCK * cout).zip(out.par_chunks_mut(BLOCK * cout)))
+                .for_each(|(yb, ob)| self.normalise(yb, ob, &mean, &inv))
+        };
+        // SAFETY: `normalise` writes each block of `out` whole.
+        let out = unsafe { fresh::filled(m * cout, normalised) };
         (out, Saved { xhat: y, mean, var })
     }
 
@@ -143,26 +149,32 @@ impl Layer<'_> {
         let means = Means { a: &mean_a, ah: &mean_ah, scale: &scale };
         // Per block: dy (a recomputed), its part of dW and db, and its rows of dx.
         // Without dx, every block gets an empty slice.
-        let mut dx = vec![0.0f32; if need_dx { m * cin } else { 0 }];
-        let mut dx_blocks: Vec<&mut [f32]> = dx.chunks_mut(BLOCK * cin).collect();
-        dx_blocks.resize_with(m.div_ceil(BLOCK), Default::default);
-        let parts: Vec<(Vec<f32>, Vec<f64>)> = dout
-            .par_chunks(BLOCK * cout)
-            .zip(saved.xhat.par_chunks(BLOCK * cout))
-            .zip(x.par_chunks(BLOCK * cin))
-            .zip(dx_blocks.into_par_iter())
-            .map(|(((gb, hb), xb), dxb)| {
-                let rows = xb.len() / cin;
-                let mut dy = vec![0.0f32; gb.len()];
-                let db = self.norm_backward(&mut dy, gb, hb, &means);
-                let mut dw = vec![0.0f32; cout * cin];
-                matmul_t(&mut dw, &dy, true, xb, false, cout, rows, cin, false);
-                if !dxb.is_empty() {
-                    matmul_t(dxb, &dy, false, self.w, false, rows, cout, cin, false);
-                }
-                (dw, db)
-            })
-            .collect();
+        let mut parts: Vec<(Vec<f32>, Vec<f64>)> = Vec::new();
+        let blocks = |dx: &mut [MaybeUninit<f32>]| {
+            let mut dx_blocks: Vec<&mut [MaybeUninit<f32>]> = dx.chunks_mut(BLOCK * cin).collect();
+            dx_blocks.resize_with(m.div_ceil(BLOCK), Default::default);
+            parts = (dout.par_chunks(BLOCK * cout).zip(saved.xhat.par_chunks(BLOCK * cout)))
+                .zip(x.par_chunks(BLOCK * cin).zip(dx_blocks.into_par_iter()))
+                .map(|((gb, hb), (xb, dxb))| {
+                    let rows = xb.len() / cin;
+                    let mut db = Vec::new();
+                    // SAFETY: `norm_backward` writes the block's `dy` whole, `matmul_t_fresh` `dw`.
+                    let dy = unsafe { fresh::filled(gb.len(), |dy| db = self.norm_backward(dy, gb, hb, &means)) };
+                    let dw = unsafe {
+                        fresh::filled(cout * cin, |dw| {
+                            matmul_t_fresh(dw, &dy, true, xb, false, cout, rows, cin);
+                        })
+                    };
+                    if !dxb.is_empty() {
+                        matmul_t_fresh(dxb, &dy, false, self.w, false, rows, cout, cin);
+                    }
+                    (dw, db)
+                })
+                .collect();
+        };
+        // SAFETY: with `need_dx` the blocks cover `dx` and `matmul_t_fresh` writes each whole;
+        // without it `dx` is empty.
+        let dx = unsafe { fresh::filled(if need_dx { m * cin } else { 0 }, blocks) };
         let mut dw = vec![0.0f32; cout * cin];
         let mut db = vec![0.0f64; cout];
         for (pw, pb) in &parts {
@@ -177,9 +189,9 @@ impl Layer<'_> {
     // so it is vectorised across them (eight lanes with AVX2); a column's sum still adds its
     // rows one at a time in order, in f64, so the sums are the same whatever the lane count.
     with_avx2!(block_stats, block_stats_avx2, (yb: &mut [f32]) -> BlockStats, block_stats_body);
-    with_avx2!(normalise, normalise_avx2, (yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32]) -> (), normalise_body);
+    with_avx2!(normalise, normalise_avx2, (yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) -> (), normalise_body);
     with_avx2!(activation_sums, activation_sums_avx2, (gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), activation_sums_body);
-    with_avx2!(norm_backward, norm_backward_avx2, (dy: &mut [f32], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
+    with_avx2!(norm_backward, norm_backward_avx2, (dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
 
     /// `y += b` per row (when the layer has a bias), then the block's column means and sums of
     /// squared deviations from them (about the mean rounded to f32, each square in f32, the sums
@@ -207,9 +219,9 @@ impl Layer<'_> {
         BlockStats { rows: rows as f64, mean, m2 }
     }
 
-    /// `ŷ = (y − μ)·inv` in place of `y`, and `out = act(γ·ŷ + β)`.
+    /// `ŷ = (y − μ)·inv` in place of `y`, and `out = act(γ·ŷ + β)` (every value of `ob` written).
     #[inline(always)]
-    fn normalise_body(&self, yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32]) {
+    fn normalise_body(&self, yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) {
         match self.act {
             Activation::Relu => self.normalise_with(yb, ob, mean, inv, |z| z.max(0.0)),
             Activation::Sigmoid => self.normalise_with(yb, ob, mean, inv, logistic),
@@ -217,13 +229,20 @@ impl Layer<'_> {
     }
 
     #[inline(always)]
-    fn normalise_with(&self, yb: &mut [f32], ob: &mut [f32], mean: &[f32], inv: &[f32], act: impl Fn(f32) -> f32) {
+    fn normalise_with(
+        &self,
+        yb: &mut [f32],
+        ob: &mut [MaybeUninit<f32>],
+        mean: &[f32],
+        inv: &[f32],
+        act: impl Fn(f32) -> f32,
+    ) {
         let per_column = || mean.iter().zip(inv).zip(self.gamma.iter().zip(self.beta));
         for (yr, or) in yb.chunks_exact_mut(self.cout).zip(ob.chunks_exact_mut(self.cout)) {
             yr.iter_mut().zip(or.iter_mut()).zip(per_column()).for_each(|((y, o), ((&mu, &inv), (&g, &b)))| {
                 let h = (*y - mu) * inv;
                 *y = h;
-                *o = act(g * h + b);
+                o.write(act(g * h + b));
             });
         }
     }
@@ -253,10 +272,10 @@ impl Layer<'_> {
         (sa, sah)
     }
 
-    /// `dy = γ/√(σ² + ε)·(a − mean(a) − ŷ·mean(a·ŷ))` into `dy`, `a` recomputed from `dz` in
-    /// `gb`; returns `Σ dy` per column.
+    /// `dy = γ/√(σ² + ε)·(a − mean(a) − ŷ·mean(a·ŷ))` into `dy` (every value written), `a`
+    /// recomputed from `dz` in `gb`; returns `Σ dy` per column.
     #[inline(always)]
-    fn norm_backward_body(&self, dy: &mut [f32], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64> {
+    fn norm_backward_body(&self, dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64> {
         match self.act {
             Activation::Relu => self.norm_backward_with(dy, gb, hb, means, relu_grad),
             Activation::Sigmoid => self.norm_backward_with(dy, gb, hb, means, logistic_grad),
@@ -266,7 +285,7 @@ impl Layer<'_> {
     #[inline(always)]
     fn norm_backward_with(
         &self,
-        dy: &mut [f32],
+        dy: &mut [MaybeUninit<f32>],
         gb: &[f32],
         hb: &[f32],
         means: &Means,
@@ -281,7 +300,7 @@ impl Layer<'_> {
                 |(((d, &g), &h), (((&gm, &bt), (&ma, &mah)), (&sc, db)))| {
                     let a = act_grad(g, gm * h + bt);
                     let v = sc * (a - ma - h * mah);
-                    *d = v;
+                    d.write(v);
                     *db += v as f64;
                 },
             );

@@ -7,6 +7,8 @@
 //! instructions when it is compiled, which for the baseline `x86_64` target is SSE2; this one
 //! is inlined into the AVX2 path (the figures: docs/performance.md, "Attention on the host").
 
+use std::mem::MaybeUninit;
+
 /// `e^x` to about 1.2e-7 relative for `x` in `[-87.3, 88]`; outside, the argument is clamped
 /// (below: about 1.2e-38 instead of a smaller value or 0; above: `e^88` instead of more). NaN
 /// stays NaN. σ and φ below absorb the clamp: it moves them by less than 1.3e-38.
@@ -60,9 +62,15 @@ pub fn tanh(x: f32) -> f32 {
 #[inline(always)]
 pub fn phi(x: &mut [f32]) {
     for v in x {
-        let y = exp(v.min(0.0)) + v.max(0.0);
-        *v = if v.is_nan() { *v } else { y };
+        *v = feature_map(*v);
     }
+}
+
+/// `φ(x) = e^min(x, 0) + max(x, 0)` of one value (NaN stays NaN).
+#[inline(always)]
+pub fn feature_map(x: f32) -> f32 {
+    let y = exp(x.min(0.0)) + x.max(0.0);
+    if x.is_nan() { x } else { y }
 }
 
 /// `Σ a_i·b_i` over the shorter slice, in eight running sums (one vector's lanes on AVX2), then
@@ -108,10 +116,51 @@ pub fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usiz
 /// stored `[n×k]`. Single-threaded.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_t(out: &mut [f32], a: &[f32], a_t: bool, b: &[f32], b_t: bool, m: usize, k: usize, n: usize, acc: bool) {
-    // op(a) [m×k] and op(b) [k×n] as views of their buffers (`matmul_views` checks the lengths).
+    let (a, b) = transposed_views(a, a_t, b, b_t, m, k, n);
+    matmul_views(out, a, b, m, k, n, acc)
+}
+
+/// [`matmul_t`] into a buffer not yet written (`out` exactly `m×n`, from
+/// [`crate::fresh::filled`]): every element written, none read first, so the buffer needs no
+/// zero-fill. Returns `out` as the values it now holds.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_t_fresh<'o>(
+    out: &'o mut [MaybeUninit<f32>],
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+) -> &'o mut [f32] {
+    assert_eq!(out.len(), m * n, "matmul: the output is not [m × n]");
+    let (a, b) = transposed_views(a, a_t, b, b_t, m, k, n);
+    assert!(a.holds(m, k) && b.holds(k, n), "matmul: buffers too short");
+    let dst = out.as_mut_ptr().cast::<f32>();
+    // SAFETY: the views hold their matrices (checked above) and `out` holds `m×n` values and is
+    // exclusively borrowed. Without `read_dst` gemm writes every element of `dst` before any
+    // read of it (a zero scale on the old values, and later depth blocks read what the first
+    // wrote), so all `m×n` values are initialised when it returns.
+    unsafe {
+        gemm_into(dst, a, b, m, k, n, false);
+        std::slice::from_raw_parts_mut(dst, m * n)
+    }
+}
+
+/// `op(a)` `[m×k]` and `op(b)` `[k×n]` as views of their buffers (the callers check the lengths).
+fn transposed_views<'a>(
+    a: &'a [f32],
+    a_t: bool,
+    b: &'a [f32],
+    b_t: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+) -> (View<'a>, View<'a>) {
     let a = if a_t { View { data: a, rs: 1, cs: m } } else { View::rows(a, k) };
     let b = if b_t { View { data: b, rs: 1, cs: k } } else { View::rows(b, n) };
-    matmul_views(out, a, b, m, k, n, acc)
+    (a, b)
 }
 
 /// A matrix read in place from a slice: element `(i, j)` at `data[i·rs + j·cs]`. Its rows may
@@ -140,14 +189,26 @@ impl<'a> View<'a> {
 /// row-major. Single-threaded (the callers run side by side).
 pub fn matmul_views(out: &mut [f32], a: View, b: View, m: usize, k: usize, n: usize, acc: bool) {
     assert!(out.len() >= m * n && a.holds(m, k) && b.holds(k, n), "matmul: buffers too short");
-    // SAFETY: the views hold the matrices their strides describe (checked above), and `out` is
-    // exclusively borrowed, so it aliases neither input.
+    // SAFETY: the views hold the matrices their strides describe and `out` holds `m×n` values
+    // (checked above); `out` is exclusively borrowed, so it aliases neither input.
+    unsafe { gemm_into(out.as_mut_ptr(), a, b, m, k, n, acc) }
+}
+
+/// The one call into gemm: `dst[m×n]` (row-major) `= a·b`, or `+=` with `acc` (without it the old
+/// values are never read).
+///
+/// # Safety
+///
+/// `dst` must be valid for writes of `m×n` values (and reads, with `acc`), alias neither view,
+/// and the views must hold their matrices.
+unsafe fn gemm_into(dst: *mut f32, a: View, b: View, m: usize, k: usize, n: usize, acc: bool) {
+    // SAFETY: the caller's contract.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            out.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             acc,
@@ -221,8 +282,36 @@ mod tests {
             let mut out = vec![1.0; m * n];
             matmul_t(&mut out, aa, a_t, bb, b_t, m, k, n, false);
             assert!(out.iter().zip(&want).all(|(o, w)| (o - w).abs() < 1e-5), "a_t = {a_t}, b_t = {b_t}");
+            assert_eq!(fresh_product(aa, a_t, bb, b_t, m, k, n), out, "into a fresh buffer");
             matmul_t(&mut out, aa, a_t, bb, b_t, m, k, n, true);
             assert!(out.iter().zip(&want).all(|(o, w)| (o - 2.0 * w).abs() < 1e-5), "accumulated");
+        }
+    }
+
+    fn fresh_product(a: &[f32], a_t: bool, b: &[f32], b_t: bool, m: usize, k: usize, n: usize) -> Vec<f32> {
+        // SAFETY: `matmul_t_fresh` writes all `m×n` values (what the test checks).
+        unsafe {
+            crate::fresh::filled(m * n, |out| {
+                matmul_t_fresh(out, a, a_t, b, b_t, m, k, n);
+            })
+        }
+    }
+
+    /// Into a buffer not yet written: the product whatever the buffer held, over depths that gemm
+    /// takes in several blocks, and zeros at depth 0.
+    #[test]
+    fn matmul_t_fresh_writes_every_value() {
+        for (m, k, n) in [(37, 3000, 19), (2048, 6, 16), (16, 2048, 6), (5, 0, 4)] {
+            let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.125).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i * 5 % 11) as f32 - 5.0) * 0.25).collect();
+            for fill in [f32::NAN, 1e30] {
+                // The allocator hands back the buffer just freed: the old values are still there.
+                drop(vec![fill; m * n]);
+                let fresh = fresh_product(&a, false, &b, false, m, k, n);
+                let mut want = vec![fill; m * n];
+                matmul_t(&mut want, &a, false, &b, false, m, k, n, false);
+                assert_eq!(fresh, want, "{m}×{k}×{n}");
+            }
         }
     }
 

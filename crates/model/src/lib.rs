@@ -2,6 +2,7 @@
 //! are defined without a backend: tensors are `Tensor<D>`, the device is chosen at run time.
 
 pub mod aca;
+pub mod activation;
 pub mod config_error;
 pub mod conv_backward;
 pub mod error;

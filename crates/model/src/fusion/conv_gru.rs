@@ -5,11 +5,11 @@
 //! `z = σ(conv_z([h, x]))`, `r = σ(conv_r([h, x]))`, `q = tanh(conv_q([r ⊙ h, x]))`,
 //! `h' = (1 − z) ⊙ h + z ⊙ q`.
 
+use crate::activation;
 use crate::ops::{self, LayerValues, Policy, values};
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::activation::{sigmoid, tanh};
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
@@ -66,10 +66,11 @@ impl ConvGru {
             Policy::Reference => None,
         };
         let zr = stacked.unwrap_or_else(|| conv2d(hx, weight, bias, ConvOptions::new([1, 1], [1, 1], [1, 1], 1)));
-        let zr = sigmoid(zr); // [B, 2·hidden, H, W]
+        // Training on flex: both functions as host steps (`crate::activation`).
+        let zr = activation::sigmoid(zr, policy); // [B, 2·hidden, H, W]
         let z = zr.clone().narrow(1, 0, hidden);
         let r = zr.narrow(1, hidden, hidden);
-        let q = tanh(ops::conv2d(&self.conv_q, Tensor::cat(vec![r * h.clone(), x], 1), policy)); // [B, hidden, H, W]
+        let q = activation::tanh(ops::conv2d(&self.conv_q, Tensor::cat(vec![r * h.clone(), x], 1), policy), policy); // [B, hidden, H, W]
         let gate = z.clone().detach().mean();
         (h.clone() + z * (q - h), Some(gate))
     }
@@ -88,6 +89,7 @@ impl ConvGru {
     /// RAFT's formulation as written, three convolutions: the reference of the tests.
     #[cfg(test)]
     pub fn forward_reference(&self, h: Tensor<4>, x: Tensor<4>) -> Tensor<4> {
+        use burn::tensor::activation::{sigmoid, tanh};
         let hx = Tensor::cat(vec![h.clone(), x.clone()], 1);
         let z = sigmoid(self.conv_z.forward(hx.clone()));
         let r = sigmoid(self.conv_r.forward(hx));

@@ -1,14 +1,15 @@
 //! Linear attention as LoFTR implements it (`linear_attention.py`, after Katharopoulos et al.,
 //! "Transformers are RNNs"), used by GCMF (paper §III-E) for both self- and cross-attention.
 
+use crate::ops::Policy;
 use burn::tensor::Tensor;
-use burn::tensor::activation::relu;
 
-/// The feature map `φ(x) = elu(x) + 1` (positive, so the normaliser never vanishes), taken as
-/// `exp(min(x, 0)) + max(x, 0)`: the same function in four element-wise passes instead of the
-/// six of `elu` (mask, exp, −1, ·α, select) and `+ 1`.
+/// The feature map `φ(x) = elu(x) + 1` (positive, so the normaliser never vanishes). With Burn's
+/// ops it is `exp(min(x, 0)) + max(x, 0)`: the same function in four element-wise passes instead
+/// of the six of `elu` (mask, exp, −1, ·α, select) and `+ 1`; in training on flex one host step
+/// (`crate::activation::phi`).
 pub fn phi<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    x.clone().clamp_max(0.0).exp() + relu(x)
+    crate::activation::phi(x, Policy::Host)
 }
 
 /// GCMF's attention kernel:

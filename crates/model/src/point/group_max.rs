@@ -13,7 +13,7 @@ use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::tensor::Tensor;
 
-use crate::ops::{finish_step, primitive, step_input, values};
+use crate::ops::{finish_step, primitive, step_input, values, with_values};
 
 /// `rows: [G·K, C]`, each group's `K` rows consecutive → the maximum of each group per column,
 /// `[G, C]`.
@@ -69,7 +69,7 @@ where
     let [m, c] = inner.dims();
     let groups = m / k;
     let device = inner.device();
-    let (max, arg) = kernels::group_max::forward(&values(inner), groups, k, c);
+    let (max, arg) = with_values(&inner, |x| kernels::group_max::forward(x, groups, k, c));
     let y = primitive::<B, 2>(max, [groups, c], &device);
     Some(finish_step(GroupMaxStep, [&tracked], State { arg, groups, k, c }, y))
 }

@@ -14,7 +14,7 @@ use burn::tensor::Tensor;
 use kernels::grouping::Groups;
 
 use crate::host::{gather_rows, global_index};
-use crate::ops::{finish_step, primitive, step_input, values};
+use crate::ops::{finish_step, primitive, step_input, values, with_values};
 
 /// `xyz: [B, N, 3]`, `features: [B, C, N]`, per cloud its `S` centres and `S·K` neighbours (local
 /// indices) → the rows `[B·S·K, 3 + C]`, neighbour `j` of centre `i` of cloud `b` at row
@@ -93,7 +93,7 @@ where
 {
     let ((px, xi), (pf, fi)) = (step_input::<B, C, 2>(xyz)?, step_input::<B, C, 2>(feat)?);
     let device = xi.device();
-    let rows = kernels::grouping::forward(&values(xi), &values(fi), centres, neighbours, g);
+    let rows = with_values(&xi, |x| with_values(&fi, |f| kernels::grouping::forward(x, f, centres, neighbours, g)));
     let rows = primitive::<B, 2>(rows, [g.clouds * g.s * g.k, g.width()], &device);
     let state = State { centres: centres.to_vec(), neighbours: neighbours.to_vec(), groups: g };
     Some(finish_step(GroupingStep, [&px, &pf], state, rows))

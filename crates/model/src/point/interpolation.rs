@@ -15,7 +15,7 @@ use burn::tensor::{Tensor, TensorData};
 use kernels::interpolation::Taps;
 
 use crate::host::global_index;
-use crate::ops::{finish_step, primitive, step_input, values};
+use crate::ops::{finish_step, primitive, step_input, values, with_values};
 
 /// `sparse: [B, C, S]`, per cloud the `3·N` indices of each dense point's three nearest (local)
 /// and the weights `[B·N·3]` (constants) → the dense points' features as rows `[B·N, C]`.
@@ -73,7 +73,7 @@ where
 {
     let (tracked, inner) = step_input::<B, C, 2>(rows)?;
     let device = inner.device();
-    let y = kernels::interpolation::forward(&values(inner), idx, weights, t);
+    let y = with_values(&inner, |x| kernels::interpolation::forward(x, idx, weights, t));
     let y = primitive::<B, 2>(y, [t.clouds * t.n, t.c], &device);
     let state = State { idx: idx.to_vec(), weights: weights.to_vec(), taps: t };
     Some(finish_step(InterpolationStep, [&tracked], state, y))
