@@ -18,8 +18,8 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::fresh;
 use crate::math::{View, matmul_views};
+use crate::{fresh, transpose};
 
 /// Padded-grid positions per block of output rows (about; whole rows are taken).
 pub const POSITIONS: usize = 640;
@@ -203,10 +203,14 @@ pub(crate) fn grid_to_planes(
         let (y0, n_rows) = (i * block, block.min(rows - i * block));
         acc.resize(n_rows * grid_w * o, 0.0);
         convolve(y0, n_rows, acc);
-        // Eight positions at a time for every channel, so the eight rows of `acc` they read
-        // stay in the first-level cache while the channels' planes are written.
+        // With AVX2 and whole 8-channel tiles, each row's whole 8-position groups in vector
+        // registers (`transpose`); the rest eight positions at a time for every channel, so the
+        // eight rows of `acc` they read stay in the first-level cache while the planes are written.
+        let full = cols / 8 * 8;
         for r in 0..n_rows {
-            for x0 in (0..cols).step_by(8) {
+            let row = &acc[r * grid_w * o..(r * grid_w + full) * o];
+            let start = if transpose::planes_from_rows(&mut planes, r * cols, row, full, bias) { full } else { 0 };
+            for x0 in (start..cols).step_by(8) {
                 let n = 8.min(cols - x0);
                 let rows_of = &acc[(r * grid_w + x0) * o..(r * grid_w + x0 + n) * o];
                 for (oc, plane) in planes.iter_mut().enumerate() {
@@ -268,10 +272,17 @@ pub fn pad_channel_last(image: &[f32], c: usize, rows: usize, cols: usize) -> Ve
 
 /// [`pad_channel_last`] with `map` applied to the image's values.
 pub fn pad_channel_last_mapped(image: &[f32], c: usize, rows: usize, cols: usize, map: InputMap) -> Vec<f32> {
-    with_map!(map, f => pad_channel_last_with(image, c, rows, cols, f))
+    with_map!(map, f => pad_channel_last_with(image, c, rows, cols, f, map == InputMap::Relu))
 }
 
-fn pad_channel_last_with(image: &[f32], c: usize, rows: usize, cols: usize, f: impl Fn(f32) -> f32 + Sync) -> Vec<f32> {
+fn pad_channel_last_with(
+    image: &[f32],
+    c: usize,
+    rows: usize,
+    cols: usize,
+    f: impl Fn(f32) -> f32 + Sync,
+    relu: bool,
+) -> Vec<f32> {
     let pw = cols + 2;
     let write = |padded: &mut [MaybeUninit<f32>]| {
         let (top, rest) = padded.split_at_mut(pw * c);
@@ -281,9 +292,17 @@ fn pad_channel_last_with(image: &[f32], c: usize, rows: usize, cols: usize, f: i
         inner.par_chunks_mut(pw * c).enumerate().for_each(|(y, row)| {
             fresh::fill(&mut row[..c], 0.0);
             fresh::fill(&mut row[(cols + 1) * c..], 0.0);
-            // Eight positions at a time for every channel: their `8·C` values stay in the
-            // first-level cache while the channels' rows are read.
-            for x0 in (0..cols).step_by(8) {
+            // With AVX2 and whole 8-channel tiles, the row's whole 8-position groups in vector
+            // registers (`transpose`); the rest eight positions at a time for every channel,
+            // their `8·C` values in the first-level cache while the channels' rows are read.
+            let full = cols / 8 * 8;
+            let start = if transpose::rows_from_planes(&mut row[c..], &image[y * cols..], rows * cols, (c, full), relu)
+            {
+                full
+            } else {
+                0
+            };
+            for x0 in (start..cols).step_by(8) {
                 let n = 8.min(cols - x0);
                 let dst = &mut row[(x0 + 1) * c..(x0 + 1 + n) * c];
                 for ci in 0..c {
@@ -382,7 +401,7 @@ pub(crate) mod tests {
         // hourglass width at a size whose rows do not fill whole blocks; with and without bias.
         // Fewer than `FEW_CHANNELS` input or output channels take the direct path: one channel
         // to the hourglass width, two (MSG-CHN's first layer, a head's input gradient), seven;
-        // the hourglass width to two (a head).
+        // the hourglass width to two (a head). From 8 input and output channels, the padded path.
         let cases = [
             ((2, 5, 7, 9), 3, true),
             ((1, 8, 1, 40), 4, true),
@@ -392,6 +411,11 @@ pub(crate) mod tests {
             ((4, 2, 16, 24), 16, true),
             ((1, 7, 3, 2), 9, true),
             ((2, 16, 9, 30), 2, true),
+            // The padded path: channel counts of whole 8-channel tiles (the layout changes in
+            // vector registers) with a ragged last tile of positions, and counts that are not.
+            ((1, 16, 9, 21), 16, true),
+            ((2, 8, 5, 8), 24, false),
+            ((1, 12, 6, 11), 10, true),
         ];
         crate::testing::at_every_simd_level(|level| {
             for (i, (shape, o, with_bias)) in cases.into_iter().enumerate() {

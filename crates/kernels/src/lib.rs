@@ -26,7 +26,9 @@
 //! - [`activation`]: the logistic function and `tanh` over a tensor, and their gradients (the
 //!   ConvGRU's gates in training);
 //! - [`math`]: the element-wise functions and the matrix product they share;
-//! - [`fresh`]: output buffers written whole without being zero-filled first.
+//! - [`fresh`]: output buffers written whole without being zero-filled first;
+//! - `transpose`: the host convolutions' change of layout, eight positions by eight channels in
+//!   vector registers.
 //!
 //! Each kernel is tested here against its definition written out (a direct convolution, the
 //! attention as a double loop, the chunk's equations in f64 and its gradients against central
@@ -51,3 +53,4 @@ pub mod resample;
 pub mod simd;
 pub mod tail;
 pub mod testing;
+mod transpose;
