@@ -8,15 +8,14 @@
 //! training, GCMF's attention `φ` to its queries and keys. These take one pass forward
 //! (`crate::math`'s `logistic`, `tanh` and `feature_map`) and one backward from the saved output:
 //! `dx = dy·y·(1 − y)` for `y = σ(x)`, `dx = dy·(1 − y²)` for `y = tanh x`, and for
-//! `y = φ(x) = e^min(x, 0) + max(x, 0)` `dx = dy·min(y, 1)` (below 0 the derivative `e^x` is `y`,
-//! above it 1, and `y < 1` exactly where `x < 0`).
+//! `y = φ(x) = e^min(x, 0) + max(x, 0)` `dx = dy·min(y, 1)` (`crate::math::feature_map_slope`).
 
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
 use crate::fresh;
-use crate::math::{feature_map, logistic, tanh};
+use crate::math::{feature_map, feature_map_slope, logistic, tanh};
 use crate::simd::with_avx2;
 
 /// Values per task.
@@ -73,8 +72,7 @@ impl Function {
         match self {
             Function::Logistic => pairs.for_each(|(d, (&y, &g))| _ = d.write(g * (y * (1.0 - y)))),
             Function::Tanh => pairs.for_each(|(d, (&y, &g))| _ = d.write(g * (1.0 - y * y))),
-            // `y ≥ 1` false for NaN, which stays NaN.
-            Function::Phi => pairs.for_each(|(d, (&y, &g))| _ = d.write(g * if y >= 1.0 { 1.0 } else { y })),
+            Function::Phi => pairs.for_each(|(d, (&y, &g))| _ = d.write(g * feature_map_slope(y))),
         }
     }
 }

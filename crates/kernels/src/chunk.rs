@@ -15,7 +15,7 @@
 
 use std::ops::Range;
 
-use crate::math::{dot, matmul, matmul_t, phi, sigmoid};
+use crate::math::{dot, feature_map_slope, matmul, matmul_t, phi, sigmoid};
 use crate::simd::with_avx2;
 
 /// Pixels per pass: with K = 16 and C = 32 each of the block's buffers is 64 KB.
@@ -132,12 +132,6 @@ impl Activations {
         let per_row = if gated { 5 * c + 1 } else { 2 * c };
         pixels * k * per_row * std::mem::size_of::<f32>()
     }
-}
-
-/// `φ'(x)` from `y = φ(x)`: `e^x = y` for `x < 0` (where `y < 1`), else 1.
-#[inline(always)]
-fn phi_grad(y: f32) -> f32 {
-    if y < 1.0 { y } else { 1.0 }
 }
 
 impl Chunk<'_> {
@@ -362,13 +356,13 @@ impl Chunk<'_> {
                         d_num[hd.clone()].iter().zip(&value[hd.clone()]).map(|(x, y)| x * y).sum::<f32>() + d_den[h];
                     for e in hd {
                         d_value[e] = w * d_num[e];
-                        d_key[e] = da * q[e] * phi_grad(key[e]); // through φ(k)
+                        d_key[e] = da * q[e] * feature_map_slope(key[e]); // through φ(k)
                         dq[e] += da * key[e];
                     }
                 }
             }
             for (e, gq) in g.query[i * c..(i + 1) * c].iter_mut().enumerate() {
-                *gq += dq[e] * phi_grad(q[e]); // through φ(q)
+                *gq += dq[e] * feature_map_slope(q[e]); // through φ(q)
             }
         }
         // Keys and values: [k | v] = A·[W_k | W_v] + b.

@@ -272,17 +272,6 @@ pub fn pad_channel_last(image: &[f32], c: usize, rows: usize, cols: usize) -> Ve
 
 /// [`pad_channel_last`] with `map` applied to the image's values.
 pub fn pad_channel_last_mapped(image: &[f32], c: usize, rows: usize, cols: usize, map: InputMap) -> Vec<f32> {
-    with_map!(map, f => pad_channel_last_with(image, c, rows, cols, f, map == InputMap::Relu))
-}
-
-fn pad_channel_last_with(
-    image: &[f32],
-    c: usize,
-    rows: usize,
-    cols: usize,
-    f: impl Fn(f32) -> f32 + Sync,
-    relu: bool,
-) -> Vec<f32> {
     let pw = cols + 2;
     let write = |padded: &mut [MaybeUninit<f32>]| {
         let (top, rest) = padded.split_at_mut(pw * c);
@@ -296,13 +285,10 @@ fn pad_channel_last_with(
             // registers (`transpose`); the rest eight positions at a time for every channel,
             // their `8·C` values in the first-level cache while the channels' rows are read.
             let full = cols / 8 * 8;
-            let start = if transpose::rows_from_planes(&mut row[c..], &image[y * cols..], rows * cols, (c, full), relu)
-            {
-                full
-            } else {
-                0
-            };
-            for x0 in (start..cols).step_by(8) {
+            let planes = &image[y * cols..];
+            let start =
+                if transpose::rows_from_planes(&mut row[c..], planes, rows * cols, (c, full), map) { full } else { 0 };
+            with_map!(map, f => for x0 in (start..cols).step_by(8) {
                 let n = 8.min(cols - x0);
                 let dst = &mut row[(x0 + 1) * c..(x0 + 1 + n) * c];
                 for ci in 0..c {
@@ -311,7 +297,7 @@ fn pad_channel_last_with(
                         d[ci].write(f(v));
                     }
                 }
-            }
+            })
         });
     };
     // SAFETY: the padding rows, and each row's first and last position, are zeros; every other

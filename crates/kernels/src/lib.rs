@@ -23,8 +23,8 @@
 //! - [`tail`]: the attention layers' merge, norms, MLP and residual;
 //! - [`chunk`]: ACA's gated aggregation and the cross-attention, forward and backward;
 //! - [`resample`]: bilinear up-sampling with aligned corners;
-//! - [`activation`]: the logistic function and `tanh` over a tensor, and their gradients (the
-//!   ConvGRU's gates in training);
+//! - [`activation`]: the logistic function, `tanh` and attention's `φ` over a tensor, and their
+//!   gradients (the ConvGRU's gates and the attention's feature map in training);
 //! - [`math`]: the element-wise functions and the matrix product they share;
 //! - [`fresh`]: output buffers written whole without being zero-filled first;
 //! - `transpose`: the host convolutions' change of layout, eight positions by eight channels in

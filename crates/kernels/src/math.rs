@@ -73,6 +73,13 @@ pub fn feature_map(x: f32) -> f32 {
     if x.is_nan() { x } else { y }
 }
 
+/// `φ'(x)` from `y = φ(x)`: `e^x = y` for `x < 0` (exactly where `y < 1`), else 1; NaN stays
+/// NaN.
+#[inline(always)]
+pub fn feature_map_slope(y: f32) -> f32 {
+    if y >= 1.0 { 1.0 } else { y }
+}
+
 /// `Σ a_i·b_i` over the shorter slice, in eight running sums (one vector's lanes on AVX2), then
 /// the sums in order and the tail: another order of addition than left to right, within its
 /// rounding. A sum from left to right is one dependent chain, which the compiler may not

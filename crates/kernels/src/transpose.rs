@@ -11,8 +11,10 @@
 
 use std::mem::MaybeUninit;
 
-/// `dst[p·c + ci] = f(planes[ci·stride + p])` for the `n` positions `p` (a multiple of 8) and
-/// every channel `ci < c`, `f` the ReLU with `relu`, else the identity: a run of positions of a
+use crate::conv3x3::InputMap;
+
+/// `dst[p·c + ci] = map(planes[ci·stride + p])` for the `n` positions `p` (a multiple of 8) and
+/// every channel `ci < c`: a run of positions of a
 /// row, read from each of `c` planes `stride` apart, written channel-last. Eight channels at a
 /// time along the whole run, so that it reads eight streams, not `c` (the planes of a
 /// 320×240 image are a multiple of 4 KiB apart, and `c` of them at the same offset contend for
@@ -22,7 +24,7 @@ pub(crate) fn rows_from_planes(
     planes: &[f32],
     stride: usize,
     (c, n): (usize, usize),
-    relu: bool,
+    map: InputMap,
 ) -> bool {
     if !applies(c) || n == 0 || !n.is_multiple_of(8) {
         return false;
@@ -32,7 +34,7 @@ pub(crate) fn rows_from_planes(
     // SAFETY: AVX2 is present (`applies`), and the lengths are checked above.
     #[cfg(target_arch = "x86_64")]
     unsafe {
-        avx2::rows_from_planes(dst, planes, stride, (c, n), relu)
+        avx2::rows_from_planes(dst, planes, stride, (c, n), map == InputMap::Relu)
     };
     true
 }
@@ -180,9 +182,9 @@ mod tests {
         for c in [8, 16, 32, 40, 12] {
             let stride = n + 5;
             let planes = values(c * stride, 3, 1.0);
-            for relu in [false, true] {
+            for (map, relu) in [(InputMap::Identity, false), (InputMap::Relu, true)] {
                 let mut dst = vec![MaybeUninit::new(f32::NAN); n * c];
-                if !rows_from_planes(&mut dst, &planes, stride, (c, n), relu) {
+                if !rows_from_planes(&mut dst, &planes, stride, (c, n), map) {
                     assert!(!applies(c), "{c}: applies but declined");
                     continue;
                 }

@@ -1,10 +1,9 @@
-//! The logistic function, `tanh` and linear attention's `φ` in training on flex: a custom autodiff
-//! step whose forward is
-//! `kernels::activation` (both cores, vector lanes) and whose backward takes the gradient from
-//! the saved output, where Burn's `sigmoid`, `tanh` and `exp` run on one core with libm and
-//! evaluate the function again in their backward pass (docs/performance.md, "Element-wise functions on one
-//! core"). Elsewhere, and under [`Policy::Reference`], Burn's. Equal to Burn's tape to rounding
-//! (tested).
+//! The logistic function, `tanh` and linear attention's `φ` in training on flex: a custom
+//! autodiff step whose forward is `kernels::activation` (both cores, vector lanes) and whose
+//! backward takes the gradient from the saved output, where Burn's `sigmoid`, `tanh` and `exp`
+//! run on one core with libm and evaluate the function again in their backward pass
+//! (docs/performance.md, "Element-wise functions on one core"). Elsewhere, and under
+//! [`Policy::Reference`], Burn's. Equal to Burn's tape to rounding (tested).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
