@@ -560,6 +560,33 @@ mod tests {
         }
     }
 
+    /// Every vector path gives the same message and gradients to the bit (Rust fuses no multiply
+    /// and add on its own, and the sums that run in lanes have their running sums written out),
+    /// at widths of 12 (a ragged tail) and 32.
+    #[test]
+    fn every_vector_path_gives_the_same_bits() {
+        for (gated, c, heads) in [(true, 12, 3), (true, 32, 4), (false, 32, 4)] {
+            let (len, k) = (45, 16);
+            let (idx, parts) = inputs(len, 11, k, c, gated, 17);
+            let ch = chunk(&idx, &parts, k, c, heads);
+            let d_message = values(len * c, 23);
+            let mut runs = Vec::new();
+            at_every_simd_level(|level| {
+                let (message, kept) = ch.forward();
+                let g = ch.grads(&kept, &d_message);
+                let mut all = [message, g.features, g.query, g.kv_w, g.kv_b].concat();
+                if let Some(gg) = g.gate {
+                    let terms = [gg.per_pixel, gg.pe_point, gg.dist, gg.xp, gg.points, gg.folded, gg.gate_point];
+                    all.extend(terms.concat().into_iter().chain(gg.gate2_w).chain(gg.gate2_b));
+                }
+                runs.push((level, all.iter().map(|v| v.to_bits()).collect::<Vec<u32>>()));
+            });
+            for (level, bits) in &runs[1..] {
+                assert!(bits == &runs[0].1, "gated {gated}, width {c}: {level:?} differs from {:?}", runs[0].0);
+            }
+        }
+    }
+
     /// What [`Activations::bytes`] counts is what [`Chunk::forward`] keeps, with a last block
     /// shorter than the others.
     #[test]

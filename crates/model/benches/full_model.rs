@@ -13,7 +13,10 @@
 //! forward,train,components,fusion` (the default) picks the sections (`--batch` applies to
 //! `forward`, `train` and `checkpointed`; the other two stay at batch 1), and `--parts
 //! checkpointed` runs only the checkpointed GAA-TSO training step (to read the resident peak of
-//! that step alone, e.g. under `/usr/bin/time -v`); `--chunk N` sets GCMF's pixels per chunk.
+//! that step alone, e.g. under `/usr/bin/time -v`); `--chunk N` sets GCMF's pixels per chunk;
+//! `--steps N` times the forward and training runs N rounds, the Baseline and GAA-TSO taking
+//! turns, and prints each one's median and GAA-TSO's median over the Baseline's (one round by
+//! default).
 //!
 //! `fusion` times one full-resolution fusion stage (ACA + GCMF at 1/1) forward and forward +
 //! backward, and each of its parts forward, with their multiply-add counts from the layer shapes
@@ -48,6 +51,45 @@ fn measure<T>(mut f: impl FnMut() -> T) -> (f64, f64) {
     (t, common::peak_mib_since(base))
 }
 
+/// One timed case of [`alternate`].
+type Case<'a> = Box<dyn FnMut() + 'a>;
+
+/// Seconds of `rounds` runs of each case, the cases taking turns after a warm-up run of each, and
+/// each case's peak heap growth (MiB, the largest of its runs).
+fn alternate(mut cases: Vec<Case>, rounds: usize) -> Vec<(Vec<f64>, f64)> {
+    cases.iter_mut().for_each(|f| f());
+    let mut runs = vec![(Vec::new(), 0.0f64); cases.len()];
+    for _ in 0..rounds {
+        for (f, (times, peak)) in cases.iter_mut().zip(&mut runs) {
+            let base = common::reset_peak();
+            let s = Instant::now();
+            f();
+            times.push(s.elapsed().as_secs_f64());
+            *peak = peak.max(common::peak_mib_since(base));
+        }
+    }
+    runs
+}
+
+/// Rows of [`alternate`]'s cases: the median seconds and the peak, and where the first case is a
+/// Baseline, each GAA-TSO case's median over the Baseline's.
+fn report(labels: &[&str], runs: &[(Vec<f64>, f64)]) {
+    let median = |t: &[f64]| {
+        let mut t = t.to_vec();
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2]
+    };
+    let baseline = labels.first().filter(|l| l.starts_with("Baseline")).map(|_| median(&runs[0].0));
+    for (label, (times, peak)) in labels.iter().zip(runs) {
+        let t = median(times);
+        let ratio = match baseline {
+            Some(b) if !label.starts_with("Baseline") => format!("{:>9.2}×", t / b),
+            _ => String::new(),
+        };
+        println!("{label:<34} {t:>10.3} {peak:>10.1} {ratio}");
+    }
+}
+
 fn sync<const D: usize>(t: Tensor<D>) {
     let _ = t.into_data();
 }
@@ -65,7 +107,11 @@ fn main() {
     }
     let batch = args.batch.unwrap_or(1);
     let cams = vec![Intrinsics { fx: 230.0, fy: 307.0, cx: 160.0, cy: 120.0 }; batch];
-    println!("GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; one timed run after a warm-up; peak = heap growth");
+    println!(
+        "GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; after a warm-up, the median of {} run(s) (--steps), \
+         the Baseline and GAA-TSO taking turns; peak = heap growth",
+        args.steps.unwrap_or(1).max(1)
+    );
     if let Some(mib) = args.kept_mib {
         println!("(gcmf.kept_activations_mib = {mib})");
     }
@@ -80,17 +126,22 @@ fn main() {
         let raw = Tensor::<4>::random([batch, 1, h, w], Distribution::Uniform(0.6, 1.0), &device);
         let pts = back_project(raw.clone(), &cams).slice([0..batch, 0..n, 0..3]); // a real-looking cloud
         println!("\n[{name}]");
-        println!("{:<34} {:>10} {:>10}", "run", "seconds", "peak MiB");
-        let forward_runs = if part("forward") {
-            vec![("Baseline forward", &base_cfg), ("GAA-TSO forward", &full_cfg)]
-        } else {
-            vec![]
-        };
-        for (label, cfg) in forward_runs {
-            let net = cfg.init(&device);
-            let (t, m) =
-                measure(|| sync(net.forward(rgb.clone(), raw.clone(), pts.clone(), &cams, false).image.depth()));
-            println!("{label:<34} {t:>10.3} {m:>10.1}");
+        println!("{:<34} {:>10} {:>10} {:>10}", "run", "seconds", "peak MiB", "× Baseline");
+        // The Baseline and GAA-TSO take turns, `--steps N` rounds of them (1 by default), so a
+        // slow spell of a shared machine falls on both and their ratio holds.
+        let rounds = args.steps.unwrap_or(1).max(1);
+        if part("forward") {
+            let nets = [base_cfg.init(&device), full_cfg.init(&device)];
+            let cases: Vec<Case> = nets
+                .iter()
+                .map(|net| {
+                    let (rgb, raw, pts, cams) = (&rgb, &raw, &pts, &cams);
+                    Box::new(move || {
+                        sync(net.forward(rgb.clone(), raw.clone(), pts.clone(), cams, false).image.depth())
+                    }) as Case
+                })
+                .collect();
+            report(&["Baseline forward", "GAA-TSO forward"], &alternate(cases, rounds));
         }
         let ad = device.clone().autodiff();
         let ck = device.clone().autodiff().gradient_checkpointing();
@@ -102,26 +153,32 @@ fn main() {
         if part("train") || part("checkpointed") {
             train_runs.push(("GAA-TSO f+b, checkpointing", &full_cfg, &ck));
         }
-        for (label, cfg, ad) in train_runs {
-            let (rgb_a, raw_a, pts_a) =
-                (rgb.clone().to_device(ad), raw.clone().to_device(ad), pts.clone().to_device(ad));
-            let net = cfg.init(ad);
-            let (t, m) = measure(|| {
-                let out = net.forward(rgb_a.clone(), raw_a.clone(), pts_a.clone(), &cams, true);
-                let l = full_loss(
-                    &ImageLossConfig::default(),
-                    0.01,
-                    &out,
-                    raw_a.clone(),
-                    raw_a.zeros_like(),
-                    pts_a.clone(),
-                    &vec![true; batch],
-                    1,
-                )
-                .expect("finite clouds");
-                l.total.backward()
-            });
-            println!("{label:<34} {t:>10.3} {m:>10.1}");
+        let labels: Vec<&str> = train_runs.iter().map(|r| r.0).collect();
+        let cases: Vec<Case> = train_runs
+            .into_iter()
+            .map(|(_, cfg, ad)| {
+                let (rgb, raw, pts) = (rgb.clone().to_device(ad), raw.clone().to_device(ad), pts.clone().to_device(ad));
+                let net = cfg.init(ad);
+                let cams = cams.clone();
+                Box::new(move || {
+                    let out = net.forward(rgb.clone(), raw.clone(), pts.clone(), &cams, true);
+                    let l = full_loss(
+                        &ImageLossConfig::default(),
+                        0.01,
+                        &out,
+                        raw.clone(),
+                        raw.zeros_like(),
+                        pts.clone(),
+                        &vec![true; batch],
+                        1,
+                    )
+                    .expect("finite clouds");
+                    drop(l.total.backward());
+                }) as Case
+            })
+            .collect();
+        if !cases.is_empty() {
+            report(&labels, &alternate(cases, rounds));
         }
 
         if batch > 1 {
