@@ -43,12 +43,8 @@ static ALLOC: common::Counting = common::Counting;
 
 /// Seconds of one run of `f` after a warm-up, and the peak heap growth (MiB) during it.
 fn measure<T>(mut f: impl FnMut() -> T) -> (f64, f64) {
-    drop(f());
-    let base = common::reset_peak();
-    let s = Instant::now();
-    drop(f());
-    let t = s.elapsed().as_secs_f64();
-    (t, common::peak_mib_since(base))
+    let (times, peak) = alternate(vec![Box::new(|| drop(f()))], 1).remove(0);
+    (times[0], peak)
 }
 
 /// One timed case of [`alternate`].
@@ -107,10 +103,12 @@ fn main() {
     }
     let batch = args.batch.unwrap_or(1);
     let cams = vec![Intrinsics { fx: 230.0, fy: 307.0, cx: 160.0, cy: 120.0 }; batch];
+    // The Baseline and GAA-TSO take turns, `--steps N` rounds of them (1 by default), so a slow
+    // spell of a shared machine falls on both and their ratio holds.
+    let rounds = args.steps.unwrap_or(1).max(1);
     println!(
-        "GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; after a warm-up, the median of {} run(s) (--steps), \
-         the Baseline and GAA-TSO taking turns; peak = heap growth",
-        args.steps.unwrap_or(1).max(1)
+        "GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; after a warm-up, the median of {rounds} run(s) \
+         (--steps), the Baseline and GAA-TSO taking turns; peak = heap growth"
     );
     if let Some(mib) = args.kept_mib {
         println!("(gcmf.kept_activations_mib = {mib})");
@@ -127,9 +125,6 @@ fn main() {
         let pts = back_project(raw.clone(), &cams).slice([0..batch, 0..n, 0..3]); // a real-looking cloud
         println!("\n[{name}]");
         println!("{:<34} {:>10} {:>10} {:>10}", "run", "seconds", "peak MiB", "× Baseline");
-        // The Baseline and GAA-TSO take turns, `--steps N` rounds of them (1 by default), so a
-        // slow spell of a shared machine falls on both and their ratio holds.
-        let rounds = args.steps.unwrap_or(1).max(1);
         if part("forward") {
             let nets = [base_cfg.init(&device), full_cfg.init(&device)];
             let cases: Vec<Case> = nets
