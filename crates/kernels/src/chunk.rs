@@ -192,28 +192,74 @@ impl Chunk<'_> {
         g
     }
 
+    /// The widths compiled apart, `(C, C / heads)`, or `(0, 0)`: the one body for any width.
+    /// With the width and the head's width constants, a row's loops (16 or 32 values, a head's 4
+    /// or 8) are unrolled into whole vectors; at a width known only at run time they ran mostly in
+    /// the loops' scalar remainders (docs/performance.md, "The chunk's rows in vector lanes").
+    /// The arithmetic is the same in the same order, so every width gives the same bits as the
+    /// general body (tested).
+    fn shape(&self) -> (usize, usize) {
+        #[cfg(test)]
+        if tests::GENERAL_BODY.with(std::cell::Cell::get) {
+            return (0, 0);
+        }
+        match (self.c, self.c / self.heads) {
+            shape @ ((16, 4) | (32, 8)) => shape,
+            _ => (0, 0),
+        }
+    }
+
+    /// `(C, C / heads)` of a body compiled for `<C, DH>` (0: read from the chunk).
+    #[inline(always)]
+    fn widths<const C: usize, const DH: usize>(&self) -> (usize, usize) {
+        let c = if C == 0 { self.c } else { C };
+        (c, if DH == 0 { c / self.heads } else { DH })
+    }
+
+    fn block_message(&self, px: Range<usize>, b: &mut Block, st: &mut Staging, out: &mut [f32]) {
+        match self.shape() {
+            (16, 4) => self.block_message_at::<16, 4>(px, b, st, out),
+            (32, 8) => self.block_message_at::<32, 8>(px, b, st, out),
+            _ => self.block_message_at::<0, 0>(px, b, st, out),
+        }
+    }
+
+    fn block_grads(&self, px: Range<usize>, b: &Block, d: &mut Block, st: &mut Staging, dm: &[f32], g: &mut Grads) {
+        match self.shape() {
+            (16, 4) => self.block_grads_at::<16, 4>(px, b, d, st, dm, g),
+            (32, 8) => self.block_grads_at::<32, 8>(px, b, d, st, dm, g),
+            _ => self.block_grads_at::<0, 0>(px, b, d, st, dm, g),
+        }
+    }
+
     with_avx2!(
-        block_message,
+        block_message_at<C, DH>,
         block_message_avx2,
         (px: Range<usize>, b: &mut Block, st: &mut Staging, out: &mut [f32]) -> (),
         block_message_body
     );
     with_avx2!(
-        block_grads,
+        block_grads_at<C, DH>,
         block_grads_avx2,
         (px: Range<usize>, b: &Block, d: &mut Block, st: &mut Staging, d_message: &[f32], g: &mut Grads) -> (),
         block_grads_body
     );
 
     #[inline(always)]
-    fn block_message_body(&self, px: Range<usize>, b: &mut Block, st: &mut Staging, out: &mut [f32]) {
-        self.block_forward(&px, b, st);
-        let (k, c) = (self.k, self.c);
-        let dh = c / self.heads;
+    fn block_message_body<const C: usize, const DH: usize>(
+        &self,
+        px: Range<usize>,
+        b: &mut Block,
+        st: &mut Staging,
+        out: &mut [f32],
+    ) {
+        self.block_forward::<C>(&px, b, st);
+        let ((c, dh), k) = (self.widths::<C, DH>(), self.k);
+        let heads = c / dh;
         let mut q = vec![0.0; c];
-        let mut den = vec![0.0f32; self.heads];
+        let mut den = vec![0.0f32; heads];
         for (p, o) in out.chunks_exact_mut(c).enumerate() {
-            self.query_features(px.start + p, &mut q);
+            self.query_features(px.start + p, &mut q[..c]);
             o.fill(0.0);
             den.fill(0.0);
             for row in b.kv[p * k * 2 * c..(p + 1) * k * 2 * c].chunks_exact(2 * c) {
@@ -238,15 +284,16 @@ impl Chunk<'_> {
     /// `φ(q)` of pixel `i`.
     #[inline(always)]
     fn query_features(&self, i: usize, q: &mut [f32]) {
-        q.copy_from_slice(&self.query[i * self.c..(i + 1) * self.c]);
+        let c = q.len();
+        q.copy_from_slice(&self.query[i * c..(i + 1) * c]);
         phi(q);
     }
 
     /// The block's activations up to keys and values (`st` its gathered rows and the
     /// attention's input).
     #[inline(always)]
-    fn block_forward(&self, px: &Range<usize>, b: &mut Block, st: &mut Staging) {
-        let (k, c) = (self.k, self.c);
+    fn block_forward<const C: usize>(&self, px: &Range<usize>, b: &mut Block, st: &mut Staging) {
+        let (k, c) = (self.k, if C == 0 { self.c } else { C });
         let rows = px.len() * k;
         let idx = &self.idx[px.start * k..px.end * k];
         if let Some(g) = &self.gate {
@@ -273,7 +320,7 @@ impl Chunk<'_> {
                 sigmoid(w);
             }
         }
-        self.stage(idx, &b.gate, st);
+        self.stage::<C>(idx, &b.gate, st);
         matmul(&mut b.kv[..rows * 2 * c], &st.input[..rows * c], &self.kv_w, rows, c, 2 * c);
         for row in b.kv[..rows * 2 * c].chunks_exact_mut(2 * c) {
             row.iter_mut().zip(&self.kv_b).for_each(|(o, &bias)| *o += bias);
@@ -284,8 +331,8 @@ impl Chunk<'_> {
     /// The rows `F_pk` of `idx` gathered and the attention's input `A_p = w_k ⊙ F_pk` from the
     /// block's gate (`F_pk` where there is none: `gate` empty), into `st`.
     #[inline(always)]
-    fn stage(&self, idx: &[usize], gate: &[f32], st: &mut Staging) {
-        let (c, rows) = (self.c, idx.len());
+    fn stage<const C: usize>(&self, idx: &[usize], gate: &[f32], st: &mut Staging) {
+        let (c, rows) = (if C == 0 { self.c } else { C }, idx.len());
         for (row, &j) in st.feats[..rows * c].chunks_exact_mut(c).zip(idx) {
             row.copy_from_slice(&self.features[j * c..(j + 1) * c]); // F_pk
         }
@@ -301,7 +348,7 @@ impl Chunk<'_> {
     /// The block's share of the gradients: the chain rule from `d_message: [px.len(), C]` back
     /// through the block's activations `b` (`d` holds the activations' gradients).
     #[inline(always)]
-    fn block_grads_body(
+    fn block_grads_body<const C: usize, const DH: usize>(
         &self,
         px: Range<usize>,
         b: &Block,
@@ -310,18 +357,18 @@ impl Chunk<'_> {
         d_message: &[f32],
         g: &mut Grads,
     ) {
-        let (k, c, heads) = (self.k, self.c, self.heads);
-        let dh = c / heads;
+        let ((c, dh), k) = (self.widths::<C, DH>(), self.k);
+        let heads = c / dh;
         let rows = px.len() * k;
         let idx = &self.idx[px.start * k..px.end * k];
-        self.stage(idx, &b.gate, st); // the forward's products, again
+        self.stage::<C>(idx, &b.gate, st); // the forward's products, again
         // The attention: m_h = Σ_s a_s v_s / (Σ_s a_s + ε), a_s = φ(q)_h·φ(k_s)_h.
         let (mut q, mut dq) = (vec![0.0; c], vec![0.0; c]);
         let (mut num, mut den, mut d_num) = (vec![0.0; c], vec![0.0f32; heads], vec![0.0; c]);
         let mut a = vec![0.0f32; k * heads];
         for (p, dm) in d_message.chunks_exact(c).enumerate() {
             let i = px.start + p;
-            self.query_features(i, &mut q);
+            self.query_features(i, &mut q[..c]);
             num.fill(0.0);
             den.fill(0.0);
             let kv = &b.kv[p * k * 2 * c..(p + 1) * k * 2 * c];
@@ -379,14 +426,16 @@ impl Chunk<'_> {
         };
         let gg = g.gate.as_mut().expect("gated terms have gated gradients");
         // A = w ⊙ F, w = σ(z): dF = dA ⊙ w, dz = dA ⊙ F ⊙ w(1 − w) (into d.gate).
+        // The element-wise parts over the whole block, then each row into its point's row: a
+        // loop that also scattered ran one value at a time (docs/performance.md, "The chunk's
+        // rows in vector lanes").
+        let (da, w, f) = (&st.d_input[..rows * c], &b.gate[..rows * c], &st.feats[..rows * c]);
+        for (((dz, &da), &w), &f) in d.gate[..rows * c].iter_mut().zip(da).zip(w).zip(f) {
+            *dz = da * f * w * (1.0 - w);
+        }
         for (r, &j) in idx.iter().enumerate() {
             let span = r * c..(r + 1) * c;
-            let (da, w, f) = (&st.d_input[span.clone()], &b.gate[span.clone()], &st.feats[span.clone()]);
-            let gf = &mut g.features[j * c..(j + 1) * c];
-            for ((((gf, dz), &da), &w), &f) in gf.iter_mut().zip(&mut d.gate[span]).zip(da).zip(w).zip(f) {
-                *gf += da * w;
-                *dz = da * f * w * (1.0 - w);
-            }
+            add_product(&mut g.features[j * c..(j + 1) * c], &da[span.clone()], &w[span]);
         }
         for dz in d.gate[..rows * c].chunks_exact(c) {
             gg.gate2_b.iter_mut().zip(dz).for_each(|(gb, &x)| *gb += x);
@@ -394,35 +443,21 @@ impl Chunk<'_> {
         // z = H·W_2 + b_2, H = relu(ρ·W_f + G[j]).
         matmul_t(&mut gg.gate2_w, &b.hidden[..rows * c], true, &d.gate[..rows * c], false, c, rows, c, true);
         matmul_t(&mut d.hidden[..rows * c], &d.gate[..rows * c], false, &gt.gate2_w, true, rows, c, c, false);
+        relu_backward(&mut d.hidden[..rows * c], &b.hidden[..rows * c]);
         for (r, &j) in idx.iter().enumerate() {
-            let span = r * c..(r + 1) * c;
-            let (dh_row, h_row) = (&mut d.hidden[span.clone()], &b.hidden[span]);
-            for (x, &h) in dh_row.iter_mut().zip(h_row) {
-                if h <= 0.0 {
-                    *x = 0.0; // relu
-                }
-            }
-            gg.gate_point[j * c..(j + 1) * c].iter_mut().zip(dh_row.iter()).for_each(|(a, &x)| *a += x);
+            add_scaled(&mut gg.gate_point[j * c..(j + 1) * c], &d.hidden[r * c..(r + 1) * c], 1.0);
         }
         matmul_t(&mut gg.folded, &b.rho[..rows * c], true, &d.hidden[..rows * c], false, c, rows, c, true);
         matmul_t(&mut d.rho[..rows * c], &d.hidden[..rows * c], false, &gt.folded, true, rows, c, c, false);
         // ρ = relu(P[i] + Q[j] + ‖X_p − X_pk‖·a_4).
+        relu_backward(&mut d.rho[..rows * c], &b.rho[..rows * c]);
         for (r, &j) in idx.iter().enumerate() {
             let i = px.start + r / k;
-            let span = r * c..(r + 1) * c;
-            let (dr, rho) = (&mut d.rho[span.clone()], &b.rho[span]);
-            let (per_pixel, per_point) = (&mut gg.per_pixel[i * c..(i + 1) * c], &mut gg.pe_point[j * c..(j + 1) * c]);
+            let dr = &d.rho[r * c..(r + 1) * c];
             let norm = b.dist[r];
-            // Element by element, with no sum across the row, so that it runs in vector lanes.
-            for ((((x, &y), a4), p), q) in dr.iter_mut().zip(rho).zip(gg.dist.iter_mut()).zip(per_pixel).zip(per_point)
-            {
-                if y <= 0.0 {
-                    *x = 0.0; // relu
-                }
-                *a4 += *x * norm;
-                *p += *x;
-                *q += *x;
-            }
+            add_scaled(&mut gg.dist, dr, norm);
+            add_scaled(&mut gg.per_pixel[i * c..(i + 1) * c], dr, 1.0);
+            add_scaled(&mut gg.pe_point[j * c..(j + 1) * c], dr, 1.0);
             let d_dist = dot(dr, &gt.dist);
             // ‖·‖ = √(Σ rel² + 1e-12): ∂/∂X_p = rel / ‖·‖, ∂/∂X_pk = −rel / ‖·‖.
             let scale = d_dist / norm;
@@ -433,6 +468,26 @@ impl Chunk<'_> {
             }
         }
     }
+}
+
+/// `dx = 0` where `y ≤ 0` (the relu `y` came out of), as a select, so that every lane stores.
+#[inline(always)]
+fn relu_backward(dx: &mut [f32], y: &[f32]) {
+    for (x, &y) in dx.iter_mut().zip(y) {
+        *x = if y <= 0.0 { 0.0 } else { *x };
+    }
+}
+
+/// `acc += s·x` (`s` = 1 adds `x` as it is: `x·1` is `x` to the bit).
+#[inline(always)]
+fn add_scaled(acc: &mut [f32], x: &[f32], s: f32) {
+    acc.iter_mut().zip(x).for_each(|(a, &x)| *a += x * s);
+}
+
+/// `acc += a ⊙ b`.
+#[inline(always)]
+fn add_product(acc: &mut [f32], a: &[f32], b: &[f32]) {
+    acc.iter_mut().zip(a).zip(b).for_each(|((o, &a), &b)| *o += a * b);
 }
 
 #[cfg(test)]
@@ -571,19 +626,48 @@ mod tests {
             let ch = chunk(&idx, &parts, k, c, heads);
             let d_message = values(len * c, 23);
             let mut runs = Vec::new();
-            at_every_simd_level(|level| {
-                let (message, kept) = ch.forward();
-                let g = ch.grads(&kept, &d_message);
-                let mut all = [message, g.features, g.query, g.kv_w, g.kv_b].concat();
-                if let Some(gg) = g.gate {
-                    let terms = [gg.per_pixel, gg.pe_point, gg.dist, gg.xp, gg.points, gg.folded, gg.gate_point];
-                    all.extend(terms.concat().into_iter().chain(gg.gate2_w).chain(gg.gate2_b));
-                }
-                runs.push((level, all.iter().map(|v| v.to_bits()).collect::<Vec<u32>>()));
-            });
+            at_every_simd_level(|level| runs.push((level, all_bits(&ch, &d_message))));
             for (level, bits) in &runs[1..] {
                 assert!(bits == &runs[0].1, "gated {gated}, width {c}: {level:?} differs from {:?}", runs[0].0);
             }
+        }
+    }
+
+    /// The message and every gradient of `ch` against `d_message`, as bits.
+    fn all_bits(ch: &Chunk, d_message: &[f32]) -> Vec<u32> {
+        let (message, kept) = ch.forward();
+        assert!(message == ch.message(), "forward's message is message()'s");
+        let g = ch.grads(&kept, d_message);
+        let mut all = [message, g.features, g.query, g.kv_w, g.kv_b].concat();
+        if let Some(gg) = g.gate {
+            let terms = [gg.per_pixel, gg.pe_point, gg.dist, gg.xp, gg.points, gg.folded, gg.gate_point];
+            all.extend(terms.concat().into_iter().chain(gg.gate2_w).chain(gg.gate2_b));
+        }
+        all.iter().map(|v| v.to_bits()).collect()
+    }
+
+    thread_local! {
+        /// Set by a test: every width takes the general body ([`Chunk::shape`]).
+        pub(super) static GENERAL_BODY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    }
+
+    /// The bodies compiled for widths 16 and 32 (four heads) give the general body's bits, the
+    /// message and every gradient, at every vector level.
+    #[test]
+    fn the_widths_compiled_apart_give_the_general_bits() {
+        for (gated, c, heads) in [(true, 16, 4), (false, 16, 4), (true, 32, 4), (false, 32, 4)] {
+            let (len, k) = (45, 16);
+            let (idx, parts) = inputs(len, 11, k, c, gated, 29);
+            let ch = chunk(&idx, &parts, k, c, heads);
+            let d_message = values(len * c, 31);
+            at_every_simd_level(|level| {
+                assert_eq!(ch.shape(), (c, c / heads), "width {c} has a body of its own");
+                let compiled_apart = all_bits(&ch, &d_message);
+                GENERAL_BODY.with(|g| g.set(true));
+                let general = all_bits(&ch, &d_message);
+                GENERAL_BODY.with(|g| g.set(false));
+                assert!(compiled_apart == general, "gated {gated}, width {c}, {level:?}: the bits differ");
+            });
         }
     }
 

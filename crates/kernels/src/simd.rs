@@ -8,7 +8,25 @@ pub use geom::{SimdLevel, detected_simd_level, set_simd_level, simd_level};
 /// method `$avx`) where the CPU has it (`geom::simd_level`), and as compiled for the portable
 /// target elsewhere: the same code, eight lanes or four. `$body` must be `#[inline(always)]`,
 /// so that it is compiled into each.
+///
+/// `$name<C, D>` makes the three generic over `const` widths (`usize`), handed to `$body`.
 macro_rules! with_avx2 {
+    ($name:ident<$($g:ident),+>, $avx:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty, $body:ident) => {
+        fn $name<$(const $g: usize),+>(&self, $($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            if geom::simd_level() >= geom::SimdLevel::Avx2 {
+                // SAFETY: the CPU has AVX2.
+                return unsafe { self.$avx::<$($g),+>($($arg),*) };
+            }
+            self.$body::<$($g),+>($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        unsafe fn $avx<$(const $g: usize),+>(&self, $($arg: $ty),*) -> $ret {
+            self.$body::<$($g),+>($($arg),*)
+        }
+    };
     ($name:ident, $avx:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty, $body:ident) => {
         fn $name(&self, $($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
