@@ -200,7 +200,7 @@ impl Chunk<'_> {
     /// general body (tested).
     fn shape(&self) -> (usize, usize) {
         #[cfg(test)]
-        if tests::GENERAL_BODY.with(std::cell::Cell::get) {
+        if crate::simd::general_body() {
             return (0, 0);
         }
         match (self.c, self.c / self.heads) {
@@ -646,11 +646,6 @@ mod tests {
         all.iter().map(|v| v.to_bits()).collect()
     }
 
-    thread_local! {
-        /// Set by a test: every width takes the general body ([`Chunk::shape`]).
-        pub(super) static GENERAL_BODY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-    }
-
     /// The bodies compiled for widths 16 and 32 (four heads) give the general body's bits, the
     /// message and every gradient, at every vector level.
     #[test]
@@ -663,9 +658,7 @@ mod tests {
             at_every_simd_level(|level| {
                 assert_eq!(ch.shape(), (c, c / heads), "width {c} has a body of its own");
                 let compiled_apart = all_bits(&ch, &d_message);
-                GENERAL_BODY.with(|g| g.set(true));
-                let general = all_bits(&ch, &d_message);
-                GENERAL_BODY.with(|g| g.set(false));
+                let general = crate::simd::with_general_body(|| all_bits(&ch, &d_message));
                 assert!(compiled_apart == general, "gated {gated}, width {c}, {level:?}: the bits differ");
             });
         }

@@ -29,7 +29,7 @@ use std::mem::MaybeUninit;
 
 use crate::fresh;
 use crate::math::{logistic, matmul_t_fresh};
-use crate::simd::with_avx2;
+use crate::simd::{at_width, with_avx2};
 
 /// Rows per task. Fixed, so the sums' order (and the result, bit for bit) is the same on every
 /// machine.
@@ -188,17 +188,37 @@ impl Layer<'_> {
     // The passes over one block of rows `[rows × cout]`. Each row's loop runs over the columns,
     // so it is vectorised across them (eight lanes with AVX2); a column's sum still adds its
     // rows one at a time in order, in f64, so the sums are the same whatever the lane count.
-    with_avx2!(block_stats, block_stats_avx2, (yb: &mut [f32]) -> BlockStats, block_stats_body);
-    with_avx2!(normalise, normalise_avx2, (yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) -> (), normalise_body);
-    with_avx2!(activation_sums, activation_sums_avx2, (gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), activation_sums_body);
-    with_avx2!(norm_backward, norm_backward_avx2, (dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
+    // PMP-Net's widths (16, 32, 64 at the benchmark's size) are compiled apart, `CO` the width
+    // (`crate::simd::at_width`); 0 reads it from the layer.
+    fn block_stats(&self, yb: &mut [f32]) -> BlockStats {
+        at_width!(self.cout, self.block_stats_at(yb))
+    }
+    fn normalise(&self, yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) {
+        at_width!(self.cout, self.normalise_at(yb, ob, mean, inv))
+    }
+    fn activation_sums(&self, gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>) {
+        at_width!(self.cout, self.activation_sums_at(gb, hb))
+    }
+    fn norm_backward(&self, dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64> {
+        at_width!(self.cout, self.norm_backward_at(dy, gb, hb, means))
+    }
+    with_avx2!(block_stats_at<CO>, block_stats_avx2, (yb: &mut [f32]) -> BlockStats, block_stats_body);
+    with_avx2!(normalise_at<CO>, normalise_avx2, (yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) -> (), normalise_body);
+    with_avx2!(activation_sums_at<CO>, activation_sums_avx2, (gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), activation_sums_body);
+    with_avx2!(norm_backward_at<CO>, norm_backward_avx2, (dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
+
+    /// The layer's width in a body compiled for `CO` (0: read from the layer).
+    #[inline(always)]
+    fn width<const CO: usize>(&self) -> usize {
+        if CO == 0 { self.cout } else { CO }
+    }
 
     /// `y += b` per row (when the layer has a bias), then the block's column means and sums of
     /// squared deviations from them (about the mean rounded to f32, each square in f32, the sums
     /// in f64), the block in cache.
     #[inline(always)]
-    fn block_stats_body(&self, yb: &mut [f32]) -> BlockStats {
-        let cout = self.cout;
+    fn block_stats_body<const CO: usize>(&self, yb: &mut [f32]) -> BlockStats {
+        let cout = self.width::<CO>();
         let rows = yb.len() / cout;
         let mut sum = vec![0.0f64; cout];
         for row in yb.chunks_exact_mut(cout) {
@@ -221,15 +241,15 @@ impl Layer<'_> {
 
     /// `ŷ = (y − μ)·inv` in place of `y`, and `out = act(γ·ŷ + β)` (every value of `ob` written).
     #[inline(always)]
-    fn normalise_body(&self, yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) {
+    fn normalise_body<const CO: usize>(&self, yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) {
         match self.act {
-            Activation::Relu => self.normalise_with(yb, ob, mean, inv, |z| z.max(0.0)),
-            Activation::Sigmoid => self.normalise_with(yb, ob, mean, inv, logistic),
+            Activation::Relu => self.normalise_with::<CO>(yb, ob, mean, inv, |z| z.max(0.0)),
+            Activation::Sigmoid => self.normalise_with::<CO>(yb, ob, mean, inv, logistic),
         }
     }
 
     #[inline(always)]
-    fn normalise_with(
+    fn normalise_with<const CO: usize>(
         &self,
         yb: &mut [f32],
         ob: &mut [MaybeUninit<f32>],
@@ -238,7 +258,8 @@ impl Layer<'_> {
         act: impl Fn(f32) -> f32,
     ) {
         let per_column = || mean.iter().zip(inv).zip(self.gamma.iter().zip(self.beta));
-        for (yr, or) in yb.chunks_exact_mut(self.cout).zip(ob.chunks_exact_mut(self.cout)) {
+        let cout = self.width::<CO>();
+        for (yr, or) in yb.chunks_exact_mut(cout).zip(ob.chunks_exact_mut(cout)) {
             yr.iter_mut().zip(or.iter_mut()).zip(per_column()).for_each(|((y, o), ((&mu, &inv), (&g, &b)))| {
                 let h = (*y - mu) * inv;
                 *y = h;
@@ -250,16 +271,21 @@ impl Layer<'_> {
     /// `(Σ a, Σ a·ŷ)` per column, `a = dz·act'(γ·ŷ + β)` for `dz` in `gb` (the ReLU's mask
     /// `[z > 0]` or the logistic's `s·(1 − s)`).
     #[inline(always)]
-    fn activation_sums_body(&self, gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>) {
+    fn activation_sums_body<const CO: usize>(&self, gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>) {
         match self.act {
-            Activation::Relu => self.activation_sums_with(gb, hb, relu_grad),
-            Activation::Sigmoid => self.activation_sums_with(gb, hb, logistic_grad),
+            Activation::Relu => self.activation_sums_with::<CO>(gb, hb, relu_grad),
+            Activation::Sigmoid => self.activation_sums_with::<CO>(gb, hb, logistic_grad),
         }
     }
 
     #[inline(always)]
-    fn activation_sums_with(&self, gb: &[f32], hb: &[f32], act_grad: impl Fn(f32, f32) -> f32) -> (Vec<f64>, Vec<f64>) {
-        let cout = self.cout;
+    fn activation_sums_with<const CO: usize>(
+        &self,
+        gb: &[f32],
+        hb: &[f32],
+        act_grad: impl Fn(f32, f32) -> f32,
+    ) -> (Vec<f64>, Vec<f64>) {
+        let cout = self.width::<CO>();
         let (mut sa, mut sah) = (vec![0.0f64; cout], vec![0.0f64; cout]);
         for (gr, hr) in gb.chunks_exact(cout).zip(hb.chunks_exact(cout)) {
             let per_column = self.gamma.iter().zip(self.beta).zip(sa.iter_mut().zip(sah.iter_mut()));
@@ -275,15 +301,21 @@ impl Layer<'_> {
     /// `dy = γ/√(σ² + ε)·(a − mean(a) − ŷ·mean(a·ŷ))` into `dy` (every value written), `a`
     /// recomputed from `dz` in `gb`; returns `Σ dy` per column.
     #[inline(always)]
-    fn norm_backward_body(&self, dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64> {
+    fn norm_backward_body<const CO: usize>(
+        &self,
+        dy: &mut [MaybeUninit<f32>],
+        gb: &[f32],
+        hb: &[f32],
+        means: &Means,
+    ) -> Vec<f64> {
         match self.act {
-            Activation::Relu => self.norm_backward_with(dy, gb, hb, means, relu_grad),
-            Activation::Sigmoid => self.norm_backward_with(dy, gb, hb, means, logistic_grad),
+            Activation::Relu => self.norm_backward_with::<CO>(dy, gb, hb, means, relu_grad),
+            Activation::Sigmoid => self.norm_backward_with::<CO>(dy, gb, hb, means, logistic_grad),
         }
     }
 
     #[inline(always)]
-    fn norm_backward_with(
+    fn norm_backward_with<const CO: usize>(
         &self,
         dy: &mut [MaybeUninit<f32>],
         gb: &[f32],
@@ -291,7 +323,7 @@ impl Layer<'_> {
         means: &Means,
         act_grad: impl Fn(f32, f32) -> f32,
     ) -> Vec<f64> {
-        let cout = self.cout;
+        let cout = self.width::<CO>();
         let mut db = vec![0.0f64; cout];
         for ((dr, gr), hr) in dy.chunks_exact_mut(cout).zip(gb.chunks_exact(cout)).zip(hb.chunks_exact(cout)) {
             let params = self.gamma.iter().zip(self.beta);
@@ -473,6 +505,33 @@ mod tests {
             }
             assert!(grads.db.iter().all(|v| v.abs() < 1e-3), "db is Σ dy, zero up to rounding under batch norm");
             assert!(l.backward(&x, &saved, &g, false).dx.is_none(), "dx only when asked for");
+        }
+    }
+
+    /// The bodies compiled for widths 16, 32 and 64 give the general body's bits: the output, ŷ,
+    /// the statistics and every gradient, both activations, with and without a bias.
+    #[test]
+    fn the_widths_compiled_apart_give_the_general_bits() {
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let cases = [(16, Activation::Relu, true), (32, Activation::Sigmoid, false), (64, Activation::Relu, false)];
+        for (cout, act, bias) in cases {
+            let (m, cin) = (BLOCK + 37, 7);
+            let (x, w, b) = (values(m * cin, 11, 1.0), values(cout * cin, 12, 0.5), values(cout, 13, 0.3));
+            let gamma: Vec<f32> = values(cout, 14, 0.5).iter().map(|v| v + 1.0).collect();
+            let (beta, g) = (values(cout, 15, 0.4), values(m * cout, 16, 1.0));
+            let l = Layer { w: &w, b: bias.then_some(&b[..]), gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5, act };
+            let run = || {
+                let (out, saved) = l.forward(&x);
+                let gr = l.backward(&x, &saved, &g, true);
+                let parts = [out, saved.xhat, saved.mean, saved.var, gr.dx.unwrap(), gr.dw, gr.db, gr.dgamma, gr.dbeta];
+                parts.concat().iter().map(|v| v.to_bits()).collect::<Vec<u32>>()
+            };
+            crate::testing::at_every_simd_level(|level| {
+                // On one worker thread, the one whose switch is set.
+                let apart = one.install(run);
+                let general = one.install(|| crate::simd::with_general_body(run));
+                assert!(apart == general, "width {cout}, {act:?}, bias {bias}, {level:?}: the bits differ");
+            });
         }
     }
 

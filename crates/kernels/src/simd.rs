@@ -45,3 +45,43 @@ macro_rules! with_avx2 {
     };
 }
 pub(crate) use with_avx2;
+
+/// `$self.$method::<W>(args)` with `W` = `$width` where it is one of the widths the kernels
+/// compile apart (16, 32, 64), else `W = 0`: the body that reads the width at run time. With
+/// the width a constant, a row's loops are unrolled into whole vectors; at a width known only at
+/// run time, short rows ran mostly in the loops' scalar remainders (docs/performance.md, "The
+/// chunk's rows in vector lanes").
+macro_rules! at_width {
+    ($width:expr, $self:ident.$method:ident($($arg:expr),*)) => {
+        match $width {
+            #[cfg(test)]
+            _ if crate::simd::general_body() => $self.$method::<0>($($arg),*),
+            16 => $self.$method::<16>($($arg),*),
+            32 => $self.$method::<32>($($arg),*),
+            64 => $self.$method::<64>($($arg),*),
+            _ => $self.$method::<0>($($arg),*),
+        }
+    };
+}
+pub(crate) use at_width;
+
+#[cfg(test)]
+thread_local! {
+    /// Set by a test: the widths compiled apart take the general body instead, on this thread.
+    static GENERAL_BODY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether this thread runs the general bodies ([`with_general_body`]).
+#[cfg(test)]
+pub(crate) fn general_body() -> bool {
+    GENERAL_BODY.with(std::cell::Cell::get)
+}
+
+/// `f()` with the widths compiled apart taking the general body on this thread.
+#[cfg(test)]
+pub(crate) fn with_general_body<T>(f: impl FnOnce() -> T) -> T {
+    GENERAL_BODY.with(|g| g.set(true));
+    let out = f();
+    GENERAL_BODY.with(|g| g.set(false));
+    out
+}
