@@ -9,6 +9,8 @@
 
 use rayon::prelude::*;
 
+use crate::simd::{at_width, with_avx2};
+
 /// Groups per task.
 const GROUPS_PER_TASK: usize = 64;
 
@@ -19,23 +21,45 @@ pub fn forward(x: &[f32], groups: usize, k: usize, c: usize) -> (Vec<f32>, Vec<u
     assert_eq!(x.len(), groups * k * c, "group_max: x is not [groups·k × c]");
     let mut max = vec![0.0f32; groups * c];
     let mut arg = vec![0u32; groups * c];
+    let pool = Pool { k, c };
     max.par_chunks_mut(GROUPS_PER_TASK * c)
         .zip(arg.par_chunks_mut(GROUPS_PER_TASK * c))
         .zip(x.par_chunks(GROUPS_PER_TASK * k * c))
-        .for_each(|((mb, ab), xb)| {
-            for ((m, a), group) in mb.chunks_exact_mut(c).zip(ab.chunks_exact_mut(c)).zip(xb.chunks_exact(k * c)) {
-                m.copy_from_slice(&group[..c]);
-                for (r, row) in group.chunks_exact(c).enumerate().skip(1) {
-                    for ((m, a), &v) in m.iter_mut().zip(a.iter_mut()).zip(row) {
-                        if v > *m {
-                            *m = v;
-                            *a = r as u32;
-                        }
-                    }
+        .for_each(|((mb, ab), xb)| pool.task(mb, ab, xb));
+    (max, arg)
+}
+
+/// One task's groups of `k` rows, `c` columns: the pooling compiled for AVX2, and at the widths
+/// compiled apart (`crate::simd::at_width`).
+struct Pool {
+    k: usize,
+    c: usize,
+}
+
+impl Pool {
+    fn task(&self, mb: &mut [f32], ab: &mut [u32], xb: &[f32]) {
+        at_width!(self.c, self.task_at(mb, ab, xb))
+    }
+
+    with_avx2!(task_at<C>, task_avx2, (mb: &mut [f32], ab: &mut [u32], xb: &[f32]) -> (), task_body);
+
+    /// The maxima of the task's groups into `mb` and their rows into `ab`. The update is a
+    /// select on every lane (a strict `>`, so the first row to reach the maximum keeps it), which
+    /// runs in vector lanes where a branch per value did not.
+    #[inline(always)]
+    fn task_body<const C: usize>(&self, mb: &mut [f32], ab: &mut [u32], xb: &[f32]) {
+        let (k, c) = (self.k, if C == 0 { self.c } else { C });
+        for ((m, a), group) in mb.chunks_exact_mut(c).zip(ab.chunks_exact_mut(c)).zip(xb.chunks_exact(k * c)) {
+            m.copy_from_slice(&group[..c]);
+            for (r, row) in group.chunks_exact(c).enumerate().skip(1) {
+                for ((m, a), &v) in m.iter_mut().zip(a.iter_mut()).zip(row) {
+                    let take = v > *m;
+                    *m = if take { v } else { *m };
+                    *a = if take { r as u32 } else { *a };
                 }
             }
-        });
-    (max, arg)
+        }
+    }
 }
 
 /// The adjoint: `dmax: [groups × c]` → `dx: [groups·k × c]`, each value at the row its maximum
@@ -66,14 +90,19 @@ mod tests {
     /// group of a single row.
     #[test]
     fn maxima_their_rows_and_the_adjoint_follow_the_definition() {
-        for (groups, k, c) in [(GROUPS_PER_TASK * 2 + 5, 7, 3), (3, 1, 4), (1, 32, 33)] {
+        for (groups, k, c) in
+            [(GROUPS_PER_TASK * 2 + 5, 7, 3), (3, 1, 4), (1, 32, 33), (GROUPS_PER_TASK + 3, 32, 32), (5, 16, 64)]
+        {
             let mut x = values(groups * k * c, 11, 1.0);
             // Group 0 repeats its first row everywhere: every column ties, row 0 wins.
             for r in 1..k {
                 let (first, rest) = x.split_at_mut(r * c);
                 rest[..c].copy_from_slice(&first[..c]);
             }
-            let (max, arg) = forward(&x, groups, k, c);
+            let mut runs = Vec::new();
+            crate::testing::at_every_simd_level(|_| runs.push(forward(&x, groups, k, c)));
+            assert!(runs.windows(2).all(|w| w[0] == w[1]), "every vector path gives the same maxima and rows");
+            let (max, arg) = runs.swap_remove(0);
             for g in 0..groups {
                 for col in 0..c {
                     let column: Vec<f32> = (0..k).map(|r| x[(g * k + r) * c + col]).collect();
