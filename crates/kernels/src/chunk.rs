@@ -16,10 +16,22 @@
 use std::ops::Range;
 
 use crate::math::{dot, feature_map_slope, matmul, matmul_t, phi, sigmoid};
-use crate::simd::with_avx2;
+use crate::simd::{width, with_avx2};
 
 /// Pixels per pass: with K = 16 and C = 32 each of the block's buffers is 64 KB.
 const BLOCK: usize = 32;
+
+/// `$self.$method::<C, DH>(args)` for the chunk's [`Chunk::shape`]: its body compiled apart, or
+/// the general one (`<0, 0>`).
+macro_rules! at_shape {
+    ($self:ident.$method:ident($($arg:expr),*)) => {
+        match $self.shape() {
+            (16, 4) => $self.$method::<16, 4>($($arg),*),
+            (32, 8) => $self.$method::<32, 8>($($arg),*),
+            _ => $self.$method::<0, 0>($($arg),*),
+        }
+    };
+}
 
 /// ACA's gate terms on the host (row-major, the layouts of `model`'s chunk terms; the bias zero
 /// where the layer has none). Its gradients have the same layout.
@@ -212,24 +224,16 @@ impl Chunk<'_> {
     /// `(C, C / heads)` of a body compiled for `<C, DH>` (0: read from the chunk).
     #[inline(always)]
     fn widths<const C: usize, const DH: usize>(&self) -> (usize, usize) {
-        let c = if C == 0 { self.c } else { C };
-        (c, if DH == 0 { c / self.heads } else { DH })
+        let c = width::<C>(self.c);
+        (c, width::<DH>(c / self.heads))
     }
 
     fn block_message(&self, px: Range<usize>, b: &mut Block, st: &mut Staging, out: &mut [f32]) {
-        match self.shape() {
-            (16, 4) => self.block_message_at::<16, 4>(px, b, st, out),
-            (32, 8) => self.block_message_at::<32, 8>(px, b, st, out),
-            _ => self.block_message_at::<0, 0>(px, b, st, out),
-        }
+        at_shape!(self.block_message_at(px, b, st, out))
     }
 
     fn block_grads(&self, px: Range<usize>, b: &Block, d: &mut Block, st: &mut Staging, dm: &[f32], g: &mut Grads) {
-        match self.shape() {
-            (16, 4) => self.block_grads_at::<16, 4>(px, b, d, st, dm, g),
-            (32, 8) => self.block_grads_at::<32, 8>(px, b, d, st, dm, g),
-            _ => self.block_grads_at::<0, 0>(px, b, d, st, dm, g),
-        }
+        at_shape!(self.block_grads_at(px, b, d, st, dm, g))
     }
 
     with_avx2!(
@@ -293,7 +297,7 @@ impl Chunk<'_> {
     /// attention's input).
     #[inline(always)]
     fn block_forward<const C: usize>(&self, px: &Range<usize>, b: &mut Block, st: &mut Staging) {
-        let (k, c) = (self.k, if C == 0 { self.c } else { C });
+        let (k, c) = (self.k, width::<C>(self.c));
         let rows = px.len() * k;
         let idx = &self.idx[px.start * k..px.end * k];
         if let Some(g) = &self.gate {
@@ -332,7 +336,7 @@ impl Chunk<'_> {
     /// block's gate (`F_pk` where there is none: `gate` empty), into `st`.
     #[inline(always)]
     fn stage<const C: usize>(&self, idx: &[usize], gate: &[f32], st: &mut Staging) {
-        let (c, rows) = (if C == 0 { self.c } else { C }, idx.len());
+        let (c, rows) = (width::<C>(self.c), idx.len());
         for (row, &j) in st.feats[..rows * c].chunks_exact_mut(c).zip(idx) {
             row.copy_from_slice(&self.features[j * c..(j + 1) * c]); // F_pk
         }

@@ -9,7 +9,7 @@
 
 use rayon::prelude::*;
 
-use crate::simd::{at_width, with_avx2};
+use crate::simd::{at_width, width, with_avx2};
 
 /// Groups per task.
 const GROUPS_PER_TASK: usize = 64;
@@ -48,7 +48,7 @@ impl Pool {
     /// runs in vector lanes where a branch per value did not.
     #[inline(always)]
     fn task_body<const C: usize>(&self, mb: &mut [f32], ab: &mut [u32], xb: &[f32]) {
-        let (k, c) = (self.k, if C == 0 { self.c } else { C });
+        let (k, c) = (self.k, width::<C>(self.c));
         for ((m, a), group) in mb.chunks_exact_mut(c).zip(ab.chunks_exact_mut(c)).zip(xb.chunks_exact(k * c)) {
             m.copy_from_slice(&group[..c]);
             for (r, row) in group.chunks_exact(c).enumerate().skip(1) {

@@ -29,7 +29,7 @@ use std::mem::MaybeUninit;
 
 use crate::fresh;
 use crate::math::{logistic, matmul_t_fresh};
-use crate::simd::{at_width, with_avx2};
+use crate::simd::{at_width, width, with_avx2};
 
 /// Rows per task. Fixed, so the sums' order (and the result, bit for bit) is the same on every
 /// machine.
@@ -207,18 +207,12 @@ impl Layer<'_> {
     with_avx2!(activation_sums_at<CO>, activation_sums_avx2, (gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), activation_sums_body);
     with_avx2!(norm_backward_at<CO>, norm_backward_avx2, (dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
 
-    /// The layer's width in a body compiled for `CO` (0: read from the layer).
-    #[inline(always)]
-    fn width<const CO: usize>(&self) -> usize {
-        if CO == 0 { self.cout } else { CO }
-    }
-
     /// `y += b` per row (when the layer has a bias), then the block's column means and sums of
     /// squared deviations from them (about the mean rounded to f32, each square in f32, the sums
     /// in f64), the block in cache.
     #[inline(always)]
     fn block_stats_body<const CO: usize>(&self, yb: &mut [f32]) -> BlockStats {
-        let cout = self.width::<CO>();
+        let cout = width::<CO>(self.cout);
         let rows = yb.len() / cout;
         let mut sum = vec![0.0f64; cout];
         for row in yb.chunks_exact_mut(cout) {
@@ -258,7 +252,7 @@ impl Layer<'_> {
         act: impl Fn(f32) -> f32,
     ) {
         let per_column = || mean.iter().zip(inv).zip(self.gamma.iter().zip(self.beta));
-        let cout = self.width::<CO>();
+        let cout = width::<CO>(self.cout);
         for (yr, or) in yb.chunks_exact_mut(cout).zip(ob.chunks_exact_mut(cout)) {
             yr.iter_mut().zip(or.iter_mut()).zip(per_column()).for_each(|((y, o), ((&mu, &inv), (&g, &b)))| {
                 let h = (*y - mu) * inv;
@@ -285,7 +279,7 @@ impl Layer<'_> {
         hb: &[f32],
         act_grad: impl Fn(f32, f32) -> f32,
     ) -> (Vec<f64>, Vec<f64>) {
-        let cout = self.width::<CO>();
+        let cout = width::<CO>(self.cout);
         let (mut sa, mut sah) = (vec![0.0f64; cout], vec![0.0f64; cout]);
         for (gr, hr) in gb.chunks_exact(cout).zip(hb.chunks_exact(cout)) {
             let per_column = self.gamma.iter().zip(self.beta).zip(sa.iter_mut().zip(sah.iter_mut()));
@@ -323,7 +317,7 @@ impl Layer<'_> {
         means: &Means,
         act_grad: impl Fn(f32, f32) -> f32,
     ) -> Vec<f64> {
-        let cout = self.width::<CO>();
+        let cout = width::<CO>(self.cout);
         let mut db = vec![0.0f64; cout];
         for ((dr, gr), hr) in dy.chunks_exact_mut(cout).zip(gb.chunks_exact(cout)).zip(hb.chunks_exact(cout)) {
             let params = self.gamma.iter().zip(self.beta);

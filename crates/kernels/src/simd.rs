@@ -65,6 +65,13 @@ macro_rules! at_width {
 }
 pub(crate) use at_width;
 
+/// The width in a body compiled for `W` ([`at_width`]): `W`, or `run_time` in the general body
+/// (`W = 0`).
+#[inline(always)]
+pub(crate) const fn width<const W: usize>(run_time: usize) -> usize {
+    if W == 0 { run_time } else { W }
+}
+
 #[cfg(test)]
 thread_local! {
     /// Set by a test: the widths compiled apart take the general body instead, on this thread.
