@@ -3,7 +3,10 @@
 //! One `relu(BN(x·Wᵀ + b))` layer of PMP-Net's set abstractions at the synthetic benchmark's size
 //! (batch 4, 1,024 points, PMP-Net width 32): SA1's layers over 4 × 512 centres × 32 neighbours
 //! = 65,536 rows (3 + 3 → 16, 16 → 16, 16 → 32) and SA2's over 4 × 128 × 32 = 16,384 rows
-//! (32 + 3 → 32, 32 → 64), forward and backward (with `dx`), on one thread and on all threads.
+//! (32 + 3 → 32, 32 → 64); and three of the layers with few rows, where the blocks decide how
+//! many cores work (`kernels::linear_bn::block_rows`): SA3's over 4 × 128 centres (64 + 3 → 64,
+//! 128 → 256), FP2's over 4 × 512 points (96 → 64). Forward and backward (with `dx`), on one
+//! thread and on all threads.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use kernels::linear_bn::{Activation, Layer};
@@ -21,6 +24,9 @@ fn bench(c: &mut Criterion) {
         ("sa1_16_to_32", 65_536, 16, 32),
         ("sa2_35_to_32", 16_384, 35, 32),
         ("sa2_32_to_64", 16_384, 32, 64),
+        ("sa3_67_to_64", 512, 67, 64),
+        ("sa3_128_to_256", 512, 128, 256),
+        ("fp2_96_to_64", 2048, 96, 64),
     ] {
         let x = values(m * cin, 1, 1.0);
         let w = values(cout * cin, 2, 0.5);

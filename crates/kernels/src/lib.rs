@@ -16,6 +16,9 @@
 //! - [`gru`]: GCMF's ConvGRU;
 //! - [`linear_bn`]: a shared-MLP layer over rows with batch norm in training, PMP-Net's set
 //!   abstractions and recurrent units;
+//! - [`linear`]: a linear layer over rows and its gradients, the attention layers' projections
+//!   in training;
+//! - [`rows`]: how a layer over rows is cut into tasks;
 //! - [`grouping`]: a set abstraction's (centre, neighbour) rows and their adjoint;
 //! - [`interpolation`]: a feature propagation's three-nearest interpolation and its adjoint;
 //! - [`group_max`]: the maximum over each group of rows and its adjoint, the set abstractions' pooling;
@@ -47,9 +50,11 @@ pub mod group_max;
 pub mod grouping;
 pub mod gru;
 pub mod interpolation;
+pub mod linear;
 pub mod linear_bn;
 pub mod math;
 pub mod resample;
+pub mod rows;
 pub mod simd;
 pub mod tail;
 pub mod testing;

@@ -15,13 +15,14 @@
 //! (PMP-Net's recurrent units' gates, `crate`'s users in `model::point::unit`), `a = dz·s·(1 − s)`
 //! with `s = σ(γ·ŷ + β)` recomputed from `ŷ`, the rest unchanged.
 //!
-//! Rows run in blocks of [`BLOCK`] side by side, and each part makes as few passes over the whole
+//! Rows run in blocks of [`block_rows`] side by side, and each part makes as few passes over the whole
 //! tensor as its sums allow. Forward: the product, its block's mean and squared deviations while
 //! the block is in cache (in `f64`, the blocks' statistics joined in block order by Chan et al.'s
 //! pairwise update), then one pass that normalises. Backward: one pass for the sums `Σ a`,
 //! `Σ a·ŷ`, then one that recomputes `a` per block and takes `dy`, its part of `dW` and `db`, and
 //! the block's `dx` while `dy` is in cache, so neither `a` nor `dy` is ever stored whole. The
-//! blocks are fixed and joined in order, so the result does not depend on the number of threads.
+//! blocks depend on `M` alone and are joined in order, so the result does not depend on the
+//! number of threads.
 
 use rayon::prelude::*;
 
@@ -29,11 +30,8 @@ use std::mem::MaybeUninit;
 
 use crate::fresh;
 use crate::math::{logistic, matmul_t_fresh};
+use crate::rows::{add_in_block_order, block_rows};
 use crate::simd::{at_width, width, with_avx2};
-
-/// Rows per task. Fixed, so the sums' order (and the result, bit for bit) is the same on every
-/// machine.
-pub const BLOCK: usize = 2048;
 
 /// The function after the norm.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -100,10 +98,11 @@ impl Layer<'_> {
     pub fn forward(&self, x: &[f32]) -> (Vec<f32>, Saved) {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
+        let block = block_rows(m);
         // The product per block, and the block's statistics while it is in cache.
         let mut stats: Vec<BlockStats> = Vec::new();
         let product = |y: &mut [MaybeUninit<f32>]| {
-            stats = (y.par_chunks_mut(BLOCK * cout).zip(x.par_chunks(BLOCK * cin)))
+            stats = (y.par_chunks_mut(block * cout).zip(x.par_chunks(block * cin)))
                 .map(|(yb, xb)| {
                     let rows = xb.len() / cin;
                     self.block_stats(matmul_t_fresh(yb, xb, false, self.w, true, rows, cin, cout))
@@ -117,7 +116,7 @@ impl Layer<'_> {
         let var: Vec<f32> = total.m2.iter().map(|&v| (v / m as f64) as f32).collect();
         let inv = self.inv_std(&var);
         let normalised = |out: &mut [MaybeUninit<f32>]| {
-            (y.par_chunks_mut(BLOCK * cout).zip(out.par_chunks_mut(BLOCK * cout)))
+            (y.par_chunks_mut(block * cout).zip(out.par_chunks_mut(block * cout)))
                 .for_each(|(yb, ob)| self.normalise(yb, ob, &mean, &inv))
         };
         // SAFETY: `normalise` writes each block of `out` whole.
@@ -132,12 +131,13 @@ impl Layer<'_> {
     pub fn backward(&self, x: &[f32], saved: &Saved, dout: &[f32], need_dx: bool) -> Grads {
         let m = self.check(x);
         let (cin, cout) = (self.cin, self.cout);
+        let block = block_rows(m);
         assert!(dout.len() == m * cout && saved.xhat.len() == m * cout, "linear_bn: sizes");
         // a = dz·act'(z) (Burn's ReLU passes no gradient where its output is 0): per block its
         // column sums Σ a (dβ) and Σ a·ŷ (dγ), without storing a.
         let parts: Vec<(Vec<f64>, Vec<f64>)> = dout
-            .par_chunks(BLOCK * cout)
-            .zip(saved.xhat.par_chunks(BLOCK * cout))
+            .par_chunks(block * cout)
+            .zip(saved.xhat.par_chunks(block * cout))
             .map(|(gb, hb)| self.activation_sums(gb, hb))
             .collect();
         let (dbeta, dgamma): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
@@ -151,10 +151,10 @@ impl Layer<'_> {
         // Without dx, every block gets an empty slice.
         let mut parts: Vec<(Vec<f32>, Vec<f64>)> = Vec::new();
         let blocks = |dx: &mut [MaybeUninit<f32>]| {
-            let mut dx_blocks: Vec<&mut [MaybeUninit<f32>]> = dx.chunks_mut(BLOCK * cin).collect();
-            dx_blocks.resize_with(m.div_ceil(BLOCK), Default::default);
-            parts = (dout.par_chunks(BLOCK * cout).zip(saved.xhat.par_chunks(BLOCK * cout)))
-                .zip(x.par_chunks(BLOCK * cin).zip(dx_blocks.into_par_iter()))
+            let mut dx_blocks: Vec<&mut [MaybeUninit<f32>]> = dx.chunks_mut(block * cin).collect();
+            dx_blocks.resize_with(m.div_ceil(block), Default::default);
+            parts = (dout.par_chunks(block * cout).zip(saved.xhat.par_chunks(block * cout)))
+                .zip(x.par_chunks(block * cin).zip(dx_blocks.into_par_iter()))
                 .map(|((gb, hb), (xb, dxb))| {
                     let rows = xb.len() / cin;
                     let mut db = Vec::new();
@@ -175,12 +175,7 @@ impl Layer<'_> {
         // SAFETY: with `need_dx` the blocks cover `dx` and `matmul_t_fresh` writes each whole;
         // without it `dx` is empty.
         let dx = unsafe { fresh::filled(if need_dx { m * cin } else { 0 }, blocks) };
-        let mut dw = vec![0.0f32; cout * cin];
-        let mut db = vec![0.0f64; cout];
-        for (pw, pb) in &parts {
-            dw.iter_mut().zip(pw).for_each(|(d, p)| *d += p);
-            db.iter_mut().zip(pb).for_each(|(d, p)| *d += p);
-        }
+        let (dw, db) = add_in_block_order(&parts, cout * cin, cout);
         let f = |v: Vec<f64>| v.into_iter().map(|s| s as f32).collect();
         Grads { dx: need_dx.then_some(dx), dw, db: f(db), dgamma: f(dgamma), dbeta: f(dbeta) }
     }
@@ -388,6 +383,7 @@ fn add_in_order(parts: Vec<Vec<f64>>, cols: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rows::BLOCK;
     use crate::testing::values;
 
     /// The layer written out in f64: `(out, ŷ, μ, σ²)`.
