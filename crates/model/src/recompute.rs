@@ -118,8 +118,9 @@ pub fn recorded_steps() -> usize {
     RECORDED.load(Ordering::Relaxed)
 }
 
-/// `f` over the row chunks `[s, s + chunk)` of `rows` (each `[M, ·]`), concatenated: `[M, C]`.
-/// Without autodiff the chunks run side by side on the CPU backends.
+/// `f` over row chunks of at most `chunk` rows of `rows` (each `[M, ·]`, cut as
+/// [`chunk_ranges`] says), concatenated: `[M, C]`. Without autodiff the chunks run side by side
+/// on the CPU backends.
 pub fn chunked_rows<M>(
     layers: &M,
     rows: Vec<Tensor<2>>,
@@ -151,7 +152,7 @@ where
 {
     assert!(!rows.is_empty() && chunk > 0, "chunked_rows needs a row input and a chunk of at least one row");
     let m = rows[0].dims()[0];
-    let ranges: Vec<Range<usize>> = (0..m).step_by(chunk).map(|s| s..(s + chunk).min(m)).collect();
+    let ranges = chunk_ranges(m, chunk);
     // The layers count too (see `ops::has_tracked_params`).
     let tracked = rows.iter().chain(&whole).any(|t| t.is_autodiff()) || has_tracked_params(layers);
     let cpu = is_cpu(&rows[0]);
@@ -176,6 +177,35 @@ where
     }
     // Taped: one graph, built from this thread.
     evaluate(layers, &rows, &whole, &ranges, (&*f, None), false).0
+}
+
+/// Chunks a function of `m` rows takes at least, where each keeps [`MIN_CHUNK_ROWS`].
+const MIN_CHUNKS: usize = 4;
+
+/// The fewest rows of a chunk cut only to give the cores work ([`MIN_CHUNKS`]).
+const MIN_CHUNK_ROWS: usize = 256;
+
+/// The chunks of `m` rows: `⌈m / chunk⌉` of them, or more where that is under [`MIN_CHUNKS`]
+/// and the rows allow chunks of [`MIN_CHUNK_ROWS`], the rows shared out evenly (the first
+/// `m mod n` one row longer), none longer than `chunk`. GCMF's coarse stages at the
+/// benchmark's size have 1,536 and 6,144 pixels, one and three chunks of 2,048, so one core
+/// ran the last chunk alone; they now take four. A function of `m` and `chunk` alone, so the
+/// sums over chunks run in the same order on every machine.
+pub fn chunk_ranges(m: usize, chunk: usize) -> Vec<Range<usize>> {
+    if m == 0 {
+        return Vec::new();
+    }
+    let n = m.div_ceil(chunk).max(MIN_CHUNKS.min(m / MIN_CHUNK_ROWS)).max(1);
+    let (len, longer) = (m / n, m % n);
+    let mut start = 0;
+    (0..n)
+        .map(|i| {
+            let end = start + len + usize::from(i < longer);
+            let r = start..end;
+            start = end;
+            r
+        })
+        .collect()
 }
 
 /// Whether the tensor lives on one of Burn's CPU backends (chunks may run side by side).
@@ -592,6 +622,27 @@ mod tests {
         gradients_agree(crate::test_ndarray::ndarray_device().autodiff());
     }
 
+    /// The chunks cover the rows in order, none longer than asked, their lengths within one of
+    /// each other; a function of few rows still makes four chunks where they hold 256 rows.
+    #[test]
+    fn chunks_cover_the_rows_evenly() {
+        let lens = |m, c| chunk_ranges(m, c).iter().map(|r| r.len()).collect::<Vec<_>>();
+        assert_eq!(lens(23, 5), [5, 5, 5, 4, 4]);
+        assert_eq!(lens(1536, 2048), [384; 4]);
+        assert_eq!(lens(6144, 2048), [1536; 4]);
+        assert_eq!(lens(24_576, 2048), [2048; 12]);
+        assert_eq!(lens(600, 2048), [300, 300]);
+        assert_eq!(lens(100, 2048), [100]);
+        assert!(chunk_ranges(0, 8).is_empty());
+        for (m, c) in [(1, 1), (76_800, 2048), (5000, 7), (1023, 1000)] {
+            let r = chunk_ranges(m, c);
+            assert_eq!((r[0].start, r[r.len() - 1].end), (0, m));
+            assert!(r.windows(2).all(|w| w[0].end == w[1].start));
+            let (lo, hi) = (r.iter().map(|r| r.len()).min().unwrap(), r.iter().map(|r| r.len()).max().unwrap());
+            assert!(hi <= c && hi - lo <= 1 && lo > 0, "{m} rows in chunks of {c}: {lo}..{hi}");
+        }
+    }
+
     /// A [`ChunkKeep`] that keeps the first two chunks of five: each kept value reaches the
     /// backward of the chunk it was kept for, the other chunks' backward gets none, and the
     /// gradients are still the tape's (the backward here declines, so Burn's autodiff runs).
@@ -633,7 +684,7 @@ mod tests {
         let kept = run(Some(ChunkHost { backward, keep: Some(keep) }), Backprop::Recompute);
         let mut seen = seen.lock().unwrap().clone();
         seen.sort();
-        assert_eq!(seen, [(0, Some(0)), (5, Some(5)), (10, None), (15, None), (20, None)]);
+        assert_eq!(seen, [(0, Some(0)), (5, Some(5)), (10, None), (15, None), (19, None)]);
         let taped = run(None, Backprop::Tape);
         for (i, (a, b)) in kept.iter().zip(&taped).enumerate() {
             for (x, y) in a.iter().zip(b) {

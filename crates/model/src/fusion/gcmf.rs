@@ -30,9 +30,11 @@ use crate::recompute::{Backprop, ChunkBackward, ChunkFn, ChunkHost, ChunkKeep, K
 pub struct GcmfConfig {
     /// Attention heads (4 at w = 32, as LoFTR's 8 at 256 channels scaled down).
     pub heads: usize,
-    /// Pixels per cross-attention chunk. Small chunks keep each grouped `[pixels, K, C]`
-    /// tensor a few MB, so the allocator reuses memory instead of mapping fresh pages for every
-    /// tensor (the measured effect: docs/design.md, "Fusion cost").
+    /// Pixels per cross-attention chunk, at most (`crate::recompute::chunk_ranges` shares a
+    /// stage's pixels out evenly, and cuts a small stage into four chunks for the cores). Small
+    /// chunks keep each grouped `[pixels, K, C]` tensor a few MB, so the allocator reuses memory
+    /// instead of mapping fresh pages for every tensor (the measured effect: docs/design.md,
+    /// "Fusion cost").
     pub chunk_pixels: usize,
     /// Where the fused feature goes: `false` (default) only to the stage's post-fusion head;
     /// `true` also to the next stage's encoder, in place of the decoder output `x4` it would
@@ -219,9 +221,10 @@ impl Gcmf {
         // within the budget (from the first).
         let nbrs = geo.neighbours.clone();
         let per_chunk = kept_chunk_bytes(self.chunk_pixels, nbrs.slots, c, geo.aca.gate.is_some());
-        let (kept_chunks, chunk_pixels) = (self.kept_bytes / per_chunk.max(1), self.chunk_pixels);
+        // The budget in pixels: a chunk is kept when all of its pixels are within it.
+        let kept_pixels = (self.kept_bytes / per_chunk.max(1)) * self.chunk_pixels;
         let keep = move |l: &ChunkLayers, rows: &[Tensor<2>], whole: &[Tensor<2>], range: Range<usize>| {
-            if range.start / chunk_pixels >= kept_chunks {
+            if range.end > kept_pixels {
                 return None;
             }
             let inputs = [&rows[0], &rows[1], &whole[0], &whole[1]];
@@ -229,7 +232,7 @@ impl Gcmf {
                 chunk_terms::message_keeping(l.gate.as_ref(), &l.cross_attn, inputs, &nbrs, range, policy)?;
             Some((finish(&l.cross_attn, &rows[0], message, policy), kept))
         };
-        let keep: Option<Arc<ChunkKeep<ChunkLayers>>> = (kept_chunks > 0).then(|| Arc::new(keep) as _);
+        let keep: Option<Arc<ChunkKeep<ChunkLayers>>> = (kept_pixels > 0).then(|| Arc::new(keep) as _);
         // The chunk's gradients in the recomputed step's backward pass: on the host where
         // `ops::host_backward` allows, else Burn's autodiff through `chunk`.
         let nbrs = geo.neighbours.clone();
