@@ -4,7 +4,7 @@
 //! (batch 4, 1,024 points, PMP-Net width 32): SA1's layers over 4 × 512 centres × 32 neighbours
 //! = 65,536 rows (3 + 3 → 16, 16 → 16, 16 → 32) and SA2's over 4 × 128 × 32 = 16,384 rows
 //! (32 + 3 → 32, 32 → 64); and three of the layers with few rows, where the blocks decide how
-//! many cores work (`kernels::linear_bn::block_rows`): SA3's over 4 × 128 centres (64 + 3 → 64,
+//! many cores work (`kernels::rows::block_rows`): SA3's over 4 × 128 centres (64 + 3 → 64,
 //! 128 → 256), FP2's over 4 × 512 points (96 → 64). Forward and backward (with `dx`), on one
 //! thread and on all threads.
 

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::fresh;
 use crate::math::matmul_t_fresh;
-use crate::rows::{add_in_block_order, block_rows};
+use crate::rows::{add_in_block_order, block_rows, blocks_or_empty};
 
 /// A layer's parameters: `w: [C_in × C_out]`, the optional bias `[C_out]`.
 #[derive(Clone, Copy, Debug)]
@@ -71,9 +71,7 @@ impl Linear<'_> {
         assert_eq!(dy.len(), m * cout, "linear: dy is not [M × cout]");
         let mut parts: Vec<(Vec<f32>, Vec<f64>)> = Vec::new();
         let blocks = |dx: &mut [MaybeUninit<f32>]| {
-            // Without dx, every block gets an empty slice.
-            let mut dx_blocks: Vec<&mut [MaybeUninit<f32>]> = dx.chunks_mut(block * cin).collect();
-            dx_blocks.resize_with(m.div_ceil(block), Default::default);
+            let dx_blocks = blocks_or_empty(dx, block * cin, m.div_ceil(block));
             parts = (dy.par_chunks(block * cout).zip(x.par_chunks(block * cin)).zip(dx_blocks.into_par_iter()))
                 .map(|((gb, xb), dxb)| {
                     let rows = xb.len() / cin;
@@ -86,8 +84,10 @@ impl Linear<'_> {
                     if !dxb.is_empty() {
                         matmul_t_fresh(dxb, gb, false, self.w, true, rows, cout, cin);
                     }
-                    let mut db = vec![0.0f64; if self.b.is_some() { cout } else { 0 }];
-                    if !db.is_empty() {
+                    // With a bias, the block's column sums; without, none.
+                    let mut db = Vec::new();
+                    if self.b.is_some() {
+                        db.resize(cout, 0.0f64);
                         for row in gb.chunks_exact(cout) {
                             db.iter_mut().zip(row).for_each(|(s, &g)| *s += g as f64);
                         }

@@ -30,7 +30,7 @@ use std::mem::MaybeUninit;
 
 use crate::fresh;
 use crate::math::{logistic, matmul_t_fresh};
-use crate::rows::{add_in_block_order, block_rows};
+use crate::rows::{add_in_block_order, block_rows, blocks_or_empty};
 use crate::simd::{at_width, width, with_avx2};
 
 /// The function after the norm.
@@ -151,8 +151,7 @@ impl Layer<'_> {
         // Without dx, every block gets an empty slice.
         let mut parts: Vec<(Vec<f32>, Vec<f64>)> = Vec::new();
         let blocks = |dx: &mut [MaybeUninit<f32>]| {
-            let mut dx_blocks: Vec<&mut [MaybeUninit<f32>]> = dx.chunks_mut(block * cin).collect();
-            dx_blocks.resize_with(m.div_ceil(block), Default::default);
+            let dx_blocks = blocks_or_empty(dx, block * cin, m.div_ceil(block));
             parts = (dout.par_chunks(block * cout).zip(saved.xhat.par_chunks(block * cout)))
                 .zip(x.par_chunks(block * cin).zip(dx_blocks.into_par_iter()))
                 .map(|((gb, hb), (xb, dxb))| {

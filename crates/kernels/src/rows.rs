@@ -1,6 +1,8 @@
-//! How a layer over rows is cut into tasks for the cores ([`block_rows`]) and how the tasks'
-//! parts are joined ([`add_in_block_order`]), shared by [`crate::linear_bn`] and
-//! [`crate::linear`].
+//! How a layer over rows is cut into tasks for the cores ([`block_rows`], [`blocks_or_empty`])
+//! and how the tasks' parts are joined ([`add_in_block_order`]), shared by [`crate::linear_bn`]
+//! and [`crate::linear`].
+
+use std::mem::MaybeUninit;
 
 /// Rows per task, at most. A layer of fewer than `4·BLOCK` rows takes smaller blocks
 /// ([`block_rows`]), so that its parts still run on several cores.
@@ -17,6 +19,14 @@ const MIN_BLOCK: usize = 256;
 /// its result is the same, bit for bit) on every machine and thread count.
 pub fn block_rows(m: usize) -> usize {
     (1usize << (m / 4).max(1).ilog2()).clamp(MIN_BLOCK, BLOCK)
+}
+
+/// `buf` cut into `n` blocks of `len` values (the last may be shorter), or, where `buf` is
+/// empty (an input gradient not asked for), `n` empty blocks: one per block of rows either way.
+pub fn blocks_or_empty(buf: &mut [MaybeUninit<f32>], len: usize, n: usize) -> Vec<&mut [MaybeUninit<f32>]> {
+    let mut blocks: Vec<&mut [MaybeUninit<f32>]> = buf.chunks_mut(len).collect();
+    blocks.resize_with(n, Default::default);
+    blocks
 }
 
 /// The blocks' parts of a weight gradient (`n_w` values) and of a column sum (`n_b`, in f64),

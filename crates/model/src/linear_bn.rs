@@ -27,7 +27,7 @@ use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Tensor, TensorData};
 use kernels::linear_bn::{Activation, Layer, Saved};
 
-use crate::ops::{values, with_values};
+use crate::ops::{step_parent, values, with_values};
 
 /// `relu(bn(conv(x)))` for rows `x: [M, C_in]` → `[M, C_out]` (`conv` a 1×1 convolution
 /// `[C_out, C_in, 1, 1]`): the host step in training on flex, Burn's ops elsewhere.
@@ -211,11 +211,11 @@ where
     let (gamma, beta) = (bn.gamma.val(), bn.beta.val());
     // The tracked ones, as the step's parents.
     let parents = [
-        lift::<B, C, 2>(Some(x.clone()))?,
-        lift::<B, C, D>(Some(weight.clone()))?,
-        lift::<B, C, 1>(bias.clone())?,
-        lift::<B, C, 1>(Some(gamma.clone()))?,
-        lift::<B, C, 1>(Some(beta.clone()))?,
+        step_parent::<B, C, 2>(Some(x.clone()))?,
+        step_parent::<B, C, D>(Some(weight.clone()))?,
+        step_parent::<B, C, 1>(bias.clone())?,
+        step_parent::<B, C, 1>(Some(gamma.clone()))?,
+        step_parent::<B, C, 1>(Some(beta.clone()))?,
     ];
     let real = parents.each_ref().map(|p| p.is_some());
     let first = parents.iter().flatten().next()?.clone();
@@ -245,22 +245,6 @@ where
         OpsKind::UnTracked(prep) => prep.finish(out),
     };
     Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
-}
-
-/// `t` as a parent of the step when autodiff tracks it (`Some(None)` for a constant or an absent
-/// bias); `None` when it is on autodiff but of another backend or strategy (the step then does
-/// not apply).
-#[allow(clippy::type_complexity)]
-fn lift<B, C, const D: usize>(t: Option<Tensor<D>>) -> Option<Option<FloatTensor<Autodiff<B, C>>>>
-where
-    B: Backend,
-    C: CheckpointStrategy,
-    DispatchTensor: DispatchKindConversion<Autodiff<B, C>>,
-{
-    match t.filter(|t| t.is_autodiff()) {
-        Some(t) => t.try_into_primitive::<Autodiff<B, C>>().ok().map(Some),
-        None => Some(None),
-    }
 }
 
 /// The running statistics, updated as `BatchNorm::forward` in training updates them:

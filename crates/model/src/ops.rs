@@ -196,6 +196,22 @@ where
     Some((tracked, inner))
 }
 
+/// `t` as a parent of the step when autodiff tracks it (`Some(None)` for a constant or an absent
+/// bias); `None` when it is on autodiff but of another backend or strategy (the step then does
+/// not apply).
+#[allow(clippy::type_complexity)]
+pub fn step_parent<B, C, const D: usize>(t: Option<Tensor<D>>) -> Option<Option<FloatTensor<Autodiff<B, C>>>>
+where
+    B: Backend,
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<B, C>>,
+{
+    match t.filter(|t| t.is_autodiff()) {
+        Some(t) => t.try_into_primitive::<Autodiff<B, C>>().ok().map(Some),
+        None => Some(None),
+    }
+}
+
 /// A custom step's output `out` recorded on the graph with `parents` (from [`step_input`]):
 /// with `state` for the backward pass where a parent is tracked, without it where none is.
 pub fn finish_step<B, C, S, const N: usize, const D: usize>(

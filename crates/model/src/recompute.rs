@@ -195,7 +195,7 @@ pub fn chunk_ranges(m: usize, chunk: usize) -> Vec<Range<usize>> {
     if m == 0 {
         return Vec::new();
     }
-    let n = m.div_ceil(chunk).max(MIN_CHUNKS.min(m / MIN_CHUNK_ROWS)).max(1);
+    let n = m.div_ceil(chunk).max(MIN_CHUNKS.min(m / MIN_CHUNK_ROWS));
     let (len, longer) = (m / n, m % n);
     let mut start = 0;
     (0..n)

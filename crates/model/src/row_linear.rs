@@ -28,7 +28,7 @@ use burn::nn::Linear;
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 
-use crate::ops::{finish_step, primitive, values, with_values};
+use crate::ops::{finish_step, primitive, step_parent, values, with_values};
 
 /// `x · weight + bias` over the last axis of `x: [..., C]`, as one `[rows, C] × [C, C']`
 /// product → `[..., C']`: the host step in training on flex, Burn's `linear` elsewhere.
@@ -72,12 +72,13 @@ struct Args<'a> {
 struct LinearStep;
 
 /// What the backward pass needs: the input as the tensor it was (its buffer shared, not
-/// copied), the weight's values on the host; `real` marks which parent slots (input, weight,
+/// copied), the weight's and bias's values on the host; `real` marks which parent slots (input, weight,
 /// bias) stand for a tracked tensor.
 #[derive(Debug)]
 struct State<B: Backend> {
     x: FloatTensor<B>,
     w: Vec<f32>,
+    b: Option<Vec<f32>>,
     cin: usize,
     cout: usize,
     real: [bool; 3],
@@ -98,9 +99,9 @@ where
         let (xid, wid, bid) = (parent(0), parent(1), parent(2));
         let x = Tensor::<2>::from_primitive::<B>(s.x.clone());
         let m = x.dims()[0];
-        // The bias only shapes `db`: its values play no part in the gradients.
-        let zeros = bid.map(|_| vec![0.0; s.cout]);
-        let layer = kernels::linear::Linear { w: &s.w, b: zeros.as_deref(), cin: s.cin, cout: s.cout };
+        // Without the bias among the tracked parents the kernel takes no column sums.
+        let b = s.b.as_deref().filter(|_| bid.is_some());
+        let layer = kernels::linear::Linear { w: &s.w, b, cin: s.cin, cout: s.cout };
         // The input read in place (it is shared with the forward's other readers), the gradient
         // taken over (usually its only holder).
         let g = with_values(&x, |x| layer.backward(x, &values(grad), xid.is_some()));
@@ -124,31 +125,26 @@ where
     DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
 {
     // The tracked ones, as the step's parents (in slots input, weight, bias).
-    let tracked = |t: Option<&Tensor<2>>| {
-        t.filter(|t| t.is_autodiff()).map(|t| t.clone().try_into_primitive::<Autodiff<B, C>>()).transpose()
-    };
-    let xa = tracked(Some(a.x)).ok()?;
-    let wa = tracked(Some(a.weight)).ok()?;
-    let ba = a
-        .bias
-        .filter(|b| b.is_autodiff())
-        .map(|b| b.clone().try_into_primitive::<Autodiff<B, C>>())
-        .transpose()
-        .ok()?;
-    let real = [xa.is_some(), wa.is_some(), ba.is_some()];
-    let first = xa.as_ref().or(wa.as_ref()).or(ba.as_ref())?;
-    let parents = [xa.as_ref().unwrap_or(first), wa.as_ref().unwrap_or(first), ba.as_ref().unwrap_or(first)];
-    let xi = a.x.clone().inner().try_into_primitive::<B>().ok()?;
+    let parents = [
+        step_parent::<B, C, 2>(Some(a.x.clone()))?,
+        step_parent::<B, C, 2>(Some(a.weight.clone()))?,
+        step_parent::<B, C, 1>(a.bias.cloned())?,
+    ];
+    let real = parents.each_ref().map(|p| p.is_some());
+    let first = parents.iter().flatten().next()?;
+    let parents = parents.each_ref().map(|p| p.as_ref().unwrap_or(first));
+    let inner = a.x.clone().inner();
+    let device = inner.device();
+    let xi = inner.clone().try_into_primitive::<B>().ok()?;
     let [m, cin] = a.x.dims();
     let cout = a.weight.dims()[1];
     let w = values(a.weight.clone().inner());
     let b = a.bias.map(|b| values(b.clone().inner()));
-    let device = a.x.clone().inner().device();
     let layer = kernels::linear::Linear { w: &w, b: b.as_deref(), cin, cout };
-    let y = with_values(&Tensor::<2>::from_primitive::<B>(xi.clone()), |x| layer.forward(x));
+    let y = with_values(&inner, |x| layer.forward(x));
     let out = primitive::<B, 2>(y, [m, cout], &device);
     TAKEN.with(|t| t.set(t.get() + 1));
-    Some(finish_step(LinearStep, parents, Arc::new(State { x: xi, w, cin, cout, real }), out))
+    Some(finish_step(LinearStep, parents, Arc::new(State { x: xi, w, b, cin, cout, real }), out))
 }
 
 #[cfg(test)]
