@@ -29,6 +29,19 @@ pub fn assert_close_scaled(got: &[f32], want: &[f32], what: &str) {
     assert!(worst <= 1e-5 * scale, "{what}: worst difference {worst:e} at scale {scale}");
 }
 
+/// Test support: the bias gradients of a layer followed by batch norm in training, from a
+/// host step (`step`, summed in f64) and from Burn's tape (`tape`, summed in f32). Each is `Σ dy`
+/// over the layer's `m` rows, which batch norm makes zero: both values are rounding residue, so
+/// they are held to zero rather than to each other. The step to `5e-7·m` (at least `1e-4`);
+/// the tape, whose f32 rounding on unseeded inputs reached 1.4× that bound at `m` = 65,536 in a
+/// CI run, to ten times it, which still catches a wrong sum.
+pub fn assert_bias_gradient_vanishes(step: &[f32], tape: &[f32], m: usize, what: &str) {
+    assert_eq!(step.len(), tape.len(), "{what}: lengths");
+    let bound = (5e-7 * m as f32).max(1e-4);
+    assert!(step.iter().all(|v| v.abs() < bound), "{what}: the step's db {step:?} (the tape's {tape:?})");
+    assert!(tape.iter().all(|v| v.abs() < 10.0 * bound), "{what}: the tape's db {tape:?} (the step's {step:?})");
+}
+
 /// Test and bench support: `n` deterministic values in `[-scale, scale)` from `seed` (a
 /// 64-bit linear congruential stream, its top 24 bits).
 pub fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {

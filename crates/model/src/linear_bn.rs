@@ -264,7 +264,7 @@ mod tests {
     use burn::nn::BatchNormConfig;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::{Device, Distribution};
-    use kernels::testing::{assert_close, assert_close_scaled};
+    use kernels::testing::{assert_bias_gradient_vanishes, assert_close, assert_close_scaled};
 
     use super::*;
 
@@ -356,14 +356,8 @@ mod tests {
                 assert_close_scaled(&values(h.unwrap()), &values(r.unwrap()), &format!("{what}: {name}"));
             }
             if let Some(b) = conv.bias.as_ref() {
-                // Σ dy over M rows: zero under batch norm, up to the rounding of M terms. The
-                // step sums in f64 and is held to 5e-7·M; Burn's tape sums in f32,
-                // whose rounding on unseeded inputs reached 0.047 at M = 65,536 in a CI run
-                // (1.4× that bound), so it is held only to a bound that catches a wrong sum.
                 let (h, r) = (values(b.grad(&gh).unwrap()), values(b.grad(&gr).unwrap()));
-                let bound = (5e-7 * m as f32).max(1e-4);
-                assert!(h.iter().all(|v| v.abs() < bound), "{what}: the step's db {h:?} (Burn's {r:?})");
-                assert!(r.iter().all(|v| v.abs() < 10.0 * bound), "{what}: Burn's db {r:?} (the step's {h:?})");
+                assert_bias_gradient_vanishes(&h, &r, m, &format!("{what}: db"));
             }
             for (name, h, r) in [
                 ("running mean", bn_step.running_mean.value(), bn_burn.running_mean.value()),

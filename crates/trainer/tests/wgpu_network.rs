@@ -160,11 +160,13 @@ fn train_step(device: &Device, record: &ModuleRecord, cfg: &GaaTsoConfig) -> (St
 
 const LR: f64 = 1e-3;
 
-/// The same step on flex and on wgpu-cpu: the loss to 1e-5 relative, every weight after one
-/// Adam step to 2e-5, and the steps taken (`w_after − w_before`) to 1e-3 relative (L2).
+/// The same step on flex and on wgpu-cpu: the loss to 1e-5 relative, the weights after one
+/// Adam step as [`assert_adam_steps_agree`] holds them, and the steps taken (`w_after −
+/// w_before`) to 1e-3 relative (L2).
 fn check_training_step(mut cfg: GaaTsoConfig) {
     cfg.point.noise = false;
     let record = cfg.init(&Device::flex()).into_record();
+    let g = gradient(&Device::flex().autodiff(), &record, &cfg);
     let t0 = std::time::Instant::now();
     let (flex, w_flex, s_flex) = train_step(&Device::flex().autodiff(), &record, &cfg);
     let t1 = std::time::Instant::now();
@@ -174,21 +176,45 @@ fn check_training_step(mut cfg: GaaTsoConfig) {
         (t1 - t0).as_secs_f64(),
         t1.elapsed().as_secs_f64()
     );
-    let (worst, off) = compare(&w_flex, &w_gpu, 2e-5);
     let (diff, norm) = s_flex
         .iter()
         .zip(&s_gpu)
         .fold((0f64, 0f64), |(d, n), (a, b)| (d + ((a - b) as f64).powi(2), n + (*a as f64).powi(2)));
     let rel = (diff / norm).sqrt();
-    eprintln!(
-        "weights: max |Δ| {worst:.2e}, {off} of {} above 2e-5; steps differ by {rel:.2e} (relative L2)",
-        w_flex.len()
-    );
+    eprintln!("steps differ by {rel:.2e} (relative L2)");
     let (a, b) = (flex.total, gpu.total);
     assert!(b.is_finite() && (a - b).abs() <= 1e-5 * a.abs(), "loss: flex {a}, wgpu {b}");
     assert!(norm > 0.0, "the step did nothing");
-    assert_eq!(off, 0, "weights after the step: max |Δ| {worst}");
+    assert_adam_steps_agree(&g, &w_flex, &w_gpu);
     assert!(rel <= 1e-3, "the Adam steps differ by {rel} (relative L2)");
+}
+
+/// The weights after one Adam step on two backends, `g` the gradient on the first: to 2e-5
+/// for every weight whose gradient is at least 1e-5 of the largest, and at least a quarter of
+/// the weights are that. The others may differ by up to `2 · lr`: a first Adam step moves each
+/// weight by about `lr · sign(g)`, and below that threshold the sign is increasingly rounding.
+/// (The image network's step once had 1 of its 23,822 weights off, by 2.5e-4, when a change of
+/// flex's products changed only their rounding.)
+fn assert_adam_steps_agree(g: &[f32], w_flex: &[f32], w_gpu: &[f32]) {
+    let largest = g.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let (mut tested, mut off, mut worst_rest) = (0, 0, 0f32);
+    for ((g, a), b) in g.iter().zip(w_flex).zip(w_gpu) {
+        let d = (a - b).abs();
+        if g.abs() >= 1e-5 * largest {
+            tested += 1;
+            off += usize::from(d.is_nan() || d > 2e-5);
+        } else {
+            worst_rest = worst_rest.max(d);
+        }
+    }
+    eprintln!(
+        "weights: {tested} of {} with |g| ≥ 1e-5 · {largest:.2e}, {off} of them off by more than 2e-5; \
+         the rest differ by up to {worst_rest:.2e}",
+        g.len()
+    );
+    assert_eq!(off, 0, "weights with a gradient above rounding took different Adam steps");
+    assert!(worst_rest <= 2.0 * LR as f32 + 1e-6, "an Adam step is at most lr: {worst_rest}");
+    assert!(tested * 4 >= g.len(), "at least a quarter of the weights are tested: {tested} of {}", g.len());
 }
 
 #[test]
@@ -256,25 +282,7 @@ fn one_training_step_with_one_pmp_step_equals_flex() {
     {
         assert!(b.is_finite() && (a - b).abs() <= 2e-5 * a.abs(), "{name} loss: flex {a}, wgpu {b}");
     }
-    let largest = g.iter().fold(0f32, |m, v| m.max(v.abs()));
-    let (mut tested, mut off, mut worst_rest) = (0, 0, 0f32);
-    for ((g, a), b) in g.iter().zip(&w_flex).zip(&w_gpu) {
-        let d = (a - b).abs();
-        if g.abs() >= 1e-5 * largest {
-            tested += 1;
-            off += usize::from(d.is_nan() || d > 2e-5);
-        } else {
-            worst_rest = worst_rest.max(d);
-        }
-    }
-    eprintln!(
-        "weights: {tested} of {} with |g| ≥ 1e-5 · {largest:.2e}, {off} of them off by more than 2e-5; \
-         the rest differ by up to {worst_rest:.2e}",
-        g.len()
-    );
-    assert_eq!(off, 0, "weights with a gradient above rounding took different Adam steps");
-    assert!(worst_rest <= 2.0 * LR as f32 + 1e-6, "an Adam step is at most lr: {worst_rest}");
-    assert!(tested * 4 >= g.len(), "at least a quarter of the weights are tested: {tested} of {}", g.len());
+    assert_adam_steps_agree(&g, &w_flex, &w_gpu);
 }
 
 /// PMP-Net alone, from one cloud, on flex, ndarray and wgpu-cpu, in evaluation (running

@@ -62,7 +62,7 @@ impl Unit {
 mod tests {
     use burn::tensor::Distribution;
     use burn::tensor::activation::{relu, sigmoid};
-    use kernels::testing::{assert_close, assert_close_scaled};
+    use kernels::testing::{assert_bias_gradient_vanishes, assert_close, assert_close_scaled};
 
     use super::*;
     use crate::ops::values;
@@ -80,10 +80,14 @@ mod tests {
 
     /// In training (the host steps) and in evaluation (the folded layers, after the training
     /// pass moved the running statistics): the output, the gradients of both inputs and of every
-    /// gate's weight, bias, γ and β equal the `[B, C, N]` formulation with Burn's ops and tape.
+    /// gate's weight, γ and β equal the `[B, C, N]` formulation with Burn's ops and tape; each
+    /// gate's bias gradient is zero up to rounding on both (batch norm follows the gate).
     #[test]
     fn rows_equal_pmp_nets_layout_in_training_and_evaluation() {
         let ad = Device::flex().autodiff();
+        // Seeded: on unseeded inputs a CI run once compared the gates' bias gradients, which
+        // are rounding residue, to each other and failed (1.13e-5 against 1e-5).
+        ad.seed(0x0417);
         let (b, c, n) = (2, 16, 300);
         let unit = Unit::new(2, c, &ad);
         let twin = unit.clone();
@@ -103,7 +107,7 @@ mod tests {
             let w = |g: &Gate, grads| values(g.conv.weight.grad(grads).unwrap());
             assert_close_scaled(&w(o, &gg), &w(t, &gw), &format!("gate {k}: dW"));
             let bias = |g: &Gate, grads| values(g.conv.bias.as_ref().unwrap().grad(grads).unwrap());
-            assert_close_scaled(&bias(o, &gg), &bias(t, &gw), &format!("gate {k}: db"));
+            assert_bias_gradient_vanishes(&bias(o, &gg), &bias(t, &gw), b * n, &format!("gate {k}: db"));
             assert_close_scaled(&values(o.bn.gamma.grad(&gg).unwrap()), &values(t.bn.gamma.grad(&gw).unwrap()), "dγ");
             assert_close_scaled(&values(o.bn.beta.grad(&gg).unwrap()), &values(t.bn.beta.grad(&gw).unwrap()), "dβ");
             let stats = |g: &Gate| [values(g.bn.running_mean.value()), values(g.bn.running_var.value())];
