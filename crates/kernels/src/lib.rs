@@ -29,6 +29,7 @@
 //! - [`activation`]: the logistic function, `tanh` and attention's `φ` over a tensor, and their
 //!   gradients (the ConvGRU's gates and the attention's feature map in training);
 //! - [`math`]: the element-wise functions and the matrix product they share;
+//! - [`narrow`]: that product's kernel for outputs of 16 columns, in AVX-512;
 //! - [`fresh`]: output buffers written whole without being zero-filled first;
 //! - `transpose`: the host convolutions' change of layout, eight positions by eight channels in
 //!   vector registers.
@@ -53,6 +54,7 @@ pub mod interpolation;
 pub mod linear;
 pub mod linear_bn;
 pub mod math;
+pub mod narrow;
 pub mod resample;
 pub mod rows;
 pub mod simd;

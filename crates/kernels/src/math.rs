@@ -202,13 +202,18 @@ pub fn matmul_views(out: &mut [f32], a: View, b: View, m: usize, k: usize, n: us
 }
 
 /// The one call into gemm: `dst[m×n]` (row-major) `= a·b`, or `+=` with `acc` (without it the old
-/// values are never read).
+/// values are never read). Outputs of 16 columns take [`crate::narrow`]'s kernel where the
+/// process runs AVX-512.
 ///
 /// # Safety
 ///
 /// `dst` must be valid for writes of `m×n` values (and reads, with `acc`), alias neither view,
 /// and the views must hold their matrices.
 unsafe fn gemm_into(dst: *mut f32, a: View, b: View, m: usize, k: usize, n: usize, acc: bool) {
+    if crate::narrow::applies(n) {
+        // SAFETY: the caller's contract, and `applies` checked the path's CPU.
+        return unsafe { crate::narrow::product(dst, a, b, m, k, acc) };
+    }
     // SAFETY: the caller's contract.
     unsafe {
         gemm::gemm(
