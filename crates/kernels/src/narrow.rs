@@ -12,7 +12,9 @@
 //!
 //! Each output value is `Σ_j a[i, j]·b[j, c]` in the order of `j`, one fused multiply-add per
 //! term from zero, then added to the old value when accumulating: the order gemm uses within one
-//! depth block, so the bits are gemm's wherever gemm takes the whole depth at once.
+//! depth block. Compared with gemm 0.19 on the development machine (AVX-512), the outputs were
+//! gemm's to the bit at every depth up to 512, and differed by rounding at 2,048, where gemm
+//! splits the depth into blocks.
 //!
 //! [`crate::math`]'s one call into gemm takes this path where the output has 16 columns and the
 //! process's vector level ([`geom::simd_level`]) is AVX-512.
