@@ -37,35 +37,47 @@ pub fn applies(n: usize) -> bool {
 /// [`applies`]`(16)` must hold; `dst` must be valid for writes of `m×16` values (and reads, with
 /// `acc`) and alias neither view; the views must hold their matrices.
 pub unsafe fn product(dst: *mut f32, a: View, b: View, m: usize, k: usize, acc: bool) {
+    let operands = |b: *const f32, b_rs| Operands { dst, a: a.data.as_ptr(), rs: a.rs, cs: a.cs, b, b_rs, k, acc };
     // `b`'s rows contiguous, as the kernel loads them: in place, or copied (`k×16` values
     // against the product's `m×k×16`), on the stack up to a depth of `STACK_DEPTH`.
     const STACK_DEPTH: usize = 128;
-    let mut on_stack = [0.0f32; STACK_DEPTH * COLUMNS];
-    let mut on_heap = Vec::new();
-    let (b_ptr, b_rs) = if b.cs == 1 {
-        (b.data.as_ptr(), b.rs)
-    } else {
-        let packed = if k <= STACK_DEPTH {
-            &mut on_stack[..k * COLUMNS]
-        } else {
-            on_heap.resize(k * COLUMNS, 0.0);
-            &mut on_heap[..]
-        };
+    let pack = |packed: &mut [f32]| {
         for (j, row) in packed.chunks_exact_mut(COLUMNS).enumerate() {
             for (c, v) in row.iter_mut().enumerate() {
                 *v = b.data[j * b.rs + c * b.cs];
             }
         }
-        (packed.as_ptr(), COLUMNS)
     };
-    let operands = Operands { dst, a: a.data.as_ptr(), rs: a.rs, cs: a.cs, b: b_ptr, b_rs, k, acc };
+    // SAFETY (each): the caller's contract, and `b`'s rows as `operands` describes them.
+    unsafe {
+        if b.cs == 1 {
+            rows(operands(b.data.as_ptr(), b.rs), m);
+        } else if k <= STACK_DEPTH {
+            let mut on_stack = [0.0f32; STACK_DEPTH * COLUMNS];
+            pack(&mut on_stack[..k * COLUMNS]);
+            rows(operands(on_stack.as_ptr(), COLUMNS), m);
+        } else {
+            let mut on_heap = vec![0.0f32; k * COLUMNS];
+            pack(&mut on_heap);
+            rows(operands(on_heap.as_ptr(), COLUMNS), m);
+        }
+    }
+}
+
+/// The kernel on every row of `o`.
+///
+/// # Safety
+///
+/// As [`product`]'s, with `o`'s pointers holding `m` rows of `a` and of the output and `k` rows
+/// of `b`.
+unsafe fn rows(o: Operands, m: usize) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract; `applies` checked AVX-512F.
     unsafe {
-        avx512::rows(operands, m)
+        avx512::rows(o, m)
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = (operands, m);
+    let _ = (o, m);
 }
 
 /// A product's operands as the kernel reads them: `a`'s element `(i, j)` at `a + i·rs + j·cs`,

@@ -26,7 +26,7 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::nn::conv::{Conv1d, Conv2d, ConvTranspose2d};
@@ -36,7 +36,7 @@ use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
 use kernels::conv_grad::{ConvShape, weight_grad};
 use kernels::conv3x3::InputMap;
 
-use crate::ops::{primitive, values, with_values};
+use crate::ops::{finish_step, primitive, step_parent, step_parents, values, with_values};
 
 /// The step's backward pass.
 #[derive(Debug)]
@@ -346,16 +346,12 @@ where
 {
     let (x, weight, bias, shape) = (a.x, a.weight.clone(), a.bias.cloned(), a.shape);
     // The tracked ones, as the step's parents (in slots input, weight, bias).
-    let tracked = |t: Option<Result<FloatTensor<Autodiff<B, C>>, _>>| t.transpose();
-    let xa = tracked(x.is_autodiff().then(|| x.clone().try_into_primitive::<Autodiff<B, C>>())).ok()?;
-    let wa = tracked(weight.is_autodiff().then(|| weight.clone().try_into_primitive::<Autodiff<B, C>>())).ok()?;
-    let ba =
-        tracked(bias.as_ref().filter(|b| b.is_autodiff()).map(|b| b.clone().try_into_primitive::<Autodiff<B, C>>()))
-            .ok()?;
-    let real = [xa.is_some(), wa.is_some(), ba.is_some()];
-    let first = xa.as_ref().or(wa.as_ref()).or(ba.as_ref())?;
-    let guard = |t: &Option<FloatTensor<Autodiff<B, C>>>| t.as_ref().unwrap_or(first).node();
-    let guards = [guard(&xa), guard(&wa), guard(&ba)];
+    let slots = [
+        step_parent::<B, C, 4>(Some(x.clone()))?,
+        step_parent::<B, C, 4>(Some(weight.clone()))?,
+        step_parent::<B, C, 1>(bias.clone())?,
+    ];
+    let (parents, real) = step_parents(&slots)?;
     let inner = |t: Tensor<4>| t.inner().try_into_primitive::<B>().ok();
     let (xi, wi) = (inner(x.clone())?, inner(weight)?);
     let bi = match bias {
@@ -377,11 +373,7 @@ where
         (Kind::Transpose(o), None) => B::conv_transpose2d(xi.clone(), wi.clone(), bi, o.clone()),
     };
     let state = State { x: xi, w: wi, kind: a.kind.clone(), shape, real, host_dx: host.input_gradient };
-    let out = match ConvWeightGemm.prepare::<C>(guards).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => prep.finish(state, out),
-        OpsKind::UnTracked(prep) => prep.finish(out),
-    };
-    Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+    Some(finish_step(ConvWeightGemm, parents, state, out))
 }
 
 #[cfg(test)]

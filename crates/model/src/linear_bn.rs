@@ -18,7 +18,7 @@ use std::sync::Arc;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::nn::BatchNorm;
@@ -27,7 +27,7 @@ use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Tensor, TensorData};
 use kernels::linear_bn::{Activation, Layer, Saved};
 
-use crate::ops::{step_parent, values, with_values};
+use crate::ops::{finish_step, step_parent, step_parents, values, with_values};
 
 /// `relu(bn(conv(x)))` for rows `x: [M, C_in]` → `[M, C_out]` (`conv` a 1×1 convolution
 /// `[C_out, C_in, 1, 1]`): the host step in training on flex, Burn's ops elsewhere.
@@ -210,16 +210,14 @@ where
     let (weight, bias, bn, x) = (a.weight.clone(), a.bias.cloned(), a.bn, a.x);
     let (gamma, beta) = (bn.gamma.val(), bn.beta.val());
     // The tracked ones, as the step's parents.
-    let parents = [
+    let slots = [
         step_parent::<B, C, 2>(Some(x.clone()))?,
         step_parent::<B, C, D>(Some(weight.clone()))?,
         step_parent::<B, C, 1>(bias.clone())?,
         step_parent::<B, C, 1>(Some(gamma.clone()))?,
         step_parent::<B, C, 1>(Some(beta.clone()))?,
     ];
-    let real = parents.each_ref().map(|p| p.is_some());
-    let first = parents.iter().flatten().next()?.clone();
-    let guards = parents.each_ref().map(|p| p.as_ref().unwrap_or(&first).node());
+    let (parents, real) = step_parents(&slots)?;
     // The values, read on the host (flex's tensors in place), and the layer on them.
     let inner = x.clone().inner();
     let inner_device = inner.device();
@@ -240,11 +238,7 @@ where
     let out = Tensor::<2>::from_data(TensorData::new(out, [m, cout]), &inner_device);
     let out = out.try_into_primitive::<B>().ok()?;
     TAKEN.with(|t| t.set(t.get() + 1));
-    let out = match LinearBnStep.prepare::<C>(guards).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => prep.finish(Arc::new(state), out),
-        OpsKind::UnTracked(prep) => prep.finish(out),
-    };
-    Some(Tensor::from_primitive::<Autodiff<B, C>>(out))
+    Some(finish_step(LinearBnStep, parents, Arc::new(state), out))
 }
 
 /// The running statistics, updated as `BatchNorm::forward` in training updates them:

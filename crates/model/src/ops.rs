@@ -212,7 +212,18 @@ where
     }
 }
 
-/// A custom step's output `out` recorded on the graph with `parents` (from [`step_input`]):
+/// A step's parents from its operands' [`step_parent`] slots: one per slot, an untracked slot
+/// standing in with the first tracked operand (the graph takes a parent per slot), and which
+/// slots stand for a tracked operand (the backward pass registers gradients for those only).
+/// `None` when no operand is tracked.
+#[allow(clippy::type_complexity)]
+pub fn step_parents<T, const N: usize>(slots: &[Option<T>; N]) -> Option<([&T; N], [bool; N])> {
+    let first = slots.iter().flatten().next()?;
+    Some((slots.each_ref().map(|p| p.as_ref().unwrap_or(first)), slots.each_ref().map(|p| p.is_some())))
+}
+
+/// A custom step's output `out` recorded on the graph with `parents` (from [`step_input`] or
+/// [`step_parents`]):
 /// with `state` for the backward pass where a parent is tracked, without it where none is.
 pub fn finish_step<B, C, S, const N: usize, const D: usize>(
     step: S,

@@ -28,7 +28,7 @@ use burn::nn::Linear;
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 
-use crate::ops::{finish_step, primitive, step_parent, values, with_values};
+use crate::ops::{finish_step, primitive, step_parent, step_parents, values, with_values};
 
 /// `x · weight + bias` over the last axis of `x: [..., C]`, as one `[rows, C] × [C, C']`
 /// product → `[..., C']`: the host step in training on flex, Burn's `linear` elsewhere.
@@ -125,14 +125,12 @@ where
     DispatchTensor: DispatchKindConversion<B> + DispatchKindConversion<Autodiff<B, C>>,
 {
     // The tracked ones, as the step's parents (in slots input, weight, bias).
-    let parents = [
+    let slots = [
         step_parent::<B, C, 2>(Some(a.x.clone()))?,
         step_parent::<B, C, 2>(Some(a.weight.clone()))?,
         step_parent::<B, C, 1>(a.bias.cloned())?,
     ];
-    let real = parents.each_ref().map(|p| p.is_some());
-    let first = parents.iter().flatten().next()?;
-    let parents = parents.each_ref().map(|p| p.as_ref().unwrap_or(first));
+    let (parents, real) = step_parents(&slots)?;
     let inner = a.x.clone().inner();
     let device = inner.device();
     let xi = inner.clone().try_into_primitive::<B>().ok()?;
