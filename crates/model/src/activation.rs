@@ -94,6 +94,7 @@ mod tests {
     #[test]
     fn the_step_equals_burns_tape() {
         for device in [Device::flex().autodiff(), Device::flex().autodiff().gradient_checkpointing()] {
+            device.seed(0xFD12); // the same draws in every run
             for f in [Function::Logistic, Function::Tanh, Function::Phi] {
                 let ours = |x: Tensor<3>| match f {
                     Function::Logistic => sigmoid(x, Policy::Host),

@@ -392,6 +392,7 @@ mod tests {
     #[test]
     fn the_gemm_weight_gradient_step_equals_burns_tape() {
         let ad = Device::flex().autodiff();
+        ad.seed(0xF911); // the same draws in every run
         let cases = [
             (Conv2dConfig::new([16, 16], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)), [4, 16, 16, 24]),
             (
@@ -510,6 +511,7 @@ mod tests {
         use crate::ops::conv_transpose2d as dispatched_t;
         use burn::nn::conv::ConvTranspose2dConfig;
         let ad = Device::flex().autodiff();
+        ad.seed(0xAB60); // the same draws in every run
         let cases = [
             (
                 ConvTranspose2dConfig::new([16, 16], [3, 3])
@@ -563,6 +565,7 @@ mod tests {
     fn the_pointwise_1d_step_equals_burns_tape() {
         use burn::nn::conv::Conv1dConfig;
         let ad = Device::flex().autodiff();
+        ad.seed(0x8C41); // the same draws in every run
         let layer = Conv1dConfig::new(6, 16, 1).init(&ad);
         let x = Tensor::<3>::random([4, 6, 50], Distribution::Uniform(-1.0, 1.0), &ad).require_grad();
         let host = pointwise(&layer, x.clone());
@@ -583,6 +586,7 @@ mod tests {
     #[test]
     fn other_convolutions_keep_burns() {
         let ad = Device::flex().autodiff();
+        ad.seed(0xAFC7); // the same draws in every run
         let x = Tensor::<4>::random([1, 4, 6, 6], Distribution::Default, &ad).require_grad();
         let grouped = Conv2dConfig::new([4, 4], [3, 3]).with_groups(2).init(&ad);
         let asymmetric =

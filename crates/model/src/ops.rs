@@ -378,6 +378,7 @@ mod tests {
     #[allow(deprecated)]
     fn values_are_the_data_on_every_path() {
         let flex = Device::flex();
+        flex.seed(0x24F4); // the same draws in every run
         let want: Vec<f32> = (0..24).map(|v| v as f32 * 0.5 - 3.0).collect();
         let make = |d: &Device| Tensor::<2>::from_data(TensorData::new(want.clone(), [4, 6]), d);
         let data = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
@@ -406,6 +407,7 @@ mod tests {
     #[test]
     fn the_host_convolution_equals_burns_on_flex() {
         let device = Device::flex();
+        device.seed(0x6A06); // the same draws in every run
         for (shape, o, with_bias) in [([2, 5, 7, 9], 3, true), ([1, 4, 33, 1], 5, false), ([1, 32, 45, 37], 2, true)] {
             let mut layer = conv(same(shape[1], o).with_bias(with_bias), &device);
             if with_bias {
@@ -425,6 +427,7 @@ mod tests {
     #[test]
     fn the_host_stride_2_convolution_equals_burns_on_flex() {
         let device = Device::flex();
+        device.seed(0x3BCE); // the same draws in every run
         for (shape, o, with_bias) in [([2, 16, 32, 48], 32, true), ([1, 8, 15, 9], 4, false)] {
             let layer = conv(
                 Conv2dConfig::new([shape[1], o], [3, 3])
@@ -448,6 +451,7 @@ mod tests {
     fn the_host_transposed_convolution_equals_burns_on_flex() {
         use burn::nn::conv::ConvTranspose2dConfig;
         let device = Device::flex();
+        device.seed(0x6194); // the same draws in every run
         let t = |c: [usize; 2], pad_out: usize| {
             ConvTranspose2dConfig::new(c, [3, 3])
                 .with_stride([2, 2])
@@ -484,6 +488,7 @@ mod tests {
         use burn::nn::conv::ConvTranspose2dConfig;
         use burn::tensor::activation::relu;
         let device = Device::flex();
+        device.seed(0x40E3); // the same draws in every run
         let ad = device.clone().autodiff();
         let x = Tensor::<4>::random([2, 8, 10, 14], Distribution::Uniform(-1.0, 1.0), &device);
         let stride2 =
@@ -523,6 +528,7 @@ mod tests {
     #[test]
     fn the_host_path_is_taken_only_where_the_rules_allow() {
         let flex = Device::flex();
+        flex.seed(0xB1AE); // the same draws in every run
         let x = Tensor::<4>::random([1, 4, 6, 6], Distribution::Default, &flex);
         let layer = conv(same(4, 4), &flex);
         assert!(host_path(Policy::Host, &[&x], &[&layer]));
@@ -554,6 +560,7 @@ mod tests {
     #[test]
     fn tracked_weights_take_burn_ops_and_get_gradients() {
         let ad = Device::flex().autodiff();
+        ad.seed(0x88C7); // the same draws in every run
         let layer = conv(same(3, 4), &ad);
         let x = Tensor::<4>::random([1, 3, 5, 6], Distribution::Default, &Device::flex()).to_device(&ad);
         let grads = conv2d(&layer, x, Policy::Host).sum().backward();

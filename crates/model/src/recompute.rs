@@ -575,6 +575,7 @@ mod tests {
     }
 
     fn gradients_agree(device: Device) {
+        device.seed(0xDD37); // the same draws in every run
         let dense = |shape: [usize; 2]| {
             Tensor::<2>::random(shape, Distribution::Normal(0.0, 1.0), &device.clone().inner()).into_data()
         };
@@ -649,6 +650,7 @@ mod tests {
     #[test]
     fn what_the_forward_keeps_reaches_the_same_chunks_backward() {
         let device = Device::flex().autodiff();
+        device.seed(0x50AA); // the same draws in every run
         let layers = Two { a: LinearConfig::new(4, 4).init(&device), b: LinearConfig::new(4, 4).init(&device) };
         let data: Vec<_> = [23, 23, 9, 2]
             .map(|n| Tensor::<2>::random([n, 4], Distribution::Default, &device.clone().inner()).into_data())
@@ -699,6 +701,7 @@ mod tests {
     #[test]
     fn untracked_inputs_with_tracked_layers_give_parameter_gradients() {
         let (flex, ad) = (Device::flex(), Device::flex().autodiff());
+        flex.seed(0xD567); // the same draws in every run
         let layers = Two { a: LinearConfig::new(4, 4).init(&ad), b: LinearConfig::new(4, 4).init(&ad) };
         let t = |n: usize| Tensor::<2>::random([n, 4], Distribution::Default, &flex).to_device(&ad);
         let (rows, whole) = (vec![t(11), t(11)], vec![t(9), t(2)]);

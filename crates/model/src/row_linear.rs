@@ -156,6 +156,7 @@ mod tests {
     #[test]
     fn equals_the_layer_values_and_gradients() {
         let device = Device::flex().autodiff();
+        device.seed(0x6E9A); // the same draws in every run
         let layer = LinearConfig::new(6, 5).init(&device);
         let x = Tensor::<3>::random([7, 4, 6], Distribution::Default, &device).require_grad();
         let before = steps_on_this_thread();

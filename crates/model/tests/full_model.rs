@@ -1,6 +1,7 @@
 //! The whole GAA-TSO network: every ablation config of the paper's Tables 5 and 6 builds and
 //! runs at 48×64, every parameter of the full model gets a gradient from `L = L_I + λ·L_P`, a
-//! frame without valid raw depth runs, and the network fits a fixed batch.
+//! frame without valid raw depth runs, the network fits a fixed batch, and a seeded device
+//! repeats its draws.
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -90,6 +91,7 @@ fn loss(net: &GaaTso, x: &Inputs, cfg: &ImageLossConfig) -> model::FullLoss {
 }
 
 fn check_configs(device: &Device, which: fn(usize) -> bool) {
+    device.seed(0x4398); // the same draws in every run
     let x = inputs(2, device);
     for (name, cfg) in ablations().into_iter().enumerate().filter(|(i, _)| which(*i)).map(|(_, c)| c) {
         let net = cfg.init(device);
@@ -119,6 +121,7 @@ fn every_ablation_config_runs_at_48x64() {
 fn the_host_kernels_give_the_reference_forward_for_every_config() {
     use model::ops::Policy;
     let device = Device::flex();
+    device.seed(0xF412); // the same draws in every run
     let x = inputs(2, &device);
     for (name, cfg) in ablations() {
         let net = cfg.init(&device);
@@ -146,6 +149,7 @@ fn the_baseline_and_the_full_model_run_on_ndarray() {
 #[test]
 fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
     let plain = Device::flex();
+    plain.seed(0x114C); // the same draws in every run
     let device = plain.clone().autodiff();
     // 128 of the 512 points: PMP-Net's cost scales with them, and every path is still exercised.
     let mut x = inputs(1, &device);
@@ -180,6 +184,7 @@ fn every_point_branch_config_depends_on_the_cloud_and_trains_every_parameter() {
 /// `to_device` (which keeps the backend's primitive: the inputs read as untracked, and the
 /// network's host paths must still leave the tracked layers to Burn's ops).
 fn check_gradients(device: &Device, encoder: model::image::EncoderKind, point_width: usize, batch: usize) {
+    device.seed(0xFC7F); // the same draws in every run
     let plain = device.clone();
     let device = device.clone().autodiff();
     let cfg = GaaTsoConfig {
@@ -242,6 +247,7 @@ fn gradient_checkpointing_gives_the_same_gradients() {
     // The trainer's default: Burn's balanced checkpointing recomputes element-wise results in
     // the backward pass. Same network, same inputs.
     let plain = Device::flex();
+    plain.seed(0x6E7A); // the same draws in every run
     let (ad, ck) = (plain.clone().autodiff(), plain.clone().autodiff().gradient_checkpointing());
     let cfg = GaaTsoConfig {
         image: model::image::ImageBranchConfig {
@@ -289,6 +295,7 @@ fn gradient_checkpointing_gives_the_same_gradients() {
 #[test]
 fn a_frame_without_valid_raw_depth_runs() {
     let device = Device::flex();
+    device.seed(0x245C); // the same draws in every run
     let net = GaaTsoConfig {
         image: model::image::ImageBranchConfig {
             encoder: model::image::EncoderKind::Msgchn,
@@ -313,6 +320,7 @@ fn a_frame_without_valid_raw_depth_runs() {
 #[test]
 fn fifty_adam_steps_halve_the_full_loss() {
     let device = Device::flex().autodiff();
+    device.seed(0x62CE); // the same draws in every run
     let cfg = GaaTsoConfig {
         image: model::image::ImageBranchConfig {
             encoder: model::image::EncoderKind::Msgchn,
@@ -437,6 +445,7 @@ fn identity_starts_make_every_fused_row_start_as_its_control() {
 #[test]
 fn zero_init_displacement_keeps_the_raw_cloud() {
     let device = Device::flex();
+    device.seed(0x3B6D); // the same draws in every run
     let x = inputs(1, &device);
     let p0 = x.points.clone().into_data().try_to_vec::<f32>().unwrap();
     for (zero, training) in [(true, true), (true, false), (false, false)] {
@@ -450,5 +459,25 @@ fn zero_init_displacement_keeps_the_raw_cloud() {
                 assert!(max_diff(&pk, &p0) > 0.01, "the default head moves the cloud");
             }
         }
+    }
+}
+
+/// The model's tests seed their device (`device.seed(…)`) so that every run draws the same
+/// inputs and initial weights, and a failure repeats. This checks that premise on each backend
+/// they use: the same seed gives the same tensor and the same layer, another seed other values.
+#[test]
+fn a_seeded_device_repeats_its_draws() {
+    use burn::nn::LinearConfig;
+    for device in [Device::flex(), Device::flex().autodiff(), common::ndarray_device()] {
+        let draw = |seed| {
+            device.seed(seed);
+            let x = Tensor::<2>::random([3, 5], Distribution::Default, &device);
+            let layer = LinearConfig::new(5, 4).init(&device);
+            let values = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+            (values(x), values(layer.weight.val()))
+        };
+        assert_eq!(draw(7), draw(7), "{device:?}: one seed, one draw");
+        let (a, b) = (draw(7), draw(8));
+        assert!(a.0 != b.0 && a.1 != b.1, "{device:?}: another seed, other values");
     }
 }

@@ -125,6 +125,7 @@ fn parameter_counts_match_the_published_figures() {
 
 /// Every float parameter's gradient is present, finite and not all zero.
 fn check_gradients(kind: EncoderKind, device: &Device) {
+    device.seed(0xE86F); // the same draws in every run
     let device = device.clone().autodiff();
     let net = branch(kind, [true, true, true], &device);
     let (rgb, raw, gt) = batch(2, 32, 48, &device);
@@ -167,6 +168,7 @@ fn flat(net: &ImageBranch) -> Vec<f32> {
 }
 
 fn one_adam_step(device: &Device) {
+    device.seed(0xB764); // the same draws in every run
     let device = device.clone().autodiff();
     let net = branch(EncoderKind::Msgchn, [false; 3], &device);
     let before = flat(&net);
@@ -194,6 +196,7 @@ fn one_adam_step_changes_the_parameters_on_ndarray() {
 #[test]
 fn fifty_steps_halve_the_loss_on_a_fixed_batch() {
     let device = Device::flex().autodiff();
+    device.seed(0xAD69); // the same draws in every run
     let mut net = branch(EncoderKind::Msgchn, [false; 3], &device);
     let (rgb, raw, gt) = batch(2, 32, 32, &device);
     let cfg = ImageLossConfig { confidence_beta: 0.0, ..Default::default() };
@@ -213,6 +216,7 @@ fn fifty_steps_halve_the_loss_on_a_fixed_batch() {
 #[test]
 fn the_loss_ignores_pixels_without_ground_truth() {
     let device = Device::flex();
+    device.seed(0x30C4); // the same draws in every run
     let net = branch(EncoderKind::Msgchn, [false; 3], &device);
     let (rgb, raw, _) = batch(1, 32, 32, &device);
     let out = net.forward(rgb, raw, Policy::Host);

@@ -53,6 +53,7 @@ fn a_batch_split_over_flex_and_ndarray_gives_the_one_device_gradient() {
     let one = [Device::flex().autodiff()];
     let two_flex = [Device::flex().autodiff(), Device::flex().autodiff()];
     let mixed = [Device::flex().autodiff(), trainer::ndarray_device().autodiff()];
+    Device::flex().seed(0x2D1F); // the same weights in every run
     let start = small_model().init(&Device::flex()).into_record(); // the same weights for all
     let before = trained_params(&small_model().init(&one[0]).load_record(start.clone()));
     let (g1, l1) = one_step(&one, &start);

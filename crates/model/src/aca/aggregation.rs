@@ -314,6 +314,7 @@ mod tests {
     #[test]
     fn confidence_one_searches_r_min_and_zero_r_max() {
         let device = Device::flex();
+        device.seed(0x95BC); // the same draws in every run
         // One pixel at (0, 0, 1); points along x at 0.01, 0.02, …, 0.2 m from it.
         let pixels = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 0.0, 1.0], [1, 1, 3]), &device);
         let pts: Vec<f32> = (1..=20).flat_map(|i| [i as f32 * 0.01 - 0.001, 0.0, 1.0]).collect();
@@ -356,6 +357,7 @@ mod tests {
     #[test]
     fn the_gated_aggregation_equals_the_paper_formulation_values_and_gradients() {
         let device = Device::flex().autodiff();
+        device.seed(0xF3FC); // the same draws in every run
         let (b, h, w, n, c) = (1, 4, 5, 40, 6);
         let depth = Tensor::<4>::random([b, 1, h, w], burn::tensor::Distribution::Uniform(0.8, 1.0), &device);
         let cams = vec![Intrinsics { fx: 5.0, fy: 5.0, cx: 2.0, cy: 1.5 }; b];
@@ -393,6 +395,7 @@ mod tests {
     #[test]
     fn aggregate_shapes_and_the_none_variant() {
         let device = Device::flex();
+        device.seed(0xB600); // the same draws in every run
         let (b, h, w, n) = (2, 3, 4, 30);
         let depth = Tensor::<4>::full([b, 1, h, w], 1.0, &device);
         let cams = vec![Intrinsics { fx: 4.0, fy: 4.0, cx: 1.5, cy: 1.0 }; b];

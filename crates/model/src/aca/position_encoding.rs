@@ -78,6 +78,7 @@ mod tests {
         use burn::nn::LinearConfig;
         use burn::tensor::Distribution;
         let device = Device::flex().autodiff();
+        device.seed(0x8E37); // the same draws in every run
         let pe1 = LinearConfig::new(10, 6).init(&device);
         let (m, k, n) = (7, 4, 9);
         let pixel = Tensor::<2>::random([m, 3], Distribution::Default, &device).require_grad();
@@ -108,6 +109,7 @@ mod tests {
     #[test]
     fn a_known_pair() {
         let device = Device::flex();
+        device.seed(0xC1AC); // the same draws in every run
         let p = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0], [1, 3]), &device);
         let q = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, -2.0, 6.0], [1, 1, 3]), &device);
         let pi = position_encoding(p, q).into_data().try_to_vec::<f32>().unwrap();

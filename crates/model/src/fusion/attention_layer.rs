@@ -113,6 +113,7 @@ mod tests {
     #[test]
     fn equals_loftrs_encoder_layer_in_pytorch() {
         let device = Device::flex();
+        device.seed(0xC58C); // the same draws in every run
         let mut layer = AttentionLayer::new(32, 4, &device);
         let renames = [
             (r"^q_proj\.", "q."),
@@ -140,6 +141,7 @@ mod tests {
         use burn::module::Param;
         use burn::tensor::Distribution;
         let device = Device::flex();
+        device.seed(0x9C18); // the same draws in every run
         for (n, l, s, c, heads) in [(2, 37, 37, 16, 4), (1, 600, 50, 12, 3), (2, 1, 16, 8, 2)] {
             let mut layer = AttentionLayer::new(c, heads, &device);
             let r = |shape: [usize; 1]| {

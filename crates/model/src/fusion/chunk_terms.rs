@@ -310,6 +310,7 @@ mod tests {
     /// empty balls, repeated neighbours and a width that is not a multiple of eight, on the
     /// portable and the AVX2 path.
     fn equals_the_op_chunk(device: Device) {
+        device.seed(0x20BF); // the same draws in every run
         let (b, h, w, n) = (2, 5, 7, 60);
         let depth = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.7, 1.2), &device);
         let cams = vec![Intrinsics { fx: 6.0, fy: 6.0, cx: 3.0, cy: 2.0 }; b];
@@ -360,6 +361,7 @@ mod tests {
     #[test]
     fn autodiff_tensors_take_the_op_chunk() {
         let device = Device::flex().autodiff();
+        device.seed(0xDAC8); // the same draws in every run
         let aca = AcaConfig::default().init(4, 8, &device);
         let attn = AttentionLayer::new(8, 2, &device);
         let t = |r, c| Tensor::<2>::random([r, c], Distribution::Default, &device);

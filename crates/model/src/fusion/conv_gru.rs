@@ -125,6 +125,7 @@ mod tests {
     fn equals_rafts_conv_gru_in_pytorch() {
         use crate::parity_fixtures::{assert_matches, load_pytorch, tensor, tensors};
         let device = Device::flex();
+        device.seed(0x5EC6); // the same draws in every run
         let mut gru = ConvGru::new(16, 24, &device);
         load_pytorch(&mut gru, "conv_gru.safetensors", &[(r"^conv([zrq])\.", "conv_$1.")]);
         let io = tensors("conv_gru_io.safetensors");
@@ -138,6 +139,7 @@ mod tests {
     fn the_stacked_convolution_equals_the_three_convolutions() {
         use burn::tensor::Distribution;
         let device = Device::flex().autodiff();
+        device.seed(0x2246); // the same draws in every run
         let gru = ConvGru::new(6, 5, &device);
         let h = Tensor::<4>::random([2, 6, 7, 9], Distribution::Default, &device).require_grad();
         let x = Tensor::<4>::random([2, 5, 7, 9], Distribution::Default, &device).require_grad();
@@ -167,6 +169,7 @@ mod tests {
     #[test]
     fn z_zero_keeps_the_hidden_state() {
         let device = Device::flex();
+        device.seed(0x3919); // the same draws in every run
         let mut gru = ConvGru::new(1, 1, &device);
         set(&mut gru.conv_z, centre(0.0, 0.0), -1e4, &device); // z = σ(−10⁴) = 0
         let h = Tensor::<4>::from_data(TensorData::new(vec![0.7f32], [1, 1, 1, 1]), &device);
@@ -177,6 +180,7 @@ mod tests {
     #[test]
     fn a_hand_computed_pixel() {
         let device = Device::flex();
+        device.seed(0x0CAC); // the same draws in every run
         let mut gru = ConvGru::new(1, 1, &device);
         set(&mut gru.conv_z, centre(1.0, 1.0), 0.0, &device);
         set(&mut gru.conv_r, centre(0.0, 2.0), 0.0, &device);
@@ -197,6 +201,7 @@ mod tests {
     #[test]
     fn the_gate_mean_is_z_averaged_under_autodiff() {
         let device = Device::flex();
+        device.seed(0xC34F); // the same draws in every run
         let mut gru = ConvGru::new(1, 1, &device);
         set(&mut gru.conv_z, centre(1.0, 0.0), 0.0, &device); // z = σ(h)
         let hs = [0.5f32, -1.0, 2.0, 0.0];
@@ -221,6 +226,7 @@ mod tests {
     fn the_host_path_equals_burn_ops_on_flex() {
         use burn::tensor::Distribution;
         let device = Device::flex();
+        device.seed(0x9C18); // the same draws in every run
         for (b, hidden, input, rows, cols) in [(2, 6, 5, 7, 9), (1, 8, 8, 1, 13), (1, 3, 4, 40, 1), (1, 16, 16, 45, 37)]
         {
             let gru = ConvGru::new(hidden, input, &device);

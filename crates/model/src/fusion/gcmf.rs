@@ -294,6 +294,7 @@ mod tests {
     /// The whole stage without autodiff, host paths (self-attention, chunks) against Burn ops,
     /// for the gated, plain-K and single-neighbour aggregations.
     fn host_kernel_equals_ops(device: Device) {
+        device.seed(0xD7E4); // the same draws in every run
         let (b, c, h, w, n) = (2, 8, 5, 6, 40);
         for aggregation in [Aggregation::Aca, Aggregation::Knn, Aggregation::None] {
             let aca = AcaConfig { aggregation, ..Default::default() }.init(16, c, &device);
@@ -317,6 +318,7 @@ mod tests {
     #[test]
     fn chunking_does_not_change_the_result_and_shapes_hold() {
         let device = Device::flex();
+        device.seed(0xA574); // the same draws in every run
         let (b, c, h, w, n) = (2, 8, 4, 6, 40);
         let aca = AcaConfig::default().init(16, c, &device);
         let geo = stage(&aca, (b, h, w, n), &device);

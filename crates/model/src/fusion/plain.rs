@@ -74,6 +74,7 @@ mod tests {
     #[test]
     fn each_pixel_takes_its_nearest_point() {
         let device = Device::flex();
+        device.seed(0xD47C); // the same draws in every run
         let mut plain = PlainFusion::new(2, 2, &device);
         // Identity projection and conv, zero bias: the output is feature + F_nearest.
         plain.proj.weight = burn::module::Param::from_tensor(Tensor::eye(2, &device));
@@ -94,6 +95,7 @@ mod tests {
     #[test]
     fn shapes_hold_over_a_batch() {
         let device = Device::flex();
+        device.seed(0x64DA); // the same draws in every run
         let plain = PlainFusion::new(8, 4, &device);
         let pixels = Tensor::<3>::random([2, 12, 3], Distribution::Uniform(0.0, 1.0), &device);
         let points = Tensor::<3>::random([2, 9, 3], Distribution::Uniform(0.0, 1.0), &device);
@@ -110,6 +112,7 @@ mod tests {
         use crate::ops::values;
         use kernels::testing::{assert_close, assert_close_scaled};
         let device = Device::flex().autodiff();
+        device.seed(0x84C1); // the same draws in every run
         let plain = PlainFusion::new(8, 16, &device);
         let pixels = Tensor::<3>::random([4, 48, 3], Distribution::Uniform(0.0, 1.0), &device);
         let points = Tensor::<3>::random([4, 30, 3], Distribution::Uniform(0.0, 1.0), &device);

@@ -75,6 +75,7 @@ mod tests {
     #[test]
     fn upsample_equals_bilinear_with_aligned_corners() {
         let device = Device::flex();
+        device.seed(0x7ED5); // the same draws in every run
         let x = Tensor::<4>::from_data(
             TensorData::new((0..2 * 3 * 5).map(|v| (v * v % 7) as f32).collect::<Vec<_>>(), [1, 2, 3, 5]),
             &device,

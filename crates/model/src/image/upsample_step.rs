@@ -85,6 +85,7 @@ mod tests {
     #[test]
     fn the_step_equals_burns_tape() {
         for device in [Device::flex().autodiff(), Device::flex().autodiff().gradient_checkpointing()] {
+            device.seed(0x3392); // the same draws in every run
             for (shape, f) in [([4, 16, 16, 24], 2), ([4, 1, 8, 12], 4), ([2, 3, 1, 5], 2)] {
                 let x = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), &device).require_grad();
                 // Something after the step, so its gradient is not all ones.

@@ -87,6 +87,7 @@ mod tests {
     #[test]
     fn the_step_equals_burns_tape() {
         for device in [Device::flex().autodiff(), Device::flex().autodiff().gradient_checkpointing()] {
+            device.seed(0xBC26); // the same draws in every run
             for (groups, k, c) in [(4 * 512, 32, 32), (4, 128, 64), (5, 3, 7)] {
                 let x = Tensor::<2>::random([groups * k, c], Distribution::Uniform(-1.0, 1.0), &device).require_grad();
                 let what = format!("[{groups}·{k}, {c}]");

@@ -136,6 +136,7 @@ mod tests {
             assert_close(&values(feat.grad(&gg).unwrap()), &values(feat.grad(&gw).unwrap()), "d features");
         }
         let flex = Device::flex();
+        flex.seed(0x5CB3); // the same draws in every run
         let xyz = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-1.0, 1.0), &flex);
         let feat = Tensor::<3>::random([b, c, n], Distribution::Uniform(-1.0, 1.0), &flex);
         let (rows, _) = group(xyz, feat, &centres, &neighbours, k);

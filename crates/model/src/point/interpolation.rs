@@ -111,6 +111,7 @@ mod tests {
             assert_close(&values(sparse.grad(&gg).unwrap()), &values(sparse.grad(&gw).unwrap()), "d sparse");
         }
         let flex = Device::flex();
+        flex.seed(0x5CB3); // the same draws in every run
         let sparse = Tensor::<3>::random([b, c, s], Distribution::Uniform(-1.0, 1.0), &flex);
         assert_close(
             &values(interpolate(sparse.clone(), &idx, weights.clone())),

@@ -222,6 +222,7 @@ mod tests {
     #[test]
     fn three_steps_move_points_with_shrinking_steps() {
         let device = Device::flex();
+        device.seed(0x760D); // the same draws in every run
         let net = PmpConfig::default().init(&device);
         let p = Tensor::<3>::random([2, 600, 3], Distribution::Uniform(-0.3, 0.3), &device) + 0.5;
         let outs = net.forward(p.clone(), false);
@@ -276,6 +277,7 @@ mod tests {
     fn each_step_equals_pmp_net_in_pytorch() {
         use crate::parity_fixtures::{assert_matches, load_pytorch, tensor, tensors};
         let device = Device::flex();
+        device.seed(0xA48B); // the same draws in every run
         let mut net = PmpConfig { width: 32, ..PmpConfig::default() }.init(&device);
         load_pytorch(&mut net, "pmp_net.safetensors", PMP_NET_NAMES);
         let io = tensors("pmp_net_io.safetensors");
@@ -319,6 +321,7 @@ mod tests {
     #[test]
     fn a_narrower_width_scales_every_layer() {
         let device = Device::flex();
+        device.seed(0x885A); // the same draws in every run
         let cfg = PmpConfig { width: 32, ..PmpConfig::default() };
         cfg.validate().unwrap();
         let net = cfg.init(&device);

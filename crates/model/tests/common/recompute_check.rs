@@ -38,6 +38,7 @@ impl ModuleVisitor for ParamGrads<'_> {
 /// (`kept_activations_mib`). On flex its forward and backward run the host chunk
 /// (`Policy::Host`, `model::ops`), so this checks those against the tape too.
 pub fn recomputed_gcmf_equals_taped(device: &Device, aggregation: Aggregation, (c, heads): (usize, usize), tol: f32) {
+    device.seed(0x6C3A); // the same draws in every call
     let (b, h, w, n) = (2, 4, 6, 40);
     let aca = AcaConfig { aggregation, ..Default::default() }.init(16, c, device);
     let gcmf = GcmfConfig { heads, chunk_pixels: 7, kept_activations_mib: 0, ..Default::default() }.init(c, device);

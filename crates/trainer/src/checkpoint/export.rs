@@ -116,6 +116,7 @@ mod tests {
 
         // Back in: the same outputs on the same inputs.
         let device = Device::flex();
+        device.seed(0xF68C); // the same draws in every run
         let (cfg2, loaded) = load_exported(&out, &device).unwrap();
         assert_eq!(cfg2.model, cfg.model);
         let (b, h, w, n) = (1, 32, 48, 64);

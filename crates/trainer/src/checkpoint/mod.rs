@@ -494,6 +494,7 @@ mod tests {
     fn a_loaded_model_outlives_its_checkpoint_files() {
         use burn::tensor::{Device, Distribution, Tensor};
         let device = Device::flex();
+        device.seed(0xF814); // the same draws in every run
         let cfg = tiny_model_config();
         let trained = cfg.init(&device);
         let dir = tempfile::tempdir().unwrap();
