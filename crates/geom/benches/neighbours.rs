@@ -136,6 +136,33 @@ fn bench(c: &mut Criterion) {
     geom::set_simd_level(geom::detected_simd_level());
     g.finish();
 
+    // Empty balls: every pixel's ball (1 cm) misses the cloud, so each query falls back to its
+    // nearest point (ACA's rule for an empty ball). Near: the predicted depth 3 cm behind the
+    // surface, as over an object whose raw depth is missing. Far: 1–2 m behind it, drawn per
+    // pixel, as on the `full_model` bench's random inputs (its tiles split down to few pixels).
+    // One thread.
+    let mut g = c.benchmark_group("adaptive_query_empty_balls_76800x2048");
+    g.sample_size(10);
+    for (name, behind, spread) in [("near", 0.03f32, 0.0f32), ("far", 1.0, 1.0)] {
+        let mut rng = Lcg(0x51ed_2701);
+        let queries: Vec<[f32; 3]> = wl
+            .queries
+            .iter()
+            .map(|p| {
+                let z = p[2] + behind + spread * rng.next();
+                [p[0] * z / p[2], p[1] * z / p[2], z] // along the pixel's ray
+            })
+            .collect();
+        let radii = vec![0.01; queries.len()];
+        g.bench_function(BenchmarkId::new("kd-tree image-tiles 1 thread", name), |b| {
+            let layout = QueryLayout::image(W);
+            b.iter(|| {
+                one.install(|| geom::adaptive_ball_query(&index, black_box(&queries), &radii, 16, layout).unwrap())
+            })
+        });
+    }
+    g.finish();
+
     // PMP-Net's first set abstraction: 512 FPS centres of the 2,048-point cloud, r = 0.2 m,
     // K = 32, grouped as PointNet++'s kernel does (first K in index order) and by the K nearest.
     let centres: Vec<[f32; 3]> =

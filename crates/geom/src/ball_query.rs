@@ -79,7 +79,7 @@ pub fn ball_query_first_k(cloud: &PointIndex, queries: &[[f32; 3]], radius: f32,
         return Ok(par_rows(queries.len(), k, |i, hits, idx, dist| {
             let q = &queries[i];
             soa.first_in_ball(q, r2, k, hits);
-            first_k_row(hits, k, |j| sq_dist(q, &points[j as usize]), || cloud.nearest(q), idx, dist)
+            first_k_row(hits, k, |j| sq_dist(q, &points[j as usize]), || cloud.nearest(q, None), idx, dist)
         }));
     }
     // kiddo's `within` may include the boundary; the strict test below decides.
@@ -97,7 +97,7 @@ pub fn ball_query_first_k(cloud: &PointIndex, queries: &[[f32; 3]], radius: f32,
                 .filter(|h| sq_dist(q, &points[h.item as usize]) < r2)
                 .map(|h| h.item as u64),
         );
-        first_k_row(hits, k, |j| sq_dist(q, &points[j as usize]), || cloud.nearest(q), idx, dist)
+        first_k_row(hits, k, |j| sq_dist(q, &points[j as usize]), || cloud.nearest(q, None), idx, dist)
     }))
 }
 

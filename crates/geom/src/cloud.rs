@@ -5,6 +5,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 use crate::checks::check_cloud;
 use crate::error::{GeomError, Result};
+use crate::lanes::{Lanes, SCAN_MAX_POINTS};
 
 const TWO: std::num::NonZeroUsize = std::num::NonZeroUsize::new(2).unwrap();
 
@@ -21,6 +22,9 @@ pub fn sq_dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
 pub struct PointIndex {
     points: Vec<[f32; 3]>,
     tree: ImmutableKdTree<f32, 3>,
+    /// The cloud as coordinate arrays where it is small enough to scan ([`SCAN_MAX_POINTS`]):
+    /// [`PointIndex::nearest`] scans it rather than search the tree.
+    lanes: Option<Lanes>,
 }
 
 impl std::fmt::Debug for PointIndex {
@@ -36,7 +40,8 @@ impl PointIndex {
     pub fn new(points: &[[f32; 3]]) -> Result<Self> {
         check_cloud(points)?;
         let tree = ImmutableKdTree::new_from_slice(points).map_err(|e| GeomError::Tree(format!("{e:?}")))?;
-        Ok(Self { points: points.to_vec(), tree })
+        let lanes = (points.len() <= SCAN_MAX_POINTS).then(|| Lanes::new(points));
+        Ok(Self { points: points.to_vec(), tree, lanes })
     }
 
     pub fn points(&self) -> &[[f32; 3]] {
@@ -57,12 +62,31 @@ impl PointIndex {
     }
 
     /// The nearest point to `q` and its squared distance; among equidistant points the lowest
-    /// index, as the brute-force scan.
-    pub(crate) fn nearest(&self, q: &[f32; 3]) -> (u32, f32) {
+    /// index, as the brute-force scan. A cloud of up to [`SCAN_MAX_POINTS`] is scanned, eight
+    /// points at a time; a larger one is searched in the tree, where `hint`, any point of the
+    /// cloud (for a run of queries, the previous one's answer), bounds the search: the nearest
+    /// is no farther than the hint, so the branches beyond it are not visited. The answer is
+    /// the same either way and with any hint (docs/performance.md, "The nearest point of an
+    /// empty ball, scanned").
+    pub(crate) fn nearest(&self, q: &[f32; 3], hint: Option<u32>) -> (u32, f32) {
+        if let Some(lanes) = &self.lanes {
+            return lanes.nearest(q);
+        }
         // The two nearest: where the second lies outside the tie window of the first, the
         // first is the answer and the window's radius query (as costly as the search) is not
-        // needed.
-        let two = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(TWO).execute();
+        // needed. With a hint, the two nearest within its distance: the bound exceeds the tie
+        // window of any nearer point (its margin, 1e-4, is ten times the window's and covers
+        // the tree's own rounding of distances), so a second point it leaves out lies outside
+        // that window too.
+        let query = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(TWO);
+        let two = match hint {
+            Some(h) => {
+                let bound = sq_dist(q, &self.points[h as usize]) * (1.0 + 1e-4) + 2.0 * f32::MIN_POSITIVE;
+                let two = query.within(bound).execute();
+                if two.is_empty() { self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(TWO).execute() } else { two }
+            }
+            None => query.execute(),
+        };
         let Some(first) = two.first() else { unreachable!("an index is never built from an empty cloud") };
         let hit = first.item;
         let d = sq_dist(q, &self.points[hit as usize]);

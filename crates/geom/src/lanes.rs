@@ -182,6 +182,57 @@ impl Lanes {
         debug_assert!(found.len() == k.min(self.len));
     }
 
+    /// The nearest point to `q` and its squared distance, the lowest index among equidistant
+    /// points: each lane keeps its first minimum (a strict `<`), then the lanes' minima are
+    /// joined by value and index ([`Self::nearest_both_ways`]'s rule, one way). On AVX2 in
+    /// explicit instructions: the portable loop, compiled for AVX2, ran a block in about three
+    /// times the instructions.
+    pub(crate) fn nearest(&self, q: &[f32; 3]) -> (u32, f32) {
+        #[cfg(target_arch = "x86_64")]
+        if simd_level() >= SimdLevel::Avx2 {
+            // SAFETY: the CPU has AVX2 (`simd_level` never exceeds the detected level).
+            return unsafe { self.nearest_avx2(q) };
+        }
+        let mut best = [f32::INFINITY; LANES];
+        let mut at = [0u32; LANES];
+        for c in 0..self.blocks() {
+            let d = self.distances(q, c);
+            for l in 0..LANES {
+                let better = d[l] < best[l];
+                best[l] = if better { d[l] } else { best[l] };
+                at[l] = if better { c as u32 } else { at[l] };
+            }
+        }
+        join_minima(&best, &at)
+    }
+
+    /// [`Self::nearest`] in AVX2 instructions: `minps(d, best)` is `d < best ? d : best`, the
+    /// portable loop's select.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn nearest_avx2(&self, p: &[f32; 3]) -> (u32, f32) {
+        use std::arch::x86_64::*;
+        let [xs, ys, zs] = &self.xyz;
+        assert!(ys.len() == xs.len() && zs.len() == xs.len());
+        let q = [_mm256_set1_ps(p[0]), _mm256_set1_ps(p[1]), _mm256_set1_ps(p[2])];
+        let mut best = _mm256_set1_ps(f32::INFINITY);
+        let mut at = _mm256_setzero_si256();
+        for c in 0..self.blocks() {
+            // SAFETY: `c · 8 + 8 ≤ len` for every array (asserted above); unaligned loads.
+            let d = unsafe { self.distances_avx2(&q, c * LANES) };
+            let better = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(d, best));
+            best = _mm256_min_ps(d, best);
+            at = _mm256_blendv_epi8(at, _mm256_set1_epi32(c as i32), better);
+        }
+        let (mut b, mut a) = ([0.0f32; LANES], [0u32; LANES]);
+        // SAFETY: arrays of eight lanes; unaligned stores.
+        unsafe {
+            _mm256_storeu_ps(b.as_mut_ptr(), best);
+            _mm256_storeu_si256(a.as_mut_ptr().cast(), at);
+        }
+        join_minima(&b, &a)
+    }
+
     /// One round of farthest-point sampling ([`Self::farthest_round_portable`]); on AVX2 in
     /// explicit instructions, because the compiler turns the portable loop's running-minimum
     /// update into a masked store, which the next round's load of the same slots waits on

@@ -142,6 +142,9 @@ fn tile(
     let kk = k.get();
     work.clear();
     work.push((0, members.len()));
+    // The last empty ball's nearest point, which bounds the next one's search (the tile's
+    // queries are neighbours, so their nearest points are near each other).
+    let mut hint = None;
     while let Some((a, b)) = work.pop() {
         let group = &mut members[a..b];
         let (c, spread) = centre_and_spread(queries, group);
@@ -175,7 +178,12 @@ fn tile(
             let reach = (bound + delta) * (1.0 + 1e-4) + 1e-6;
             let slots = j * kk..(j + 1) * kk;
             let (idx, dist) = (&mut out.idx[slots.clone()], &mut out.dist[slots]);
-            out.cnt[j] = soa.row(q, r * r, reach, idx, dist, || cloud.nearest(q));
+            let nearest = || {
+                let found = cloud.nearest(q, hint);
+                hint = Some(found.0);
+                found
+            };
+            out.cnt[j] = soa.row(q, r * r, reach, idx, dist, nearest);
         }
     }
 }

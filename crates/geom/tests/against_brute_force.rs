@@ -240,19 +240,31 @@ fn single_point_cloud() {
 #[test]
 fn all_points_outside_every_ball() {
     let mut rng = StdRng::seed_from_u64(11);
-    let points = random_cloud(&mut rng, 200, 0.2);
-    // Queries far from the cloud: every ball is empty, every row is the nearest point repeated.
-    let queries: Vec<[f32; 3]> = random_cloud(&mut rng, 40, 0.2).iter().map(|q| [q[0] + 5.0, q[1], q[2]]).collect();
-    let index = PointIndex::new(&points).unwrap();
-    let nb = geom::ball_query(&index, &queries, 0.1, 16, QueryLayout::list()).unwrap();
-    for (i, q) in queries.iter().enumerate() {
-        assert_eq!(nb.counts[i], 0);
-        let (j, d) = brute_force::nearest_one(&points, q);
-        assert!(nb.row(i).iter().all(|&x| x == nb.row(i)[0]));
-        assert_eq!(nb.row_sq_dists(i), vec![d; 16].as_slice());
-        assert_eq!(sq_dist(q, &points[j as usize]), d);
+    // 200 points: the nearest point of an empty ball is scanned for; 6,000: searched in the
+    // tree, each search bounded by the previous empty ball's answer. The larger cloud holds
+    // duplicates (equidistant points, the lowest index wins) and its queries lie on a grid
+    // (neighbours whose nearest points tie or are near each other).
+    for n in [200, 6000] {
+        let mut points = random_cloud(&mut rng, n, 0.2);
+        if n > 4096 {
+            points.extend_from_within(..300);
+        }
+        // Queries far from the cloud: every ball is empty, every row is the nearest point
+        // repeated.
+        let mut queries: Vec<[f32; 3]> =
+            random_cloud(&mut rng, 40, 0.2).iter().map(|q| [q[0] + 5.0, q[1], q[2]]).collect();
+        queries.extend((0..60).map(|i| [1.0 + (i % 10) as f32 * 0.01, 0.5 + (i / 10) as f32 * 0.01, 0.0]));
+        let index = PointIndex::new(&points).unwrap();
+        let nb = geom::ball_query(&index, &queries, 0.1, 16, QueryLayout::list()).unwrap();
+        for (i, q) in queries.iter().enumerate() {
+            assert_eq!(nb.counts[i], 0);
+            let (j, d) = brute_force::nearest_one(&points, q);
+            assert!(nb.row(i).iter().all(|&x| x == nb.row(i)[0]));
+            assert_eq!(nb.row_sq_dists(i), vec![d; 16].as_slice());
+            assert_eq!(sq_dist(q, &points[j as usize]), d);
+        }
+        check_all(&format!("outside, {n} points"), &points, &queries, 16, &mut rng);
     }
-    check_all("outside", &points, &queries, 16, &mut rng);
 }
 
 #[test]
