@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::fresh;
 use crate::math::{feature_map, feature_map_slope, logistic, tanh};
-use crate::simd::with_avx2;
+use crate::simd::with_simd_paths;
 
 /// Values per task.
 const BLOCK: usize = 16_384;
@@ -54,8 +54,8 @@ impl Function {
         unsafe { fresh::filled(y.len(), write) }
     }
 
-    with_avx2!(values, values_avx2, (y: &mut [MaybeUninit<f32>], x: &[f32]) -> (), values_body);
-    with_avx2!(gradients, gradients_avx2, (dx: &mut [MaybeUninit<f32>], y: &[f32], dy: &[f32]) -> (), gradients_body);
+    with_simd_paths!(values, values_avx2, values_avx512, (y: &mut [MaybeUninit<f32>], x: &[f32]) -> (), values_body);
+    with_simd_paths!(gradients, gradients_avx2, gradients_avx512, (dx: &mut [MaybeUninit<f32>], y: &[f32], dy: &[f32]) -> (), gradients_body);
 
     #[inline(always)]
     fn values_body(&self, y: &mut [MaybeUninit<f32>], x: &[f32]) {

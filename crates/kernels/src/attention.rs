@@ -10,7 +10,7 @@
 use rayon::prelude::*;
 
 use crate::math::{matmul, phi};
-use crate::simd::with_avx2;
+use crate::simd::with_simd_paths;
 
 /// Rows per block (64 KB of rows at C = 32, 192 KB of projections).
 const ROWS: usize = 512;
@@ -103,7 +103,7 @@ impl Sums {
 
 impl LinearAttention {
     // One block of source rows `[rows, C]` → its [`Sums`].
-    with_avx2!(key_sums, key_sums_avx2, (rows: &[f32]) -> Sums, key_sums_body);
+    with_simd_paths!(key_sums, key_sums_avx2, key_sums_avx512, (rows: &[f32]) -> Sums, key_sums_body);
 
     #[inline(always)]
     fn key_sums_body(&self, rows: &[f32]) -> Sums {
@@ -129,7 +129,7 @@ impl LinearAttention {
     }
 
     // One block of query rows `[rows, C]` → their rows of the message, `out: [rows, C]`.
-    with_avx2!(queries, queries_avx2, (rows: &[f32], sums: &Sums, out: &mut [f32]) -> (), queries_body);
+    with_simd_paths!(queries, queries_avx2, queries_avx512, (rows: &[f32], sums: &Sums, out: &mut [f32]) -> (), queries_body);
 
     #[inline(always)]
     fn queries_body(&self, rows: &[f32], sums: &Sums, out: &mut [f32]) {

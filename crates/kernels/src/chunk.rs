@@ -16,7 +16,7 @@
 use std::ops::Range;
 
 use crate::math::{dot, feature_map_slope, matmul, matmul_t, phi, sigmoid};
-use crate::simd::{width, with_avx2};
+use crate::simd::{width, with_simd_paths};
 
 /// Pixels per pass: with K = 16 and C = 32 each of the block's buffers is 64 KB.
 const BLOCK: usize = 32;
@@ -236,15 +236,17 @@ impl Chunk<'_> {
         at_shape!(self.block_grads_at(px, b, d, st, dm, g))
     }
 
-    with_avx2!(
+    with_simd_paths!(
         block_message_at<C, DH>,
         block_message_avx2,
+        block_message_avx512,
         (px: Range<usize>, b: &mut Block, st: &mut Staging, out: &mut [f32]) -> (),
         block_message_body
     );
-    with_avx2!(
+    with_simd_paths!(
         block_grads_at<C, DH>,
         block_grads_avx2,
+        block_grads_avx512,
         (px: Range<usize>, b: &Block, d: &mut Block, st: &mut Staging, d_message: &[f32], g: &mut Grads) -> (),
         block_grads_body
     );

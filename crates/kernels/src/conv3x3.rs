@@ -130,9 +130,10 @@ impl Conv3x3 {
         unsafe { fresh::filled(b * o * plane, write) }
     }
 
-    crate::simd::with_avx2!(
+    crate::simd::with_simd_paths!(
         plane_direct,
         plane_direct_avx2,
+        plane_direct_avx512,
         (inputs: &[f32], oc: usize, rows: usize, cols: usize, out: &mut [MaybeUninit<f32>]) -> (),
         plane_direct_body
     );

@@ -9,7 +9,7 @@
 
 use rayon::prelude::*;
 
-use crate::simd::{at_width, width, with_avx2};
+use crate::simd::{at_width, width, with_simd_paths};
 
 /// Groups per task.
 const GROUPS_PER_TASK: usize = 64;
@@ -41,7 +41,7 @@ impl Pool {
         at_width!(self.c, self.task_at(mb, ab, xb))
     }
 
-    with_avx2!(task_at<C>, task_avx2, (mb: &mut [f32], ab: &mut [u32], xb: &[f32]) -> (), task_body);
+    with_simd_paths!(task_at<C>, task_avx2, task_avx512, (mb: &mut [f32], ab: &mut [u32], xb: &[f32]) -> (), task_body);
 
     /// The maxima of the task's groups into `mb` and their rows into `ab`. The update is a
     /// select on every lane (a strict `>`, so the first row to reach the maximum keeps it), which

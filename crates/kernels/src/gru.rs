@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use crate::conv3x3::{POSITIONS, Padded3x3, tap_kernels};
 use crate::math::{logistic, tanh};
-use crate::simd::with_avx2;
+use crate::simd::with_simd_paths;
 
 /// One convolution's weights as Burn and PyTorch store them: `[hidden, hidden + input, 3, 3]`
 /// and its bias (`[hidden]`, `None` for none).
@@ -101,7 +101,7 @@ impl ConvGru {
             .for_each(|(i, (o, hb))| self.update(&rhx, i * step, hb, o));
     }
 
-    with_avx2!(gates, gates_avx2, (hx: &[f32], y0: usize, padded: &mut [f32], z: &mut [f32]) -> (), gates_body);
+    with_simd_paths!(gates, gates_avx2, gates_avx512, (hx: &[f32], y0: usize, padded: &mut [f32], z: &mut [f32]) -> (), gates_body);
 
     /// Pass one for the rows from `y0`: `padded` holds their padded rows of `[r ⊙ h, x]`,
     /// `z: [n_rows, W, hidden]`.
@@ -129,7 +129,7 @@ impl ConvGru {
         }
     }
 
-    with_avx2!(update, update_avx2, (rhx: &[f32], y0: usize, h: &[f32], out: &mut [f32]) -> (), update_body);
+    with_simd_paths!(update, update_avx2, update_avx512, (rhx: &[f32], y0: usize, h: &[f32], out: &mut [f32]) -> (), update_body);
 
     /// Pass two for the rows from `y0`: `out` holds `z` on entry and `h + z ⊙ (q − h)` on return,
     /// `h, out: [n_rows, W, hidden]`.

@@ -31,7 +31,7 @@ use std::mem::MaybeUninit;
 use crate::fresh;
 use crate::math::{logistic, matmul_t_fresh};
 use crate::rows::{add_in_block_order, block_rows, blocks_or_empty};
-use crate::simd::{at_width, width, with_avx2};
+use crate::simd::{at_width, width, with_simd_paths};
 
 /// The function after the norm.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -196,10 +196,10 @@ impl Layer<'_> {
     fn norm_backward(&self, dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64> {
         at_width!(self.cout, self.norm_backward_at(dy, gb, hb, means))
     }
-    with_avx2!(block_stats_at<CO>, block_stats_avx2, (yb: &mut [f32]) -> BlockStats, block_stats_body);
-    with_avx2!(normalise_at<CO>, normalise_avx2, (yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) -> (), normalise_body);
-    with_avx2!(activation_sums_at<CO>, activation_sums_avx2, (gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), activation_sums_body);
-    with_avx2!(norm_backward_at<CO>, norm_backward_avx2, (dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
+    with_simd_paths!(block_stats_at<CO>, block_stats_avx2, block_stats_avx512, (yb: &mut [f32]) -> BlockStats, block_stats_body);
+    with_simd_paths!(normalise_at<CO>, normalise_avx2, normalise_avx512, (yb: &mut [f32], ob: &mut [MaybeUninit<f32>], mean: &[f32], inv: &[f32]) -> (), normalise_body);
+    with_simd_paths!(activation_sums_at<CO>, activation_sums_avx2, activation_sums_avx512, (gb: &[f32], hb: &[f32]) -> (Vec<f64>, Vec<f64>), activation_sums_body);
+    with_simd_paths!(norm_backward_at<CO>, norm_backward_avx2, norm_backward_avx512, (dy: &mut [MaybeUninit<f32>], gb: &[f32], hb: &[f32], means: &Means) -> Vec<f64>, norm_backward_body);
 
     /// `y += b` per row (when the layer has a bias), then the block's column means and sums of
     /// squared deviations from them (about the mean rounded to f32, each square in f32, the sums

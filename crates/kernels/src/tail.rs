@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use crate::attention::Dense;
 use crate::math::matmul;
-use crate::simd::with_avx2;
+use crate::simd::with_simd_paths;
 
 /// Rows per block (64 KB of rows at C = 32, 256 KB for the MLP's hidden layer).
 const ROWS: usize = 512;
@@ -67,7 +67,7 @@ pub struct AttentionTail {
 }
 
 impl AttentionTail {
-    with_avx2!(rows, rows_avx2, (x: &[f32], message: &[f32], out: &mut [f32]) -> (), rows_body);
+    with_simd_paths!(rows, rows_avx2, rows_avx512, (x: &[f32], message: &[f32], out: &mut [f32]) -> (), rows_body);
 
     /// One block: `x, message, out: [rows, C]`.
     #[inline(always)]
