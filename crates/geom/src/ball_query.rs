@@ -13,7 +13,6 @@ use kiddo::SquaredEuclidean;
 use crate::checks::{check_k, check_queries, check_radius};
 use crate::cloud::{PointIndex, sq_dist};
 use crate::error::{GeomError, Result};
-use crate::lanes::{Lanes, SCAN_MAX_POINTS};
 use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
 use crate::tiled::{QueryLayout, tiled_query};
 
@@ -74,8 +73,7 @@ pub fn ball_query_first_k(cloud: &PointIndex, queries: &[[f32; 3]], radius: f32,
     // A small cloud is scanned in index order, each scan stopping at its K-th hit: at
     // PMP-Net's sizes (1,024 and 512 points, radii covering much of the cloud) the tree
     // returned hundreds of hits per query to keep 32.
-    if points.len() <= SCAN_MAX_POINTS {
-        let soa = Lanes::new(points);
+    if let Some(soa) = cloud.lanes() {
         return Ok(par_rows(queries.len(), k, |i, hits, idx, dist| {
             let q = &queries[i];
             soa.first_in_ball(q, r2, k, hits);

@@ -57,6 +57,12 @@ impl PointIndex {
         self.points.is_empty()
     }
 
+    /// The cloud's coordinate arrays, kept where it has at most [`SCAN_MAX_POINTS`] points, for
+    /// the queries that scan a small cloud rather than search its tree.
+    pub(crate) fn lanes(&self) -> Option<&Lanes> {
+        self.lanes.as_ref()
+    }
+
     pub(crate) fn tree(&self) -> &ImmutableKdTree<f32, 3> {
         &self.tree
     }
@@ -69,7 +75,7 @@ impl PointIndex {
     /// the same either way and with any hint (docs/performance.md, "The nearest point of an
     /// empty ball, scanned").
     pub(crate) fn nearest(&self, q: &[f32; 3], hint: Option<u32>) -> (u32, f32) {
-        if let Some(lanes) = &self.lanes {
+        if let Some(lanes) = self.lanes() {
             return lanes.nearest(q);
         }
         // The two nearest: where the second lies outside the tie window of the first, the
@@ -78,14 +84,14 @@ impl PointIndex {
         // window of any nearer point (its margin, 1e-4, is ten times the window's and covers
         // the tree's own rounding of distances), so a second point it leaves out lies outside
         // that window too.
-        let query = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(TWO);
-        let two = match hint {
-            Some(h) => {
-                let bound = sq_dist(q, &self.points[h as usize]) * (1.0 + 1e-4) + 2.0 * f32::MIN_POSITIVE;
-                let two = query.within(bound).execute();
-                if two.is_empty() { self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(TWO).execute() } else { two }
-            }
-            None => query.execute(),
+        let query = || self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(TWO);
+        let bounded = hint.map(|h| {
+            let bound = sq_dist(q, &self.points[h as usize]) * (1.0 + 1e-4) + 2.0 * f32::MIN_POSITIVE;
+            query().within(bound).execute()
+        });
+        let two = match bounded {
+            Some(two) if !two.is_empty() => two,
+            _ => query().execute(),
         };
         let Some(first) = two.first() else { unreachable!("an index is never built from an empty cloud") };
         let hit = first.item;

@@ -3,7 +3,6 @@
 use crate::checks::{check_k, check_queries};
 use crate::cloud::PointIndex;
 use crate::error::Result;
-use crate::lanes::{Lanes, SCAN_MAX_POINTS};
 use crate::neighbourhood::{Neighbourhoods, fill_row, par_rows};
 use crate::scan::unpack;
 use crate::tiled::{QueryLayout, tiled_query};
@@ -28,10 +27,11 @@ pub fn knn_with_layout(
 ) -> Result<Neighbourhoods> {
     let k = check_k(k, queries.len())?;
     check_queries(queries)?;
-    if cloud.len() <= SCAN_MAX_POINTS && k.get() <= SCAN_MAX_K {
+    if let Some(lanes) = cloud.lanes()
+        && k.get() <= SCAN_MAX_K
+    {
         // A small cloud and a short row: one scan per query (the three nearest of the feature
         // propagations, `nearest` on a small cloud), the same rows as the tiled query.
-        let lanes = Lanes::new(cloud.points());
         return Ok(par_rows(queries.len(), k.get(), |i, found, idx, dist| {
             lanes.k_nearest(&queries[i], idx.len(), found);
             fill_row(found.iter().map(|&key| unpack(key)), || unpack(found[0]), idx, dist)

@@ -196,12 +196,7 @@ impl Lanes {
         let mut best = [f32::INFINITY; LANES];
         let mut at = [0u32; LANES];
         for c in 0..self.blocks() {
-            let d = self.distances(q, c);
-            for l in 0..LANES {
-                let better = d[l] < best[l];
-                best[l] = if better { d[l] } else { best[l] };
-                at[l] = if better { c as u32 } else { at[l] };
-            }
+            keep_first_minima(&mut best, &mut at, &self.distances(q, c), c);
         }
         join_minima(&best, &at)
     }
@@ -224,13 +219,7 @@ impl Lanes {
             best = _mm256_min_ps(d, best);
             at = _mm256_blendv_epi8(at, _mm256_set1_epi32(c as i32), better);
         }
-        let (mut b, mut a) = ([0.0f32; LANES], [0u32; LANES]);
-        // SAFETY: arrays of eight lanes; unaligned stores.
-        unsafe {
-            _mm256_storeu_ps(b.as_mut_ptr(), best);
-            _mm256_storeu_si256(a.as_mut_ptr().cast(), at);
-        }
-        join_minima(&b, &a)
+        join_minima_avx2(best, at)
     }
 
     /// One round of farthest-point sampling ([`Self::farthest_round_portable`]); on AVX2 in
@@ -362,13 +351,7 @@ impl Lanes {
                     _mm256_storeu_si256(ca, _mm256_blendv_epi8(_mm256_loadu_si256(ca), id, closer));
                 }
             }
-            let (mut b, mut a) = ([0.0f32; LANES], [0u32; LANES]);
-            // SAFETY: arrays of eight lanes.
-            unsafe {
-                _mm256_storeu_ps(b.as_mut_ptr(), best);
-                _mm256_storeu_si256(a.as_mut_ptr().cast(), at);
-            }
-            rows.push(join_minima(&b, &a));
+            rows.push(join_minima_avx2(best, at));
         }
     }
 
@@ -387,10 +370,8 @@ impl Lanes {
             let mut at = [0u32; LANES];
             for (c, (cd, ca)) in cols.d.chunks_exact_mut(LANES).zip(cols.at.chunks_exact_mut(LANES)).enumerate() {
                 let d = self.distances(p, c);
+                keep_first_minima(&mut best, &mut at, &d, c);
                 for l in 0..LANES {
-                    let better = d[l] < best[l];
-                    best[l] = if better { d[l] } else { best[l] };
-                    at[l] = if better { c as u32 } else { at[l] };
                     let closer = d[l] < cd[l];
                     cd[l] = if closer { d[l] } else { cd[l] };
                     ca[l] = if closer { id } else { ca[l] };
@@ -424,6 +405,32 @@ impl Columns {
             }
         }
     }
+}
+
+/// Each lane's running minimum `best` and its block `at` updated with block `c`'s distances
+/// `d`: a strict `<`, so a lane keeps its first minimum (the lowest index among equal ones).
+#[inline(always)]
+fn keep_first_minima(best: &mut [f32; LANES], at: &mut [u32; LANES], d: &[f32; LANES], c: usize) {
+    for l in 0..LANES {
+        let better = d[l] < best[l];
+        best[l] = if better { d[l] } else { best[l] };
+        at[l] = if better { c as u32 } else { at[l] };
+    }
+}
+
+/// [`join_minima`] of the lanes of two AVX2 registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn join_minima_avx2(best: std::arch::x86_64::__m256, at: std::arch::x86_64::__m256i) -> (u32, f32) {
+    use std::arch::x86_64::*;
+    let (mut b, mut a) = ([0.0f32; LANES], [0u32; LANES]);
+    // SAFETY: arrays of eight lanes; unaligned stores.
+    unsafe {
+        _mm256_storeu_ps(b.as_mut_ptr(), best);
+        _mm256_storeu_si256(a.as_mut_ptr().cast(), at);
+    }
+    join_minima(&b, &a)
 }
 
 /// The smallest of the lanes' minima `best` and its lowest index (`at[l]` the block of lane
