@@ -124,6 +124,49 @@ impl Layer<'_> {
         (out, Saved { xhat: y, mean, var })
     }
 
+    /// `x: [M × cin]` → `act(BN(x·Wᵀ + b)): [M × cout]` with the running statistics `mean`,
+    /// `var` `[cout]` (evaluation, inference): the norm folded into the product, `W' = s·W` and
+    /// `b' = s·(b − μ) + β` with `s = γ/√(σ² + ε)` per output column (the norm's arithmetic
+    /// regrouped, as `model::linear_bn::burn_layer` folds it on Burn's ops), then per block of
+    /// rows the product, the shift and the activation while the block is in cache.
+    pub fn forward_running(&self, x: &[f32], mean: &[f32], var: &[f32]) -> Vec<f32> {
+        let m = self.check(x);
+        assert!(mean.len() == self.cout && var.len() == self.cout, "linear_bn: running statistics not [cout]");
+        let (cin, cout, block) = (self.cin, self.cout, block_rows(m));
+        let scale: Vec<f32> = self.gamma.iter().zip(var).map(|(&g, &v)| g / (v + self.eps).sqrt()).collect();
+        let mut folded = vec![0.0f32; cout * cin]; // W' = s·W, [cout × cin]
+        for ((dst, row), &s) in folded.chunks_exact_mut(cin).zip(self.w.chunks_exact(cin)).zip(&scale) {
+            dst.iter_mut().zip(row).for_each(|(d, &w)| *d = w * s);
+        }
+        let shift: Vec<f32> =
+            (0..cout).map(|o| (self.b.map_or(0.0, |b| b[o]) - mean[o]) * scale[o] + self.beta[o]).collect();
+        let blocks = |y: &mut [MaybeUninit<f32>]| {
+            (y.par_chunks_mut(block * cout).zip(x.par_chunks(block * cin))).for_each(|(yb, xb)| {
+                let yb = matmul_t_fresh(yb, xb, false, &folded, true, xb.len() / cin, cin, cout);
+                self.shift_and_activate(yb, &shift);
+            })
+        };
+        // SAFETY: the blocks cover `y`, and `matmul_t_fresh` writes each whole.
+        unsafe { fresh::filled(m * cout, blocks) }
+    }
+
+    fn shift_and_activate(&self, yb: &mut [f32], shift: &[f32]) {
+        at_width!(self.cout, self.shift_and_activate_at(yb, shift))
+    }
+    with_simd_paths!(shift_and_activate_at<CO>, shift_and_activate_avx2, shift_and_activate_avx512, (yb: &mut [f32], shift: &[f32]) -> (), shift_and_activate_body);
+
+    /// `y ← act(y + b')` per row of the block.
+    #[inline(always)]
+    fn shift_and_activate_body<const CO: usize>(&self, yb: &mut [f32], shift: &[f32]) {
+        let cout = width::<CO>(self.cout);
+        for row in yb.chunks_exact_mut(cout) {
+            match self.act {
+                Activation::Relu => row.iter_mut().zip(shift).for_each(|(v, &b)| *v = (*v + b).max(0.0)),
+                Activation::Sigmoid => row.iter_mut().zip(shift).for_each(|(v, &b)| *v = logistic(*v + b)),
+            }
+        }
+    }
+
     /// The gradients for the output gradient `dout: [M × cout]`, from the forward's input `x`
     /// and what it saved; `dx` only when `need_dx`. The output is not needed: the activation's
     /// derivative (the ReLU's mask `γ·ŷ + β > 0`, or `s·(1 − s)`) is recomputed from `ŷ` exactly as
@@ -494,6 +537,42 @@ mod tests {
             }
             assert!(grads.db.iter().all(|v| v.abs() < 1e-3), "db is Σ dy, zero up to rounding under batch norm");
             assert!(l.backward(&x, &saved, &g, false).dx.is_none(), "dx only when asked for");
+        }
+    }
+
+    /// With the running statistics (evaluation), over more rows than a block, at a general width
+    /// and one compiled apart, with and without a bias, both activations, at every vector level:
+    /// the output equals `act(γ·(x·Wᵀ + b − μ)/√(σ² + ε) + β)` written out in f64.
+    #[test]
+    fn forward_running_equals_the_definition() {
+        for (cout, seed) in [(4, 20), (16, 30)] {
+            let (m, cin) = (BLOCK + 357, 5);
+            let (x, w, b) =
+                (values(m * cin, seed, 1.0), values(cout * cin, seed + 1, 0.7), values(cout, seed + 2, 0.3));
+            let gamma: Vec<f32> = values(cout, seed + 3, 0.5).iter().map(|v| v + 1.0).collect();
+            let (beta, mean) = (values(cout, seed + 4, 0.4), values(cout, seed + 5, 0.2));
+            let var: Vec<f32> = values(cout, seed + 6, 0.5).iter().map(|v| v.abs() + 0.1).collect();
+            let cases =
+                [Activation::Relu, Activation::Sigmoid].into_iter().flat_map(|a| [(a, Some(b.as_slice())), (a, None)]);
+            for (activation, bias) in cases {
+                let l = Layer { w: &w, b: bias, gamma: &gamma, beta: &beta, cin, cout, eps: 1e-5, act: activation };
+                let want: Vec<f64> = (0..m * cout)
+                    .map(|i| {
+                        let (r, c) = (i / cout, i % cout);
+                        let y = bias.map_or(0.0, |b| b[c] as f64)
+                            + (0..cin).map(|k| x[r * cin + k] as f64 * w[c * cin + k] as f64).sum::<f64>();
+                        let z = (y - mean[c] as f64) / (var[c] as f64 + 1e-5f32 as f64).sqrt();
+                        act(activation, gamma[c] as f64 * z + beta[c] as f64)
+                    })
+                    .collect();
+                crate::testing::at_every_simd_level(|level| {
+                    let out = l.forward_running(&x, &mean, &var);
+                    assert_eq!(out.len(), m * cout);
+                    let worst = out.iter().zip(&want).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
+                    let what = format!("width {cout}, {activation:?}, bias {}, {level:?}", bias.is_some());
+                    assert!(worst <= 2e-5, "{what}: worst difference {worst:e}");
+                });
+            }
         }
     }
 

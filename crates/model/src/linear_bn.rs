@@ -7,10 +7,12 @@
 //!
 //! In training on flex it is a custom autodiff step whose forward and backward are
 //! `kernels::linear_bn` (one pass per block of rows for each part, no layout change); the
-//! running statistics are updated as Burn's `BatchNorm::forward` updates them. Elsewhere
-//! (evaluation, ndarray, the GPU backends, a frozen norm) it is Burn's ops: a matrix product,
-//! the norm on `[M, C]`, ReLU. Both give the same values to rounding (tested against Burn's
-//! tape). docs/performance.md, "PMP-Net's set abstraction on the host", has the figures.
+//! running statistics are updated as Burn's `BatchNorm::forward` updates them. Where the norm
+//! uses its running statistics (evaluation, a frozen norm) they are folded into the product, and
+//! on flex with nothing tracked that layer is `kernels::linear_bn`'s `forward_running` (the
+//! product, the shift and the activation per block of rows). Elsewhere (ndarray, the GPU
+//! backends) it is Burn's ops: a matrix product, the norm on `[M, C]` or the shift, ReLU. All give
+//! the same values to rounding (tested against Burn's ops and tape). docs/performance.md, "PMP-Net's set abstraction on the host", has the figures.
 
 use std::cell::Cell;
 use std::sync::Arc;
@@ -27,10 +29,11 @@ use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Tensor, TensorData};
 use kernels::linear_bn::{Activation, Layer, Saved};
 
-use crate::ops::{finish_step, step_parent, step_parents, values, with_values};
+use crate::ops::{Placed, Policy, finish_step, host_path, step_parent, step_parents, tensor, values, with_values};
 
 /// `relu(bn(conv(x)))` for rows `x: [M, C_in]` → `[M, C_out]` (`conv` a 1×1 convolution
-/// `[C_out, C_in, 1, 1]`): the host step in training on flex, Burn's ops elsewhere.
+/// `[C_out, C_in, 1, 1]`): the host step in training on flex, the folded host layer in
+/// evaluation on flex, Burn's ops elsewhere.
 pub fn layer(conv: &Conv2d, bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
     assert!(conv.weight.dims()[2..] == [1, 1] && conv.groups == 1, "a 1×1 convolution without groups");
     weights_layer(conv.weight.val(), conv.bias.as_ref().map(|b| b.val()), bn, x, Activation::Relu)
@@ -49,7 +52,8 @@ pub fn layer_1d_with(conv: &Conv1d, bn: &BatchNorm, x: Tensor<2>, act: Activatio
 }
 
 /// The layer for a weight `[C_out, C_in, 1, …]` of any rank `D`: the step where it applies
-/// (training on flex, something tracked), else Burn's ops.
+/// (training on flex, something tracked), the folded host layer where the norm uses its running
+/// statistics and nothing is tracked on flex (`ops::host_path`), else Burn's ops.
 fn weights_layer<const D: usize>(
     weight: Tensor<D>,
     bias: Option<Tensor<1>>,
@@ -63,7 +67,29 @@ fn weights_layer<const D: usize>(
     {
         return y;
     }
+    let (gamma, beta) = (bn.gamma.val(), bn.beta.val());
+    let mut inputs: Vec<&dyn Placed> = vec![&x, &weight, &gamma, &beta];
+    inputs.extend(bias.as_ref().map(|b| b as &dyn Placed));
+    // The norm on its running statistics, as `BatchNorm::forward` decides, with nothing tracked.
+    if !(x.device().is_autodiff() && bn.training.is_enabled()) && host_path(Policy::Host, &inputs, &[]) {
+        return host_folded(&args);
+    }
     burn_layer(weight, bias, bn, x, act)
+}
+
+/// The layer with its norm's running statistics (evaluation, inference) on the host,
+/// `kernels::linear_bn`'s [`Layer::forward_running`] (the norm folded into the product as
+/// [`burn_layer`] folds it). `[M, C_in] → [M, C_out]`.
+fn host_folded<const D: usize>(a: &Args<D>) -> Tensor<2> {
+    let [cout, cin] = [a.weight.dims()[0], a.weight.dims()[1]];
+    let (w, b) = (values(a.weight.clone()), a.bias.map(|b| values(b.clone())));
+    let (gamma, beta) = (values(a.bn.gamma.val()), values(a.bn.beta.val()));
+    let (mean, var) = (values(a.bn.running_mean.value()), values(a.bn.running_var.value()));
+    let layer =
+        Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps: a.bn.epsilon as f32, act: a.act };
+    let y = with_values(a.x, |x| layer.forward_running(x, &mean, &var));
+    FOLDED.with(|t| t.set(t.get() + 1));
+    tensor(y, [a.x.dims()[0], cout], &a.x.device())
 }
 
 /// The same layer as Burn's ops: the reference, and the path outside training on flex. Where
@@ -102,6 +128,12 @@ pub fn burn_layer<const D: usize>(
 
 thread_local! {
     static TAKEN: Cell<u64> = const { Cell::new(0) };
+    static FOLDED: Cell<u64> = const { Cell::new(0) };
+}
+
+/// How many times the folded layer has run on the host on this thread (tests check that it is).
+pub fn folded_on_this_thread() -> u64 {
+    FOLDED.with(|t| t.get())
 }
 
 /// How many times the host step has been taken on this thread (tests check that it is).
@@ -367,11 +399,23 @@ mod tests {
         let flex = Device::flex();
         let (conv, bn) = (conv_last.valid(), bn_last.valid());
         let x = Tensor::<2>::random([300, 5], Distribution::Uniform(-1.0, 1.0), &flex);
+        let before = folded_on_this_thread();
         let (folded, taken) = counted(|| layer(&conv, &bn, x.clone()));
         assert_eq!(taken, 0, "not on a device without autodiff");
+        assert_eq!(folded_on_this_thread() - before, 1, "on flex the folded layer runs on the host");
         let product = x.clone().matmul(conv.weight.val().reshape([3, 5]).transpose());
-        assert_close(&values(folded), &values(relu(bn.forward(product.clone()))), "the folded evaluation layer");
-        let folded = weights_layer(conv.weight.val(), None, &bn, x, Activation::Sigmoid);
+        let want = values(relu(bn.forward(product.clone())));
+        assert_close(&values(folded), &want, "the folded evaluation layer");
+        let burn = burn_layer(conv.weight.val(), None, &bn, x.clone(), Activation::Relu);
+        assert_close(&values(burn), &want, "the folded layer on Burn's ops");
+        let folded = weights_layer(conv.weight.val(), None, &bn, x.clone(), Activation::Sigmoid);
         assert_close(&values(folded), &values(sigmoid(bn.forward(product))), "the folded layer, logistic");
+        // On ndarray the same layer is Burn's ops, with the same values.
+        #[allow(deprecated)] // ndarray is a backend our users name
+        let nd = Device::ndarray();
+        let before = folded_on_this_thread();
+        let on_nd = layer(&conv.to_device(&nd), &bn.to_device(&nd), x.to_device(&nd));
+        assert_eq!(folded_on_this_thread(), before, "on ndarray, Burn's ops");
+        assert_close(&values(on_nd), &want, "the folded layer on ndarray");
     }
 }

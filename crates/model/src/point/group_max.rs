@@ -1,7 +1,8 @@
 //! The set abstractions' pooling, PointNet++'s max over each centre's neighbours, with the
 //! (centre, neighbour) pairs as rows: `[G·K, C] → [G, C]`. Trained on flex it is a custom
 //! autodiff step whose forward is `kernels::group_max::forward` and whose backward its adjoint,
-//! keeping only the row each maximum came from; elsewhere Burn's `max_dim`. On Burn's tape the
+//! keeping only the row each maximum came from; in evaluation on flex the same forward; elsewhere
+//! Burn's `max_dim`. On Burn's tape the
 //! pooling is a `max_dim` with indices and, backward, a scatter into a zeroed tensor of the
 //! input's shape (docs/performance.md, "PMP-Net's recurrent units as rows, and the set
 //! abstractions' pooling"). Equal to the tape (tested).
@@ -13,7 +14,7 @@ use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::{Autodiff, Backend, DispatchKindConversion, DispatchTensor, Flex};
 use burn::tensor::Tensor;
 
-use crate::ops::{finish_step, primitive, step_input, values, with_values};
+use crate::ops::{Policy, finish_step, host_path, primitive, step_input, tensor, values, with_values};
 
 /// `rows: [G·K, C]`, each group's `K` rows consecutive → the maximum of each group per column,
 /// `[G, C]`.
@@ -24,6 +25,10 @@ pub fn group_max(rows: Tensor<2>, k: usize) -> Tensor<2> {
         && let Some(y) = run::<Flex, NoCheckpointing>(&rows, k).or_else(|| run::<Flex, BalancedCheckpointing>(&rows, k))
     {
         return y;
+    }
+    if host_path(Policy::Host, &[&rows], &[]) {
+        let (max, _) = with_values(&rows, |x| kernels::group_max::forward(x, m / k, k, c));
+        return tensor(max, [m / k, c], &rows.device());
     }
     rows.reshape([m / k, k, c]).max_dim(1).reshape([m / k, c])
 }
@@ -101,8 +106,19 @@ mod tests {
                 assert_close(&values(gh), &values(gr), &format!("{what} input gradient"));
             }
         }
-        let plain = Tensor::<2>::random([6, 2], Distribution::Uniform(-1.0, 1.0), &Device::flex());
-        let want = plain.clone().reshape([2, 3, 2]).max_dim(1).reshape([2, 2]);
-        assert_eq!(values(group_max(plain, 3)), values(want), "without autodiff, Burn's max_dim");
+        // Without autodiff: the host kernel on flex, Burn's `max_dim` on ndarray, the same values.
+        #[allow(deprecated)] // ndarray is a backend our users name
+        let devices = [Device::flex(), Device::ndarray()];
+        for device in devices {
+            for (groups, k, c) in [(512, 32, 32), (2, 3, 2)] {
+                let plain = Tensor::<2>::random([groups * k, c], Distribution::Uniform(-1.0, 1.0), &device);
+                let want = plain.clone().reshape([groups, k, c]).max_dim(1).reshape([groups, c]);
+                assert_eq!(
+                    values(group_max(plain, k)),
+                    values(want),
+                    "{device:?}, [{groups}·{k}, {c}]: Burn's max_dim"
+                );
+            }
+        }
     }
 }
