@@ -16,7 +16,7 @@
 //! that step alone, e.g. under `/usr/bin/time -v`); `--chunk N` sets GCMF's pixels per chunk;
 //! `--steps N` times the forward and training runs N rounds, the Baseline and GAA-TSO taking
 //! turns, and prints each one's median and GAA-TSO's median over the Baseline's (one round by
-//! default).
+//! default); in `components` and `fusion` each row is the median of N runs.
 //!
 //! `fusion` times one full-resolution fusion stage (ACA + GCMF at 1/1) forward and forward +
 //! backward, and each of its parts forward, with their multiply-add counts from the layer shapes
@@ -24,6 +24,7 @@
 //! the distance to the compute floor is visible.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use burn::tensor::{Device, Distribution, Tensor};
@@ -41,10 +42,22 @@ mod common;
 #[global_allocator]
 static ALLOC: common::Counting = common::Counting;
 
-/// Seconds of one run of `f` after a warm-up, and the peak heap growth (MiB) during it.
+/// Runs per [`measure`]: `--steps N` (1 by default), set once in `main`.
+static MEASURE_RUNS: AtomicUsize = AtomicUsize::new(1);
+
+/// The median seconds of [`MEASURE_RUNS`] runs of `f` after a warm-up, and the peak heap growth
+/// (MiB, the largest of the runs).
 fn measure<T>(mut f: impl FnMut() -> T) -> (f64, f64) {
-    let (times, peak) = alternate(vec![Box::new(|| drop(f()))], 1).remove(0);
-    (times[0], peak)
+    let runs = MEASURE_RUNS.load(Ordering::Relaxed);
+    let (times, peak) = alternate(vec![Box::new(|| drop(f()))], runs).remove(0);
+    (median(&times), peak)
+}
+
+/// The median of `t` (the upper one of an even count).
+fn median(t: &[f64]) -> f64 {
+    let mut t = t.to_vec();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
 }
 
 /// One timed case of [`alternate`].
@@ -70,11 +83,6 @@ fn alternate(mut cases: Vec<Case>, rounds: usize) -> Vec<(Vec<f64>, f64)> {
 /// Rows of [`alternate`]'s cases: the median seconds and the peak, and where the first case is a
 /// Baseline, each GAA-TSO case's median over the Baseline's.
 fn report(labels: &[&str], runs: &[(Vec<f64>, f64)]) {
-    let median = |t: &[f64]| {
-        let mut t = t.to_vec();
-        t.sort_by(f64::total_cmp);
-        t[t.len() / 2]
-    };
     let baseline = labels.first().filter(|l| l.starts_with("Baseline")).map(|_| median(&runs[0].0));
     for (label, (times, peak)) in labels.iter().zip(runs) {
         let t = median(times);
@@ -106,9 +114,10 @@ fn main() {
     // The Baseline and GAA-TSO take turns, `--steps N` rounds of them (1 by default), so a slow
     // spell of a shared machine falls on both and their ratio holds.
     let rounds = args.steps.unwrap_or(1).max(1);
+    MEASURE_RUNS.store(rounds, Ordering::Relaxed);
     println!(
         "GAA-TSO at {w}×{h}, batch {batch}, N = {n} points; after a warm-up, the median of {rounds} run(s) \
-         (--steps), the Baseline and GAA-TSO taking turns; peak = heap growth"
+         (--steps), the Baseline and GAA-TSO taking turns, and of as many runs per component row; peak = heap growth"
     );
     if let Some(mib) = args.kept_mib {
         println!("(gcmf.kept_activations_mib = {mib})");
