@@ -1,6 +1,6 @@
 //! A set abstraction's (centre, neighbour) rows `[x_j − x_c, f_j]`, `[B·S·K, 3 + C]`: in
 //! training on flex one custom autodiff step whose forward is `kernels::grouping::forward` and
-//! whose backward its adjoint; elsewhere Burn's ops (two `select`s, a subtraction and a
+//! whose backward its adjoint, and in evaluation on flex the same forward; elsewhere Burn's ops (two `select`s, a subtraction and a
 //! concatenation, whose backward passes scatter each gather back and split the concatenation).
 //! docs/performance.md, "The set abstractions' grouping as one step". Equal to the tape to
 //! rounding (tested).
@@ -14,7 +14,7 @@ use burn::tensor::Tensor;
 use kernels::grouping::Groups;
 
 use crate::host::{gather_rows, global_index};
-use crate::ops::{finish_step, primitive, step_input, values, with_values};
+use crate::ops::{Policy, finish_step, host_path, primitive, step_input, tensor, values, with_values};
 
 /// `xyz: [B, N, 3]`, `features: [B, C, N]`, per cloud its `S` centres and `S·K` neighbours (local
 /// indices) → the rows `[B·S·K, 3 + C]`, neighbour `j` of centre `i` of cloud `b` at row
@@ -39,6 +39,13 @@ pub fn group(
             .or_else(|| run::<Flex, BalancedCheckpointing>(&xyz_rows, &feat_rows, centres, neighbours, g))
     {
         return (rows, new_xyz);
+    }
+    if host_path(Policy::Host, &[&xyz_rows, &feat_rows], &[]) {
+        // Evaluation on flex: the step's forward.
+        let rows = with_values(&xyz_rows, |x| {
+            with_values(&feat_rows, |f| kernels::grouping::forward(x, f, centres, neighbours, g))
+        });
+        return (tensor(rows, [b * s * k, g.width()], &device), new_xyz);
     }
     let idx = global_index(neighbours, n, &device);
     let grouped_xyz = xyz_rows.select(0, idx.clone()).reshape([b * s, k, 3]) - new_xyz.clone().reshape([b * s, 1, 3]);
@@ -108,7 +115,7 @@ mod tests {
 
     /// Output and both inputs' gradients equal Burn's ops and tape, with and without gradient
     /// checkpointing, the features channels-first as PMP-Net holds them (a swapped view), with
-    /// repeated neighbours; without autodiff it is Burn's ops.
+    /// repeated neighbours; and the same rows without autodiff on flex (the host) and ndarray.
     #[test]
     fn the_step_equals_burns_tape() {
         let (b, n, s, k, c) = (2, 40, 6, 5, 7);
@@ -135,11 +142,20 @@ mod tests {
             assert_close(&values(xyz.grad(&gg).unwrap()), &values(xyz.grad(&gw).unwrap()), "d xyz");
             assert_close(&values(feat.grad(&gg).unwrap()), &values(feat.grad(&gw).unwrap()), "d features");
         }
-        let flex = Device::flex();
-        flex.seed(0x5CB3); // the same draws in every run
-        let xyz = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-1.0, 1.0), &flex);
-        let feat = Tensor::<3>::random([b, c, n], Distribution::Uniform(-1.0, 1.0), &flex);
-        let (rows, _) = group(xyz, feat, &centres, &neighbours, k);
-        assert_eq!(rows.dims(), [b * s * k, 3 + c], "without autodiff, Burn's ops");
+        // Without autodiff: the host kernel on flex, Burn's ops on ndarray, the rows above's.
+        #[allow(deprecated)] // ndarray is a backend our users name
+        let devices = [Device::flex(), Device::ndarray()];
+        for device in devices {
+            device.seed(0x5CB3); // the same draws in every run
+            let xyz = Tensor::<3>::random([b, n, 3], Distribution::Uniform(-1.0, 1.0), &device);
+            let feat = Tensor::<3>::random([b, n, c], Distribution::Uniform(-1.0, 1.0), &device);
+            let (rows, centres_xyz) = group(xyz.clone(), feat.clone().swap_dims(1, 2), &centres, &neighbours, k);
+            let idx = global_index(&neighbours, n, &device);
+            let want_xyz = gather_rows(xyz.clone(), global_index(&centres, n, &device)).reshape([b, s, 3]);
+            let rel = gather_rows(xyz, idx.clone()).reshape([b * s, k, 3]) - want_xyz.clone().reshape([b * s, 1, 3]);
+            let want = Tensor::cat(vec![rel.reshape([b * s * k, 3]), gather_rows(feat, idx)], 1);
+            assert_close(&values(rows), &values(want), &format!("{device:?}: rows without autodiff"));
+            assert_close(&values(centres_xyz), &values(want_xyz), &format!("{device:?}: centres without autodiff"));
+        }
     }
 }

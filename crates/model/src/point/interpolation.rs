@@ -1,7 +1,8 @@
 //! A feature propagation's interpolation as rows, `[B·N, C]`: each dense point's feature the
 //! inverse-distance-weighted sum of its three nearest sparse points' (PointNet++'s
 //! `three_interpolate`). In training on flex one custom autodiff step whose forward is
-//! `kernels::interpolation::forward` and whose backward its adjoint; elsewhere Burn's ops (a
+//! `kernels::interpolation::forward` and whose backward its adjoint, and in evaluation on flex
+//! the same forward; elsewhere Burn's ops (a
 //! transposed copy, a `select`, a product and a sum, whose backward scatters the gather back).
 //! docs/performance.md, "The feature propagations' interpolation as one step". Equal to the tape
 //! to rounding (tested).
@@ -15,7 +16,7 @@ use burn::tensor::{Tensor, TensorData};
 use kernels::interpolation::Taps;
 
 use crate::host::global_index;
-use crate::ops::{finish_step, primitive, step_input, values, with_values};
+use crate::ops::{Policy, finish_step, host_path, primitive, step_input, tensor, values, with_values};
 
 /// `sparse: [B, C, S]`, per cloud the `3·N` indices of each dense point's three nearest (local)
 /// and the weights `[B·N·3]` (constants) → the dense points' features as rows `[B·N, C]`.
@@ -31,6 +32,11 @@ pub fn interpolate(sparse: Tensor<3>, idx: &[Vec<u32>], weights: Vec<f32>) -> Te
         return y;
     }
     let device = rows.device();
+    if host_path(Policy::Host, &[&rows], &[]) {
+        // Evaluation on flex: the step's forward.
+        let y = with_values(&rows, |x| kernels::interpolation::forward(x, idx, &weights, t));
+        return tensor(y, [b * n, c], &device);
+    }
     let w = Tensor::<3>::from_data(TensorData::new(weights, [b, n, 3]), &device).reshape([b, n, 3, 1]);
     let picked = rows.select(0, global_index(idx, s, &device)).reshape([b, n, 3, c]);
     (picked * w).sum_dim(2).reshape([b * n, c])
@@ -89,7 +95,7 @@ mod tests {
 
     /// Output and the sparse features' gradient equal Burn's ops and tape, with and without
     /// gradient checkpointing, the features channels-first as PMP-Net holds them; without
-    /// autodiff it is Burn's ops.
+    /// autodiff the same values on flex (the host) and ndarray.
     #[test]
     fn the_step_equals_burns_tape() {
         let (b, c, s, n) = (2, 6, 9, 20);
@@ -110,13 +116,17 @@ mod tests {
             let (gg, gw) = ((got * r.clone()).sum().backward(), (want * r).sum().backward());
             assert_close(&values(sparse.grad(&gg).unwrap()), &values(sparse.grad(&gw).unwrap()), "d sparse");
         }
-        let flex = Device::flex();
-        flex.seed(0x5CB3); // the same draws in every run
-        let sparse = Tensor::<3>::random([b, c, s], Distribution::Uniform(-1.0, 1.0), &flex);
-        assert_close(
-            &values(interpolate(sparse.clone(), &idx, weights.clone())),
-            &values(reference(sparse)),
-            "Burn's ops",
-        );
+        // Without autodiff: the host kernel on flex, Burn's ops on ndarray.
+        #[allow(deprecated)] // ndarray is a backend our users name
+        let devices = [Device::flex(), Device::ndarray()];
+        for device in devices {
+            device.seed(0x5CB3); // the same draws in every run
+            let sparse = Tensor::<3>::random([b, c, s], Distribution::Uniform(-1.0, 1.0), &device);
+            assert_close(
+                &values(interpolate(sparse.clone(), &idx, weights.clone())),
+                &values(reference(sparse)),
+                &format!("{device:?}: without autodiff"),
+            );
+        }
     }
 }
