@@ -11,8 +11,10 @@
 //! uses its running statistics (evaluation, a frozen norm) they are folded into the product, and
 //! on flex with nothing tracked that layer is `kernels::linear_bn`'s `forward_running` (the
 //! product, the shift and the activation per block of rows). Elsewhere (ndarray, the GPU
-//! backends) it is Burn's ops: a matrix product, the norm on `[M, C]` or the shift, ReLU. All give
-//! the same values to rounding (tested against Burn's ops and tape). docs/performance.md, "PMP-Net's set abstraction on the host", has the figures.
+//! backends) it is Burn's ops: a matrix product, the norm on `[M, C]` or the shift, ReLU. All
+//! give the same values to rounding (tested against Burn's ops and tape). docs/performance.md,
+//! "PMP-Net's set abstraction on the host" and "PMP-Net's evaluation on the host", has the
+//! figures.
 
 use std::cell::Cell;
 use std::sync::Arc;
@@ -82,14 +84,20 @@ fn weights_layer<const D: usize>(
 /// [`burn_layer`] folds it). `[M, C_in] → [M, C_out]`.
 fn host_folded<const D: usize>(a: &Args<D>) -> Tensor<2> {
     let [cout, cin] = [a.weight.dims()[0], a.weight.dims()[1]];
-    let (w, b) = (values(a.weight.clone()), a.bias.map(|b| values(b.clone())));
-    let (gamma, beta) = (values(a.bn.gamma.val()), values(a.bn.beta.val()));
+    let (w, b, gamma, beta) = host_params(a);
     let (mean, var) = (values(a.bn.running_mean.value()), values(a.bn.running_var.value()));
     let layer =
         Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps: a.bn.epsilon as f32, act: a.act };
     let y = with_values(a.x, |x| layer.forward_running(x, &mean, &var));
     FOLDED.with(|t| t.set(t.get() + 1));
     tensor(y, [a.x.dims()[0], cout], &a.x.device())
+}
+
+/// The layer's parameters on the host, `(W [C_out × C_in], b, γ, β)`: what both host paths
+/// read (`values` reads past autodiff).
+fn host_params<const D: usize>(a: &Args<D>) -> (Vec<f32>, Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    let b = a.bias.map(|b| values(b.clone()));
+    (values(a.weight.clone()), b, values(a.bn.gamma.val()), values(a.bn.beta.val()))
 }
 
 /// The same layer as Burn's ops: the reference, and the path outside training on flex. Where
@@ -258,8 +266,7 @@ where
     let w_shape = weight.dims().to_vec();
     let cout = w_shape[0];
     let (state, out) = {
-        let (w, b) = (values(weight.inner()), bias.map(|b| values(b.inner())));
-        let (gamma, beta) = (values(gamma.inner()), values(beta.inner()));
+        let (w, b, gamma, beta) = host_params(a);
         let eps = bn.epsilon as f32;
         let act = a.act;
         let layer = Layer { w: &w, b: b.as_deref(), gamma: &gamma, beta: &beta, cin, cout, eps, act };

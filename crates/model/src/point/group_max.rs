@@ -1,11 +1,11 @@
 //! The set abstractions' pooling, PointNet++'s max over each centre's neighbours, with the
 //! (centre, neighbour) pairs as rows: `[G·K, C] → [G, C]`. Trained on flex it is a custom
 //! autodiff step whose forward is `kernels::group_max::forward` and whose backward its adjoint,
-//! keeping only the row each maximum came from; in evaluation on flex the same forward; elsewhere
-//! Burn's `max_dim`. On Burn's tape the
-//! pooling is a `max_dim` with indices and, backward, a scatter into a zeroed tensor of the
-//! input's shape (docs/performance.md, "PMP-Net's recurrent units as rows, and the set
-//! abstractions' pooling"). Equal to the tape (tested).
+//! keeping only the row each maximum came from; in evaluation on flex the same forward;
+//! elsewhere Burn's `max_dim`. On Burn's tape the pooling is a `max_dim` with indices and,
+//! backward, a scatter into a zeroed tensor of the input's shape (docs/performance.md,
+//! "PMP-Net's recurrent units as rows, and the set abstractions' pooling"; "PMP-Net's
+//! evaluation on the host"). Equal to the tape (tested).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};

@@ -1,7 +1,8 @@
 //! A set abstraction's (centre, neighbour) rows `[x_j − x_c, f_j]`, `[B·S·K, 3 + C]`: in
 //! training on flex one custom autodiff step whose forward is `kernels::grouping::forward` and
-//! whose backward its adjoint, and in evaluation on flex the same forward; elsewhere Burn's ops (two `select`s, a subtraction and a
-//! concatenation, whose backward passes scatter each gather back and split the concatenation).
+//! whose backward its adjoint, and in evaluation on flex the same forward; elsewhere Burn's ops
+//! (two `select`s, a subtraction and a concatenation, whose backward passes scatter each gather
+//! back and split the concatenation).
 //! docs/performance.md, "The set abstractions' grouping as one step". Equal to the tape to
 //! rounding (tested).
 

@@ -2,8 +2,8 @@
 //! inverse-distance-weighted sum of its three nearest sparse points' (PointNet++'s
 //! `three_interpolate`). In training on flex one custom autodiff step whose forward is
 //! `kernels::interpolation::forward` and whose backward its adjoint, and in evaluation on flex
-//! the same forward; elsewhere Burn's ops (a
-//! transposed copy, a `select`, a product and a sum, whose backward scatters the gather back).
+//! the same forward; elsewhere Burn's ops (a transposed copy, a `select`, a product and a sum,
+//! whose backward scatters the gather back).
 //! docs/performance.md, "The feature propagations' interpolation as one step". Equal to the tape
 //! to rounding (tested).
 
