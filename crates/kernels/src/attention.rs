@@ -4,12 +4,14 @@
 //!
 //! `out_l = φ(q_l)·KV / (φ(q_l)·Σ_s φ(k_s) + 1e-6)` per head, `KV = Σ_s φ(k_s) ⊗ v_s`: pass one
 //! projects a block of source rows to keys and values (one `gemm` against `[W_k | W_v]`), maps
-//! the keys, and adds the block's `KV` and `Σ φ(k)`; pass two projects a block of query rows,
-//! maps them and divides. The single-query cross-attention is [`crate::chunk`].
+//! the keys, and adds the block's `Σ φ(k)` and, as one more product, its `φ(K)ᵀ·V`; pass two
+//! projects a block of query rows, maps them, takes every head's numerator and denominator in
+//! one product and divides (docs/performance.md, "The self-attention's products"). The
+//! single-query cross-attention is [`crate::chunk`].
 
 use rayon::prelude::*;
 
-use crate::math::{matmul, phi};
+use crate::math::{View, matmul, matmul_views, phi};
 use crate::simd::with_simd_paths;
 
 /// Rows per block (64 KB of rows at C = 32, 192 KB of projections).
@@ -59,12 +61,12 @@ impl LinearAttention {
             // last-bit difference can flip a neighbour choice downstream).
             let blocks: Vec<Sums> =
                 source[b * s * c..(b + 1) * s * c].par_chunks(ROWS * c).map(|rows| self.key_sums(rows)).collect();
-            let sums = blocks.into_iter().fold(Sums::zero(self), Sums::add);
+            let per_head = blocks.into_iter().fold(Sums::zero(self), Sums::add).per_head(c, self.heads);
             let xb = &x[b * l * c..(b + 1) * l * c];
             out[b * l * c..(b + 1) * l * c]
                 .par_chunks_mut(ROWS * c)
                 .zip(xb.par_chunks(ROWS * c))
-                .for_each(|(o, rows)| self.queries(rows, &sums, o));
+                .for_each(|(o, rows)| self.queries(rows, &per_head, o));
         }
         out
     }
@@ -82,7 +84,8 @@ pub struct LinearAttention {
     heads: usize,
 }
 
-/// Per head, `KV = Σ_s φ(k_s) ⊗ v_s` (`[H, D, D]`) and `Σ_s φ(k_s)` (`[H, D]`).
+/// `KV = Σ_s φ(k_s) ⊗ v_s` over all channels (`[C, C]`; each head reads its `[D, D]` block on
+/// the diagonal) and `Σ_s φ(k_s)` (`[C]`).
 struct Sums {
     kv: Vec<f32>,
     k: Vec<f32>,
@@ -90,14 +93,28 @@ struct Sums {
 
 impl Sums {
     fn zero(w: &LinearAttention) -> Self {
-        let d = w.c / w.heads;
-        Sums { kv: vec![0.0; w.heads * d * d], k: vec![0.0; w.c] }
+        Sums { kv: vec![0.0; w.c * w.c], k: vec![0.0; w.c] }
     }
 
     fn add(mut self, other: Sums) -> Sums {
         self.kv.iter_mut().zip(&other.kv).for_each(|(a, b)| *a += b);
         self.k.iter_mut().zip(&other.k).for_each(|(a, b)| *a += b);
         self
+    }
+
+    /// The queries' product `[C, C + H]`: each head's block of `KV` on the diagonal (zero
+    /// elsewhere), then per head a column holding its part of `Σ φ(k)`, so that one product of
+    /// `φ(q)` gives every head's numerator and denominator.
+    fn per_head(&self, c: usize, heads: usize) -> Vec<f32> {
+        let (d, n) = (c / heads, c + heads);
+        let mut m = vec![0.0; c * n];
+        for i in 0..c {
+            let h = i / d;
+            let row = &mut m[i * n..(i + 1) * n];
+            row[h * d..(h + 1) * d].copy_from_slice(&self.kv[i * c + h * d..i * c + (h + 1) * d]);
+            row[c + h] = self.k[i];
+        }
+        m
     }
 }
 
@@ -107,51 +124,49 @@ impl LinearAttention {
 
     #[inline(always)]
     fn key_sums_body(&self, rows: &[f32]) -> Sums {
-        let (c, d) = (self.c, self.c / self.heads);
+        let c = self.c;
         let m = rows.len() / c;
         let mut kv = vec![0.0; m * 2 * c];
         matmul(&mut kv, rows, &self.kv, m, c, 2 * c);
         let mut sums = Sums::zero(self);
         for row in kv.chunks_exact_mut(2 * c) {
             row.iter_mut().zip(&self.kv_b).for_each(|(o, b)| *o += b);
-            let (key, value) = row.split_at_mut(c);
+            let key = &mut row[..c];
             phi(key);
             sums.k.iter_mut().zip(key.iter()).for_each(|(a, k)| *a += k);
-            for h in 0..self.heads {
-                let (kh, vh) = (&key[h * d..(h + 1) * d], &value[h * d..(h + 1) * d]);
-                for (i, &k) in kh.iter().enumerate() {
-                    let acc = &mut sums.kv[(h * d + i) * d..(h * d + i + 1) * d];
-                    acc.iter_mut().zip(vh).for_each(|(a, v)| *a += k * v);
-                }
-            }
         }
+        // KV = φ(K)ᵀ·V, `[C, m]·[m, C]`, both read in place from the rows `[φ(k) | v]`. The
+        // blocks off the diagonal are products across heads, which no head reads: C² a row at
+        // the GEMM's rate costs less than the C·D of the heads' own blocks done row by row.
+        let keys = View { data: &kv, rs: 1, cs: 2 * c };
+        let values = View::rows(&kv[c..], 2 * c);
+        matmul_views(&mut sums.kv, keys, values, c, m, c, true);
         sums
     }
 
-    // One block of query rows `[rows, C]` → their rows of the message, `out: [rows, C]`.
-    with_simd_paths!(queries, queries_avx2, queries_avx512, (rows: &[f32], sums: &Sums, out: &mut [f32]) -> (), queries_body);
+    // One block of query rows `[rows, C]` → their rows of the message, `out: [rows, C]`, from
+    // the sums' [`Sums::per_head`] product.
+    with_simd_paths!(queries, queries_avx2, queries_avx512, (rows: &[f32], per_head: &[f32], out: &mut [f32]) -> (), queries_body);
 
     #[inline(always)]
-    fn queries_body(&self, rows: &[f32], sums: &Sums, out: &mut [f32]) {
-        let (c, d) = (self.c, self.c / self.heads);
+    fn queries_body(&self, rows: &[f32], per_head: &[f32], out: &mut [f32]) {
+        let (c, heads) = (self.c, self.heads);
+        let (d, n) = (c / heads, c + heads);
         let m = rows.len() / c;
         let mut q = vec![0.0; m * c];
         matmul(&mut q, rows, &self.q, m, c, c);
-        for (qrow, o) in q.chunks_exact_mut(c).zip(out.chunks_exact_mut(c)) {
+        for qrow in q.chunks_exact_mut(c) {
             qrow.iter_mut().zip(&self.q_b).for_each(|(x, b)| *x += b);
             phi(qrow);
-            o.fill(0.0);
-            for h in 0..self.heads {
-                let qh = &qrow[h * d..(h + 1) * d];
-                let oh = &mut o[h * d..(h + 1) * d];
-                let mut z = 0.0;
-                for (i, &qi) in qh.iter().enumerate() {
-                    z += qi * sums.k[h * d + i]; // φ(q)·Σ φ(k)
-                    let kv = &sums.kv[(h * d + i) * d..(h * d + i + 1) * d];
-                    oh.iter_mut().zip(kv).for_each(|(a, v)| *a += qi * v); // φ(q)·KV
-                }
+        }
+        // [φ(q)·KV_h | φ(q)·Σ φ(k)_h] for every head at once: `[m, C]·[C, C + H]`.
+        let mut both = vec![0.0; m * n];
+        matmul(&mut both, &q, per_head, m, c, n);
+        for (row, o) in both.chunks_exact(n).zip(out.chunks_exact_mut(c)) {
+            let (num, den) = row.split_at(c);
+            for ((oh, nh), z) in o.chunks_exact_mut(d).zip(num.chunks_exact(d)).zip(den) {
                 let z = 1.0 / (z + 1e-6);
-                oh.iter_mut().for_each(|a| *a *= z);
+                oh.iter_mut().zip(nh).for_each(|(a, v)| *a = v * z);
             }
         }
     }

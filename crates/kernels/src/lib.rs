@@ -31,8 +31,9 @@
 //! - [`math`]: the element-wise functions and the matrix product they share;
 //! - [`narrow`]: that product's kernel for outputs of 16 columns, in AVX-512;
 //! - [`fresh`]: output buffers written whole without being zero-filled first;
-//! - `transpose`: the host convolutions' change of layout, eight positions by eight channels in
-//!   vector registers.
+//! - [`transpose`]: the change of layout between channel-first planes and channel-last rows,
+//!   eight positions by eight channels in vector registers (the host convolutions', and GCMF's
+//!   tokens).
 //!
 //! Each kernel is tested here against its definition written out (a direct convolution, the
 //! attention as a double loop, the chunk's equations in f64 and its gradients against central
@@ -60,4 +61,4 @@ pub mod rows;
 pub mod simd;
 pub mod tail;
 pub mod testing;
-mod transpose;
+pub mod transpose;

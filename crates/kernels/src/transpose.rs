@@ -6,10 +6,15 @@
 //! eight stores, a tile of 64 values takes 40 instructions instead of 128 (docs/performance.md,
 //! "The convolutions' change of layout in vector registers").
 //!
-//! Each function returns `false`, having written nothing, where it does not apply (no AVX2, or
-//! a channel count that is not a multiple of 8); the caller then runs its scalar loop.
+//! Each of those two returns `false`, having written nothing, where it does not apply (no AVX2,
+//! or a channel count that is not a multiple of 8); the caller then runs its scalar loop.
+//! [`channel_last`] and [`channel_first`] change a whole tensor's layout with them, runs of
+//! positions side by side: GCMF's tokens on the way into its stage and out of it
+//! (docs/performance.md, "GCMF's stage without layout copies").
 
 use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
 
 use crate::conv3x3::InputMap;
 
@@ -61,6 +66,66 @@ pub(crate) fn planes_from_rows(
         avx2::planes_from_rows(planes, at, rows, n, bias)
     };
     true
+}
+
+/// Positions per task of [`channel_last`] and [`channel_first`] (a multiple of 8).
+const RUN: usize = 2048;
+
+/// Channel-first planes `[B, C, P]` → channel-last rows `[B, P, C]`: runs of positions side by
+/// side, each in vector registers where [`rows_from_planes`] applies (the same values either
+/// way: this is a copy).
+pub fn channel_last(planes: &[f32], b: usize, c: usize, p: usize) -> Vec<f32> {
+    assert_eq!(planes.len(), b * c * p, "transpose: the planes are not [B, C, P]");
+    let fill = |out: &mut [MaybeUninit<f32>]| {
+        for (i, batch) in out.chunks_mut((p * c).max(1)).enumerate() {
+            let src = &planes[i * c * p..(i + 1) * c * p];
+            batch.par_chunks_mut(RUN * c).enumerate().for_each(|(j, dst)| {
+                let (p0, n) = (j * RUN, dst.len() / c);
+                let full = n / 8 * 8;
+                let done = if rows_from_planes(dst, &src[p0..], p, (c, full), InputMap::Identity) { full } else { 0 };
+                for q in done..n {
+                    for ci in 0..c {
+                        dst[q * c + ci].write(src[ci * p + p0 + q]);
+                    }
+                }
+            });
+        }
+    };
+    // SAFETY: every run writes each of its positions' `c` values (vector tiles, then the rest).
+    unsafe { crate::fresh::filled(b * c * p, fill) }
+}
+
+/// Channel-last rows `[B, P, C]` → channel-first planes `[B, C, P]`, runs of positions side by
+/// side as in [`channel_last`].
+pub fn channel_first(rows: &[f32], b: usize, c: usize, p: usize) -> Vec<f32> {
+    assert_eq!(rows.len(), b * c * p, "transpose: the rows are not [B, P, C]");
+    let zero = vec![0.0; c];
+    let fill = |out: &mut [MaybeUninit<f32>]| {
+        for (i, batch) in out.chunks_mut((p * c).max(1)).enumerate() {
+            // Each run's part of every plane.
+            let mut runs: Vec<Vec<&mut [MaybeUninit<f32>]>> =
+                (0..p.div_ceil(RUN)).map(|_| Vec::with_capacity(c)).collect();
+            for plane in batch.chunks_mut(p) {
+                for (j, part) in plane.chunks_mut(RUN).enumerate() {
+                    runs[j].push(part);
+                }
+            }
+            let src = &rows[i * p * c..(i + 1) * p * c];
+            runs.into_par_iter().enumerate().for_each(|(j, mut parts)| {
+                let (p0, n) = (j * RUN, parts[0].len());
+                let full = n / 8 * 8;
+                // `+ 0.0` leaves every value as it was, but `−0` becomes `+0`; written alike below.
+                let done = if planes_from_rows(&mut parts, 0, &src[p0 * c..], full, &zero) { full } else { 0 };
+                for (k, part) in parts.iter_mut().enumerate() {
+                    for q in done..n {
+                        part[q].write(src[(p0 + q) * c + k] + 0.0);
+                    }
+                }
+            });
+        }
+    };
+    // SAFETY: every run writes each of its positions in every plane (vector tiles, then the rest).
+    unsafe { crate::fresh::filled(b * c * p, fill) }
 }
 
 fn applies(c: usize) -> bool {
@@ -171,6 +236,24 @@ mod tests {
     fn written(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
         // SAFETY: the tests fill every element before reading.
         v.into_iter().map(|x| unsafe { x.assume_init() }).collect()
+    }
+
+    /// Whole tensors both ways, at batch sizes and position counts that fill no run or tile
+    /// evenly, channel counts the vector tiles take and do not, and back again to the same bits.
+    #[test]
+    fn whole_tensors_change_layout_and_back() {
+        for (b, c, p) in [(1, 32, RUN * 2 + 13), (2, 16, 70), (3, 12, 9), (1, 8, 8), (2, 5, 1)] {
+            let planes = values(b * c * p, 6, 1.0);
+            let rows = channel_last(&planes, b, c, p);
+            for (i, ci, q) in (0..b).flat_map(|i| (0..c).flat_map(move |ci| (0..p).map(move |q| (i, ci, q)))) {
+                assert_eq!(
+                    rows[(i * p + q) * c + ci],
+                    planes[(i * c + ci) * p + q],
+                    "[{b}, {c}, {p}] at ({i}, {ci}, {q})"
+                );
+            }
+            assert_eq!(channel_first(&rows, b, c, p), planes, "[{b}, {c}, {p}] back");
+        }
     }
 
     /// Both directions against their definitions, with and without the ReLU, for channel counts

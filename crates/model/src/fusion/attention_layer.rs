@@ -70,9 +70,7 @@ impl AttentionLayer {
         let [n, l, c] = x.dims();
         let s = source.dims()[1];
         if l > 1 && ops::host_path(policy, &[&x, &source], &[self]) {
-            let [q, k, v] = [&self.q, &self.k, &self.v].map(LayerValues::linear);
-            let host = LinearAttention::new(q.dense(), k.dense(), v.dense(), c, self.heads);
-            let out = ops::with_values(&x, |x| host.attend(x, &values(source), n, l, s));
+            let out = ops::with_values(&x, |x| self.host_attention().attend(x, &values(source), n, l, s));
             return ops::tensor(out, [n, l, c], &x.device());
         }
         let (h, d) = (self.heads, c / self.heads);
@@ -87,18 +85,39 @@ impl AttentionLayer {
     /// [`ops::host_path`] allows.
     pub fn finish(&self, x: Tensor<3>, message: Tensor<3>, policy: Policy) -> Tensor<3> {
         if ops::host_path(policy, &[&x, &message], &[self]) {
-            let [n, l, c] = x.dims();
-            let [merge, mlp1, mlp2] = [&self.merge, &self.mlp1, &self.mlp2].map(LayerValues::linear);
-            let [n1, n2] = [&self.norm1, &self.norm2].map(LayerValues::norm);
-            let norms = [n1.scale(), n2.scale()];
-            let eps = LAYER_NORM_EPSILON as f32;
-            let tail = AttentionTail::new(merge.dense(), mlp1.dense(), mlp2.dense(), norms, c, eps);
-            let out = ops::with_values(&x, |x| tail.finish(x, &values(message)));
-            return ops::tensor(out, [n, l, c], &x.device());
+            let out = ops::with_values(&x, |x| self.host_tail().finish(x, &values(message)));
+            return ops::tensor(out, x.dims(), &x.device());
         }
         let m = self.norm1.forward(forward_rows(&self.merge, message));
         let m = forward_rows(&self.mlp2, relu(forward_rows(&self.mlp1, Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
         x + self.norm2.forward(m)
+    }
+}
+
+impl AttentionLayer {
+    /// The whole layer on the host kernels, on values: `x: [N, L, C]` queries (`L > 1`),
+    /// `source: [N, S, C]` → `[N, L, C]`, as [`AttentionLayer::forward`] gives it on the host
+    /// path. The caller checks [`ops::host_path`] (GCMF's stage, which has its tokens'
+    /// values already, `super::gcmf`).
+    pub fn forward_values(&self, x: &[f32], source: &[f32], n: usize, l: usize, s: usize) -> Vec<f32> {
+        let message = self.host_attention().attend(x, source, n, l, s);
+        self.host_tail().finish(x, &message)
+    }
+
+    /// The attention's projections on the host.
+    fn host_attention(&self) -> LinearAttention {
+        let c = self.q.weight.dims()[0];
+        let [q, k, v] = [&self.q, &self.k, &self.v].map(LayerValues::linear);
+        LinearAttention::new(q.dense(), k.dense(), v.dense(), c, self.heads)
+    }
+
+    /// The tail's layers on the host.
+    fn host_tail(&self) -> AttentionTail {
+        let c = self.q.weight.dims()[0];
+        let [merge, mlp1, mlp2] = [&self.merge, &self.mlp1, &self.mlp2].map(LayerValues::linear);
+        let [n1, n2] = [&self.norm1, &self.norm2].map(LayerValues::norm);
+        let norms = [n1.scale(), n2.scale()];
+        AttentionTail::new(merge.dense(), mlp1.dense(), mlp2.dense(), norms, c, LAYER_NORM_EPSILON as f32)
     }
 }
 

@@ -47,8 +47,7 @@ impl ConvGru {
     /// `[1]`) where Burn's ops ran (always under autodiff, so in every training step); `None`
     /// where the host kernel ran, which does not keep `z`. The training's diagnostics.
     pub fn forward_gated(&self, h: Tensor<4>, x: Tensor<4>, policy: Policy) -> (Tensor<4>, Option<Tensor<1>>) {
-        let convs = [&self.conv_z, &self.conv_r, &self.conv_q];
-        if convs.iter().all(|c| ops::same_3x3(c)) && ops::host_path(policy, &[&h, &x], &[self]) {
+        if self.host_kernel_applies() && ops::host_path(policy, &[&h, &x], &[self]) {
             return (self.forward_host(&h, &x), None);
         }
         let hidden = h.dims()[1];
@@ -75,14 +74,28 @@ impl ConvGru {
         (h.clone() + z * (q - h), Some(gate))
     }
 
+    /// Whether the host kernel computes these convolutions (3×3, stride 1, padding 1, no
+    /// dilation or groups); [`ops::host_path`] decides the rest.
+    pub fn host_kernel_applies(&self) -> bool {
+        [&self.conv_z, &self.conv_r, &self.conv_q].iter().all(|c| ops::same_3x3(c))
+    }
+
+    /// The host kernel on values, channel-last: `h: [B, H, W, hidden]`, `x: [B, H, W, input]`
+    /// → `[B, H, W, hidden]`. The caller checks [`ConvGru::host_kernel_applies`] and
+    /// [`ops::host_path`] (GCMF's stage, which has both channel-last already, `super::gcmf`).
+    pub fn forward_channel_last(&self, h: &[f32], x: &[f32], b: usize, rows: usize, cols: usize) -> Vec<f32> {
+        let [hidden, both, _, _] = self.conv_z.weight.dims(); // [hidden, hidden + input, 3, 3]
+        let input = both - hidden;
+        let [z, r, q] = [&self.conv_z, &self.conv_r, &self.conv_q].map(LayerValues::conv);
+        let host = kernels::gru::ConvGru::new(z.gate(), r.gate(), q.gate(), hidden, input, cols);
+        host.forward(h, x, b, rows)
+    }
+
     /// The host kernel on channel-last copies of `h` and `x`.
     fn forward_host(&self, h: &Tensor<4>, x: &Tensor<4>) -> Tensor<4> {
         let [b, hidden, rows, cols] = h.dims();
-        let input = x.dims()[1];
-        let [z, r, q] = [&self.conv_z, &self.conv_r, &self.conv_q].map(LayerValues::conv);
-        let host = kernels::gru::ConvGru::new(z.gate(), r.gate(), q.gate(), hidden, input, cols);
         let last = |t: &Tensor<4>| values(t.clone().permute([0, 2, 3, 1])); // [B, H, W, C]
-        let out = host.forward(&last(h), &last(x), b, rows);
+        let out = self.forward_channel_last(&last(h), &last(x), b, rows, cols);
         ops::tensor(out, [b, rows, cols, hidden], &h.device()).permute([0, 3, 1, 2])
     }
 

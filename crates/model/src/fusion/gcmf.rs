@@ -21,7 +21,7 @@ use super::chunk_terms;
 use super::conv_gru::ConvGru;
 use super::start::{FusionStart, GATE_CLOSED_BIAS};
 use crate::aca::{Aca, AcaGate, PixelNeighbours, aggregate_rows};
-use crate::ops::Policy;
+use crate::ops::{self, Policy};
 use crate::recompute::{Backprop, ChunkBackward, ChunkFn, ChunkHost, ChunkKeep, Kept, chunked_rows_with};
 
 /// `[model.gcmf]` of a config.
@@ -179,6 +179,9 @@ impl Gcmf {
         backprop: Backprop,
         policy: Policy,
     ) -> (Tensor<4>, Option<Tensor<1>>) {
+        if let Some(fused) = self.forward_host(&feature, geo, backprop, policy) {
+            return (fused, None);
+        }
         let [b, c, h, w] = feature.dims();
         let t1 = self.self_attend(feature.clone(), policy); // [B·h·w, C]
         let t2 = self.cross_attend(t1, geo, backprop, policy); // [B·h·w, C]
@@ -191,12 +194,55 @@ impl Gcmf {
         (out, gate)
     }
 
+    /// [`Gcmf::forward_traced`] on the host kernels where [`ops::host_path`] allows the whole
+    /// stage (nothing tracked, on flex, the GRU's convolutions the kernel's): the
+    /// tokens' values are laid out channel-last once, the self-attention and the GRU read them
+    /// there, and the GRU's output is laid out channel-first once. Burn's ops would copy the
+    /// tokens in one layout or the other five times (docs/performance.md, "GCMF's stage without
+    /// layout copies"). `feature: [B, C, h, w]` → `[B, C, h, w]`; `None` where it does not apply.
+    fn forward_host(
+        &self,
+        feature: &Tensor<4>,
+        geo: &StageGeometry,
+        backprop: Backprop,
+        policy: Policy,
+    ) -> Option<Tensor<4>> {
+        let [b, c, h, w] = feature.dims();
+        let p = h * w;
+        if p < 2 || !self.gru.host_kernel_applies() || !ops::host_path(policy, &[feature], &[self]) {
+            return None;
+        }
+        HOST_STAGES.with(|n| n.set(n.get() + 1));
+        let device = feature.device();
+        let tokens = tokens(feature); // [B·h·w, C]
+        let t1 = self.self_attend_values(&tokens, b, p); // [B·h·w, C]
+        let t2 = self.cross_attend(ops::tensor(t1, [b * p, c], &device), geo, backprop, policy); // [B·h·w, C]
+        let gated = ops::with_values(&t2, |x| self.gru.forward_channel_last(&tokens, x, b, h, w)); // [B·h·w, C]
+        let gated = ops::tensor(kernels::transpose::channel_first(&gated, b, c, p), [b, c, h, w], &device);
+        Some(match &self.rezero {
+            Some(alpha) => feature.clone() + (gated - feature.clone()) * alpha.val().reshape([1, 1, 1, 1]),
+            None => gated,
+        })
+    }
+
     /// The linear self-attention over the stage's tokens: `feature: [B, C, h, w]` →
     /// `[B·h·w, C]`.
+    ///
+    /// On the host path the tokens are laid out channel-last once and read there as both the
+    /// queries and the source.
     pub fn self_attend(&self, feature: Tensor<4>, policy: Policy) -> Tensor<2> {
         let [b, c, h, w] = feature.dims();
+        if h * w > 1 && ops::host_path(policy, &[&feature], &[&self.self_attn]) {
+            let out = self.self_attend_values(&tokens(&feature), b, h * w);
+            return ops::tensor(out, [b * h * w, c], &feature.device());
+        }
         let tokens = feature.reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
         self.self_attn.forward(tokens.clone(), tokens, policy).reshape([b * h * w, c])
+    }
+
+    /// The self-attention on the host, on the tokens' values: `tokens: [B·P, C]` → `[B·P, C]`.
+    fn self_attend_values(&self, tokens: &[f32], b: usize, p: usize) -> Vec<f32> {
+        self.self_attn.forward_values(tokens, tokens, b, p, p)
     }
 
     /// Each pixel's self-attended token `t1: [B·h·w, C]` against its K aggregated 3D features
@@ -257,6 +303,21 @@ impl Gcmf {
     }
 }
 
+/// A stage's tokens, channel-last: `feature: [B, C, h, w]` → values `[B·h·w, C]`.
+fn tokens(feature: &Tensor<4>) -> Vec<f32> {
+    let [b, c, h, w] = feature.dims();
+    ops::with_values(feature, |f| kernels::transpose::channel_last(f, b, c, h * w))
+}
+
+thread_local! {
+    static HOST_STAGES: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// How many stages [`Gcmf::forward_host`] has run on this thread (tests check that it does).
+pub fn host_stages_on_this_thread() -> u64 {
+    HOST_STAGES.with(|n| n.get())
+}
+
 /// The cross-attention layer's tail on a chunk's message: `query, message: [len, C]` →
 /// `[len, C]`.
 fn finish(attn: &AttentionLayer, query: &Tensor<2>, message: Tensor<2>, policy: Policy) -> Tensor<2> {
@@ -291,8 +352,9 @@ mod tests {
         }
     }
 
-    /// The whole stage without autodiff, host paths (self-attention, chunks) against Burn ops,
-    /// for the gated, plain-K and single-neighbour aggregations.
+    /// The whole stage without autodiff, host paths (the stage's, and the self-attention's on
+    /// its own) against Burn ops, for the gated, plain-K and single-neighbour aggregations, with
+    /// and without ReZero's residual.
     fn host_kernel_equals_ops(device: Device) {
         device.seed(0xD7E4); // the same draws in every run
         let (b, c, h, w, n) = (2, 8, 5, 6, 40);
@@ -300,12 +362,24 @@ mod tests {
             let aca = AcaConfig { aggregation, ..Default::default() }.init(16, c, &device);
             let geo = stage(&aca, (b, h, w, n), &device);
             let feature = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
-            let gcmf = GcmfConfig { heads: 2, chunk_pixels: 13, ..Default::default() }.init(c, &device);
-            let run = |policy| gcmf.forward_with(feature.clone(), &geo, Backprop::Recompute, policy);
-            let host = run(Policy::Host).into_data().try_to_vec::<f32>().unwrap();
-            let ops = run(Policy::Reference).into_data().try_to_vec::<f32>().unwrap();
-            for (x, y) in host.iter().zip(&ops) {
-                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{aggregation:?}: {x} vs {y}");
+            let plain = GcmfConfig { heads: 2, chunk_pixels: 13, ..Default::default() }.init(c, &device);
+            // ReZero's α away from its start, so that the residual's both terms count.
+            let mut rezero = plain.clone().with_start(FusionStart::Rezero, &device);
+            rezero.rezero = Some(Param::from_tensor(Tensor::full([1], 0.7, &device)));
+            let attended = |policy| plain.self_attend(feature.clone(), policy).into_data().try_to_vec::<f32>().unwrap();
+            for (x, y) in attended(Policy::Host).iter().zip(&attended(Policy::Reference)) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{aggregation:?}, self-attention: {x} vs {y}");
+            }
+            for (name, gcmf) in [("plain", plain), ("ReZero", rezero)] {
+                let run = |policy| gcmf.forward_with(feature.clone(), &geo, Backprop::Recompute, policy);
+                let before = host_stages_on_this_thread();
+                let host = run(Policy::Host).into_data().try_to_vec::<f32>().unwrap();
+                assert_eq!(host_stages_on_this_thread() - before, 1, "{name}: the stage ran on the host");
+                let ops = run(Policy::Reference).into_data().try_to_vec::<f32>().unwrap();
+                assert_eq!(host_stages_on_this_thread() - before, 1, "{name}: the reference took Burn's ops");
+                for (x, y) in host.iter().zip(&ops) {
+                    assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{aggregation:?}, {name}: {x} vs {y}");
+                }
             }
         }
     }
