@@ -1,7 +1,8 @@
 //! GCMF's self-attention layer on the host (`cargo bench -p kernels --bench attention`): the
 //! linear attention with its projections (`kernels::attention`) and the layer's tail
 //! (`kernels::tail`), on one thread, at the 320×240 bench's 1/1 stage (76,800 tokens of width
-//! 32, four heads) and the synthetic benchmark's (4 × 96×64 = 24,576 tokens of width 16). The
+//! 32, four heads) and the synthetic benchmark's (4 × 96×64 = 24,576 tokens of width 16), and
+//! the tail's backward pass (`AttentionTail::backward`, the training step's). The
 //! multiply-adds of each part are printed beside the group, to read its rate against the GEMM's
 //! (docs/performance.md, "The self-attention's products").
 
@@ -30,15 +31,20 @@ fn bench(cr: &mut Criterion) {
         let attend_mfma = tokens * (3 * c * c + 2 * c * d);
         let tail_mfma = tokens * 7 * c * c;
         println!(
-            "attention {tokens} tokens × {c}: attend {:.0} M multiply-adds, tail {:.0} M",
+            "attention {tokens} tokens × {c}: attend {:.0} M multiply-adds, tail {:.0} M, its backward {:.0} M",
             attend_mfma as f64 / 1e6,
-            tail_mfma as f64 / 1e6
+            tail_mfma as f64 / 1e6,
+            3.0 * tail_mfma as f64 / 1e6
         );
         g.bench_function(format!("{tokens}x{c} attend"), |bch| {
             bch.iter(|| one.install(|| black_box(&attention).attend(black_box(&x), &x, 1, tokens, tokens)))
         });
         g.bench_function(format!("{tokens}x{c} tail"), |bch| {
             bch.iter(|| one.install(|| black_box(&tail).finish(black_box(&x), black_box(&message))))
+        });
+        // The training step's way back through the tail: its forward again and 14 C² a row.
+        g.bench_function(format!("{tokens}x{c} tail backward"), |bch| {
+            bch.iter(|| one.install(|| black_box(&tail).backward(black_box(&x), black_box(&message), &x)))
         });
     }
     g.finish();

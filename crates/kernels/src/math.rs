@@ -113,6 +113,17 @@ pub fn sum(a: &[f32]) -> f64 {
         .sum()
 }
 
+/// `sums[j] += Σ_rows m[row, j]` over the rows of `m: [rows, n]` (a block's bias gradient),
+/// the rows added in f32, the block's sums in f64.
+#[inline(always)]
+pub fn column_sums(sums: &mut [f64], m: &[f32], n: usize) {
+    let mut lanes = vec![0.0f32; n];
+    for row in m.chunks_exact(n) {
+        lanes.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+    }
+    sums.iter_mut().zip(lanes).for_each(|(s, v)| *s += v as f64);
+}
+
 /// `out[m×n] = a[m×k] · b[k×n]`, row-major, single-threaded (the callers run side by side).
 pub fn matmul(out: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize) {
     matmul_t(out, a, false, b, false, m, k, n, false)

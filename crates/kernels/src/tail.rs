@@ -9,7 +9,8 @@
 use rayon::prelude::*;
 
 use crate::attention::Dense;
-use crate::math::matmul;
+use crate::math::{column_sums, matmul, matmul_t};
+use crate::rows::{add_in_block_order, block_rows};
 use crate::simd::with_simd_paths;
 
 /// Rows per block (64 KB of rows at C = 32, 256 KB for the MLP's hidden layer).
@@ -56,6 +57,7 @@ impl AttentionTail {
 
 /// The tail's layers on the host, row-major: `(weight [d_in, d_out], bias [d_out])` of each
 /// product (zeros where it has none), `(γ, β)` of each norm.
+#[derive(Clone, Debug)]
 pub struct AttentionTail {
     merge: (Vec<f32>, Vec<f32>),
     mlp1: (Vec<f32>, Vec<f32>),
@@ -103,6 +105,192 @@ impl AttentionTail {
     }
 }
 
+/// The tail's gradients for an output gradient ([`AttentionTail::backward`]): the inputs'
+/// (`[rows, C]` each) and each layer's, in the layers' layout.
+pub struct TailGrads {
+    pub dx: Vec<f32>,
+    pub dmessage: Vec<f32>,
+    /// `merge`'s `(dW [C, C], db [C])`.
+    pub merge: (Vec<f32>, Vec<f32>),
+    /// `mlp1`'s `(dW [2C, 2C], db [2C])`.
+    pub mlp1: (Vec<f32>, Vec<f32>),
+    /// `mlp2`'s `(dW [2C, C], db [C])`.
+    pub mlp2: (Vec<f32>, Vec<f32>),
+    /// The norms' `(dγ, dβ)`, `[C]` each.
+    pub norm1: (Vec<f32>, Vec<f32>),
+    pub norm2: (Vec<f32>, Vec<f32>),
+}
+
+impl AttentionTail {
+    /// The gradients of [`AttentionTail::finish`] at `x, message: [rows, C]` for the output
+    /// gradient `dout: [rows, C]`. Each block of rows computes its forward again (the
+    /// activations stay in the cache, none is kept between the passes), then goes back through
+    /// it; the blocks' parts of the layers' gradients are added in block order, so the result
+    /// does not depend on the number of threads.
+    pub fn backward(&self, x: &[f32], message: &[f32], dout: &[f32]) -> TailGrads {
+        let c = self.c;
+        assert!(
+            x.len() == message.len() && x.len() == dout.len() && x.len().is_multiple_of(c),
+            "AttentionTail: inputs are not [rows, C]"
+        );
+        let rows = x.len() / c;
+        let block = block_rows(rows).min(ROWS) * c;
+        let (mut dx, mut dmessage) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+        let parts: Vec<(Vec<f32>, Vec<f64>)> = (dx.par_chunks_mut(block).zip(dmessage.par_chunks_mut(block)))
+            .zip(x.par_chunks(block).zip(message.par_chunks(block)).zip(dout.par_chunks(block)))
+            .map(|((dxb, dmb), ((xb, mb), gb))| self.rows_back(xb, mb, gb, dxb, dmb))
+            .collect();
+        let (w, sums) = add_in_block_order(&parts, 7 * c * c, 8 * c);
+        let sums: Vec<f32> = sums.into_iter().map(|s| s as f32).collect();
+        let (wm, rest) = w.split_at(c * c);
+        let (w1, w2) = rest.split_at(4 * c * c);
+        let s = |from: usize, len: usize| sums[from * c..(from + len) * c].to_vec();
+        TailGrads {
+            dx,
+            dmessage,
+            merge: (wm.to_vec(), s(0, 1)),
+            mlp1: (w1.to_vec(), s(1, 2)),
+            mlp2: (w2.to_vec(), s(3, 1)),
+            norm1: (s(4, 1), s(5, 1)),
+            norm2: (s(6, 1), s(7, 1)),
+        }
+    }
+
+    with_simd_paths!(
+        rows_back, rows_back_avx2, rows_back_avx512,
+        (x: &[f32], message: &[f32], dout: &[f32], dx: &mut [f32], dmessage: &mut [f32]) -> (Vec<f32>, Vec<f64>),
+        rows_back_body
+    );
+
+    /// One block's way back: `x, message, dout, dx, dmessage: [rows, C]`. Returns the block's
+    /// parts of the layers' gradients: `[dW_merge | dW_mlp1 | dW_mlp2]` and, in f64, the sums
+    /// `[db_merge | db_mlp1 | db_mlp2 | dγ₁ | dβ₁ | dγ₂ | dβ₂]`.
+    #[inline(always)]
+    fn rows_back_body(
+        &self,
+        x: &[f32],
+        message: &[f32],
+        dout: &[f32],
+        dx: &mut [f32],
+        dmessage: &mut [f32],
+    ) -> (Vec<f32>, Vec<f64>) {
+        let (c, c2) = (self.c, 2 * self.c);
+        let r = x.len() / c;
+        // The forward again: â₁ (merge's output normalised, before γ₁), [x, m], relu(h), ẑ₂.
+        let mut a_hat = vec![0.0; r * c];
+        matmul(&mut a_hat, message, &self.merge.0, r, c, c);
+        let mut inv1 = vec![0.0; r];
+        let mut xm = vec![0.0; r * c2];
+        for (((row, xr), ar), inv) in
+            xm.chunks_exact_mut(c2).zip(x.chunks_exact(c)).zip(a_hat.chunks_exact_mut(c)).zip(&mut inv1)
+        {
+            add(ar, &self.merge.1);
+            *inv = normalize(ar, self.epsilon);
+            row[..c].copy_from_slice(xr);
+            for ((m, a), (g, b)) in row[c..].iter_mut().zip(ar.iter()).zip(self.norm1.0.iter().zip(&self.norm1.1)) {
+                *m = a * g + b;
+            }
+        }
+        let mut hidden = vec![0.0; r * c2];
+        matmul(&mut hidden, &xm, &self.mlp1.0, r, c2, c2);
+        for row in hidden.chunks_exact_mut(c2) {
+            for (v, b) in row.iter_mut().zip(&self.mlp1.1) {
+                *v = (*v + b).max(0.0);
+            }
+        }
+        let mut z_hat = vec![0.0; r * c];
+        matmul(&mut z_hat, &hidden, &self.mlp2.0, r, c2, c);
+        let mut inv2 = vec![0.0; r];
+        for (zr, inv) in z_hat.chunks_exact_mut(c).zip(&mut inv2) {
+            add(zr, &self.mlp2.1);
+            *inv = normalize(zr, self.epsilon);
+        }
+        let mut w = vec![0.0f32; 7 * c * c];
+        let mut sums = vec![0.0f64; 8 * c];
+        let (dwm, rest) = w.split_at_mut(c * c);
+        let (dw1, dw2) = rest.split_at_mut(4 * c * c);
+        let (dbm, rest) = sums.split_at_mut(c);
+        let (db1, rest) = rest.split_at_mut(c2);
+        let (db2, rest) = rest.split_at_mut(c);
+        let (dg1, rest) = rest.split_at_mut(c);
+        let (dbe1, rest) = rest.split_at_mut(c);
+        let (dg2, dbe2) = rest.split_at_mut(c);
+        // Back through LN₂: dz = dout·γ₂ through the normalisation; the residual passes dout to dx.
+        let mut dz = vec![0.0; r * c];
+        for (((dzr, gr), zr), &inv) in
+            dz.chunks_exact_mut(c).zip(dout.chunks_exact(c)).zip(z_hat.chunks_exact(c)).zip(&inv2)
+        {
+            norm_back(dzr, gr, zr, inv, &self.norm2.0, dg2, dbe2);
+        }
+        column_sums(db2, &dz, c);
+        // mlp2 and the relu.
+        matmul_t(dw2, &hidden, true, &dz, false, c2, r, c, false);
+        let mut dh = vec![0.0; r * c2];
+        matmul_t(&mut dh, &dz, false, &self.mlp2.0, true, r, c, c2, false);
+        for (d, h) in dh.iter_mut().zip(&hidden) {
+            if *h <= 0.0 {
+                *d = 0.0;
+            }
+        }
+        column_sums(db1, &dh, c2);
+        // mlp1: [x, m] takes dxm = dh·W₁ᵀ; x's half joins the residual's dout.
+        matmul_t(dw1, &xm, true, &dh, false, c2, r, c2, false);
+        let mut dxm = vec![0.0; r * c2];
+        matmul_t(&mut dxm, &dh, false, &self.mlp1.0, true, r, c2, c2, false);
+        let mut da = vec![0.0; r * c];
+        for ((((dxr, gr), dxmr), dar), (ar, &inv)) in dx
+            .chunks_exact_mut(c)
+            .zip(dout.chunks_exact(c))
+            .zip(dxm.chunks_exact(c2))
+            .zip(da.chunks_exact_mut(c))
+            .zip(a_hat.chunks_exact(c).zip(&inv1))
+        {
+            for ((d, g), e) in dxr.iter_mut().zip(gr).zip(&dxmr[..c]) {
+                *d = g + e;
+            }
+            norm_back(dar, &dxmr[c..], ar, inv, &self.norm1.0, dg1, dbe1);
+        }
+        column_sums(dbm, &da, c);
+        // merge.
+        matmul_t(dwm, message, true, &da, false, c, r, c, false);
+        matmul_t(dmessage, &da, false, &self.merge.0, true, r, c, c, false);
+        (w, sums)
+    }
+}
+
+/// A LayerNorm's normalisation in place, `v ← (v − mean)/√(var + ε)` (the variance biased, over
+/// the row); returns `1/√(var + ε)`.
+#[inline(always)]
+fn normalize(row: &mut [f32], epsilon: f32) -> f32 {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let inv = 1.0 / (var + epsilon).sqrt();
+    row.iter_mut().for_each(|v| *v = (*v - mean) * inv);
+    inv
+}
+
+/// One row back through `y = v̂·γ + β` with `v̂` the normalised row (`inv = 1/√(var + ε)`):
+/// `dγ += dy·v̂`, `dβ += dy`, and `dv = inv·(d̂ − mean(d̂) − v̂·mean(d̂·v̂))` with `d̂ = dy·γ`.
+#[inline(always)]
+fn norm_back(dv: &mut [f32], dy: &[f32], v_hat: &[f32], inv: f32, gamma: &[f32], dg: &mut [f64], db: &mut [f64]) {
+    let n = dv.len() as f32;
+    let (mut mean_d, mut mean_dv) = (0.0f32, 0.0f32);
+    for ((((d, &g), &v), &gm), (sg, sb)) in
+        dv.iter_mut().zip(dy).zip(v_hat).zip(gamma).zip(dg.iter_mut().zip(db.iter_mut()))
+    {
+        *sg += (g * v) as f64;
+        *sb += g as f64;
+        *d = g * gm;
+        mean_d += *d;
+        mean_dv += *d * v;
+    }
+    let (mean_d, mean_dv) = (mean_d / n, mean_dv / n);
+    for (d, &v) in dv.iter_mut().zip(v_hat) {
+        *d = inv * (*d - mean_d - v * mean_dv);
+    }
+}
+
 /// `row += b`.
 #[inline(always)]
 fn add(row: &mut [f32], b: &[f32]) {
@@ -115,12 +303,9 @@ fn add(row: &mut [f32], b: &[f32]) {
 /// biased (over the row's `C` values).
 #[inline(always)]
 fn layer_norm(row: &mut [f32], (gamma, beta): &(Vec<f32>, Vec<f32>), epsilon: f32) {
-    let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
-    let inv = 1.0 / (var + epsilon).sqrt();
+    normalize(row, epsilon);
     for ((v, g), b) in row.iter_mut().zip(gamma).zip(beta) {
-        *v = (*v - mean) * inv * g + b;
+        *v = *v * g + b;
     }
 }
 
@@ -178,6 +363,80 @@ mod tests {
             let (x, m) = (w(rows * c, 10), w(rows * c, 11));
             let want = reference(&tail, &x, &m);
             at_every_simd_level(|level| assert_close(&tail.finish(&x, &m), &want, &format!("{rows} rows, {level:?}")));
+        }
+    }
+
+    /// `Σ out·dout` of the tail in f64, from `[x, message, W_m, b_m, W₁, b₁, W₂, b₂, γ₁, β₁, γ₂,
+    /// β₂]`.
+    fn loss(p: &[Vec<f64>], dout: &[f64], c: usize, epsilon: f64) -> f64 {
+        let dense = |v: &[f64], w: &[f64], b: &[f64]| -> Vec<f64> {
+            (0..b.len())
+                .map(|o| b[o] + v.iter().enumerate().map(|(i, x)| x * w[i * b.len() + o]).sum::<f64>())
+                .collect()
+        };
+        let norm = |v: Vec<f64>, g: &[f64], b: &[f64]| -> Vec<f64> {
+            let n = v.len() as f64;
+            let mean = v.iter().sum::<f64>() / n;
+            let var = v.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n;
+            v.iter().enumerate().map(|(i, a)| (a - mean) / (var + epsilon).sqrt() * g[i] + b[i]).collect()
+        };
+        let rows = p[0].len() / c;
+        (0..rows)
+            .map(|r| {
+                let (xr, mr) = (&p[0][r * c..(r + 1) * c], &p[1][r * c..(r + 1) * c]);
+                let merged = norm(dense(mr, &p[2], &p[3]), &p[8], &p[9]);
+                let hidden: Vec<f64> =
+                    dense(&[xr, &merged[..]].concat(), &p[4], &p[5]).into_iter().map(|v| v.max(0.0)).collect();
+                let y = norm(dense(&hidden, &p[6], &p[7]), &p[10], &p[11]);
+                y.iter().zip(xr).zip(&dout[r * c..]).map(|((a, b), g)| (a + b) * g).sum::<f64>()
+            })
+            .sum()
+    }
+
+    /// Every gradient equals central differences of the tail in f64, on every vector path, for
+    /// one row and for a block and a ragged part; the threads do not change a bit.
+    #[test]
+    fn gradients_equal_the_tails_differences() {
+        for (i, (rows, c)) in [(1, 4), (300, 6)].into_iter().enumerate() {
+            let seed = 29 * i as u64 + 3;
+            let w = |n: usize, j: u64| values(n, seed + j);
+            let sizes = [rows * c, rows * c, c * c, c, 4 * c * c, 2 * c, 2 * c * c, c, c, c, c, c];
+            let p: Vec<Vec<f32>> = sizes.iter().zip(0..).map(|(&n, j)| w(n, j)).collect();
+            let dout = w(rows * c, 20);
+            let d = |k: usize| Dense { weight: &p[k], bias: Some(&p[k + 1]) };
+            let norms = [Norm { gamma: &p[8], beta: Some(&p[9]) }, Norm { gamma: &p[10], beta: Some(&p[11]) }];
+            let tail = AttentionTail::new(d(2), d(4), d(6), norms, c, 1e-5);
+            // Central differences, in f64, of every input and parameter.
+            let p64: Vec<Vec<f64>> = p.iter().map(|v| v.iter().map(|&a| a as f64).collect()).collect();
+            let g64: Vec<f64> = dout.iter().map(|&a| a as f64).collect();
+            let want = crate::testing::central_differences(&p64, |q| loss(q, &g64, c, 1e-5));
+            at_every_simd_level(|level| {
+                let g = tail.backward(&p[0], &p[1], &dout);
+                let got = [
+                    &g.dx,
+                    &g.dmessage,
+                    &g.merge.0,
+                    &g.merge.1,
+                    &g.mlp1.0,
+                    &g.mlp1.1,
+                    &g.mlp2.0,
+                    &g.mlp2.1,
+                    &g.norm1.0,
+                    &g.norm1.1,
+                    &g.norm2.0,
+                    &g.norm2.1,
+                ];
+                for (k, (got, want)) in got.into_iter().zip(&want).enumerate() {
+                    crate::testing::assert_close_scaled(got, want, &format!("gradient {k}, {rows} rows, {level:?}"));
+                }
+            });
+            let run = || {
+                let g = tail.backward(&p[0], &p[1], &dout);
+                [g.dx, g.dmessage, g.merge.0, g.mlp1.0, g.mlp2.0, g.norm1.0, g.norm2.1]
+            };
+            let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
+            let three = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap().install(run);
+            assert!(one == three, "one thread and three differ");
         }
     }
 }

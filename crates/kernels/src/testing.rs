@@ -53,3 +53,24 @@ pub fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
         })
         .collect()
 }
+
+/// Test support: the central differences (step `1e-6`, in f64) of `loss` with respect to every
+/// value of its operands `p`, in their layout: what a kernel's gradients are checked against.
+pub fn central_differences(p: &[Vec<f64>], loss: impl Fn(&[Vec<f64>]) -> f64) -> Vec<Vec<f32>> {
+    let h = 1e-6;
+    let mut q = p.to_vec();
+    (0..p.len())
+        .map(|k| {
+            (0..p[k].len())
+                .map(|j| {
+                    q[k][j] = p[k][j] + h;
+                    let up = loss(&q);
+                    q[k][j] = p[k][j] - h;
+                    let down = loss(&q);
+                    q[k][j] = p[k][j];
+                    ((up - down) / (2.0 * h)) as f32
+                })
+                .collect()
+        })
+        .collect()
+}

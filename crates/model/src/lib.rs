@@ -9,6 +9,7 @@ pub mod error;
 pub mod fusion;
 pub mod gaa_tso;
 pub mod host;
+pub mod host_step;
 pub mod image;
 pub mod linear_bn;
 pub mod loss;

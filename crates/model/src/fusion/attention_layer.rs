@@ -10,7 +10,9 @@ use burn::tensor::{Device, Tensor};
 use kernels::attention::LinearAttention;
 use kernels::tail::AttentionTail;
 
+use super::attention_step;
 use super::linear_attention::linear_attention;
+use super::tail_step;
 use crate::ops::{self, LayerValues, Policy, values};
 use crate::row_linear::forward_rows;
 
@@ -64,14 +66,28 @@ impl AttentionLayer {
 
     /// The attention itself, `attn(Wq x, Wk s, Wv s)` with the heads joined again:
     /// `x: [N, L, C]`, `source: [N, S, C]` → the message `[N, L, C]`. For `L > 1` on the host
-    /// kernel (`kernels::attention`, the same sum) where [`ops::host_path`] allows; single
-    /// queries (the cross-attention) have theirs in the chunk (`super::chunk_terms`).
+    /// kernel (`kernels::attention`, the same sum) where [`ops::host_path`] allows, and in
+    /// training on flex as the host step of `super::attention_step`; single queries (the
+    /// cross-attention) have theirs in the chunk (`super::chunk_terms`).
     pub fn attend(&self, x: Tensor<3>, source: Tensor<3>, policy: Policy) -> Tensor<3> {
         let [n, l, c] = x.dims();
         let s = source.dims()[1];
         if l > 1 && ops::host_path(policy, &[&x, &source], &[self]) {
             let out = ops::with_values(&x, |x| self.host_attention().attend(x, &values(source), n, l, s));
             return ops::tensor(out, [n, l, c], &x.device());
+        }
+        if l > 1
+            && policy == Policy::Host
+            && let Some(out) = attention_step::attend(
+                self,
+                &x.clone().reshape([n * l, c]),
+                &source.clone().reshape([n * s, c]),
+                n,
+                l,
+                s,
+            )
+        {
+            return out.reshape([n, l, c]);
         }
         let (h, d) = (self.heads, c / self.heads);
         let q = forward_rows(&self.q, x).reshape([n, l, h, d]);
@@ -82,11 +98,19 @@ impl AttentionLayer {
 
     /// The rest of the layer, `x + LN(MLP([x, LN(merge(message))]))`: `x, message: [N, L, C]` →
     /// `[N, L, C]`; on the host kernel (`kernels::tail`, the same function) where
-    /// [`ops::host_path`] allows.
+    /// [`ops::host_path`] allows, and in training on flex as the host step of
+    /// `super::tail_step`.
     pub fn finish(&self, x: Tensor<3>, message: Tensor<3>, policy: Policy) -> Tensor<3> {
         if ops::host_path(policy, &[&x, &message], &[self]) {
             let out = ops::with_values(&x, |x| self.host_tail().finish(x, &values(message)));
             return ops::tensor(out, x.dims(), &x.device());
+        }
+        let [n, l, c] = x.dims();
+        if policy == Policy::Host
+            && let Some(out) =
+                tail_step::finish(self, &x.clone().reshape([n * l, c]), &message.clone().reshape([n * l, c]))
+        {
+            return out.reshape([n, l, c]);
         }
         let m = self.norm1.forward(forward_rows(&self.merge, message));
         let m = forward_rows(&self.mlp2, relu(forward_rows(&self.mlp1, Tensor::cat(vec![x.clone(), m], 2)))); // [N, L, C]
@@ -105,14 +129,14 @@ impl AttentionLayer {
     }
 
     /// The attention's projections on the host.
-    fn host_attention(&self) -> LinearAttention {
+    pub(super) fn host_attention(&self) -> LinearAttention {
         let c = self.q.weight.dims()[0];
         let [q, k, v] = [&self.q, &self.k, &self.v].map(LayerValues::linear);
         LinearAttention::new(q.dense(), k.dense(), v.dense(), c, self.heads)
     }
 
     /// The tail's layers on the host.
-    fn host_tail(&self) -> AttentionTail {
+    pub(super) fn host_tail(&self) -> AttentionTail {
         let c = self.q.weight.dims()[0];
         let [merge, mlp1, mlp2] = [&self.merge, &self.mlp1, &self.mlp2].map(LayerValues::linear);
         let [n1, n2] = [&self.norm1, &self.norm2].map(LayerValues::norm);

@@ -132,7 +132,8 @@ pub(crate) fn backward(
     let terms = Terms::new(gate, attn, query, xp, points, projected);
     let chunk = terms.host(&idx, nbrs.slots, attn.heads);
     let c = chunk.c;
-    // The tail of the layer on Burn's autodiff, from the message as a leaf.
+    // The layer's tail on the chunk's local graph (its host step, `super::tail_step`), from the
+    // message as a leaf.
     let (message, activations) = match kept.and_then(|k| k.downcast::<KeptChunk>().ok()) {
         Some(k) => (k.message, k.activations),
         None => chunk.forward(),

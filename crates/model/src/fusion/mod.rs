@@ -3,12 +3,14 @@
 //! ConvGRU gate; and the plain fusion of Table 5's "+3D" row at stages without GCMF.
 
 pub mod attention_layer;
+pub mod attention_step;
 mod chunk_terms;
 pub mod conv_gru;
 pub mod gcmf;
 pub mod linear_attention;
 pub mod plain;
 pub mod start;
+pub mod tail_step;
 
 pub use attention_layer::AttentionLayer;
 pub use conv_gru::ConvGru;
