@@ -87,13 +87,7 @@ impl AttentionTail {
             row[c..].copy_from_slice(mr);
         }
         // relu(mlp1(xm)), then mlp2.
-        let mut hidden = vec![0.0; r * 2 * c];
-        matmul(&mut hidden, &xm, &self.mlp1.0, r, 2 * c, 2 * c);
-        for row in hidden.chunks_exact_mut(2 * c) {
-            for (v, b) in row.iter_mut().zip(&self.mlp1.1) {
-                *v = (*v + b).max(0.0);
-            }
-        }
+        let hidden = self.hidden(&xm);
         matmul(out, &hidden, &self.mlp2.0, r, 2 * c, c);
         for (o, xr) in out.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
             add(o, &self.mlp2.1);
@@ -191,13 +185,7 @@ impl AttentionTail {
                 *m = a * g + b;
             }
         }
-        let mut hidden = vec![0.0; r * c2];
-        matmul(&mut hidden, &xm, &self.mlp1.0, r, c2, c2);
-        for row in hidden.chunks_exact_mut(c2) {
-            for (v, b) in row.iter_mut().zip(&self.mlp1.1) {
-                *v = (*v + b).max(0.0);
-            }
-        }
+        let hidden = self.hidden(&xm);
         let mut z_hat = vec![0.0; r * c];
         matmul(&mut z_hat, &hidden, &self.mlp2.0, r, c2, c);
         let mut inv2 = vec![0.0; r];
@@ -255,6 +243,23 @@ impl AttentionTail {
         matmul_t(dwm, message, true, &da, false, c, r, c, false);
         matmul_t(dmessage, &da, false, &self.merge.0, true, r, c, c, false);
         (w, sums)
+    }
+}
+
+impl AttentionTail {
+    /// The MLP's hidden layer, `relu(xm·W₁ + b₁)`, of a block's `xm = [x, m]`: `[rows, 2C]`.
+    #[inline(always)]
+    fn hidden(&self, xm: &[f32]) -> Vec<f32> {
+        let c2 = 2 * self.c;
+        let r = xm.len() / c2;
+        let mut hidden = vec![0.0; r * c2];
+        matmul(&mut hidden, xm, &self.mlp1.0, r, c2, c2);
+        for row in hidden.chunks_exact_mut(c2) {
+            for (v, b) in row.iter_mut().zip(&self.mlp1.1) {
+                *v = (*v + b).max(0.0);
+            }
+        }
+        hidden
     }
 }
 

@@ -87,19 +87,11 @@ pub fn run<K: HostGradients, const N: usize>(
 fn with_all_values<R>(tensors: &[Tensor<2>], f: impl FnOnce(&[&[f32]]) -> R) -> R {
     let flex: Vec<Option<FloatTensor<Flex>>> =
         tensors.iter().map(|t| t.clone().inner().try_into_primitive::<Flex>().ok()).collect();
-    let copies: Vec<Option<Vec<f32>>> = tensors
-        .iter()
-        .zip(&flex)
-        .map(|(t, p)| p.as_ref().and_then(|p| p.as_slice::<f32>()).is_none().then(|| values(t.clone())))
-        .collect();
-    let slices: Vec<&[f32]> = flex
-        .iter()
-        .zip(&copies)
-        .map(|(p, copy)| match copy {
-            Some(v) => &v[..],
-            None => p.as_ref().and_then(|p| p.as_slice::<f32>()).expect("contiguous f32, checked above"),
-        })
-        .collect();
+    let in_place: Vec<Option<&[f32]>> = flex.iter().map(|p| p.as_ref().and_then(|p| p.as_slice::<f32>())).collect();
+    let copies: Vec<Option<Vec<f32>>> =
+        tensors.iter().zip(&in_place).map(|(t, v)| v.is_none().then(|| values(t.clone()))).collect();
+    let slices: Vec<&[f32]> =
+        in_place.iter().zip(&copies).map(|(v, copy)| v.or(copy.as_deref()).expect("read in place or copied")).collect();
     f(&slices)
 }
 

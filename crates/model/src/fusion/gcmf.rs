@@ -236,7 +236,10 @@ impl Gcmf {
             let out = self.self_attend_values(&tokens(&feature), b, h * w);
             return ops::tensor(out, [b * h * w, c], &feature.device());
         }
-        let tokens = feature.reshape([b, c, h * w]).swap_dims(1, 2); // [B, h·w, C]
+        // The tokens laid out once (the first reshape copies the swapped tensor; the second is a
+        // view): the attention's queries, its source and the tail's residual share that buffer,
+        // where each would otherwise copy the strided tensor again.
+        let tokens = feature.reshape([b, c, h * w]).swap_dims(1, 2).reshape([b * h * w, c]).reshape([b, h * w, c]); // [B, h·w, C]
         self.self_attn.forward(tokens.clone(), tokens, policy).reshape([b * h * w, c])
     }
 
