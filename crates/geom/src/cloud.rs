@@ -69,7 +69,7 @@ impl PointIndex {
 
     /// The nearest point to `q` and its squared distance; among equidistant points the lowest
     /// index, as the brute-force scan. A cloud of up to [`SCAN_MAX_POINTS`] is scanned, eight
-    /// points at a time; a larger one is searched in the tree, where `hint`, any point of the
+    /// points at a time (sixteen on AVX-512); a larger one is searched in the tree, where `hint`, any point of the
     /// cloud (for a run of queries, the previous one's answer), bounds the search: the nearest
     /// is no farther than the hint, so the branches beyond it are not visited. The answer is
     /// the same either way and with any hint (docs/performance.md, "The nearest point of an

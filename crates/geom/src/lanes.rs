@@ -6,10 +6,15 @@
 //! expression and ties go to the lowest index, so every scan gives the brute-force
 //! reference's rows to the bit, at every [`crate::SimdLevel`] (on AVX2 the distance blocks and
 //! the FPS round are written in intrinsics of the same arithmetic; docs/performance.md,
-//! "PMP-Net's neighbour searches as scans of eight points").
+//! "PMP-Net's neighbour searches as scans of eight points"). On AVX-512 the K nearest, the
+//! nearest and the Chamfer loss's scan take sixteen points at a time ([`avx512`];
+//! docs/performance.md, "The small clouds' scans in AVX-512").
 
 use crate::scan::{pack, unpack};
 use crate::simd::{SimdLevel, simd_level};
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 /// Clouds up to this size are scanned rather than searched.
 pub(crate) const SCAN_MAX_POINTS: usize = 4096;
@@ -17,8 +22,12 @@ pub(crate) const SCAN_MAX_POINTS: usize = 4096;
 /// Points per block.
 const LANES: usize = 8;
 
-/// A cloud as three coordinate arrays, padded to whole blocks with points at infinity (never
-/// inside a ball, never nearest: their distance is `+∞`).
+/// The arrays are padded to a multiple of this: whole blocks of eight, and whole AVX-512
+/// registers of sixteen.
+const PADDING: usize = 16;
+
+/// A cloud as three coordinate arrays, padded to whole blocks (of [`PADDING`]) with points at
+/// infinity (never inside a ball, never nearest: their distance is `+∞`).
 pub(crate) struct Lanes {
     xyz: [Vec<f32>; 3],
     len: usize,
@@ -45,7 +54,7 @@ macro_rules! with_avx2 {
 
 impl Lanes {
     pub(crate) fn new(points: &[[f32; 3]]) -> Self {
-        let n = points.len().next_multiple_of(LANES);
+        let n = points.len().next_multiple_of(PADDING);
         let mut xyz = [vec![f32::INFINITY; n], vec![f32::INFINITY; n], vec![f32::INFINITY; n]];
         for (i, p) in points.iter().enumerate() {
             (0..3).for_each(|c| xyz[c][i] = p[c]);
@@ -53,7 +62,7 @@ impl Lanes {
         Self { xyz, len: points.len() }
     }
 
-    /// Slots of the padded arrays (a multiple of 8, at least the cloud's size).
+    /// Slots of the padded arrays (a multiple of 16, at least the cloud's size).
     pub(crate) fn padded_len(&self) -> usize {
         self.xyz[0].len()
     }
@@ -150,11 +159,21 @@ impl Lanes {
         }
     }
 
-    with_avx2!(k_nearest, k_nearest_with, (q: &[f32; 3], k: usize, found: &mut Vec<u64>) -> ());
-
     /// The `min(k, n)` nearest as packed (distance, index) keys sorted by (distance, index),
     /// into `found` (cleared first). For small `k`: each candidate is inserted into the sorted
-    /// list.
+    /// list ([`insert_nearest`]); on AVX-512 sixteen points at a time.
+    pub(crate) fn k_nearest(&self, q: &[f32; 3], k: usize, found: &mut Vec<u64>) {
+        #[cfg(target_arch = "x86_64")]
+        if simd_level() >= SimdLevel::Avx512 {
+            // SAFETY: the CPU has AVX-512F (`simd_level` never exceeds the detected level).
+            return unsafe { self.k_nearest_avx512(q, k, found) };
+        }
+        self.k_nearest_by_8(q, k, found)
+    }
+
+    with_avx2!(k_nearest_by_8, k_nearest_with, (q: &[f32; 3], k: usize, found: &mut Vec<u64>) -> ());
+
+    /// [`Self::k_nearest`], a block of eight points at a time.
     #[inline(always)]
     fn k_nearest_with<const AVX2: bool>(&self, q: &[f32; 3], k: usize, found: &mut Vec<u64>) {
         found.clear();
@@ -164,19 +183,7 @@ impl Lanes {
             while mask != 0 {
                 let l = mask.trailing_zeros() as usize;
                 mask &= mask - 1;
-                // A later point at the k-th's distance has a higher index and loses the tie.
-                let key = pack((c * LANES + l) as u32, d[l]);
-                if found.len() == k {
-                    if key >= found[k - 1] {
-                        continue;
-                    }
-                    found.pop();
-                }
-                let at = found.partition_point(|&f| f < key);
-                found.insert(at, key);
-                if found.len() == k {
-                    bound = unpack(found[k - 1]).1;
-                }
+                bound = insert_nearest(found, k, pack((c * LANES + l) as u32, d[l]), bound);
             }
         }
         debug_assert!(found.len() == k.min(self.len));
@@ -188,6 +195,11 @@ impl Lanes {
     /// explicit instructions: the portable loop, compiled for AVX2, ran a block in about three
     /// times the instructions.
     pub(crate) fn nearest(&self, q: &[f32; 3]) -> (u32, f32) {
+        #[cfg(target_arch = "x86_64")]
+        if simd_level() >= SimdLevel::Avx512 {
+            // SAFETY: the CPU has AVX-512F (`simd_level` never exceeds the detected level).
+            return unsafe { self.nearest_avx512(q) };
+        }
         #[cfg(target_arch = "x86_64")]
         if simd_level() >= SimdLevel::Avx2 {
             // SAFETY: the CPU has AVX2 (`simd_level` never exceeds the detected level).
@@ -308,6 +320,11 @@ impl Lanes {
             cols.d.len() == self.padded_len() && cols.at.len() == self.padded_len(),
             "lanes: columns of another cloud"
         );
+        #[cfg(target_arch = "x86_64")]
+        if simd_level() >= SimdLevel::Avx512 {
+            // SAFETY: the CPU has AVX-512F (`simd_level` never exceeds the detected level).
+            return unsafe { self.nearest_both_ways_avx512(queries, first, rows, cols) };
+        }
         #[cfg(target_arch = "x86_64")]
         if simd_level() >= SimdLevel::Avx2 {
             // SAFETY: the CPU has AVX2 (`simd_level` never exceeds the detected level).
@@ -433,13 +450,13 @@ fn join_minima_avx2(best: std::arch::x86_64::__m256, at: std::arch::x86_64::__m2
     join_minima(&b, &a)
 }
 
-/// The smallest of the lanes' minima `best` and its lowest index (`at[l]` the block of lane
-/// `l`'s minimum); index 0 when every distance is `+∞`.
-fn join_minima(best: &[f32; LANES], at: &[u32; LANES]) -> (u32, f32) {
-    let (i, d) = (1..LANES).map(|l| (at[l] as usize * LANES + l, best[l])).fold(
-        (at[0] as usize * LANES, best[0]),
-        |(bi, bd), (i, d)| if d < bd || (d == bd && i < bi) { (i, d) } else { (bi, bd) },
-    );
+/// The smallest of the lanes' minima `best` and its lowest index (`at[l]` the block of `N`
+/// points holding lane `l`'s minimum); index 0 when every distance is `+∞`.
+fn join_minima<const N: usize>(best: &[f32; N], at: &[u32; N]) -> (u32, f32) {
+    let (i, d) =
+        (1..N).map(|l| (at[l] as usize * N + l, best[l])).fold((at[0] as usize * N, best[0]), |(bi, bd), (i, d)| {
+            if d < bd || (d == bd && i < bi) { (i, d) } else { (bi, bd) }
+        });
     (i as u32, d)
 }
 
@@ -449,6 +466,23 @@ fn join_lanes(best: &[f32; LANES], at: &[u32; LANES]) -> (f32, usize) {
     (0..LANES)
         .map(|l| (best[l], at[l] as usize * LANES + l))
         .fold((-1.0, 0), |(bv, bi), (v, i)| if v > bv || (v == bv && i < bi) { (v, i) } else { (bv, bi) })
+}
+
+/// `key` (packed by [`pack`]) into `found`, the nearest so far sorted by key and at most `k`
+/// long, if it is among the `k` smallest: returns the distance a later candidate must be
+/// below, the `k`-th's once there are `k` (else `bound` as given). A later point at the `k`-th's
+/// distance has a higher index and loses the tie.
+#[inline(always)]
+fn insert_nearest(found: &mut Vec<u64>, k: usize, key: u64, bound: f32) -> f32 {
+    if found.len() == k {
+        if key >= found[k - 1] {
+            return bound;
+        }
+        found.pop();
+    }
+    let at = found.partition_point(|&f| f < key);
+    found.insert(at, key);
+    if found.len() == k { unpack(found[k - 1]).1 } else { bound }
 }
 
 /// Bit `l` set where `d[l] < bound`.

@@ -208,7 +208,9 @@ fn every_simd_level_gives_the_same_rows() {
     let queries = random_cloud(&mut rng, 400, 0.3);
     for level in geom::SimdLevel::available() {
         assert_eq!(geom::set_simd_level(level), level);
-        for k in [1, 16, 70] {
+        // k ≤ 8 scans the cloud (one point, or insertions into a short row), more takes the
+        // tiled query.
+        for k in [1, 3, 16, 70] {
             check_all(&format!("{level:?} k={k}"), &points, &queries, k, &mut rng);
             check_all(&format!("{level:?} duplicates k={k}"), &dup, &queries, k, &mut rng);
         }
