@@ -9,7 +9,8 @@
 //! inputs, the gate's hidden layer folded, the query's projection) come in precomputed; what
 //! runs here is the `[len, K, C]` part: a block of 32 pixels (512 rows) is gathered, encoded,
 //! gated and attended while its rows are in the cache, the `C`-wide products are `gemm` calls
-//! on the block, and the rest is plain loops that the compiler vectorises. [`Chunk::grads`]
+//! on the block, and the rest is loops in vector lanes (the rows gathered from the per-point
+//! terms and the attention's per-head parts through [`crate::tile`]). [`Chunk::grads`]
 //! takes the message's gradient back to those terms (the chain rule written out); `model`
 //! hands them on to the layers.
 
@@ -17,6 +18,7 @@ use std::ops::Range;
 
 use crate::math::{dot, feature_map_slope, matmul, matmul_t, phi, sigmoid};
 use crate::simd::{width, with_simd_paths};
+use crate::tile;
 
 /// Pixels per pass: with K = 16 and C = 32 each of the block's buffers is 64 KB.
 const BLOCK: usize = 32;
@@ -263,21 +265,16 @@ impl Chunk<'_> {
         let ((c, dh), k) = (self.widths::<C, DH>(), self.k);
         let heads = c / dh;
         let mut q = vec![0.0; c];
-        let mut den = vec![0.0f32; heads];
+        let (mut den, mut a) = (vec![0.0f32; heads], vec![0.0f32; heads]);
         for (p, o) in out.chunks_exact_mut(c).enumerate() {
             self.query_features(px.start + p, &mut q[..c]);
             o.fill(0.0);
             den.fill(0.0);
             for row in b.kv[p * k * 2 * c..(p + 1) * k * 2 * c].chunks_exact(2 * c) {
                 let (key, value) = row.split_at(c);
-                for (h, den) in den.iter_mut().enumerate() {
-                    let hd = h * dh..(h + 1) * dh;
-                    let a: f32 = q[hd.clone()].iter().zip(&key[hd.clone()]).map(|(x, y)| x * y).sum();
-                    *den += a; // Σ_s a_s
-                    for (o, &v) in o[hd.clone()].iter_mut().zip(&value[hd]) {
-                        *o += a * v; // Σ_s a_s v_s
-                    }
-                }
+                head_dots(&q[..c], key, dh, &mut a[..heads]);
+                den.iter_mut().zip(&a).for_each(|(z, &a)| *z += a); // Σ_s a_s
+                add_head_scaled(o, value, &a, dh); // Σ_s a_s v_s
             }
             for (h, &z) in den.iter().enumerate() {
                 for o in &mut o[h * dh..(h + 1) * dh] {
@@ -316,9 +313,7 @@ impl Chunk<'_> {
             }
             matmul(&mut b.hidden[..rows * c], &b.rho[..rows * c], &g.folded, rows, c, c);
             for (row, &j) in b.hidden[..rows * c].chunks_exact_mut(c).zip(idx) {
-                for (o, &a) in row.iter_mut().zip(&g.gate_point[j * c..(j + 1) * c]) {
-                    *o = (*o + a).max(0.0); // relu(gate1([F_pk, MLP(PI_k)]))
-                }
+                add_relu(row, &g.gate_point[j * c..(j + 1) * c]); // relu(gate1([F_pk, MLP(PI_k)]))
             }
             matmul(&mut b.gate[..rows * c], &b.hidden[..rows * c], &g.gate2_w, rows, c, c);
             for w in b.gate[..rows * c].chunks_exact_mut(c) {
@@ -371,7 +366,7 @@ impl Chunk<'_> {
         // The attention: m_h = Σ_s a_s v_s / (Σ_s a_s + ε), a_s = φ(q)_h·φ(k_s)_h.
         let (mut q, mut dq) = (vec![0.0; c], vec![0.0; c]);
         let (mut num, mut den, mut d_num) = (vec![0.0; c], vec![0.0f32; heads], vec![0.0; c]);
-        let mut a = vec![0.0f32; k * heads];
+        let (mut a, mut da) = (vec![0.0f32; k * heads], vec![0.0f32; heads]);
         for (p, dm) in d_message.chunks_exact(c).enumerate() {
             let i = px.start + p;
             self.query_features(i, &mut q[..c]);
@@ -380,13 +375,10 @@ impl Chunk<'_> {
             let kv = &b.kv[p * k * 2 * c..(p + 1) * k * 2 * c];
             for (s, row) in kv.chunks_exact(2 * c).enumerate() {
                 let (key, value) = row.split_at(c);
-                for h in 0..heads {
-                    let hd = h * dh..(h + 1) * dh;
-                    let w: f32 = q[hd.clone()].iter().zip(&key[hd.clone()]).map(|(x, y)| x * y).sum();
-                    a[s * heads + h] = w;
-                    den[h] += w;
-                    num[hd.clone()].iter_mut().zip(&value[hd]).for_each(|(n, &v)| *n += w * v);
-                }
+                let w = &mut a[s * heads..(s + 1) * heads];
+                head_dots(&q[..c], key, dh, w);
+                den.iter_mut().zip(w.iter()).for_each(|(z, &w)| *z += w);
+                add_head_scaled(&mut num[..c], value, w, dh);
             }
             // d_num = dm / z; d_z = −Σ_d dm·num / z² = −Σ_d d_num·m.
             let mut d_den = vec![0.0f32; heads];
@@ -402,31 +394,24 @@ impl Chunk<'_> {
             for (s, (row, drow)) in kv.chunks_exact(2 * c).zip(d_kv.chunks_exact_mut(2 * c)).enumerate() {
                 let (key, value) = row.split_at(c);
                 let (d_key, d_value) = drow.split_at_mut(c);
-                for h in 0..heads {
-                    let hd = h * dh..(h + 1) * dh;
-                    let w = a[s * heads + h];
-                    let da: f32 =
-                        d_num[hd.clone()].iter().zip(&value[hd.clone()]).map(|(x, y)| x * y).sum::<f32>() + d_den[h];
-                    for e in hd {
-                        d_value[e] = w * d_num[e];
-                        d_key[e] = da * q[e] * feature_map_slope(key[e]); // through φ(k)
-                        dq[e] += da * key[e];
-                    }
-                }
+                let w = &a[s * heads..(s + 1) * heads];
+                // ∂a_s per head: d_num·v_s + d_z.
+                head_dots(&d_num[..c], value, dh, &mut da[..heads]);
+                da.iter_mut().zip(&d_den).for_each(|(da, &dz)| *da += dz);
+                head_scaled(d_value, &d_num[..c], w, dh);
+                key_grads(d_key, &mut dq[..c], key, &q[..c], &da, dh);
             }
-            for (e, gq) in g.query[i * c..(i + 1) * c].iter_mut().enumerate() {
-                *gq += dq[e] * feature_map_slope(q[e]); // through φ(q)
-            }
+            tile::update2(&mut g.query[i * c..(i + 1) * c], &dq, &q, |g, d, q| g + d * feature_map_slope(q)); // through φ(q)
         }
         // Keys and values: [k | v] = A·[W_k | W_v] + b.
         for drow in d.kv[..rows * 2 * c].chunks_exact(2 * c) {
-            g.kv_b.iter_mut().zip(drow).for_each(|(gb, &x)| *gb += x);
+            tile::update(&mut g.kv_b[..2 * c], drow, |gb, x| gb + x);
         }
         matmul_t(&mut g.kv_w, &st.input[..rows * c], true, &d.kv[..rows * 2 * c], false, c, rows, 2 * c, true);
         matmul_t(&mut st.d_input[..rows * c], &d.kv[..rows * 2 * c], false, &self.kv_w, true, rows, 2 * c, c, false);
         let Some(gt) = &self.gate else {
             for (drow, &j) in st.d_input[..rows * c].chunks_exact(c).zip(idx) {
-                g.features[j * c..(j + 1) * c].iter_mut().zip(drow).for_each(|(gf, &x)| *gf += x);
+                tile::update(&mut g.features[j * c..(j + 1) * c], drow, |gf, x| gf + x);
             }
             return;
         };
@@ -444,7 +429,7 @@ impl Chunk<'_> {
             add_product(&mut g.features[j * c..(j + 1) * c], &da[span.clone()], &w[span]);
         }
         for dz in d.gate[..rows * c].chunks_exact(c) {
-            gg.gate2_b.iter_mut().zip(dz).for_each(|(gb, &x)| *gb += x);
+            tile::update(&mut gg.gate2_b[..c], dz, |gb, x| gb + x);
         }
         // z = H·W_2 + b_2, H = relu(ρ·W_f + G[j]).
         matmul_t(&mut gg.gate2_w, &b.hidden[..rows * c], true, &d.gate[..rows * c], false, c, rows, c, true);
@@ -461,7 +446,7 @@ impl Chunk<'_> {
             let i = px.start + r / k;
             let dr = &d.rho[r * c..(r + 1) * c];
             let norm = b.dist[r];
-            add_scaled(&mut gg.dist, dr, norm);
+            add_scaled(&mut gg.dist[..c], dr, norm);
             add_scaled(&mut gg.per_pixel[i * c..(i + 1) * c], dr, 1.0);
             add_scaled(&mut gg.pe_point[j * c..(j + 1) * c], dr, 1.0);
             let d_dist = dot(dr, &gt.dist);
@@ -476,6 +461,47 @@ impl Chunk<'_> {
     }
 }
 
+/// `acc = relu(acc + x)`.
+#[inline(always)]
+fn add_relu(acc: &mut [f32], x: &[f32]) {
+    tile::update(acc, x, |a, x| (a + x).max(0.0));
+}
+
+/// `out[h] = Σ x_e·y_e` over head `h`'s `dh` values, each head's sum from left to right.
+#[inline(always)]
+fn head_dots(x: &[f32], y: &[f32], dh: usize, out: &mut [f32]) {
+    for ((o, x), y) in out.iter_mut().zip(x.chunks_exact(dh)).zip(y.chunks_exact(dh)) {
+        *o = tile::dot_in_order(x, y);
+    }
+}
+
+/// `acc += s_h·x` on each head `h`'s `dh` values.
+#[inline(always)]
+fn add_head_scaled(acc: &mut [f32], x: &[f32], s: &[f32], dh: usize) {
+    for ((acc, x), &s) in acc.chunks_exact_mut(dh).zip(x.chunks_exact(dh)).zip(s) {
+        add_scaled(acc, x, s);
+    }
+}
+
+/// `out = s_h·x` on each head `h`'s `dh` values.
+#[inline(always)]
+fn head_scaled(out: &mut [f32], x: &[f32], s: &[f32], dh: usize) {
+    for ((out, x), &s) in out.chunks_exact_mut(dh).zip(x.chunks_exact(dh)).zip(s) {
+        tile::update(out, x, |_, x| s * x);
+    }
+}
+
+/// The keys' part of the attention's way back, per head `h` (`da_h = ∂a_s`): `d_key = da_h·q·φ'`
+/// (through `φ(k)`, read from `key = φ(k)`) and `dq += da_h·key`.
+#[inline(always)]
+fn key_grads(d_key: &mut [f32], dq: &mut [f32], key: &[f32], q: &[f32], da: &[f32], dh: usize) {
+    let heads = d_key.chunks_exact_mut(dh).zip(dq.chunks_exact_mut(dh));
+    for (((d_key, dq), (key, q)), &da) in heads.zip(key.chunks_exact(dh).zip(q.chunks_exact(dh))).zip(da) {
+        tile::write2(d_key, q, key, |q, k| da * q * feature_map_slope(k));
+        tile::update(dq, key, |d, k| d + da * k);
+    }
+}
+
 /// `dx = 0` where `y ≤ 0` (the relu `y` came out of), as a select, so that every lane stores.
 #[inline(always)]
 fn relu_backward(dx: &mut [f32], y: &[f32]) {
@@ -487,13 +513,13 @@ fn relu_backward(dx: &mut [f32], y: &[f32]) {
 /// `acc += s·x` (`s` = 1 adds `x` as it is: `x·1` is `x` to the bit).
 #[inline(always)]
 fn add_scaled(acc: &mut [f32], x: &[f32], s: f32) {
-    acc.iter_mut().zip(x).for_each(|(a, &x)| *a += x * s);
+    tile::update(acc, x, |a, x| a + x * s);
 }
 
 /// `acc += a ⊙ b`.
 #[inline(always)]
 fn add_product(acc: &mut [f32], a: &[f32], b: &[f32]) {
-    acc.iter_mut().zip(a).zip(b).for_each(|((o, &a), &b)| *o += a * b);
+    tile::update2(acc, a, b, |o, a, b| o + a * b);
 }
 
 #[cfg(test)]
@@ -607,9 +633,11 @@ mod tests {
         out
     }
 
+    /// The message against Eqs. (5)–(7) in f64, with heads of 4 to 20 values (wider than a
+    /// tile of [`tile::LANES`] included).
     #[test]
     fn the_message_equals_the_equations_as_written() {
-        for (gated, c, heads) in [(true, 12, 3), (false, 16, 4), (true, 8, 1)] {
+        for (gated, c, heads) in [(true, 12, 3), (false, 16, 4), (true, 8, 1), (true, 40, 2)] {
             let (idx, parts) = inputs(70, 9, 16, c, gated, c as u64);
             let ch = chunk(&idx, &parts, 16, c, heads);
             let want = reference(&ch);

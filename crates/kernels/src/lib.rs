@@ -31,6 +31,8 @@
 //! - [`math`]: the element-wise functions and the matrix product they share;
 //! - [`narrow`]: that product's kernel for outputs of 16 columns, in AVX-512;
 //! - [`fresh`]: output buffers written whole without being zero-filled first;
+//! - [`tile`]: element-wise loops over a row sixteen values at a time through local arrays, so
+//!   that rows of two buffers the compiler cannot tell apart still run in vector lanes;
 //! - [`transpose`]: the change of layout between channel-first planes and channel-last rows,
 //!   eight positions by eight channels in vector registers (the host convolutions', and GCMF's
 //!   tokens).
@@ -61,4 +63,5 @@ pub mod rows;
 pub mod simd;
 pub mod tail;
 pub mod testing;
+pub mod tile;
 pub mod transpose;
