@@ -272,9 +272,7 @@ impl Chunk<'_> {
             den.fill(0.0);
             for row in b.kv[p * k * 2 * c..(p + 1) * k * 2 * c].chunks_exact(2 * c) {
                 let (key, value) = row.split_at(c);
-                head_dots(&q[..c], key, dh, &mut a[..heads]);
-                den.iter_mut().zip(&a).for_each(|(z, &a)| *z += a); // Σ_s a_s
-                add_head_scaled(o, value, &a, dh); // Σ_s a_s v_s
+                attend_row(&q[..c], key, value, dh, &mut a[..heads], &mut den, o);
             }
             for (h, &z) in den.iter().enumerate() {
                 for o in &mut o[h * dh..(h + 1) * dh] {
@@ -375,10 +373,7 @@ impl Chunk<'_> {
             let kv = &b.kv[p * k * 2 * c..(p + 1) * k * 2 * c];
             for (s, row) in kv.chunks_exact(2 * c).enumerate() {
                 let (key, value) = row.split_at(c);
-                let w = &mut a[s * heads..(s + 1) * heads];
-                head_dots(&q[..c], key, dh, w);
-                den.iter_mut().zip(w.iter()).for_each(|(z, &w)| *z += w);
-                add_head_scaled(&mut num[..c], value, w, dh);
+                attend_row(&q[..c], key, value, dh, &mut a[s * heads..(s + 1) * heads], &mut den, &mut num[..c]);
             }
             // d_num = dm / z; d_z = −Σ_d dm·num / z² = −Σ_d d_num·m.
             let mut d_den = vec![0.0f32; heads];
@@ -405,13 +400,13 @@ impl Chunk<'_> {
         }
         // Keys and values: [k | v] = A·[W_k | W_v] + b.
         for drow in d.kv[..rows * 2 * c].chunks_exact(2 * c) {
-            tile::update(&mut g.kv_b[..2 * c], drow, |gb, x| gb + x);
+            add_scaled(&mut g.kv_b[..2 * c], drow, 1.0);
         }
         matmul_t(&mut g.kv_w, &st.input[..rows * c], true, &d.kv[..rows * 2 * c], false, c, rows, 2 * c, true);
         matmul_t(&mut st.d_input[..rows * c], &d.kv[..rows * 2 * c], false, &self.kv_w, true, rows, 2 * c, c, false);
         let Some(gt) = &self.gate else {
             for (drow, &j) in st.d_input[..rows * c].chunks_exact(c).zip(idx) {
-                tile::update(&mut g.features[j * c..(j + 1) * c], drow, |gf, x| gf + x);
+                add_scaled(&mut g.features[j * c..(j + 1) * c], drow, 1.0);
             }
             return;
         };
@@ -429,7 +424,7 @@ impl Chunk<'_> {
             add_product(&mut g.features[j * c..(j + 1) * c], &da[span.clone()], &w[span]);
         }
         for dz in d.gate[..rows * c].chunks_exact(c) {
-            tile::update(&mut gg.gate2_b[..c], dz, |gb, x| gb + x);
+            add_scaled(&mut gg.gate2_b[..c], dz, 1.0);
         }
         // z = H·W_2 + b_2, H = relu(ρ·W_f + G[j]).
         matmul_t(&mut gg.gate2_w, &b.hidden[..rows * c], true, &d.gate[..rows * c], false, c, rows, c, true);
@@ -473,6 +468,16 @@ fn head_dots(x: &[f32], y: &[f32], dh: usize, out: &mut [f32]) {
     for ((o, x), y) in out.iter_mut().zip(x.chunks_exact(dh)).zip(y.chunks_exact(dh)) {
         *o = tile::dot_in_order(x, y);
     }
+}
+
+/// One source row `s` of the attention: `a_h = φ(q)_h·φ(k_s)_h` per head into `a`, added into
+/// `den` (`Σ_s a_s`) and, times the values, into `num` (`Σ_s a_s v_s`). The forward's message
+/// and the backward's recomputation of it.
+#[inline(always)]
+fn attend_row(q: &[f32], key: &[f32], value: &[f32], dh: usize, a: &mut [f32], den: &mut [f32], num: &mut [f32]) {
+    head_dots(q, key, dh, a);
+    den.iter_mut().zip(a.iter()).for_each(|(z, &a)| *z += a);
+    add_head_scaled(num, value, a, dh);
 }
 
 /// `acc += s_h·x` on each head `h`'s `dh` values.
